@@ -1,0 +1,203 @@
+"""The configuration model tree: one TOML file configures every process.
+
+Every section is a strict pydantic model (unknown keys are errors), so a typo
+or an impossible value fails at start with a message naming the field, e.g.
+``bench.wfs.noise_rms_nm: Input should be greater than or equal to 0``.
+
+This module is a leaf: it imports nothing else from the project, so the bench
+simulator, the offline runner and the services can all share it.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+__all__ = ["PfcConfig", "ConfigError", "load_config", "load_config_text"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+Velocity = tuple[float, float]
+
+
+# --------------------------------------------------------------------------- system
+class SystemConfig(_Strict):
+    """What the bench and the fast loop must agree on."""
+
+    grid_size: Annotated[int, Field(ge=8, le=512, description="phase/FFT grid N (subapertures)")] = 36
+    pupil_diameter_subap: Annotated[float, Field(gt=0, description="illuminated pupil, subapertures across")] = 36.0
+    pupil_shape: Literal["square", "circular"] = "square"
+    central_obstruction: Annotated[float, Field(ge=0, lt=1, description="fraction of the pupil diameter")] = 0.0
+    delay_frames: Annotated[int, Field(ge=1, le=3, description="frames from measurement to correction (paper: 2)")] = 2
+    frame_rate_hz: Annotated[float, Field(gt=0, description="free-running frame rate")] = 1000.0
+    reconstructor: Literal["hudgin", "fried", "mod-hud"] = "mod-hud"
+
+    @model_validator(mode="after")
+    def _pupil_fits(self) -> "SystemConfig":
+        if self.grid_size % 2:
+            raise ValueError(f"grid_size must be even, got {self.grid_size}")
+        if self.pupil_diameter_subap > self.grid_size:
+            raise ValueError(
+                f"pupil_diameter_subap={self.pupil_diameter_subap} is larger than grid_size={self.grid_size}"
+            )
+        if self.pupil_shape == "circular" and self.pupil_diameter_subap > self.grid_size - 2:
+            raise ValueError(
+                "a circular pupil needs an empty border of one subaperture for slope management: "
+                f"pupil_diameter_subap={self.pupil_diameter_subap} > grid_size - 2 = {self.grid_size - 2}"
+            )
+        return self
+
+
+# --------------------------------------------------------------------------- bench
+class LayerConfig(_Strict):
+    velocity_subap_per_frame: Velocity = (0.25, 0.0)
+    power_fraction: Annotated[float, Field(gt=0, le=1)] = 1.0
+
+
+class AtmosphereConfig(_Strict):
+    enabled: bool = True
+    layers: list[LayerConfig] = Field(default_factory=lambda: [LayerConfig()])
+    total_rms_nm: Annotated[float, Field(ge=0, description="WFS-measured RMS with the plate still")] = 180.0
+    outer_scale_subap: Annotated[float, Field(gt=0)] = 60.0
+    plate_length_subap: Annotated[int, Field(ge=8)] = 160
+    boundary: Literal["reset", "wrap"] = "reset"
+    static_aberration_rms_nm: Annotated[float, Field(ge=0)] = 0.0
+    seed: int = 1
+
+
+class WfsConfig(_Strict):
+    oversampling: Annotated[int, Field(ge=2, le=16, description="phase samples per subaperture")] = 4
+    noise_rms_nm: Annotated[float, Field(ge=0, description="WFS-measured phase noise RMS")] = 10.0
+    seed: int = 2
+
+
+class WooferConfig(_Strict):
+    actuators_across: Annotated[int, Field(ge=2, le=16)] = 4
+    modes_kept: Annotated[int | None, Field(ge=1)] = None
+    leak: Annotated[float, Field(gt=0, le=1)] = 0.99
+    stroke_nm: Annotated[float, Field(gt=0)] = 2000.0
+
+
+class TweeterConfig(_Strict):
+    leak: Annotated[float, Field(gt=0, le=1)] = 0.995
+    stroke_nm: Annotated[float, Field(gt=0)] = 500.0
+
+
+class DmConfig(_Strict):
+    woofer: WooferConfig = WooferConfig()
+    tweeter: TweeterConfig = TweeterConfig()
+
+
+class CameraConfig(_Strict):
+    wavelength_nm: Annotated[float, Field(gt=0)] = 570.0
+    stack_every_frames: Annotated[int, Field(ge=1)] = 50
+    padding: Annotated[int, Field(ge=2, le=8)] = 4
+    non_common_path_rms_nm: Annotated[float, Field(ge=0)] = 0.0
+
+
+class BenchConfig(_Strict):
+    atmosphere: AtmosphereConfig = AtmosphereConfig()
+    wfs: WfsConfig = WfsConfig()
+    dm: DmConfig = DmConfig()
+    camera: CameraConfig = CameraConfig()
+    clock: Literal["lockstep", "free"] = "lockstep"
+
+
+# --------------------------------------------------------------------------- controllers
+class IntegratorConfig(_Strict):
+    gain: Annotated[float, Field(ge=0, lt=2)] = 0.25
+    leak: Annotated[float, Field(gt=0, le=1)] = 0.99
+
+
+class LqgConfig(_Strict):
+    static_alpha: Annotated[float, Field(gt=0, lt=1)] = 0.995
+    static_power_fraction: Annotated[float, Field(ge=0, le=1)] = 0.1
+    layer_alpha_magnitude: Annotated[float, Field(gt=0, lt=1)] = 0.999
+    known_wind: list[LayerConfig] = Field(default_factory=list)
+
+
+class ControllerConfig(_Strict):
+    initial: Literal["integrator", "dc-lqg", "pfc"] = "integrator"
+    integrator: IntegratorConfig = IntegratorConfig()
+    lqg: LqgConfig = LqgConfig()
+
+
+class WindIdConfig(_Strict):
+    interval_s: Annotated[float, Field(gt=0)] = 5.0
+    frames: Annotated[int, Field(ge=64)] = 2048
+    segment_length: Annotated[int, Field(ge=16)] = 256
+    max_layers: Annotated[int, Field(ge=1, le=5)] = 3
+    metric_threshold: Annotated[float, Field(gt=0, le=1)] = 0.7
+    velocity_max_subap_per_frame: Annotated[float, Field(gt=0)] = 1.0
+    auto_swap: bool = True
+
+
+# --------------------------------------------------------------------------- transport
+class ZenohConfig(_Strict):
+    loop: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")] = "bench"
+    mode: Literal["peer", "client"] = "peer"
+    hub_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    multicast_scouting: bool = False
+
+
+class TelemetryConfig(_Strict):
+    decimation: Annotated[int, Field(ge=1)] = 1
+    pol_decimation: Annotated[int, Field(ge=1)] = 1
+
+
+class RecorderConfig(_Strict):
+    streams: list[str] = Field(default_factory=lambda: ["residual", "pol", "timing"])
+    chunk_frames: Annotated[int, Field(ge=1)] = 256
+
+
+class PfcConfig(_Strict):
+    """Root of the tree; each service reads its section."""
+
+    system: SystemConfig = SystemConfig()
+    bench: BenchConfig = BenchConfig()
+    controller: ControllerConfig = ControllerConfig()
+    windid: WindIdConfig = WindIdConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+    telemetry: TelemetryConfig = TelemetryConfig()
+    recorder: RecorderConfig = RecorderConfig()
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be used; the message names the field."""
+
+
+def _format(err: ValidationError, source: str) -> str:
+    lines = [f"invalid configuration in {source}:"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(root)"
+        lines.append(f"  {loc}: {e['msg']}")
+    return "\n".join(lines)
+
+
+def load_config_text(text: str, source: str = "<string>") -> PfcConfig:
+    """Parse and validate TOML text; raises :class:`ConfigError`."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source} is not valid TOML: {exc}") from None
+    try:
+        return PfcConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format(exc, source)) from None
+
+
+def load_config(path: str | Path | None) -> PfcConfig:
+    """Load a TOML scenario file (``None`` gives the defaults)."""
+    if path is None:
+        return PfcConfig()
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"configuration file not found: {p}")
+    return load_config_text(p.read_text(), str(p))
