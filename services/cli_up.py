@@ -1,0 +1,91 @@
+"""Subcommands for running the whole system: ``pfc up``, ``pfc router``, ``pfc record``.
+
+Heavy imports (zenoh, numpy, the services) stay inside the handlers so that
+``pfc --help`` is fast.  ``pfc serve windid`` and ``pfc serve recorder`` are
+served through the ``serve`` table of :mod:`services.cli_serve`; their entry
+points are :func:`services.windid_service.main` and
+:func:`services.recorder_service.main`.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["register"]
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    from services.router import DEFAULT_LISTEN, run_router
+
+    listen = args.listen or [DEFAULT_LISTEN]
+    return run_router(listen, args.connect or (), duration_s=args.duration)
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from services.up import run_up
+
+    return run_up(
+        config_path=args.config,
+        duration_s=args.duration,
+        record_path=args.record,
+        quiet=args.quiet,
+        status_interval_s=args.status_interval,
+    )
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from services.recorder_service import request_recording
+
+    return request_recording(
+        config_path=args.config,
+        path=args.file,
+        frames=args.frames,
+        streams=args.streams,
+        timeout_s=args.timeout,
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``router``, ``up`` and ``record`` to the ``pfc`` dispatcher."""
+    p = sub.add_parser(
+        "router",
+        help="run a Zenoh router session (router topology without the zenohd binary)",
+        description="Run a Zenoh session in router mode until SIGINT/SIGTERM.",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)",
+    )
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to connect to")
+    p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds (0: run until interrupted)")
+    p.set_defaults(handler=_cmd_router)
+
+    p = sub.add_parser(
+        "up",
+        help="launch bench, fast loop and wind ID (and recorder) as processes and watch them",
+        description=(
+            "Launch the bench, the fast loop and the wind ID (plus the recorder with --record) as "
+            "separate processes over an embedded Zenoh peer network, show a live status line and "
+            "print a summary at the end."
+        ),
+    )
+    p.add_argument("--config", default="configs/paper.toml", help="scenario TOML (default configs/paper.toml)")
+    p.add_argument("--duration", type=float, default=30.0, metavar="S", help="seconds to run (0: until interrupted)")
+    p.add_argument("--record", metavar="FILE", default=None, help="also run the recorder and write telemetry to FILE (HDF5)")
+    p.add_argument("--quiet", action="store_true", help="no live status line, summary only")
+    p.add_argument("--status-interval", type=float, default=0.5, metavar="S", help="status line refresh period")
+    p.set_defaults(handler=_cmd_up)
+
+    p = sub.add_parser(
+        "record",
+        help="ask the running recorder to record N frames into FILE",
+        description="Ask the recorder service (over Zenoh) to record N frames into an HDF5 file and wait.",
+    )
+    p.add_argument("file", metavar="FILE", help="HDF5 file to write (path as seen by the recorder)")
+    p.add_argument("--frames", type=int, required=True, metavar="N", help="number of frames to record")
+    p.add_argument("--config", default=None, help="scenario TOML giving the Zenoh endpoints and loop name")
+    p.add_argument("--streams", nargs="+", default=None, metavar="STREAM", help="telemetry streams (default: config's recorder.streams)")
+    p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds")
+    p.set_defaults(handler=_cmd_record)

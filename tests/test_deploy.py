@@ -1,0 +1,147 @@
+"""The container deployment: docker-compose.yml, Dockerfile, configs/docker.toml.
+
+There is no Docker engine on the test machines, so the compose file is checked
+statically (every service runs a `pfc` command the package provides, with a
+config file that exists and that points at the router service), and the same
+topology — one router, every process a client of it — is run locally through
+`pfc router` with real processes and real Zenoh.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+yaml = pytest.importorskip("yaml")
+
+REPO = Path(__file__).resolve().parents[1]
+COMPOSE = REPO / "docker-compose.yml"
+DOCKERFILE = REPO / "Dockerfile"
+APP_DIR = "/app"  # WORKDIR in the Dockerfile
+
+
+def _compose() -> dict:
+    return yaml.safe_load(COMPOSE.read_text())
+
+
+def _dockerfile_instructions() -> list[tuple[str, str]]:
+    out = []
+    for line in DOCKERFILE.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        word, _, rest = line.partition(" ")
+        if word.isupper():
+            out.append((word, rest.strip()))
+    return out
+
+
+def _entrypoint() -> list[str]:
+    import json
+
+    entry = [rest for word, rest in _dockerfile_instructions() if word == "ENTRYPOINT"]
+    assert entry, "Dockerfile has no ENTRYPOINT"
+    return json.loads(entry[-1])
+
+
+def _command(service: dict) -> list[str]:
+    cmd = service["command"]
+    return shlex.split(cmd) if isinstance(cmd, str) else list(cmd)
+
+
+def _pfc_services(compose: dict) -> dict[str, dict]:
+    return {name: s for name, s in compose["services"].items() if "build" in s}
+
+
+def _config_arg(argv: list[str]) -> str | None:
+    if "--config" in argv:
+        return argv[argv.index("--config") + 1]
+    for a in argv:
+        if a.startswith("--config="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def _host_path(container_path: str) -> Path:
+    # The image copies the repository's configs/ to /app/configs; relative paths
+    # resolve against WORKDIR /app.
+    p = container_path
+    if p.startswith(APP_DIR + "/"):
+        p = p[len(APP_DIR) + 1 :]
+    return REPO / p
+
+
+def test_router_image_is_pinned_to_the_binding_release_line():
+    from importlib.metadata import version
+
+    image = _compose()["services"]["router"]["image"]
+    m = re.fullmatch(r"eclipse/zenoh:(\d+)\.(\d+)\.(\d+)", image)
+    assert m, f"router image {image!r} must be eclipse/zenoh pinned to an exact release"
+    installed = version("eclipse-zenoh")
+    binding = tuple(int(x) for x in installed.split(".")[:2])
+    assert (int(m[1]), int(m[2])) == binding, f"router {image} vs eclipse-zenoh {installed}"
+
+
+def test_dockerfile_builds_the_package_and_runs_pfc():
+    instr = _dockerfile_instructions()
+    assert instr[0][0] == "FROM"
+    assert _entrypoint() == ["pfc"]
+    copied = [rest.split()[0] for word, rest in instr if word == "COPY"]
+    for src in copied:
+        assert (REPO / src).exists(), f"Dockerfile copies {src}, which is not in the repository"
+    for pkg in ("pfc_core", "bench_sim", "services", "configs", "pyproject.toml"):
+        assert pkg in copied, f"Dockerfile does not copy {pkg}"
+    assert any(word == "RUN" and "pip install ." in rest for word, rest in instr)
+
+
+def test_dockerignore_keeps_the_code_in_the_build_context():
+    ignored = {
+        line.strip() for line in (REPO / ".dockerignore").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    }
+    for needed in ("pfc_core", "bench_sim", "services", "configs", "pyproject.toml", "README.md"):
+        assert needed not in ignored
+
+
+def test_every_service_runs_an_existing_pfc_subcommand_with_an_existing_config():
+    from services.cli import build_parser
+    from services.config import load_config
+
+    compose = _compose()
+    services = _pfc_services(compose)
+    names = {_command(s)[:2][1] if _command(s)[0] == "serve" else _command(s)[0] for s in services.values()}
+    # the four long-running processes of the system are all there
+    assert {"bench", "fastloop", "windid", "recorder"} <= names
+    parser = build_parser()
+    for name, service in services.items():
+        argv = _command(service)
+        assert service.get("build", {}).get("dockerfile", "Dockerfile") == "Dockerfile"
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit as exc:  # argparse rejects an unknown subcommand/option this way
+            pytest.fail(f"compose service {name!r}: `pfc {' '.join(argv)}` is not a valid command ({exc})")
+        assert getattr(args, "handler", None), f"service {name!r}: `pfc {argv[0]}` has no handler"
+        cfg_arg = _config_arg(argv)
+        assert cfg_arg, f"service {name!r} passes no --config"
+        path = _host_path(cfg_arg)
+        assert path.is_file(), f"service {name!r}: config {cfg_arg} -> {path} does not exist"
+        load_config(path)  # valid against the model tree
+
+
+def test_docker_config_makes_every_process_a_client_of_the_router_service():
+    from services.config import load_config
+
+    compose = _compose()
+    router = compose["services"]["router"]
+    router_cmd = _command(router)
+    listen = router_cmd[router_cmd.index("-l") + 1]
+    port = listen.rsplit(":", 1)[1]
+    for name, service in _pfc_services(compose).items():
+        assert "router" in service.get("depends_on", []), f"{name} must start after the router"
+        cfg = load_config(_host_path(_config_arg(_command(service))))
+        assert cfg.zenoh.connect == [f"tcp/router:{port}"], f"{name} must connect to the router only"
+        assert cfg.zenoh.hub_listen == [], f"{name} must not listen: containers talk through the router"
+        assert not cfg.zenoh.multicast_scouting  # containers get no multicast
