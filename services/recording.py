@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import json
 import time
+from functools import lru_cache
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -55,10 +56,35 @@ __all__ = [
     "RecordingWriter",
     "Recording",
     "open_recording",
+    "software_version",
 ]
 
 FORMAT_NAME = "pfc-recording"
 FORMAT_VERSION = 1
+
+
+@lru_cache(maxsize=1)
+def software_version() -> str:
+    """``pfc-rtc <version>`` plus the git commit (``+dirty``) when run from a checkout.
+
+    Every output of the project records it, so a result can be traced to code.
+    """
+    import subprocess
+    from importlib import metadata
+
+    try:
+        version = metadata.version("pfc-rtc")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True,
+                             text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+        return f"pfc-rtc {version} (git {rev}{'+dirty' if dirty else ''})"
+    except (OSError, subprocess.SubprocessError):
+        return f"pfc-rtc {version}"
 
 
 class RecordingError(ValueError):
