@@ -1,0 +1,236 @@
+"""Differentiator, woofer/tweeter split and per-DM leaky integrators (ALGORITHMS.md §5).
+
+Per frame the controller's position estimate ``d`` (N, N) nm is split into a
+woofer share ``w = R d`` (R: :attr:`pfc_core.dm.WooferModel.reconstructor`) and a
+tweeter share ``t = d - IF w`` (the part the woofer does not make, on the phase
+grid). Each share ``x`` goes through its own leak-matched differentiator and a
+gain-1 leaky integrator with that DM's leak ``lambda``::
+
+    delta[n] = x[n] - lambda x[n-1]
+    c[n]     = clip(lambda c[n-1] + delta[n], -stroke, +stroke)
+
+Without clipping ``c[n] = x[n]`` exactly, so the controller's designed error
+transfer function is preserved for both mirrors whatever their leaks. It is
+computed as ``c[n] = x[n] + lambda (c[n-1] - x[n-1])``, algebraically the same,
+which makes the equality bit-exact (the bracket is exactly zero while nothing
+clips) instead of exact up to rounding.
+
+Clipping and anti-windup: the clip is applied to the integrator state itself,
+so a command never exceeds the stroke and the state cannot wind up. The
+differentiator's memory is the previous *share* (bounded by the controller
+output), never the clipped command, so it cannot run away either; after a clip
+episode the mismatch ``c - x`` decays as ``lambda^n`` (and the closed loop
+removes it faster through the controller, which sees it in the residual).
+
+``plain_difference=True`` uses ``delta[n] = x[n] - x[n-1]``; then
+``c = (1 - z^-1) / (1 - lambda z^-1) x``, which bleeds the DC and low temporal
+frequencies when ``lambda < 1`` (ALGORITHMS.md trap 9). It exists to show that
+effect in tests; do not use it in a loop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pfc_core.dm import WooferModel
+
+__all__ = ["DmChainError", "DmChain"]
+
+
+class DmChainError(ValueError):
+    """Invalid DM-chain parameters or input."""
+
+
+def _check_leak(name: str, value) -> float:
+    v = float(value)
+    if not (np.isfinite(v) and 0.0 < v <= 1.0):
+        raise DmChainError(f"{name} must be in (0, 1], got {value!r}")
+    return v
+
+
+def _check_stroke(name: str, value) -> float:
+    v = float(value)
+    if not (v > 0.0):  # also rejects NaN; +inf means "no stroke limit"
+        raise DmChainError(f"{name} must be > 0 nm, got {value!r}")
+    return v
+
+
+class _Integrator:
+    """One DM's differentiator memory + gain-1 leaky integrator with clipping (preallocated)."""
+
+    def __init__(self, shape: tuple[int, ...], leak: float, stroke_nm: float, plain: bool) -> None:
+        self.leak = leak
+        self.stroke = stroke_nm
+        self.plain = plain
+        self.command = np.zeros(shape)  # c[n], nm
+        self.prev_share = np.zeros(shape)  # x[n-1], nm (differentiator memory)
+        self.clip_total_per_actuator = np.zeros(shape, dtype=np.int64)
+        self._tmp = np.zeros(shape)
+        self.last_clipped = 0
+        self.total_clipped = 0
+
+    def reset(self) -> None:
+        self.command.fill(0.0)
+        self.prev_share.fill(0.0)
+        self.last_clipped = 0
+
+    def step(self, share: np.ndarray) -> np.ndarray:
+        c = self.command
+        if self.plain:
+            # c = lambda c + (x - x_prev)
+            c *= self.leak
+            c += share
+            c -= self.prev_share
+        else:
+            # c = x + lambda (c - x_prev)  ==  lambda c + (x - lambda x_prev)
+            c -= self.prev_share
+            c *= self.leak
+            c += share
+        self.prev_share[...] = share
+        s = self.stroke
+        if c.max() > s or c.min() < -s:
+            over = np.abs(c, out=self._tmp) > s
+            k = int(np.count_nonzero(over))
+            self.clip_total_per_actuator += over
+            np.clip(c, -s, s, out=c)
+            self.last_clipped = k
+            self.total_clipped += k
+        else:
+            self.last_clipped = 0
+        return c
+
+
+class DmChain:
+    """Woofer/tweeter split of a position command and one integrator per DM.
+
+    Parameters
+    ----------
+    woofer : WooferModel
+        Woofer geometry and reconstructor; its grid size sets ``N``.
+    woofer_leak, tweeter_leak : float
+        Integrator leaks ``lambda`` in (0, 1] (paper: up to 0.99 / 0.995).
+    woofer_stroke_nm, tweeter_stroke_nm : float
+        Per-actuator command limits, +/- nm (``inf`` for none).
+    plain_difference : bool
+        Use ``x[n] - x[n-1]`` instead of the leak-matched differentiator
+        (for demonstrating trap 9 only).
+
+    Attributes
+    ----------
+    woofer_command : (n_act,) float
+        Last woofer command, nm (buffer reused every frame).
+    tweeter_command : (N, N) float
+        Last tweeter command, nm (buffer reused every frame).
+    woofer_share, tweeter_share : arrays
+        Last shares before integration (buffers reused).
+    clip_counts : dict[str, int]
+        ``woofer`` / ``tweeter``: actuators clipped in the last frame;
+        ``woofer_total`` / ``tweeter_total``: actuator-frames clipped since
+        construction (not cleared by :meth:`reset`).
+
+    Notes
+    -----
+    :meth:`step` allocates nothing large: every intermediate lives in a buffer
+    made here. The returned arrays are those buffers; copy them to keep them.
+    """
+
+    def __init__(
+        self,
+        woofer: WooferModel,
+        woofer_leak: float,
+        tweeter_leak: float,
+        woofer_stroke_nm: float,
+        tweeter_stroke_nm: float,
+        *,
+        plain_difference: bool = False,
+    ) -> None:
+        if not isinstance(woofer, WooferModel):
+            raise DmChainError(f"woofer must be a WooferModel, got {type(woofer).__name__}")
+        self.woofer = woofer
+        self.n = woofer.n
+        self.plain_difference = bool(plain_difference)
+        n = self.n
+        self._woofer = _Integrator(
+            (woofer.n_actuators,),
+            _check_leak("woofer_leak", woofer_leak),
+            _check_stroke("woofer_stroke_nm", woofer_stroke_nm),
+            self.plain_difference,
+        )
+        self._tweeter = _Integrator(
+            (n, n),
+            _check_leak("tweeter_leak", tweeter_leak),
+            _check_stroke("tweeter_stroke_nm", tweeter_stroke_nm),
+            self.plain_difference,
+        )
+        self._rec = np.ascontiguousarray(woofer.reconstructor)
+        self.woofer_share = np.zeros(woofer.n_actuators)
+        self.tweeter_share = np.zeros((n, n))
+        self._woofer_surface = np.zeros((n, n))
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def woofer_leak(self) -> float:
+        return self._woofer.leak
+
+    @property
+    def tweeter_leak(self) -> float:
+        return self._tweeter.leak
+
+    @property
+    def woofer_command(self) -> np.ndarray:
+        return self._woofer.command
+
+    @property
+    def tweeter_command(self) -> np.ndarray:
+        return self._tweeter.command
+
+    @property
+    def woofer_clips_per_actuator(self) -> np.ndarray:
+        """(n_act,) int: frames each woofer actuator was clipped (since construction)."""
+        return self._woofer.clip_total_per_actuator
+
+    @property
+    def tweeter_clips_per_actuator(self) -> np.ndarray:
+        """(N, N) int: frames each tweeter actuator was clipped (since construction)."""
+        return self._tweeter.clip_total_per_actuator
+
+    @property
+    def clip_counts(self) -> dict[str, int]:
+        return {
+            "woofer": self._woofer.last_clipped,
+            "tweeter": self._tweeter.last_clipped,
+            "woofer_total": self._woofer.total_clipped,
+            "tweeter_total": self._tweeter.total_clipped,
+        }
+
+    # -------------------------------------------------------------------- frame
+    def split(self, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Woofer share ``R d`` (n_act,) and tweeter share ``d - IF R d`` (N, N), in the buffers."""
+        d = position
+        if d.shape != (self.n, self.n):
+            raise DmChainError(f"position must have shape {(self.n, self.n)}, got {d.shape}")
+        if d.dtype != np.float64 or not d.flags.c_contiguous:
+            d = np.ascontiguousarray(d, dtype=np.float64)
+        np.matmul(self._rec, d.reshape(-1), out=self.woofer_share)
+        self.woofer.surface_on_grid(self.woofer_share, out=self._woofer_surface)
+        np.subtract(d, self._woofer_surface, out=self.tweeter_share)
+        return self.woofer_share, self.tweeter_share
+
+    def step(self, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One frame: split ``position`` (N, N) nm and integrate each share.
+
+        Returns
+        -------
+        woofer_command : (n_act,) nm
+        tweeter_command : (N, N) nm
+            The chain's buffers (overwritten next frame).
+        """
+        w, t = self.split(position)
+        return self._woofer.step(w), self._tweeter.step(t)
+
+    def reset(self) -> None:
+        """Flatten both mirrors and clear the differentiators' memory (clip totals are kept)."""
+        self._woofer.reset()
+        self._tweeter.reset()
+        self.woofer_share.fill(0.0)
+        self.tweeter_share.fill(0.0)
