@@ -140,11 +140,25 @@ class WindIdConfig(_Strict):
 
 # --------------------------------------------------------------------------- transport
 class ZenohConfig(_Strict):
+    """Endpoints and session settings (services/transport.py turns them into a zenoh.Config).
+
+    Peer mode: the service named ``hub`` listens on ``hub_listen``; every other
+    process listens on ``peer_listen`` (ephemeral ports, so peers can also
+    reach each other directly after gossip) and connects to ``connect``.
+    Client mode (router topology): nobody listens, everybody connects to
+    ``connect`` (a router: ``pfc router`` or the eclipse/zenoh container).
+    """
+
     loop: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")] = "bench"
     mode: Literal["peer", "client"] = "peer"
+    hub: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$", description="service that listens on hub_listen")] = "bench"
     hub_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    peer_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
     multicast_scouting: bool = False
+    command_timeout_s: Annotated[
+        float, Field(gt=0, description="lockstep bench: wait for a frame's commands this long, then count and go on")
+    ] = 1.0
 
 
 class TelemetryConfig(_Strict):

@@ -1,0 +1,435 @@
+"""Zenoh plumbing shared by every service and tool: sessions, QoS, channels, liveliness,
+signals, logging, and a small :class:`Service` base.
+
+Rules this module encodes (see RTC_AND_ZENOH.md section 2):
+
+* Zenoh is never called from inside a subscriber or queryable callback. The
+  fast path pulls from a ``RingChannel`` with ``try_recv``; everything else
+  (control queries, coefficient puts, status) is drained by one control thread
+  (:meth:`Service.add_queryable`, :meth:`Service.add_subscription`) that may
+  call Zenoh freely because it is an ordinary thread, not a callback.
+* Loop topics use ``Priority.REAL_TIME``, ``express=True`` and
+  ``CongestionControl.DROP``: a slow receiver drops frames, it never stalls the
+  sender. Telemetry is lower priority and also drops. Control traffic blocks
+  (it is rare and must arrive).
+* Sessions are always closed (``Service.close`` / context managers): a Python
+  process holding an open session can hang at exit.
+* Processes are started fresh (subprocess, or multiprocessing "spawn"); a
+  session inherited through ``fork`` is dead.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import zenoh
+
+from services import wire
+from services.config import PfcConfig, ZenohConfig
+
+__all__ = [
+    "QOS",
+    "TransportError",
+    "zenoh_config",
+    "open_session",
+    "declare_publisher",
+    "ring_subscriber",
+    "declare_alive",
+    "alive_services",
+    "wait_for_alive",
+    "install_stop_signals",
+    "FrameLogger",
+    "get_logger",
+    "query",
+    "request",
+    "get_status",
+    "Service",
+]
+
+
+class TransportError(RuntimeError):
+    """The Zenoh network cannot be reached or did not answer."""
+
+
+# QoS per topic class. Keys are the names services use; values are the
+# declare_publisher keyword arguments.
+QOS: dict[str, dict[str, Any]] = {
+    # slopes and DM commands: never batched, never block, highest priority
+    "loop": dict(
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+        congestion_control=zenoh.CongestionControl.DROP,
+    ),
+    # telemetry to viewers, the wind ID, the recorder: dropped under congestion
+    "telemetry": dict(
+        priority=zenoh.Priority.DATA_LOW,
+        express=False,
+        congestion_control=zenoh.CongestionControl.DROP,
+    ),
+    # coefficient sets, acknowledgements, status: rare, must arrive
+    "control": dict(
+        priority=zenoh.Priority.INTERACTIVE_HIGH,
+        express=True,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+    ),
+    # a stream whose every sample matters (e.g. towards a recorder that must not lose frames)
+    "reliable": dict(
+        priority=zenoh.Priority.DATA,
+        express=False,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+    ),
+}
+
+
+# --------------------------------------------------------------------------- sessions
+def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) -> zenoh.Config:
+    """The ``zenoh.Config`` of one process.
+
+    Parameters
+    ----------
+    zcfg : ZenohConfig
+        ``cfg.zenoh``.
+    service : str
+        Name of the process (``bench``, ``fastloop``, ``cli``...). In peer mode
+        the service named ``zcfg.hub`` listens on ``zcfg.hub_listen``.
+    hub : bool, optional
+        Force (or forbid) the hub role, e.g. for a launcher that is the hub itself.
+    """
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(zcfg.mode))
+    is_hub = (service == zcfg.hub) if hub is None else hub
+    if zcfg.mode == "client":
+        listen: list[str] = []
+        connect = list(zcfg.connect)
+    elif is_hub and zcfg.hub_listen:
+        listen = list(zcfg.hub_listen)
+        # connecting to our own listen endpoint would only make a loop to ourselves
+        connect = [e for e in zcfg.connect if e not in listen]
+    else:
+        # Peers listen on ephemeral ports: in Zenoh's peer-to-peer routing a
+        # peer does not forward between two other peers, so the non-hub peers
+        # must be able to reach each other directly (learnt through gossip).
+        listen = list(zcfg.peer_listen)
+        connect = list(zcfg.connect)
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(zcfg.multicast_scouting)))
+    return conf
+
+
+def open_session(
+    zcfg: ZenohConfig, service: str, *, hub: bool | None = None, timeout_s: float = 10.0
+) -> zenoh.Session:
+    """Open a session for ``service``; a client retries until a router answers or ``timeout_s``."""
+    conf_args = (zcfg, service)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return zenoh.open(zenoh_config(*conf_args, hub=hub))
+        except zenoh.ZError as exc:
+            # peers come up without their hub (Zenoh retries in the background);
+            # a client fails at once if the router is not there yet
+            if time.monotonic() >= deadline:
+                raise TransportError(
+                    f"{service}: cannot open a Zenoh session ({zcfg.mode}, connect={zcfg.connect}): {exc}"
+                ) from None
+            time.sleep(0.2)
+
+
+def declare_publisher(session: zenoh.Session, key: str, qos: str = "loop") -> zenoh.Publisher:
+    """A publisher with the QoS of a topic class (see :data:`QOS`)."""
+    try:
+        kwargs = QOS[qos]
+    except KeyError:
+        raise ValueError(f"unknown QoS class {qos!r}, expected one of {sorted(QOS)}") from None
+    return session.declare_publisher(key, **kwargs)
+
+
+def ring_subscriber(session: zenoh.Session, key: str, capacity: int = 4) -> zenoh.Subscriber:
+    """A subscriber keeping the freshest ``capacity`` samples; poll it with ``try_recv()``."""
+    return session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+
+
+def declare_alive(session: zenoh.Session, keys: wire.Keys, service: str) -> zenoh.LivelinessToken:
+    """Liveliness token ``alive/<service>`` (gone when the session closes or the process dies)."""
+    return session.liveliness().declare_token(keys.alive(service))
+
+
+def alive_services(session: zenoh.Session, keys: wire.Keys, timeout_s: float = 1.0) -> set[str]:
+    """Names of the services whose liveliness token is present now."""
+    names: set[str] = set()
+    for reply in session.liveliness().get(keys.alive_all, timeout=timeout_s):
+        if reply.ok is not None:
+            names.add(wire.Keys.last_segment(reply.ok.key_expr))
+    return names
+
+
+def wait_for_alive(
+    session: zenoh.Session, keys: wire.Keys, services: Iterable[str], timeout_s: float = 10.0,
+    stop: threading.Event | None = None,
+) -> bool:
+    """Wait until every service in ``services`` has a liveliness token; False on timeout/stop."""
+    wanted = set(services)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if stop is not None and stop.is_set():
+            return False
+        if wanted <= alive_services(session, keys, timeout_s=0.5):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+# --------------------------------------------------------------------------- signals and logs
+def install_stop_signals(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop`` (main thread only) so loops can exit and close sessions."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def _handler(signum, _frame):  # noqa: ARG001 - signal handler signature
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _handler)
+
+
+class FrameLogger(logging.LoggerAdapter):
+    """A logger whose every line carries the service's current frame number (``frame``)."""
+
+    def __init__(self, logger: logging.Logger):
+        super().__init__(logger, {})
+        self.frame: int = -1
+
+    def process(self, msg, kwargs):
+        kwargs.setdefault("extra", {})["frame"] = self.frame
+        return msg, kwargs
+
+
+def get_logger(service: str, level: int | str | None = None) -> FrameLogger:
+    """stderr logger ``pfc.<service>``: ``time service[pid] frame=N LEVEL: message``."""
+    logger = logging.getLogger(f"pfc.{service}")
+    if not logger.handlers:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(
+            logging.Formatter("%(asctime)s %(name)s[%(process)d] frame=%(frame)s %(levelname)s: %(message)s")
+        )
+        logger.addHandler(h)
+        logger.propagate = False
+    logger.setLevel(level or os.environ.get("PFC_LOG_LEVEL", "INFO"))
+    return FrameLogger(logger)
+
+
+# --------------------------------------------------------------------------- client side
+def query(
+    session: zenoh.Session, selector: str, payload: bytes | None = None, timeout_s: float = 3.0
+) -> list[tuple[str, bytes, bool]]:
+    """All replies to a query as ``(key, payload bytes, ok)`` (``ok`` False for error replies)."""
+    out: list[tuple[str, bytes, bool]] = []
+    kwargs: dict[str, Any] = {"timeout": timeout_s}
+    if payload is not None:
+        kwargs["payload"] = payload
+    for reply in session.get(selector, **kwargs):
+        if reply.ok is not None:
+            out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes(), True))
+        else:
+            out.append((selector, reply.err.payload.to_bytes(), False))
+    return out
+
+
+def request(
+    session: zenoh.Session, keys: wire.Keys, req: wire.ControllerRequest | wire.ValueRequest | wire.LoopRequest,
+    timeout_s: float = 3.0,
+) -> wire.ControlReply:
+    """Send a control request to ``control/<req.type>`` and return the fast loop's reply."""
+    replies = query(session, keys.control(req.type), wire.encode_request(req), timeout_s)
+    if not replies:
+        raise TransportError(f"no reply from {keys.control(req.type)} within {timeout_s} s (is the fast loop running?)")
+    _, payload, ok = replies[0]
+    if not ok:
+        return wire.ControlReply(request=req.type, applied=False, reason=payload.decode(errors="replace"))
+    return wire.decode_reply(payload)
+
+
+def get_status(session: zenoh.Session, keys: wire.Keys, service: str = "*", timeout_s: float = 2.0) -> dict[str, dict]:
+    """Status maps of the services answering ``status/<service>`` (``*``: all)."""
+    selector = keys.status_all if service == "*" else keys.status(service)
+    out: dict[str, dict] = {}
+    for key, payload, ok in query(session, selector, None, timeout_s):
+        name = wire.Keys.last_segment(key)
+        if not ok:
+            out[name] = {"error": payload.decode(errors="replace")}
+            continue
+        try:
+            out[name] = wire.decode_status(payload)
+        except wire.WireError as exc:
+            out[name] = {"error": str(exc)}
+    return out
+
+
+# --------------------------------------------------------------------------- service base
+QueryHandler = Callable[[zenoh.Query], bytes]
+SampleHandler = Callable[[zenoh.Sample], None]
+
+
+class Service:
+    """Base of every long-running process.
+
+    Gives: a session opened from ``cfg.zenoh``, the loop's :class:`~services.wire.Keys`,
+    a liveliness token, a ``status/<name>`` queryable, a control thread that
+    drains the registered queryables/subscriptions and runs their handlers
+    (outside Zenoh callbacks), reject counters, a frame-tagged logger, and
+    a clean shutdown on SIGINT/SIGTERM.
+
+    Subclasses implement :meth:`run` (returns when ``self.stop`` is set) and
+    may extend :meth:`status`. Use :meth:`main` as the process entry point.
+    """
+
+    #: control-thread poll period when nothing is pending (s)
+    control_poll_s = 0.001
+
+    def __init__(self, cfg: PfcConfig, name: str, *, hub: bool | None = None):
+        self.cfg = cfg
+        self.name = name
+        self.keys = wire.Keys(cfg.zenoh.loop)
+        self.log = get_logger(name)
+        self.stop = threading.Event()
+        self.rejects: Counter[str] = Counter()
+        self.started_unix = time.time()
+        self.state = "starting"
+        self._hub = hub
+        self._queryables: list[tuple[str, Any, QueryHandler]] = []
+        self._subscriptions: list[tuple[str, Any, SampleHandler]] = []
+        self._control_thread: threading.Thread | None = None
+        self._token = None
+        self.session: zenoh.Session | None = None
+
+    # ------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        """Open the session, declare the status queryable and liveliness token, start the control thread."""
+        self.session = open_session(self.cfg.zenoh, self.name, hub=self._hub)
+        self.add_queryable(self.keys.status(self.name), lambda q: wire.encode_status(self.name, self.status()))
+        self.setup()
+        self._control_thread = threading.Thread(target=self._control_loop, name=f"{self.name}-control", daemon=True)
+        self._control_thread.start()
+        self._token = declare_alive(self.session, self.keys, self.name)
+        self.log.info("alive on %s (mode %s)", self.keys.alive(self.name), self.cfg.zenoh.mode)
+
+    def setup(self) -> None:
+        """Declare publishers/subscribers/queryables (called by :meth:`open`, before the token)."""
+
+    def run(self) -> None:  # pragma: no cover - abstract
+        """The service's main loop; must return soon after ``self.stop`` is set."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Stop the control thread, undeclare the token and close the session (idempotent)."""
+        self.stop.set()
+        if self._control_thread is not None and self._control_thread is not threading.current_thread():
+            self._control_thread.join(timeout=2.0)
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except zenoh.ZError:
+                pass
+            self._token = None
+        if self.session is not None:
+            try:
+                self.session.close()
+            except zenoh.ZError:
+                pass
+            self.session = None
+
+    def main(self) -> int:
+        """Process entry point: signals, open, run, close; returns the exit status."""
+        install_stop_signals(self.stop)
+        try:
+            self.open()
+            self.state = "running"
+            self.run()
+            return 0
+        except TransportError as exc:
+            self.log.error("%s", exc)
+            return 1
+        finally:
+            self.state = "stopping"
+            self.close()
+            self.log.info("stopped")
+
+    # ------------------------------------------------------------ status and rejects
+    def status(self) -> dict:
+        """Status map answered on ``status/<name>``; subclasses add their fields."""
+        return {
+            "state": self.state,
+            "pid": os.getpid(),
+            "uptime_s": round(time.time() - self.started_unix, 3),
+            "frame": self.log.frame,
+            "rejected_total": sum(self.rejects.values()),
+            "rejected": dict(self.rejects),
+        }
+
+    def reject(self, source: str, err: Exception) -> None:
+        """Count a rejected input (``source`` = input name) and log it without flooding the log."""
+        reason = getattr(err, "reason", type(err).__name__)
+        key = f"{source}:{reason}"
+        self.rejects[key] += 1
+        n = self.rejects[key]
+        if n <= 3 or n in (10, 100, 1000) or n % 10000 == 0:
+            self.log.warning("rejected %s (%s, %d so far): %s", source, reason, n, err)
+
+    # ------------------------------------------------------------ control thread
+    def add_queryable(self, key: str, handler: QueryHandler) -> None:
+        """Answer queries on ``key`` with ``handler(query) -> reply bytes`` (run on the control thread)."""
+        q = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(64))
+        self._queryables.append((key, q, handler))
+
+    def add_subscription(self, key: str, handler: SampleHandler, capacity: int = 16) -> None:
+        """Run ``handler(sample)`` on the control thread for each sample on ``key``."""
+        s = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._subscriptions.append((key, s, handler))
+
+    def _control_loop(self) -> None:
+        while not self.stop.is_set():
+            busy = False
+            for key, q, handler in self._queryables:
+                query_ = q.try_recv()
+                if query_ is None:
+                    continue
+                busy = True
+                self._answer(key, query_, handler)
+            for key, s, handler in self._subscriptions:
+                sample = s.try_recv()
+                if sample is None:
+                    continue
+                busy = True
+                try:
+                    handler(sample)
+                except Exception as exc:  # noqa: BLE001 - a bad input must never kill the service
+                    self.reject(wire.Keys.last_segment(key), exc)
+            if not busy:
+                self.stop.wait(self.control_poll_s)
+
+    def _answer(self, key: str, query_: zenoh.Query, handler: QueryHandler) -> None:
+        try:
+            payload = handler(query_)
+        except Exception as exc:  # noqa: BLE001
+            self.reject(wire.Keys.last_segment(key), exc)
+            payload = None
+            err = f"{type(exc).__name__}: {exc}"
+        try:
+            if payload is not None:
+                query_.reply(key, payload)
+            else:
+                query_.reply_err(err.encode())
+        except zenoh.ZError as exc:
+            self.log.warning("could not reply on %s: %s", key, exc)
+        finally:
+            query_.drop()

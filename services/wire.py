@@ -1,0 +1,669 @@
+"""The one wire format of the system: key expressions, messages, encode/decode.
+
+Every message is a msgpack map with two fixed fields, ``schema`` (the integer
+:data:`SCHEMA_VERSION`) and ``type`` (what the map is). Arrays travel as a
+nested map ``{"dtype": "<f8", "shape": [36, 36], "data": <bin>}`` whose
+``data`` is the C-order, little-endian raw buffer (numpy dtype strings, so
+any language can rebuild it). ``docs/PROTOCOL.md`` is the reference for
+clients; this module is the implementation and the two must agree.
+
+Two paths:
+
+* **Frame messages** (slopes, DM commands) run every frame, so they are
+  built and checked without pydantic: a plain dict for msgpack and a fixed
+  list of checks (type, schema, frame, dtype, shape, finite values).
+  Encoding and decoding a 36x36 frame costs a few microseconds.
+* **Control messages** (requests, replies, coefficient sets, status) are rare
+  and have pydantic headers.
+
+Every decoder raises :class:`WireError` (a ``ValueError``) with a short
+machine-readable ``reason`` (``"garbage"``, ``"schema"``, ``"type"``,
+``"field"``, ``"dtype"``, ``"shape"``, ``"nonfinite"``, ``"invalid"``) that
+services count in their status, and a human-readable message.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "TELEMETRY_STREAMS",
+    "CONTROLLER_KINDS",
+    "WireError",
+    "Keys",
+    "encode_array",
+    "decode_array",
+    "pack",
+    "unpack",
+    "SlopesMsg",
+    "CommandsMsg",
+    "TelemetryMsg",
+    "encode_slopes",
+    "decode_slopes",
+    "encode_commands",
+    "decode_commands",
+    "encode_telemetry",
+    "decode_telemetry",
+    "ControllerRequest",
+    "ValueRequest",
+    "LoopRequest",
+    "ControlReply",
+    "encode_request",
+    "decode_request",
+    "encode_reply",
+    "decode_reply",
+    "encode_status",
+    "decode_status",
+    "encode_coefficients",
+    "decode_coefficients",
+    "save_coefficients",
+    "load_coefficients",
+]
+
+#: Bumped whenever a field changes meaning or layout; decoders reject any other value.
+SCHEMA_VERSION = 1
+
+#: Streams the fast loop publishes under ``telemetry/<stream>``.
+TELEMETRY_STREAMS = ("residual", "pol", "commands", "timing", "state")
+
+CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc")
+
+# dtypes a decoder accepts; anything else (big-endian, objects, strings) is refused.
+_ALLOWED_DTYPES = frozenset({"<f4", "<f8", "<c8", "<c16", "|b1", "|u1", "<i4", "<i8", "<u4", "<u8"})
+_FLOAT_DTYPES = ("<f4", "<f8")
+# A cap on array sizes protects a service from a hostile shape like [1e9, 1e9].
+_MAX_ELEMENTS = 64 * 1024 * 1024
+
+
+class WireError(ValueError):
+    """A message that cannot be accepted.
+
+    Attributes
+    ----------
+    reason : str
+        Short category for counters: ``garbage``, ``schema``, ``type``,
+        ``field``, ``dtype``, ``shape``, ``nonfinite``, ``stale``, ``invalid``.
+    """
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(f"{reason}: {message}")
+        self.reason = reason
+        self.detail = message
+
+
+# --------------------------------------------------------------------------- key expressions
+class Keys:
+    """Key expressions of one loop, all under ``pfc/<loop>/``.
+
+    Parameters
+    ----------
+    loop : str
+        Loop name (``cfg.zenoh.loop``): letters, digits, ``_`` and ``-``.
+    """
+
+    def __init__(self, loop: str):
+        if not loop or any(c in loop for c in "/*$?#") or loop.strip() != loop:
+            raise ValueError(f"invalid loop name for a key expression: {loop!r}")
+        self.loop = loop
+        self.prefix = f"pfc/{loop}"
+        #: bench -> fast loop, one message per frame.
+        self.slopes = f"{self.prefix}/wfs/slopes"
+        #: fast loop -> bench, one message per frame carrying both DMs' commands.
+        self.commands = f"{self.prefix}/dm/commands"
+        #: wind ID (or anyone) -> fast loop: a complete coefficient set (put).
+        self.coefficients = f"{self.prefix}/control/coefficients"
+        #: fast loop -> anyone: acknowledgement of each received coefficient set.
+        self.coefficients_ack = f"{self.prefix}/control/coefficients/ack"
+        self.telemetry_all = f"{self.prefix}/telemetry/**"
+        self.status_all = f"{self.prefix}/status/*"
+        self.alive_all = f"{self.prefix}/alive/*"
+
+    def telemetry(self, stream: str) -> str:
+        """``telemetry/<stream>``; streams of the fast loop are :data:`TELEMETRY_STREAMS`."""
+        self._check_segment(stream)
+        return f"{self.prefix}/telemetry/{stream}"
+
+    def control(self, name: str) -> str:
+        """Queryable ``control/<name>`` (``controller``, ``gain``, ``leak``, ``loop``, ...)."""
+        self._check_segment(name)
+        return f"{self.prefix}/control/{name}"
+
+    def status(self, service: str) -> str:
+        """Queryable ``status/<service>`` answering the service's status map."""
+        self._check_segment(service)
+        return f"{self.prefix}/status/{service}"
+
+    def alive(self, service: str) -> str:
+        """Liveliness token ``alive/<service>``."""
+        self._check_segment(service)
+        return f"{self.prefix}/alive/{service}"
+
+    @staticmethod
+    def last_segment(key: str) -> str:
+        """The last chunk of a key expression (service or stream name)."""
+        return str(key).rsplit("/", 1)[-1]
+
+    @staticmethod
+    def _check_segment(s: str) -> None:
+        if not s or any(c in s for c in "/*$?#"):
+            raise ValueError(f"invalid key-expression segment: {s!r}")
+
+
+# --------------------------------------------------------------------------- arrays
+def encode_array(a: np.ndarray) -> dict:
+    """``{"dtype", "shape", "data"}`` map of an array (little-endian, C order)."""
+    a = np.asarray(a)
+    if a.dtype.byteorder == ">" or (a.dtype.byteorder == "=" and not _LITTLE):
+        a = a.astype(a.dtype.newbyteorder("<"))
+    if not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a)
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+_LITTLE = np.little_endian
+
+
+def decode_array(
+    m: Any,
+    name: str,
+    *,
+    shape: tuple[int, ...] | None = None,
+    dtypes: tuple[str, ...] | None = None,
+    finite: bool = False,
+) -> np.ndarray:
+    """Rebuild and check an array map; the result is a read-only view of the payload.
+
+    Parameters
+    ----------
+    m : object
+        The decoded msgpack value that should be an array map.
+    name : str
+        Field name, used in error messages.
+    shape : tuple, optional
+        Required shape.
+    dtypes : tuple of str, optional
+        Accepted dtype strings (default: any of the supported numeric ones).
+    finite : bool
+        Reject NaN and infinite values.
+    """
+    if not isinstance(m, dict):
+        raise WireError("field", f"{name} must be an array map, got {type(m).__name__}")
+    try:
+        dt, shp, data = m["dtype"], m["shape"], m["data"]
+    except KeyError as exc:
+        raise WireError("field", f"{name} is missing {exc.args[0]!r}") from None
+    if not isinstance(dt, str) or dt not in _ALLOWED_DTYPES or (dtypes is not None and dt not in dtypes):
+        allowed = dtypes if dtypes is not None else sorted(_ALLOWED_DTYPES)
+        raise WireError("dtype", f"{name} has dtype {dt!r}, expected one of {list(allowed)}")
+    if not isinstance(shp, (list, tuple)) or not all(isinstance(s, int) and s >= 0 for s in shp):
+        raise WireError("shape", f"{name} has an invalid shape {shp!r}")
+    shp = tuple(shp)
+    if shape is not None and shp != shape:
+        raise WireError("shape", f"{name} has shape {shp}, expected {shape} for this loop")
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError("field", f"{name}.data must be binary, got {type(data).__name__}")
+    count = math.prod(shp)
+    if count > _MAX_ELEMENTS:
+        raise WireError("shape", f"{name} has {count} elements, more than the limit {_MAX_ELEMENTS}")
+    dtype = np.dtype(dt)
+    if len(data) != count * dtype.itemsize:
+        raise WireError(
+            "shape", f"{name} carries {len(data)} bytes, shape {shp} of {dt} needs {count * dtype.itemsize}"
+        )
+    a = np.frombuffer(data, dtype=dtype).reshape(shp)
+    if finite and dtype.kind in "fc" and not np.isfinite(a).all():
+        raise WireError("nonfinite", f"{name} contains NaN or infinite values")
+    return a
+
+
+# --------------------------------------------------------------------------- maps
+def pack(obj: dict) -> bytes:
+    """msgpack bytes of a message map (binary type for bytes, str for text)."""
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def unpack(payload: Any, expected_type: str | None = None) -> dict:
+    """Decode msgpack bytes into a message map and check ``schema`` and ``type``.
+
+    Accepts ``bytes``, ``bytearray``, ``memoryview`` or anything with a
+    ``to_bytes()`` method (a ``zenoh.ZBytes``).
+    """
+    if hasattr(payload, "to_bytes"):
+        payload = payload.to_bytes()
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise WireError("garbage", f"payload must be bytes, got {type(payload).__name__}")
+    try:
+        m = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types on bad input
+        raise WireError("garbage", f"not a msgpack message ({type(exc).__name__}: {exc})") from None
+    if not isinstance(m, dict):
+        raise WireError("garbage", f"message must be a msgpack map, got {type(m).__name__}")
+    schema = m.get("schema")
+    if schema != SCHEMA_VERSION or isinstance(schema, bool):
+        raise WireError("schema", f"schema version {schema!r}, this build speaks {SCHEMA_VERSION}")
+    if expected_type is not None and m.get("type") != expected_type:
+        raise WireError("type", f"message type {m.get('type')!r}, expected {expected_type!r}")
+    return m
+
+
+def _int_field(m: dict, name: str, minimum: int = 0) -> int:
+    v = m.get(name)
+    if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
+        raise WireError("field", f"{name} must be an integer >= {minimum}, got {v!r}")
+    return v
+
+
+# --------------------------------------------------------------------------- frame messages
+@dataclass(frozen=True, slots=True)
+class SlopesMsg:
+    """One WFS frame. ``sx``, ``sy``: (N, N) nm of phase difference per subaperture.
+
+    On the wire they are one array ``slopes`` of shape (2, N, N): ``[0]`` = x, ``[1]`` = y.
+    """
+
+    frame: int
+    t_ns: int
+    sx: np.ndarray
+    sy: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class CommandsMsg:
+    """The DM commands computed from WFS frame ``frame``.
+
+    ``woofer``: (n_act,) nm; ``tweeter``: (N, N) nm; ``t_slopes_ns`` echoes the
+    slopes message's timestamp; ``controller`` and ``version`` are what
+    produced them (``version`` = -1 when no coefficient set is in force).
+    """
+
+    frame: int
+    t_ns: int
+    t_slopes_ns: int
+    woofer: np.ndarray
+    tweeter: np.ndarray
+    controller: str
+    version: int
+
+
+def encode_slopes(frame: int, sx: np.ndarray, sy: np.ndarray, t_ns: int | None = None) -> bytes:
+    """Slopes message of WFS frame ``frame`` (``t_ns``: wall clock, ns since epoch)."""
+    return pack(
+        {
+            "schema": SCHEMA_VERSION,
+            "type": "slopes",
+            "frame": int(frame),
+            "t_ns": time.time_ns() if t_ns is None else int(t_ns),
+            "slopes": _encode_pair(sx, sy),
+        }
+    )
+
+
+def _encode_pair(sx: np.ndarray, sy: np.ndarray) -> dict:
+    # One (2, N, N) buffer instead of two arrays: one frombuffer and one finite
+    # check per frame on the decoding side.
+    sx = np.asarray(sx)
+    dt = np.result_type(sx, sy)
+    if dt not in (np.float32, np.float64):
+        dt = np.float64
+    pair = np.empty((2,) + sx.shape, dtype=np.dtype(dt).newbyteorder("<"))
+    pair[0] = sx
+    pair[1] = sy
+    return {"dtype": pair.dtype.str, "shape": list(pair.shape), "data": pair.tobytes()}
+
+
+def decode_slopes(payload: Any, n: int) -> SlopesMsg:
+    """Decode and validate a slopes message for an ``n x n`` grid (float32/64, finite)."""
+    m = unpack(payload, "slopes")
+    pair = decode_array(m.get("slopes"), "slopes", shape=(2, n, n), dtypes=_FLOAT_DTYPES, finite=True)
+    return SlopesMsg(_int_field(m, "frame"), _int_field(m, "t_ns"), pair[0], pair[1])
+
+
+def encode_commands(
+    frame: int,
+    woofer: np.ndarray,
+    tweeter: np.ndarray,
+    *,
+    t_slopes_ns: int = 0,
+    controller: str = "",
+    version: int = -1,
+    t_ns: int | None = None,
+) -> bytes:
+    """Commands message for both DMs, computed from WFS frame ``frame``."""
+    return pack(
+        {
+            "schema": SCHEMA_VERSION,
+            "type": "commands",
+            "frame": int(frame),
+            "t_ns": time.time_ns() if t_ns is None else int(t_ns),
+            "t_slopes_ns": int(t_slopes_ns),
+            "controller": controller,
+            "version": int(version),
+            "woofer": encode_array(woofer),
+            "tweeter": encode_array(tweeter),
+        }
+    )
+
+
+def decode_commands(payload: Any, n: int, n_woofer: int) -> CommandsMsg:
+    """Decode and validate a commands message: woofer (n_woofer,), tweeter (n, n), finite."""
+    m = unpack(payload, "commands")
+    controller = m.get("controller")
+    if not isinstance(controller, str):
+        raise WireError("field", f"controller must be a string, got {controller!r}")
+    version = m.get("version")
+    if not isinstance(version, int) or isinstance(version, bool) or version < -1:
+        raise WireError("field", f"version must be an integer >= -1, got {version!r}")
+    return CommandsMsg(
+        frame=_int_field(m, "frame"),
+        t_ns=_int_field(m, "t_ns"),
+        t_slopes_ns=_int_field(m, "t_slopes_ns"),
+        woofer=decode_array(m.get("woofer"), "woofer", shape=(n_woofer,), dtypes=_FLOAT_DTYPES, finite=True),
+        tweeter=decode_array(m.get("tweeter"), "tweeter", shape=(n, n), dtypes=_FLOAT_DTYPES, finite=True),
+        controller=controller,
+        version=version,
+    )
+
+
+# --------------------------------------------------------------------------- telemetry
+@dataclass(frozen=True, slots=True)
+class TelemetryMsg:
+    """One telemetry sample of ``stream`` for WFS frame ``frame``.
+
+    ``arrays`` holds the stream's arrays (e.g. ``modes`` for residual/POL),
+    ``fields`` its scalar fields (e.g. ``rms_nm``, ``step_us``).
+    """
+
+    stream: str
+    frame: int
+    t_ns: int
+    controller: str
+    version: int
+    arrays: dict[str, np.ndarray]
+    fields: dict[str, Any]
+
+
+_TELEMETRY_RESERVED = frozenset({"schema", "type", "stream", "frame", "t_ns", "controller", "version", "arrays"})
+
+
+def encode_telemetry(
+    stream: str,
+    frame: int,
+    *,
+    controller: str = "",
+    version: int = -1,
+    arrays: dict[str, np.ndarray] | None = None,
+    t_ns: int | None = None,
+    **fields: Any,
+) -> bytes:
+    """Telemetry message: common header, named arrays, and plain scalar ``fields``."""
+    clash = _TELEMETRY_RESERVED.intersection(fields)
+    if clash:
+        raise ValueError(f"telemetry fields {sorted(clash)} are reserved header names")
+    m = {
+        "schema": SCHEMA_VERSION,
+        "type": "telemetry",
+        "stream": stream,
+        "frame": int(frame),
+        "t_ns": time.time_ns() if t_ns is None else int(t_ns),
+        "controller": controller,
+        "version": int(version),
+        "arrays": {k: encode_array(v) for k, v in (arrays or {}).items()},
+    }
+    m.update(fields)
+    return pack(m)
+
+
+def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
+    """Decode a telemetry message (optionally requiring a given stream)."""
+    m = unpack(payload, "telemetry")
+    st = m.get("stream")
+    if not isinstance(st, str) or (stream is not None and st != stream):
+        raise WireError("field", f"stream {st!r}, expected {stream!r}")
+    arrays_m = m.get("arrays", {})
+    if not isinstance(arrays_m, dict):
+        raise WireError("field", "arrays must be a map")
+    arrays = {str(k): decode_array(v, f"arrays.{k}") for k, v in arrays_m.items()}
+    version = m.get("version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise WireError("field", f"version must be an integer, got {version!r}")
+    controller = m.get("controller")
+    if not isinstance(controller, str):
+        raise WireError("field", f"controller must be a string, got {controller!r}")
+    return TelemetryMsg(
+        stream=st,
+        frame=_int_field(m, "frame"),
+        t_ns=_int_field(m, "t_ns"),
+        controller=controller,
+        version=version,
+        arrays=arrays,
+        fields={k: v for k, v in m.items() if k not in _TELEMETRY_RESERVED},
+    )
+
+
+# --------------------------------------------------------------------------- control messages
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ControllerRequest(_Msg):
+    """``control/controller``: select the running controller."""
+
+    type: Literal["controller"] = "controller"
+    controller: Literal["integrator", "dc-lqg", "pfc"]
+
+
+class ValueRequest(_Msg):
+    """``control/gain`` or ``control/leak``: set an integrator parameter."""
+
+    type: Literal["gain", "leak"]
+    value: float = Field(allow_inf_nan=False)
+
+
+class LoopRequest(_Msg):
+    """``control/loop``: open or close the loop."""
+
+    type: Literal["loop"] = "loop"
+    state: Literal["open", "close"]
+
+
+_REQUESTS: dict[str, type[_Msg]] = {
+    "controller": ControllerRequest,
+    "gain": ValueRequest,
+    "leak": ValueRequest,
+    "loop": LoopRequest,
+}
+
+
+class ControlReply(_Msg):
+    """Answer to any control request or coefficient set.
+
+    ``frame`` is the first WFS frame computed with the change (-1 if not applied);
+    ``version`` is the coefficient version in force after the request.
+    """
+
+    type: Literal["reply"] = "reply"
+    request: str
+    applied: bool
+    reason: str = ""
+    frame: int = -1
+    controller: str = ""
+    version: int = -1
+
+
+def _model_to_msg(model: _Msg) -> bytes:
+    d = model.model_dump()
+    d["schema"] = SCHEMA_VERSION
+    return pack(d)
+
+
+def _msg_to_model(payload: Any, cls: type[_Msg], type_: str | None = None) -> _Msg:
+    m = unpack(payload, type_)
+    m.pop("schema", None)
+    try:
+        return cls.model_validate(m)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"]) or "(root)"
+        raise WireError("field", f"{cls.__name__}.{loc}: {first['msg']}") from None
+
+
+def encode_request(req: ControllerRequest | ValueRequest | LoopRequest) -> bytes:
+    """msgpack bytes of a control request (payload of a query on ``control/<type>``)."""
+    return _model_to_msg(req)
+
+
+def decode_request(payload: Any, name: str | None = None) -> ControllerRequest | ValueRequest | LoopRequest:
+    """Decode a control request; ``name`` (the queryable's last key segment) must match its type."""
+    m = unpack(payload)
+    t = m.get("type")
+    if t not in _REQUESTS:
+        raise WireError("type", f"unknown request type {t!r}, expected one of {sorted(_REQUESTS)}")
+    if name is not None and t != name:
+        raise WireError("type", f"request type {t!r} sent to control/{name}")
+    m.pop("schema", None)
+    try:
+        return _REQUESTS[t].model_validate(m)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"]) or "(root)"
+        raise WireError("field", f"{t} request {loc}: {first['msg']}") from None
+
+
+def encode_reply(reply: ControlReply) -> bytes:
+    """msgpack bytes of a reply."""
+    return _model_to_msg(reply)
+
+
+def decode_reply(payload: Any) -> ControlReply:
+    """Decode a reply."""
+    return _msg_to_model(payload, ControlReply, "reply")  # type: ignore[return-value]
+
+
+def encode_status(service: str, status: dict) -> bytes:
+    """A service's status map (plain msgpack values) with the common header."""
+    m = {"schema": SCHEMA_VERSION, "type": "status", "service": service, "t_ns": time.time_ns()}
+    m.update(_plain(status))
+    return pack(m)
+
+
+def decode_status(payload: Any) -> dict:
+    """Decode a status map (header fields kept)."""
+    m = unpack(payload, "status")
+    if not isinstance(m.get("service"), str):
+        raise WireError("field", "status message without a service name")
+    return m
+
+
+def _plain(v: Any) -> Any:
+    """numpy scalars/arrays and tuples -> msgpack-friendly values (arrays as array maps)."""
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return encode_array(v)
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+# --------------------------------------------------------------------------- coefficient sets
+class CoefficientHeader(_Msg):
+    """Scalar part of a coefficient set on the wire (arrays are checked by CoefficientSet.validate)."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    version: int = Field(ge=0)
+    kind: Literal["pfc", "dc-lqg"]
+    n: int = Field(ge=4)
+    delay_frames: int = Field(ge=1, le=3)
+
+
+def _is_array_map(v: Any) -> bool:
+    return isinstance(v, dict) and set(v) == {"dtype", "shape", "data"}
+
+
+def _restore(v: Any, name: str) -> Any:
+    if _is_array_map(v):
+        return decode_array(v, name).copy()  # writable, independent of the payload buffer
+    if isinstance(v, dict):
+        return {k: _restore(x, f"{name}.{k}") for k, x in v.items()}
+    if isinstance(v, list):
+        return [_restore(x, f"{name}[{i}]") for i, x in enumerate(v)]
+    return v
+
+
+def encode_coefficients(cs: Any) -> bytes:
+    """msgpack bytes of a :class:`pfc_core.coefficients.CoefficientSet`.
+
+    The map is ``{"schema", "type": "coefficients", "set": cs.to_dict()}`` with
+    every numpy array as an array map.
+    """
+    return pack({"schema": SCHEMA_VERSION, "type": "coefficients", "set": _plain(cs.to_dict())})
+
+
+def decode_coefficients(
+    payload: Any, *, n: int | None = None, delay_frames: int | None = None, validate: bool = True
+):
+    """Decode a coefficient set; with ``validate`` run ``CoefficientSet.validate(n, delay_frames)``.
+
+    Every failure (bad bytes, header, arrays, an unstable or mismatched set)
+    is a :class:`WireError`; reason ``invalid`` carries the CoefficientError text.
+    """
+    from pfc_core.coefficients import CoefficientSet  # numerics import kept out of the frame path
+
+    m = unpack(payload, "coefficients")
+    d = m.get("set")
+    if not isinstance(d, dict):
+        raise WireError("field", "coefficients message without a 'set' map")
+    scalars = {k: v for k, v in d.items() if not _is_array_map(v)}
+    try:
+        header = CoefficientHeader.model_validate(scalars)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"]) or "(root)"
+        raise WireError("field", f"coefficient set {loc}: {first['msg']}") from None
+    if n is not None and header.n != n:
+        raise WireError("invalid", f"coefficient set is for a {header.n}x{header.n} grid, this loop is {n}x{n}")
+    if delay_frames is not None and header.delay_frames != delay_frames:
+        raise WireError(
+            "invalid", f"coefficient set is for delay {header.delay_frames} frames, this loop has {delay_frames}"
+        )
+    restored = _restore(d, "set")
+    try:
+        cs = CoefficientSet.from_dict(restored)
+    except WireError:
+        raise
+    except Exception as exc:  # from_dict on hostile input can fail in many ways
+        raise WireError("field", f"coefficient set cannot be rebuilt: {type(exc).__name__}: {exc}") from None
+    if validate:
+        try:
+            cs.validate(n=n, delay_frames=delay_frames)
+        except ValueError as exc:
+            raise WireError("invalid", f"coefficient set rejected: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - a hostile set must not crash the caller
+            raise WireError("invalid", f"coefficient set rejected: {type(exc).__name__}: {exc}") from None
+    return cs
+
+
+def save_coefficients(path: str | Path, cs: Any) -> Path:
+    """Write a coefficient set to ``path`` as the same msgpack message sent on the wire."""
+    p = Path(path)
+    p.write_bytes(encode_coefficients(cs))
+    return p
+
+
+def load_coefficients(path: str | Path, *, n: int | None = None, delay_frames: int | None = None, validate: bool = True):
+    """Read a coefficient set written by :func:`save_coefficients` (validated by default)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"coefficient file not found: {p}")
+    return decode_coefficients(p.read_bytes(), n=n, delay_frames=delay_frames, validate=validate)

@@ -1,0 +1,291 @@
+"""The wire format: round trips, and every kind of bad message is a WireError with a reason."""
+
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from services import wire
+from services.wire import WireError
+
+N = 16
+
+
+def _rng():
+    return np.random.default_rng(7)
+
+
+# ----------------------------------------------------------------------------- keys
+def test_keys_are_under_the_loop_prefix():
+    k = wire.Keys("lab-1")
+    assert k.slopes == "pfc/lab-1/wfs/slopes"
+    assert k.commands == "pfc/lab-1/dm/commands"
+    assert k.telemetry("pol") == "pfc/lab-1/telemetry/pol"
+    assert k.control("gain") == "pfc/lab-1/control/gain"
+    assert k.status("fastloop") == "pfc/lab-1/status/fastloop"
+    assert k.alive("bench") == "pfc/lab-1/alive/bench"
+    assert k.coefficients == "pfc/lab-1/control/coefficients"
+    assert wire.Keys.last_segment(k.alive("windid")) == "windid"
+    for bad in ("", "a/b", "x*", "$y"):
+        with pytest.raises(ValueError):
+            wire.Keys(bad)
+    with pytest.raises(ValueError):
+        k.telemetry("a/b")
+
+
+# ----------------------------------------------------------------------------- arrays
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.complex128, np.bool_, np.int64])
+def test_array_round_trip_is_exact(dtype):
+    a = (_rng().normal(size=(3, 5)) * 10).astype(dtype)
+    m = wire.encode_array(a)
+    assert m["dtype"] == np.dtype(dtype).newbyteorder("<").str or m["dtype"].startswith("|")
+    b = wire.decode_array(msgpack.unpackb(msgpack.packb(m)), "a")
+    assert b.dtype == a.dtype and b.shape == a.shape
+    np.testing.assert_array_equal(a, b)
+
+
+def test_big_endian_input_goes_out_little_endian():
+    a = np.arange(6, dtype=">f8").reshape(2, 3)
+    m = wire.encode_array(a)
+    assert m["dtype"] == "<f8"
+    assert m["data"] == np.arange(6, dtype="<f8").tobytes()
+    # a non-contiguous view is sent in C order
+    t = np.arange(12.0).reshape(3, 4).T
+    np.testing.assert_array_equal(wire.decode_array(wire.encode_array(t), "t"), t)
+
+
+def test_array_checks():
+    good = wire.encode_array(np.zeros((2, 2)))
+    cases = [
+        ({**good, "dtype": ">f8"}, "dtype"),
+        ({**good, "dtype": "O"}, "dtype"),
+        ({**good, "shape": [2, 3]}, "shape"),
+        ({**good, "shape": [-1, 4]}, "shape"),
+        ({**good, "shape": [100000, 100000]}, "shape"),
+        ({**good, "data": b"\x00" * 31}, "shape"),
+        ({"dtype": "<f8", "shape": [2, 2]}, "field"),
+        ({**good, "data": "text"}, "field"),
+        ([1, 2], "field"),
+    ]
+    for m, reason in cases:
+        with pytest.raises(WireError) as ei:
+            wire.decode_array(m, "x")
+        assert ei.value.reason == reason, (m, ei.value)
+    with pytest.raises(WireError, match="shape"):
+        wire.decode_array(good, "x", shape=(4,))
+    nan = wire.encode_array(np.array([1.0, np.nan]))
+    with pytest.raises(WireError) as ei:
+        wire.decode_array(nan, "x", finite=True)
+    assert ei.value.reason == "nonfinite"
+
+
+# ----------------------------------------------------------------------------- frames
+def test_slopes_round_trip():
+    sx, sy = _rng().normal(size=(2, N, N))
+    msg = wire.decode_slopes(wire.encode_slopes(42, sx, sy, t_ns=123), N)
+    assert (msg.frame, msg.t_ns) == (42, 123)
+    np.testing.assert_array_equal(msg.sx, sx)
+    np.testing.assert_array_equal(msg.sy, sy)
+    # float32 travels as float32 (half the bytes) and is accepted
+    m32 = wire.decode_slopes(wire.encode_slopes(1, sx.astype(np.float32), sy.astype(np.float32)), N)
+    assert m32.sx.dtype == np.float32
+    np.testing.assert_allclose(m32.sy, sy, rtol=1e-6)
+
+
+def test_slopes_layout_is_the_documented_one():
+    sx = np.arange(N * N, dtype=float).reshape(N, N)
+    sy = -sx
+    m = msgpack.unpackb(wire.encode_slopes(3, sx, sy))
+    assert m["schema"] == wire.SCHEMA_VERSION and m["type"] == "slopes" and m["frame"] == 3
+    assert m["slopes"]["dtype"] == "<f8" and m["slopes"]["shape"] == [2, N, N]
+    raw = np.frombuffer(m["slopes"]["data"], "<f8").reshape(2, N, N)
+    np.testing.assert_array_equal(raw[0], sx)
+    np.testing.assert_array_equal(raw[1], sy)
+
+
+def test_commands_round_trip():
+    w = _rng().normal(size=12)
+    t = _rng().normal(size=(N, N))
+    msg = wire.decode_commands(
+        wire.encode_commands(9, w, t, t_slopes_ns=5, controller="pfc", version=3), N, 12
+    )
+    assert (msg.frame, msg.t_slopes_ns, msg.controller, msg.version) == (9, 5, "pfc", 3)
+    np.testing.assert_array_equal(msg.woofer, w)
+    np.testing.assert_array_equal(msg.tweeter, t)
+
+
+def _bad_slopes_messages():
+    sx = np.zeros((N, N))
+    good = msgpack.unpackb(wire.encode_slopes(1, sx, sx))
+    nan = sx.copy()
+    nan[3, 4] = np.nan
+    inf = sx.copy()
+    inf[0, 0] = -np.inf
+    yield b"", "garbage"
+    yield b"\xc1\xc1\xc1", "garbage"
+    yield bytes(range(256)), "garbage"
+    yield msgpack.packb([1, 2, 3]), "garbage"
+    yield msgpack.packb({**good, "schema": 2}), "schema"
+    yield msgpack.packb({**good, "schema": True}), "schema"
+    yield msgpack.packb({k: v for k, v in good.items() if k != "schema"}), "schema"
+    yield msgpack.packb({**good, "type": "commands"}), "type"
+    yield msgpack.packb({**good, "frame": -1}), "field"
+    yield msgpack.packb({**good, "frame": "7"}), "field"
+    yield msgpack.packb({k: v for k, v in good.items() if k != "slopes"}), "field"
+    yield wire.encode_slopes(1, np.zeros((N + 2, N + 2)), np.zeros((N + 2, N + 2))), "shape"
+    yield msgpack.packb({**good, "slopes": {**good["slopes"], "dtype": "<i8"}}), "dtype"
+    yield wire.encode_slopes(1, nan, sx), "nonfinite"
+    yield wire.encode_slopes(1, sx, inf), "nonfinite"
+
+
+@pytest.mark.parametrize("payload,reason", list(_bad_slopes_messages()))
+def test_bad_slopes_are_rejected_with_a_reason(payload, reason):
+    with pytest.raises(WireError) as ei:
+        wire.decode_slopes(payload, N)
+    assert ei.value.reason == reason
+    assert isinstance(ei.value, ValueError)
+
+
+def test_bad_commands_are_rejected():
+    t = np.zeros((N, N))
+    with pytest.raises(WireError, match="woofer"):
+        wire.decode_commands(wire.encode_commands(1, np.zeros(5), t), N, 12)
+    with pytest.raises(WireError, match="tweeter"):
+        wire.decode_commands(wire.encode_commands(1, np.zeros(12), np.zeros((N, 2))), N, 12)
+    w = np.zeros(12)
+    w[0] = np.inf
+    with pytest.raises(WireError) as ei:
+        wire.decode_commands(wire.encode_commands(1, w, t), N, 12)
+    assert ei.value.reason == "nonfinite"
+    with pytest.raises(WireError) as ei:
+        wire.decode_commands(wire.encode_slopes(1, t, t), N, 12)
+    assert ei.value.reason == "type"
+
+
+def test_frame_codecs_are_cheap():
+    sx, sy = _rng().normal(size=(2, 36, 36))
+    payload = wire.encode_slopes(1, sx, sy)
+    reps = 2000
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        wire.encode_slopes(1, sx, sy)
+    t1 = time.perf_counter()
+    for _ in range(reps):
+        wire.decode_slopes(payload, 36)
+    t2 = time.perf_counter()
+    # generous bounds for a shared 2-core machine; typical is 5-7 us each
+    assert (t1 - t0) / reps < 60e-6
+    assert (t2 - t1) / reps < 60e-6
+
+
+# ----------------------------------------------------------------------------- telemetry
+def test_telemetry_round_trip():
+    modes = np.fft.rfft2(_rng().normal(size=(N, N)))
+    p = wire.encode_telemetry("residual", 17, controller="pfc", version=4, arrays={"modes": modes}, rms_nm=12.5)
+    msg = wire.decode_telemetry(p, "residual")
+    assert (msg.stream, msg.frame, msg.controller, msg.version) == ("residual", 17, "pfc", 4)
+    assert msg.fields == {"rms_nm": 12.5}
+    np.testing.assert_array_equal(msg.arrays["modes"], modes)
+    assert msg.arrays["modes"].dtype == np.complex128
+    with pytest.raises(WireError):
+        wire.decode_telemetry(p, "pol")
+    with pytest.raises(ValueError, match="reserved"):
+        wire.encode_telemetry("timing", 1, schema=2)
+
+
+# ----------------------------------------------------------------------------- control
+def test_requests_and_replies():
+    for req in (
+        wire.ControllerRequest(controller="pfc"),
+        wire.ValueRequest(type="gain", value=0.3),
+        wire.ValueRequest(type="leak", value=0.99),
+        wire.LoopRequest(state="open"),
+    ):
+        assert wire.decode_request(wire.encode_request(req), req.type) == req
+    with pytest.raises(WireError) as ei:
+        wire.decode_request(wire.encode_request(wire.ValueRequest(type="gain", value=0.3)), "leak")
+    assert ei.value.reason == "type"
+    for bad in (
+        {"schema": 1, "type": "controller", "controller": "magic"},
+        {"schema": 1, "type": "gain", "value": float("nan")},
+        {"schema": 1, "type": "gain", "value": "high"},
+        {"schema": 1, "type": "loop", "state": "open", "extra": 1},
+    ):
+        with pytest.raises(WireError) as ei:
+            wire.decode_request(msgpack.packb(bad), bad["type"])
+        assert ei.value.reason == "field"
+    with pytest.raises(WireError) as ei:
+        wire.decode_request(msgpack.packb({"schema": 1, "type": "reboot"}))
+    assert ei.value.reason == "type"
+    r = wire.ControlReply(request="controller", applied=True, frame=12, controller="pfc", version=2)
+    assert wire.decode_reply(wire.encode_reply(r)) == r
+
+
+def test_status_round_trip_with_numpy_values():
+    s = wire.decode_status(wire.encode_status("bench", {"frame": np.int64(5), "rate": np.float32(2.0), "t": (1, 2)}))
+    assert s["service"] == "bench" and s["frame"] == 5 and s["rate"] == 2.0 and s["t"] == [1, 2]
+
+
+# ----------------------------------------------------------------------------- coefficients
+def _coefficient_set(gain: float = 0.3, n: int = 8, version: int = 1):
+    coefficients = pytest.importorskip("pfc_core.coefficients")
+    from pfc_core.fourier import FourierGrid
+
+    g = FourierGrid(n)
+    ctrl = ~g.piston_mask
+    return coefficients.CoefficientSet(
+        version=version,
+        kind="dc-lqg",
+        n=n,
+        delay_frames=2,
+        alphas=np.full((1,) + g.half_shape, 0.99 + 0j),
+        gains=np.where(ctrl, gain, 0)[None].astype(complex),
+        controlled=ctrl,
+        measurement_gain=np.ones(g.half_shape),
+        source="test",
+    )
+
+
+def test_coefficients_round_trip_and_file(tmp_path):
+    cs = _coefficient_set()
+    back = wire.decode_coefficients(wire.encode_coefficients(cs), n=8, delay_frames=2)
+    assert (back.version, back.kind, back.n, back.delay_frames, back.source) == (1, "dc-lqg", 8, 2, "test")
+    np.testing.assert_array_equal(back.gains, cs.gains)
+    np.testing.assert_array_equal(back.controlled, cs.controlled)
+    back.gains[0, 1, 1] = 0.0  # decoded arrays are writable copies, not views of the payload
+    path = wire.save_coefficients(tmp_path / "c.msgpack", cs)
+    assert path.read_bytes() == wire.encode_coefficients(cs)
+    loaded = wire.load_coefficients(path)
+    np.testing.assert_array_equal(loaded.alphas, cs.alphas)
+    with pytest.raises(FileNotFoundError):
+        wire.load_coefficients(tmp_path / "missing")
+
+
+def test_bad_coefficient_sets_are_rejected():
+    cs = _coefficient_set()
+    with pytest.raises(WireError, match="grid"):
+        wire.decode_coefficients(wire.encode_coefficients(cs), n=16)
+    with pytest.raises(WireError, match="delay"):
+        wire.decode_coefficients(wire.encode_coefficients(cs), delay_frames=3)
+    with pytest.raises(WireError, match="unstable") as ei:
+        wire.decode_coefficients(wire.encode_coefficients(_coefficient_set(gain=5.0)), n=8, delay_frames=2)
+    assert ei.value.reason == "invalid"
+    m = msgpack.unpackb(wire.encode_coefficients(cs))
+    bad = dict(m["set"])
+    a = cs.gains.copy()
+    a[0, 2, 2] = np.nan
+    bad["gains"] = wire.encode_array(a)
+    with pytest.raises(WireError, match="non-finite"):
+        wire.decode_coefficients(msgpack.packb({**m, "set": bad}))
+    bad = {k: v for k, v in m["set"].items() if k != "alphas"}
+    with pytest.raises(WireError):
+        wire.decode_coefficients(msgpack.packb({**m, "set": bad}))
+    bad = {**m["set"], "kind": "magic"}
+    with pytest.raises(WireError, match="kind"):
+        wire.decode_coefficients(msgpack.packb({**m, "set": bad}))
+    with pytest.raises(WireError) as ei:
+        wire.decode_coefficients(b"\x00garbage")
+    assert ei.value.reason == "garbage"
