@@ -1,0 +1,292 @@
+"""The controller coefficient set: a plain, serialisable, validated value.
+
+A :class:`CoefficientSet` is what the slow loop (wind identification) sends
+to the fast loop: per-mode layer alphas and Kalman gains on the half plane
+``(N, N//2+1)`` plus metadata. The fast loop installs it only after
+:meth:`CoefficientSet.validate` has accepted it, which checks shapes, finite
+numbers, ``|alpha| < 1``, Hermitian consistency of the self-paired columns,
+real Nyquist coefficients and the closed-loop stability of every controlled
+mode against the plant ``r = g (phi - z^-D d) + v`` for the set's own delay.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from pfc_core.fourier import FourierGrid
+from pfc_core import transfer
+
+__all__ = ["WindLayer", "CoefficientSet", "CoefficientError", "hermitian_mismatch", "enforce_hermitian"]
+
+KINDS = ("pfc", "dc-lqg")
+
+
+class CoefficientError(ValueError):
+    """A coefficient set that must not be installed; the message says why."""
+
+
+@dataclass(frozen=True)
+class WindLayer:
+    """One frozen-flow layer of the per-mode model.
+
+    Attributes
+    ----------
+    velocity_subap_per_frame : (vx, vy)
+        Screen velocity toward +x / +y, subapertures/frame.
+    power_fraction : float
+        Relative share of the non-static open-loop variance (normalised over
+        the layers by :func:`pfc_core.kalman.frozen_flow_model`).
+    alpha_magnitude : float
+        ``|alpha|`` of the layer's AR(1) model, ``0 < |alpha| < 1``.
+    """
+
+    velocity_subap_per_frame: tuple[float, float]
+    power_fraction: float
+    alpha_magnitude: float = 0.999
+
+    def __post_init__(self) -> None:
+        v = tuple(float(c) for c in self.velocity_subap_per_frame)
+        if len(v) != 2 or not all(np.isfinite(v)):
+            raise ValueError(f"velocity_subap_per_frame must be two finite numbers, got {self.velocity_subap_per_frame!r}")
+        object.__setattr__(self, "velocity_subap_per_frame", v)
+        if not (np.isfinite(self.power_fraction) and self.power_fraction >= 0):
+            raise ValueError(f"power_fraction must be finite and >= 0, got {self.power_fraction!r}")
+        if not 0.0 < self.alpha_magnitude < 1.0:
+            raise ValueError(f"alpha_magnitude must be in (0, 1), got {self.alpha_magnitude!r}")
+
+    def to_dict(self) -> dict:
+        return {
+            "velocity_subap_per_frame": [float(c) for c in self.velocity_subap_per_frame],
+            "power_fraction": float(self.power_fraction),
+            "alpha_magnitude": float(self.alpha_magnitude),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "WindLayer":
+        return cls(tuple(d["velocity_subap_per_frame"]), float(d["power_fraction"]), float(d.get("alpha_magnitude", 0.999)))
+
+
+def hermitian_mismatch(a: np.ndarray, grid: FourierGrid) -> float:
+    """Largest ``|a(l) - conj(a(-l))|`` in the columns ``k = 0`` and ``k = N/2`` (``a[..., l, k]``)."""
+    n = grid.n
+    rows = np.arange(n)
+    partner = (-rows) % n
+    worst = 0.0
+    for col in (0, n // 2):
+        c = a[..., :, col]
+        worst = max(worst, float(np.max(np.abs(c - np.conj(c[..., partner])), initial=0.0)))
+    return worst
+
+
+def enforce_hermitian(a: np.ndarray, grid: FourierGrid) -> np.ndarray:
+    """Copy of ``a[..., l, k]`` made exactly Hermitian-consistent (partners conjugate, self-partners real)."""
+    a = np.array(a, copy=True)
+    n = grid.n
+    for col in (0, n // 2):
+        for row in range(1, n // 2):
+            a[..., n - row, col] = np.conj(a[..., row, col])
+        for row in (0, n // 2):
+            a[..., row, col] = a[..., row, col].real
+    return a
+
+
+def _as_bool_half(x, shape, name) -> np.ndarray:
+    arr = np.asarray(x)
+    if arr.shape != shape:
+        raise CoefficientError(f"{name} has shape {arr.shape}, expected {shape}")
+    return arr.astype(bool)
+
+
+@dataclass(frozen=True, eq=False)
+class CoefficientSet:
+    """Per-mode coefficients of a Kalman-predictor controller (PFC or DC-only LQG).
+
+    Attributes
+    ----------
+    version : int
+        Monotonic version number, assigned by the publisher.
+    kind : str
+        ``"pfc"`` (static + frozen-flow layers) or ``"dc-lqg"`` (static only).
+    n : int
+        Grid size ``N``.
+    delay_frames : int
+        Loop delay ``D`` (frames) the coefficients were designed for (1..3).
+    alphas : (L, N, N//2+1) complex
+        Layer alphas, layer 0 static (real).
+    gains : (L, N, N//2+1) complex
+        Kalman gains ``K_j = g p_{j,phi} / Q`` (column of the phi state).
+    controlled : (N, N//2+1) bool
+        Modes the controller acts on (piston and unseen modes are False).
+    measurement_gain : (N, N//2+1) float
+        Loop gain ``g`` per mode the gains were designed for.
+    wind_layers : tuple of WindLayer
+        The layers the model assumed (metadata).
+    source : str
+        Free text: who built it and from what.
+    created_unix : float
+        Creation time, seconds since the epoch.
+    """
+
+    version: int
+    kind: str
+    n: int
+    delay_frames: int
+    alphas: np.ndarray
+    gains: np.ndarray
+    controlled: np.ndarray
+    measurement_gain: np.ndarray
+    wind_layers: tuple[WindLayer, ...] = ()
+    source: str = ""
+    created_unix: float = field(default_factory=time.time)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def n_layers(self) -> int:
+        """Number of layers ``L`` including the static one."""
+        return int(np.shape(self.alphas)[0])
+
+    def with_version(self, version: int) -> "CoefficientSet":
+        """Same coefficients under another version number."""
+        return replace(self, version=int(version))
+
+    def polynomials(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(num, den)`` of ``C(z)`` per mode (see :func:`pfc_core.transfer.pfc_poly`)."""
+        return transfer.pfc_poly(self.alphas, self.gains, self.delay_frames, self.measurement_gain)
+
+    def closed_loop_poles(self) -> np.ndarray:
+        """Closed-loop poles ``(N, N//2+1, order)`` against the plant with the set's delay and gain."""
+        num, den = self.polynomials()
+        return transfer.closed_loop_poles(num, den, self.delay_frames, self.measurement_gain)
+
+    # ------------------------------------------------------------------ validation
+    def validate(self, n: int | None = None, delay_frames: int | None = None) -> None:
+        """Raise :class:`CoefficientError` with a reason if the set must not be used.
+
+        Parameters
+        ----------
+        n, delay_frames : int, optional
+            The running loop's grid size and delay; a mismatch is an error.
+        """
+        if self.kind not in KINDS:
+            raise CoefficientError(f"kind must be one of {KINDS}, got {self.kind!r}")
+        if not isinstance(self.version, (int, np.integer)) or self.version < 0:
+            raise CoefficientError(f"version must be a non-negative integer, got {self.version!r}")
+        if not isinstance(self.n, (int, np.integer)) or self.n < 4 or self.n % 2:
+            raise CoefficientError(f"grid size n must be an even integer >= 4, got {self.n!r}")
+        if n is not None and n != self.n:
+            raise CoefficientError(f"coefficient set is for a {self.n}x{self.n} grid, the loop runs {n}x{n}")
+        if not isinstance(self.delay_frames, (int, np.integer)) or not 1 <= self.delay_frames <= 3:
+            raise CoefficientError(f"delay_frames must be 1, 2 or 3, got {self.delay_frames!r}")
+        if delay_frames is not None and delay_frames != self.delay_frames:
+            raise CoefficientError(
+                f"coefficient set was designed for a {self.delay_frames}-frame delay, the loop runs {delay_frames}"
+            )
+        grid = FourierGrid(int(self.n))
+        half = grid.half_shape
+        alphas = np.asarray(self.alphas)
+        gains = np.asarray(self.gains)
+        if alphas.ndim != 3 or alphas.shape[1:] != half or alphas.shape[0] < 1:
+            raise CoefficientError(f"alphas has shape {alphas.shape}, expected (L>=1, {half[0]}, {half[1]})")
+        if gains.shape != alphas.shape:
+            raise CoefficientError(f"gains has shape {gains.shape}, expected {alphas.shape} like alphas")
+        if self.kind == "dc-lqg" and alphas.shape[0] != 1:
+            raise CoefficientError(f"a dc-lqg set has exactly one (static) layer, got {alphas.shape[0]}")
+        controlled = _as_bool_half(self.controlled, half, "controlled")
+        g = np.asarray(self.measurement_gain)
+        if g.shape != half:
+            raise CoefficientError(f"measurement_gain has shape {g.shape}, expected {half}")
+        for name, arr in (("alphas", alphas), ("gains", gains), ("measurement_gain", g)):
+            if not np.issubdtype(arr.dtype, np.number):
+                raise CoefficientError(f"{name} is not numeric (dtype {arr.dtype})")
+            if not np.all(np.isfinite(arr)):
+                bad = int(np.count_nonzero(~np.isfinite(arr)))
+                raise CoefficientError(f"{name} has {bad} non-finite value(s) (NaN or inf)")
+        if np.iscomplexobj(g) and np.any(g.imag != 0):
+            raise CoefficientError("measurement_gain must be real")
+        mag = np.abs(alphas)
+        if np.any(mag >= 1.0):
+            j, row, col = np.unravel_index(int(np.argmax(mag)), mag.shape)
+            raise CoefficientError(
+                f"|alpha| >= 1 (max {mag.max():.6g} in layer {j}, mode k={grid.k[row, col]}, l={grid.l[row, col]}): "
+                "the layer model would not be stationary"
+            )
+        scale = max(1.0, float(np.max(np.abs(gains), initial=0.0)))
+        for name, arr in (("alphas", alphas), ("gains", gains), ("measurement_gain", g)):
+            mis = hermitian_mismatch(arr, grid)
+            if mis > 1e-9 * scale:
+                raise CoefficientError(
+                    f"{name} breaks Hermitian symmetry in the k=0 or k=N/2 column (mismatch {mis:.3g}): "
+                    "entries l and -l there must be complex conjugates"
+                )
+        nyq = grid.nyquist_mask
+        for name, arr in (("alphas", alphas), ("gains", gains)):
+            im = float(np.max(np.abs(np.imag(arr[:, nyq])), initial=0.0))
+            if im > 1e-9 * scale:
+                raise CoefficientError(f"{name} must be real at the Nyquist modes (max |imag| {im:.3g})")
+        if np.any(gains[:, ~controlled] != 0):
+            raise CoefficientError("gains must be zero for modes that are not controlled (piston, unseen modes)")
+        self._check_stability(grid, controlled)
+
+    def _check_stability(self, grid: FourierGrid, controlled: np.ndarray) -> None:
+        if not np.any(controlled):
+            return
+        a = np.asarray(self.alphas)[:, controlled]
+        k = np.asarray(self.gains)[:, controlled]
+        g = np.asarray(self.measurement_gain)[controlled]
+        num, den = transfer.pfc_poly(a, k, self.delay_frames, g)
+        poles = transfer.closed_loop_poles(num, den, self.delay_frames, g)
+        radius = np.abs(poles).max(axis=-1) if poles.shape[-1] else np.zeros(poles.shape[:-1])
+        unstable = radius >= 1.0 - 1e-9
+        if np.any(unstable):
+            worst = int(np.argmax(radius))
+            kk = grid.k[controlled][worst]
+            ll = grid.l[controlled][worst]
+            raise CoefficientError(
+                f"closed loop unstable for a {self.delay_frames}-frame delay in {int(unstable.sum())} mode(s); "
+                f"worst mode k={kk}, l={ll} has a pole at |z| = {radius[worst]:.6g}"
+            )
+
+    # ------------------------------------------------------------------ serialisation
+    def to_dict(self) -> dict:
+        """Plain Python scalars/lists and numpy arrays (``services.wire`` encodes it)."""
+        return {
+            "version": int(self.version),
+            "kind": str(self.kind),
+            "n": int(self.n),
+            "delay_frames": int(self.delay_frames),
+            "alphas": np.ascontiguousarray(self.alphas, dtype=np.complex128),
+            "gains": np.ascontiguousarray(self.gains, dtype=np.complex128),
+            "controlled": np.ascontiguousarray(self.controlled, dtype=bool),
+            "measurement_gain": np.ascontiguousarray(np.real(self.measurement_gain), dtype=np.float64),
+            "wind_layers": [w.to_dict() for w in self.wind_layers],
+            "source": str(self.source),
+            "created_unix": float(self.created_unix),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CoefficientSet":
+        """Inverse of :meth:`to_dict`; raises :class:`CoefficientError` on missing fields."""
+        required = ("version", "kind", "n", "delay_frames", "alphas", "gains", "controlled", "measurement_gain")
+        missing = [key for key in required if key not in d]
+        if missing:
+            raise CoefficientError(f"coefficient set is missing field(s): {', '.join(missing)}")
+        try:
+            layers = tuple(w if isinstance(w, WindLayer) else WindLayer.from_dict(w) for w in d.get("wind_layers", ()))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CoefficientError(f"invalid wind_layers entry: {exc}") from None
+        return cls(
+            version=int(d["version"]),
+            kind=str(d["kind"]),
+            n=int(d["n"]),
+            delay_frames=int(d["delay_frames"]),
+            alphas=np.asarray(d["alphas"], dtype=np.complex128),
+            gains=np.asarray(d["gains"], dtype=np.complex128),
+            controlled=np.asarray(d["controlled"], dtype=bool),
+            measurement_gain=np.asarray(d["measurement_gain"], dtype=np.float64),
+            wind_layers=layers,
+            source=str(d.get("source", "")),
+            created_unix=float(d.get("created_unix", time.time())),
+        )

@@ -1,0 +1,269 @@
+"""Per-mode controllers with one interface: leaky integrator, DC-only LQG and PFC.
+
+All controllers work on the half plane ``(N, N//2+1)``: ``step`` takes the
+residual modes ``r[n]`` measured at frame ``n`` and returns the position
+command ``d[n]`` that becomes active at frame ``n + D`` (``D = delay_frames``,
+see docs/ARCHITECTURE.md). The plant assumed by the transfer functions is
+``r = g (phi - z^-D d) + v``.
+
+``step`` runs every frame: no allocation, in-place ufuncs, the returned array
+is an internal buffer that is overwritten by the next call (copy it to keep
+it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pfc_core import transfer
+from pfc_core.coefficients import CoefficientError, CoefficientSet
+from pfc_core.fourier import FourierGrid
+
+__all__ = ["Controller", "ControllerError", "LeakyIntegrator", "PredictiveController"]
+
+
+class ControllerError(ValueError):
+    """Invalid controller parameters or input."""
+
+
+class Controller:
+    """Base class: the common interface and the transfer-function views.
+
+    Subclasses set ``kind``, ``n``, ``delay_frames``, ``measurement_gain``
+    and ``controlled`` and implement :meth:`step`, :meth:`reset`,
+    :meth:`start_from`, :meth:`state` and :meth:`polynomials`.
+    """
+
+    kind: str = ""
+    n: int
+    delay_frames: int
+    measurement_gain: np.ndarray
+    controlled: np.ndarray
+
+    def step(self, residual_modes: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def reset(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def start_from(self, command_modes: np.ndarray) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def state(self) -> dict[str, np.ndarray]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def polynomials(self) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - interface
+        """``(num, den)`` of ``C(z)`` in ``x = z^-1``, shape ``(P, N, N//2+1)``."""
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- transfer views
+    def transfer_function(self, freqs_cycles_per_frame) -> np.ndarray:
+        """Controller ``C(z)`` on a frequency grid: ``(F, N, N//2+1)`` (zero where uncontrolled)."""
+        num, den = self.polynomials()
+        return transfer.controller_response(num, den, freqs_cycles_per_frame)
+
+    def etf(self, freqs_cycles_per_frame) -> np.ndarray:
+        """Model error transfer function ``1 / (1 + g D C)``: ``(F, N, N//2+1)``."""
+        num, den = self.polynomials()
+        return transfer.etf(num, den, self.delay_frames, freqs_cycles_per_frame, self.measurement_gain)
+
+    def ntf(self, freqs_cycles_per_frame) -> np.ndarray:
+        """Noise transfer function ``-D C / (1 + g D C)``: ``(F, N, N//2+1)``."""
+        num, den = self.polynomials()
+        return transfer.ntf(num, den, self.delay_frames, freqs_cycles_per_frame, self.measurement_gain)
+
+    def closed_loop_poles(self) -> np.ndarray:
+        """Closed-loop poles per mode ``(N, N//2+1, order)`` for the controller's delay."""
+        num, den = self.polynomials()
+        return transfer.closed_loop_poles(num, den, self.delay_frames, self.measurement_gain)
+
+    def is_stable(self) -> bool:
+        """True if every controlled mode's closed loop has all poles inside the unit circle."""
+        num, den = self.polynomials()
+        ok = transfer.is_stable(
+            num[:, self.controlled], den[:, self.controlled], self.delay_frames, self.measurement_gain[self.controlled]
+        )
+        return bool(np.all(ok))
+
+    def _check_input(self, a: np.ndarray, name: str) -> None:
+        if a.shape != self._half:
+            raise ControllerError(f"{name} has shape {a.shape}, expected the half plane {self._half}")
+
+
+def _check_delay(delay_frames) -> int:
+    if not isinstance(delay_frames, (int, np.integer)) or not 1 <= delay_frames <= 3:
+        raise ControllerError(f"delay_frames must be 1, 2 or 3, got {delay_frames!r}")
+    return int(delay_frames)
+
+
+class LeakyIntegrator(Controller):
+    """``c[n] = leak c[n-1] + g e[n]`` per mode, ``C(z) = g / (1 - leak z^-1)``.
+
+    Parameters
+    ----------
+    n : int
+        Grid size ``N``.
+    gain : float
+        Loop gain ``g`` (stable for ``g < 1`` with a two-frame delay, unit plant gain).
+    leak : float
+        Leak ``lambda`` in (0, 1].
+    delay_frames : int
+        Loop delay ``D`` (frames), used by the transfer views.
+    controlled : (N, N//2+1) bool, optional
+        Modes to act on (default: all but piston); others get zero gain.
+    per_mode_gain : (N, N//2+1) float, optional
+        Per-mode multiplier of ``gain`` (e.g. to undo a known measurement gain).
+    measurement_gain : float or (N, N//2+1), optional
+        Plant gain per mode for the transfer views (default 1).
+    """
+
+    kind = "integrator"
+
+    def __init__(self, n, gain, leak, delay_frames, controlled=None, per_mode_gain=None, measurement_gain=None):
+        grid = FourierGrid(n)
+        self.n = int(n)
+        self._half = grid.half_shape
+        if not (np.isfinite(gain) and gain >= 0):
+            raise ControllerError(f"integrator gain must be finite and >= 0, got {gain!r}")
+        if not (np.isfinite(leak) and 0 < leak <= 1):
+            raise ControllerError(f"integrator leak must be in (0, 1], got {leak!r}")
+        self.gain = float(gain)
+        self.leak = float(leak)
+        self.delay_frames = _check_delay(delay_frames)
+        if controlled is None:
+            controlled = ~grid.piston_mask
+        controlled = np.asarray(controlled, dtype=bool)
+        self._check_input(controlled, "controlled")
+        self.controlled = controlled
+        pmg = np.ones(self._half) if per_mode_gain is None else np.asarray(per_mode_gain, dtype=float)
+        self._check_input(pmg, "per_mode_gain")
+        if not np.all(np.isfinite(pmg)):
+            raise ControllerError("per_mode_gain contains non-finite values")
+        mg = np.ones(self._half) if measurement_gain is None else np.broadcast_to(np.asarray(measurement_gain, dtype=float), self._half).copy()
+        self.measurement_gain = mg
+        self._gains = np.where(controlled, self.gain * pmg, 0.0).astype(complex)
+        self._c = np.zeros(self._half, dtype=complex)
+        self._tmp = np.zeros(self._half, dtype=complex)
+
+    def step(self, residual_modes: np.ndarray) -> np.ndarray:
+        if residual_modes.shape != self._half:
+            self._check_input(residual_modes, "residual_modes")
+        c = self._c
+        np.multiply(c, self.leak, out=c)
+        np.multiply(self._gains, residual_modes, out=self._tmp)
+        np.add(c, self._tmp, out=c)
+        return c
+
+    def reset(self) -> None:
+        self._c[...] = 0.0
+
+    def start_from(self, command_modes: np.ndarray) -> None:
+        """Set the integrator state to ``command_modes`` (uncontrolled modes to 0)."""
+        command_modes = np.asarray(command_modes)
+        self._check_input(command_modes, "command_modes")
+        self._c[...] = np.where(self.controlled, command_modes, 0.0)
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"command": self._c.copy()}
+
+    def polynomials(self):
+        return transfer.leaky_integrator_poly(self._gains.real, np.full(self._half, self.leak))
+
+
+class PredictiveController(Controller):
+    """The residual-driven per-mode Kalman predictor (PFC or DC-only LQG).
+
+    Implements ALGORITHMS.md §4 with ``m = D - 1`` and ``delta = 0``::
+
+        e[t]   = r[t] - g sum_j K_j u_j[t]
+        u_j[t] = sum_{i<m} alpha_j^i e[t-1-i]          (the telescoped u recursion)
+        s_j[t] = alpha_j s_j[t-1] + K_j e[t]
+        d[t]   = sum_j alpha_j^m s_j[t]
+
+    Precomputed per mode: ``c_i = g sum_j K_j alpha_j^i`` (so the innovation
+    costs ``m`` multiply-adds whatever ``L``) and ``b_j = alpha_j^m K_j``; the
+    state kept is ``t_j = alpha_j^m s_j`` stacked as ``(L, N, N//2+1)`` and a
+    ring buffer of the last ``m`` innovations.
+
+    Parameters
+    ----------
+    coefficients : CoefficientSet
+        Validated on construction (raises :class:`CoefficientError`).
+    """
+
+    def __init__(self, coefficients: CoefficientSet):
+        if not isinstance(coefficients, CoefficientSet):
+            raise ControllerError(f"expected a CoefficientSet, got {type(coefficients).__name__}")
+        coefficients.validate()
+        cs = coefficients
+        self.coefficients = cs
+        self.kind = cs.kind
+        self.n = int(cs.n)
+        self.delay_frames = int(cs.delay_frames)
+        self.version = int(cs.version)
+        self._half = FourierGrid(self.n).half_shape
+        self.controlled = np.asarray(cs.controlled, dtype=bool).copy()
+        self.measurement_gain = np.asarray(cs.measurement_gain, dtype=float).copy()
+        m = self.delay_frames - 1
+        self._m = m
+        alphas = np.ascontiguousarray(cs.alphas, dtype=complex)
+        gains = np.ascontiguousarray(cs.gains, dtype=complex)
+        self._alphas = alphas
+        self._b = np.ascontiguousarray(alphas**m * gains)
+        self._c = [np.ascontiguousarray(self.measurement_gain * np.sum(gains * alphas**i, axis=0)) for i in range(m)]
+        L = alphas.shape[0]
+        self._t = np.zeros((L, *self._half), dtype=complex)
+        self._tmp_l = np.zeros_like(self._t)
+        self._e_hist = [np.zeros(self._half, dtype=complex) for _ in range(max(m, 1))]
+        self._head = 0  # index of e[t-1] in the ring buffer
+        self._tmp = np.zeros(self._half, dtype=complex)
+        self._d = np.zeros(self._half, dtype=complex)
+
+    def step(self, residual_modes: np.ndarray) -> np.ndarray:
+        if residual_modes.shape != self._half:
+            self._check_input(residual_modes, "residual_modes")
+        m = self._m
+        hist = self._e_hist
+        if m:
+            # e[t] = r[t] - sum_i c_i e[t-1-i]; the slot of e[t-m] is then reused for e[t].
+            e = hist[(self._head + m - 1) % m] if m > 1 else hist[0]
+            tmp = self._tmp
+            np.multiply(self._c[0], hist[self._head], out=tmp)
+            for i in range(1, m):
+                np.multiply(self._c[i], hist[(self._head + i) % m], out=self._d)
+                np.add(tmp, self._d, out=tmp)
+            np.subtract(residual_modes, tmp, out=e)
+            self._head = (self._head - 1) % m
+        else:
+            e = residual_modes
+        t = self._t
+        np.multiply(t, self._alphas, out=t)
+        np.multiply(self._b, e, out=self._tmp_l)
+        np.add(t, self._tmp_l, out=t)
+        np.sum(t, axis=0, out=self._d)
+        return self._d
+
+    def reset(self) -> None:
+        self._t[...] = 0.0
+        for h in self._e_hist:
+            h[...] = 0.0
+        self._head = 0
+
+    def start_from(self, command_modes: np.ndarray) -> None:
+        """Bumpless start: the static layer holds ``command_modes``, other state is cleared.
+
+        The next output is then ``alpha_0 * command + (new correction)``,
+        continuous with the previous controller's command (``alpha_0`` ~ 0.995).
+        """
+        command_modes = np.asarray(command_modes)
+        self._check_input(command_modes, "command_modes")
+        self.reset()
+        self._t[0] = np.where(self.controlled, command_modes, 0.0)
+
+    def state(self) -> dict[str, np.ndarray]:
+        m = self._m
+        hist = np.stack([self._e_hist[(self._head + i) % m] for i in range(m)]) if m else np.zeros((0, *self._half), complex)
+        return {"layer_prediction": self._t.copy(), "innovation_history": hist.copy(), "command": self._t.sum(axis=0)}
+
+    def polynomials(self):
+        return self.coefficients.polynomials()

@@ -1,0 +1,467 @@
+"""Per-mode frozen-flow layer model, vectorised DARE and the PFC design.
+
+Every Fourier mode (half plane ``(N, N//2+1)``) is modelled as a sum of ``L``
+independent AR(1) layers (ALGORITHMS.md §4), layer 0 the static one::
+
+    a_j[t+1] = alpha_j a_j[t] + w_j[t],   phi[t] = sum_j a_j[t],   w_j ~ CN(0, sigma_j^2)
+
+measured as ``y[t] = g phi[t-1] + v[t]`` (``g`` the loop's measurement gain
+per mode, trap 11; ``v ~ CN(0, sigma_v^2)``). The minimal state
+``x = [a_1 .. a_L, phi[t-1]]`` gives an ``(L+1)``-state Kalman filter per mode.
+Its steady-state prediction covariance ``P`` solves the DARE, solved here for
+all modes at once (closed form for ``L = 1``, a batched structured doubling
+iteration otherwise, scipy per mode as a fallback, and a residual check).
+The gains are the COLUMN of the phi state: ``K_j = g p_{j,phi} / Q`` with
+``Q = g^2 p_{phi,phi} + sigma_v^2``.
+
+Variances are in the units of the modes (unnormalised FFT of nm maps, nm^2);
+only ``sigma_j^2 / sigma_v^2`` matters for the gains.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from pfc_core.coefficients import CoefficientSet, WindLayer, enforce_hermitian
+from pfc_core.fourier import FourierGrid
+
+__all__ = [
+    "WindLayer",
+    "ModalModel",
+    "ModelError",
+    "DareError",
+    "DareSolution",
+    "frozen_flow_alpha",
+    "frozen_flow_model",
+    "static_model",
+    "solve_mode_dare",
+    "design_pfc",
+    "design_dc_lqg",
+    "MAX_ALPHA_MAGNITUDE",
+]
+
+#: Identified ``|alpha|`` are clamped to this (ALGORITHMS.md §4, trap 7).
+MAX_ALPHA_MAGNITUDE = 0.9998
+
+
+class ModelError(ValueError):
+    """An inconsistent layer model (shapes, variances, alphas)."""
+
+
+class DareError(ValueError):
+    """The per-mode Riccati equation did not converge to a valid solution."""
+
+
+def _half(arr, shape, name, dtype=float) -> np.ndarray:
+    a = np.asarray(arr, dtype=dtype)
+    if a.ndim == 0:
+        a = np.full(shape, a, dtype=dtype)
+    if a.shape != shape:
+        raise ModelError(f"{name} has shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        raise ModelError(f"{name} contains non-finite values")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class ModalModel:
+    """Per-mode layer model on the half plane; layer 0 is the static layer.
+
+    Attributes
+    ----------
+    n : int
+        Grid size ``N``.
+    alphas : (L, N, N//2+1) complex
+        AR(1) coefficients per layer and mode, ``|alpha| < 1``.
+    driving_variance : (L, N, N//2+1) float
+        ``sigma_j^2`` per layer and mode (mode units squared).
+    noise_variance : (N, N//2+1) float
+        Measurement noise ``sigma_v^2`` per mode (same units).
+    measurement_gain : (N, N//2+1) float
+        ``g`` per mode (reconstructor and DM response to the true phase).
+    controlled : (N, N//2+1) bool
+        Modes that get non-zero gains.
+    wind_layers : tuple of WindLayer
+        Metadata: the frozen-flow layers (excluding the static one).
+    """
+
+    n: int
+    alphas: np.ndarray
+    driving_variance: np.ndarray
+    noise_variance: np.ndarray
+    measurement_gain: np.ndarray
+    controlled: np.ndarray
+    wind_layers: tuple[WindLayer, ...] = ()
+
+    def __post_init__(self) -> None:
+        grid = FourierGrid(self.n)
+        half = grid.half_shape
+        a = np.asarray(self.alphas, dtype=complex)
+        if a.ndim != 3 or a.shape[1:] != half or a.shape[0] < 1:
+            raise ModelError(f"alphas has shape {a.shape}, expected (L>=1, {half[0]}, {half[1]})")
+        w = np.asarray(self.driving_variance, dtype=float)
+        if w.shape != a.shape:
+            raise ModelError(f"driving_variance has shape {w.shape}, expected {a.shape} like alphas")
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(w))):
+            raise ModelError("alphas and driving_variance must be finite")
+        if np.any(np.abs(a) >= 1.0):
+            raise ModelError(f"|alpha| must be < 1 (max {np.abs(a).max():.6g}); clamp identified values")
+        if np.any(w < 0):
+            raise ModelError("driving_variance must be >= 0")
+        nv = _half(self.noise_variance, half, "noise_variance")
+        if np.any(nv < 0):
+            raise ModelError("noise_variance must be >= 0")
+        g = _half(self.measurement_gain, half, "measurement_gain")
+        c = np.asarray(self.controlled)
+        if c.shape != half:
+            raise ModelError(f"controlled has shape {c.shape}, expected {half}")
+        object.__setattr__(self, "alphas", a)
+        object.__setattr__(self, "driving_variance", w)
+        object.__setattr__(self, "noise_variance", nv)
+        object.__setattr__(self, "measurement_gain", g)
+        object.__setattr__(self, "controlled", c.astype(bool))
+        object.__setattr__(self, "wind_layers", tuple(self.wind_layers))
+
+    @property
+    def n_layers(self) -> int:
+        """``L``, including the static layer."""
+        return self.alphas.shape[0]
+
+    @property
+    def open_loop_variance(self) -> np.ndarray:
+        """Stationary variance of phi per mode: ``sum_j sigma_j^2 / (1 - |alpha_j|^2)``."""
+        return np.sum(self.driving_variance / (1.0 - np.abs(self.alphas) ** 2), axis=0)
+
+
+def frozen_flow_alpha(grid: FourierGrid, velocity_subap_per_frame, magnitude) -> np.ndarray:
+    """``alpha = |alpha| exp(2 i pi f)`` with ``f = grid.frequency(v)`` (cycles/frame).
+
+    Nyquist modes get the real ``|alpha|`` (no rotation), which keeps the
+    half plane Hermitian-consistent (their partner is themselves or another
+    stored Nyquist entry). ``magnitude`` is a scalar or a half-plane array.
+    """
+    mag = np.broadcast_to(np.asarray(magnitude, dtype=float), grid.half_shape)
+    rot = np.exp(2j * np.pi * grid.frequency(velocity_subap_per_frame))
+    rot = np.where(grid.nyquist_mask, 1.0, rot)
+    return enforce_hermitian(mag * rot, grid)
+
+
+def _default_controlled(grid: FourierGrid, controlled) -> np.ndarray:
+    if controlled is None:
+        return ~grid.piston_mask
+    c = np.asarray(controlled)
+    if c.shape != grid.half_shape:
+        raise ModelError(f"controlled has shape {c.shape}, expected {grid.half_shape}")
+    return c.astype(bool) & ~grid.piston_mask
+
+
+def frozen_flow_model(
+    n: int,
+    open_loop_variance,
+    noise_variance,
+    layers: Sequence[WindLayer],
+    *,
+    static_fraction: float = 0.1,
+    static_alpha: float = 0.995,
+    controlled=None,
+    measurement_gain=None,
+) -> ModalModel:
+    """Static layer plus one frozen-flow layer per :class:`WindLayer`.
+
+    Parameters
+    ----------
+    n : int
+        Grid size ``N``.
+    open_loop_variance : (N, N//2+1) float
+        ``V(k, l)``, expected ``|phi(k,l)|^2`` of the open-loop modes (e.g.
+        :func:`pfc_core.priors.von_karman_mode_variance`).
+    noise_variance : float or (N, N//2+1)
+        ``sigma_v^2`` per mode, same normalisation.
+    layers : sequence of WindLayer
+        Frozen-flow layers; their ``power_fraction`` are relative shares of
+        ``(1 - static_fraction) V``. With no layers the static layer carries
+        all of ``V`` (the DC-only LQG model).
+    static_fraction : float
+        Share ``c_0`` of ``V`` in the static layer, in [0, 1].
+    static_alpha : float
+        Real alpha of the static layer (0.99–0.995 typical), in (0, 1).
+    controlled : (N, N//2+1) bool, optional
+        Modes to control; piston is never controlled. Default: all but piston.
+    measurement_gain : float or (N, N//2+1), optional
+        Loop gain per mode (default 1).
+
+    Returns
+    -------
+    ModalModel
+        Driving variances ``sigma_j^2 = (1 - |alpha_j|^2) c_j V``.
+    """
+    grid = FourierGrid(n)
+    half = grid.half_shape
+    v = _half(open_loop_variance, half, "open_loop_variance")
+    if np.any(v < 0):
+        raise ModelError("open_loop_variance must be >= 0")
+    if not 0.0 <= static_fraction <= 1.0:
+        raise ModelError(f"static_fraction must be in [0, 1], got {static_fraction}")
+    if not 0.0 < static_alpha < 1.0:
+        raise ModelError(f"static_alpha must be in (0, 1), got {static_alpha}")
+    layers = tuple(layers)
+    for lay in layers:
+        if not isinstance(lay, WindLayer):
+            raise ModelError(f"layers must be WindLayer instances, got {type(lay).__name__}")
+    shares = np.array([lay.power_fraction for lay in layers], dtype=float)
+    if layers and shares.sum() <= 0:
+        raise ModelError("the wind layers' power_fraction sum to zero")
+    c0 = static_fraction if layers else 1.0
+    fractions = [c0] + ([] if not layers else list((1.0 - c0) * shares / shares.sum()))
+    alphas = [np.full(half, static_alpha, dtype=complex)]
+    for lay in layers:
+        mag = min(lay.alpha_magnitude, MAX_ALPHA_MAGNITUDE)
+        alphas.append(frozen_flow_alpha(grid, lay.velocity_subap_per_frame, mag))
+    alphas = np.stack(alphas)
+    drive = (1.0 - np.abs(alphas) ** 2) * np.asarray(fractions)[:, None, None] * v
+    g = np.ones(half) if measurement_gain is None else _half(measurement_gain, half, "measurement_gain")
+    return ModalModel(
+        n=n,
+        alphas=alphas,
+        driving_variance=drive,
+        noise_variance=_half(noise_variance, half, "noise_variance"),
+        measurement_gain=g,
+        controlled=_default_controlled(grid, controlled),
+        wind_layers=layers,
+    )
+
+
+def static_model(n, open_loop_variance, noise_variance, *, static_alpha=0.995, controlled=None, measurement_gain=None):
+    """The DC-only LQG model: one static layer holding all of ``V``."""
+    return frozen_flow_model(
+        n, open_loop_variance, noise_variance, (), static_alpha=static_alpha,
+        controlled=controlled, measurement_gain=measurement_gain,
+    )
+
+
+# --------------------------------------------------------------------------- DARE
+@dataclass(frozen=True, eq=False)
+class DareSolution:
+    """Steady-state Kalman filter per mode.
+
+    Attributes
+    ----------
+    gains : (L, N, N//2+1) complex
+        ``K_j = g p_{j,phi} / Q`` (zero for uncontrolled modes).
+    innovation_variance : (N, N//2+1) float
+        ``Q = g^2 p_{phi,phi} + sigma_v^2``: the variance of the residual for a
+        one-frame delay (``D = 1``).
+    covariance : (N, N//2+1, L+1, L+1) complex
+        Prediction-error covariance ``P`` (zeros for uncontrolled modes).
+    residual : float
+        Largest relative DARE residual over the modes.
+    """
+
+    gains: np.ndarray
+    innovation_variance: np.ndarray
+    covariance: np.ndarray
+    residual: float
+
+
+def _dare_residual(A, W, g2, R, P) -> np.ndarray:
+    """Relative residual of ``P = A P A^H + W - A P C^H S^-1 C P A^H``, ``C = [0.. g]``, ``S = g^2 p + R``."""
+    L1 = P.shape[-1]
+    AP = A @ P
+    APAh = AP @ np.conj(np.swapaxes(A, -1, -2))
+    col = AP[..., :, L1 - 1]  # A P C^H / g
+    s = g2 * P[..., L1 - 1, L1 - 1].real + R
+    corr = g2[..., None, None] * col[..., :, None] * np.conj(col[..., None, :]) / s[..., None, None]
+    res = APAh + W - corr - P
+    scale = np.linalg.norm(P, axis=(-2, -1)) + np.linalg.norm(W, axis=(-2, -1)) + 1e-300
+    return np.linalg.norm(res, axis=(-2, -1)) / scale
+
+
+def _sda(A, G, H, max_iter=80, tol=1e-13):
+    """Batched structured doubling for ``X = Ab^H X (I + G X)^-1 Ab + H`` with ``Ab = A^H``.
+
+    Quadratic convergence; each step doubles the horizon of the Riccati
+    recursion, so ``|alpha| -> 1`` costs ``log2`` iterations, not thousands.
+    """
+    Ak = np.conj(np.swapaxes(A, -1, -2)).copy()
+    Gk = G.astype(complex)
+    Hk = H.astype(complex)
+    eye = np.eye(A.shape[-1])
+    for _ in range(max_iter):
+        igh = eye + Gk @ Hk
+        x_a = np.linalg.solve(igh, Ak)
+        x_g = np.linalg.solve(igh, Gk @ np.conj(np.swapaxes(Ak, -1, -2)))
+        akh = np.conj(np.swapaxes(Ak, -1, -2))
+        h_new = Hk + akh @ Hk @ x_a
+        g_new = Gk + Ak @ x_g
+        a_new = Ak @ x_a
+        delta = np.linalg.norm(h_new - Hk, axis=(-2, -1)) / (np.linalg.norm(h_new, axis=(-2, -1)) + 1e-300)
+        Ak, Gk, Hk = a_new, g_new, h_new
+        if np.all(delta < tol):
+            break
+    # P is Hermitian; remove rounding asymmetry.
+    return 0.5 * (Hk + np.conj(np.swapaxes(Hk, -1, -2)))
+
+
+def _scalar_dare(alpha, w, g2_over_r):
+    """Closed form of the one-layer DARE (R = 1): prediction variance ``p`` of the AR(1) state.
+
+    ``g^2 p^2 + (1 - |alpha|^2 - g^2 w) p - w = 0`` with the numerically
+    stable choice of root (``R = 0`` is the limit ``p = w``).
+    """
+    b = 1.0 - np.abs(alpha) ** 2 - g2_over_r * w
+    disc = np.sqrt(b * b + 4.0 * g2_over_r * w)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p_pos = 2.0 * w / (b + disc)  # stable for b > 0
+        p_neg = (disc - b) / (2.0 * g2_over_r)  # stable for b <= 0
+    return np.where(b > 0, p_pos, p_neg)
+
+
+def solve_mode_dare(model: ModalModel, *, tol: float = 1e-8) -> DareSolution:
+    """Steady-state Kalman gains of every controlled mode of ``model``.
+
+    Raises
+    ------
+    DareError
+        If some mode's solution does not satisfy the DARE to ``tol``
+        (relative), even after the per-mode scipy fallback.
+    """
+    L = model.n_layers
+    half = FourierGrid(model.n).half_shape
+    g = model.measurement_gain
+    sel = model.controlled & (g != 0) & (np.sum(model.driving_variance, axis=0) > 0)
+    gains = np.zeros((L, *half), dtype=complex)
+    q_out = np.array(model.noise_variance, dtype=float)
+    cov = np.zeros((*half, L + 1, L + 1), dtype=complex)
+    if not np.any(sel):
+        return DareSolution(gains, q_out, cov, 0.0)
+    alpha = model.alphas[:, sel].T  # (M, L)
+    wvar = model.driving_variance[:, sel].T
+    r = model.noise_variance[sel]
+    gm = g[sel]
+    # Only sigma^2 / sigma_v^2 matters: normalise R to 1 for conditioning. R = 0 is
+    # floored far below any physical noise (the multi-layer filter needs R > 0).
+    total = np.sum(wvar, axis=1)
+    r_eff = np.maximum(r, 1e-14 * total)
+    w_n = wvar / r_eff[:, None]
+    g2 = gm**2
+    M = alpha.shape[0]
+    A = np.zeros((M, L + 1, L + 1), dtype=complex)
+    idx = np.arange(L)
+    A[:, idx, idx] = alpha
+    A[:, L, :L] = 1.0
+    W = np.zeros((M, L + 1, L + 1), dtype=complex)
+    W[:, idx, idx] = w_n
+    if L == 1:
+        # Closed form, absolute units (R may be 0: noiseless limit p = sigma^2).
+        a0 = alpha[:, 0]
+        w0 = wvar[:, 0]
+        pos = r > 0
+        rr = np.where(pos, r, 1.0)
+        p22 = np.where(pos, _scalar_dare(a0, w0 / rr, g2) * rr, w0)
+        P_abs = np.zeros((M, 2, 2), dtype=complex)
+        P_abs[:, 1, 1] = p22
+        P_abs[:, 0, 1] = a0 * p22
+        P_abs[:, 1, 0] = np.conj(a0) * p22
+        P_abs[:, 0, 0] = w0 + np.abs(a0) ** 2 * p22
+        q_abs = g2 * p22 + r
+        gains_sel = (gm * a0 * p22 / q_abs)[:, None]
+        W_abs = np.zeros((M, 2, 2), dtype=complex)
+        W_abs[:, 0, 0] = w0
+        res = _dare_residual(A, W_abs, g2, r, P_abs)
+    else:
+        G = np.zeros((M, L + 1, L + 1))
+        G[:, L, L] = g2
+        P = _sda(A, G, W)
+        res = _dare_residual(A, W, g2, np.ones(M), P)
+        bad = ~(res < tol) | ~np.all(np.isfinite(P), axis=(-2, -1))
+        if np.any(bad):
+            P, res = _scipy_fallback(A, W, g2, P, res, bad)
+        q = g2 * P[:, L, L].real + 1.0
+        gains_sel = gm[:, None] * P[:, :L, L] / q[:, None]
+        P_abs = P * r_eff[:, None, None]
+        q_abs = q * r_eff
+    worst = float(np.max(res, initial=0.0))
+    if not worst < tol or not np.all(np.isfinite(gains_sel)):
+        i = int(np.argmax(res))
+        kk, ll = FourierGrid(model.n).k[sel][i], FourierGrid(model.n).l[sel][i]
+        raise DareError(f"DARE did not converge: relative residual {worst:.3g} at mode k={kk}, l={ll}")
+    gains[:, sel] = gains_sel.T
+    q_out[sel] = q_abs
+    cov[sel] = P_abs
+    grid = FourierGrid(model.n)
+    gains = enforce_hermitian(gains, grid)
+    gains[:, grid.nyquist_mask] = gains[:, grid.nyquist_mask].real
+    return DareSolution(gains, q_out, cov, worst)
+
+
+def _scipy_fallback(A, W, g2, P, res, bad):
+    from scipy.linalg import solve_discrete_are
+
+    L1 = A.shape[-1]
+    P = P.copy()
+    res = res.copy()
+    for i in np.flatnonzero(bad):
+        c = np.zeros((L1, 1), dtype=complex)
+        c[-1, 0] = np.sqrt(g2[i])
+        try:
+            p = solve_discrete_are(np.conj(A[i].T), c, W[i], np.ones((1, 1)))
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        p = 0.5 * (p + np.conj(p.T))
+        r_i = _dare_residual(A[i : i + 1], W[i : i + 1], g2[i : i + 1], np.ones(1), p[None])[0]
+        if r_i < res[i] or not np.isfinite(res[i]):
+            P[i], res[i] = p, r_i
+    return P, res
+
+
+# --------------------------------------------------------------------------- design
+def design_pfc(model: ModalModel, delay_frames: int, *, version: int = 0, source: str = "") -> CoefficientSet:
+    """Coefficient set of the Kalman predictor for ``model`` and a loop delay of ``delay_frames``.
+
+    The delay does not enter the estimator, only the prediction; the set
+    carries the alphas and gains, the controller applies ``beta_j = alpha_j^m``
+    with ``m = delay_frames - 1``. A model with only the static layer gives
+    ``kind = "dc-lqg"``. The set is validated (including closed-loop
+    stability) before it is returned.
+    """
+    if not isinstance(delay_frames, (int, np.integer)) or not 1 <= delay_frames <= 3:
+        raise ModelError(f"delay_frames must be 1, 2 or 3, got {delay_frames!r}")
+    sol = solve_mode_dare(model)
+    grid = FourierGrid(model.n)
+    cs = CoefficientSet(
+        version=int(version),
+        kind="dc-lqg" if model.n_layers == 1 else "pfc",
+        n=int(model.n),
+        delay_frames=int(delay_frames),
+        alphas=enforce_hermitian(model.alphas, grid),
+        gains=sol.gains,
+        controlled=model.controlled.copy(),
+        measurement_gain=model.measurement_gain.copy(),
+        wind_layers=model.wind_layers,
+        source=source,
+    )
+    cs.validate()
+    return cs
+
+
+def design_dc_lqg(
+    n: int,
+    open_loop_variance,
+    noise_variance,
+    static_alpha: float = 0.995,
+    delay_frames: int = 2,
+    *,
+    controlled=None,
+    measurement_gain=None,
+    version: int = 0,
+    source: str = "",
+) -> CoefficientSet:
+    """"DC-only" LQG: the Kalman predictor of a single static layer per mode."""
+    model = static_model(
+        n, open_loop_variance, noise_variance, static_alpha=static_alpha,
+        controlled=controlled, measurement_gain=measurement_gain,
+    )
+    return design_pfc(model, delay_frames, version=version, source=source)
