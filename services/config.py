@@ -10,6 +10,7 @@ simulator, the offline runner and the services can all share it.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -56,37 +57,85 @@ class SystemConfig(_Strict):
 
 # --------------------------------------------------------------------------- bench
 class LayerConfig(_Strict):
-    velocity_subap_per_frame: Velocity = (0.25, 0.0)
-    power_fraction: Annotated[float, Field(gt=0, le=1)] = 1.0
+    """One frozen-flow layer (also used for an a-priori wind in ``controller.lqg.known_wind``)."""
+
+    velocity_subap_per_frame: Annotated[
+        Velocity, Field(description="screen velocity toward +x, +y in subapertures/frame (paper: (0.25, 0))")
+    ] = (0.25, 0.0)
+    power_fraction: Annotated[
+        float, Field(gt=0, le=1, description="share of the total phase variance carried by this layer")
+    ] = 1.0
+
+    @model_validator(mode="after")
+    def _finite_velocity(self) -> "LayerConfig":
+        if not all(math.isfinite(v) for v in self.velocity_subap_per_frame):
+            raise ValueError(f"velocity_subap_per_frame must be finite, got {self.velocity_subap_per_frame}")
+        return self
 
 
 class AtmosphereConfig(_Strict):
-    enabled: bool = True
-    layers: list[LayerConfig] = Field(default_factory=lambda: [LayerConfig()])
-    total_rms_nm: Annotated[float, Field(ge=0, description="WFS-measured RMS with the plate still")] = 180.0
-    outer_scale_subap: Annotated[float, Field(gt=0)] = 60.0
-    plate_length_subap: Annotated[int, Field(ge=8)] = 160
-    boundary: Literal["reset", "wrap"] = "reset"
-    static_aberration_rms_nm: Annotated[float, Field(ge=0)] = 0.0
-    seed: int = 1
+    """Phase plates of the bench (von Kármán, FFT method with subharmonics)."""
+
+    enabled: Annotated[bool, Field(description="false: no turbulence (noise calibration)")] = True
+    layers: Annotated[
+        list[LayerConfig], Field(min_length=1, description="layers; power fractions must sum to 1")
+    ] = Field(default_factory=lambda: [LayerConfig()])
+    total_rms_nm: Annotated[
+        float,
+        Field(ge=0, description="WFS-measured RMS phase (nm) over the pupil, noise-free, plate still, "
+                                "averaged over the travel (paper: 180)"),
+    ] = 180.0
+    outer_scale_subap: Annotated[
+        float, Field(gt=0, description="von Kármán outer scale in subapertures (inf: Kolmogorov)")
+    ] = 60.0
+    plate_length_subap: Annotated[
+        int, Field(ge=8, description="travel before a reset, or period of a wrapping plate, in subapertures "
+                                     "(paper: 160)")
+    ] = 160
+    boundary: Annotated[
+        Literal["reset", "wrap"],
+        Field(description="reset: the plate jumps back after plate_length (never periodic in the window); "
+                          "wrap: periodic plate"),
+    ] = "reset"
+    static_aberration_rms_nm: Annotated[
+        float, Field(ge=0, description="static aberration seen by the WFS, WFS-measured RMS in nm")
+    ] = 0.0
+    seed: Annotated[int, Field(description="random seed of the plates (same seed, same plates)")] = 1
+
+    @model_validator(mode="after")
+    def _fractions(self) -> "AtmosphereConfig":
+        total = sum(l.power_fraction for l in self.layers)
+        if abs(total - 1.0) > 1e-6:
+            raise ValueError(f"layers: power_fraction values must sum to 1, got {total:g}")
+        return self
 
 
 class WfsConfig(_Strict):
-    oversampling: Annotated[int, Field(ge=2, le=16, description="phase samples per subaperture")] = 4
-    noise_rms_nm: Annotated[float, Field(ge=0, description="WFS-measured phase noise RMS")] = 10.0
-    seed: int = 2
+    """Shack–Hartmann sensor (geometric, on a fine phase grid)."""
+
+    oversampling: Annotated[int, Field(ge=2, le=16, description="fine phase samples per subaperture")] = 4
+    noise_rms_nm: Annotated[
+        float, Field(ge=0, description="WFS-measured (FTR-reconstructed) phase noise RMS in nm (paper: 10)")
+    ] = 10.0
+    seed: Annotated[int, Field(description="random seed of the measurement noise")] = 2
 
 
 class WooferConfig(_Strict):
-    actuators_across: Annotated[int, Field(ge=2, le=16)] = 4
-    modes_kept: Annotated[int | None, Field(ge=1)] = None
-    leak: Annotated[float, Field(gt=0, le=1)] = 0.99
-    stroke_nm: Annotated[float, Field(gt=0)] = 2000.0
+    """Low-order, high-stroke mirror with pinned edges."""
+
+    actuators_across: Annotated[int, Field(ge=2, le=16, description="actuators across the pupil (paper: 4)")] = 4
+    modes_kept: Annotated[
+        int | None, Field(ge=1, description="SVD modes kept by the woofer reconstructor (None: by threshold)")
+    ] = None
+    leak: Annotated[float, Field(gt=0, le=1, description="woofer integrator leak per frame (paper: 0.99)")] = 0.99
+    stroke_nm: Annotated[float, Field(gt=0, description="actuator command limit, +/- nm of phase")] = 2000.0
 
 
 class TweeterConfig(_Strict):
-    leak: Annotated[float, Field(gt=0, le=1)] = 0.995
-    stroke_nm: Annotated[float, Field(gt=0)] = 500.0
+    """N x N tweeter (binned SLM), actuators on the subaperture corners."""
+
+    leak: Annotated[float, Field(gt=0, le=1, description="tweeter integrator leak per frame (paper: 0.995)")] = 0.995
+    stroke_nm: Annotated[float, Field(gt=0, description="actuator command limit, +/- nm of phase")] = 500.0
 
 
 class DmConfig(_Strict):
@@ -95,10 +144,15 @@ class DmConfig(_Strict):
 
 
 class CameraConfig(_Strict):
-    wavelength_nm: Annotated[float, Field(gt=0)] = 570.0
-    stack_every_frames: Annotated[int, Field(ge=1)] = 50
-    padding: Annotated[int, Field(ge=2, le=8)] = 4
-    non_common_path_rms_nm: Annotated[float, Field(ge=0)] = 0.0
+    """Far-field camera (PSF of the residual phase)."""
+
+    wavelength_nm: Annotated[float, Field(gt=0, description="imaging wavelength in nm")] = 570.0
+    stack_every_frames: Annotated[int, Field(ge=1, description="one exposure every this many frames (paper: 50)")] = 50
+    padding: Annotated[int, Field(ge=2, le=8, description="zero-padding factor of the pupil (samples per lambda/D)")] = 4
+    non_common_path_rms_nm: Annotated[
+        float, Field(ge=0, description="static aberration seen only by the camera, RMS nm over the pupil")
+    ] = 0.0
+    seed: Annotated[int, Field(description="random seed of the non-common-path map")] = 3
 
 
 class BenchConfig(_Strict):
@@ -106,7 +160,10 @@ class BenchConfig(_Strict):
     wfs: WfsConfig = WfsConfig()
     dm: DmConfig = DmConfig()
     camera: CameraConfig = CameraConfig()
-    clock: Literal["lockstep", "free"] = "lockstep"
+    clock: Annotated[
+        Literal["lockstep", "free"],
+        Field(description="lockstep: wait for the commands of frame n; free: run at system.frame_rate_hz"),
+    ] = "lockstep"
 
 
 # --------------------------------------------------------------------------- controllers

@@ -1,0 +1,246 @@
+"""The simulated bench: atmosphere, Shack–Hartmann WFS, woofer + tweeter, delay, camera.
+
+Timing (docs/ARCHITECTURE.md): at frame ``n`` the WFS reads
+``r[n] = phi[n] - S[n] + noise``; a command given to :meth:`Bench.apply`
+during frame ``n`` (computed from ``r[n]``) shapes the mirrors from frame
+``n + D`` on, ``D = system.delay_frames``. So ``S[n] = command[n - D]``; the
+mirrors are flat before the first command lands.
+
+Calibration, fixed before any controller runs (the paper's section 2.2):
+
+* the atmosphere is scaled so that the WFS-measured total — the FTR
+  reconstruction of noise-free slopes with the plate still, RMS over the pupil
+  with pupil piston removed, averaged over the plate's travel — is
+  ``bench.atmosphere.total_rms_nm``;
+* the slope noise is chosen so that the FTR-reconstructed noise alone (no
+  atmosphere) has RMS ``bench.wfs.noise_rms_nm`` over the pupil.
+
+The per-frame cost is a few strided slices: the atmosphere's open-loop
+slopes are gathered from precomputed slope fields (bilinear in the sub-pixel
+position), and the mirrors' slopes are linear maps computed once per command.
+The fine-grid residual phase (what the WFS cannot see: fitting and aliasing
+errors) is computed only on request (:meth:`true_residual_phase`, camera
+exposures).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from bench_sim.atmosphere import Atmosphere, fft_screen
+from bench_sim.camera import FarFieldCamera
+from bench_sim.mirrors import Tweeter, Woofer
+from bench_sim.wfs import ShackHartmann
+from pfc_core.aperture import masked_rms, pupil_mask
+from pfc_core.dm import WooferModel
+from pfc_core.ftr import FourierReconstructor
+
+__all__ = ["Bench", "BenchError", "fine_pupil_mask"]
+
+
+class BenchError(ValueError):
+    """Bad use of the bench (wrong command shapes, impossible scenario)."""
+
+
+def fine_pupil_mask(n: int, oversampling: int, diameter_subap: float, shape: str,
+                    obstruction: float = 0.0) -> np.ndarray:
+    """Pupil on the fine grid ``(N*os + 1)^2``: points inside the outline centred on ``(N/2, N/2)``.
+
+    Fine point ``(r, c)`` sits at ``(r, c) / os`` subapertures (corner frame of
+    :mod:`pfc_core.aperture`); points on the outline are inside, so a square
+    pupil of diameter N keeps the whole grid.
+    """
+    pos = np.arange(n * oversampling + 1) / oversampling - n / 2.0
+    y, x = pos[:, None], pos[None, :]
+    r = diameter_subap / 2.0 + 1e-9
+    if shape == "square":
+        d = np.maximum(np.abs(x), np.abs(y))
+    elif shape == "circular":
+        d = np.hypot(x, y)
+    else:
+        raise BenchError(f"unknown pupil shape {shape!r}")
+    mask = d <= r
+    if obstruction > 0:
+        mask &= d >= obstruction * diameter_subap / 2.0
+    return mask
+
+
+class Bench:
+    """Software twin of the paper's lab bench.
+
+    Parameters
+    ----------
+    config : services.config.PfcConfig
+        Uses ``system`` (grid, pupil, delay, reconstructor) and ``bench``.
+    camera : bool
+        Expose the far-field camera automatically every
+        ``bench.camera.stack_every_frames`` frames (in :meth:`advance`, on the
+        frame being left). The runner may reset the stack after a warm-up
+        with ``bench.camera.reset()``.
+
+    Attributes
+    ----------
+    frame : int
+        Current frame number (0 after construction or :meth:`reset`).
+    aperture : (N, N) bool
+        Illuminated subapertures; slopes are zero outside.
+    fine_pupil : (N*os+1, N*os+1) bool
+        Pupil on the fine grid (camera, true residual RMS).
+    slope_noise_rms : float
+        Calibrated per-axis slope noise (nm/subap).
+    reconstructor : pfc_core.ftr.FourierReconstructor
+        The FTR used for calibration (the loop builds its own from the same config).
+    """
+
+    def __init__(self, config, camera: bool = True) -> None:
+        self.config = config
+        sysc, bc = config.system, config.bench
+        self.n = n = sysc.grid_size
+        self.os = os_ = bc.wfs.oversampling
+        self.delay_frames = sysc.delay_frames
+        self.aperture = pupil_mask(n, sysc.pupil_diameter_subap, sysc.pupil_shape, sysc.central_obstruction)
+        self.fine_pupil = fine_pupil_mask(n, os_, sysc.pupil_diameter_subap, sysc.pupil_shape,
+                                          sysc.central_obstruction)
+        self.reconstructor = FourierReconstructor(n, sysc.reconstructor, aperture=self.aperture)
+        self.wfs = ShackHartmann(n, os_, self.aperture)
+
+        self.atmosphere = Atmosphere(bc.atmosphere, n, os_, self.wfs.slope_field, self.wfs_measured_rms)
+        self.wfs.set_noise(self._calibrate_noise(bc.wfs.noise_rms_nm, bc.wfs.seed))
+        self.slope_noise_rms = self.wfs.slope_noise_rms
+
+        wc, tc = bc.dm.woofer, bc.dm.tweeter
+        self.woofer_model = WooferModel(n, wc.actuators_across, sysc.pupil_diameter_subap, wc.modes_kept,
+                                        pupil_shape=sysc.pupil_shape, obstruction=sysc.central_obstruction)
+        self.woofer = Woofer(self.woofer_model, self.wfs, wc.stroke_nm)
+        self.tweeter = Tweeter(n, os_, tc.stroke_nm)
+
+        cc = bc.camera
+        ncp = np.zeros(self.fine_pupil.shape)
+        if cc.non_common_path_rms_nm > 0:
+            rng = np.random.default_rng(cc.seed)
+            m = self.fine_pupil.shape[0]
+            # Low-order-dominated static error: a Kolmogorov-like screen on the pupil scale.
+            ncp = fft_screen((2 * m, 2 * m), 1.0 / os_, float(n), rng, subharmonic_levels=0)[:m, :m]
+            ncp *= cc.non_common_path_rms_nm / masked_rms(ncp, self.fine_pupil)
+        self.camera = FarFieldCamera(self.fine_pupil, cc.wavelength_nm, cc.padding, ncp)
+        self.camera_enabled = bool(camera)
+        self.stack_every_frames = cc.stack_every_frames
+        self.reset()
+
+    # ------------------------------------------------------------------ calibration
+    def wfs_measured_rms(self, sx: np.ndarray, sy: np.ndarray) -> float:
+        """RMS (nm) over the pupil, piston removed, of the FTR reconstruction of slopes."""
+        sx = np.where(self.aperture, sx, 0.0)
+        sy = np.where(self.aperture, sy, 0.0)
+        return float(masked_rms(self.reconstructor.reconstruct(sx, sy), self.aperture))
+
+    def _calibrate_noise(self, noise_rms_nm: float, seed: int) -> float:
+        if noise_rms_nm == 0:
+            return 0.0
+        if self.aperture.all():
+            # Periodic full grid: the FTR noise model is exact.
+            return float(self.reconstructor.slope_noise_for_phase_rms(noise_rms_nm))
+        # Finite aperture with slope management: the model ignores the masking,
+        # so measure the reconstructed noise for unit slope noise (fixed draws).
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0xCA1]))
+        unit = ShackHartmann(self.n, self.os, self.aperture, 1.0)
+        var = np.mean([self.wfs_measured_rms(*unit.noise(rng)) ** 2 for _ in range(256)])
+        return float(noise_rms_nm / np.sqrt(var))
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Back to frame 0: flat mirrors, no pending command, noise and camera restarted."""
+        self.frame = 0
+        self._rng = np.random.default_rng(np.random.SeedSequence([self.config.bench.wfs.seed, 0x5EED]))
+        self._pending: deque = deque()
+        z = np.zeros((self.n, self.n))
+        self._woofer_cmd = np.zeros(self.woofer.n_actuators)
+        self._tweeter_cmd = z.copy()
+        self._dm_sx = z.copy()
+        self._dm_sy = z.copy()
+        self._cache_frame = -1
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None
+        self.woofer.clipped_total = self.tweeter.clipped_total = 0
+        self.camera.reset()
+
+    @property
+    def woofer_command(self) -> np.ndarray:
+        """Woofer command (nm, (n_act,)) shaping the mirror at the current frame."""
+        return self._woofer_cmd
+
+    @property
+    def tweeter_command(self) -> np.ndarray:
+        """Tweeter command (nm, (N, N)) shaping the mirror at the current frame."""
+        return self._tweeter_cmd
+
+    @property
+    def clip_counts(self) -> dict[str, int]:
+        """Actuators clipped at the mirrors' stroke since the last reset."""
+        return {"woofer": self.woofer.clipped_total, "tweeter": self.tweeter.clipped_total}
+
+    # ------------------------------------------------------------------ per frame
+    def open_loop_slopes(self, frame: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free atmosphere slopes (nm/subap) at ``frame`` (default: current), no mirrors."""
+        f = self.frame if frame is None else int(frame)
+        sx, sy = self.atmosphere.slopes(f)
+        return sx * self.aperture, sy * self.aperture
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray]:
+        """WFS slopes (nm/subap, (N, N)) of the current frame: atmosphere - mirrors + noise.
+
+        Repeated calls within a frame return the same measurement (fresh arrays).
+        """
+        if self._cache_frame != self.frame:
+            ax, ay = self.atmosphere.slopes(self.frame)
+            nx, ny = self.wfs.noise(self._rng)
+            sx = (ax - self._dm_sx) * self.aperture + nx
+            sy = (ay - self._dm_sy) * self.aperture + ny
+            self._cache = (sx, sy)
+            self._cache_frame = self.frame
+        return self._cache[0].copy(), self._cache[1].copy()
+
+    def apply(self, woofer_command, tweeter_command) -> None:
+        """Commands (nm) computed from the current frame; they shape the mirrors from ``frame + D``.
+
+        Validated and clipped at the stroke now; a second call in the same
+        frame replaces the first.
+        """
+        w = self.woofer.clip(woofer_command)
+        t = self.tweeter.clip(tweeter_command)
+        wx, wy = self.woofer.slopes(w)
+        tx, ty = self.tweeter.slopes(t)
+        active = self.frame + self.delay_frames
+        if self._pending and self._pending[-1][0] == active:
+            self._pending.pop()
+        self._pending.append((active, w, t, wx + tx, wy + ty))
+
+    def advance(self) -> None:
+        """Move to the next frame (camera exposure of the frame being left, if due)."""
+        if self.camera_enabled and self.frame % self.stack_every_frames == 0:
+            self.camera.expose(self.true_residual_phase())
+        self.frame += 1
+        while self._pending and self._pending[0][0] <= self.frame:
+            _, self._woofer_cmd, self._tweeter_cmd, self._dm_sx, self._dm_sy = self._pending.popleft()
+
+    # ------------------------------------------------------------------ truth
+    def atmosphere_phase(self) -> np.ndarray:
+        """Open-loop phase (nm) on the fine pupil grid at the current frame."""
+        return self.atmosphere.phase(self.frame)
+
+    def dm_surface(self) -> np.ndarray:
+        """Woofer + tweeter surface (nm) on the fine pupil grid at the current frame."""
+        return self.woofer.surface(self._woofer_cmd) + self.tweeter.surface(self._tweeter_cmd)
+
+    def true_residual_phase(self) -> np.ndarray:
+        """Residual phase (nm) on the fine grid, atmosphere - both mirrors, no noise.
+
+        It contains what the WFS cannot see (fitting, aliasing). Zero outside
+        :attr:`fine_pupil`; piston not removed.
+        """
+        return (self.atmosphere.phase(self.frame) - self.dm_surface()) * self.fine_pupil
+
+    def true_residual_rms(self) -> float:
+        """RMS (nm) of :meth:`true_residual_phase` over the fine pupil, piston removed."""
+        return float(masked_rms(self.true_residual_phase(), self.fine_pupil))

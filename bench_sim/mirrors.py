@@ -1,0 +1,153 @@
+"""The bench's two deformable mirrors as surfaces on the fine pupil grid.
+
+* Woofer: a few actuators across the pupil with pinned edges; its influence
+  functions are those of :class:`pfc_core.dm.WooferModel` (one geometry for
+  the controller and the bench), evaluated on the fine grid.
+* Tweeter: ``N x N`` actuators on the phase-grid points (subaperture corners),
+  each a piecewise-constant pixel ``os`` fine samples wide centred on its
+  corner, periodic on the grid like the binned SLM of the paper. A fine
+  sample exactly on a pixel boundary takes the mean of the pixels it touches
+  (the sampled box), which makes the Shack–Hartmann response of the tweeter
+  exactly the Fried model of its commands.
+
+Mirror slopes are linear in the commands, so both are precomputed: the
+woofer's slope responses per actuator and the tweeter's Fried differences.
+Commands are in nm of phase (surface as it appears in the wavefront); each
+mirror clips at its stroke and counts the clipped actuators.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bench_sim.wfs import ShackHartmann
+
+__all__ = ["Woofer", "Tweeter", "MirrorError", "fried_slopes", "box_upsampler"]
+
+
+class MirrorError(ValueError):
+    """Bad mirror command (shape, non-finite values) or geometry."""
+
+
+def fried_slopes(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Periodic Fried slopes of a corner phase ``(N, N)`` (nm/subap), the ARCHITECTURE formula."""
+    p = phase
+    px = np.roll(p, -1, axis=1)          # phase[y, x+1]
+    d = px - p                           # x difference on the row y
+    sx = 0.5 * (d + np.roll(d, -1, axis=0))
+    e = np.roll(p, -1, axis=0) - p       # y difference on the column x
+    sy = 0.5 * (e + np.roll(e, -1, axis=1))
+    return sx, sy
+
+
+def box_upsampler(n: int, oversampling: int) -> np.ndarray:
+    """``(N*os + 1, N)`` matrix taking corner values to a fine axis (periodic boxes).
+
+    Row ``r`` (fine position ``r / os`` subapertures) weights actuator ``j``
+    by 1 inside its pixel ``|r - j*os| < os/2``, by 1/2 on the pixel boundary,
+    with actuator indices taken modulo N (the tweeter is periodic).
+    """
+    o = oversampling
+    m = n * o + 1
+    u = np.zeros((m, n))
+    r = np.arange(m)[:, None].astype(float)
+    for j in range(-1, n + 1):
+        d = np.abs(r[:, 0] - j * o)
+        w = np.where(d < o / 2, 1.0, np.where(d == o / 2, 0.5, 0.0))
+        u[:, j % n] += w
+    return u
+
+
+class Tweeter:
+    """The ``N x N`` tweeter (binned SLM), periodic, Fried-exact on the WFS.
+
+    Parameters
+    ----------
+    n, oversampling : int
+    stroke_nm : float
+        Commands are clipped to ``[-stroke, +stroke]`` nm.
+    """
+
+    def __init__(self, n: int, oversampling: int, stroke_nm: float = np.inf) -> None:
+        if stroke_nm <= 0:
+            raise MirrorError(f"tweeter stroke_nm must be > 0, got {stroke_nm}")
+        self.n = n
+        self.os = oversampling
+        self.stroke_nm = float(stroke_nm)
+        self._u = box_upsampler(n, oversampling)
+        self.clipped_last = 0
+        self.clipped_total = 0
+
+    def clip(self, command: np.ndarray) -> np.ndarray:
+        """Validated, stroke-limited copy of a ``(N, N)`` command (nm); counts clips."""
+        c = np.asarray(command, dtype=float)
+        if c.shape != (self.n, self.n):
+            raise MirrorError(f"tweeter command must have shape ({self.n}, {self.n}), got {c.shape}")
+        if not np.all(np.isfinite(c)):
+            raise MirrorError("tweeter command contains NaN or inf")
+        over = np.abs(c) > self.stroke_nm
+        self.clipped_last = int(over.sum())
+        self.clipped_total += self.clipped_last
+        return np.clip(c, -self.stroke_nm, self.stroke_nm) if self.clipped_last else c.copy()
+
+    def slopes(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """WFS slopes (nm/subap) of the tweeter surface: exact periodic Fried differences."""
+        return fried_slopes(command)
+
+    def surface(self, command: np.ndarray) -> np.ndarray:
+        """Surface (nm) on the fine pupil grid ``(N*os+1, N*os+1)``."""
+        return self._u @ command @ self._u.T
+
+
+class Woofer:
+    """The woofer: influence functions from :class:`pfc_core.dm.WooferModel` on the fine grid.
+
+    Parameters
+    ----------
+    model : pfc_core.dm.WooferModel
+        Geometry shared with the controller (``influence(y, x)`` in subapertures).
+    wfs : ShackHartmann
+        Used once to precompute each actuator's slope response.
+    stroke_nm : float
+        Commands are clipped to ``[-stroke, +stroke]`` nm.
+    """
+
+    def __init__(self, model, wfs: ShackHartmann, stroke_nm: float = np.inf) -> None:
+        if stroke_nm <= 0:
+            raise MirrorError(f"woofer stroke_nm must be > 0, got {stroke_nm}")
+        self.model = model
+        self.n_actuators = int(model.n_actuators)
+        self.stroke_nm = float(stroke_nm)
+        m = wfs.fine_size
+        pos = np.arange(m) / wfs.os
+        yy, xx = np.meshgrid(pos, pos, indexing="ij")
+        infl = np.asarray(model.influence(yy, xx), dtype=float)
+        if infl.shape != (self.n_actuators, m, m):
+            raise MirrorError(f"woofer influence has shape {infl.shape}, expected {(self.n_actuators, m, m)}")
+        self.influence_fine = infl                      # (A, m, m)
+        sx, sy = wfs.slopes(infl, masked=False)         # (A, N, N) each
+        self._resp = np.stack([sx, sy], axis=1).reshape(self.n_actuators, -1)  # (A, 2 N N)
+        self._n = wfs.n
+        self.clipped_last = 0
+        self.clipped_total = 0
+
+    def clip(self, command: np.ndarray) -> np.ndarray:
+        """Validated, stroke-limited copy of an ``(n_actuators,)`` command (nm); counts clips."""
+        c = np.asarray(command, dtype=float).ravel()
+        if c.shape != (self.n_actuators,):
+            raise MirrorError(f"woofer command must have {self.n_actuators} values, got shape {np.shape(command)}")
+        if not np.all(np.isfinite(c)):
+            raise MirrorError("woofer command contains NaN or inf")
+        over = np.abs(c) > self.stroke_nm
+        self.clipped_last = int(over.sum())
+        self.clipped_total += self.clipped_last
+        return np.clip(c, -self.stroke_nm, self.stroke_nm) if self.clipped_last else c.copy()
+
+    def slopes(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """WFS slopes (nm/subap) of the woofer surface: the precomputed linear response."""
+        s = (command @ self._resp).reshape(2, self._n, self._n)
+        return s[0], s[1]
+
+    def surface(self, command: np.ndarray) -> np.ndarray:
+        """Surface (nm) on the fine pupil grid."""
+        return np.tensordot(command, self.influence_fine, axes=1)
