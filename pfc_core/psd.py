@@ -1,0 +1,177 @@
+"""Per-mode temporal power spectral densities (Welch) of Fourier-mode telemetry.
+
+Welch's estimate, the way Fourier Wind Identification needs it
+(ALGORITHMS.md section 6):
+
+* segments of ``S`` frames, half overlapped, ``n_seg = floor(T / (S/2)) - 1``
+  (the tail that does not fill a segment is ignored);
+* Blackman window;
+* normalised as *power per bin*: for a stationary series the sum over the
+  ``S`` bins is the series' variance (the window's energy is divided out), so
+  a white series of variance ``s2`` gives a flat ``s2 / S`` per bin and a
+  noise floor ``F`` per bin means a white-noise variance ``S * F``;
+* complex series give a two-sided spectrum whose sign carries the direction
+  of the rotation: ``x[t] = exp(2 i pi f0 t)`` puts its power at ``+f0``.
+
+Frequencies are in cycles/frame. By default the bins are in ``np.fft.fftfreq``
+order (``0, 1/S, ..., -1/S``); ``shifted=True`` returns them ascending
+(``np.fft.fftshift`` order, ``-1/2 .. 1/2 - 1/S``).
+
+All modes are transformed by one FFT call over a ``(n_seg, S, M)`` stack.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+__all__ = ["PsdError", "n_segments", "blackman_window", "welch_psd", "window_line_kernel"]
+
+
+class PsdError(ValueError):
+    """Input that cannot give a PSD (too short, non-finite, wrong shape)."""
+
+
+def n_segments(n_frames: int, segment_length: int) -> int:
+    """Number of half-overlapped segments of length ``S`` in ``T`` frames."""
+    return int(n_frames // (segment_length // 2)) - 1
+
+
+@lru_cache(maxsize=16)
+def _blackman(segment_length: int) -> np.ndarray:
+    w = np.blackman(segment_length)
+    w.setflags(write=False)
+    return w
+
+
+def blackman_window(segment_length: int) -> np.ndarray:
+    """The (read-only) Blackman window used for segments of ``S`` frames."""
+    return _blackman(int(segment_length))
+
+
+def _check_segment_length(segment_length: int) -> int:
+    if not isinstance(segment_length, (int, np.integer)) or segment_length < 8 or segment_length % 2:
+        raise PsdError(f"segment_length must be an even integer >= 8 frames, got {segment_length!r}")
+    return int(segment_length)
+
+
+def welch_psd(
+    series: np.ndarray,
+    segment_length: int = 256,
+    *,
+    remove_mean: bool = True,
+    shifted: bool = False,
+    dtype=np.complex128,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSD of every series along axis 0.
+
+    Parameters
+    ----------
+    series : (T, ...) array, real or complex
+        ``T`` frames of any number of modes (trailing axes are kept).
+    segment_length : int
+        ``S``, frames per segment (even; a power of 2 is fastest). The
+        frequency resolution is ``1/S`` cycles/frame.
+    remove_mean : bool
+        Subtract each series' mean over all ``T`` frames first. This removes
+        a truly constant component from the spectrum (trap 8): callers that
+        model a static layer should add ``|mean|^2`` back themselves.
+    shifted : bool
+        Return ascending frequencies (fftshift order) instead of fftfreq order.
+    dtype : numpy complex dtype
+        Working precision of the FFT (complex64 halves memory and time).
+
+    Returns
+    -------
+    freqs : (S,) float array
+        Bin frequencies, cycles/frame.
+    psd : (S, ...) float array
+        Power per bin, same units as ``|series|^2``; ``psd.sum(0)`` estimates
+        the variance of each series.
+
+    Raises
+    ------
+    PsdError
+        If ``T < S``, the series contains NaN/inf, or it is not at least 1-D.
+    """
+    s = _check_segment_length(segment_length)
+    x = np.asarray(series)
+    if x.ndim < 1:
+        raise PsdError("series must have a time axis (shape (T, ...))")
+    n_frames = x.shape[0]
+    if n_frames < s:
+        raise PsdError(
+            f"too few frames for the segment length: T = {n_frames} < segment_length = {s}"
+        )
+    if not np.all(np.isfinite(x)):
+        bad = np.flatnonzero(~np.isfinite(x).reshape(n_frames, -1).all(axis=1))
+        raise PsdError(f"series contains NaN or inf values (first bad frame {int(bad[0])}, {bad.size} frames)")
+
+    trailing = x.shape[1:]
+    x2 = x.reshape(n_frames, -1).astype(dtype, copy=False)
+    if remove_mean:
+        x2 = x2 - x2.mean(axis=0)
+    nseg = n_segments(n_frames, s)
+    hop = s // 2
+    # (n_seg, S, M) strided view, windowed into a fresh array: one FFT call for all modes
+    starts = hop * np.arange(nseg)
+    idx = starts[:, None] + np.arange(s)[None, :]
+    w = blackman_window(s).astype(x2.real.dtype)
+    segs = x2[idx] * w[None, :, None]
+    spec = np.fft.fft(segs, axis=1)
+    power = np.einsum("ijk,ijk->jk", spec.real, spec.real) + np.einsum("ijk,ijk->jk", spec.imag, spec.imag)
+    power = power.astype(np.float64) / (nseg * s * float(np.sum(w.astype(np.float64) ** 2)))
+    freqs = np.fft.fftfreq(s)
+    if shifted:
+        freqs = np.fft.fftshift(freqs)
+        power = np.fft.fftshift(power, axes=0)
+    return freqs, power.reshape((s,) + trailing).astype(np.float64, copy=False)
+
+
+@lru_cache(maxsize=8)
+def _window_autocorrelation(segment_length: int) -> np.ndarray:
+    w = blackman_window(segment_length)
+    c = np.correlate(w, w, mode="full")[segment_length - 1 :]  # lags 0 .. S-1
+    c = c / (segment_length * np.sum(w**2))
+    c.setflags(write=False)
+    return c
+
+
+def window_line_kernel(
+    alpha_magnitude: np.ndarray, offset_bins: np.ndarray, segment_length: int
+) -> np.ndarray:
+    """Expected Welch PSD (power per bin) of a unit-variance AR(1) line.
+
+    A complex AR(1) process ``a[t+1] = alpha a[t] + w[t]`` with
+    ``alpha = |alpha| exp(2 i pi f0)`` and variance 1 has autocovariance
+    ``|alpha|^|tau| exp(2 i pi f0 tau)``; the expectation of :func:`welch_psd`
+    at a bin ``f`` is then the sum over lags of the window autocorrelation
+    times that autocovariance, a real function of ``|alpha|`` and of the
+    offset ``f - f0``. It sums to 1 over the ``S`` bins, so a fitted
+    amplitude is directly the line's variance. This includes the Blackman
+    leakage exactly, which removes the ~10 % low bias of fitting the bare
+    Lorentzian ``p / (1 - 2|alpha| cos + |alpha|^2)`` (trap 8).
+
+    Parameters
+    ----------
+    alpha_magnitude : array
+        ``|alpha|`` in (0, 1].
+    offset_bins : array
+        ``(f - f0) * S``, broadcast against ``alpha_magnitude``.
+    segment_length : int
+        ``S``.
+
+    Returns
+    -------
+    array
+        Kernel value, broadcast shape of the inputs.
+    """
+    s = _check_segment_length(segment_length)
+    c = _window_autocorrelation(s)
+    a = np.asarray(alpha_magnitude, dtype=float)[..., None]
+    d = np.asarray(offset_bins, dtype=float)[..., None]
+    tau = np.arange(s, dtype=float)
+    terms = c * a**tau * np.cos(2.0 * np.pi * d * tau / s)
+    # lag 0 once, +-tau twice (the sum is real because c is symmetric)
+    return 2.0 * terms.sum(axis=-1) - terms[..., 0]

@@ -1,0 +1,740 @@
+"""Fourier Wind Identification (FWI): pseudo-open-loop telemetry -> frozen-flow layers.
+
+The slow loop's numerics (ALGORITHMS.md section 6, the paper's section 3.1):
+
+1. per-mode two-sided Welch PSDs of the POL Fourier modes (:mod:`pfc_core.psd`);
+2. a noise floor per mode (median over ``|f| >= 3/8`` cycles/frame), hence the
+   WFS noise variance per mode ``sigma_v^2 = S * floor``;
+3. up to ``max_peaks`` peaks per mode: matched filter with the window's line
+   kernel, parabolic refinement, then a fit of the *windowed* AR(1) line shape
+   (:func:`pfc_core.psd.window_line_kernel`) giving the peak frequency, ``|alpha|``
+   and the line's variance in closed form on an ``|alpha|`` grid; the fitted line
+   is subtracted and the search repeats. All modes are processed at once
+   (vectorised), no per-mode optimiser;
+4. the largest peak within ``static_cut`` of 0 is the static layer;
+5. the velocity metric: for a candidate velocity ``v`` a mode is *possible*
+   when its predicted frequency ``-(k vx + l vy)/N`` (cycles/frame, sign fixed by
+   :mod:`pfc_core.fourier`) is farther than ``low_frequency_cut`` from 0, and
+   *matched* when one of its non-static peaks lies within a tolerance of it;
+   metric = matched / possible over the detectable modes, each Hermitian pair
+   counted once;
+6. layers: take the best velocity of the metric map, refine it by least squares
+   on the matched peak frequencies, accept it if its metric is above
+   ``metric_threshold``, remove the peaks it explains, recompute the map on the
+   remaining peaks, repeat up to ``max_layers``.
+
+:func:`model_from_identification` turns the result (or a-priori layers) into the
+per-mode Kalman model, and :func:`coefficients_from_identification` designs and
+validates the PFC coefficient set, or returns ``None`` with a reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import TYPE_CHECKING, NamedTuple, Sequence
+
+import numpy as np
+
+from pfc_core.fourier import FourierGrid
+from pfc_core.psd import PsdError, blackman_window, welch_psd
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from pfc_core.coefficients import CoefficientSet
+    from pfc_core.kalman import ModalModel, WindLayer
+
+__all__ = [
+    "WindIdError",
+    "IdentifiedLayer",
+    "WindIdResult",
+    "identify_wind",
+    "model_from_identification",
+    "coefficients_from_identification",
+    "DesignOutcome",
+]
+
+ALPHA_MIN = 0.95
+ALPHA_MAX = 0.9998  # identified |alpha| are clamped here (trap 7)
+
+
+class WindIdError(ValueError):
+    """Input that wind identification cannot use; the message says what is wrong."""
+
+
+@dataclass(frozen=True)
+class IdentifiedLayer:
+    """One frozen-flow layer found in the telemetry.
+
+    Attributes
+    ----------
+    velocity_subap_per_frame : (vx, vy)
+        Screen velocity toward +x / +y, subapertures/frame.
+    metric : float
+        Fraction in [0, 1] of the possible (detectable, not too close to 0 Hz)
+        modes whose peaks match the layer's frequency plane.
+    alpha_magnitude : float
+        Median fitted ``|alpha|`` over the matched modes (clamped to
+        ``[0.95, 0.9998]``).
+    power_fraction : float
+        Share of this layer in the summed matched peak variance of all
+        identified layers (the layers' shares sum to 1).
+    n_matched, n_possible : int
+        Counts behind ``metric`` (each Hermitian pair once).
+    """
+
+    velocity_subap_per_frame: tuple[float, float]
+    metric: float
+    alpha_magnitude: float
+    power_fraction: float
+    n_matched: int
+    n_possible: int
+
+
+@dataclass(frozen=True)
+class WindIdResult:
+    """Layers found and the per-mode diagnostics behind them.
+
+    Half-plane arrays have shape ``(N, N//2+1)`` (``[l_index, k]``, see
+    :mod:`pfc_core.fourier`); peak tables add a trailing axis of length
+    ``max_peaks`` with NaN (frequencies, ``|alpha|``) or 0 (power) where no peak
+    was found. Powers and variances are in the units of ``|mode|^2`` (the
+    unnormalised FFT of the input phase: nm^2 * N^4 for (T, N, N) input).
+    """
+
+    n: int
+    n_frames: int
+    segment_length: int
+    frame_rate_hz: float | None
+    layers: tuple[IdentifiedLayer, ...]
+    message: str
+    freqs: np.ndarray  # (S,) cycles/frame, fftfreq order
+    psd: np.ndarray  # (S, N, N//2+1) power per bin
+    noise_floor: np.ndarray  # (N, N//2+1) power per bin
+    noise_variance: np.ndarray  # (N, N//2+1) = S * floor
+    mean_power: np.ndarray  # (N, N//2+1) |mean|^2 removed before the PSD (trap 8)
+    signal_variance: np.ndarray  # (N, N//2+1) sum of PSD above the floor
+    peak_freq: np.ndarray  # (N, N//2+1, P) cycles/frame (non-static peaks)
+    peak_alpha: np.ndarray  # (N, N//2+1, P)
+    peak_power: np.ndarray  # (N, N//2+1, P) line variance
+    peak_fit_residual: np.ndarray  # (N, N//2+1, P) unexplained fraction of the local power
+    static_freq: np.ndarray  # (N, N//2+1), NaN where none
+    static_alpha: np.ndarray
+    static_power: np.ndarray  # 0 where none
+    detectable: np.ndarray  # (N, N//2+1) bool: at least one non-static peak, counted mode
+    counted: np.ndarray  # (N, N//2+1) bool: modes used by the metric (controlled, no duplicate/Nyquist)
+    metric_map: np.ndarray  # (n_vy, n_vx) metric of the first search (all peaks)
+    vx_grid: np.ndarray  # (n_vx,) subap/frame
+    vy_grid: np.ndarray  # (n_vy,) subap/frame
+    possible: np.ndarray  # (L, N, N//2+1) bool per identified layer
+    matched: np.ndarray  # (L, N, N//2+1) bool per identified layer
+    matched_peak: np.ndarray  # (L, N, N//2+1) int index into the peak axis, -1 where none
+    tolerance_cycles: float
+    low_frequency_cut: float
+    static_cut: float
+
+    @property
+    def found(self) -> bool:
+        """True when at least one layer was identified."""
+        return len(self.layers) > 0
+
+    @property
+    def freqs_hz(self) -> np.ndarray | None:
+        """Bin frequencies in Hz, when the frame rate is known."""
+        return None if self.frame_rate_hz is None else self.freqs * self.frame_rate_hz
+
+    @property
+    def best_matched(self) -> np.ndarray:
+        """Matched mask of the best layer (all False when nothing was found)."""
+        if not self.layers:
+            return np.zeros(self.noise_floor.shape, dtype=bool)
+        return self.matched[0]
+
+    @property
+    def best_possible(self) -> np.ndarray:
+        """Possible-mode mask of the best layer (all False when nothing was found)."""
+        if not self.layers:
+            return np.zeros(self.noise_floor.shape, dtype=bool)
+        return self.possible[0]
+
+    def dominant_peak_frequency(self) -> np.ndarray:
+        """Frequency of each mode's strongest non-static peak (NaN where none): the paper's left panel."""
+        p = np.where(np.isfinite(self.peak_freq), self.peak_power, -1.0)
+        i = np.argmax(p, axis=-1)
+        f = np.take_along_axis(self.peak_freq, i[..., None], axis=-1)[..., 0]
+        return np.where(self.detectable | (np.max(p, axis=-1) > 0), f, np.nan)
+
+
+# --------------------------------------------------------------------------- input handling
+def _as_modes(pol: np.ndarray, aperture: np.ndarray | None) -> tuple[np.ndarray, int]:
+    a = np.asarray(pol)
+    if a.ndim != 3:
+        raise WindIdError(
+            f"pol must be (T, N, N) real phase or (T, N, N//2+1) complex modes, got shape {a.shape}"
+        )
+    t, ny, nx = a.shape
+    if t < 2:
+        raise WindIdError(f"pol has {t} frame(s); wind identification needs a time series")
+    if np.iscomplexobj(a):
+        n = ny
+        if nx != n // 2 + 1:
+            raise WindIdError(
+                f"complex pol must be half-plane modes (T, N, N//2+1); got {a.shape}, expected (T, {n}, {n // 2 + 1})"
+            )
+        modes = a
+    else:
+        if nx != ny:
+            raise WindIdError(f"real pol must be square phase frames (T, N, N); got {a.shape}")
+        n = ny
+        modes = None
+    if n < 4 or n % 2:
+        raise WindIdError(f"grid size N must be even and >= 4, got {n}")
+    if aperture is not None:
+        ap = np.asarray(aperture)
+        if ap.shape != (n, n):
+            raise WindIdError(f"aperture must be ({n}, {n}) to match pol, got {ap.shape}")
+        ap = ap.astype(bool)
+        if not ap.any():
+            raise WindIdError("aperture is empty (no illuminated subaperture)")
+    else:
+        ap = None
+    bad = ~np.isfinite(a).reshape(t, -1).all(axis=1)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise WindIdError(f"pol contains NaN or inf in {idx.size} frame(s), first at frame {int(idx[0])}")
+    if modes is None:
+        phase = a.astype(np.float64, copy=False)
+        if ap is not None:
+            # outside the pupil there is no measurement; remove the pupil piston per frame
+            piston = phase[:, ap].mean(axis=1)
+            phase = np.where(ap, phase - piston[:, None, None], 0.0)
+        modes = np.fft.rfft2(phase)
+    return modes, n
+
+
+# --------------------------------------------------------------------------- line-kernel table
+_TABLE_STEP = 1.0 / 32.0  # bins
+
+
+@lru_cache(maxsize=8)
+def _kernel_table(segment_length: int, alphas: tuple[float, ...]) -> np.ndarray:
+    """Windowed AR(1) line kernels on a fine offset grid, shape (A, S/step) periodic in S bins.
+
+    Row ``a`` at index ``j`` is the expected PSD of a unit-variance line at an
+    offset of ``j * step`` bins (modulo S); built with one zero-padded FFT of
+    the window autocorrelation times ``|alpha|^|tau|``.
+    """
+    s = segment_length
+    w = blackman_window(s)
+    c = np.correlate(w, w, mode="full")[s - 1 :] / (s * np.sum(w**2))
+    up = int(round(1.0 / _TABLE_STEP))
+    length = s * up
+    tau = np.arange(s)
+    a = np.asarray(alphas)[:, None]
+    h = np.zeros((len(alphas), length))
+    h[:, :s] = c * a**tau
+    h[:, length - s + 1 :] = (c * a**tau)[:, 1:][:, ::-1]
+    table = np.fft.fft(h, axis=1).real
+    table.setflags(write=False)
+    return table
+
+
+def _kernel_lookup(table: np.ndarray, rows, offset_bins: np.ndarray) -> np.ndarray:
+    """Linear interpolation of kernel rows at (periodic) offsets in bins."""
+    length = table.shape[1]
+    pos = np.mod(offset_bins / _TABLE_STEP, length)
+    i0 = np.floor(pos).astype(np.intp)
+    frac = pos - i0
+    i0 %= length
+    i1 = (i0 + 1) % length
+    if rows is None:
+        t0 = table[:, i0]
+        t1 = table[:, i1]
+    else:
+        t0 = table[rows, i0]
+        t1 = table[rows, i1]
+    return t0 + frac * (t1 - t0)
+
+
+def _alpha_grid(n_alpha: int = 16) -> tuple[float, ...]:
+    return tuple(1.0 - np.geomspace(1.0 - ALPHA_MIN, 1.0 - ALPHA_MAX, n_alpha))
+
+
+def _wrap(f):
+    """Frequencies wrapped into [-1/2, 1/2) cycles/frame."""
+    return (np.asarray(f) + 0.5) % 1.0 - 0.5
+
+
+# --------------------------------------------------------------------------- peaks
+class _Peaks(NamedTuple):
+    freq: np.ndarray  # (M, P)
+    alpha: np.ndarray
+    power: np.ndarray
+    residual: np.ndarray
+
+
+def _find_peaks(
+    resid: np.ndarray,
+    s: int,
+    max_peaks: int,
+    n_sigma: float,
+    halfwidth: int,
+    hf_mask: np.ndarray,
+) -> _Peaks:
+    """Iterative matched-filter peak search and windowed-AR(1) fit on (S, M) residual PSDs."""
+    alphas = _alpha_grid()
+    table = _kernel_table(s, alphas)
+    n_a = len(alphas)
+    m = resid.shape[1]
+    cols = np.arange(m)
+    j = np.arange(-halfwidth, halfwidth + 1)
+    ref = _kernel_lookup(table[n_a - 1 : n_a], None, j.astype(float))[0]  # narrow line: the window's own kernel
+    d_grid = np.linspace(-0.375, 0.375, 7)
+
+    def correlate(r: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(r)
+        for jj, kk in zip(j, ref):
+            out += kk * np.roll(r, -jj, axis=0)
+        return out
+
+    corr = correlate(resid)
+    chf = corr[hf_mask]
+    med = np.median(chf, axis=0)
+    mad = 1.4826 * np.median(np.abs(chf - med), axis=0)
+    threshold = med + n_sigma * np.maximum(mad, 1e-300)
+
+    out = _Peaks(*(np.full((m, max_peaks), np.nan) for _ in range(4)))
+    out.power[:] = 0.0
+    blocked = np.zeros_like(resid, dtype=bool)
+    active = np.ones(m, dtype=bool)
+    bins = np.arange(s)
+    for p in range(max_peaks):
+        cm = np.where(blocked, -np.inf, corr)
+        i0 = np.argmax(cm, axis=0)
+        c0 = cm[i0, cols]
+        active &= c0 > threshold
+        if not active.any():
+            break
+        cm1 = corr[(i0 - 1) % s, cols]
+        cp1 = corr[(i0 + 1) % s, cols]
+        den = cm1 - 2.0 * corr[i0, cols] + cp1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dpar = np.where(den < 0, 0.5 * (cm1 - cp1) / den, 0.0)
+        dpar = np.clip(dpar, -0.5, 0.5)
+        # local data and candidate line centres (bins), fitted on the |alpha| x offset grid
+        y = resid[(i0[:, None] + j[None, :]) % s, cols[:, None]]  # (M, J)
+        centre = i0[:, None] + dpar[:, None] + d_grid[None, :]  # (M, D)
+        off = j[None, None, :] + i0[:, None, None] - centre[:, :, None]  # (M, D, J)
+        g = _kernel_lookup(table, None, off)  # (A, M, D, J)
+        gy = np.einsum("amdj,mj->amd", g, y)
+        gg = np.einsum("amdj,amdj->amd", g, g)
+        yy = np.einsum("mj,mj->m", y, y)
+        var = gy / gg
+        sse = np.where(var > 0, yy[None, :, None] - gy * var, yy[None, :, None])
+        flat = sse.transpose(1, 0, 2).reshape(m, -1)
+        best = np.argmin(flat, axis=1)
+        ia, idd = np.divmod(best, len(d_grid))
+        # sub-grid refinement of the centre: parabola through the sse of the neighbouring offsets
+        sa = sse[ia, cols, :]  # (M, D)
+        lo = np.clip(idd - 1, 0, len(d_grid) - 1)
+        hi = np.clip(idd + 1, 0, len(d_grid) - 1)
+        s_m, s_0, s_p = sa[cols, lo], sa[cols, idd], sa[cols, hi]
+        den2 = s_m - 2 * s_0 + s_p
+        interior = (idd > 0) & (idd < len(d_grid) - 1) & (den2 > 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shift = np.where(interior, 0.5 * (s_m - s_p) / den2, 0.0)
+        step = d_grid[1] - d_grid[0]
+        c_best = centre[cols, idd] + np.clip(shift, -0.5, 0.5) * step
+        v_best = var[ia, cols, idd]
+        ok = active & (v_best > 0)
+        rel = np.sqrt(np.clip(sse[ia, cols, idd], 0, None) / np.maximum(yy, 1e-300))
+
+        out.freq[ok, p] = _wrap(c_best[ok] / s)
+        out.alpha[ok, p] = np.asarray(alphas)[ia[ok]]
+        out.power[ok, p] = v_best[ok]
+        out.residual[ok, p] = rel[ok]
+
+        # subtract the fitted line everywhere and block its main lobe from further searches
+        if ok.any():
+            model = _kernel_lookup(table, ia[None, ok], bins[:, None] - c_best[None, ok])
+            resid[:, ok] -= v_best[None, ok] * model
+            corr[:, ok] = correlate(resid[:, ok])
+            dist = np.abs(((bins[:, None] - np.round(c_best[None, ok])) + s / 2) % s - s / 2)
+            blocked[:, ok] |= dist <= halfwidth
+        # a mode whose best candidate failed the fit has no further peaks either
+        active &= ok
+    return out
+
+
+# --------------------------------------------------------------------------- metric
+def _velocity_grid(vmax: float, step: float) -> np.ndarray:
+    nv = int(np.floor(vmax / step + 1e-9))
+    return step * np.arange(-nv, nv + 1)
+
+
+def _metric_map(
+    peak_freq: np.ndarray,
+    k: np.ndarray,
+    l: np.ndarray,
+    n: int,
+    vx: np.ndarray,
+    vy: np.ndarray,
+    tol: float,
+    low_cut: float,
+    min_possible: int,
+) -> np.ndarray:
+    """Coarse metric over a velocity grid, (n_vy, n_vx); NaN where too few modes are possible.
+
+    The tolerance of each mode is widened by the largest frequency error of
+    the nearest grid point (``(|k| + |l|) step / (2N)``), so the true velocity's
+    matches are all counted at its nearest grid node.
+    """
+    if peak_freq.shape[0] == 0:
+        return np.full((vy.size, vx.size), np.nan)
+    step = float(vx[1] - vx[0]) if vx.size > 1 else 0.0
+    n_bins = 2048  # power of two: the wrap below is a bit mask
+    width = 1.0 / n_bins
+    tol_m = tol + (np.abs(k) + np.abs(l)) * step / (2.0 * n)  # (M,)
+    centres = (np.arange(n_bins) + 0.5) * width - 0.5
+    possible_bin = np.abs(centres) > low_cut
+    # per mode and frequency bin: code = 1024 * matched + possible, so one gather and one sum
+    # give both counts (matched needs a peak within tol_m of the bin centre)
+    occ = np.zeros((k.size, n_bins), dtype=bool)
+    reach = int(np.ceil(tol_m.max() / width)) + 1
+    rows = np.arange(k.size)
+    for p in range(peak_freq.shape[1]):
+        f = peak_freq[:, p]
+        good = np.flatnonzero(np.isfinite(f))
+        if good.size == 0:
+            continue
+        b0 = np.floor((f[good] + 0.5) / width).astype(np.int64)
+        for j in range(-reach, reach + 1):
+            b = b0 + j
+            d = np.abs(_wrap((b + 0.5) * width - 0.5 - f[good]))
+            hit = d <= tol_m[good] + 0.5 * width
+            occ[rows[good][hit], b[hit] & (n_bins - 1)] = True
+    code = (possible_bin[None, :] * (1 + 1024 * occ)).astype(np.int32)
+    code_flat = code.ravel()
+    base = (np.arange(k.size) * n_bins).astype(np.int32)
+    # bin index of the predicted frequency, -(k vx + l vy)/N, shifted so that f = -1/2 is bin 0
+    bx = (-k[None, :] * vx[:, None] / n) * n_bins  # (n_vx, M)
+    by = (-l[None, :] * vy[:, None] / n) * n_bins + n_bins / 2  # (n_vy, M)
+    out = np.empty((vy.size, vx.size))
+    mask = n_bins - 1
+    # a positive multiple of n_bins makes truncation equal to floor
+    bx = (bx + n_bins * (2 + int(np.ceil(np.abs(bx).max() / n_bins)))).astype(np.float32)
+    by = (by + n_bins * (2 + int(np.ceil(np.abs(by).max() / n_bins)))).astype(np.float32)
+    for iy in range(vy.size):
+        idx = ((bx + by[iy]).astype(np.int32) & mask) + base
+        tot = code_flat[idx].sum(axis=1)
+        npos = tot % 1024
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[iy] = np.where(npos >= min_possible, (tot // 1024) / npos, np.nan)
+    return out
+
+
+def _match(
+    peak_freq: np.ndarray, k: np.ndarray, l: np.ndarray, n: int, v: tuple[float, float], tol: float, low_cut: float
+):
+    """Per mode: predicted frequency, possible, matched, index of the nearest peak and its offset."""
+    fpred = _wrap(-(k * v[0] + l * v[1]) / n)
+    d = _wrap(peak_freq - fpred[:, None])
+    ad = np.where(np.isfinite(d), np.abs(d), np.inf)
+    ip = np.argmin(ad, axis=1) if peak_freq.shape[1] else np.zeros(k.size, dtype=int)
+    dmin = ad[np.arange(k.size), ip] if peak_freq.shape[1] else np.full(k.size, np.inf)
+    possible = np.abs(fpred) > low_cut
+    within = dmin <= tol
+    return fpred, possible, within, ip, np.where(within, d[np.arange(k.size), ip], 0.0)
+
+
+def _refine_velocity(peak_freq, k, l, n, v0, tol, low_cut, iterations: int = 5):
+    """Least-squares velocity from the matched peak frequencies, iterated with re-matching."""
+    v = np.array(v0, dtype=float)
+    a = np.stack([k, l], axis=1).astype(float) / n
+    for _ in range(iterations):
+        _, possible, within, _, d = _match(peak_freq, k, l, n, tuple(v), tol, low_cut)
+        use = possible & within
+        if use.sum() < 3:
+            break
+        # f_peak = -(k vx + l vy)/N  =>  d + (k dvx + l dvy)/N = 0
+        dv, *_ = np.linalg.lstsq(a[use], -d[use], rcond=None)
+        r = d[use] + a[use] @ dv
+        mad = np.median(np.abs(r)) * 1.4826 + 1e-12
+        keep = np.abs(r) <= 3.0 * mad
+        if keep.sum() >= 3 and not keep.all():
+            dv, *_ = np.linalg.lstsq(a[use][keep], -d[use][keep], rcond=None)
+        v = v + dv
+        if np.max(np.abs(dv)) < 1e-7:
+            break
+    return v
+
+
+# --------------------------------------------------------------------------- main entry
+def identify_wind(
+    pol: np.ndarray,
+    *,
+    aperture: np.ndarray | None = None,
+    segment_length: int = 256,
+    max_layers: int = 5,
+    frame_rate_hz: float | None = None,
+    velocity_max: float = 1.0,
+    velocity_step: float = 0.02,
+    metric_threshold: float = 0.7,
+    max_peaks: int = 6,
+    tolerance_bins: float = 1.0,
+    static_cut_bins: float = 1.0,
+    low_frequency_cut_bins: float = 2.0,
+    n_sigma: float = 5.0,
+    min_peak_rms_ratio: float = 0.2,
+    min_possible_fraction: float = 0.4,
+    min_modes: int = 16,
+    controlled: np.ndarray | None = None,
+) -> WindIdResult:
+    """Identify frozen-flow layers in pseudo-open-loop telemetry.
+
+    Parameters
+    ----------
+    pol : (T, N, N) real or (T, N, N//2+1) complex array
+        Pseudo-open-loop phase (nm) per frame, or its half-plane Fourier modes
+        (unnormalised ``rfft2``, :mod:`pfc_core.fourier`).
+    aperture : (N, N) bool array, optional
+        Illuminated subapertures. For phase input the phase outside is zeroed
+        and the pupil piston removed per frame; for mode input it is only
+        checked (the reconstructor already applied it).
+    segment_length : int
+        Welch segment ``S`` (frames); resolution ``1/S`` cycles/frame.
+    max_layers : int
+        At most this many layers are reported (1..5).
+    frame_rate_hz : float, optional
+        Only used to report frequencies in Hz.
+    velocity_max, velocity_step : float
+        Search square ``|vx|, |vy| <= velocity_max`` (subap/frame) on a grid of
+        this step; the found velocities are refined off the grid.
+    metric_threshold : float
+        Minimum metric of a reported layer.
+    max_peaks : int
+        Peaks searched per mode.
+    tolerance_bins : float
+        Peak-to-plane match tolerance, in PSD bins (``1/S`` cycles/frame).
+    static_cut_bins : float
+        Peaks closer than this to 0 are static.
+    low_frequency_cut_bins : float
+        Modes whose predicted frequency is closer than this to 0 are not
+        "possible" for that velocity.
+    n_sigma : float
+        Peak significance: matched-filter output above the high-frequency
+        median by this many robust standard deviations.
+    min_peak_rms_ratio : float
+        Non-static peaks with rms below this times the static rms are dropped.
+    min_possible_fraction, min_modes : float, int
+        The metric is evaluated only where at least this fraction of the
+        detectable modes (and at least ``min_modes``) are possible.
+    controlled : (N, N//2+1) bool array, optional
+        Modes to consider (default: all but piston).
+
+    Returns
+    -------
+    WindIdResult
+        ``layers`` sorted by metric (best first) and the diagnostics; when no
+        layer is found ``layers`` is empty and ``message`` says why.
+
+    Raises
+    ------
+    WindIdError
+        Wrong shapes, NaN/inf frames, too few frames for the segment length,
+        empty aperture, or bad parameters.
+    """
+    if not 1 <= int(max_layers) <= 5:
+        raise WindIdError(f"max_layers must be in 1..5, got {max_layers}")
+    if not velocity_max > 0 or not 0 < velocity_step <= velocity_max:
+        raise WindIdError(
+            f"need velocity_max > 0 and 0 < velocity_step <= velocity_max, got {velocity_max}, {velocity_step}"
+        )
+    if not 0 < metric_threshold <= 1:
+        raise WindIdError(f"metric_threshold must be in (0, 1], got {metric_threshold}")
+    modes, n = _as_modes(pol, aperture)
+    t = modes.shape[0]
+    if t < segment_length:
+        raise WindIdError(
+            f"too few frames for the segment length: {t} frames < segment_length = {segment_length}"
+        )
+    grid = FourierGrid(n)
+    if controlled is None:
+        ctrl = ~grid.piston_mask
+    else:
+        ctrl = np.asarray(controlled, dtype=bool)
+        if ctrl.shape != grid.half_shape:
+            raise WindIdError(f"controlled must have shape {grid.half_shape}, got {ctrl.shape}")
+
+    s = int(segment_length)
+    try:
+        freqs, psd = welch_psd(modes, s, remove_mean=True, dtype=np.complex64)
+    except PsdError as exc:
+        raise WindIdError(str(exc)) from None
+    mean_power = np.abs(modes.mean(axis=0)) ** 2
+    hshape = grid.half_shape
+    m_all = hshape[0] * hshape[1]
+    p2 = psd.reshape(s, m_all)
+
+    # noise floor from the highest-frequency quarter
+    hf = np.abs(freqs) >= 3.0 / 8.0
+    floor = np.median(p2[hf], axis=0)
+    resid = p2 - floor[None, :]
+    signal_variance = np.clip(resid, 0.0, None).sum(axis=0)
+
+    halfwidth = 3  # Blackman main lobe half-width, bins
+    peaks = _find_peaks(resid.copy(), s, max_peaks, n_sigma, halfwidth, hf)
+
+    # static peak: the strongest within static_cut of 0; the others are the candidates
+    static_cut = static_cut_bins / s
+    is_static = np.isfinite(peaks.freq) & (np.abs(peaks.freq) < static_cut)
+    sp = np.where(is_static, peaks.power, -1.0)
+    i_st = np.argmax(sp, axis=1)
+    has_static = sp[np.arange(m_all), i_st] > 0
+    static_freq = np.where(has_static, peaks.freq[np.arange(m_all), i_st], np.nan)
+    static_alpha = np.where(has_static, peaks.alpha[np.arange(m_all), i_st], np.nan)
+    static_power = np.where(has_static, peaks.power[np.arange(m_all), i_st], 0.0)
+    keep = np.isfinite(peaks.freq) & ~is_static
+    keep &= np.sqrt(np.where(keep, peaks.power, 0.0)) > min_peak_rms_ratio * np.sqrt(static_power)[:, None]
+    pf = np.where(keep, peaks.freq, np.nan)
+    pa = np.where(keep, peaks.alpha, np.nan)
+    pp = np.where(keep, peaks.power, 0.0)
+    pr = np.where(keep, peaks.residual, np.nan)
+
+    counted = (ctrl & ~grid.duplicate_mask & ~grid.nyquist_mask & ~grid.piston_mask).ravel()
+    detect = counted & keep.any(axis=1)
+    kk = grid.k.ravel()
+    ll = grid.l.ravel()
+
+    tol = tolerance_bins / s
+    low_cut = low_frequency_cut_bins / s
+    vgrid = _velocity_grid(float(velocity_max), float(velocity_step))
+
+    n_detect0 = int(detect.sum())
+    layers_raw: list[tuple[np.ndarray, float, int, int]] = []
+    first_map = None
+    available = keep & detect[:, None]  # peaks not yet explained by a layer
+    message = ""
+    while len(layers_raw) < max_layers:
+        rows = np.flatnonzero(available.any(axis=1))
+        n_det = rows.size
+        min_possible = max(int(min_modes), int(np.ceil(min_possible_fraction * n_det)))
+        fsub = np.where(available[rows], pf[rows], np.nan)
+        mp = _metric_map(fsub, kk[rows], ll[rows], n, vgrid, vgrid, tol, low_cut, min_possible)
+        if first_map is None:
+            first_map = mp
+        if n_det < min_modes or not np.isfinite(mp).any():
+            if not layers_raw:
+                message = (
+                    f"no frozen flow found: only {n_det} mode(s) have a significant peak "
+                    f"(need at least {min_modes})"
+                )
+            break
+        best = np.unravel_index(np.nanargmax(mp), mp.shape)
+        if mp[best] < metric_threshold:
+            if not layers_raw:
+                message = (
+                    f"no frozen flow found: best metric {mp[best]:.2f} at "
+                    f"v = ({vgrid[best[1]]:+.3f}, {vgrid[best[0]]:+.3f}) subap/frame is below "
+                    f"the threshold {metric_threshold:.2f}"
+                )
+            break
+        v0 = (vgrid[best[1]], vgrid[best[0]])
+        v = _refine_velocity(fsub, kk[rows], ll[rows], n, v0, tol, low_cut)
+        _, poss, within, ip, _ = _match(fsub, kk[rows], ll[rows], n, tuple(v), tol, low_cut)
+        n_poss = int(poss.sum())
+        n_match = int((poss & within).sum())
+        metric = n_match / n_poss if n_poss else 0.0
+        if n_poss < min_possible or metric < metric_threshold:
+            if not layers_raw:
+                message = (
+                    f"no frozen flow found: refined velocity ({v[0]:+.4f}, {v[1]:+.4f}) subap/frame "
+                    f"matches {n_match}/{n_poss} possible modes, below the threshold"
+                )
+            break
+        layers_raw.append((v, metric, n_match, n_poss))
+        # the peaks this layer explains are no longer available to the next search
+        expl = within
+        available[rows[expl], ip[expl]] = False
+
+    # final per-layer masks against all kept peaks (each peak explains one layer, best layer first)
+    n_l = len(layers_raw)
+    possible = np.zeros((n_l, m_all), dtype=bool)
+    matched = np.zeros((n_l, m_all), dtype=bool)
+    matched_peak = np.full((n_l, m_all), -1, dtype=int)
+    taken = np.zeros_like(keep)
+    layers: list[IdentifiedLayer] = []
+    powers = []
+    for j, (v, metric, n_match, n_poss) in enumerate(layers_raw):
+        fj = np.where(keep & ~taken, pf, np.nan)
+        _, poss, within, ip, _ = _match(fj, kk, ll, n, tuple(v), tol, low_cut)
+        possible[j] = poss & detect
+        mt = within & ctrl.ravel()
+        matched_peak[j] = np.where(mt, ip, -1)
+        matched[j] = mt & possible[j]
+        taken[np.flatnonzero(mt), ip[mt]] = True
+        sel = mt & counted
+        alpha_med = float(np.median(pa[np.flatnonzero(sel), ip[sel]])) if sel.any() else float("nan")
+        powers.append(float(np.sum(grid.mode_weight.ravel()[sel] * pp[np.flatnonzero(sel), ip[sel]])))
+        layers.append(
+            IdentifiedLayer(
+                velocity_subap_per_frame=(float(v[0]), float(v[1])),
+                metric=float(metric),
+                alpha_magnitude=alpha_med,
+                power_fraction=0.0,
+                n_matched=n_match,
+                n_possible=n_poss,
+            )
+        )
+    total = sum(powers)
+    layers = [dataclasses.replace(L, power_fraction=(p / total if total > 0 else 1.0 / n_l)) for L, p in zip(layers, powers)]
+    order = np.argsort([-L.metric for L in layers], kind="stable")
+    layers = [layers[i] for i in order]
+    possible, matched, matched_peak = possible[order], matched[order], matched_peak[order]
+    if layers:
+        message = f"found {len(layers)} layer(s): " + "; ".join(
+            f"v = ({L.velocity_subap_per_frame[0]:+.4f}, {L.velocity_subap_per_frame[1]:+.4f}) subap/frame, "
+            f"metric {L.metric:.2f} ({L.n_matched}/{L.n_possible}), power {L.power_fraction:.2f}"
+            for L in layers
+        )
+    elif not message:
+        message = "no frozen flow found"
+    if n_detect0 == 0:
+        message = "no frozen flow found: no mode has a significant peak above the noise floor"
+
+    def half(a, extra=()):
+        return a.reshape(hshape + tuple(extra))
+
+    mpk = max_peaks
+    return WindIdResult(
+        n=n,
+        n_frames=t,
+        segment_length=s,
+        frame_rate_hz=frame_rate_hz,
+        layers=tuple(layers),
+        message=message,
+        freqs=freqs,
+        psd=psd,
+        noise_floor=half(floor),
+        noise_variance=half(floor * s),
+        mean_power=mean_power,
+        signal_variance=half(signal_variance),
+        peak_freq=half(pf, (mpk,)),
+        peak_alpha=half(pa, (mpk,)),
+        peak_power=half(pp, (mpk,)),
+        peak_fit_residual=half(pr, (mpk,)),
+        static_freq=half(static_freq),
+        static_alpha=half(static_alpha),
+        static_power=half(static_power),
+        detectable=half(detect),
+        counted=half(counted),
+        metric_map=first_map if first_map is not None else np.full((vgrid.size, vgrid.size), np.nan),
+        vx_grid=vgrid,
+        vy_grid=vgrid.copy(),
+        possible=possible.reshape((n_l,) + hshape),
+        matched=matched.reshape((n_l,) + hshape),
+        matched_peak=matched_peak.reshape((n_l,) + hshape),
+        tolerance_cycles=tol,
+        low_frequency_cut=low_cut,
+        static_cut=static_cut,
+    )
