@@ -1,0 +1,144 @@
+"""Measurements made from telemetry: temporal PSDs, measured ETFs, RMS timelines.
+
+These are what the paper measures on its bench (section 4): periodograms of
+Fourier-mode telemetry, error transfer functions as the ratio of the closed-loop
+PSD to the open-loop PSD of the same mode, and the RMS residual per frame.
+Arrays in, arrays out; the conventions (half plane, mode numbering, signs of
+frequencies) are those of :mod:`pfc_core.fourier`.
+
+Frequencies are in cycles/frame, sorted ascending from -1/2 to 1/2, two-sided
+(a complex mode series carries the wind direction in the sign of its peaks).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pfc_core.aperture import masked_rms
+from pfc_core.fourier import FourierGrid, from_modes
+from pfc_core.psd import welch_psd
+
+__all__ = [
+    "temporal_psd",
+    "mode_psd",
+    "measured_etf",
+    "power_etf",
+    "etf_disagreement",
+    "rms_timeline",
+    "time_rms",
+]
+
+
+def _segment(t: int, segment_length: int | None) -> int:
+    if t < 16:
+        raise ValueError(f"need at least 16 frames of telemetry for a PSD, got {t}")
+    s = segment_length or min(1024, 1 << int(np.floor(np.log2(t // 4 if t >= 64 else t))))
+    if s > t:
+        raise ValueError(f"segment_length={s} is longer than the telemetry ({t} frames)")
+    return int(s)
+
+
+def temporal_psd(series: np.ndarray, segment_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Two-sided Welch PSD along axis 0 (time), as power per frequency bin.
+
+    The project's estimator (:func:`pfc_core.psd.welch_psd`, the one wind
+    identification uses): Blackman window, half-overlapped segments, mean
+    removed; the sum over bins estimates the series' variance.
+
+    Parameters
+    ----------
+    series : array (T, ...)
+        Real or complex telemetry, one row per frame.
+    segment_length : int, optional
+        Frames per segment (resolution ``1/segment_length`` cycles/frame);
+        default: a power of two near T/4, at most 1024.
+
+    Returns
+    -------
+    freqs : (S,) cycles/frame, ascending
+    psd : (S, ...) power per bin, same units as ``series`` squared
+    """
+    x = np.asarray(series)
+    return welch_psd(x, _segment(x.shape[0], segment_length), shifted=True)
+
+
+def mode_psd(modes: np.ndarray, k: int, l: int, segment_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Temporal PSD of Fourier mode ``(k, l)`` from half-plane telemetry ``(T, N, N//2+1)``.
+
+    Negative ``k`` is served by the conjugate partner (so the sign of the
+    frozen-flow peak follows the requested mode).
+    """
+    grid = FourierGrid(modes.shape[-2])
+    return temporal_psd(grid.mode(modes, k, l), segment_length)
+
+
+def measured_etf(closed: np.ndarray, open_: np.ndarray, segment_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Measured power ETF: closed-loop PSD over open-loop PSD (the paper's method).
+
+    Parameters
+    ----------
+    closed, open_ : arrays (T, ...)
+        Residual telemetry of the same mode(s), loop closed and loop open.
+
+    Returns
+    -------
+    freqs : (S,) cycles/frame
+    etf : (S, ...) ``PSD_closed / PSD_open``, comparable to ``|ETF_model|^2``.
+    """
+    f, pc = temporal_psd(closed, segment_length)
+    f2, po = temporal_psd(open_, segment_length)
+    if pc.shape != po.shape:
+        raise ValueError(f"closed-loop PSD shape {pc.shape} != open-loop PSD shape {po.shape}")
+    tiny = np.finfo(float).tiny
+    return f, pc / np.maximum(po, tiny)
+
+
+def power_etf(model_etf: np.ndarray) -> np.ndarray:
+    """``|ETF|^2`` of a model (complex) ETF, the quantity a PSD ratio measures."""
+    return np.abs(model_etf) ** 2
+
+
+def etf_disagreement(freqs: np.ndarray, measured: np.ndarray, model: np.ndarray, *,
+                     fmax: float = 0.2, exclude: tuple[float, float] | None = None,
+                     floor: float = 0.0) -> float:
+    """Worst factor between measured and model power ETFs for ``|f| < fmax``.
+
+    Returns ``max(max(m/M, M/m))`` over the bins kept, where bins inside the
+    optional ``exclude = (f_center, half_width)`` window are skipped and values
+    are floored at ``floor`` (a PSD ratio cannot resolve depths below the noise).
+    """
+    keep = np.abs(freqs) < fmax
+    if exclude is not None:
+        keep &= np.abs(freqs - exclude[0]) > exclude[1]
+    m = np.maximum(measured[keep], floor)
+    mod = np.maximum(model[keep], floor)
+    tiny = np.finfo(float).tiny
+    ratio = np.maximum(m, tiny) / np.maximum(mod, tiny)
+    return float(np.max(np.maximum(ratio, 1.0 / ratio)))
+
+
+def rms_timeline(modes: np.ndarray, aperture: np.ndarray | None = None) -> np.ndarray:
+    """RMS (piston removed) of each frame's phase, in the units of the phase.
+
+    Parameters
+    ----------
+    modes : (T, N, N//2+1) complex
+        Half-plane Fourier modes (unnormalised ``rfft2``) of phase maps.
+    aperture : (N, N) bool, optional
+        Points over which the RMS is taken; ``None`` or all-True uses the whole
+        grid through Parseval (no inverse FFT).
+    """
+    modes = np.asarray(modes)
+    n = modes.shape[-2]
+    grid = FourierGrid(n)
+    if aperture is None or np.all(aperture):
+        return grid.rms_from_modes(modes)
+    return masked_rms(from_modes(modes, n), np.asarray(aperture, bool))
+
+
+def time_rms(timeline: np.ndarray, skip: int = 0) -> float:
+    """RMS over time of a per-frame RMS timeline, ``sqrt(mean(rms^2))``, after ``skip`` frames."""
+    t = np.asarray(timeline, float)[skip:]
+    if t.size == 0:
+        raise ValueError(f"nothing left after skipping {skip} frames")
+    return float(np.sqrt(np.mean(t**2)))
