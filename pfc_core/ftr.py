@@ -251,7 +251,6 @@ class FourierReconstructor:
         self._tt = np.zeros(2)  # last removed mean slopes (x, y), nm/subap
         ap = self.aperture
         self._count = n * n if ap is None else int(ap.sum())
-        self._line = np.empty(n)
         if not self.slope_management:
             self._rows = self._cols = None
             return
@@ -267,8 +266,13 @@ class FourierReconstructor:
         self._x_right = rows * n + (last_x + 1)
         self._y_low = (first_y - 1) * n + cols
         self._y_high = (last_y + 1) * n + cols
-        self._half_r = np.empty(rows.size)
-        self._half_c = np.empty(cols.size)
+        # Fast path: -1/2 line sums by two mat-vec products into one (2N,)
+        # buffer, then one gather and one scatter into the flat (2, N, N) buffer.
+        self._mhalf = np.full(n, -0.5)
+        self._sums = np.empty((2, n))
+        self._src = np.concatenate([rows, rows, n + cols, n + cols])
+        self._dst = np.concatenate([self._x_left, self._x_right, n * n + self._y_low, n * n + self._y_high])
+        self._vals = np.empty(self._src.size)
 
     # ------------------------------------------------------------ validation
     def _check_map(self, a, name: str, allow_stack: bool) -> np.ndarray:
@@ -350,18 +354,10 @@ class FourierReconstructor:
                 np.subtract(s[i], m, out=s[i], where=ap)
 
     def _manage_frame(self, s: np.ndarray) -> None:
-        sx_flat = s[0].reshape(-1)
-        sy_flat = s[1].reshape(-1)
-        np.sum(s[0], axis=1, out=self._line)
-        np.take(self._line, self._rows, out=self._half_r)
-        self._half_r *= -0.5
-        sx_flat[self._x_left] = self._half_r
-        sx_flat[self._x_right] = self._half_r
-        np.sum(s[1], axis=0, out=self._line)
-        np.take(self._line, self._cols, out=self._half_c)
-        self._half_c *= -0.5
-        sy_flat[self._y_low] = self._half_c
-        sy_flat[self._y_high] = self._half_c
+        np.matmul(s[0], self._mhalf, out=self._sums[0])  # -1/2 row sums of sx
+        np.matmul(self._mhalf, s[1], out=self._sums[1])  # -1/2 column sums of sy
+        np.take(self._sums.reshape(-1), self._src, out=self._vals)
+        s.reshape(-1)[self._dst] = self._vals
 
     @property
     def last_tip_tilt(self) -> tuple[float, float]:
