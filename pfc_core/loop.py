@@ -1,0 +1,323 @@
+"""The fast loop: slopes -> FTR -> controller -> position -> DM chain -> commands.
+
+One :meth:`FastLoop.step` per frame (timing of docs/ARCHITECTURE.md): the
+slopes of frame ``n`` give the residual modes ``r[n]`` (FTR), the controller
+gives the position command ``d[n]`` (half plane), its inverse FFT is the
+position map (N, N) nm, and the DM chain turns it into woofer and tweeter
+commands that the bench applies from frame ``n + D``.
+
+Pseudo-open loop (POL): ``pol[n] = r[n] + g d[n - D]`` with ``g`` the
+measurement gain per mode, from a ring buffer of the last ``D`` commands. It is
+the phase the wind identification should see. While the DMs clip, the applied
+surface differs from ``d`` and the POL is approximate (the clip counters tell).
+
+Open loop: :meth:`FastLoop.open_loop` flattens the DMs (the chain is reset so
+the commands are zero) and stops stepping the controller. The commands already
+in flight still reach the mirrors during the next ``D`` frames, so the POL
+keeps adding them back and equals the residual from the ``D``-th open frame on.
+:meth:`FastLoop.close_loop` resets the controller and closes the loop from flat
+mirrors.
+
+Buffers: every array in a :class:`LoopOutput` is a buffer owned by the loop
+(or its chain / controller) and overwritten by the next step; the
+:class:`LoopOutput` object itself is reused. Copy what you keep. ``step``
+allocates nothing of grid size apart from the FTR's FFT output. No I/O.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from pfc_core.dm_chain import DmChain
+from pfc_core.fourier import FourierGrid
+
+__all__ = ["LoopError", "LoopOutput", "FastLoop", "TIMING_STAGES"]
+
+#: Names of the entries of :attr:`LoopOutput.timings_ns`.
+TIMING_STAGES = ("ftr", "controller", "position", "dm_chain", "total")
+
+
+class LoopError(ValueError):
+    """Invalid fast-loop construction or use."""
+
+
+def _make_inverse(n: int):
+    """Half plane (N, N//2+1) -> real (N, N) map, written into ``out`` (numpy ``irfft2`` normalisation).
+
+    scipy's pocketfft binding accepts an output buffer and skips the public
+    wrapper's argument handling, which is most of the cost at N <= 64
+    (measured: 5 us vs 13 us at N = 36). It is a private module, so fall back
+    to the public function if it is missing or misbehaves.
+    """
+    try:
+        from scipy.fft._pocketfft import pypocketfft as _pp
+
+        probe = np.zeros((n, n // 2 + 1), dtype=complex)
+        probe[1, 2] = 1.0 + 0.5j
+        got = np.empty((n, n))
+        _pp.c2r(probe, (0, 1), n, False, 2, got, 1)
+        if np.allclose(got, np.fft.irfft2(probe, s=(n, n)), rtol=0, atol=1e-14):
+
+            def inverse(modes, out):
+                _pp.c2r(modes, (0, 1), n, False, 2, out, 1)
+                return out
+
+            return inverse
+    except Exception:  # pragma: no cover - depends on the scipy build
+        pass
+    import scipy.fft as _sfft
+
+    def inverse(modes, out):  # pragma: no cover - fallback
+        out[...] = _sfft.irfft2(modes, s=(n, n))
+        return out
+
+    return inverse
+
+
+class LoopOutput:
+    """What one frame produced (a reused object; its arrays are the loop's buffers).
+
+    Attributes
+    ----------
+    frame : int
+        Index of the frame these outputs belong to (0 for the first step).
+    loop_closed : bool
+        Whether the controller ran this frame.
+    woofer_command : (n_act,) float
+        Woofer command, nm.
+    tweeter_command : (N, N) float
+        Tweeter command, nm.
+    residual_modes : (N, N//2+1) complex
+        ``r[n]``, FTR modes of the measured residual (unnormalised FFT, nm).
+    pol_modes : (N, N//2+1) complex
+        ``r[n] + g d[n-D]``.
+    command_modes : (N, N//2+1) complex
+        ``d[n]``, the controller's position command (zeros in open loop).
+    position : (N, N) float
+        ``irfft2(d[n])``, nm: what the two mirrors together make when nothing clips.
+    timings_ns : (5,) int64
+        Durations of the stages :data:`TIMING_STAGES` in ns.
+    """
+
+    __slots__ = (
+        "frame",
+        "loop_closed",
+        "woofer_command",
+        "tweeter_command",
+        "residual_modes",
+        "pol_modes",
+        "command_modes",
+        "position",
+        "timings_ns",
+    )
+
+    @property
+    def timings(self) -> dict[str, float]:
+        """Stage durations in microseconds (a new dict: for telemetry, not for the hot path)."""
+        return {k: float(v) * 1e-3 for k, v in zip(TIMING_STAGES, self.timings_ns)}
+
+
+class FastLoop:
+    """The per-frame pipeline shared by the offline runner and the fast-loop service.
+
+    Parameters
+    ----------
+    reconstructor : pfc_core.ftr.FourierReconstructor
+        Gives ``reconstruct_modes(sx, sy)``.
+    controller : pfc_core.controllers.Controller
+        ``step(residual_modes) -> command_modes`` on the half plane.
+    dm_chain : DmChain
+        Woofer/tweeter split and integrators (same grid size).
+    delay_frames : int
+        ``D`` (1..3): a command computed at frame ``n`` acts from frame ``n + D``.
+    measurement_gain : float or (N, N//2+1) array, optional
+        ``g`` per mode in the POL (default 1).
+
+    Attributes
+    ----------
+    n : int
+    frame : int
+        Frames stepped so far.
+    loop_closed : bool
+    counters : dict[str, int]
+        ``frames``, ``closed_frames``, ``open_frames``, ``controller_swaps``,
+        ``woofer_clips`` / ``tweeter_clips`` (actuator-frames).
+    """
+
+    def __init__(self, reconstructor, controller, dm_chain: DmChain, delay_frames: int, measurement_gain=None) -> None:
+        n = int(getattr(reconstructor, "n", -1))
+        try:
+            grid = FourierGrid(n)
+        except ValueError:
+            raise LoopError(f"reconstructor has no valid grid size (n={n!r})") from None
+        if not isinstance(dm_chain, DmChain):
+            raise LoopError(f"dm_chain must be a DmChain, got {type(dm_chain).__name__}")
+        if dm_chain.n != n:
+            raise LoopError(f"dm_chain grid {dm_chain.n} does not match the reconstructor grid {n}")
+        if not isinstance(delay_frames, (int, np.integer)) or not 1 <= delay_frames <= 3:
+            raise LoopError(f"delay_frames must be 1, 2 or 3, got {delay_frames!r}")
+        self.grid = grid
+        self.n = n
+        self.reconstructor = reconstructor
+        self.dm_chain = dm_chain
+        self.delay_frames = int(delay_frames)
+        half = grid.half_shape
+        if measurement_gain is None:
+            self._gain = None
+        else:
+            g = np.asarray(measurement_gain, dtype=float)
+            try:
+                g = np.ascontiguousarray(np.broadcast_to(g, half))
+            except ValueError:
+                raise LoopError(f"measurement_gain must be a scalar or {half}, got shape {g.shape}") from None
+            if not np.all(np.isfinite(g)):
+                raise LoopError("measurement_gain contains non-finite values")
+            self._gain = None if np.all(g == 1.0) else g
+        self._check_controller(controller)
+        self.controller = controller
+
+        self._ring = np.zeros((self.delay_frames, *half), dtype=complex)  # d[n-D] .. d[n-1]
+        self._head = 0  # slot of d[n-D], overwritten by d[n]
+        self._residual = np.zeros(half, dtype=complex)
+        self._pol = np.zeros(half, dtype=complex)
+        self._pol_tmp = np.zeros(half, dtype=complex)
+        self._zero_modes = np.zeros(half, dtype=complex)
+        self._position = np.zeros((n, n))
+        self._inverse = _make_inverse(n)
+        self._t = np.zeros(len(TIMING_STAGES), dtype=np.int64)
+
+        out = LoopOutput()
+        out.frame = -1
+        out.loop_closed = True
+        out.woofer_command = dm_chain.woofer_command
+        out.tweeter_command = dm_chain.tweeter_command
+        out.residual_modes = self._residual
+        out.pol_modes = self._pol
+        out.command_modes = self._zero_modes
+        out.position = self._position
+        out.timings_ns = self._t
+        self._out = out
+
+        self.frame = 0
+        self.loop_closed = True
+        self._counters = {"frames": 0, "closed_frames": 0, "open_frames": 0, "controller_swaps": 0}
+
+    # ------------------------------------------------------------------ helpers
+    def _check_controller(self, controller) -> None:
+        for name in ("step", "reset", "start_from"):
+            if not callable(getattr(controller, name, None)):
+                raise LoopError(f"controller {type(controller).__name__} has no {name}() method")
+        cn = getattr(controller, "n", self.n)
+        if cn != self.n:
+            raise LoopError(f"controller grid {cn} does not match the loop grid {self.n}")
+        cd = getattr(controller, "delay_frames", self.delay_frames)
+        if cd != self.delay_frames:
+            raise LoopError(f"controller was designed for delay {cd} frames, the loop has {self.delay_frames}")
+
+    @property
+    def last_command_modes(self) -> np.ndarray:
+        """``d[n-1]``, the most recent command (a view of the ring buffer)."""
+        return self._ring[(self._head - 1) % self.delay_frames]
+
+    @property
+    def counters(self) -> dict[str, int]:
+        c = dict(self._counters)
+        clips = self.dm_chain.clip_counts
+        c["woofer_clips"] = clips["woofer_total"]
+        c["tweeter_clips"] = clips["tweeter_total"]
+        return c
+
+    # -------------------------------------------------------------------- frame
+    def step(self, sx: np.ndarray, sy: np.ndarray) -> LoopOutput:
+        """Process one frame of slopes (N, N) nm/subap; returns the reused :class:`LoopOutput`.
+
+        Raises the reconstructor's error (a ValueError) for slopes of the wrong
+        shape or with NaN/inf inside the aperture, before any state changes.
+        """
+        t = self._t
+        clock = time.perf_counter_ns
+        t0 = clock()
+        r = self.reconstructor.reconstruct_modes(sx, sy)
+        np.copyto(self._residual, r)
+        t1 = clock()
+
+        ring = self._ring
+        oldest = ring[self._head]  # d[n-D]
+        if self._gain is None:
+            np.add(self._residual, oldest, out=self._pol)
+        else:
+            np.multiply(oldest, self._gain, out=self._pol_tmp)
+            np.add(self._residual, self._pol_tmp, out=self._pol)
+
+        out = self._out
+        if self.loop_closed:
+            d = self.controller.step(self._residual)
+            np.copyto(oldest, d)  # the slot of d[n-D] now holds d[n]
+            t2 = clock()
+            self._inverse(oldest, self._position)
+            t3 = clock()
+            self.dm_chain.step(self._position)
+            t4 = clock()
+            out.command_modes = oldest
+            self._counters["closed_frames"] += 1
+        else:
+            oldest.fill(0.0)
+            t2 = t3 = t4 = clock()
+            out.command_modes = self._zero_modes
+            self._counters["open_frames"] += 1
+        self._head = (self._head + 1) % self.delay_frames
+
+        out.frame = self.frame
+        out.loop_closed = self.loop_closed
+        self.frame += 1
+        self._counters["frames"] += 1
+        t[0] = t1 - t0
+        t[1] = t2 - t1
+        t[2] = t3 - t2
+        t[3] = t4 - t3
+        t[4] = t4 - t0
+        return out
+
+    # ------------------------------------------------------------ between frames
+    def set_controller(self, controller, bumpless: bool = True) -> None:
+        """Install another controller between two frames.
+
+        With ``bumpless`` (and the loop closed) the new controller starts from
+        the current command ``d[n-1]`` (``controller.start_from``), so its first
+        output continues that command instead of restarting from zero. Without,
+        it is reset. The POL ring buffer is kept: the commands in flight are
+        what the mirrors will show.
+        """
+        self._check_controller(controller)
+        if bumpless and self.loop_closed:
+            controller.start_from(self.last_command_modes.copy())
+        else:
+            controller.reset()
+        self.controller = controller
+        self._counters["controller_swaps"] += 1
+
+    def open_loop(self) -> None:
+        """Flatten the DMs and stop the controller (POL = residual once the in-flight commands have landed)."""
+        self.loop_closed = False
+        self.dm_chain.reset()
+        self._position.fill(0.0)
+
+    def close_loop(self) -> None:
+        """Close the loop from flat mirrors with a reset controller."""
+        if not self.loop_closed:
+            self.controller.reset()
+            self.dm_chain.reset()
+            self.loop_closed = True
+
+    def reset(self) -> None:
+        """Back to the state after construction (flat mirrors, empty buffers, loop closed)."""
+        self.controller.reset()
+        self.dm_chain.reset()
+        self._ring.fill(0.0)
+        self._head = 0
+        self._residual.fill(0.0)
+        self._pol.fill(0.0)
+        self._position.fill(0.0)
+        self.loop_closed = True

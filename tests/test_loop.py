@@ -1,0 +1,217 @@
+"""FastLoop against a perfect synthetic plant (the test's own forward model of the timing)."""
+
+import numpy as np
+import pytest
+
+from pfc_core.controllers import LeakyIntegrator
+from pfc_core.dm import WooferModel
+from pfc_core.dm_chain import DmChain
+from pfc_core.fourier import FourierGrid
+from pfc_core.ftr import FourierReconstructor
+from pfc_core.loop import TIMING_STAGES, FastLoop, LoopError
+
+N = 16
+
+
+class Plant:
+    """Noise-free bench: r[n] = phi[n] - S[n], S[n] = mirrors(commands of frame n - D).
+
+    Slopes come from the reconstructor's own forward model, so the FTR sees
+    every controlled mode with gain 1.
+    """
+
+    def __init__(self, ftr, woofer, delay):
+        self.ftr = ftr
+        self.woofer = woofer
+        self.queue = [np.zeros((N, N)) for _ in range(delay)]  # surfaces of frames n .. n+D-1
+
+    def slopes(self, phase):
+        residual = phase - self.queue[0]
+        return self.ftr.slopes(residual), residual
+
+    def apply(self, woofer_cmd, tweeter_cmd):
+        surface = self.woofer.surface_on_grid(woofer_cmd) + tweeter_cmd
+        self.queue.pop(0)
+        self.queue.append(surface)
+
+
+def smooth_phase(seed, rms=100.0):
+    rng = np.random.default_rng(seed)
+    grid = FourierGrid(N)
+    f = np.hypot(grid.k, grid.l)
+    modes = (rng.normal(size=grid.half_shape) + 1j * rng.normal(size=grid.half_shape)) / np.maximum(f, 1) ** 2
+    phase = np.fft.irfft2(np.where(grid.waffle_mask, 0, modes), s=(N, N))
+    phase -= phase.mean()
+    return phase * rms / phase.std()
+
+
+def shifted(phase, shift_x):
+    """Periodic frozen-flow translation toward +x by shift_x subapertures."""
+    grid = FourierGrid(N)
+    modes = np.fft.rfft2(phase) * np.exp(-2j * np.pi * grid.k * shift_x / N)
+    return np.fft.irfft2(modes, s=(N, N))
+
+
+def make_loop(delay=2, gain=0.4, leak=1.0, **chain_kw):
+    ftr = FourierReconstructor(N)
+    woofer = WooferModel(N)
+    chain_args = dict(woofer_leak=0.99, tweeter_leak=0.995, woofer_stroke_nm=1e6, tweeter_stroke_nm=1e6)
+    chain_args.update(chain_kw)
+    chain = DmChain(woofer, **chain_args)
+    ctrl = LeakyIntegrator(N, gain, leak, delay, controlled=ftr.controlled)
+    return FastLoop(ftr, ctrl, chain, delay), Plant(ftr, woofer, delay)
+
+
+def run(loop, plant, phases):
+    """Step loop + plant over a sequence of phases; returns residual RMS, POL errors, command copies."""
+    res_rms, pol_err, cmds = [], [], []
+    ctrl_mask = loop.reconstructor.controlled
+    for phase in phases:
+        (sx, sy), residual = plant.slopes(phase)
+        out = loop.step(sx, sy)
+        plant.apply(out.woofer_command, out.tweeter_command)
+        res_rms.append(residual.std())
+        true_modes = np.where(ctrl_mask, np.fft.rfft2(phase), 0)
+        pol_err.append(np.abs(out.pol_modes - true_modes).max() / np.abs(true_modes).max())
+        cmds.append(out.position.copy())
+    return np.array(res_rms), np.array(pol_err), np.array(cmds)
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_integrator_converges_on_a_static_phase(delay):
+    loop, plant = make_loop(delay=delay, gain=0.3)
+    phase = smooth_phase(1)
+    rms, pol_err, cmds = run(loop, plant, [phase] * 150)
+    assert rms[0] == pytest.approx(phase.std())
+    assert rms[-1] < 1e-6 * rms[0]
+    np.testing.assert_allclose(cmds[-1], phase, atol=1e-4)  # the mirrors make the phase
+    assert pol_err.max() < 1e-10  # POL equals the true phase at every frame
+
+
+def test_pol_equals_true_phase_under_frozen_flow_and_leaks():
+    loop, plant = make_loop(delay=2, gain=0.25, leak=0.99)
+    base = smooth_phase(2)
+    phases = [shifted(base, 0.25 * n) for n in range(120)]
+    rms, pol_err, _ = run(loop, plant, phases)
+    assert pol_err.max() < 1e-10
+    # closed loop lowers the residual well below the open-loop phase
+    assert rms[-20:].mean() < 0.5 * base.std()
+
+
+def test_pol_with_measurement_gain_weights_the_delayed_command():
+    ftr = FourierReconstructor(N)
+    woofer = WooferModel(N)
+    chain = DmChain(woofer, 0.99, 0.995, 1e6, 1e6)
+    ctrl = LeakyIntegrator(N, 0.3, 1.0, 2, controlled=ftr.controlled)
+    g = np.full(FourierGrid(N).half_shape, 0.5)
+    loop = FastLoop(ftr, ctrl, chain, 2, measurement_gain=g)
+    plant = Plant(ftr, woofer, 2)
+    phase = smooth_phase(3)
+    cmd_hist = []
+    for n in range(6):
+        (sx, sy), _ = plant.slopes(phase)
+        out = loop.step(sx, sy)
+        if n >= 2:
+            np.testing.assert_allclose(out.pol_modes, out.residual_modes + 0.5 * cmd_hist[n - 2], atol=1e-9)
+        cmd_hist.append(out.command_modes.copy())
+        plant.apply(out.woofer_command, out.tweeter_command)
+
+
+def test_bumpless_controller_swap_keeps_the_command_continuous():
+    base = smooth_phase(4)
+    phases = [shifted(base, 0.1 * n) for n in range(200)]
+    jumps = {}
+    for bumpless in (True, False):
+        loop, plant = make_loop(delay=2, gain=0.3, leak=0.99)
+        _, _, before = run(loop, plant, phases[:100])
+        new = LeakyIntegrator(N, 0.5, 0.995, 2, controlled=loop.reconstructor.controlled)
+        loop.set_controller(new, bumpless=bumpless)
+        assert loop.controller is new
+        _, pol_err, after = run(loop, plant, phases[100:])
+        typical = np.abs(np.diff(before[-20:], axis=0)).max()
+        jumps[bumpless] = (np.abs(after[0] - before[-1]).max(), typical)
+        assert pol_err.max() < 1e-10  # the ring buffer survives the swap
+        assert loop.counters["controller_swaps"] == 1
+    jump, typical = jumps[True]
+    assert jump < 2 * typical  # no bump: the first new command continues the old one
+    jump_reset, _ = jumps[False]
+    assert jump_reset > 5 * typical  # a reset controller restarts from ~0: a bump
+
+
+def test_open_and_close_loop():
+    loop, plant = make_loop(delay=2, gain=0.3)
+    phase = smooth_phase(5)
+    run(loop, plant, [phase] * 60)
+    state_before = loop.controller.state()["command"].copy()
+    loop.open_loop()
+    assert not loop.loop_closed
+    ctrl_mask = loop.reconstructor.controlled
+    for n in range(5):
+        (sx, sy), residual = plant.slopes(phase)
+        out = loop.step(sx, sy)
+        assert not out.loop_closed
+        assert not out.woofer_command.any() and not out.tweeter_command.any()  # flat
+        assert not out.command_modes.any()
+        plant.apply(out.woofer_command, out.tweeter_command)
+        true_modes = np.where(ctrl_mask, np.fft.rfft2(phase), 0)
+        np.testing.assert_allclose(out.pol_modes, true_modes, atol=1e-9)  # POL still right while in flight
+        if n >= 2:  # the last closed-loop commands have landed: residual == phase
+            np.testing.assert_allclose(out.pol_modes, out.residual_modes, atol=1e-9)
+            np.testing.assert_allclose(residual, phase, atol=1e-9)
+    np.testing.assert_array_equal(loop.controller.state()["command"], state_before)  # not stepped
+    loop.close_loop()
+    assert loop.loop_closed
+    rms, _, _ = run(loop, plant, [phase] * 100)
+    assert rms[-1] < 1e-4 * phase.std()
+    c = loop.counters
+    assert c["open_frames"] == 5 and c["closed_frames"] == 160 and c["frames"] == 165
+
+
+def test_outputs_are_reused_buffers_and_timings_filled():
+    loop, plant = make_loop()
+    phase = smooth_phase(6)
+    (sx, sy), _ = plant.slopes(phase)
+    o1 = loop.step(sx, sy)
+    buffers = (o1.woofer_command, o1.tweeter_command, o1.residual_modes, o1.pol_modes, o1.position)
+    o2 = loop.step(sx, sy)
+    assert o2 is o1 and o2.frame == 1
+    for a, b in zip(buffers, (o2.woofer_command, o2.tweeter_command, o2.residual_modes, o2.pol_modes, o2.position)):
+        assert a is b
+    assert o2.timings_ns.shape == (len(TIMING_STAGES),)
+    assert o2.timings_ns[-1] >= o2.timings_ns[:-1].sum() > 0
+    assert set(o2.timings) == set(TIMING_STAGES)
+
+
+def test_bad_slopes_raise_before_any_state_change():
+    loop, plant = make_loop()
+    phase = smooth_phase(7)
+    (sx, sy), _ = plant.slopes(phase)
+    loop.step(sx, sy)
+    before = loop.last_command_modes.copy()
+    sx_bad = sx.copy()
+    sx_bad[3, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        loop.step(sx_bad, sy)
+    with pytest.raises(ValueError, match="shape"):
+        loop.step(sx[:-1], sy)
+    assert loop.frame == 1
+    np.testing.assert_array_equal(loop.last_command_modes, before)
+
+
+def test_construction_errors():
+    ftr = FourierReconstructor(N)
+    chain = DmChain(WooferModel(N), 0.99, 0.995, 1e3, 1e3)
+    ctrl = LeakyIntegrator(N, 0.3, 0.99, 2)
+    with pytest.raises(LoopError, match="delay"):
+        FastLoop(ftr, ctrl, chain, 4)
+    with pytest.raises(LoopError, match="delay"):
+        FastLoop(ftr, ctrl, chain, 1)  # controller designed for 2
+    with pytest.raises(LoopError, match="grid"):
+        FastLoop(ftr, ctrl, DmChain(WooferModel(N + 2), 0.99, 0.995, 1e3, 1e3), 2)
+    with pytest.raises(LoopError, match="grid"):
+        FastLoop(ftr, LeakyIntegrator(N + 2, 0.3, 0.99, 2), chain, 2)
+    with pytest.raises(LoopError, match="measurement_gain"):
+        FastLoop(ftr, ctrl, chain, 2, measurement_gain=np.ones((3, 3)))
+    loop = FastLoop(ftr, ctrl, chain, 2)
+    with pytest.raises(LoopError, match="step"):
+        loop.set_controller(object())
