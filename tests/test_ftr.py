@@ -53,7 +53,8 @@ def test_pupil_mask_square_fills_and_circle_geometry():
     c = pupil_mask(48, 40)
     assert c[24].sum() == 40 and c[:, 24].sum() == 40
     assert c.sum() == pytest.approx(np.pi * 20**2, rel=0.02)
-    np.testing.assert_array_equal(c, c[::-1]), np.testing.assert_array_equal(c, c[:, ::-1])
+    np.testing.assert_array_equal(c, c[::-1])
+    np.testing.assert_array_equal(c, c[:, ::-1])
     np.testing.assert_array_equal(c, c.T)
     assert not touches_edge(c)
     ob = pupil_mask(48, 40, obstruction=0.3)
@@ -157,12 +158,14 @@ def test_regression_slope_against_independent_forward_model(geometry, true_geome
     est = FourierReconstructor(n, geometry).reconstruct(sx, sy)
     slope = np.sum(est * p) / np.sum(p * p)
     assert slope == pytest.approx(1.0, abs=0.02)
-    # units: one Hudgin cosine of amplitude 3 nm comes back with amplitude 3 nm
+    # Units, written out by hand: a 3 nm cosine along x (then along y) has the same
+    # difference slopes for Hudgin and Fried, and mod-hud passes l = 0 / k = 0 with gain 1.
     y, x = np.mgrid[0:n, 0:n]
-    cos = 3.0 * np.cos(2 * np.pi * 5 * x / n)
-    sx = 3.0 * (np.cos(2 * np.pi * 5 * (x + 1) / n) - np.cos(2 * np.pi * 5 * x / n))
-    est = FourierReconstructor(n, "hudgin").reconstruct(sx, np.zeros((n, n)))
-    np.testing.assert_allclose(est, cos, atol=1e-10)
+    wave = 3.0 * np.cos(2 * np.pi * 5 * x / n)
+    diff = 3.0 * (np.cos(2 * np.pi * 5 * (x + 1) / n) - np.cos(2 * np.pi * 5 * x / n))
+    r = FourierReconstructor(n, geometry)
+    np.testing.assert_allclose(r.reconstruct(diff, np.zeros((n, n))), wave, atol=1e-10)
+    np.testing.assert_allclose(r.reconstruct(np.zeros((n, n)), diff.T), wave.T, atol=1e-10)
 
 
 def test_reconstruct_modes_fast_path_consistent():
