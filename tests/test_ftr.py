@@ -293,7 +293,7 @@ def test_slope_management_lowers_on_aperture_error_on_kolmogorov_phase():
     unmanaged = _aperture_errors(slope_management=False)
     managed = _aperture_errors()
     managed_tt = _aperture_errors(tip_tilt=True)
-    # measured (8 screens 96x96, N=48, 40-across circular): ~0.54 -> ~0.21 -> ~0.14
+    # measured (8 screens 96x96, N=48, 40-across circular): 0.55 -> 0.22 -> 0.14
     assert unmanaged > 0.35
     assert managed < 0.25 and managed < 0.5 * unmanaged
     assert managed_tt < managed
