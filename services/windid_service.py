@@ -1,0 +1,502 @@
+"""`pfc serve windid`: the slow loop as a process — POL telemetry in, coefficient sets out.
+
+Threads and processes
+---------------------
+main thread
+    Drains the ``telemetry/pol`` ``RingChannel`` (never blocks the fast loop:
+    the fast loop publishes telemetry with ``DROP``; a slow wind ID loses
+    samples, it does not slow anybody), keeps the last ``cfg.windid.frames``
+    frames of pseudo-open-loop modes in a ring buffer, and every
+    ``cfg.windid.interval_s`` (or on a ``control/identify`` request) hands a
+    copy to the worker.
+worker process (spawned, ``nice`` +10)
+    :func:`pfc_core.windid.identify_wind` then
+    :func:`pfc_core.windid.coefficients_from_identification` (which validates
+    the set, closed-loop stability included). In its own process the numerics
+    never hold this service's GIL, so the Zenoh I/O stays responsive, and at a
+    lower priority it yields the two cores to the bench and the fast loop.
+control thread (``Service`` base)
+    Answers ``status/windid`` and ``control/identify``; receives the fast
+    loop's acknowledgements on ``control/coefficients/ack``.
+
+Each result is published as the wind ID's own telemetry on
+``telemetry/windid`` (layers, metric, timings, the version published, the
+message of the identification). A designed set is re-validated here against
+this loop's grid and delay, stamped with a version newer than any the loop
+has seen, and published on ``control/coefficients`` when ``auto_swap`` is on
+and the wind changed (or no set of ours is in force yet): the fast loop
+installs it between two frames and acknowledges it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from services import wire
+from services.config import PfcConfig, load_config
+from services.transport import Service, declare_publisher, get_status
+
+__all__ = ["WindIdService", "PolBuffer", "identify_job", "serve", "wind_changed"]
+
+SERVICE = "windid"
+#: POL samples buffered between drains of the main thread
+RING_CAPACITY = 2048
+#: gaps up to this many frames are bridged by holding the last frame; longer ones restart the buffer
+MAX_BRIDGED_GAP = 4
+#: a new identification replaces the set in force only if a velocity moved this much (subap/frame)
+VELOCITY_CHANGE = 0.02
+
+
+class PolBuffer:
+    """The last ``capacity`` frames of POL modes, contiguous in frame number.
+
+    Parameters
+    ----------
+    capacity : int
+        Frames kept (``cfg.windid.frames``).
+    shape : tuple
+        Half-plane shape ``(N, N//2+1)``.
+
+    Notes
+    -----
+    Welch PSDs assume uniform sampling, so a frame lost on the way (ring
+    overrun) is bridged by repeating the previous frame when the gap is short
+    (a few frames in thousands bias nothing measurable) and the buffer starts
+    over when it is long.
+    """
+
+    def __init__(self, capacity: int, shape: tuple[int, int]):
+        self.capacity = int(capacity)
+        self.shape = tuple(shape)
+        self.data = np.zeros((self.capacity, *self.shape), dtype=np.complex64)
+        self.count = 0  # valid frames (<= capacity)
+        self.head = 0  # next write index
+        self.last_frame = -1
+        self.bridged = 0
+        self.restarts = 0
+
+    def push(self, frame: int, modes: np.ndarray) -> None:
+        """Add the POL modes of ``frame`` (older or repeated frames are ignored)."""
+        if frame <= self.last_frame:
+            return
+        if self.last_frame >= 0:
+            gap = frame - self.last_frame - 1
+            if gap > MAX_BRIDGED_GAP:
+                self.count = 0
+                self.restarts += 1
+            elif gap > 0:
+                prev = self.data[(self.head - 1) % self.capacity].copy()
+                for _ in range(gap):
+                    self._put(prev)
+                self.bridged += gap
+        self._put(modes)
+        self.last_frame = frame
+
+    def _put(self, modes: np.ndarray) -> None:
+        self.data[self.head] = modes
+        self.head = (self.head + 1) % self.capacity
+        self.count = min(self.count + 1, self.capacity)
+
+    def snapshot(self) -> np.ndarray:
+        """The valid frames in time order, ``(count, N, N//2+1)`` complex64 (a copy)."""
+        if self.count < self.capacity:
+            start = (self.head - self.count) % self.capacity
+            idx = (start + np.arange(self.count)) % self.capacity
+            return self.data[idx]
+        return np.concatenate([self.data[self.head :], self.data[: self.head]])
+
+    @property
+    def full(self) -> bool:
+        return self.count >= self.capacity
+
+
+def wind_changed(old: list[tuple[float, float]], new: list[tuple[float, float]], tol: float = VELOCITY_CHANGE) -> bool:
+    """True if the layer velocities (subap/frame) differ in number or by more than ``tol``."""
+    if len(old) != len(new):
+        return True
+    used: set[int] = set()
+    for v in new:
+        best = None
+        for i, u in enumerate(old):
+            if i in used:
+                continue
+            d = float(np.hypot(v[0] - u[0], v[1] - u[1]))
+            if best is None or d < best[0]:
+                best = (d, i)
+        if best is None or best[0] > tol:
+            return True
+        used.add(best[1])
+    return False
+
+
+# --------------------------------------------------------------------------- worker (runs in the spawned process)
+def _worker_init() -> None:
+    try:
+        os.nice(10)  # the slow loop must never compete with the fast path for a core
+    except OSError:
+        pass
+
+
+def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int) -> dict:
+    """Identify the wind in ``modes`` and design the coefficient set (worker-process entry point).
+
+    Parameters
+    ----------
+    cfg_json : str
+        The configuration as JSON (``PfcConfig.model_dump_json``).
+    modes : (T, N, N//2+1) complex
+        POL modes, contiguous frames ending at ``last_frame``.
+    version : int
+        Version to stamp on the set.
+
+    Returns
+    -------
+    dict
+        Plain values: ``layers`` (list of dicts), ``message``, ``metric``,
+        ``identify_s``, ``design_s``, ``coefficients`` (``to_dict()`` or None),
+        ``reason``.
+    """
+    from pfc_core import windid
+    from services.config import PfcConfig
+
+    cfg = PfcConfig.model_validate_json(cfg_json)
+    w = cfg.windid
+    t0 = time.perf_counter()
+    seg = int(min(w.segment_length, 2 ** int(np.floor(np.log2(max(16, modes.shape[0] // 2))))))
+    opts = _model_options(cfg)
+    result = windid.identify_wind(
+        modes,
+        segment_length=seg,
+        max_layers=w.max_layers,
+        frame_rate_hz=cfg.system.frame_rate_hz,
+        velocity_max=w.velocity_max_subap_per_frame,
+        metric_threshold=w.metric_threshold,
+        controlled=opts.get("controlled"),
+    )
+    t1 = time.perf_counter()
+    out = windid.coefficients_from_identification(
+        result, cfg.system.delay_frames, version=version, source=f"windid frames..{last_frame}", **opts
+    )
+    t2 = time.perf_counter()
+    cs = out.coefficients if hasattr(out, "coefficients") else out[0]
+    reason = out.reason if hasattr(out, "reason") else out[1]
+    layers = [
+        {
+            "vx": float(L.velocity_subap_per_frame[0]),
+            "vy": float(L.velocity_subap_per_frame[1]),
+            "metric": float(L.metric),
+            "alpha_magnitude": float(L.alpha_magnitude),
+            "power_fraction": float(L.power_fraction),
+            "n_matched": int(L.n_matched),
+            "n_possible": int(L.n_possible),
+        }
+        for L in result.layers
+    ]
+    return {
+        "layers": layers,
+        "message": result.message,
+        "metric": layers[0]["metric"] if layers else 0.0,
+        "frames": int(modes.shape[0]),
+        "segment_length": seg,
+        "last_frame": int(last_frame),
+        "identify_s": t1 - t0,
+        "design_s": t2 - t1,
+        "coefficients": cs.to_dict() if cs is not None else None,
+        "reason": reason,
+    }
+
+
+def _model_options(cfg: PfcConfig) -> dict:
+    """What the Kalman model must know of the real loop: its controlled modes and measurement gain.
+
+    Taken from the fast loop the configuration builds (:mod:`services.assembly`),
+    so the model matches the plant (trap 11).
+    """
+    try:
+        from services import assembly
+    except ImportError:  # pragma: no cover - assembly is part of the package; defaults then
+        return {}
+    fn = getattr(assembly, "model_options", None)
+    if fn is not None:
+        return dict(fn(cfg))
+    loop = assembly.build_fast_loop(cfg, "integrator")
+    rec = getattr(loop, "reconstructor", None)
+    opts: dict[str, Any] = {}
+    if rec is not None and getattr(rec, "controlled", None) is not None:
+        opts["controlled"] = np.asarray(rec.controlled, dtype=bool)
+    return opts
+
+
+# --------------------------------------------------------------------------- the service
+@dataclass
+class _Pending:
+    future: cf.Future
+    version: int
+    requested_by: str
+    started: float
+
+
+class WindIdService(Service):
+    """Wind-identification process: ``WindIdService(cfg).main()``."""
+
+    def __init__(self, cfg: PfcConfig, *, interval_s: float | None = None):
+        super().__init__(cfg, SERVICE)
+        self.n = cfg.system.grid_size
+        self.interval_s = float(interval_s if interval_s is not None else cfg.windid.interval_s)
+        self.buffer = PolBuffer(cfg.windid.frames, (self.n, self.n // 2 + 1))
+        self.version_seen = -1  # newest coefficient version seen anywhere (telemetry, acks, status)
+        self.next_version = 0
+        self.controller_in_force = ""
+        self.version_in_force = -1
+        self.identifications = 0
+        self.published: list[dict] = []
+        self.acks: list[dict] = []
+        self.last_result: dict = {}
+        self.last_error = ""
+        self._our_wind: list[tuple[float, float]] = []
+        self._our_version = -1
+        self._identify_requests = 0
+        self._pending: _Pending | None = None
+        self._pool: cf.ProcessPoolExecutor | None = None
+        self._next_t = 0.0
+
+    # ---------------------------------------------------------------- setup
+    def setup(self) -> None:
+        if self.cfg.telemetry.pol_decimation != 1:
+            # Welch PSDs in cycles/frame need every frame; a decimated series would alias the wind.
+            self.last_error = (
+                f"telemetry.pol_decimation = {self.cfg.telemetry.pol_decimation}: wind ID needs every frame's POL"
+            )
+            self.log.error("%s", self.last_error)
+        self._ring = self.session.declare_subscriber(
+            self.keys.telemetry("pol"), zenoh.handlers.RingChannel(RING_CAPACITY)
+        )
+        self.pub_coefficients = declare_publisher(self.session, self.keys.coefficients, "control")
+        self.pub_result = declare_publisher(self.session, self.keys.telemetry(SERVICE), "control")
+        self.add_subscription(self.keys.coefficients_ack, self._on_ack)
+        self.add_queryable(self.keys.control("identify"), self._on_identify)
+        self._pool = cf.ProcessPoolExecutor(
+            max_workers=1, mp_context=mp.get_context("spawn"), initializer=_worker_init
+        )
+        # Warm the worker (imports, FFT plans) now rather than at the first identification.
+        self._pool.submit(_worker_init)
+
+    def close(self) -> None:
+        self.stop.set()
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            # the worker holds no session; terminate it so the exit never waits on a long fit
+            for p in list(getattr(self._pool, "_processes", {}).values()):
+                if p.is_alive():
+                    p.terminate()
+            self._pool = None
+        super().close()
+
+    def _on_ack(self, sample) -> None:
+        reply = wire.decode_reply(sample.payload)
+        self.acks.append(reply.model_dump())
+        del self.acks[:-20]
+        if reply.version >= 0:
+            self.version_seen = max(self.version_seen, reply.version)
+        if not reply.applied and "not newer" in reply.reason:
+            # another publisher got ahead; the next identification will be numbered past it
+            self._refresh_versions()
+
+    def _on_identify(self, query) -> bytes:
+        self._identify_requests += 1
+        busy = self._pending is not None
+        return wire.encode_reply(
+            wire.ControlReply(
+                request="identify", applied=True,
+                reason=("identification running; another one follows" if busy else "identification scheduled")
+                + f" with the last {self.buffer.count} frames",
+                version=self._our_version,
+            )
+        )
+
+    # ---------------------------------------------------------------- status
+    def status(self) -> dict:
+        s = super().status()
+        s.update(
+            frame=self.buffer.last_frame,
+            buffer_frames=self.buffer.count,
+            buffer_capacity=self.buffer.capacity,
+            frames_bridged=self.buffer.bridged,
+            buffer_restarts=self.buffer.restarts,
+            interval_s=self.interval_s,
+            auto_swap=self.cfg.windid.auto_swap,
+            identifications=self.identifications,
+            busy=self._pending is not None,
+            controller_in_force=self.controller_in_force,
+            version_in_force=self.version_in_force,
+            version_published=self._our_version,
+            published=self.published[-10:],
+            last=self.last_result,
+            last_error=self.last_error,
+            acks=self.acks[-5:],
+        )
+        return s
+
+    # ---------------------------------------------------------------- main loop
+    def run(self) -> None:
+        self._refresh_versions()
+        self._next_t = time.monotonic() + self.interval_s
+        while not self.stop.is_set():
+            n = self._drain()
+            self._collect()
+            now = time.monotonic()
+            requested = self._identify_requests > 0
+            if self._pending is None and self.buffer.count >= self._min_frames() and (requested or now >= self._next_t):
+                self._identify_requests = 0
+                self._submit("request" if requested else "interval")
+                self._next_t = now + self.interval_s
+            if n == 0:
+                self.stop.wait(0.005)
+
+    def _min_frames(self) -> int:
+        # a first identification as soon as the buffer is full; on request with at least 4 segments
+        return self.buffer.capacity if self._identify_requests == 0 else min(
+            self.buffer.capacity, 4 * self.cfg.windid.segment_length
+        )
+
+    def _drain(self) -> int:
+        n = 0
+        while n < RING_CAPACITY:
+            sample = self._ring.try_recv()
+            if sample is None:
+                break
+            n += 1
+            try:
+                msg = wire.decode_telemetry(sample.payload, "pol")
+                modes = msg.arrays.get("modes")
+                if modes is None and len(msg.arrays) == 1:
+                    modes = next(iter(msg.arrays.values()))
+                if modes is None or modes.shape != self.buffer.shape:
+                    raise wire.WireError("shape", f"pol modes {None if modes is None else modes.shape}, expected {self.buffer.shape}")
+                if modes.dtype.kind != "c" or not np.isfinite(modes).all():
+                    raise wire.WireError("nonfinite", "pol modes must be finite complex numbers")
+            except wire.WireError as exc:
+                self.reject("pol", exc)
+                continue
+            self.buffer.push(msg.frame, modes)
+            self.log.frame = msg.frame
+            self.controller_in_force = msg.controller
+            self.version_in_force = msg.version
+            if msg.version > self.version_seen:
+                self.version_seen = msg.version
+        return n
+
+    def _refresh_versions(self) -> None:
+        try:
+            st = get_status(self.session, self.keys, "fastloop", timeout_s=0.5).get("fastloop", {})
+        except Exception:  # noqa: BLE001 - the fast loop may not be up yet
+            return
+        versions = list((st.get("coefficient_versions") or {}).values()) + [st.get("version", -1)]
+        best = max([int(v) for v in versions if isinstance(v, int)] + [-1])
+        self.version_seen = max(self.version_seen, best)
+
+    def _submit(self, why: str) -> None:
+        if self.last_error.startswith("telemetry.pol_decimation"):
+            return
+        version = max(self.next_version, self.version_seen + 1)
+        modes = self.buffer.snapshot()
+        fut = self._pool.submit(identify_job, self.cfg.model_dump_json(), modes, self.buffer.last_frame, version)
+        self._pending = _Pending(fut, version, why, time.monotonic())
+        self.log.info("identifying the wind on %d frames (%s), candidate version %d", modes.shape[0], why, version)
+
+    def _collect(self) -> None:
+        p = self._pending
+        if p is None or not p.future.done():
+            return
+        self._pending = None
+        self.identifications += 1
+        try:
+            res = p.future.result()
+        except Exception as exc:  # noqa: BLE001 - a failed fit is reported, the service goes on
+            self.last_error = f"identification failed: {type(exc).__name__}: {exc}"
+            self.log.error("%s", self.last_error)
+            self._publish_result({"message": self.last_error, "layers": []}, published=False, version=-1)
+            return
+        res["wall_s"] = time.monotonic() - p.started
+        cs_dict = res.pop("coefficients")
+        published, version, why = False, -1, res.get("reason", "")
+        if cs_dict is not None:
+            published, version, why = self._maybe_publish(cs_dict, res, p.version)
+        res["decision"] = why
+        self.last_result = {k: v for k, v in res.items()}
+        self._publish_result(res, published=published, version=version)
+
+    def _maybe_publish(self, cs_dict: dict, res: dict, version: int) -> tuple[bool, int, str]:
+        from pfc_core.coefficients import CoefficientSet
+
+        try:
+            cs = CoefficientSet.from_dict(cs_dict)
+            cs.validate(n=self.n, delay_frames=self.cfg.system.delay_frames)
+        except ValueError as exc:
+            self.last_error = f"designed set rejected: {exc}"
+            return False, -1, self.last_error
+        wind = [(L["vx"], L["vy"]) for L in res["layers"]]
+        ours_in_force = self._our_version >= 0 and self.version_in_force == self._our_version
+        if not self.cfg.windid.auto_swap:
+            return False, -1, "auto_swap is off: set designed, not published"
+        if ours_in_force and not wind_changed(self._our_wind, wind):
+            return False, self._our_version, f"wind unchanged; version {self._our_version} stays in force"
+        version = max(version, self.version_seen + 1)
+        if cs.version != version:
+            cs = cs.with_version(version)
+        self.pub_coefficients.put(wire.encode_coefficients(cs))
+        self._our_wind, self._our_version = wind, version
+        self.next_version = version + 1
+        self.version_seen = max(self.version_seen, version)
+        self.published.append({"version": version, "frame": res.get("last_frame"), "layers": res["layers"],
+                               "t_unix": time.time()})
+        self.last_error = ""
+        self.log.info("published coefficient set %d: %s", version, res.get("message"))
+        return True, version, f"published version {version}"
+
+    def _publish_result(self, res: dict, *, published: bool, version: int) -> None:
+        fields = {
+            "layers": res.get("layers", []),
+            "n_layers": len(res.get("layers", [])),
+            "metric": float(res.get("metric", 0.0)),
+            "message": str(res.get("message", "")),
+            "decision": str(res.get("decision", "")),
+            "published": bool(published),
+            "identify_s": float(res.get("identify_s", 0.0)),
+            "design_s": float(res.get("design_s", 0.0)),
+            "wall_s": float(res.get("wall_s", 0.0)),
+            "frames_used": int(res.get("frames", 0)),
+        }
+        try:
+            self.pub_result.put(
+                wire.encode_telemetry(
+                    SERVICE, max(0, int(res.get("last_frame", self.buffer.last_frame))),
+                    controller=self.controller_in_force, version=version, **fields,
+                )
+            )
+        except Exception as exc:  # noqa: BLE001
+            self.log.warning("could not publish the result: %s", exc)
+
+
+# --------------------------------------------------------------------------- entry points
+def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
+    """`pfc serve windid` entry point (services/cli_serve.py table)."""
+    return WindIdService(cfg, interval_s=getattr(args, "interval", None)).main()
+
+
+if __name__ == "__main__":  # `python -m services.windid_service --config FILE`
+    import sys
+
+    _p = argparse.ArgumentParser(prog="python -m services.windid_service")
+    _p.add_argument("--config", default=None)
+    _a = _p.parse_args()
+    sys.exit(serve(load_config(_a.config), _a))
