@@ -469,6 +469,27 @@ def _refine_velocity(peak_freq, k, l, n, v0, tol, low_cut, iterations: int = 5):
     return v
 
 
+def _power_shares(powers: list[float], per_mode_power: np.ndarray, counted: np.ndarray) -> np.ndarray:
+    """Layer power shares from the geometric mean over modes (where every layer has a matched
+    peak) of each layer's peak power.
+
+    The summed power is dominated by a few low-order modes of one realisation and the
+    mean of per-mode ratios is biased toward equal shares; per-mode powers of a random
+    screen are roughly exponential with a common shape, so the mean of their logarithms
+    differs between layers by the log of the ratio of their expectations. Falls back to
+    the ratio of the summed powers when fewer than 10 such modes exist."""
+    n_l = len(powers)
+    if n_l == 0:
+        return np.zeros(0)
+    joint = counted & np.all(per_mode_power > 0, axis=0)
+    if n_l > 1 and joint.sum() >= 10:
+        lg = np.log(per_mode_power[:, joint]).mean(axis=1)
+        w = np.exp(lg - lg.max())
+        return w / w.sum()
+    total = float(sum(powers))
+    return np.asarray(powers) / total if total > 0 else np.full(n_l, 1.0 / n_l)
+
+
 # --------------------------------------------------------------------------- main entry
 def identify_wind(
     pol: np.ndarray,
@@ -535,7 +556,7 @@ def identify_wind(
     Returns
     -------
     WindIdResult
-        ``layers`` sorted by metric (best first) and the diagnostics; when no
+        ``layers`` sorted by power share (dominant first) and the diagnostics; when no
         layer is found ``layers`` is empty and ``message`` says why.
 
     Raises
@@ -665,6 +686,7 @@ def identify_wind(
     taken = np.zeros_like(keep)
     layers: list[IdentifiedLayer] = []
     powers = []
+    per_mode_power = np.zeros((n_l, m_all))
     for j, (v, metric, n_match, n_poss) in enumerate(layers_raw):
         fj = np.where(keep & ~taken, pf, np.nan)
         _, poss, within, ip, _ = _match(fj, kk, ll, n, tuple(v), tol, low_cut)
@@ -674,6 +696,7 @@ def identify_wind(
         matched[j] = mt & possible[j]
         taken[np.flatnonzero(mt), ip[mt]] = True
         sel = mt & counted
+        per_mode_power[j, sel] = pp[np.flatnonzero(sel), ip[sel]]
         alpha_med = float(np.median(pa[np.flatnonzero(sel), ip[sel]])) if sel.any() else float("nan")
         powers.append(float(np.sum(grid.mode_weight.ravel()[sel] * pp[np.flatnonzero(sel), ip[sel]])))
         layers.append(
@@ -686,9 +709,9 @@ def identify_wind(
                 n_possible=n_poss,
             )
         )
-    total = sum(powers)
-    layers = [dataclasses.replace(L, power_fraction=(p / total if total > 0 else 1.0 / n_l)) for L, p in zip(layers, powers)]
-    order = np.argsort([-L.metric for L in layers], kind="stable")
+    shares = _power_shares(powers, per_mode_power, counted)
+    layers = [dataclasses.replace(L, power_fraction=float(c)) for L, c in zip(layers, shares)]
+    order = np.argsort([-L.power_fraction for L in layers], kind="stable")
     layers = [layers[i] for i in order]
     possible, matched, matched_peak = possible[order], matched[order], matched_peak[order]
     if layers:
@@ -738,3 +761,232 @@ def identify_wind(
         low_frequency_cut=low_cut,
         static_cut=static_cut,
     )
+
+
+# --------------------------------------------------------------------------- model and coefficients
+class DesignOutcome(NamedTuple):
+    """Result of :func:`coefficients_from_identification`.
+
+    ``coefficients`` is a validated set, or ``None`` with ``reason`` saying why
+    (nothing identified, design or stability check failed).
+    """
+
+    coefficients: "CoefficientSet | None"
+    reason: str
+    model: "ModalModel | None"
+
+
+def _wind_layers_of(result: WindIdResult, layers, default_alpha_magnitude: float):
+    from pfc_core.coefficients import WindLayer
+
+    if layers is not None:
+        out = []
+        for lay in layers:
+            if isinstance(lay, WindLayer):
+                out.append(lay)
+            elif isinstance(lay, IdentifiedLayer):
+                out.append(_to_wind_layer(lay, default_alpha_magnitude))
+            else:
+                raise WindIdError(f"layers must be WindLayer or IdentifiedLayer, got {type(lay).__name__}")
+        return tuple(out)
+    return tuple(_to_wind_layer(lay, default_alpha_magnitude) for lay in result.layers)
+
+
+def _to_wind_layer(lay: IdentifiedLayer, default_alpha_magnitude: float):
+    from pfc_core.coefficients import WindLayer
+
+    mag = lay.alpha_magnitude if np.isfinite(lay.alpha_magnitude) else default_alpha_magnitude
+    return WindLayer(
+        velocity_subap_per_frame=lay.velocity_subap_per_frame,
+        power_fraction=float(lay.power_fraction),
+        alpha_magnitude=float(np.clip(mag, ALPHA_MIN, ALPHA_MAX)),
+    )
+
+
+def model_from_identification(
+    result: WindIdResult,
+    *,
+    layers: Sequence["WindLayer | IdentifiedLayer"] | None = None,
+    controlled: np.ndarray | None = None,
+    measurement_gain: np.ndarray | float | None = None,
+    static_alpha: float = 0.995,
+    default_alpha_magnitude: float = 0.999,
+    max_fit_residual: float = 0.5,
+    min_static_snr: float = 1.0,
+) -> "ModalModel":
+    """Per-mode Kalman model (static layer + one layer per wind) from the fits.
+
+    Per mode and wind layer, the non-static peak that lies within the match
+    tolerance of the layer's predicted frequency gives ``|alpha|`` (clamped to
+    ``[0.95, 0.9998]``), ``arg alpha = 2 pi f_peak`` and the layer variance
+    (the fitted line's variance); each peak serves one layer, best layer
+    first. Where no peak matches, the fit is poor (unexplained local power
+    above ``max_fit_residual``), or the mode is a Nyquist mode, the wind layer
+    gets zero power there and the mode falls back to the static layer only
+    (trap 12). The static layer (real ``static_alpha``) carries the rest of
+    the measured signal variance plus the mean power removed before the PSD
+    (trap 8), and at least ``min_static_snr`` times the noise variance, so
+    every controlled mode keeps integral action. The noise variance per mode
+    is ``S x floor``. Measured variances are divided by ``g^2`` when a
+    measurement gain is given (the model's states are true phase, trap 11).
+
+    Parameters
+    ----------
+    result : WindIdResult
+        From :func:`identify_wind`.
+    layers : sequence of WindLayer or IdentifiedLayer, optional
+        A-priori winds to model instead of ``result.layers``; the per-mode
+        fits are still used where peaks match them.
+    controlled : (N, N//2+1) bool, optional
+        The reconstructor's controlled modes (default: all but piston).
+    measurement_gain : float or (N, N//2+1), optional
+        Loop gain per mode (default 1).
+    static_alpha, default_alpha_magnitude : float
+        Static layer alpha; ``|alpha|`` of wind layers where a mode has no fit.
+    max_fit_residual : float
+        Peak fits leaving more than this fraction of the local power
+        unexplained are not trusted.
+    min_static_snr : float
+        Floor of the static layer's variance, in units of the noise variance.
+
+    Returns
+    -------
+    pfc_core.kalman.ModalModel
+
+    Raises
+    ------
+    WindIdError
+        If there is no layer to model.
+    """
+    from pfc_core.kalman import ModalModel
+
+    wind = _wind_layers_of(result, layers, default_alpha_magnitude)
+    if not wind:
+        raise WindIdError(f"no wind layer to model: {result.message}")
+    n = result.n
+    grid = FourierGrid(n)
+    half = grid.half_shape
+    m_all = half[0] * half[1]
+    if controlled is None:
+        ctrl = ~grid.piston_mask
+    else:
+        ctrl = np.asarray(controlled, dtype=bool)
+        if ctrl.shape != half:
+            raise WindIdError(f"controlled must have shape {half}, got {ctrl.shape}")
+        ctrl = ctrl & ~grid.piston_mask
+    if measurement_gain is None:
+        g = np.ones(half)
+    else:
+        g = np.broadcast_to(np.asarray(measurement_gain, dtype=float), half).copy()
+        if not np.all(np.isfinite(g)):
+            raise WindIdError("measurement_gain must be finite")
+    g2 = np.where(np.abs(g) > 1e-6, g**2, 1.0)
+
+    p = result.peak_freq.shape[-1]
+    pf = result.peak_freq.reshape(m_all, p)
+    pa = result.peak_alpha.reshape(m_all, p)
+    pp = result.peak_power.reshape(m_all, p)
+    pr = result.peak_fit_residual.reshape(m_all, p)
+    kk, ll = grid.k.ravel(), grid.l.ravel()
+    trusted_mode = (ctrl & ~grid.nyquist_mask).ravel()
+    taken = np.zeros(pf.shape, dtype=bool)
+
+    alphas = [np.full(m_all, static_alpha, dtype=complex)]
+    drive = [None]
+    line_total = np.zeros(m_all)
+    for lay in wind:
+        v = lay.velocity_subap_per_frame
+        fj = np.where(taken, np.nan, pf)
+        fpred, _, within, ip, _ = _match(fj, kk, ll, n, v, result.tolerance_cycles, 0.0)
+        rows = np.arange(m_all)
+        good = within & trusted_mode & (pr[rows, ip] <= max_fit_residual)
+        taken[rows[good], ip[good]] = True
+        mag = np.where(good, np.clip(pa[rows, ip], ALPHA_MIN, ALPHA_MAX), lay.alpha_magnitude)
+        mag = np.nan_to_num(mag, nan=lay.alpha_magnitude)
+        f_use = np.where(good, pf[rows, ip], fpred)
+        rot = np.where(grid.nyquist_mask.ravel(), 1.0, np.exp(2j * np.pi * np.nan_to_num(f_use)))
+        var = np.where(good, pp[rows, ip], 0.0) / g2.ravel()
+        line_total += var
+        alphas.append(mag * rot)
+        drive.append((1.0 - mag**2) * var)
+
+    noise = result.noise_variance.ravel()
+    measured = (result.signal_variance + result.mean_power).ravel() / g2.ravel()
+    static_var = np.maximum(measured - line_total, 0.0)
+    static_var = np.maximum(static_var, min_static_snr * noise / g2.ravel())
+    drive[0] = (1.0 - static_alpha**2) * static_var
+
+    alphas_a = np.stack(alphas).reshape((-1,) + half)
+    drive_a = np.stack(drive).reshape((-1,) + half)
+    # the (0, l) / (0, -l) entries were fitted independently; make partners exact mirrors
+    from pfc_core.coefficients import enforce_hermitian
+
+    alphas_a = enforce_hermitian(alphas_a, grid)
+    drive_a = enforce_hermitian(drive_a, grid).real
+    noise_h = enforce_hermitian(result.noise_variance, grid).real
+    g = enforce_hermitian(g, grid).real
+    drive_a = np.where(ctrl[None], drive_a, 0.0)
+    return ModalModel(
+        n=n,
+        alphas=alphas_a,
+        driving_variance=drive_a,
+        noise_variance=noise_h,
+        measurement_gain=g,
+        controlled=ctrl,
+        wind_layers=wind,
+    )
+
+
+def coefficients_from_identification(
+    result: WindIdResult,
+    delay_frames: int,
+    *,
+    layers: Sequence["WindLayer | IdentifiedLayer"] | None = None,
+    version: int = 0,
+    source: str = "windid",
+    **model_options,
+) -> DesignOutcome:
+    """Design and validate the PFC coefficient set for the identified (or given) winds.
+
+    Parameters
+    ----------
+    result : WindIdResult
+        From :func:`identify_wind`.
+    delay_frames : int
+        Loop delay ``D`` (1..3) the set is designed for.
+    layers : optional
+        A-priori winds instead of the identified ones (see
+        :func:`model_from_identification`).
+    version, source :
+        Stamped on the set.
+    **model_options :
+        Passed to :func:`model_from_identification` (``controlled``,
+        ``measurement_gain``, ``static_alpha``, ...).
+
+    Returns
+    -------
+    DesignOutcome
+        ``(coefficients, reason, model)``; ``coefficients`` is ``None`` when
+        nothing was identified or the design failed validation, and
+        ``reason`` then says why. A returned set has passed
+        ``CoefficientSet.validate`` (shapes, |alpha| < 1, Hermitian, Nyquist
+        real, closed-loop stability per mode for ``delay_frames``).
+    """
+    from pfc_core.coefficients import CoefficientError
+    from pfc_core.kalman import DareError, ModelError, design_pfc
+
+    if layers is None and not result.found:
+        return DesignOutcome(None, f"no coefficient set: {result.message}", None)
+    try:
+        model = model_from_identification(result, layers=layers, **model_options)
+    except (WindIdError, ModelError) as exc:
+        return DesignOutcome(None, f"no coefficient set: model not built: {exc}", None)
+    try:
+        cs = design_pfc(model, int(delay_frames), version=version, source=source)
+        cs.validate(n=result.n, delay_frames=int(delay_frames))
+    except (CoefficientError, DareError, ModelError) as exc:
+        return DesignOutcome(None, f"no coefficient set: design rejected: {exc}", model)
+    names = ", ".join(
+        f"({w.velocity_subap_per_frame[0]:+.4f}, {w.velocity_subap_per_frame[1]:+.4f})" for w in model.wind_layers
+    )
+    return DesignOutcome(cs, f"designed PFC for {len(model.wind_layers)} layer(s) {names} subap/frame, delay {delay_frames}", model)

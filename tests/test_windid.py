@@ -1,0 +1,231 @@
+"""Fourier Wind Identification on synthetic frozen flow generated here.
+
+Two independent forward models: a screen periodic on the grid rotated by the
+exact Fourier shift, and a 36-wide window on a larger periodic screen
+translating behind it (trap 10: not a per-mode rotation), both with white
+WFS-like noise. A third, with integer shifts by slicing, pins the sign of the
+velocity without using any Fourier shift at all.
+"""
+
+import numpy as np
+import pytest
+
+from pfc_core.fourier import FourierGrid
+from pfc_core.windid import (
+    WindIdError,
+    coefficients_from_identification,
+    identify_wind,
+    model_from_identification,
+)
+
+N = 36
+T = 2048
+NOISE_NM = 10.0
+RMS_NM = 180.0
+
+
+def kolmogorov_screen(m: int, rng, outer: float = 60.0) -> np.ndarray:
+    """Periodic von Karman-like screen, unit *expected* rms (so layer powers are exact shares)."""
+    f = np.fft.fftfreq(m)
+    f2 = f[None, :] ** 2 + f[:, None] ** 2 + 1.0 / outer**2
+    amp = f2 ** (-11.0 / 12.0)
+    amp[0, 0] = 0.0
+    phi = np.fft.ifft2(amp * (rng.standard_normal((m, m)) + 1j * rng.standard_normal((m, m)))).real
+    return phi / (np.sqrt(np.sum(amp**2)) / m**2)
+
+
+def periodic_flow(velocities, powers, rng, frames=T, noise=NOISE_NM) -> np.ndarray:
+    """Screens periodic on the N grid, each rotated exactly: phi(x - v t)."""
+    out = np.zeros((frames, N, N))
+    fx = np.fft.rfftfreq(N)
+    fy = np.fft.fftfreq(N)
+    t = np.arange(frames)[:, None, None]
+    for v, p in zip(velocities, powers):
+        spec = np.fft.rfft2(kolmogorov_screen(N, rng)) * RMS_NM * np.sqrt(p / sum(powers))
+        rot = np.exp(-2j * np.pi * (fx[None, None, :] * v[0] + fy[None, :, None] * v[1]) * t)
+        out += np.fft.irfft2(spec[None] * rot, s=(N, N))
+    return out + noise * rng.standard_normal(out.shape)
+
+
+def windowed_plate(velocities, powers, rng, frames=T, noise=NOISE_NM, m=128, chunk=256) -> np.ndarray:
+    """An N x N window on m x m periodic screens translating behind it (sub-pixel Fourier shifts)."""
+    out = np.zeros((frames, N, N))
+    fx = np.fft.rfftfreq(m)
+    fy = np.fft.fftfreq(m)
+    for v, p in zip(velocities, powers):
+        spec = (np.fft.rfft2(kolmogorov_screen(m, rng)) * RMS_NM * np.sqrt(p / sum(powers))).astype(np.complex64)
+        for t0 in range(0, frames, chunk):
+            t = np.arange(t0, min(frames, t0 + chunk))[:, None, None]
+            rot = np.exp(-2j * np.pi * (fx[None, None, :] * v[0] + fy[None, :, None] * v[1]) * t)
+            rows = np.fft.ifft(spec[None] * rot.astype(np.complex64), axis=1)[:, :N, :]
+            out[t0 : t0 + t.shape[0]] += np.fft.irfft(rows, n=m, axis=2)[:, :, :N]
+    return out + noise * rng.standard_normal(out.shape)
+
+
+def sliding_plate(rng, frames=T, noise=NOISE_NM) -> np.ndarray:
+    """Integer motion toward +x by slicing (no Fourier shift): frame t at x is the plate at x - t."""
+    plate = RMS_NM * kolmogorov_screen(256, rng)[:N]
+    plate = np.concatenate([plate, plate], axis=1)  # periodic along x, long enough to slide
+    x0 = 256 + 128
+    out = np.stack([plate[:, (x0 - t) % 256 : (x0 - t) % 256 + N] for t in range(frames)])
+    return out + noise * rng.standard_normal(out.shape)
+
+
+def speed_error(layer, v) -> float:
+    return float(np.hypot(*(np.subtract(layer.velocity_subap_per_frame, v))))
+
+
+@pytest.fixture(scope="module")
+def periodic_result():
+    pol = periodic_flow([(0.25, 0.0)], [1.0], np.random.default_rng(10))
+    return identify_wind(pol, segment_length=256)
+
+
+@pytest.fixture(scope="module")
+def windowed_pol():
+    return windowed_plate([(0.25, 0.0)], [1.0], np.random.default_rng(11))
+
+
+@pytest.fixture(scope="module")
+def windowed_result(windowed_pol):
+    return identify_wind(windowed_pol, segment_length=256)
+
+
+@pytest.mark.parametrize("which", ["periodic_result", "windowed_result"])
+def test_single_layer_recovered(which, request):
+    r = request.getfixturevalue(which)
+    assert r.found, r.message
+    assert len(r.layers) == 1, r.message
+    lay = r.layers[0]
+    assert speed_error(lay, (0.25, 0.0)) <= 0.005
+    assert lay.metric >= 0.95
+    assert lay.velocity_subap_per_frame[0] > 0  # moving toward +x gives +vx
+    assert 0.0 <= lay.metric <= 1.0 and lay.power_fraction == pytest.approx(1.0)
+    # the paper's mode (6, 0): peak at -6 * 0.25 / 36 = -0.0417 cycles/frame
+    g = FourierGrid(N)
+    row, col, _ = g.index(6, 0)
+    f = r.peak_freq[row, col]
+    assert np.nanmin(np.abs(f - (-6 * 0.25 / 36))) < 0.5 / r.segment_length
+    assert r.matched[0, row, col]
+    # masks are consistent: matched modes are possible and counted once
+    assert not np.any(r.best_matched & ~r.best_possible)
+    assert not np.any(r.best_possible & ~r.counted)
+    # diagnostics: metric map has the grid's shape and peaks near the wind
+    assert r.metric_map.shape == (r.vy_grid.size, r.vx_grid.size)
+    iy, ix = np.unravel_index(np.nanargmax(r.metric_map), r.metric_map.shape)
+    assert abs(r.vx_grid[ix] - 0.25) <= 0.03 and abs(r.vy_grid[iy]) <= 0.03
+
+
+def test_sign_pinned_by_slicing_without_fourier_shift():
+    pol = sliding_plate(np.random.default_rng(12), frames=1024)
+    r = identify_wind(pol, segment_length=128, velocity_max=1.2, velocity_step=0.03)
+    assert r.found, r.message
+    assert speed_error(r.layers[0], (1.0, 0.0)) <= 0.01
+    # and the phase transposed (motion toward +y) gives +vy
+    r2 = identify_wind(np.ascontiguousarray(pol.transpose(0, 2, 1)), segment_length=128, velocity_max=1.2,
+                       velocity_step=0.03)
+    assert speed_error(r2.layers[0], (0.0, 1.0)) <= 0.01
+
+
+def test_modes_input_gives_the_same_answer(windowed_pol, windowed_result):
+    modes = np.fft.rfft2(windowed_pol).astype(np.complex64)
+    r = identify_wind(modes, segment_length=256)
+    assert len(r.layers) == 1
+    assert speed_error(r.layers[0], windowed_result.layers[0].velocity_subap_per_frame) < 1e-3
+
+
+@pytest.mark.parametrize("generator", [periodic_flow, windowed_plate])
+def test_two_layers_two_to_one(generator):
+    v1, v2 = (0.25, 0.0), (-0.1, 0.2)
+    pol = generator([v1, v2], [2.0, 1.0], np.random.default_rng(13))
+    r = identify_wind(pol, segment_length=256)
+    assert len(r.layers) == 2, r.message
+    strong, weak = r.layers  # sorted by power share
+    assert speed_error(strong, v1) <= 0.01
+    assert speed_error(weak, v2) <= 0.01
+    assert strong.power_fraction == pytest.approx(2 / 3, abs=0.1)
+    assert strong.power_fraction + weak.power_fraction == pytest.approx(1.0)
+    assert min(strong.metric, weak.metric) >= 0.7
+
+
+def test_static_plate_gives_no_layer_and_no_coefficients():
+    rng = np.random.default_rng(14)
+    plate = RMS_NM * kolmogorov_screen(N, rng)
+    pol = plate[None] + NOISE_NM * rng.standard_normal((T, N, N))
+    r = identify_wind(pol, segment_length=256)
+    assert not r.found and "no frozen flow" in r.message
+    out = coefficients_from_identification(r, 2)
+    assert out.coefficients is None and "no frozen flow" in out.reason
+    with pytest.raises(WindIdError, match="no wind layer"):
+        model_from_identification(r)
+
+
+def test_pure_noise_gives_no_layer_and_no_coefficients():
+    pol = NOISE_NM * np.random.default_rng(15).standard_normal((T, N, N))
+    r = identify_wind(pol, segment_length=256)
+    assert not r.found and r.message
+    assert coefficients_from_identification(r, 2).coefficients is None
+    # noise floor: white noise of 10 nm per point is N^2 * 100 per mode (unnormalised FFT)
+    g = FourierGrid(N)
+    inner = ~g.self_conjugate_mask & ~g.piston_mask
+    np.testing.assert_allclose(np.median(r.noise_variance[inner]), N**2 * NOISE_NM**2, rtol=0.1)
+
+
+def test_coefficients_from_identified_wind(windowed_result):
+    out = coefficients_from_identification(windowed_result, 2, version=3)
+    cs = out.coefficients
+    assert cs is not None, out.reason
+    cs.validate(n=N, delay_frames=2)
+    assert cs.kind == "pfc" and cs.version == 3 and cs.n_layers == 2
+    assert cs.wind_layers[0].velocity_subap_per_frame[0] == pytest.approx(0.25, abs=0.005)
+    g = FourierGrid(N)
+    row, col, _ = g.index(6, 0)
+    # wind layer of mode (6, 0) rotates at -0.0417 cycles/frame, |alpha| from the fit
+    a = cs.alphas[1, row, col]
+    assert np.angle(a) / (2 * np.pi) == pytest.approx(-6 * 0.25 / 36, abs=0.5 / 256)
+    assert 0.95 <= abs(a) <= 0.9998
+    # static layer real; modes with no usable peak fall back to static only (zero wind power)
+    assert np.all(cs.alphas[0].imag == 0)
+    m = out.model
+    assert np.all(m.driving_variance[1][g.nyquist_mask] == 0)
+    assert np.all(m.driving_variance[0][m.controlled] > 0)
+    assert not m.controlled[g.piston_mask].any()
+
+
+def test_a_priori_wind_builds_a_model_without_identified_layers(windowed_result):
+    from pfc_core.coefficients import WindLayer
+
+    out = coefficients_from_identification(windowed_result, 1, layers=[WindLayer((0.25, 0.0), 1.0)])
+    assert out.coefficients is not None, out.reason
+    assert out.coefficients.delay_frames == 1
+
+
+def test_measurement_gain_scales_the_model(windowed_result):
+    m1 = model_from_identification(windowed_result)
+    m2 = model_from_identification(windowed_result, measurement_gain=0.5)
+    np.testing.assert_allclose(m2.driving_variance[1], 4 * m1.driving_variance[1])
+    np.testing.assert_allclose(m2.noise_variance, m1.noise_variance)
+
+
+@pytest.mark.parametrize(
+    "pol, kwargs, match",
+    [
+        (np.zeros((100, N, N)), {}, "too few frames"),
+        (np.zeros((600, N, N)), {"aperture": np.zeros((N, N), bool)}, "aperture is empty"),
+        (np.zeros((600, N, N)), {"aperture": np.ones((N, N - 2), bool)}, "aperture must be"),
+        (np.zeros((600, N)), {}, "must be \\(T, N, N\\)"),
+        (np.zeros((600, N, N - 2)), {}, "square"),
+        (np.zeros((600, N, N), complex), {}, "half-plane"),
+        (np.zeros((600, N, N)), {"max_layers": 6}, "max_layers"),
+    ],
+)
+def test_bad_input_is_a_clear_error(pol, kwargs, match):
+    with pytest.raises(WindIdError, match=match):
+        identify_wind(pol, **kwargs)
+
+
+def test_nan_frames_are_named():
+    pol = np.zeros((600, N, N))
+    pol[37, 3, 4] = np.nan
+    with pytest.raises(WindIdError, match="NaN.*frame 37"):
+        identify_wind(pol)
