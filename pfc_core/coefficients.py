@@ -156,19 +156,29 @@ class CoefficientSet:
         """``(num, den)`` of ``C(z)`` per mode (see :func:`pfc_core.transfer.pfc_poly`)."""
         return transfer.pfc_poly(self.alphas, self.gains, self.delay_frames, self.measurement_gain)
 
-    def closed_loop_poles(self) -> np.ndarray:
-        """Closed-loop poles ``(N, N//2+1, order)`` against the plant with the set's delay and gain."""
+    def closed_loop_poles(self, plant_gain=None) -> np.ndarray:
+        """Closed-loop poles ``(N, N//2+1, order)`` for the set's delay.
+
+        ``plant_gain`` (scalar or half plane) is the real loop's measurement
+        gain; default: the gain the set was designed for.
+        """
         num, den = self.polynomials()
-        return transfer.closed_loop_poles(num, den, self.delay_frames, self.measurement_gain)
+        g = self.measurement_gain if plant_gain is None else plant_gain
+        return transfer.closed_loop_poles(num, den, self.delay_frames, g)
 
     # ------------------------------------------------------------------ validation
-    def validate(self, n: int | None = None, delay_frames: int | None = None) -> None:
+    def validate(self, n: int | None = None, delay_frames: int | None = None, *, plant_gain=None) -> None:
         """Raise :class:`CoefficientError` with a reason if the set must not be used.
 
         Parameters
         ----------
         n, delay_frames : int, optional
             The running loop's grid size and delay; a mismatch is an error.
+        plant_gain : float or (N, N//2+1), optional
+            The real loop's measurement gain per mode, if it differs from the
+            ``measurement_gain`` the set was designed for: stability is then
+            checked against that plant (trap 11: low-noise gains designed for
+            g = 1 can be unstable on a plant with g < 1).
         """
         if self.kind not in KINDS:
             raise CoefficientError(f"kind must be one of {KINDS}, got {self.kind!r}")
@@ -228,16 +238,25 @@ class CoefficientSet:
                 raise CoefficientError(f"{name} must be real at the Nyquist modes (max |imag| {im:.3g})")
         if np.any(gains[:, ~controlled] != 0):
             raise CoefficientError("gains must be zero for modes that are not controlled (piston, unseen modes)")
-        self._check_stability(grid, controlled)
+        if plant_gain is None:
+            gp = g.real.astype(float)
+        else:
+            try:
+                gp = np.broadcast_to(np.asarray(plant_gain, dtype=float), half)
+            except (TypeError, ValueError):
+                raise CoefficientError(f"plant_gain must be a real scalar or a {half} array") from None
+            if not np.all(np.isfinite(gp)):
+                raise CoefficientError("plant_gain contains non-finite values")
+        self._check_stability(grid, controlled, gp)
 
-    def _check_stability(self, grid: FourierGrid, controlled: np.ndarray) -> None:
+    def _check_stability(self, grid: FourierGrid, controlled: np.ndarray, plant_gain: np.ndarray) -> None:
         if not np.any(controlled):
             return
         a = np.asarray(self.alphas)[:, controlled]
         k = np.asarray(self.gains)[:, controlled]
-        g = np.asarray(self.measurement_gain)[controlled]
+        g = np.asarray(self.measurement_gain).real[controlled]
         num, den = transfer.pfc_poly(a, k, self.delay_frames, g)
-        poles = transfer.closed_loop_poles(num, den, self.delay_frames, g)
+        poles = transfer.closed_loop_poles(num, den, self.delay_frames, plant_gain[controlled])
         radius = np.abs(poles).max(axis=-1) if poles.shape[-1] else np.zeros(poles.shape[:-1])
         unstable = radius >= 1.0 - 1e-9
         if np.any(unstable):

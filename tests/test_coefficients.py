@@ -155,3 +155,20 @@ def test_with_version(paper_set):
     assert v.gains is paper_set.gains
     with pytest.raises(CoefficientError, match="version"):
         paper_set.with_version(-1).validate()
+
+
+def test_trap_measurement_gain_mismatch_checked_against_real_plant():
+    """Trap 11: low-noise gains designed for g = 1 go unstable on a plant with g = 0.2; designing with g fixes it."""
+    V = von_karman_mode_variance(N, 60.0, 180.0)
+    nv = white_noise_mode_variance(N, 0.1)
+    layers = [WindLayer((0.25, 0.0), 1.0)]
+    naive = design_pfc(frozen_flow_model(N, V, nv, layers), 2)
+    naive.validate()
+    naive.validate(plant_gain=0.8)
+    with pytest.raises(CoefficientError, match="unstable"):
+        naive.validate(plant_gain=0.2)
+    honest = design_pfc(frozen_flow_model(N, V, nv, layers, measurement_gain=0.2), 2)
+    honest.validate(plant_gain=0.2)
+    assert np.max(np.abs(honest.closed_loop_poles(plant_gain=0.2)[honest.controlled])) < 1
+    with pytest.raises(CoefficientError, match="plant_gain"):
+        naive.validate(plant_gain=np.full((N, N // 2 + 1), np.nan))
