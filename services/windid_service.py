@@ -225,15 +225,11 @@ def _model_options(cfg: PfcConfig) -> dict:
         from services import assembly
     except ImportError:  # pragma: no cover - assembly is part of the package; defaults then
         return {}
-    fn = getattr(assembly, "model_options", None)
-    if fn is not None:
-        return dict(fn(cfg))
-    loop = assembly.build_fast_loop(cfg, "integrator")
-    rec = getattr(loop, "reconstructor", None)
-    opts: dict[str, Any] = {}
-    if rec is not None and getattr(rec, "controlled", None) is not None:
-        opts["controlled"] = np.asarray(rec.controlled, dtype=bool)
-    return opts
+    rec = assembly.build_reconstructor(cfg)
+    return {
+        "controlled": np.asarray(rec.controlled, dtype=bool),
+        "measurement_gain": assembly.measurement_gain(rec),
+    }
 
 
 # --------------------------------------------------------------------------- the service
@@ -293,11 +289,12 @@ class WindIdService(Service):
     def close(self) -> None:
         self.stop.set()
         if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            workers = list((getattr(self._pool, "_processes", None) or {}).values())
             # the worker holds no session; terminate it so the exit never waits on a long fit
-            for p in list(getattr(self._pool, "_processes", {}).values()):
+            for p in workers:
                 if p.is_alive():
                     p.terminate()
+            self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
         super().close()
 

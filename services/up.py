@@ -1,0 +1,448 @@
+"""`pfc up`: the whole system on one machine, with a live status line and a summary.
+
+The bench, the fast loop and the wind ID (plus the recorder with
+``--record``) run as separate OS processes — ``python -m services.cli serve
+TARGET`` with this interpreter, so nothing is forked with a live Zenoh
+session — connected by an embedded Zenoh peer network on loopback: the
+process named ``cfg.zenoh.hub`` (the bench by default, or ``up`` itself)
+listens on ``cfg.zenoh.hub_listen``, the others connect to it. No router and
+no containers.
+
+This process is a supervisor and an observer, never on the fast path: it
+reads ``telemetry/residual`` (RMS per frame, controller and coefficient
+version in force), ``telemetry/windid`` (what the wind ID found),
+``control/coefficients/ack`` (swaps applied) and the services' liveliness
+tokens and status queryables, and prints one status line. Each child is its
+own process group (so a child's helpers, e.g. the wind ID's worker, go with
+it) and is stopped by pid — SIGTERM, then SIGKILL after a grace period — on
+normal exit, SIGINT and SIGTERM. A child that exits on its own is reported
+with the tail of its log; losing the bench or the fast loop ends the run.
+
+The default run tells the paper's story: the integrator starts, the wind ID
+identifies the frozen flow from the POL telemetry and publishes a PFC
+coefficient set, the fast loop hot-swaps it in, and the summary compares the
+RMS residual before and after.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["run_up", "Child", "UpSummary", "launch_children", "stop_children"]
+
+#: services launched, in start order
+CORE_SERVICES = ("bench", "fastloop", "windid")
+#: seconds a child gets to exit after SIGTERM before SIGKILL
+GRACE_S = 8.0
+#: frames skipped after the start and after a swap before averaging the RMS (loop settling)
+SETTLE_FRAMES = 200
+
+
+@dataclass
+class Child:
+    """One launched service process."""
+
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    exit_code: int | None = None
+    crashed: bool = False
+
+    @property
+    def pid(self) -> int:
+        return -1 if self.proc is None else self.proc.pid
+
+    def log_tail(self, lines: int = 15) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(text[-lines:])
+
+
+def _service_argv(name: str, config_path: str, record_path: str | None) -> list[str]:
+    argv = [sys.executable, "-m", "services.cli", "serve", name, "--config", config_path]
+    if name == "recorder" and record_path:
+        argv += ["--output", str(Path(record_path).resolve())]
+    return argv
+
+
+def launch_children(names, config_path: str, log_dir: Path, record_path: str | None = None) -> list[Child]:
+    """Start each service as its own process group; stdout+stderr go to ``log_dir/<name>.log``."""
+    children = []
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    env.setdefault("MPLBACKEND", "Agg")
+    for name in names:
+        c = Child(name, _service_argv(name, config_path, record_path), log_dir / f"{name}.log")
+        log = open(c.log_path, "wb")
+        try:
+            c.proc = subprocess.Popen(
+                c.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                start_new_session=True, env=env,
+            )
+        finally:
+            log.close()  # the child holds its own descriptor
+        children.append(c)
+    return children
+
+
+def _signal_group(pid: int, sig: int) -> None:
+    try:
+        os.killpg(pid, sig)  # the child leads its own group (start_new_session)
+    except (ProcessLookupError, PermissionError):
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass
+
+
+def stop_children(children: list[Child], grace_s: float = GRACE_S) -> None:
+    """SIGTERM every live child (consumers first, the bench last), then SIGKILL stragglers, by pid."""
+    order = sorted(children, key=lambda c: {"windid": 0, "recorder": 1, "fastloop": 2, "bench": 3}.get(c.name, 0))
+    for c in order:
+        if c.proc is not None and c.proc.poll() is None:
+            _signal_group(c.proc.pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for c in order:
+        if c.proc is None:
+            continue
+        try:
+            c.proc.wait(timeout=max(0.05, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            _signal_group(c.proc.pid, signal.SIGKILL)
+            c.proc.wait(timeout=5.0)
+        # helpers left in the child's group (e.g. the wind ID's worker) go too
+        _signal_group(c.proc.pid, signal.SIGKILL)
+        if c.exit_code is None:
+            c.exit_code = c.proc.returncode
+
+
+# --------------------------------------------------------------------------- observation
+@dataclass
+class UpSummary:
+    """What `pfc up` learnt during the run (plain values, printed at the end)."""
+
+    duration_s: float = 0.0
+    frames: int = 0
+    frame_rate_hz: float = 0.0
+    rms_before_nm: float | None = None
+    rms_after_nm: float | None = None
+    swap_frame: int | None = None
+    swaps_applied: int = 0
+    swaps_rejected: int = 0
+    wind: list[dict] = field(default_factory=list)
+    wind_message: str = ""
+    frames_lost: int = 0
+    bench_counts: dict = field(default_factory=dict)
+    latency_us_p50: float | None = None
+    latency_us_p99: float | None = None
+    controller: str = ""
+    version: int = -1
+    crashed: list[str] = field(default_factory=list)
+    record_path: str | None = None
+
+    def lines(self) -> list[str]:
+        def nm(v):
+            return "n/a" if v is None else f"{v:.1f} nm"
+
+        out = [f"pfc up: {self.frames} frames in {self.duration_s:.1f} s ({self.frame_rate_hz:.0f} frames/s)"]
+        ratio = ""
+        if self.rms_before_nm and self.rms_after_nm:
+            ratio = f"  (x{self.rms_before_nm / self.rms_after_nm:.2f} lower)"
+        out.append(f"  RMS residual before swap: {nm(self.rms_before_nm)}, after: {nm(self.rms_after_nm)}{ratio}")
+        if self.wind:
+            ws = "; ".join(
+                f"v = ({w['vx']:+.3f}, {w['vy']:+.3f}) subap/frame, metric {w['metric']:.2f}" for w in self.wind
+            )
+            out.append(f"  identified wind: {ws}")
+        else:
+            out.append(f"  identified wind: none ({self.wind_message or 'no identification finished'})")
+        sw = f"  swaps applied: {self.swaps_applied}"
+        if self.swap_frame is not None:
+            sw += f" (first at frame {self.swap_frame})"
+        if self.swaps_rejected:
+            sw += f", rejected: {self.swaps_rejected}"
+        out.append(sw + f"; now {self.controller or '?'} v{self.version}")
+        lost = f"  frames lost: {self.frames_lost}"
+        if self.bench_counts:
+            lost += " (bench: " + ", ".join(f"{k} {v}" for k, v in self.bench_counts.items()) + ")"
+        out.append(lost)
+        if self.latency_us_p50 is not None:
+            out.append(f"  slopes -> commands at the bench: p50 {self.latency_us_p50:.0f} us, p99 {self.latency_us_p99:.0f} us")
+        if self.record_path:
+            out.append(f"  recording: {self.record_path}")
+        if self.crashed:
+            out.append(f"  CRASHED: {', '.join(self.crashed)}")
+        return out
+
+
+class _Observer:
+    """The up process's own Zenoh session: telemetry and status of the running system."""
+
+    def __init__(self, cfg):
+        from services import transport, wire
+
+        self.wire = wire
+        self.transport = transport
+        self.keys = wire.Keys(cfg.zenoh.loop)
+        # zenoh_config decides: if cfg.zenoh.hub == "up" this session is the hub and listens
+        self.session = transport.open_session(cfg.zenoh, "up")
+        self.is_hub = cfg.zenoh.mode == "peer" and cfg.zenoh.hub == "up"
+        self.sub_res = transport.ring_subscriber(self.session, self.keys.telemetry("residual"), capacity=4096)
+        self.sub_wind = transport.ring_subscriber(self.session, self.keys.telemetry("windid"), capacity=16)
+        self.sub_ack = transport.ring_subscriber(self.session, self.keys.coefficients_ack, capacity=64)
+        self.rms = deque(maxlen=1 << 20)  # (frame, rms_nm, version)
+        self.last_frame = -1
+        self.controller = ""
+        self.version = -1
+        self.wind: list[dict] = []
+        self.wind_message = ""
+        self.acks_applied: list[dict] = []
+        self.acks_rejected = 0
+        self.swap_frames: list[int] = []
+        self._last_kind = None
+
+    def close(self) -> None:
+        try:
+            self.session.close()
+        except Exception:  # noqa: BLE001 - closing at exit must not raise
+            pass
+
+    def drain(self) -> None:
+        wire = self.wire
+        while (s := self.sub_res.try_recv()) is not None:
+            try:
+                m = wire.decode_telemetry(s.payload, "residual")
+            except wire.WireError:
+                continue
+            rms = m.fields.get("rms_nm")
+            if isinstance(rms, (int, float)):
+                self.rms.append((m.frame, float(rms), m.version, m.controller))
+            if self._last_kind is not None and (m.controller, m.version) != self._last_kind:
+                self.swap_frames.append(m.frame)
+            self._last_kind = (m.controller, m.version)
+            self.last_frame = max(self.last_frame, m.frame)
+            self.controller, self.version = m.controller, m.version
+        while (s := self.sub_wind.try_recv()) is not None:
+            try:
+                m = wire.decode_telemetry(s.payload, "windid")
+            except wire.WireError:
+                continue
+            layers = m.fields.get("layers") or []
+            if layers:
+                self.wind = [dict(L) for L in layers]
+            self.wind_message = str(m.fields.get("message", ""))
+        while (s := self.sub_ack.try_recv()) is not None:
+            try:
+                r = wire.decode_reply(s.payload)
+            except wire.WireError:
+                continue
+            if r.applied:
+                self.acks_applied.append(r.model_dump())
+            else:
+                self.acks_rejected += 1
+
+    def alive(self) -> set[str]:
+        try:
+            return self.transport.alive_services(self.session, self.keys, timeout_s=0.3)
+        except Exception:  # noqa: BLE001
+            return set()
+
+    def status(self, service: str) -> dict:
+        try:
+            return self.transport.get_status(self.session, self.keys, service, timeout_s=0.5).get(service, {})
+        except Exception:  # noqa: BLE001
+            return {}
+
+    def rms_window(self, lo: int, hi: int | None = None) -> float | None:
+        vals = [r for f, r, _, _ in self.rms if f >= lo and (hi is None or f < hi)]
+        return float(np.sqrt(np.mean(np.square(vals)))) if vals else None
+
+
+def _status_line(obs: _Observer, bench: dict, fast: dict, alive: set[str], names, t: float) -> str:
+    rms = obs.rms[-1][1] if obs.rms else None
+    lat = bench.get("latency_us_p50")
+    svc = " ".join(f"{n}{'+' if n in alive else '-'}" for n in names)
+    parts = [
+        f"t={t:5.1f}s",
+        f"frame {bench.get('frame', obs.last_frame)}",
+        f"{bench.get('frame_rate_hz') or 0:6.0f} fps",
+        f"lat {lat:.0f}us" if isinstance(lat, (int, float)) else "lat -",
+        f"RMS {rms:6.1f} nm" if rms is not None else "RMS -",
+        f"{obs.controller or fast.get('controller', '?')} v{obs.version}",
+        f"swaps {len(obs.acks_applied)}",
+        svc,
+    ]
+    return " | ".join(parts)
+
+
+# --------------------------------------------------------------------------- main entry
+def run_up(
+    config_path: str,
+    duration_s: float = 30.0,
+    record_path: str | None = None,
+    *,
+    quiet: bool = False,
+    status_interval_s: float = 0.5,
+    log_dir: str | Path | None = None,
+    out=None,
+) -> int:
+    """Launch the system, watch it, stop it, print the summary.
+
+    Returns 0 on a clean run, 1 if a child crashed or the loop never ran.
+    """
+    from services.config import load_config
+
+    out = sys.stdout if out is None else out
+    cfg = load_config(config_path)  # fails here, with the field named, before anything starts
+    config_path = str(Path(config_path).resolve())
+    names = list(CORE_SERVICES) + (["recorder"] if record_path else [])
+    if record_path:
+        parent = Path(record_path).resolve().parent
+        if not parent.is_dir():
+            raise FileNotFoundError(f"--record: directory {parent} does not exist")
+    tmp = None
+    if log_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="pfc-up-")
+        log_dir = Path(tmp.name)
+    log_dir = Path(log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+
+    stop = threading.Event()
+    got_signal: list[int] = []
+
+    def _on_signal(signum, _frame):  # noqa: ARG001
+        got_signal.append(signum)
+        stop.set()
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, _on_signal)
+
+    summary = UpSummary(record_path=str(Path(record_path).resolve()) if record_path else None)
+    children: list[Child] = []
+    obs: _Observer | None = None
+    tty = hasattr(out, "isatty") and out.isatty()
+    t_start = time.monotonic()
+    try:
+        if cfg.zenoh.mode == "peer" and cfg.zenoh.hub == "up":
+            obs = _Observer(cfg)  # the hub first, so the services find it at once
+        children = launch_children(names, config_path, log_dir, record_path)
+        if obs is None:
+            obs = _Observer(cfg)
+        print(
+            f"pfc up: {', '.join(f'{c.name}[{c.pid}]' for c in children)}; loop '{cfg.zenoh.loop}', "
+            f"hub {cfg.zenoh.hub} on {','.join(cfg.zenoh.hub_listen)}; "
+            + ("until interrupted" if duration_s <= 0 else f"{duration_s:g} s"),
+            file=out, flush=True,
+        )
+        t_run = None  # set when frames start to flow
+        next_status = 0.0
+        bench_st: dict = {}
+        fast_st: dict = {}
+        last_print = 0.0
+        while not stop.is_set():
+            obs.drain()
+            now = time.monotonic()
+            for c in children:
+                if c.exit_code is None and c.proc.poll() is not None:
+                    c.exit_code = c.proc.returncode
+                    c.crashed = True
+                    summary.crashed.append(f"{c.name} (exit {c.exit_code})")
+                    print(f"\npfc up: {c.name} [pid {c.pid}] exited with status {c.exit_code}; last log lines:\n"
+                          + c.log_tail(), file=out, flush=True)
+            if any(c.crashed and c.name in ("bench", "fastloop") for c in children):
+                break
+            if t_run is None and obs.last_frame >= 0:
+                t_run = now
+            if now >= next_status:
+                next_status = now + status_interval_s
+                bench_st = obs.status("bench") or bench_st
+                fast_st = obs.status("fastloop") or fast_st
+                if not quiet:
+                    line = _status_line(obs, bench_st, fast_st, obs.alive(), names, now - t_start)
+                    if tty:
+                        print("\r" + line[:160].ljust(160), end="", file=out, flush=True)
+                    elif now - last_print >= max(2.0, status_interval_s):
+                        print(line, file=out, flush=True)
+                        last_print = now
+            if duration_s > 0 and t_run is not None and now - t_run >= duration_s:
+                break
+            if duration_s > 0 and t_run is None and now - t_start > duration_s + 60.0:
+                print("\npfc up: no telemetry from the fast loop within 60 s", file=out, flush=True)
+                summary.crashed.append("no frames")
+                break
+            stop.wait(0.02)
+        if tty and not quiet:
+            print("", file=out)
+        # last look before stopping: final counters
+        obs.drain()
+        bench_st = obs.status("bench") or bench_st
+        fast_st = obs.status("fastloop") or fast_st
+        _fill_summary(summary, obs, bench_st, fast_st, time.monotonic() - (t_run or t_start))
+    finally:
+        stop_children(children)
+        if obs is not None:
+            obs.close()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+        if tmp is not None and not summary.crashed:
+            tmp.cleanup()
+        elif tmp is not None:
+            print(f"pfc up: service logs kept in {log_dir}", file=out)
+    for c in children:
+        # a child that had to be killed, or failed on the way out, is worth saying
+        if not c.crashed and c.exit_code not in (0, -signal.SIGTERM, None):
+            print(f"pfc up: {c.name} exited with status {c.exit_code} at shutdown", file=out)
+    for line in summary.lines():
+        print(line, file=out)
+    out.flush()
+    if got_signal and not summary.crashed:
+        return 0
+    return 1 if summary.crashed or summary.frames == 0 else 0
+
+
+def _fill_summary(s: UpSummary, obs: _Observer, bench: dict, fast: dict, run_s: float) -> None:
+    s.duration_s = run_s
+    s.frames = int(fast.get("frames") or (obs.last_frame + 1 if obs.last_frame >= 0 else 0))
+    s.frame_rate_hz = s.frames / run_s if run_s > 0 else 0.0
+    s.controller = fast.get("controller") or obs.controller
+    s.version = int(fast.get("version", obs.version) if fast.get("version") is not None else obs.version)
+    s.swaps_applied = len(obs.acks_applied)
+    s.swaps_rejected = obs.acks_rejected
+    s.wind = obs.wind
+    s.wind_message = obs.wind_message
+    counts = bench.get("counts") or {}
+    s.bench_counts = {k: v for k, v in counts.items() if k in ("in_time", "late", "missing")}
+    s.frames_lost = int(fast.get("frames_lost") or 0) + int(counts.get("missing") or 0)
+    s.latency_us_p50 = bench.get("latency_us_p50")
+    s.latency_us_p99 = bench.get("latency_us_p99")
+    first = obs.rms[0][0] if obs.rms else 0
+    swap = None
+    if obs.acks_applied:
+        swap = min(int(a["frame"]) for a in obs.acks_applied if a.get("frame", -1) >= 0) if any(
+            a.get("frame", -1) >= 0 for a in obs.acks_applied) else None
+    if swap is None and obs.swap_frames:
+        swap = obs.swap_frames[0]
+    s.swap_frame = swap
+    if swap is None:
+        s.rms_before_nm = obs.rms_window(first + SETTLE_FRAMES)
+        s.rms_after_nm = None
+    else:
+        before_lo = min(first + SETTLE_FRAMES, max(first, swap - SETTLE_FRAMES))
+        s.rms_before_nm = obs.rms_window(before_lo, swap)
+        s.rms_after_nm = obs.rms_window(swap + SETTLE_FRAMES)
