@@ -208,7 +208,7 @@ class ZenohConfig(_Strict):
 
     loop: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")] = "bench"
     mode: Literal["peer", "client"] = "peer"
-    hub: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$", description="service that listens on hub_listen")] = "bench"
+    hub: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$", description="service that listens on hub_listen")] = "fastloop"
     hub_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     peer_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])

@@ -1,0 +1,278 @@
+"""`pfc serve bench`: the simulated bench as a process on the Zenoh network.
+
+Per frame it publishes the WFS slopes on ``wfs/slopes`` and applies the DM
+commands received on ``dm/commands`` (the bench applies them with the
+configured delay, :class:`bench_sim.bench.Bench`). All physics is in
+``bench_sim``; this module only moves bytes and keeps time.
+
+Clocks (``cfg.bench.clock``)
+---------------------------
+``lockstep``
+    Frame ``n + 1`` is produced only after the commands of frame ``n`` have
+    arrived (deterministic, like the paper's bench). After
+    ``cfg.zenoh.command_timeout_s`` without them the frame is counted as
+    ``missing`` and the bench goes on holding the previous commands.
+``free``
+    Frames are published at ``cfg.system.frame_rate_hz`` on an absolute
+    schedule; the bench never waits. Commands of frame ``n`` received before
+    frame ``n + 1`` is produced are ``in_time``; later ones are ``late`` (the
+    freshest is applied when nothing in time arrived); frames without any are
+    ``missing``.
+
+Latency is measured with the bench's own monotonic clock: from just before
+the slopes of frame ``n`` are put to the arrival of the commands of frame
+``n`` (timestamped in the subscriber callback, which does no Zenoh call).
+Every ``LATENCY_BATCH`` frames the per-frame latencies go out on
+``telemetry/bench`` (arrays ``frame`` and ``latency_us``).
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from services import wire
+from services.config import PfcConfig
+from services.transport import Service, declare_publisher
+
+__all__ = ["BenchService", "LATENCY_BATCH", "serve"]
+
+LATENCY_BATCH = 100
+_LATENCY_RING = 1 << 16
+
+
+class BenchService(Service):
+    """Bench process: ``BenchService(cfg).main()``.
+
+    Parameters
+    ----------
+    cfg : PfcConfig
+        Whole configuration (``system``, ``bench``, ``zenoh``).
+    frames : int
+        Stop after this many frames (0: run until SIGINT/SIGTERM).
+    wait_for : tuple of str
+        Services whose liveliness token must be present before frame 0 (the
+        fast loop by default), so that a start-up race loses no frame.
+    """
+
+    def __init__(self, cfg: PfcConfig, *, frames: int = 0, wait_for: tuple[str, ...] = ("fastloop",)):
+        super().__init__(cfg, "bench")
+        from bench_sim.bench import Bench  # heavy import: only in the process that runs it
+
+        self.bench = Bench(cfg, camera=False)
+        self.n = cfg.system.grid_size
+        self.n_woofer = int(self.bench.woofer.n_actuators)
+        self.clock = cfg.bench.clock
+        self.frames = int(frames)
+        self.wait_for = tuple(wait_for)
+        self.counts = collections.Counter(published=0, in_time=0, late=0, missing=0, stale=0, overrun=0)
+        self._inbox: collections.deque = collections.deque(maxlen=64)
+        self._arrived = threading.Event()
+        self._t_pub = np.zeros(_LATENCY_RING, dtype=np.int64)  # perf_counter_ns by frame % ring
+        self._lat_us = np.full(_LATENCY_RING, np.nan)  # latency of the frame, by frame % ring
+        self._batch_frames: list[int] = []
+        self._batch_lat: list[float] = []
+        self._last_applied = -1
+        self._late: wire.CommandsMsg | None = None
+        self._rate_t0 = time.perf_counter()
+        self._rate_f0 = 0
+        self.rate_hz = 0.0
+
+    # ------------------------------------------------------------------ zenoh
+    def setup(self) -> None:
+        self.pub_slopes = declare_publisher(self.session, self.keys.slopes, "loop")
+        self.pub_bench = declare_publisher(self.session, self.keys.telemetry("bench"), "telemetry")
+        # The callback only timestamps and queues bytes (no Zenoh call in it),
+        # so arrival times are not delayed by the main loop's work.
+        self.sub_commands = self.session.declare_subscriber(
+            self.keys.commands, zenoh.handlers.Callback(self._on_commands)
+        )
+
+    def _on_commands(self, sample: zenoh.Sample) -> None:
+        self._inbox.append((time.perf_counter_ns(), sample.payload.to_bytes()))
+        self._arrived.set()
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict:
+        s = super().status()
+        lat = self._lat_us[~np.isnan(self._lat_us)]
+        s.update(
+            clock=self.clock,
+            frame=int(self.bench.frame),
+            frame_rate_hz=round(self.rate_hz, 2),
+            target_rate_hz=self.cfg.system.frame_rate_hz if self.clock == "free" else None,
+            counts=dict(self.counts),
+            latency_us_p50=float(np.percentile(lat, 50)) if lat.size else None,
+            latency_us_p99=float(np.percentile(lat, 99)) if lat.size else None,
+            clip_counts=self.bench.clip_counts,
+        )
+        return s
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> None:
+        if self.wait_for:
+            self.log.info("waiting for %s", ", ".join(self.wait_for))
+            from services.transport import alive_services
+
+            while not self.stop.is_set():
+                if set(self.wait_for) <= alive_services(self.session, self.keys, 0.5) and (
+                    self.pub_slopes.matching_status
+                ):
+                    break
+                self.stop.wait(0.05)
+        if self.stop.is_set():
+            return
+        self.log.info("running, %s clock", self.clock)
+        self.state = "running"
+        if self.clock == "lockstep":
+            self._run_lockstep()
+        else:
+            self._run_free()
+        self._flush_batch()
+        self.log.info("bench done: %s", dict(self.counts))
+
+    def _done(self) -> bool:
+        return self.stop.is_set() or (self.frames > 0 and self.counts["published"] >= self.frames)
+
+    def _publish(self) -> int:
+        frame = self.bench.frame
+        sx, sy = self.bench.measure()
+        payload = wire.encode_slopes(frame, sx, sy)
+        self._t_pub[frame % _LATENCY_RING] = time.perf_counter_ns()
+        self.pub_slopes.put(payload)
+        self.counts["published"] += 1
+        self.log.frame = frame
+        return frame
+
+    def _drain(self, frame: int):
+        """Decode queued commands; returns the commands of ``frame`` if they are among them.
+
+        Older frames' commands are counted ``late`` and the freshest of them is
+        kept in ``self._late`` in case nothing in time arrives.
+        """
+        got = None
+        while self._inbox:
+            t_arr, payload = self._inbox.popleft()
+            try:
+                msg = wire.decode_commands(payload, self.n, self.n_woofer)
+            except wire.WireError as exc:
+                self.reject("commands", exc)
+                continue
+            if msg.frame == frame:
+                if got is not None:
+                    self.counts["stale"] += 1  # duplicate for the same frame
+                    continue
+                got = msg
+                lat = (t_arr - self._t_pub[frame % _LATENCY_RING]) / 1e3
+                self._lat_us[frame % _LATENCY_RING] = lat
+                self._batch_frames.append(frame)
+                self._batch_lat.append(lat)
+            elif msg.frame < frame and msg.frame > self._last_applied:
+                self.counts["late"] += 1
+                self._late = msg
+            else:
+                # already applied, or from a frame not yet published (another bench?)
+                self.counts["stale"] += 1
+        return got
+
+    def _apply_and_advance(self, frame: int, got) -> None:
+        if got is not None:
+            self.counts["in_time"] += 1
+            self.bench.apply(got.woofer, got.tweeter)
+            self._last_applied = frame
+        else:
+            self.counts["missing"] += 1
+            late = self._late
+            if late is not None and late.frame > self._last_applied:
+                # a real DM takes a command when it comes: late means one more frame of delay
+                self.bench.apply(late.woofer, late.tweeter)
+                self._last_applied = late.frame
+        self._late = None
+        self.bench.advance()
+        if len(self._batch_frames) >= LATENCY_BATCH:
+            self._flush_batch()
+        now = time.perf_counter()
+        if now - self._rate_t0 >= 1.0:
+            self.rate_hz = (self.counts["published"] - self._rate_f0) / (now - self._rate_t0)
+            self._rate_t0, self._rate_f0 = now, self.counts["published"]
+
+    def _flush_batch(self) -> None:
+        if not self._batch_frames:
+            return
+        c = self.counts
+        self.pub_bench.put(
+            wire.encode_telemetry(
+                "bench",
+                self._batch_frames[-1],
+                arrays={
+                    "frame": np.asarray(self._batch_frames, dtype=np.int64),
+                    "latency_us": np.asarray(self._batch_lat, dtype=np.float64),
+                },
+                published=c["published"],
+                in_time=c["in_time"],
+                late=c["late"],
+                missing=c["missing"],
+                clock=self.clock,
+            )
+        )
+        self._batch_frames.clear()
+        self._batch_lat.clear()
+
+    def _run_lockstep(self) -> None:
+        timeout_ns = int(self.cfg.zenoh.command_timeout_s * 1e9)
+        while not self._done():
+            frame = self._publish()
+            deadline = time.perf_counter_ns() + timeout_ns
+            got = None
+            while not self.stop.is_set():
+                self._arrived.clear()
+                got = self._drain(frame)
+                if got is not None:
+                    break
+                remaining = (deadline - time.perf_counter_ns()) / 1e9
+                if remaining <= 0:
+                    self.log.warning("no commands for frame %d within %.3g s", frame, remaining + timeout_ns / 1e9)
+                    break
+                self._arrived.wait(min(remaining, 0.1))
+            if self.stop.is_set() and got is None:
+                break
+            self._apply_and_advance(frame, got)
+
+    def _run_free(self) -> None:
+        period = 1.0 / self.cfg.system.frame_rate_hz
+        t_next = time.perf_counter()
+        frame = None
+        while not self._done():
+            if frame is not None:
+                self._apply_and_advance(frame, self._drain(frame))
+            now = time.perf_counter()
+            if now - t_next > period:
+                # fell behind by more than a frame: restart the schedule rather than burst
+                self.counts["overrun"] += 1
+                t_next = now
+            elif t_next > now:
+                time.sleep(t_next - now)
+            frame = self._publish()
+            t_next += period
+            # Sleep (not spin) until just before the next frame: on 2 cores the
+            # fast loop and Zenoh's I/O threads need the CPU more than we do.
+            rest = t_next - time.perf_counter()
+            if rest > 0:
+                time.sleep(rest)
+        if frame is not None:
+            # give the last frame its chance before counting
+            time.sleep(min(period, 0.05))
+            self._apply_and_advance(frame, self._drain(frame))
+
+
+def serve(cfg: PfcConfig, args) -> int:
+    """Entry point of ``pfc serve bench`` (options: ``--frames``, ``--clock``, ``--no-wait``)."""
+    clock = getattr(args, "clock", None)
+    if clock:
+        cfg = cfg.model_copy(update={"bench": cfg.bench.model_copy(update={"clock": clock})})
+    wait_for = () if getattr(args, "no_wait", False) else ("fastloop",)
+    return BenchService(cfg, frames=int(getattr(args, "frames", 0) or 0), wait_for=wait_for).main()

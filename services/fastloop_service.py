@@ -1,0 +1,424 @@
+"""`pfc serve fastloop`: the real-time loop as a process on the Zenoh network.
+
+All numerics come from ``pfc_core`` through :mod:`services.assembly` (the same
+``FastLoop`` the offline runner uses); this module only moves bytes and
+decides *when* things happen.
+
+Threads
+-------
+main (the loop)
+    Spins on ``try_recv()`` of the slopes ``RingChannel`` (taking the freshest
+    if several are queued), decodes, installs any staged change, steps the
+    loop, publishes the commands, hands a copy of what telemetry needs to a
+    bounded queue (dropped and counted when full), and goes back to spinning.
+    It never blocks on anything but the GIL.
+control (``Service`` base)
+    Answers ``control/controller|gain|leak|loop`` and ``status/fastloop``
+    queries and receives ``control/coefficients`` puts. It decodes and
+    validates, BUILDS the new controller, stages it and waits (<= 2 s) for the
+    main thread to install it between two frames; the reply (or, for a
+    coefficient set, an acknowledgement on ``control/coefficients/ack``) carries
+    the first frame computed with the change and the version in force.
+    A rejected request leaves the running state untouched; it is counted.
+telemetry
+    Encodes and publishes ``telemetry/residual|pol|commands|timing|state``
+    with the decimation of ``cfg.telemetry``.
+
+Policy for coefficient sets: a valid set (right grid and delay, stable,
+version newer than the last received) is installed at once as the running
+controller of its kind (``pfc`` or ``dc-lqg``) -- publishing a set is the
+wind ID's way of hot-swapping -- and is kept for later ``pfc swap`` requests.
+"""
+
+from __future__ import annotations
+
+import collections
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from services import wire
+from services.config import IntegratorConfig, PfcConfig
+from services.transport import Service, declare_publisher, ring_subscriber
+
+__all__ = ["FastLoopService", "serve"]
+
+_INSTALL_TIMEOUT_S = 2.0
+_TIMING_RING = 8192
+
+
+@dataclass
+class _Change:
+    """A validated, fully built change waiting for a frame boundary."""
+
+    what: str
+    apply: Callable[[], None]
+    controller: str
+    version: int
+    done: threading.Event = field(default_factory=threading.Event)
+    frame: int = -1
+
+
+class FastLoopService(Service):
+    """Fast-loop process: ``FastLoopService(cfg).main()``."""
+
+    def __init__(self, cfg: PfcConfig):
+        super().__init__(cfg, "fastloop")
+        from services import assembly
+        from pfc_core.fourier import FourierGrid
+
+        self.assembly = assembly
+        self.n = cfg.system.grid_size
+        self.delay = cfg.system.delay_frames
+        self.grid = FourierGrid(self.n)
+        self.integrator = cfg.controller.integrator
+        kind = cfg.controller.initial
+        self.loop = assembly.build_fast_loop(cfg, kind)
+        self.controller_kind = kind
+        self.version = self._version_of(getattr(self.loop, "controller", None))
+        self.latest: dict[str, Any] = {}  # kind -> last accepted CoefficientSet
+        self.wire_version = -1  # newest coefficient version received on the wire
+        self._pending: collections.deque[_Change] = collections.deque()
+        self._telemetry_q: queue.Queue = queue.Queue(maxsize=256)
+        self._telemetry_thread: threading.Thread | None = None
+        self.last_frame = -1
+        self.frames_done = 0
+        self.frames_lost = 0
+        self.frames_skipped = 0
+        self.telemetry_dropped = 0
+        self.swaps: list[dict] = []
+        self._step_us = np.full(_TIMING_RING, np.nan)
+        self._loop_us = np.full(_TIMING_RING, np.nan)
+        self._rate_t0 = time.perf_counter()
+        self._rate_f0 = 0
+        self.rate_hz = 0.0
+
+    @staticmethod
+    def _version_of(controller) -> int:
+        cs = getattr(controller, "coefficients", None)
+        return int(cs.version) if cs is not None else -1
+
+    # ------------------------------------------------------------------ zenoh
+    def setup(self) -> None:
+        k = self.keys
+        self.sub_slopes = ring_subscriber(self.session, k.slopes, capacity=4)
+        self.pub_commands = declare_publisher(self.session, k.commands, "loop")
+        self.pub_ack = declare_publisher(self.session, k.coefficients_ack, "control")
+        self.pub_tel = {s: declare_publisher(self.session, k.telemetry(s), "telemetry") for s in wire.TELEMETRY_STREAMS}
+        for name in ("controller", "gain", "leak", "loop"):
+            self.add_queryable(k.control(name), self._make_control_handler(name))
+        self.add_subscription(k.coefficients, self._on_coefficients)
+        self._telemetry_thread = threading.Thread(target=self._telemetry_loop, name="fastloop-telemetry", daemon=True)
+        self._telemetry_thread.start()
+
+    def close(self) -> None:
+        self.stop.set()
+        if self._telemetry_thread is not None:
+            self._telemetry_thread.join(timeout=2.0)
+        super().close()
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict:
+        s = super().status()
+        st = self._step_us[~np.isnan(self._step_us)]
+        lt = self._loop_us[~np.isnan(self._loop_us)]
+        s.update(
+            frame=self.last_frame,
+            frames=self.frames_done,
+            frames_lost=self.frames_lost,
+            frames_skipped=self.frames_skipped,
+            frame_rate_hz=round(self.rate_hz, 2),
+            controller=self.controller_kind,
+            version=self.version,
+            loop_closed=bool(getattr(self.loop, "loop_closed", True)),
+            gain=self.integrator.gain,
+            leak=self.integrator.leak,
+            telemetry_dropped=self.telemetry_dropped,
+            step_us_p50=float(np.percentile(st, 50)) if st.size else None,
+            step_us_p99=float(np.percentile(st, 99)) if st.size else None,
+            recv_to_publish_us_p50=float(np.percentile(lt, 50)) if lt.size else None,
+            recv_to_publish_us_p99=float(np.percentile(lt, 99)) if lt.size else None,
+            swaps=self.swaps[-20:],
+            swaps_total=len(self.swaps),
+            coefficient_versions={k: int(v.version) for k, v in self.latest.items()},
+        )
+        return s
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> None:
+        # A short switch interval bounds how long the telemetry/control threads
+        # can keep the GIL from the loop (default 5 ms would be 5-10 frames).
+        sys.setswitchinterval(2e-4)
+        self.log.info("fast loop ready: N=%d, D=%d, controller %s", self.n, self.delay, self.controller_kind)
+        sub = self.sub_slopes
+        pending = self._pending
+        stop = self.stop
+        sleep = time.sleep
+        perf = time.perf_counter_ns
+        dec = self.cfg.telemetry.decimation
+        pol_dec = self.cfg.telemetry.pol_decimation
+        while not stop.is_set():
+            sample = sub.try_recv()
+            if sample is None:
+                if pending:
+                    self._install(self.last_frame + 1)
+                sleep(0)  # hand the GIL to Zenoh's callback/telemetry threads if they want it
+                continue
+            t_recv = perf()
+            newer = sub.try_recv()
+            if newer is None:
+                try:
+                    msg = wire.decode_slopes(sample.payload.to_bytes(), self.n)
+                except wire.WireError as exc:
+                    self.reject("slopes", exc)
+                    continue
+            else:
+                msg = self._freshest(sample, newer)
+                if msg is None:
+                    continue
+            frame = msg.frame
+            if frame <= self.last_frame and frame != 0:
+                self.reject("slopes", wire.WireError("stale", f"frame {frame} after {self.last_frame}"))
+                continue
+            if self.last_frame >= 0 and frame > self.last_frame + 1:
+                self.frames_lost += frame - self.last_frame - 1
+            if pending:
+                self._install(frame)
+            self.log.frame = frame
+            t0 = perf()
+            out = self.loop.step(msg.sx, msg.sy)
+            t1 = perf()
+            self.pub_commands.put(
+                wire.encode_commands(
+                    frame,
+                    out.woofer_command,
+                    out.tweeter_command,
+                    t_slopes_ns=msg.t_ns,
+                    controller=self.controller_kind,
+                    version=self.version,
+                )
+            )
+            t2 = perf()
+            self.last_frame = frame
+            self.frames_done += 1
+            i = self.frames_done % _TIMING_RING
+            self._step_us[i] = (t1 - t0) / 1e3
+            self._loop_us[i] = (t2 - t_recv) / 1e3
+            want = frame % dec == 0
+            want_pol = frame % pol_dec == 0
+            if want or want_pol:
+                item = (
+                    frame,
+                    self.controller_kind,
+                    self.version,
+                    out.residual_modes.copy() if want else None,
+                    (out.pol_modes if out.pol_modes is not None else out.residual_modes).copy() if want_pol else None,
+                    (np.array(out.woofer_command), np.array(out.tweeter_command)) if want else None,
+                    ((t1 - t0) / 1e3, (t2 - t_recv) / 1e3, msg.t_ns, time.time_ns()) if want else None,
+                )
+                try:
+                    self._telemetry_q.put_nowait(item)
+                except queue.Full:
+                    self.telemetry_dropped += 1
+            if self.frames_done % 256 == 0:
+                now = time.perf_counter()
+                if now - self._rate_t0 >= 1.0:
+                    self.rate_hz = (self.frames_done - self._rate_f0) / (now - self._rate_t0)
+                    self._rate_t0, self._rate_f0 = now, self.frames_done
+
+    def _freshest(self, first, second):
+        """Behind by several frames: use the newest valid one (garbage must not hide a good frame)."""
+        samples = [first, second]
+        while (more := self.sub_slopes.try_recv()) is not None:
+            samples.append(more)
+        msg = None
+        for sample in samples:  # all decoded: every bad one is counted, the newest good one wins
+            try:
+                m = wire.decode_slopes(sample.payload.to_bytes(), self.n)
+            except wire.WireError as exc:
+                self.reject("slopes", exc)
+                continue
+            if msg is not None:
+                self.frames_skipped += 1
+            msg = m
+        return msg
+
+    def _install(self, frame: int) -> None:
+        """Apply every staged change; ``frame`` is the first one computed with it."""
+        while self._pending:
+            ch = self._pending.popleft()
+            try:
+                ch.apply()
+            except Exception as exc:  # noqa: BLE001 - keep running on the previous state
+                self.log.error("could not install %s: %s", ch.what, exc)
+                ch.frame = -2
+                ch.done.set()
+                continue
+            if ch.what in ("controller", "coefficients", "gain", "leak"):
+                self.controller_kind, self.version = ch.controller, ch.version
+            ch.frame = frame
+            self.swaps.append({"what": ch.what, "frame": frame, "controller": ch.controller, "version": ch.version})
+            self.log.info("installed %s: controller %s, version %d, from frame %d", ch.what, ch.controller, ch.version, frame)
+            ch.done.set()
+
+    # ------------------------------------------------------------------ telemetry thread
+    def _telemetry_loop(self) -> None:
+        q = self._telemetry_q
+        rms = self.grid.rms_from_modes
+        while not self.stop.is_set():
+            try:
+                item = q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            frame, kind, version, res, pol, cmds, timing = item
+            try:
+                if res is not None:
+                    self.pub_tel["residual"].put(
+                        wire.encode_telemetry(
+                            "residual", frame, controller=kind, version=version,
+                            arrays={"modes": res}, rms_nm=float(rms(res)),
+                        )
+                    )
+                if pol is not None:
+                    self.pub_tel["pol"].put(
+                        wire.encode_telemetry(
+                            "pol", frame, controller=kind, version=version, arrays={"modes": pol}, rms_nm=float(rms(pol))
+                        )
+                    )
+                if cmds is not None:
+                    self.pub_tel["commands"].put(
+                        wire.encode_telemetry(
+                            "commands", frame, controller=kind, version=version,
+                            arrays={"woofer": cmds[0], "tweeter": cmds[1]},
+                        )
+                    )
+                if timing is not None:
+                    step_us, loop_us, t_slopes_ns, t_pub_ns = timing
+                    self.pub_tel["timing"].put(
+                        wire.encode_telemetry(
+                            "timing", frame, controller=kind, version=version,
+                            step_us=step_us, recv_to_publish_us=loop_us,
+                            t_slopes_ns=t_slopes_ns, t_commands_ns=t_pub_ns,
+                        )
+                    )
+                    self.pub_tel["state"].put(
+                        wire.encode_telemetry(
+                            "state", frame, controller=kind, version=version,
+                            loop_closed=bool(getattr(self.loop, "loop_closed", True)),
+                            gain=self.integrator.gain, leak=self.integrator.leak,
+                            telemetry_dropped=self.telemetry_dropped, frames_lost=self.frames_lost,
+                            rejected_total=sum(self.rejects.values()),
+                        )
+                    )
+            except Exception as exc:  # noqa: BLE001 - telemetry must never take the loop down
+                self.log.warning("telemetry publish failed: %s", exc)
+
+    # ------------------------------------------------------------------ control thread
+    def _stage(self, ch: _Change) -> _Change:
+        self._pending.append(ch)
+        if not ch.done.wait(_INSTALL_TIMEOUT_S):
+            ch.frame = -1
+        return ch
+
+    def _reply(self, request: str, ch: _Change | None = None, *, applied: bool = True, reason: str = "") -> bytes:
+        if ch is not None and ch.frame < 0:
+            applied = False
+            reason = reason or "not installed (loop busy or install failed); previous state kept"
+        return wire.encode_reply(
+            wire.ControlReply(
+                request=request,
+                applied=applied,
+                reason=reason,
+                frame=ch.frame if ch is not None else -1,
+                controller=ch.controller if ch is not None and applied else self.controller_kind,
+                version=ch.version if ch is not None and applied else self.version,
+            )
+        )
+
+    def _rejected(self, request: str, exc: Exception) -> bytes:
+        self.reject(request, exc)
+        return self._reply(request, applied=False, reason=str(exc))
+
+    def _make_control_handler(self, name: str):
+        def handler(query) -> bytes:
+            try:
+                req = wire.decode_request(query.payload, name)
+            except wire.WireError as exc:
+                return self._rejected(name, exc)
+            try:
+                return self._handle(name, req)
+            except (ValueError, wire.WireError) as exc:
+                return self._rejected(name, wire.WireError("invalid", str(exc)))
+
+        return handler
+
+    def _integrator_change(self, what: str, icfg: IntegratorConfig) -> _Change:
+        cfg = self.cfg.model_copy(
+            update={"controller": self.cfg.controller.model_copy(update={"integrator": icfg})}
+        )
+        ctrl = self.assembly.build_controller(cfg, "integrator")
+
+        def apply() -> None:
+            self.loop.set_controller(ctrl, bumpless=True)
+            self.integrator = icfg
+
+        return _Change(what, apply, "integrator", -1)
+
+    def _handle(self, name: str, req) -> bytes:
+        if name == "loop":
+            closing = req.state == "close"
+            fn = self.loop.close_loop if closing else self.loop.open_loop
+            ch = self._stage(_Change("loop", fn, self.controller_kind, self.version))
+            return self._reply("loop", ch)
+        if name in ("gain", "leak"):
+            values = self.integrator.model_dump()
+            values[name] = req.value
+            try:
+                icfg = IntegratorConfig(**values)
+            except Exception as exc:  # pydantic ValidationError: name the field
+                msg = exc.errors()[0]["msg"] if hasattr(exc, "errors") else str(exc)
+                raise ValueError(f"{name} {req.value}: {msg}") from None
+            if self.controller_kind != "integrator":
+                # remembered for the next swap to the integrator
+                self.integrator = icfg
+                return self._reply(name, applied=True, reason="stored; the integrator is not running, used when swapped in")
+            return self._reply(name, self._stage(self._integrator_change(name, icfg)))
+        # controller selection
+        kind = req.controller
+        if kind == "integrator":
+            return self._reply("controller", self._stage(self._integrator_change("controller", self.integrator)))
+        cs = self.latest.get(kind)
+        ctrl = self.assembly.build_controller(self.cfg, kind, coefficients=cs)
+        version = self._version_of(ctrl)
+        return self._reply(
+            "controller", self._stage(_Change("controller", lambda: self.loop.set_controller(ctrl, bumpless=True), kind, version))
+        )
+
+    def _on_coefficients(self, sample) -> None:
+        try:
+            cs = wire.decode_coefficients(sample.payload, n=self.n, delay_frames=self.delay)
+            if cs.version <= self.wire_version:
+                raise wire.WireError("stale", f"version {cs.version} is not newer than {self.wire_version}")
+            ctrl = self.assembly.build_controller(self.cfg, cs.kind, coefficients=cs)
+        except Exception as exc:  # noqa: BLE001 - anything wrong with the set is a rejection
+            if not isinstance(exc, wire.WireError):
+                exc = wire.WireError("invalid", f"{type(exc).__name__}: {exc}")
+            self.reject("coefficients", exc)
+            self.pub_ack.put(self._reply("coefficients", applied=False, reason=str(exc)))
+            return
+        self.wire_version = int(cs.version)
+        self.latest[cs.kind] = cs
+        ch = self._stage(
+            _Change("coefficients", lambda: self.loop.set_controller(ctrl, bumpless=True), cs.kind, int(cs.version))
+        )
+        self.pub_ack.put(self._reply("coefficients", ch))
+
+
+def serve(cfg: PfcConfig, args) -> int:  # noqa: ARG001 - uniform serve-target signature
+    """Entry point of ``pfc serve fastloop``."""
+    return FastLoopService(cfg).main()

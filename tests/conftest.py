@@ -1,0 +1,167 @@
+"""Fixtures for tests that run the real services as processes over real Zenoh on loopback.
+
+* :func:`free_port` / :func:`write_config` give each test its own endpoints,
+  so tests can run in parallel (pytest-xdist) without hearing each other.
+* :class:`Procs` (fixture ``procs``) starts ``python -m services.cli serve ...``
+  subprocesses and, at teardown, sends SIGTERM, waits, SIGKILLs stragglers by
+  pid and asserts that none is left.
+* ``zclient`` opens a Zenoh peer session on a test config (closed at teardown).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def to_toml(data: dict, prefix: str = "") -> str:
+    """Minimal TOML writer for nested dicts of scalars/lists (enough for test configs)."""
+    lines, tables = [], []
+    for k, v in data.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+    out = "\n".join(lines) + ("\n" if lines else "")
+    for k, v in tables:
+        name = f"{prefix}.{k}" if prefix else k
+        out += f"\n[{name}]\n" + to_toml(v, name)
+    return out
+
+
+def small_config(port: int, loop: str = "test", **overrides) -> dict:
+    """A tiny lockstep system (N=16) on its own port; ``overrides`` replace whole sections' keys."""
+    cfg = {
+        "system": {"grid_size": 16, "pupil_diameter_subap": 16.0, "delay_frames": 2, "frame_rate_hz": 500.0},
+        "bench": {
+            "clock": "lockstep",
+            "atmosphere": {"plate_length_subap": 64, "total_rms_nm": 100.0},
+            "wfs": {"oversampling": 2, "noise_rms_nm": 5.0},
+        },
+        "zenoh": {
+            "loop": loop,
+            "hub_listen": [f"tcp/127.0.0.1:{port}"],
+            "connect": [f"tcp/127.0.0.1:{port}"],
+            "command_timeout_s": 0.5,
+        },
+    }
+    for section, values in overrides.items():
+        cfg.setdefault(section, {}).update(values)
+    return cfg
+
+
+def write_config(path: Path, cfg: dict) -> Path:
+    path.write_text(to_toml(cfg))
+    return path
+
+
+class Procs:
+    """Service subprocesses of one test, all killed by pid at teardown."""
+
+    def __init__(self, tmp_path: Path):
+        self.tmp = tmp_path
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+
+    def start(self, *cli_args: str, name: str | None = None) -> subprocess.Popen:
+        name = name or "_".join(cli_args[:2])
+        log = open(self.tmp / f"{name}.log", "wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        p = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *cli_args],
+            cwd=REPO,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,  # a Ctrl-C in the terminal must not reach them twice
+        )
+        log.close()
+        self.procs.append((name, p))
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text(errors="replace")
+
+    def terminate(self, p: subprocess.Popen, timeout_s: float = 8.0) -> int | None:
+        """SIGTERM, wait, then SIGKILL; returns the exit status of a clean stop (None if killed)."""
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                return p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+                return None
+        return p.returncode
+
+    def stop_all(self) -> dict[str, int | None]:
+        return {name: self.terminate(p) for name, p in self.procs}
+
+
+@pytest.fixture
+def procs(tmp_path):
+    ps = Procs(tmp_path)
+    yield ps
+    codes = ps.stop_all()
+    left = [name for name, p in ps.procs if p.poll() is None]
+    assert not left, f"processes left running: {left}"
+    killed = [name for name, code in codes.items() if code is None]
+    assert not killed, f"processes needed SIGKILL: {killed}; logs in {tmp_path}"
+
+
+@pytest.fixture
+def system_config(tmp_path):
+    """(path, PfcConfig) of a fresh tiny lockstep system on free ports."""
+    from services.config import load_config
+
+    path = write_config(tmp_path / "pfc.toml", small_config(free_port(), loop=f"t{os.getpid()}"))
+    return path, load_config(path)
+
+
+@pytest.fixture
+def zclient(system_config):
+    """A Zenoh peer session (not the hub) on ``system_config``; closed at teardown."""
+    from services import transport
+
+    _, cfg = system_config
+    session = transport.open_session(cfg.zenoh, "pytest", hub=False)
+    yield session
+    session.close()
+
+
+def wait_until(pred, timeout_s: float = 20.0, period_s: float = 0.05, what: str = "condition"):
+    """Poll ``pred()`` until truthy; returns its value or fails the test."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(period_s)
+    pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
