@@ -112,7 +112,10 @@ def fft_screen(
                     fyy, fxx = i * sy, j * sx
                     w = float(von_karman_psd(np.hypot(fyy, fxx), outer_scale_subap))
                     c = (rng.standard_normal() + 1j * rng.standard_normal()) * np.sqrt(w * sx * sy)
-                    low += (c * np.exp(2j * np.pi * (fyy * y + fxx * x))).real
+                    # Separable plane wave: two 1-D exponentials instead of a 2-D one.
+                    ey = c * np.exp(2j * np.pi * fyy * y)
+                    ex = np.exp(2j * np.pi * fxx * x)
+                    low += ey.real * ex.real - ey.imag * ex.imag
         screen = screen + low
     return screen - screen.mean()
 

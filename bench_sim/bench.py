@@ -15,6 +15,11 @@ Calibration, fixed before any controller runs (the paper's section 2.2):
 * the slope noise is chosen so that the FTR-reconstructed noise alone (no
   atmosphere) has RMS ``bench.wfs.noise_rms_nm`` over the pupil.
 
+"WFS-measured" always means: FTR of the configured geometry with tip/tilt
+management (mean slopes -> plane), on the illuminated aperture (slope
+management when it does not fill the grid), RMS over the pupil's
+subaperture-grid points with pupil piston removed.
+
 The per-frame cost is a few strided slices: the atmosphere's open-loop
 slopes are gathered from precomputed slope fields (bilinear in the sub-pixel
 position), and the mirrors' slopes are linear maps computed once per command.
@@ -103,7 +108,10 @@ class Bench:
         self.aperture = pupil_mask(n, sysc.pupil_diameter_subap, sysc.pupil_shape, sysc.central_obstruction)
         self.fine_pupil = fine_pupil_mask(n, os_, sysc.pupil_diameter_subap, sysc.pupil_shape,
                                           sysc.central_obstruction)
-        self.reconstructor = FourierReconstructor(n, sysc.reconstructor, aperture=self.aperture)
+        # Tip/tilt management on: a real WFS sees the global tilt, which a periodic
+        # FTR on a pupil filling the grid cannot represent (it would drop from the
+        # calibrated totals; with L0 = 60 subap it is most of the power).
+        self.reconstructor = FourierReconstructor(n, sysc.reconstructor, aperture=self.aperture, tip_tilt=True)
         self.wfs = ShackHartmann(n, os_, self.aperture)
 
         self.atmosphere = Atmosphere(bc.atmosphere, n, os_, self.wfs.slope_field, self.wfs_measured_rms)
@@ -137,13 +145,15 @@ class Bench:
         return float(masked_rms(self.reconstructor.reconstruct(sx, sy), self.aperture))
 
     def _calibrate_noise(self, noise_rms_nm: float, seed: int) -> float:
+        """Slope noise (nm/subap) whose FTR reconstruction has RMS ``noise_rms_nm`` over the pupil.
+
+        Measured through the same reconstruction as the totals (tip/tilt
+        included, slope management for a finite aperture) on fixed draws, so it
+        is deterministic; the FTR's analytic model (no tilt, periodic) is the
+        starting point and agrees within the tilt's share.
+        """
         if noise_rms_nm == 0:
             return 0.0
-        if self.aperture.all():
-            # Periodic full grid: the FTR noise model is exact.
-            return float(self.reconstructor.slope_noise_for_phase_rms(noise_rms_nm))
-        # Finite aperture with slope management: the model ignores the masking,
-        # so measure the reconstructed noise for unit slope noise (fixed draws).
         rng = np.random.default_rng(np.random.SeedSequence([seed, 0xCA1]))
         unit = ShackHartmann(self.n, self.os, self.aperture, 1.0)
         var = np.mean([self.wfs_measured_rms(*unit.noise(rng)) ** 2 for _ in range(256)])
