@@ -284,25 +284,38 @@ def _sda(A, G, H, max_iter=80, tol=1e-13):
 
     Quadratic convergence; each step doubles the horizon of the Riccati
     recursion, so ``|alpha| -> 1`` costs ``log2`` iterations, not thousands.
+    Converged modes leave the active set (most converge in a few steps; the
+    low-SNR modes with ``|alpha| -> 1`` set the iteration count).
     """
     Ak = np.conj(np.swapaxes(A, -1, -2)).copy()
     Gk = G.astype(complex)
     Hk = H.astype(complex)
-    eye = np.eye(A.shape[-1])
+    out = Hk.copy()
+    active = np.arange(A.shape[0])
+    n = A.shape[-1]
+    eye = np.eye(n)
     for _ in range(max_iter):
-        igh = eye + Gk @ Hk
-        x_a = np.linalg.solve(igh, Ak)
-        x_g = np.linalg.solve(igh, Gk @ np.conj(np.swapaxes(Ak, -1, -2)))
         akh = np.conj(np.swapaxes(Ak, -1, -2))
-        h_new = Hk + akh @ Hk @ x_a
-        g_new = Gk + Ak @ x_g
-        a_new = Ak @ x_a
+        # One batched solve for both right-hand sides of (I + G H)^-1 [A, G A^H].
+        x = np.linalg.solve(eye + Gk @ Hk, np.concatenate([Ak, Gk @ akh], axis=-1))
+        x_a, x_g = x[..., :n], x[..., n:]
+        h_new = Hk + akh @ (Hk @ x_a)
         delta = np.linalg.norm(h_new - Hk, axis=(-2, -1)) / (np.linalg.norm(h_new, axis=(-2, -1)) + 1e-300)
-        Ak, Gk, Hk = a_new, g_new, h_new
-        if np.all(delta < tol):
-            break
-    # P is Hermitian; remove rounding asymmetry.
-    return 0.5 * (Hk + np.conj(np.swapaxes(Hk, -1, -2)))
+        done = ~(delta >= tol)  # NaN counts as done: the residual check reports it
+        if np.any(done):
+            out[active[done]] = h_new[done]
+            keep = ~done
+            active = active[keep]
+            if active.size == 0:
+                break
+            Ak, Gk, x_a, x_g, h_new = Ak[keep], Gk[keep], x_a[keep], x_g[keep], h_new[keep]
+        Gk = Gk + Ak @ x_g
+        Ak = Ak @ x_a
+        Hk = h_new
+    else:
+        out[active] = Hk
+    # The covariance is Hermitian; remove rounding asymmetry.
+    return 0.5 * (out + np.conj(np.swapaxes(out, -1, -2)))
 
 
 def _scalar_dare(alpha, w, g2_over_r):
@@ -372,9 +385,18 @@ def solve_mode_dare(model: ModalModel, *, tol: float = 1e-8) -> DareSolution:
         W_abs[:, 0, 0] = w0
         res = _dare_residual(A, W_abs, g2, r, P_abs)
     else:
-        G = np.zeros((M, L + 1, L + 1))
-        G[:, L, L] = g2
-        P = _sda(A, G, W)
+        # Solve the L-state DARE of a[t] observed through c = g 1^T (R = 1), then lift to the
+        # (L+1)-state P of x = [a[t], phi[t-1]]: P_aa = A S A^H + W, P_a,phi = A S 1,
+        # P_phi,phi = 1^T S 1. The lifted P is checked against the full DARE below.
+        Aa = A[:, :L, :L]
+        G = g2[:, None, None] * np.ones((1, L, L))
+        S = _sda(Aa, G, W[:, :L, :L])
+        s1 = S.sum(axis=-1)
+        P = np.zeros((M, L + 1, L + 1), dtype=complex)
+        P[:, :L, :L] = Aa @ S @ np.conj(np.swapaxes(Aa, -1, -2)) + W[:, :L, :L]
+        P[:, :L, L] = alpha * s1
+        P[:, L, :L] = np.conj(P[:, :L, L])
+        P[:, L, L] = s1.sum(axis=-1).real
         res = _dare_residual(A, W, g2, np.ones(M), P)
         bad = ~(res < tol) | ~np.all(np.isfinite(P), axis=(-2, -1))
         if np.any(bad):

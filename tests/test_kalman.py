@@ -352,3 +352,19 @@ def test_one_frame_delay_residual_variance_is_innovation_variance():
     assert np.all(np.abs(ratio - 1) < 0.1)
     # The innovation is far below the open-loop variance: Q is not trivially the measurement variance.
     assert np.sum(sol.innovation_variance[c]) < 0.5 * np.sum(V[c] + model.noise_variance[c])
+
+
+def test_dare_falls_back_to_scipy_and_raises_when_unconverged(monkeypatch):
+    """A doubling result that fails the residual check is redone per mode; if that fails, DareError."""
+    from pfc_core import kalman
+
+    n = 8
+    V = von_karman_mode_variance(n, 20.0, 100.0)
+    model = frozen_flow_model(n, V, 30.0, [WindLayer((0.3, 0.1), 1.0)])
+    good = solve_mode_dare(model)
+    monkeypatch.setattr(kalman, "_sda", lambda A, G, H: np.zeros_like(H, dtype=complex))
+    fallback = solve_mode_dare(model)
+    np.testing.assert_allclose(fallback.gains, good.gains, rtol=1e-8, atol=1e-12)
+    monkeypatch.setattr(kalman, "_scipy_fallback", lambda A, W, g2, P, res, bad: (P, res))
+    with pytest.raises(kalman.DareError, match="did not converge.*mode k="):
+        solve_mode_dare(model)
