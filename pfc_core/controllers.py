@@ -240,7 +240,7 @@ class PredictiveController(Controller):
         np.multiply(t, self._alphas, out=t)
         np.multiply(self._b, e, out=self._tmp_l)
         np.add(t, self._tmp_l, out=t)
-        np.sum(t, axis=0, out=self._d)
+        np.add.reduce(t, axis=0, out=self._d)
         return self._d
 
     def reset(self) -> None:
