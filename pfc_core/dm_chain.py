@@ -26,6 +26,12 @@ removes it faster through the controller, which sees it in the residual).
 ``c = (1 - z^-1) / (1 - lambda z^-1) x``, which bleeds the DC and low temporal
 frequencies when ``lambda < 1`` (ALGORITHMS.md trap 9). It exists to show that
 effect in tests; do not use it in a loop.
+
+Tip/tilt: a periodic tweeter (and a periodic FTR on a pupil that fills the
+grid) cannot make or see a global tilt, so a tilt command goes to the woofer
+only: :meth:`DmChain.step` takes optional plane slopes ``(tx, ty)`` nm/subap and
+adds the woofer fit of the plane ``tx (x - (N-1)/2) + ty (y - (N-1)/2)`` (the
+FTR's ``tip_tilt_plane`` convention) to the woofer share, outside the split.
 """
 
 from __future__ import annotations
@@ -166,6 +172,11 @@ class DmChain:
         self.woofer_share = np.zeros(woofer.n_actuators)
         self.tweeter_share = np.zeros((n, n))
         self._woofer_surface = np.zeros((n, n))
+        c = np.arange(n) - (n - 1) / 2.0
+        planes = (np.broadcast_to(c[None, :], (n, n)), np.broadcast_to(c[:, None], (n, n)))
+        #: (2, n_act): woofer commands (nm) that fit a unit x / y plane (1 nm/subap) over the pupil.
+        self.tilt_commands = np.stack([woofer.fit(np.ascontiguousarray(p)) for p in planes])
+        self._tilt_tmp = np.zeros(woofer.n_actuators)
 
     # ---------------------------------------------------------------- properties
     @property
@@ -216,8 +227,15 @@ class DmChain:
         np.subtract(d, self._woofer_surface, out=self.tweeter_share)
         return self.woofer_share, self.tweeter_share
 
-    def step(self, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, position: np.ndarray, tip_tilt=None) -> tuple[np.ndarray, np.ndarray]:
         """One frame: split ``position`` (N, N) nm and integrate each share.
+
+        Parameters
+        ----------
+        position : (N, N) float
+            The controller's position command, nm.
+        tip_tilt : (2,) float, optional
+            Plane slopes ``(tx, ty)`` in nm/subap for the woofer only (see the module notes).
 
         Returns
         -------
@@ -226,6 +244,12 @@ class DmChain:
             The chain's buffers (overwritten next frame).
         """
         w, t = self.split(position)
+        if tip_tilt is not None:
+            tc = self.tilt_commands
+            np.multiply(tc[0], tip_tilt[0], out=self._tilt_tmp)
+            w += self._tilt_tmp
+            np.multiply(tc[1], tip_tilt[1], out=self._tilt_tmp)
+            w += self._tilt_tmp
         return self._woofer.step(w), self._tweeter.step(t)
 
     def reset(self) -> None:

@@ -18,6 +18,18 @@ keeps adding them back and equals the residual from the ``D``-th open frame on.
 :meth:`FastLoop.close_loop` resets the controller and closes the loop from flat
 mirrors.
 
+Tip/tilt: when the reconstructor manages tip/tilt (``reconstructor.tip_tilt``)
+its modes exclude the global tilt, which a periodic FTR and tweeter cannot
+represent on a pupil that fills the grid. The loop then closes a separate
+leaky integrator on the removed mean slopes (``tip_tilt_gain``,
+``tip_tilt_leak``), whatever the main controller, and sends the plane to the
+woofer (:meth:`pfc_core.dm_chain.DmChain.step`). It runs while the loop is
+closed and is flattened with the DMs. The woofer's tilt surface is not a pure
+plane (pinned edges); what the FTR sees of it per unit command is precomputed
+(Fried slopes of the woofer surface on the corners, through the loop's own FTR)
+and added to the POL with the delayed tilt commands, so the POL stays the
+measured open-loop phase.
+
 Buffers: every array in a :class:`LoopOutput` is a buffer owned by the loop
 (or its chain / controller) and overwritten by the next step; the
 :class:`LoopOutput` object itself is reused. Copy what you keep. ``step``
@@ -97,6 +109,10 @@ class LoopOutput:
         ``d[n]``, the controller's position command (zeros in open loop).
     position : (N, N) float
         ``irfft2(d[n])``, nm: what the two mirrors together make when nothing clips.
+    tip_tilt_residual : (2,) float
+        Removed mean slopes ``(tx, ty)`` nm/subap (zeros without tip/tilt management).
+    tip_tilt_command : (2,) float
+        Plane slopes sent to the woofer, nm/subap.
     timings_ns : (5,) int64
         Durations of the stages :data:`TIMING_STAGES` in ns.
     """
@@ -110,6 +126,8 @@ class LoopOutput:
         "pol_modes",
         "command_modes",
         "position",
+        "tip_tilt_residual",
+        "tip_tilt_command",
         "timings_ns",
     )
 
@@ -134,6 +152,9 @@ class FastLoop:
         ``D`` (1..3): a command computed at frame ``n`` acts from frame ``n + D``.
     measurement_gain : float or (N, N//2+1) array, optional
         ``g`` per mode in the POL (default 1).
+    tip_tilt_gain, tip_tilt_leak : float
+        Leaky integrator on the managed tip/tilt (used only when
+        ``reconstructor.tip_tilt`` is true).
 
     Attributes
     ----------
@@ -146,7 +167,17 @@ class FastLoop:
         ``woofer_clips`` / ``tweeter_clips`` (actuator-frames).
     """
 
-    def __init__(self, reconstructor, controller, dm_chain: DmChain, delay_frames: int, measurement_gain=None) -> None:
+    def __init__(
+        self,
+        reconstructor,
+        controller,
+        dm_chain: DmChain,
+        delay_frames: int,
+        measurement_gain=None,
+        *,
+        tip_tilt_gain: float = 0.25,
+        tip_tilt_leak: float = 0.99,
+    ) -> None:
         n = int(getattr(reconstructor, "n", -1))
         try:
             grid = FourierGrid(n)
@@ -177,6 +208,16 @@ class FastLoop:
             self._gain = None if np.all(g == 1.0) else g
         self._check_controller(controller)
         self.controller = controller
+        self.tip_tilt = bool(getattr(reconstructor, "tip_tilt", False))
+        if not (np.isfinite(tip_tilt_gain) and tip_tilt_gain >= 0):
+            raise LoopError(f"tip_tilt_gain must be finite and >= 0, got {tip_tilt_gain!r}")
+        if not (np.isfinite(tip_tilt_leak) and 0 < tip_tilt_leak <= 1):
+            raise LoopError(f"tip_tilt_leak must be in (0, 1], got {tip_tilt_leak!r}")
+        self.tip_tilt_gain = float(tip_tilt_gain)
+        self.tip_tilt_leak = float(tip_tilt_leak)
+        self._tt_res = np.zeros(2)
+        self._tt_cmd = np.zeros(2)
+        self._tt_ring = np.zeros((self.delay_frames, 2))
 
         self._ring = np.zeros((self.delay_frames, *half), dtype=complex)  # d[n-D] .. d[n-1]
         self._head = 0  # slot of d[n-D], overwritten by d[n]
@@ -187,6 +228,10 @@ class FastLoop:
         self._position = np.zeros((n, n))
         self._inverse = _make_inverse(n)
         self._t = np.zeros(len(TIMING_STAGES), dtype=np.int64)
+        self._w_ring = np.zeros((self.delay_frames, dm_chain.woofer.n_actuators))
+        self._woofer_pol, self._tilt_pol = self._woofer_pol_terms(reconstructor, dm_chain)
+        self._pol_w = np.zeros(self._woofer_pol.shape[0])
+        self._pol_w_c = self._pol_w.view(complex).reshape(half)
 
         out = LoopOutput()
         out.frame = -1
@@ -197,6 +242,8 @@ class FastLoop:
         out.pol_modes = self._pol
         out.command_modes = self._zero_modes
         out.position = self._position
+        out.tip_tilt_residual = self._tt_res
+        out.tip_tilt_command = self._tt_cmd
         out.timings_ns = self._t
         self._out = out
 
@@ -215,6 +262,39 @@ class FastLoop:
         cd = getattr(controller, "delay_frames", self.delay_frames)
         if cd != self.delay_frames:
             raise LoopError(f"controller was designed for delay {cd} frames, the loop has {self.delay_frames}")
+
+    def _woofer_pol_terms(self, reconstructor, dm_chain) -> tuple[np.ndarray, np.ndarray]:
+        """POL corrections for the woofer, per unit actuator command and per unit tilt command.
+
+        The POL adds ``g d`` for the commands in flight, which assumes the mirrors
+        make ``d`` on the periodic grid. The woofer is not periodic (its surface at
+        corner N differs from corner 0) and the WFS sees it through its own
+        slopes, so per actuator ``a`` the FTR really measures ``M_a`` (Fried slopes
+        of the woofer surface on corners 0..N, through this FTR) where ``g d``
+        counted ``g FFT(IF_a)``. Returns ``C = M - g FFT(IF)`` as a real
+        ``(2 * half_size, n_act)`` matrix (real and imaginary parts interleaved,
+        for one real mat-vec per frame) and ``E = g FFT(IF tilt_commands)``
+        ``(2, N, N//2+1)``, the part of the woofer's tilt surface that ``g d``
+        did not count.
+        """
+        n = dm_chain.n
+        woofer = dm_chain.woofer
+        corners = np.arange(n + 1, dtype=float)
+        yy, xx = np.meshgrid(corners, corners, indexing="ij")
+        ifs = woofer.influence(yy, xx)  # (n_act, N+1, N+1)
+        dx = ifs[:, :, 1:] - ifs[:, :, :-1]
+        dy = ifs[:, 1:, :] - ifs[:, :-1, :]
+        sx = 0.5 * (dx[:, :-1, :] + dx[:, 1:, :])
+        sy = 0.5 * (dy[:, :, :-1] + dy[:, :, 1:])
+        g = 1.0 if self._gain is None else self._gain
+        fif = np.fft.rfft2(woofer.influence_on_grid)
+        meas = np.stack([reconstructor.reconstruct_modes(sx[a], sy[a]).copy() for a in range(woofer.n_actuators)])
+        seen = np.asarray(reconstructor.controlled, dtype=bool)  # the POL is 0 where the FTR sees nothing
+        fif = np.where(seen, fif, 0.0)
+        c = meas - g * fif  # (n_act, N, N//2+1)
+        c_ri = np.ascontiguousarray(c.reshape(woofer.n_actuators, -1).view(np.float64).T)
+        e = g * np.tensordot(dm_chain.tilt_commands, fif, axes=1)
+        return c_ri, e
 
     @property
     def last_command_modes(self) -> np.ndarray:
@@ -241,6 +321,8 @@ class FastLoop:
         t0 = clock()
         r = self.reconstructor.reconstruct_modes(sx, sy)
         np.copyto(self._residual, r)
+        if self.tip_tilt:
+            self._tt_res[:] = self.reconstructor.last_tip_tilt
         t1 = clock()
 
         ring = self._ring
@@ -250,6 +332,14 @@ class FastLoop:
         else:
             np.multiply(oldest, self._gain, out=self._pol_tmp)
             np.add(self._residual, self._pol_tmp, out=self._pol)
+        np.matmul(self._woofer_pol, self._w_ring[self._head], out=self._pol_w)
+        self._pol += self._pol_w_c
+        if self.tip_tilt:
+            tt_old = self._tt_ring[self._head]
+            if tt_old[0] != 0.0 or tt_old[1] != 0.0:
+                for i in range(2):
+                    np.multiply(self._tilt_pol[i], tt_old[i], out=self._pol_tmp)
+                    self._pol += self._pol_tmp
 
         out = self._out
         if self.loop_closed:
@@ -258,12 +348,22 @@ class FastLoop:
             t2 = clock()
             self._inverse(oldest, self._position)
             t3 = clock()
-            self.dm_chain.step(self._position)
+            if self.tip_tilt:
+                tt = self._tt_cmd
+                tt *= self.tip_tilt_leak
+                tt += self.tip_tilt_gain * self._tt_res
+                self._tt_ring[self._head] = tt
+                self.dm_chain.step(self._position, tt)
+            else:
+                self.dm_chain.step(self._position)
+            self._w_ring[self._head] = self.dm_chain.woofer_command
             t4 = clock()
             out.command_modes = oldest
             self._counters["closed_frames"] += 1
         else:
             oldest.fill(0.0)
+            self._tt_ring[self._head] = 0.0
+            self._w_ring[self._head] = 0.0
             t2 = t3 = t4 = clock()
             out.command_modes = self._zero_modes
             self._counters["open_frames"] += 1
@@ -303,12 +403,14 @@ class FastLoop:
         self.loop_closed = False
         self.dm_chain.reset()
         self._position.fill(0.0)
+        self._tt_cmd.fill(0.0)
 
     def close_loop(self) -> None:
         """Close the loop from flat mirrors with a reset controller."""
         if not self.loop_closed:
             self.controller.reset()
             self.dm_chain.reset()
+            self._tt_cmd.fill(0.0)
             self.loop_closed = True
 
     def reset(self) -> None:
@@ -316,8 +418,12 @@ class FastLoop:
         self.controller.reset()
         self.dm_chain.reset()
         self._ring.fill(0.0)
+        self._tt_ring.fill(0.0)
+        self._w_ring.fill(0.0)
         self._head = 0
         self._residual.fill(0.0)
         self._pol.fill(0.0)
         self._position.fill(0.0)
+        self._tt_cmd.fill(0.0)
+        self._tt_res.fill(0.0)
         self.loop_closed = True

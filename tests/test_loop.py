@@ -7,32 +7,42 @@ from pfc_core.controllers import LeakyIntegrator
 from pfc_core.dm import WooferModel
 from pfc_core.dm_chain import DmChain
 from pfc_core.fourier import FourierGrid
-from pfc_core.ftr import FourierReconstructor
+from pfc_core.ftr import FourierReconstructor, forward_slopes
 from pfc_core.loop import TIMING_STAGES, FastLoop, LoopError
 
 N = 16
 
 
 class Plant:
-    """Noise-free bench: r[n] = phi[n] - S[n], S[n] = mirrors(commands of frame n - D).
+    """Noise-free Shack-Hartmann bench on the phase grid, with the timing of docs/ARCHITECTURE.md.
 
-    Slopes come from the reconstructor's own forward model, so the FTR sees
-    every controlled mode with gain 1.
+    Slopes of frame n: Fried slopes of ``phi[n] - S[n]``, with ``S[n]`` the
+    mirrors made by the commands of frame ``n - D``: the tweeter periodic (its
+    pixels are Fried-exact), the woofer a real, non-periodic surface sampled on
+    corners 0..N (corner N is not corner 0 for it).
     """
 
-    def __init__(self, ftr, woofer, delay):
-        self.ftr = ftr
+    def __init__(self, woofer, delay):
         self.woofer = woofer
-        self.queue = [np.zeros((N, N)) for _ in range(delay)]  # surfaces of frames n .. n+D-1
+        self.queue = [(np.zeros(woofer.n_actuators), np.zeros((N, N))) for _ in range(delay)]
+        c = np.arange(N + 1, dtype=float)
+        self._yy, self._xx = np.meshgrid(c, c, indexing="ij")
+
+    def woofer_slopes(self, w):
+        s = self.woofer.surface(w, self._yy, self._xx)
+        dx = s[:, 1:] - s[:, :-1]
+        dy = s[1:, :] - s[:-1, :]
+        return 0.5 * (dx[:-1] + dx[1:]), 0.5 * (dy[:, :-1] + dy[:, 1:])
 
     def slopes(self, phase):
-        residual = phase - self.queue[0]
-        return self.ftr.slopes(residual), residual
+        w, t = self.queue[0]
+        px, py = forward_slopes(phase - t, "fried")
+        wx, wy = self.woofer_slopes(w)
+        return px - wx, py - wy
 
     def apply(self, woofer_cmd, tweeter_cmd):
-        surface = self.woofer.surface_on_grid(woofer_cmd) + tweeter_cmd
         self.queue.pop(0)
-        self.queue.append(surface)
+        self.queue.append((woofer_cmd.copy(), tweeter_cmd.copy()))
 
 
 def smooth_phase(seed, rms=100.0):
@@ -53,25 +63,26 @@ def shifted(phase, shift_x):
 
 
 def make_loop(delay=2, gain=0.4, leak=1.0, **chain_kw):
-    ftr = FourierReconstructor(N)
+    ftr = FourierReconstructor(N, "fried")  # exact inverse of the plant's Fried slopes: measurement gain 1
     woofer = WooferModel(N)
     chain_args = dict(woofer_leak=0.99, tweeter_leak=0.995, woofer_stroke_nm=1e6, tweeter_stroke_nm=1e6)
     chain_args.update(chain_kw)
     chain = DmChain(woofer, **chain_args)
     ctrl = LeakyIntegrator(N, gain, leak, delay, controlled=ftr.controlled)
-    return FastLoop(ftr, ctrl, chain, delay), Plant(ftr, woofer, delay)
+    return FastLoop(ftr, ctrl, chain, delay), Plant(woofer, delay)
 
 
-def run(loop, plant, phases):
-    """Step loop + plant over a sequence of phases; returns residual RMS, POL errors, command copies."""
+def run(loop, plant, phases, gain=1.0):
+    """Step loop + plant over phases; returns measured residual RMS, relative POL errors, positions."""
     res_rms, pol_err, cmds = [], [], []
+    grid = loop.grid
     ctrl_mask = loop.reconstructor.controlled
     for phase in phases:
-        (sx, sy), residual = plant.slopes(phase)
+        sx, sy = plant.slopes(phase)
         out = loop.step(sx, sy)
         plant.apply(out.woofer_command, out.tweeter_command)
-        res_rms.append(residual.std())
-        true_modes = np.where(ctrl_mask, np.fft.rfft2(phase), 0)
+        res_rms.append(float(grid.rms_from_modes(out.residual_modes)))
+        true_modes = np.where(ctrl_mask, gain * np.fft.rfft2(phase), 0)
         pol_err.append(np.abs(out.pol_modes - true_modes).max() / np.abs(true_modes).max())
         cmds.append(out.position.copy())
     return np.array(res_rms), np.array(pol_err), np.array(cmds)
@@ -84,7 +95,7 @@ def test_integrator_converges_on_a_static_phase(delay):
     rms, pol_err, cmds = run(loop, plant, [phase] * 150)
     assert rms[0] == pytest.approx(phase.std())
     assert rms[-1] < 1e-6 * rms[0]
-    np.testing.assert_allclose(cmds[-1], phase, atol=1e-4)  # the mirrors make the phase
+    np.testing.assert_allclose(cmds[-1], cmds[-2], atol=1e-6 * np.abs(phase).max())  # settled
     assert pol_err.max() < 1e-10  # POL equals the true phase at every frame
 
 
@@ -98,23 +109,23 @@ def test_pol_equals_true_phase_under_frozen_flow_and_leaks():
     assert rms[-20:].mean() < 0.5 * base.std()
 
 
-def test_pol_with_measurement_gain_weights_the_delayed_command():
-    ftr = FourierReconstructor(N)
+def test_pol_with_mod_hud_on_fried_slopes_is_the_measured_phase():
+    """mod-hud FTR on a Fried sensor: with g = its transfer, POL = T FFT(phi) exactly, closed loop."""
+    ftr = FourierReconstructor(N, "mod-hud")
+    gain = ftr.transfer("fried").real
     woofer = WooferModel(N)
     chain = DmChain(woofer, 0.99, 0.995, 1e6, 1e6)
-    ctrl = LeakyIntegrator(N, 0.3, 1.0, 2, controlled=ftr.controlled)
-    g = np.full(FourierGrid(N).half_shape, 0.5)
-    loop = FastLoop(ftr, ctrl, chain, 2, measurement_gain=g)
-    plant = Plant(ftr, woofer, 2)
-    phase = smooth_phase(3)
-    cmd_hist = []
-    for n in range(6):
-        (sx, sy), _ = plant.slopes(phase)
-        out = loop.step(sx, sy)
-        if n >= 2:
-            np.testing.assert_allclose(out.pol_modes, out.residual_modes + 0.5 * cmd_hist[n - 2], atol=1e-9)
-        cmd_hist.append(out.command_modes.copy())
-        plant.apply(out.woofer_command, out.tweeter_command)
+    ctrl = LeakyIntegrator(N, 0.3, 0.99, 2, controlled=ftr.controlled)
+    loop = FastLoop(ftr, ctrl, chain, 2, measurement_gain=gain)
+    base = smooth_phase(3)
+    rms, pol_err, _ = run(loop, Plant(woofer, 2), [shifted(base, 0.2 * n) for n in range(80)], gain=gain)
+    assert pol_err.max() < 1e-10
+    assert rms[-10:].mean() < 0.5 * rms[0]
+    # with g = 1 the POL would be wrong wherever T < 1
+    loop1 = FastLoop(ftr, LeakyIntegrator(N, 0.3, 0.99, 2, controlled=ftr.controlled),
+                     DmChain(woofer, 0.99, 0.995, 1e6, 1e6), 2)
+    _, pol_err1, _ = run(loop1, Plant(woofer, 2), [shifted(base, 0.2 * n) for n in range(80)], gain=gain)
+    assert pol_err1[10:].max() > 1e-3
 
 
 def test_bumpless_controller_swap_keeps_the_command_continuous():
@@ -147,7 +158,7 @@ def test_open_and_close_loop():
     assert not loop.loop_closed
     ctrl_mask = loop.reconstructor.controlled
     for n in range(5):
-        (sx, sy), residual = plant.slopes(phase)
+        sx, sy = plant.slopes(phase)
         out = loop.step(sx, sy)
         assert not out.loop_closed
         assert not out.woofer_command.any() and not out.tweeter_command.any()  # flat
@@ -157,7 +168,7 @@ def test_open_and_close_loop():
         np.testing.assert_allclose(out.pol_modes, true_modes, atol=1e-9)  # POL still right while in flight
         if n >= 2:  # the last closed-loop commands have landed: residual == phase
             np.testing.assert_allclose(out.pol_modes, out.residual_modes, atol=1e-9)
-            np.testing.assert_allclose(residual, phase, atol=1e-9)
+            np.testing.assert_allclose(out.residual_modes, true_modes, atol=1e-9)
     np.testing.assert_array_equal(loop.controller.state()["command"], state_before)  # not stepped
     loop.close_loop()
     assert loop.loop_closed
@@ -170,7 +181,7 @@ def test_open_and_close_loop():
 def test_outputs_are_reused_buffers_and_timings_filled():
     loop, plant = make_loop()
     phase = smooth_phase(6)
-    (sx, sy), _ = plant.slopes(phase)
+    sx, sy = plant.slopes(phase)
     o1 = loop.step(sx, sy)
     buffers = (o1.woofer_command, o1.tweeter_command, o1.residual_modes, o1.pol_modes, o1.position)
     o2 = loop.step(sx, sy)
@@ -185,7 +196,7 @@ def test_outputs_are_reused_buffers_and_timings_filled():
 def test_bad_slopes_raise_before_any_state_change():
     loop, plant = make_loop()
     phase = smooth_phase(7)
-    (sx, sy), _ = plant.slopes(phase)
+    sx, sy = plant.slopes(phase)
     loop.step(sx, sy)
     before = loop.last_command_modes.copy()
     sx_bad = sx.copy()

@@ -1,0 +1,270 @@
+"""Configuration -> fast-loop objects, shared by the offline runner and the fast-loop service.
+
+Everything numerical is built here from one :class:`services.config.PfcConfig`
+so that the offline experiment and the real-time service run the same loop:
+
+* :func:`build_reconstructor` — the FTR for the pupil of ``system`` (tip/tilt
+  managed, as the bench's calibration FTR, so the loop can close a tilt loop on
+  the woofer).
+* :func:`build_woofer`, :func:`build_dm_chain` — mirrors of ``bench.dm``.
+* :func:`build_controller` — ``"integrator" | "dc-lqg" | "pfc"``.
+* :func:`known_wind_coefficients` — the paper's PFC for an a-priori wind.
+* :func:`build_fast_loop` — all of the above in a :class:`pfc_core.loop.FastLoop`.
+
+Model used for the Kalman designs (the plant the loop really has, trap 11):
+open-loop variance per mode from the von Kármán prior scaled to
+``bench.atmosphere.total_rms_nm``; noise per mode from the FTR noise model
+``N^2 s^2 / |G|^2`` with the slope noise ``s`` that gives
+``bench.wfs.noise_rms_nm`` of phase noise; measurement gain = the FTR's
+transfer on Fried (Shack-Hartmann) slopes.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from pfc_core.aperture import pupil_mask
+from pfc_core.coefficients import CoefficientSet, WindLayer
+from pfc_core.controllers import Controller, LeakyIntegrator, PredictiveController
+from pfc_core.dm import WooferModel
+from pfc_core.dm_chain import DmChain
+from pfc_core.ftr import FourierReconstructor
+from pfc_core.kalman import design_dc_lqg, design_pfc, frozen_flow_model
+from pfc_core.loop import FastLoop
+from pfc_core.priors import von_karman_mode_variance
+from services.config import PfcConfig
+
+__all__ = [
+    "AssemblyError",
+    "CONTROLLER_KINDS",
+    "build_aperture",
+    "build_reconstructor",
+    "build_woofer",
+    "build_dm_chain",
+    "measurement_gain",
+    "mode_priors",
+    "build_controller",
+    "known_wind_coefficients",
+    "build_fast_loop",
+]
+
+CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc")
+
+# Relative floor on the noise variance per mode: keeps the DARE well posed
+# when the configured WFS noise is 0 (a noiseless bench).
+_NOISE_FLOOR = 1e-9
+
+
+class AssemblyError(ValueError):
+    """A configuration or argument that cannot be turned into a loop."""
+
+
+def _check_cfg(cfg) -> PfcConfig:
+    if not isinstance(cfg, PfcConfig):
+        raise AssemblyError(f"expected a services.config.PfcConfig, got {type(cfg).__name__}")
+    return cfg
+
+
+def build_aperture(cfg: PfcConfig) -> np.ndarray:
+    """Illuminated subapertures (N, N) bool of ``cfg.system`` (the bench's pupil)."""
+    s = _check_cfg(cfg).system
+    return pupil_mask(s.grid_size, s.pupil_diameter_subap, s.pupil_shape, s.central_obstruction)
+
+
+def build_reconstructor(cfg: PfcConfig) -> FourierReconstructor:
+    """The loop's FTR: ``system.reconstructor`` geometry, the pupil, slope management when needed, tip/tilt managed."""
+    s = _check_cfg(cfg).system
+    return FourierReconstructor(s.grid_size, s.reconstructor, aperture=build_aperture(cfg), tip_tilt=True)
+
+
+def build_woofer(cfg: PfcConfig) -> WooferModel:
+    """Woofer geometry of ``bench.dm.woofer`` over the pupil of ``system``."""
+    s = _check_cfg(cfg).system
+    w = cfg.bench.dm.woofer
+    return WooferModel(
+        s.grid_size,
+        w.actuators_across,
+        s.pupil_diameter_subap,
+        w.modes_kept,
+        pupil_shape=s.pupil_shape,
+        obstruction=s.central_obstruction,
+    )
+
+
+def build_dm_chain(cfg: PfcConfig, woofer: WooferModel | None = None) -> DmChain:
+    """Leak-matched differentiators + per-DM integrators with the configured leaks and strokes."""
+    dm = _check_cfg(cfg).bench.dm
+    return DmChain(
+        build_woofer(cfg) if woofer is None else woofer,
+        woofer_leak=dm.woofer.leak,
+        tweeter_leak=dm.tweeter.leak,
+        woofer_stroke_nm=dm.woofer.stroke_nm,
+        tweeter_stroke_nm=dm.tweeter.stroke_nm,
+    )
+
+
+def measurement_gain(reconstructor: FourierReconstructor) -> np.ndarray:
+    """Real per-mode response of the FTR to the true phase seen by Fried (Shack-Hartmann) slopes.
+
+    Exactly real and in [0, 1] for mod-hud and Fried; for a Hudgin FTR on
+    Fried slopes the response is complex and its real part is used.
+    """
+    return np.ascontiguousarray(reconstructor.transfer("fried").real)
+
+
+def mode_priors(cfg: PfcConfig, reconstructor: FourierReconstructor | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(open_loop_variance, noise_variance)`` per half-plane mode, nm^2 (unnormalised FFT).
+
+    Von Kármán with the bench's outer scale scaled to ``total_rms_nm``; the
+    noise from the FTR model for the slope noise that gives ``noise_rms_nm``
+    of reconstructed phase noise (floored at 1e-9 of the mean prior).
+    """
+    cfg = _check_cfg(cfg)
+    ftr = build_reconstructor(cfg) if reconstructor is None else reconstructor
+    atm = cfg.bench.atmosphere
+    v = von_karman_mode_variance(cfg.system.grid_size, atm.outer_scale_subap, atm.total_rms_nm)
+    slope_noise = ftr.slope_noise_for_phase_rms(cfg.bench.wfs.noise_rms_nm)
+    noise = ftr.noise_variance_per_mode(slope_noise)
+    floor = _NOISE_FLOOR * max(float(np.mean(v)), 1.0)
+    return v, np.maximum(noise, floor)
+
+
+def _layers(cfg: PfcConfig, layers) -> tuple[WindLayer, ...]:
+    lqg = cfg.controller.lqg
+    if layers is None:
+        src = lqg.known_wind or cfg.bench.atmosphere.layers
+        layers = [(tuple(l.velocity_subap_per_frame), l.power_fraction) for l in src]
+    out = []
+    for lay in layers:
+        if isinstance(lay, WindLayer):
+            out.append(lay)
+            continue
+        if isinstance(lay, dict):
+            vel, frac = lay["velocity_subap_per_frame"], lay.get("power_fraction", 1.0)
+        elif hasattr(lay, "velocity_subap_per_frame"):
+            vel, frac = lay.velocity_subap_per_frame, getattr(lay, "power_fraction", 1.0)
+        else:
+            vel, frac = lay
+        out.append(WindLayer(tuple(float(c) for c in vel), float(frac), lqg.layer_alpha_magnitude))
+    if not out:
+        raise AssemblyError("no wind layer: set controller.lqg.known_wind or bench.atmosphere.layers")
+    return tuple(out)
+
+
+def known_wind_coefficients(
+    cfg: PfcConfig,
+    layers: Sequence | None = None,
+    delay_frames: int | None = None,
+    *,
+    version: int = 0,
+) -> CoefficientSet:
+    """PFC coefficients for an a-priori wind (the paper's known-wind filter).
+
+    Parameters
+    ----------
+    cfg : PfcConfig
+    layers : sequence, optional
+        :class:`WindLayer`, ``(velocity, power_fraction)`` pairs, dicts or
+        config ``LayerConfig``; default ``controller.lqg.known_wind`` or else
+        ``bench.atmosphere.layers``. ``|alpha|`` of config layers is
+        ``controller.lqg.layer_alpha_magnitude``.
+    delay_frames : int, optional
+        Default ``system.delay_frames``.
+    version : int
+        Version stamped on the set.
+
+    Returns
+    -------
+    CoefficientSet
+        Validated (shapes, |alpha| < 1, closed-loop stability for the delay).
+    """
+    cfg = _check_cfg(cfg)
+    ftr = build_reconstructor(cfg)
+    v, noise = mode_priors(cfg, ftr)
+    lqg = cfg.controller.lqg
+    wind = _layers(cfg, layers)
+    model = frozen_flow_model(
+        cfg.system.grid_size,
+        v,
+        noise,
+        wind,
+        static_fraction=lqg.static_power_fraction,
+        static_alpha=lqg.static_alpha,
+        controlled=ftr.controlled,
+        measurement_gain=measurement_gain(ftr),
+    )
+    delay = cfg.system.delay_frames if delay_frames is None else int(delay_frames)
+    speeds = ", ".join(f"({w.velocity_subap_per_frame[0]:g}, {w.velocity_subap_per_frame[1]:g})" for w in wind)
+    return design_pfc(model, delay, version=version, source=f"known wind {speeds} subap/frame")
+
+
+def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | None = None) -> Controller:
+    """A controller of ``kind`` for the configured loop.
+
+    ``"integrator"``: ``controller.integrator`` gain and leak on the FTR's
+    controlled modes. ``"dc-lqg"``: the given coefficients, else designed from
+    the priors (static layer, ``controller.lqg.static_alpha``). ``"pfc"``: the
+    given coefficients, else :func:`known_wind_coefficients`.
+    """
+    cfg = _check_cfg(cfg)
+    if kind not in CONTROLLER_KINDS:
+        raise AssemblyError(f"unknown controller kind {kind!r}; expected one of {CONTROLLER_KINDS}")
+    n, delay = cfg.system.grid_size, cfg.system.delay_frames
+    if kind == "integrator":
+        if coefficients is not None:
+            raise AssemblyError("the integrator takes no coefficient set")
+        ftr = build_reconstructor(cfg)
+        ic = cfg.controller.integrator
+        return LeakyIntegrator(n, ic.gain, ic.leak, delay, controlled=ftr.controlled, measurement_gain=measurement_gain(ftr))
+    if coefficients is None:
+        if kind == "pfc":
+            coefficients = known_wind_coefficients(cfg)
+        else:
+            ftr = build_reconstructor(cfg)
+            v, noise = mode_priors(cfg, ftr)
+            coefficients = design_dc_lqg(
+                n, v, noise, cfg.controller.lqg.static_alpha, delay,
+                controlled=ftr.controlled, measurement_gain=measurement_gain(ftr), source="priors (dc-lqg)",
+            )
+    if not isinstance(coefficients, CoefficientSet):
+        raise AssemblyError(f"coefficients must be a CoefficientSet, got {type(coefficients).__name__}")
+    if coefficients.kind != kind:
+        raise AssemblyError(f"coefficient set is of kind {coefficients.kind!r}, not {kind!r}")
+    coefficients.validate(n=n, delay_frames=delay)
+    return PredictiveController(coefficients)
+
+
+def build_fast_loop(cfg: PfcConfig, controller=None, coefficients: CoefficientSet | None = None) -> FastLoop:
+    """The complete fast loop for ``cfg``.
+
+    Parameters
+    ----------
+    cfg : PfcConfig
+    controller : str or Controller, optional
+        A kind (``"integrator" | "dc-lqg" | "pfc"``), a ready controller, or
+        None for ``controller.initial``.
+    coefficients : CoefficientSet, optional
+        For ``"dc-lqg"`` / ``"pfc"`` (default: designed from the config).
+    """
+    cfg = _check_cfg(cfg)
+    ftr = build_reconstructor(cfg)
+    if controller is None:
+        controller = cfg.controller.initial
+    if isinstance(controller, str):
+        ctrl = build_controller(cfg, controller, coefficients)
+    elif coefficients is not None:
+        raise AssemblyError("pass coefficients with a controller kind, not with a ready controller")
+    else:
+        ctrl = controller
+    ic = cfg.controller.integrator
+    return FastLoop(
+        ftr,
+        ctrl,
+        build_dm_chain(cfg),
+        cfg.system.delay_frames,
+        measurement_gain=measurement_gain(ftr),
+        tip_tilt_gain=ic.gain,
+        tip_tilt_leak=ic.leak,
+    )
