@@ -229,3 +229,94 @@ def test_nan_frames_are_named():
     pol[37, 3, 4] = np.nan
     with pytest.raises(WindIdError, match="NaN.*frame 37"):
         identify_wind(pol)
+
+
+# --------------------------------------------------------------------------- bench simulator telemetry
+@pytest.fixture(scope="module")
+def bench_run():
+    from bench_sim.runner import run_closed_loop
+    from services.config import load_config
+
+    cfg = load_config("configs/paper.toml")
+    run = run_closed_loop(cfg, "integrator", wind=(0.25, 0.0), frames=2048, progress=False)
+    return cfg, run
+
+
+@pytest.mark.slow
+def test_bench_closed_loop_telemetry(bench_run):
+    cfg, run = bench_run
+    r = identify_wind(run.telemetry["pol"], segment_length=256)
+    assert r.found, r.message
+    lay = r.layers[0]
+    assert speed_error(lay, (0.25, 0.0)) <= 0.005
+    assert lay.metric >= 0.95
+
+
+@pytest.mark.slow
+def test_end_to_end_identified_pfc_close_to_true_wind_pfc(bench_run):
+    from bench_sim.runner import run_closed_loop
+    from services import assembly
+
+    cfg, run = bench_run
+    r = identify_wind(run.telemetry["pol"], segment_length=256)
+    ftr = assembly.build_reconstructor(cfg)
+    out = coefficients_from_identification(
+        r, cfg.system.delay_frames, controlled=ftr.controlled, measurement_gain=assembly.measurement_gain(ftr)
+    )
+    assert out.coefficients is not None, out.reason
+    frames = 2048
+    rms = {}
+    for name, kw in {
+        "integrator": dict(controller="integrator"),
+        "true": dict(controller="pfc"),
+        "identified": dict(controller="pfc", coefficients=out.coefficients),
+    }.items():
+        res = run_closed_loop(cfg, wind=(0.25, 0.0), frames=frames, progress=False, **kw)
+        assert res.summary["stable"], name
+        rms[name] = res.summary["rms_residual_wfs_nm"]
+    gain_true = rms["integrator"] - rms["true"]
+    gain_id = rms["integrator"] - rms["identified"]
+    assert gain_true > 0
+    assert gain_id >= 0.9 * gain_true, rms
+
+
+# --------------------------------------------------------------------------- command line
+def _write_recording(path, modes):
+    from services.recording import RecordingWriter
+
+    cfg_text = open("configs/paper.toml").read()
+    with RecordingWriter(path, cfg_text, "test", {"pol": (modes.shape[1:], np.complex64)}) as w:
+        w.append_block("pol", np.arange(modes.shape[0]), modes)
+
+
+def test_cli_windid_writes_figures_and_a_loadable_coefficient_set(tmp_path, windowed_pol, capsys):
+    import json
+
+    from services.cli import main
+    from services.wire import load_coefficients
+
+    rec = tmp_path / "rec.h5"
+    _write_recording(rec, np.fft.rfft2(windowed_pol).astype(np.complex64))
+    out = tmp_path / "out"
+    assert main(["windid", str(rec), "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["found"] and len(summary["layers"]) == 1
+    assert summary["layers"][0]["velocity_subap_per_frame"][0] == pytest.approx(0.25, abs=0.005)
+    for name in ("metric_matching.png", "metric_map.png", "windid.json"):
+        assert (out / name).stat().st_size > 1000
+    cs = load_coefficients(out / "coefficients.msgpack", n=N, delay_frames=2)
+    assert cs.kind == "pfc"
+
+
+def test_cli_windid_on_noise_says_so_and_writes_no_coefficients(tmp_path, capsys):
+    from services.cli import main
+
+    rec = tmp_path / "noise.h5"
+    noise = NOISE_NM * np.random.default_rng(16).standard_normal((1024, N, N))
+    _write_recording(rec, np.fft.rfft2(noise).astype(np.complex64))
+    out = tmp_path / "out"
+    assert main(["windid", str(rec), "--out", str(out)]) == 1
+    text = capsys.readouterr().out
+    assert "no frozen flow" in text and "no coefficient set" in text
+    assert not (out / "coefficients.msgpack").exists()
+    assert (out / "metric_matching.png").exists()

@@ -1,0 +1,268 @@
+"""``pfc windid RECORDING``: Fourier Wind Identification of a recording, offline.
+
+Reads the pseudo-open-loop modes of a recording (:mod:`services.recording`,
+stream ``pol``: ``(T, N, N//2+1)`` complex half-plane modes), identifies the
+frozen-flow layers (:func:`pfc_core.windid.identify_wind`), prints them,
+designs and validates the PFC coefficient set for the recording's loop
+(its controlled modes, measurement gain and delay), and with ``--out DIR``
+writes
+
+* ``DIR/metric_matching.png`` — the paper's Fig. "metric matching": left, the
+  temporal frequency of each mode's strongest peak (white where none); right,
+  the modes matching the best layer, red where a possible mode was not
+  detected, white where the predicted peak is too close to 0 Hz;
+* ``DIR/metric_map.png`` — the metric over velocity space with the layers;
+* ``DIR/coefficients.msgpack`` — the coefficient set (:func:`services.wire.save_coefficients`),
+  accepted by ``pfc bench run --coefficients FILE`` and the fast loop;
+* ``DIR/windid.json`` — the layers and the design outcome.
+
+Heavy imports happen inside the handler so ``pfc --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["register"]
+
+#: Exit status when the command worked but found no wind (so scripts can tell).
+EXIT_NOTHING_FOUND = 1
+
+
+def register(subparsers) -> None:
+    """Add ``windid`` to the ``pfc`` dispatcher."""
+    p = subparsers.add_parser(
+        "windid",
+        help="identify the wind in a recording; write metric/peak maps and a coefficient set",
+        description="Fourier Wind Identification of the pseudo-open-loop telemetry in RECORDING "
+        "(made by the experiment runner or the recorder service): prints the layers (velocity in "
+        "subap/frame, metric, |alpha|, power share), writes the metric-matching figure and the "
+        "validated PFC coefficient set.",
+    )
+    p.add_argument("recording", metavar="RECORDING", help="HDF5 recording with a 'pol' stream")
+    p.add_argument("--out", default=None, metavar="DIR", help="write PNGs, coefficients.msgpack and windid.json here")
+    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    p.add_argument("--config", default=None, metavar="TOML",
+                   help="configuration of the loop (default: the one stored in the recording)")
+    p.add_argument("--segment-length", type=int, default=None, metavar="S",
+                   help="Welch segment length in frames (default: windid.segment_length, capped at T/2)")
+    p.add_argument("--frames", type=int, default=None, metavar="T", help="use only the last T frames")
+    p.add_argument("--version", type=int, default=0, help="version stamped on the coefficient set")
+    p.set_defaults(handler=_windid)
+
+
+def _segment_length(requested: int, n_frames: int) -> int:
+    # the largest power of two not above the request that still gives >= 3 segments
+    cap = max(16, n_frames // 2)
+    s = 1 << int(max(requested, 16)).bit_length() - 1
+    while s > cap:
+        s //= 2
+    return s
+
+
+def _windid(args) -> int:
+    import numpy as np
+
+    from pfc_core.windid import coefficients_from_identification, identify_wind
+    from services.config import load_config
+    from services.recording import open_recording
+
+    rec = open_recording(args.recording, streams=["pol"])
+    _, pol = rec.stream("pol")
+    if args.frames is not None:
+        if args.frames < 1:
+            raise ValueError(f"--frames must be >= 1, got {args.frames}")
+        pol = pol[-args.frames :]
+    cfg = load_config(args.config) if args.config else rec.config()
+    w = cfg.windid
+    seg = _segment_length(args.segment_length or w.segment_length, pol.shape[0])
+    opts = _model_options(cfg)
+    result = identify_wind(
+        np.asarray(pol),
+        segment_length=seg,
+        max_layers=w.max_layers,
+        frame_rate_hz=cfg.system.frame_rate_hz,
+        velocity_max=w.velocity_max_subap_per_frame,
+        metric_threshold=w.metric_threshold,
+        controlled=opts.get("controlled"),
+    )
+    outcome = coefficients_from_identification(
+        result, cfg.system.delay_frames, version=args.version, source=f"pfc windid {Path(args.recording).name}", **opts
+    )
+    summary = _summary(args.recording, result, outcome, seg)
+
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        summary["files"] = {}
+        summary["files"]["metric_matching_png"] = str(_plot_matching(result, out / "metric_matching.png"))
+        summary["files"]["metric_map_png"] = str(_plot_metric_map(result, out / "metric_map.png"))
+        if outcome.coefficients is not None:
+            from services.wire import save_coefficients
+
+            summary["files"]["coefficients"] = str(save_coefficients(out / "coefficients.msgpack", outcome.coefficients))
+        (out / "windid.json").write_text(json.dumps(summary, indent=2))
+        summary["files"]["summary_json"] = str(out / "windid.json")
+
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print_human(summary)
+    return 0 if outcome.coefficients is not None else EXIT_NOTHING_FOUND
+
+
+def _model_options(cfg) -> dict:
+    """Controlled modes and measurement gain of the loop that made the recording (trap 11)."""
+    from services import assembly
+
+    ftr = assembly.build_reconstructor(cfg)
+    return {"controlled": ftr.controlled, "measurement_gain": assembly.measurement_gain(ftr),
+            "static_alpha": cfg.controller.lqg.static_alpha}
+
+
+def _summary(path, result, outcome, seg) -> dict:
+    cs = outcome.coefficients
+    return {
+        "recording": str(path),
+        "frames": int(result.n_frames),
+        "grid_size": int(result.n),
+        "segment_length": int(seg),
+        "found": bool(result.found),
+        "message": result.message,
+        "layers": [
+            {
+                "velocity_subap_per_frame": [float(v) for v in L.velocity_subap_per_frame],
+                "metric": float(L.metric),
+                "n_matched": int(L.n_matched),
+                "n_possible": int(L.n_possible),
+                "alpha_magnitude": float(L.alpha_magnitude),
+                "power_fraction": float(L.power_fraction),
+            }
+            for L in result.layers
+        ],
+        "coefficients": None if cs is None else {
+            "version": int(cs.version), "kind": cs.kind, "delay_frames": int(cs.delay_frames), "layers": int(cs.n_layers),
+        },
+        "design": outcome.reason,
+    }
+
+
+def _print_human(summary: dict) -> None:
+    print(f"{summary['recording']}: {summary['frames']} frames, N = {summary['grid_size']}, "
+          f"segment {summary['segment_length']}")
+    if not summary["layers"]:
+        print(summary["message"])
+    for i, L in enumerate(summary["layers"]):
+        vx, vy = L["velocity_subap_per_frame"]
+        print(f"  layer {i}: v = ({vx:+.4f}, {vy:+.4f}) subap/frame  metric {L['metric']:.3f} "
+              f"({L['n_matched']}/{L['n_possible']} modes)  |alpha| {L['alpha_magnitude']:.4f}  "
+              f"power {L['power_fraction']:.2f}")
+    print(summary["design"])
+    for name, f in summary.get("files", {}).items():
+        print(f"  wrote {f}")
+
+
+# --------------------------------------------------------------------------- figures
+def _full_plane(half, n: int, conj_sign: float = 1.0):
+    """(N, N) map over (l, k) in ascending order from a half-plane array.
+
+    Entries with ``k < 0`` take their partner ``(-k, -l)``; ``conj_sign = -1``
+    negates them (a peak frequency flips sign under conjugation).
+    """
+    import numpy as np
+
+    from pfc_core.fourier import FourierGrid
+
+    g = FourierGrid(n)
+    ks = np.arange(-n // 2, n // 2)
+    out = np.empty((n, n), dtype=np.asarray(half).dtype)
+    for iy, l in enumerate(ks):
+        for ix, k in enumerate(ks):
+            row, col, conj = g.index(int(k), int(l))
+            v = half[row, col]
+            out[iy, ix] = conj_sign * v if conj else v
+    return ks, out
+
+
+def _plot_matching(result, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.colors import ListedColormap
+
+    from pfc_core.fourier import FourierGrid
+
+    n = result.n
+    g = FourierGrid(n)
+    ks, fmap = _full_plane(result.dominant_peak_frequency(), n, conj_sign=-1.0)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), constrained_layout=True)
+    ext = (ks[0] - 0.5, ks[-1] + 0.5, ks[0] - 0.5, ks[-1] + 0.5)
+    lim = np.nanmax(np.abs(fmap)) if np.isfinite(fmap).any() else 0.5
+    cmap = plt.get_cmap("coolwarm").with_extremes(bad="white")
+    im = axes[0].imshow(np.ma.masked_invalid(fmap), origin="lower", extent=ext, cmap=cmap, vmin=-lim, vmax=lim)
+    fig.colorbar(im, ax=axes[0], label="peak temporal frequency (cycles/frame)")
+    axes[0].set_title("detected peaks (white: none)")
+
+    # right panel: 0 not counted (grey), 1 too close to 0 (white), 2 not detected (red), 3 matched;
+    # a duplicate entry (k = 0 or N/2, l < 0) shows its partner's status
+    countable = (result.counted | g.duplicate_mask) & ~g.nyquist_mask & ~g.piston_mask
+    if result.layers:
+        v = result.layers[0].velocity_subap_per_frame
+        near0 = np.abs(g.frequency(v)) <= result.low_frequency_cut
+        cat = np.where(result.best_matched, 3, np.where(near0, 1, 2))
+        cat = np.where(countable, cat, 0)
+        title = (f"v = ({v[0]:+.3f}, {v[1]:+.3f}) subap/frame: "
+                 f"{100 * result.layers[0].metric:.0f}% of possible modes matched")
+    else:
+        cat = np.where(countable, 2, 0)
+        title = "no layer found"
+    _, cmap_full = _full_plane(cat, n)
+    colours = ListedColormap(["0.8", "white", "tab:red", "tab:blue"])
+    axes[1].imshow(cmap_full, origin="lower", extent=ext, cmap=colours, vmin=-0.5, vmax=3.5)
+    axes[1].set_title(title, fontsize=9)
+    handles = [plt.Rectangle((0, 0), 1, 1, fc=c, ec="k") for c in ("tab:blue", "tab:red", "white", "0.8")]
+    axes[1].legend(handles, ["matched", "not detected", "too close to 0", "not counted"],
+                   loc="upper right", fontsize=7, framealpha=0.9)
+    for ax in axes:
+        ax.set_xlabel("k (x frequency, cycles/aperture)")
+        ax.set_ylabel("l (y frequency)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_metric_map(result, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(5.6, 4.8), constrained_layout=True)
+    vx, vy = result.vx_grid, result.vy_grid
+    dx = (vx[1] - vx[0]) / 2 if vx.size > 1 else 0.5
+    im = ax.imshow(np.ma.masked_invalid(result.metric_map), origin="lower", vmin=0, vmax=1, cmap="viridis",
+                   extent=(vx[0] - dx, vx[-1] + dx, vy[0] - dx, vy[-1] + dx))
+    fig.colorbar(im, ax=ax, label="fraction of possible modes matched")
+    for i, L in enumerate(result.layers):
+        ax.plot(*L.velocity_subap_per_frame, "r+", ms=12, mew=2)
+        ax.annotate(f"{i}: {L.metric:.2f}", L.velocity_subap_per_frame, color="r", xytext=(6, 6),
+                    textcoords="offset points", fontsize=8)
+    ax.set_xlabel("vx (subap/frame)")
+    ax.set_ylabel("vy (subap/frame)")
+    ax.set_title("wind metric")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+if __name__ == "__main__":  # pragma: no cover
+    parser = argparse.ArgumentParser(prog="pfc")
+    register(parser.add_subparsers(dest="command"))
+    a = parser.parse_args()
+    sys.exit(a.handler(a))
