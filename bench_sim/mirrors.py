@@ -30,13 +30,26 @@ class MirrorError(ValueError):
 
 
 def fried_slopes(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Periodic Fried slopes of a corner phase ``(N, N)`` (nm/subap), the ARCHITECTURE formula."""
-    p = phase
-    px = np.roll(p, -1, axis=1)          # phase[y, x+1]
-    d = px - p                           # x difference on the row y
-    sx = 0.5 * (d + np.roll(d, -1, axis=0))
-    e = np.roll(p, -1, axis=0) - p       # y difference on the column x
-    sy = 0.5 * (e + np.roll(e, -1, axis=1))
+    """Periodic Fried slopes of a corner phase ``(N, N)`` (nm/subap), the ARCHITECTURE formula.
+
+    ``sx[y, x] = 0.5 * ((p[y, x+1] - p[y, x]) + (p[y+1, x+1] - p[y+1, x]))`` with
+    periodic indices; written with slices (no np.roll) because it runs every frame.
+    """
+    p = np.asarray(phase, dtype=float)
+    d = np.empty_like(p)                  # x difference on each row
+    d[:, :-1] = p[:, 1:] - p[:, :-1]
+    d[:, -1] = p[:, 0] - p[:, -1]
+    sx = np.empty_like(p)
+    sx[:-1] = d[:-1] + d[1:]
+    sx[-1] = d[-1] + d[0]
+    e = np.empty_like(p)                  # y difference on each column
+    e[:-1] = p[1:] - p[:-1]
+    e[-1] = p[0] - p[-1]
+    sy = np.empty_like(p)
+    sy[:, :-1] = e[:, :-1] + e[:, 1:]
+    sy[:, -1] = e[:, -1] + e[:, 0]
+    sx *= 0.5
+    sy *= 0.5
     return sx, sy
 
 
@@ -75,6 +88,14 @@ class Tweeter:
         self.os = oversampling
         self.stroke_nm = float(stroke_nm)
         self._u = box_upsampler(n, oversampling)
+        # Each fine row is one pixel (weight 1) or the mean of two (boundary):
+        # gather indices instead of a matrix product.
+        u = self._u
+        r2 = 2 * np.arange(n * oversampling + 1)
+        self._ia = (-((oversampling - r2) // (2 * oversampling))) % n   # ceil((r - os/2) / os)
+        self._ib = ((r2 + oversampling) // (2 * oversampling)) % n     # floor((r + os/2) / os)
+        if not np.allclose(0.5 * (np.eye(n)[self._ia] + np.eye(n)[self._ib]), u):
+            raise MirrorError("tweeter pixel map is not a one- or two-pixel box")  # cannot happen
         self.clipped_last = 0
         self.clipped_total = 0
 
@@ -96,7 +117,9 @@ class Tweeter:
 
     def surface(self, command: np.ndarray) -> np.ndarray:
         """Surface (nm) on the fine pupil grid ``(N*os+1, N*os+1)``."""
-        return self._u @ command @ self._u.T
+        c = np.asarray(command, dtype=float)
+        rows = 0.5 * (c[self._ia] + c[self._ib])
+        return 0.5 * (rows[:, self._ia] + rows[:, self._ib])
 
 
 class Woofer:

@@ -22,6 +22,8 @@ import numpy as np
 
 __all__ = ["ShackHartmann", "WfsError"]
 
+_NOISE_BLOCK = 64  # frames of noise drawn per generator call
+
 
 class WfsError(ValueError):
     """Bad input to the wavefront sensor model (shapes, masks, noise level)."""
@@ -62,6 +64,9 @@ class ShackHartmann:
         self._weights /= self.os
         self.slope_noise_rms = 0.0
         self.set_noise(slope_noise_rms)
+        self._block: np.ndarray | None = None
+        self._block_rng: np.random.Generator | None = None
+        self._block_pos = 0
 
     @property
     def fine_size(self) -> int:
@@ -133,10 +138,19 @@ class ShackHartmann:
 
     # ------------------------------------------------------------------ noise
     def noise(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """One frame of slope noise (nm/subap), zero outside the aperture."""
+        """One frame of slope noise (nm/subap), zero outside the aperture.
+
+        Drawn in blocks of frames (one generator call per block is much cheaper
+        than one per frame); the sequence is fixed by the generator's seed.
+        """
         if self.slope_noise_rms == 0.0:
             z = np.zeros((self.n, self.n))
             return z, z.copy()
-        v = rng.standard_normal((2, self.n, self.n)) * self.slope_noise_rms
-        v *= self.aperture
+        block = self._block
+        if block is None or self._block_rng is not rng or self._block_pos >= len(block):
+            block = rng.standard_normal((_NOISE_BLOCK, 2, self.n, self.n))
+            block *= self.aperture
+            self._block, self._block_rng, self._block_pos = block, rng, 0
+        v = self._block[self._block_pos] * self.slope_noise_rms
+        self._block_pos += 1
         return v[0], v[1]
