@@ -162,7 +162,9 @@ class UpSummary:
         ratio = ""
         if self.rms_before_nm and self.rms_after_nm:
             ratio = f"  (x{self.rms_before_nm / self.rms_after_nm:.2f} lower)"
-        out.append(f"  RMS residual before swap: {nm(self.rms_before_nm)}, after: {nm(self.rms_after_nm)}{ratio}")
+        out.append(
+            f"  RMS residual (median per frame) before swap: {nm(self.rms_before_nm)}, after: {nm(self.rms_after_nm)}{ratio}"
+        )
         if self.wind:
             ws = "; ".join(
                 f"v = ({w['vx']:+.3f}, {w['vy']:+.3f}) subap/frame, metric {w['metric']:.2f}" for w in self.wind
@@ -268,8 +270,14 @@ class _Observer:
             return {}
 
     def rms_window(self, lo: int, hi: int | None = None) -> float | None:
+        """Median of the per-frame RMS residual over frames ``[lo, hi)``.
+
+        The median, not the mean square: a phase plate's reset sends a spike
+        through the loop every plate length, and a handful of those frames
+        would otherwise decide the comparison.
+        """
         vals = [r for f, r, _, _ in self.rms if f >= lo and (hi is None or f < hi)]
-        return float(np.sqrt(np.mean(np.square(vals)))) if vals else None
+        return float(np.median(vals)) if vals else None
 
 
 def _status_line(obs: _Observer, bench: dict, fast: dict, alive: set[str], names, t: float) -> str:
