@@ -62,7 +62,13 @@ def _check_stroke(name: str, value) -> float:
 
 
 class _Integrator:
-    """One DM's differentiator memory + gain-1 leaky integrator with clipping (preallocated)."""
+    """One DM's differentiator memory + gain-1 leaky integrator with clipping (preallocated).
+
+    While nothing has clipped since the last reset, ``c[n-1] == x[n-1]`` holds
+    exactly, so ``c[n] = x[n] + lambda (c[n-1] - x[n-1])`` is a copy of the
+    share: that case (``exact``) skips the arithmetic; the first clip switches
+    to the general recursion until :meth:`reset`.
+    """
 
     def __init__(self, shape: tuple[int, ...], leak: float, stroke_nm: float, plain: bool) -> None:
         self.leak = leak
@@ -74,27 +80,35 @@ class _Integrator:
         self._tmp = np.zeros(shape)
         self.last_clipped = 0
         self.total_clipped = 0
+        self.exact = not plain  # c == previous share (no clip since reset)
 
     def reset(self) -> None:
         self.command.fill(0.0)
         self.prev_share.fill(0.0)
         self.last_clipped = 0
+        self.exact = not self.plain
 
     def step(self, share: np.ndarray) -> np.ndarray:
         c = self.command
-        if self.plain:
+        if self.exact:
+            np.copyto(c, share)
+        elif self.plain:
             # c = lambda c + (x - x_prev)
             c *= self.leak
             c += share
             c -= self.prev_share
+            np.copyto(self.prev_share, share)
         else:
             # c = x + lambda (c - x_prev)  ==  lambda c + (x - lambda x_prev)
             c -= self.prev_share
             c *= self.leak
             c += share
-        self.prev_share[...] = share
+            np.copyto(self.prev_share, share)
         s = self.stroke
         if c.max() > s or c.min() < -s:
+            if self.exact:
+                np.copyto(self.prev_share, share)
+                self.exact = False
             over = np.abs(c, out=self._tmp) > s
             k = int(np.count_nonzero(over))
             self.clip_total_per_actuator += over

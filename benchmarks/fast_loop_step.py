@@ -1,0 +1,251 @@
+"""Benchmark of one fast-loop step, against a straightforward numpy implementation.
+
+The measured step is :meth:`pfc_core.loop.FastLoop.step` as the services build
+it (:func:`services.assembly.build_fast_loop`): slopes -> FTR (mod-hud, tip/tilt
+managed) -> PFC with 3 frozen-flow layers + the static layer -> position
+(inverse FFT) -> leak-matched differentiators -> woofer/tweeter split -> per-DM
+leaky integrators with clipping, plus the POL and the tip/tilt loop.
+
+The baseline computes the same outputs the obvious way: complex ``fft2`` /
+``ifft2`` on the full plane, no preallocation, a Python loop over the layers,
+fresh arrays everywhere. Both are run on the same slope sequence and their
+commands are compared (``allclose``) before anything is timed.
+
+Usage::
+
+    python benchmarks/fast_loop_step.py               # N = 36, 48, 64, 128; 3000 timed steps each
+    python benchmarks/fast_loop_step.py --sizes 36 64 --steps 5000 --repeats 3
+
+Prints a table of p50 / p99 per step (microseconds) and the speed-up.
+Single-threaded by construction (pocketfft with one worker); set
+``OPENBLAS_NUM_THREADS=1`` to keep BLAS from spinning threads on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from services.assembly import build_fast_loop, measurement_gain  # noqa: E402
+from services.config import PfcConfig  # noqa: E402
+
+WINDS = ((0.25, 0.0, 0.5), (0.0, 0.125, 0.3), (-0.05, 0.05, 0.2))  # (vx, vy, power share): 3 layers
+
+
+def config_for(n: int) -> PfcConfig:
+    return PfcConfig.model_validate(
+        {
+            "system": {"grid_size": n, "pupil_diameter_subap": float(n), "pupil_shape": "square", "delay_frames": 2},
+            "bench": {
+                "atmosphere": {
+                    "layers": [{"velocity_subap_per_frame": (vx, vy), "power_fraction": p} for vx, vy, p in WINDS]
+                }
+            },
+        }
+    )
+
+
+def full_plane(half: np.ndarray, n: int) -> np.ndarray:
+    """Full (…, N, N) array from a Hermitian half plane (…, N, N//2+1)."""
+    full = np.zeros(half.shape[:-1] + (n,), dtype=complex)
+    full[..., : n // 2 + 1] = half
+    k = np.arange(n // 2 + 1, n)
+    rows = (-np.arange(n)) % n
+    full[..., :, k] = np.conj(half[..., rows[:, None], (n - k)[None, :]])
+    return full
+
+
+class Baseline:
+    """The same step, written the obvious way (the reference for correctness and speed)."""
+
+    def __init__(self, loop) -> None:
+        n = loop.n
+        self.n = n
+        ftr = loop.reconstructor
+        # mod-hud filters on the full plane, from their definition
+        a = 2 * np.pi * np.fft.fftfreq(n)[None, :]
+        b = 2 * np.pi * np.fft.fftfreq(n)[:, None]
+        gx = np.exp(0.5j * b) * (np.exp(1j * a) - 1)
+        gy = np.exp(0.5j * a) * (np.exp(1j * b) - 1)
+        gx = np.where(np.isclose(np.abs(b), np.pi), 0, gx)
+        gy = np.where(np.isclose(np.abs(a), np.pi), 0, gy)
+        g2 = np.abs(gx) ** 2 + np.abs(gy) ** 2
+        ok = g2 > 1e-12
+        self.hx = np.where(ok, np.conj(gx) / np.where(ok, g2, 1), 0)
+        self.hy = np.where(ok, np.conj(gy) / np.where(ok, g2, 1), 0)
+        assert np.allclose(full_plane(ftr._h[0], n), self.hx) and np.allclose(full_plane(ftr._h[1], n), self.hy)
+        cs = loop.controller.coefficients
+        self.alphas = [full_plane(x, n) for x in cs.alphas]
+        self.gains = [full_plane(x, n) for x in cs.gains]
+        self.mg = full_plane(cs.measurement_gain.astype(complex), n).real
+        self.m = cs.delay_frames - 1
+        self.s = [np.zeros((n, n), complex) for _ in self.alphas]
+        self.e_hist = [np.zeros((n, n), complex) for _ in range(self.m)]
+        self.pol_gain = full_plane(measurement_gain(ftr).astype(complex), n).real
+        chain = loop.dm_chain
+        self.rec = chain.woofer.reconstructor
+        self.ifs = chain.woofer.influence_on_grid
+        self.tilt_cmds = chain.tilt_commands
+        self.lw, self.lt = chain.woofer_leak, chain.tweeter_leak
+        self.sw, self.st = chain._woofer.stroke, chain._tweeter.stroke
+        self.w = np.zeros(self.rec.shape[0])
+        self.t = np.zeros((n, n))
+        self.w_prev = np.zeros(self.rec.shape[0])
+        self.t_prev = np.zeros((n, n))
+        self.tt = np.zeros(2)
+        self.ttg, self.ttl = loop.tip_tilt_gain, loop.tip_tilt_leak
+        self.d_hist = [np.zeros((n, n), complex) for _ in range(loop.delay_frames)]
+        self.wcmd_hist = [np.zeros(self.rec.shape[0]) for _ in range(loop.delay_frames)]
+        self.tt_hist = [np.zeros(2) for _ in range(loop.delay_frames)]
+        self.woofer_pol = full_plane(
+            loop._woofer_pol.T.copy().view(complex).reshape(-1, n, n // 2 + 1), n
+        )  # (n_act, N, N)
+        self.tilt_pol = full_plane(loop._tilt_pol, n)
+
+    def step(self, sx, sy):
+        n = self.n
+        tilt = np.array([sx.mean(), sy.mean()])
+        r = self.hx * np.fft.fft2(sx - tilt[0]) + self.hy * np.fft.fft2(sy - tilt[1])
+        # PFC, one layer at a time
+        corr = np.zeros((n, n), complex)
+        for i in range(self.m):
+            c_i = np.zeros((n, n), complex)
+            for a, k in zip(self.alphas, self.gains):
+                c_i = c_i + k * a**i
+            corr = corr + self.mg * c_i * self.e_hist[i]
+        e = r - corr
+        self.e_hist = [e] + self.e_hist[:-1] if self.m else []
+        d = np.zeros((n, n), complex)
+        for j in range(len(self.alphas)):
+            self.s[j] = self.alphas[j] * self.s[j] + self.gains[j] * e
+            d = d + self.alphas[j] ** self.m * self.s[j]
+        # POL with the commands in flight
+        pol = (
+            r
+            + self.pol_gain * self.d_hist[0]
+            + np.tensordot(self.wcmd_hist[0], self.woofer_pol, axes=1)
+            + self.tt_hist[0][0] * self.tilt_pol[0]
+            + self.tt_hist[0][1] * self.tilt_pol[1]
+        )
+        position = np.fft.ifft2(d).real
+        self.tt = self.ttl * self.tt + self.ttg * tilt
+        w_share = self.rec @ position.ravel() + self.tt[0] * self.tilt_cmds[0] + self.tt[1] * self.tilt_cmds[1]
+        t_share = position - np.tensordot(self.rec @ position.ravel(), self.ifs, axes=1)
+        self.w = np.clip(w_share + self.lw * (self.w - self.w_prev), -self.sw, self.sw)
+        self.t = np.clip(t_share + self.lt * (self.t - self.t_prev), -self.st, self.st)
+        self.w_prev, self.t_prev = w_share, t_share
+        self.d_hist = self.d_hist[1:] + [d]
+        self.wcmd_hist = self.wcmd_hist[1:] + [self.w.copy()]
+        self.tt_hist = self.tt_hist[1:] + [self.tt.copy()]
+        return self.w, self.t, pol
+
+
+def slope_sequence(n: int, frames: int, seed: int = 0) -> np.ndarray:
+    """Smooth random slopes (2, frames, N, N) nm/subap: the numbers do not matter, the work does."""
+    rng = np.random.default_rng(seed)
+    base = rng.normal(size=(2, 8, n, n)) * 5.0
+    return np.stack([base[:, i % 8] + 0.1 * i for i in range(frames)], axis=1)
+
+
+def check_same_commands(n: int, frames: int = 64) -> None:
+    cfg = config_for(n)
+    loop = build_fast_loop(cfg, "pfc")
+    base = Baseline(loop)
+    slopes = slope_sequence(n, frames, seed=1)
+    g = loop.grid
+    for i in range(frames):
+        out = loop.step(slopes[0, i], slopes[1, i])
+        w, t, pol = base.step(slopes[0, i], slopes[1, i])
+        scale = max(np.abs(t).max(), 1.0)
+        assert np.allclose(out.woofer_command, w, rtol=1e-9, atol=1e-9 * scale), f"woofer differs at frame {i}"
+        assert np.allclose(out.tweeter_command, t, rtol=1e-9, atol=1e-9 * scale), f"tweeter differs at frame {i}"
+        half_pol = pol[:, : n // 2 + 1]
+        assert np.allclose(np.where(g.piston_mask, 0, out.pol_modes), np.where(g.piston_mask, 0, half_pol),
+                           rtol=1e-8, atol=1e-8 * np.abs(half_pol).max()), f"POL differs at frame {i}"
+
+
+def time_steps(step, slopes, warmup: int, steps: int) -> np.ndarray:
+    clock = time.perf_counter_ns
+    frames = slopes.shape[1]
+    for i in range(warmup):
+        step(slopes[0, i % frames], slopes[1, i % frames])
+    out = np.empty(steps, dtype=np.int64)
+    for i in range(steps):
+        sx = slopes[0, i % frames]
+        sy = slopes[1, i % frames]
+        t0 = clock()
+        step(sx, sy)
+        out[i] = clock() - t0
+    return out
+
+
+def bench_size(n: int, steps: int, warmup: int, repeats: int) -> dict:
+    cfg = config_for(n)
+    slopes = slope_sequence(n, 64)
+    fast_p50, fast_p99, base_p50, base_p99 = [], [], [], []
+    stage = None
+    for _ in range(repeats):
+        loop = build_fast_loop(cfg, "pfc")
+        base = Baseline(build_fast_loop(cfg, "pfc"))
+        tb = time_steps(base.step, slopes, warmup, max(steps // 4, 500))
+        stages = []
+
+        def fast(sx, sy):
+            o = loop.step(sx, sy)
+            stages.append(o.timings_ns.copy())
+
+        tf = time_steps(fast, slopes, warmup, steps)
+        stage = np.median(np.array(stages[warmup:]), axis=0) / 1e3
+        fast_p50.append(np.percentile(tf, 50) / 1e3)
+        fast_p99.append(np.percentile(tf, 99) / 1e3)
+        base_p50.append(np.percentile(tb, 50) / 1e3)
+        base_p99.append(np.percentile(tb, 99) / 1e3)
+    return {
+        "n": n,
+        "fast_p50": fast_p50,
+        "fast_p99": fast_p99,
+        "base_p50": base_p50,
+        "base_p99": base_p99,
+        "stages": stage,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[36, 48, 64, 128])
+    ap.add_argument("--steps", type=int, default=3000, help="timed steps per size and repeat (>= 2000 recommended)")
+    ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=1, help="independent runs per size (spread on a shared machine)")
+    args = ap.parse_args(argv)
+
+    for n in args.sizes:
+        check_same_commands(n)
+    print(f"commands identical to the baseline (allclose, 64 frames) at N = {args.sizes}")
+    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}, "
+          f"{os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}")
+    print()
+    print("   N | fast p50 | fast p99 | base p50 | base p99 | p50 ratio | stages p50 (ftr/ctrl/pos/chain) us")
+    print("-----+----------+----------+----------+----------+-----------+-----------------------------------")
+    for n in args.sizes:
+        r = bench_size(n, args.steps, args.warmup, args.repeats)
+        f50, f99, b50, b99 = (np.median(r[k]) for k in ("fast_p50", "fast_p99", "base_p50", "base_p99"))
+        spread = ""
+        if args.repeats > 1:
+            spread = f"  (p50 runs: {', '.join(f'{x:.1f}' for x in r['fast_p50'])})"
+        st = r["stages"]
+        print(f"{n:4d} | {f50:8.1f} | {f99:8.1f} | {b50:8.1f} | {b99:8.1f} | {b50 / f50:8.2f}x | "
+              f"{st[0]:.1f} / {st[1]:.1f} / {st[2]:.1f} / {st[3]:.1f}{spread}")
+        sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
