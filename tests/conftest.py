@@ -129,11 +129,15 @@ class Procs:
 def procs(tmp_path):
     ps = Procs(tmp_path)
     yield ps
-    codes = ps.stop_all()
+    check_stopped(ps, ps.stop_all())
+
+
+def check_stopped(ps: Procs, codes: dict[str, int | None]) -> None:
+    """Teardown assertions: nothing left, nothing needed SIGKILL."""
     left = [name for name, p in ps.procs if p.poll() is None]
     assert not left, f"processes left running: {left}"
     killed = [name for name, code in codes.items() if code is None]
-    assert not killed, f"processes needed SIGKILL: {killed}; logs in {tmp_path}"
+    assert not killed, f"processes needed SIGKILL: {killed}; logs in {ps.tmp}"
 
 
 @pytest.fixture
@@ -156,7 +160,7 @@ def zclient(system_config):
     session.close()
 
 
-def wait_until(pred, timeout_s: float = 20.0, period_s: float = 0.05, what: str = "condition"):
+def wait_until(pred, timeout_s: float = 20.0, period_s: float = 0.05, what="condition"):
     """Poll ``pred()`` until truthy; returns its value or fails the test."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -164,4 +168,4 @@ def wait_until(pred, timeout_s: float = 20.0, period_s: float = 0.05, what: str 
         if v:
             return v
         time.sleep(period_s)
-    pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+    pytest.fail(f"timed out after {timeout_s} s waiting for {what() if callable(what) else what}")

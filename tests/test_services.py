@@ -1,0 +1,249 @@
+"""The bench and fast-loop services as real processes over real Zenoh (loopback, free ports).
+
+Each test starts ``pfc serve fastloop`` and ``pfc serve bench`` (tiny N=16
+lockstep system) and talks to them as any client would.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from conftest import REPO, Procs, check_stopped, free_port, small_config, wait_until, write_config
+
+pytest.importorskip("services.assembly")
+
+from services import transport, wire  # noqa: E402
+
+pytestmark = pytest.mark.timeout(180)
+
+
+@pytest.fixture(scope="module")
+def running(tmp_path_factory):
+    """One running fast loop + bench shared by the tests that leave it as they found it.
+
+    Yields ``(path, cfg, session, keys, procs)``; teardown checks that SIGTERM
+    stops both with status 0 and leaves no process.
+    """
+    from services.config import load_config
+
+    tmp = tmp_path_factory.mktemp("system")
+    path = write_config(tmp / "pfc.toml", small_config(free_port(), loop=f"m{time.time_ns() % 10**9}"))
+    cfg = load_config(path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    procs = Procs(tmp)
+    session = transport.open_session(cfg.zenoh, "pytest", hub=False)
+    try:
+        _start(procs, path)
+        _wait_running(session, keys, procs)
+        yield path, cfg, session, keys, procs
+    finally:
+        session.close()
+        codes = procs.stop_all()
+        check_stopped(procs, codes)
+        assert all(c == 0 for c in codes.values()), codes
+
+
+def _start(procs, path):
+    procs.start("serve", "fastloop", "--config", str(path), name="fastloop")
+    procs.start("serve", "bench", "--config", str(path), name="bench")
+
+
+def _wait_running(session, keys, procs):
+    ok = transport.wait_for_alive(session, keys, ["fastloop", "bench"], timeout_s=60)
+    assert ok, "services did not come alive:\n" + procs.log("fastloop") + procs.log("bench")
+
+    def frames_flowing():
+        st = transport.get_status(session, keys, "fastloop").get("fastloop", {})
+        return st.get("frames", 0) > 5 and st
+
+    return wait_until(frames_flowing, 60, what="frames through the fast loop")
+
+
+def _collect(sub, n: int, timeout_s: float = 30.0, until=None) -> list[wire.TelemetryMsg]:
+    out: list[wire.TelemetryMsg] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        s = sub.try_recv()
+        if s is None:
+            time.sleep(0.002)
+            continue
+        out.append(wire.decode_telemetry(s.payload))
+        if (until is None and len(out) >= n) or (until is not None and until(out[-1])):
+            return out
+    pytest.fail(f"telemetry: got {len(out)} messages, wanted {n if until is None else 'a condition'}")
+
+
+def _pfc(path, *args) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args, "--config", str(path)],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )
+
+
+def test_telemetry_arrives_with_increasing_frames(running):
+    path, cfg, zclient, keys, _ = running
+    res = transport.ring_subscriber(zclient, keys.telemetry("residual"), 1024)
+    timing = transport.ring_subscriber(zclient, keys.telemetry("timing"), 1024)
+    pol = transport.ring_subscriber(zclient, keys.telemetry("pol"), 1024)
+    msgs = _collect(res, 40)
+    frames = [m.frame for m in msgs]
+    assert all(b > a for a, b in zip(frames, frames[1:])), frames
+    assert frames[-1] - frames[0] == len(frames) - 1, "lockstep + decimation 1: no frame missing"
+    for m in msgs:
+        assert m.controller in wire.CONTROLLER_KINDS and isinstance(m.version, int)
+        assert m.arrays["modes"].shape == (16, 9) and m.arrays["modes"].dtype == np.complex128
+        assert np.isfinite(m.fields["rms_nm"]) and m.fields["rms_nm"] > 0
+    t = _collect(timing, 5)
+    assert all(m.fields["step_us"] > 0 and m.fields["recv_to_publish_us"] >= m.fields["step_us"] for m in t)
+    p = _collect(pol, 5)
+    assert all(m.arrays["modes"].shape == (16, 9) for m in p)
+
+    st = transport.get_status(zclient, keys)
+    assert set(st) >= {"fastloop", "bench"}
+    assert st["bench"]["counts"]["missing"] == 0 and st["bench"]["counts"]["in_time"] > 0
+    assert st["bench"]["latency_us_p50"] > 0
+    assert st["fastloop"]["frames_lost"] == 0
+
+    # the CLI sees the same
+    out = _pfc(path, "status")
+    assert out.returncode == 0, out.stderr
+    assert "fastloop: state=running" in out.stdout and "bench: state=running" in out.stdout
+    out = _pfc(path, "tail", "timing", "-n", "3")
+    assert out.returncode == 0 and out.stdout.count("timing frame=") == 3, out.stdout + out.stderr
+
+
+def test_swaps_take_effect_on_the_next_frame_and_bad_ones_are_refused(running):
+    from services import assembly
+
+    path, cfg, zclient, keys, _ = running
+    transport.request(zclient, keys, wire.ControllerRequest(controller="integrator"))
+    res = transport.ring_subscriber(zclient, keys.telemetry("residual"), 4096)
+
+    reply = transport.request(zclient, keys, wire.ControllerRequest(controller="pfc"))
+    assert reply.applied and reply.controller == "pfc" and reply.frame > 0, reply
+    swap = reply.frame
+    msgs = _collect(res, 0, until=lambda m: m.frame >= swap + 5)
+    by_frame = {m.frame: m for m in msgs}
+    assert by_frame[swap].controller == "pfc", "the reply's frame is the first computed by the new controller"
+    assert by_frame[swap - 1].controller == "integrator", "and the frame before was not"
+    frames = sorted(f for f in by_frame if f >= min(by_frame))
+    assert frames == list(range(frames[0], frames[-1] + 1)), "no frame lost around the swap"
+    assert all(m.controller == ("pfc" if m.frame >= swap else "integrator") for m in msgs)
+
+    # the command line: applied -> exit 0, rejected -> exit 1 with the reason
+    out = _pfc(path, "swap", "integrator")
+    assert out.returncode == 0 and out.stdout.startswith("applied: controller from frame"), out.stdout + out.stderr
+    out = _pfc(path, "set", "gain", "7")
+    assert out.returncode == 1 and "rejected: gain" in out.stdout, out.stdout + out.stderr
+    # the same requests from a library client (the CLI is a thin shell around transport.request)
+    r = transport.request(zclient, keys, wire.ValueRequest(type="leak", value=0.98))
+    assert r.applied and r.frame > 0 and r.controller == "integrator", r
+    opened = transport.request(zclient, keys, wire.LoopRequest(state="open"))
+    closed = transport.request(zclient, keys, wire.LoopRequest(state="close"))
+    assert opened.applied and closed.applied and closed.frame > opened.frame
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert st["leak"] == 0.98 and st["gain"] == 0.25 and st["loop_closed"] is True
+    assert st["frames_lost"] == 0
+    assert transport.request(zclient, keys, wire.ValueRequest(type="leak", value=cfg.controller.integrator.leak)).applied
+
+    # a coefficient set put on control/coefficients is validated, installed and acknowledged
+    acks = transport.ring_subscriber(zclient, keys.coefficients_ack, 16)
+    pub = transport.declare_publisher(zclient, keys.coefficients, "control")
+    cs = assembly.known_wind_coefficients(cfg).with_version(7)
+    pub.put(wire.encode_coefficients(cs))
+    ack = wait_until(acks.try_recv, 30, what="coefficient ack")
+    ack = wire.decode_reply(ack.payload)
+    assert ack.applied and ack.version == 7 and ack.controller == cs.kind and ack.frame > 0, ack
+    later = _collect(res, 0, until=lambda m: m.frame >= ack.frame)
+    assert later[-1].version == 7 and later[-1].controller == cs.kind
+
+    # unstable (gains x 50), for another grid, or not newer: refused, version 7 stays in force
+    bad = [
+        (cs.__class__.from_dict({**cs.to_dict(), "gains": cs.gains * 50, "version": 8}), "unstable"),
+        (cs.with_version(7), "stale"),
+    ]
+    for bad_cs, word in bad:
+        pub.put(wire.encode_coefficients(bad_cs))
+        a = wire.decode_reply(wait_until(acks.try_recv, 30, what="rejection ack").payload)
+        assert not a.applied and word in a.reason and a.version == 7, a
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert st["version"] == 7 and st["rejected"].get("coefficients:invalid", 0) >= 1
+    assert st["rejected"].get("coefficients:stale", 0) == 1
+    # leave the shared system as found
+    assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator")).applied
+
+
+def test_garbage_on_every_input_is_rejected_and_counted(running):
+    path, cfg, zclient, keys, _ = running
+    before = transport.get_status(zclient, keys, "fastloop")["fastloop"]["frames"]
+    n = cfg.system.grid_size
+    z = np.zeros((n, n))
+    nan = z.copy()
+    nan[1, 2] = np.nan
+    slopes = [b"", b"\xc1\xc1", msgpack.packb({"schema": 99, "type": "slopes"}),
+              wire.encode_slopes(10**9, nan, z), wire.encode_slopes(10**9, np.zeros((4, 4)), np.zeros((4, 4)))]
+    commands = [b"junk", wire.encode_commands(10**9, np.zeros(3), z), wire.encode_commands(10**9, np.zeros(16), nan)]
+    # spaced out: the inputs are RingChannels that keep only the freshest few samples
+    for p in slopes:
+        zclient.put(keys.slopes, p)
+        time.sleep(0.05)
+    for p in commands:
+        zclient.put(keys.commands, p)
+        time.sleep(0.05)
+    zclient.put(keys.coefficients, b"\x00not msgpack")
+    for name in ("controller", "gain", "leak", "loop"):
+        for payload in (b"\xff\xfe", msgpack.packb({"schema": 1, "type": name, "value": "x", "state": 3})):
+            replies = transport.query(zclient, keys.control(name), payload, 5.0)
+            assert replies, f"no reply on control/{name}"
+            r = wire.decode_reply(replies[0][1])
+            assert not r.applied and r.reason, r
+
+    last = {}
+
+    def counted():
+        st = transport.get_status(zclient, keys)
+        last.update(st)
+        fl, b = st["fastloop"]["rejected"], st["bench"]["rejected"]
+        ok = (
+            fl.get("slopes:garbage", 0) >= 2 and fl.get("slopes:schema", 0) >= 1
+            and fl.get("slopes:nonfinite", 0) >= 1 and fl.get("slopes:shape", 0) >= 1
+            and fl.get("coefficients:garbage", 0) >= 1
+            and all(fl.get(f"{k}:garbage", 0) >= 1 and fl.get(f"{k}:field", 0) >= 1
+                    for k in ("controller", "gain", "leak", "loop"))
+            and b.get("commands:garbage", 0) >= 1 and b.get("commands:shape", 0) >= 1
+            and b.get("commands:nonfinite", 0) >= 1
+        )
+        return ok and st
+
+    st = wait_until(counted, 30, what=lambda: f"every rejection counted in the status (last: {last})")
+    # ... and the loop kept running on the good frames, the DMs never saw the bad ones
+    after = wait_until(
+        lambda: (s := transport.get_status(zclient, keys)) and s["fastloop"]["frames"] > st["fastloop"]["frames"] + 20 and s,
+        30, what="frames after the garbage",
+    )
+    assert after["fastloop"]["frames"] > before
+    assert after["fastloop"]["frames_lost"] == 0
+    assert after["bench"]["counts"]["missing"] == 0
+    assert after["bench"]["clip_counts"] == {"woofer": 0, "tweeter": 0}
+
+
+def test_shutdown_is_clean_and_leaves_no_process(procs, system_config, zclient):
+    path, cfg = system_config
+    keys = wire.Keys(cfg.zenoh.loop)
+    _start(procs, path)
+    _wait_running(zclient, keys, procs)
+    codes = {}
+    for name, p in procs.procs:
+        t0 = time.monotonic()
+        codes[name] = procs.terminate(p)
+        assert time.monotonic() - t0 < 8.0
+    assert codes == {"fastloop": 0, "bench": 0}, codes
+    for name, _ in procs.procs:
+        assert "stopped" in procs.log(name), procs.log(name)
+    assert not any(p.poll() is None for _, p in procs.procs)
