@@ -114,6 +114,9 @@ class CoefficientSet:
         Grid size ``N``.
     delay_frames : int
         Loop delay ``D`` (frames) the coefficients were designed for (1..3).
+    delay_fraction : float
+        Fractional part ``delta`` of the delay in [0, 1) (the command is
+        active ``D + delta`` frames after its measurement; default 0).
     alphas : (L, N, N//2+1) complex
         Layer alphas, layer 0 static (real).
     gains : (L, N, N//2+1) complex
@@ -141,6 +144,7 @@ class CoefficientSet:
     wind_layers: tuple[WindLayer, ...] = ()
     source: str = ""
     created_unix: float = field(default_factory=time.time)
+    delay_fraction: float = 0.0
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -154,7 +158,8 @@ class CoefficientSet:
 
     def polynomials(self) -> tuple[np.ndarray, np.ndarray]:
         """``(num, den)`` of ``C(z)`` per mode (see :func:`pfc_core.transfer.pfc_poly`)."""
-        return transfer.pfc_poly(self.alphas, self.gains, self.delay_frames, self.measurement_gain)
+        return transfer.pfc_poly(self.alphas, self.gains, self.delay_frames, self.measurement_gain,
+                                 self.delay_fraction)
 
     def closed_loop_poles(self, plant_gain=None) -> np.ndarray:
         """Closed-loop poles ``(N, N//2+1, order)`` for the set's delay.
@@ -164,7 +169,7 @@ class CoefficientSet:
         """
         num, den = self.polynomials()
         g = self.measurement_gain if plant_gain is None else plant_gain
-        return transfer.closed_loop_poles(num, den, self.delay_frames, g)
+        return transfer.closed_loop_poles(num, den, self.delay_frames, g, self.delay_fraction)
 
     # ------------------------------------------------------------------ validation
     def validate(self, n: int | None = None, delay_frames: int | None = None, *, plant_gain=None) -> None:
@@ -190,6 +195,8 @@ class CoefficientSet:
             raise CoefficientError(f"coefficient set is for a {self.n}x{self.n} grid, the loop runs {n}x{n}")
         if not isinstance(self.delay_frames, (int, np.integer)) or not 1 <= self.delay_frames <= 3:
             raise CoefficientError(f"delay_frames must be 1, 2 or 3, got {self.delay_frames!r}")
+        if not (isinstance(self.delay_fraction, (int, float, np.floating)) and 0.0 <= self.delay_fraction < 1.0):
+            raise CoefficientError(f"delay_fraction must be in [0, 1), got {self.delay_fraction!r}")
         if delay_frames is not None and delay_frames != self.delay_frames:
             raise CoefficientError(
                 f"coefficient set was designed for a {self.delay_frames}-frame delay, the loop runs {delay_frames}"
@@ -255,8 +262,8 @@ class CoefficientSet:
         a = np.asarray(self.alphas)[:, controlled]
         k = np.asarray(self.gains)[:, controlled]
         g = np.asarray(self.measurement_gain).real[controlled]
-        num, den = transfer.pfc_poly(a, k, self.delay_frames, g)
-        poles = transfer.closed_loop_poles(num, den, self.delay_frames, plant_gain[controlled])
+        num, den = transfer.pfc_poly(a, k, self.delay_frames, g, self.delay_fraction)
+        poles = transfer.closed_loop_poles(num, den, self.delay_frames, plant_gain[controlled], self.delay_fraction)
         radius = np.abs(poles).max(axis=-1) if poles.shape[-1] else np.zeros(poles.shape[:-1])
         unstable = radius >= 1.0 - 1e-9
         if np.any(unstable):
@@ -276,6 +283,7 @@ class CoefficientSet:
             "kind": str(self.kind),
             "n": int(self.n),
             "delay_frames": int(self.delay_frames),
+            "delay_fraction": float(self.delay_fraction),
             "alphas": np.ascontiguousarray(self.alphas, dtype=np.complex128),
             "gains": np.ascontiguousarray(self.gains, dtype=np.complex128),
             "controlled": np.ascontiguousarray(self.controlled, dtype=bool),
@@ -308,4 +316,5 @@ class CoefficientSet:
             wind_layers=layers,
             source=str(d.get("source", "")),
             created_unix=float(d.get("created_unix", time.time())),
+            delay_fraction=float(d.get("delay_fraction", 0.0)),
         )

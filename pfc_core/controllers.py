@@ -37,6 +37,7 @@ class Controller:
     kind: str = ""
     n: int
     delay_frames: int
+    delay_fraction: float = 0.0
     measurement_gain: np.ndarray
     controlled: np.ndarray
 
@@ -65,23 +66,26 @@ class Controller:
     def etf(self, freqs_cycles_per_frame) -> np.ndarray:
         """Model error transfer function ``1 / (1 + g D C)``: ``(F, N, N//2+1)``."""
         num, den = self.polynomials()
-        return transfer.etf(num, den, self.delay_frames, freqs_cycles_per_frame, self.measurement_gain)
+        return transfer.etf(num, den, self.delay_frames, freqs_cycles_per_frame, self.measurement_gain,
+                            self.delay_fraction)
 
     def ntf(self, freqs_cycles_per_frame) -> np.ndarray:
         """Noise transfer function ``-D C / (1 + g D C)``: ``(F, N, N//2+1)``."""
         num, den = self.polynomials()
-        return transfer.ntf(num, den, self.delay_frames, freqs_cycles_per_frame, self.measurement_gain)
+        return transfer.ntf(num, den, self.delay_frames, freqs_cycles_per_frame, self.measurement_gain,
+                            self.delay_fraction)
 
     def closed_loop_poles(self) -> np.ndarray:
         """Closed-loop poles per mode ``(N, N//2+1, order)`` for the controller's delay."""
         num, den = self.polynomials()
-        return transfer.closed_loop_poles(num, den, self.delay_frames, self.measurement_gain)
+        return transfer.closed_loop_poles(num, den, self.delay_frames, self.measurement_gain, self.delay_fraction)
 
     def is_stable(self) -> bool:
         """True if every controlled mode's closed loop has all poles inside the unit circle."""
         num, den = self.polynomials()
         ok = transfer.is_stable(
-            num[:, self.controlled], den[:, self.controlled], self.delay_frames, self.measurement_gain[self.controlled]
+            num[:, self.controlled], den[:, self.controlled], self.delay_frames,
+            self.measurement_gain[self.controlled], delay_fraction=self.delay_fraction,
         )
         return bool(np.all(ok))
 
@@ -115,11 +119,14 @@ class LeakyIntegrator(Controller):
         Per-mode multiplier of ``gain`` (e.g. to undo a known measurement gain).
     measurement_gain : float or (N, N//2+1), optional
         Plant gain per mode for the transfer views (default 1).
+    delay_fraction : float, optional
+        Fractional part of the delay for the transfer views, in [0, 1).
     """
 
     kind = "integrator"
 
-    def __init__(self, n, gain, leak, delay_frames, controlled=None, per_mode_gain=None, measurement_gain=None):
+    def __init__(self, n, gain, leak, delay_frames, controlled=None, per_mode_gain=None, measurement_gain=None,
+                 delay_fraction: float = 0.0):
         grid = FourierGrid(n)
         self.n = int(n)
         self._half = grid.half_shape
@@ -130,6 +137,9 @@ class LeakyIntegrator(Controller):
         self.gain = float(gain)
         self.leak = float(leak)
         self.delay_frames = _check_delay(delay_frames)
+        if not (np.isfinite(delay_fraction) and 0.0 <= delay_fraction < 1.0):
+            raise ControllerError(f"delay_fraction must be in [0, 1), got {delay_fraction!r}")
+        self.delay_fraction = float(delay_fraction)
         if controlled is None:
             controlled = ~grid.piston_mask
         controlled = np.asarray(controlled, dtype=bool)
@@ -185,6 +195,12 @@ class PredictiveController(Controller):
     state kept is ``t_j = alpha_j^m s_j`` stacked as ``(L, N, N//2+1)`` and a
     ring buffer of the last ``m`` innovations.
 
+    With a fractional delay ``delta > 0`` (``coefficients.delay_fraction``)
+    the ``u`` recursion does not telescope and is run as written::
+
+        u_j[t] = alpha_j u_j[t-1] + e[t-1] - beta_j [(1-delta) e[t-1-m] + delta e[t-2-m]]
+        beta_j = (1-delta) alpha_j^m + delta alpha_j^(m+1)
+
     Parameters
     ----------
     coefficients : CoefficientSet
@@ -204,12 +220,24 @@ class PredictiveController(Controller):
         self._half = FourierGrid(self.n).half_shape
         self.controlled = np.asarray(cs.controlled, dtype=bool).copy()
         self.measurement_gain = np.asarray(cs.measurement_gain, dtype=float).copy()
+        self.delay_fraction = float(cs.delay_fraction)
         m = self.delay_frames - 1
         self._m = m
         alphas = np.ascontiguousarray(cs.alphas, dtype=complex)
         gains = np.ascontiguousarray(cs.gains, dtype=complex)
         self._alphas = alphas
-        self._b = np.ascontiguousarray(alphas**m * gains)
+        beta = transfer.pfc_betas(alphas, self.delay_frames, self.delay_fraction)
+        self._b = np.ascontiguousarray(beta * gains)
+        # Fractional-delay path: explicit u_j states and an innovation history e[t-1 .. t-2-m].
+        delta = self.delay_fraction
+        self._frac = delta > 0
+        if self._frac:
+            self._gk = np.ascontiguousarray(self.measurement_gain * gains)
+            self._beta_a = np.ascontiguousarray((1 - delta) * beta)
+            self._beta_b = np.ascontiguousarray(delta * beta)
+            self._u = np.zeros_like(alphas)
+            self._fhist = [np.zeros(FourierGrid(self.n).half_shape, dtype=complex) for _ in range(m + 2)]
+            self._fhead = 0  # index of e[t-1]
         self._c = [np.ascontiguousarray(self.measurement_gain * np.sum(gains * alphas**i, axis=0)) for i in range(m)]
         L = alphas.shape[0]
         self._t = np.zeros((L, *self._half), dtype=complex)
@@ -222,6 +250,8 @@ class PredictiveController(Controller):
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:
             self._check_input(residual_modes, "residual_modes")
+        if self._frac:
+            return self._step_fractional(residual_modes)
         m = self._m
         hist = self._e_hist
         if m:
@@ -243,11 +273,43 @@ class PredictiveController(Controller):
         np.add.reduce(t, axis=0, out=self._d)
         return self._d
 
+    def _step_fractional(self, residual_modes: np.ndarray) -> np.ndarray:
+        hist = self._fhist
+        nh = len(hist)  # m + 2
+        h = self._fhead
+        e_1 = hist[h]
+        e_a = hist[(h + nh - 2) % nh]  # e[t-1-m]
+        e_b = hist[(h + nh - 1) % nh]  # e[t-2-m], the oldest slot: reused for e[t]
+        u = self._u
+        tmp_l = self._tmp_l
+        np.multiply(u, self._alphas, out=u)
+        np.add(u, e_1, out=u)
+        np.multiply(self._beta_a, e_a, out=tmp_l)
+        np.subtract(u, tmp_l, out=u)
+        np.multiply(self._beta_b, e_b, out=tmp_l)
+        np.subtract(u, tmp_l, out=u)
+        np.multiply(self._gk, u, out=tmp_l)
+        np.add.reduce(tmp_l, axis=0, out=self._tmp)
+        e = e_b
+        np.subtract(residual_modes, self._tmp, out=e)
+        self._fhead = (h - 1) % nh
+        t = self._t
+        np.multiply(t, self._alphas, out=t)
+        np.multiply(self._b, e, out=tmp_l)
+        np.add(t, tmp_l, out=t)
+        np.add.reduce(t, axis=0, out=self._d)
+        return self._d
+
     def reset(self) -> None:
         self._t[...] = 0.0
         for h in self._e_hist:
             h[...] = 0.0
         self._head = 0
+        if self._frac:
+            self._u[...] = 0.0
+            for h in self._fhist:
+                h[...] = 0.0
+            self._fhead = 0
 
     def start_from(self, command_modes: np.ndarray) -> None:
         """Bumpless start: the static layer holds ``command_modes``, other state is cleared.
@@ -261,9 +323,17 @@ class PredictiveController(Controller):
         self._t[0] = np.where(self.controlled, command_modes, 0.0)
 
     def state(self) -> dict[str, np.ndarray]:
-        m = self._m
-        hist = np.stack([self._e_hist[(self._head + i) % m] for i in range(m)]) if m else np.zeros((0, *self._half), complex)
-        return {"layer_prediction": self._t.copy(), "innovation_history": hist.copy(), "command": self._t.sum(axis=0)}
+        """Copies of the state: ``layer_prediction`` ``(L, ...)`` (``beta_j s_j``), the innovation
+        history (newest first) and the current ``command``; with a fractional delay also ``u``."""
+        if self._frac:
+            nh = len(self._fhist)
+            hist = np.stack([self._fhist[(self._fhead + i) % nh] for i in range(nh)])
+            extra = {"u": self._u.copy()}
+        else:
+            m = self._m
+            hist = np.stack([self._e_hist[(self._head + i) % m] for i in range(m)]) if m else np.zeros((0, *self._half), complex)
+            extra = {}
+        return {"layer_prediction": self._t.copy(), "innovation_history": hist.copy(), "command": self._t.sum(axis=0), **extra}
 
     def polynomials(self):
         return self.coefficients.polynomials()

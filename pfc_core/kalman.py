@@ -440,14 +440,18 @@ def _scipy_fallback(A, W, g2, P, res, bad):
 
 
 # --------------------------------------------------------------------------- design
-def design_pfc(model: ModalModel, delay_frames: int, *, version: int = 0, source: str = "") -> CoefficientSet:
+def design_pfc(
+    model: ModalModel, delay_frames: int, *, delay_fraction: float = 0.0, version: int = 0, source: str = ""
+) -> CoefficientSet:
     """Coefficient set of the Kalman predictor for ``model`` and a loop delay of ``delay_frames``.
 
     The delay does not enter the estimator, only the prediction; the set
     carries the alphas and gains, the controller applies ``beta_j = alpha_j^m``
     with ``m = delay_frames - 1``. A model with only the static layer gives
-    ``kind = "dc-lqg"``. The set is validated (including closed-loop
-    stability) before it is returned.
+    ``kind = "dc-lqg"``. ``delay_fraction`` (in [0, 1)) adds a fractional
+    part to the delay (``beta_j = (1-delta) alpha^m + delta alpha^(m+1)``).
+    The set is validated (including closed-loop stability) before it is
+    returned.
     """
     if not isinstance(delay_frames, (int, np.integer)) or not 1 <= delay_frames <= 3:
         raise ModelError(f"delay_frames must be 1, 2 or 3, got {delay_frames!r}")
@@ -464,6 +468,7 @@ def design_pfc(model: ModalModel, delay_frames: int, *, version: int = 0, source
         measurement_gain=model.measurement_gain.copy(),
         wind_layers=model.wind_layers,
         source=source,
+        delay_fraction=float(delay_fraction),
     )
     cs.validate()
     return cs
@@ -476,6 +481,7 @@ def design_dc_lqg(
     static_alpha: float = 0.995,
     delay_frames: int = 2,
     *,
+    delay_fraction: float = 0.0,
     controlled=None,
     measurement_gain=None,
     version: int = 0,
@@ -486,4 +492,4 @@ def design_dc_lqg(
         n, open_loop_variance, noise_variance, static_alpha=static_alpha,
         controlled=controlled, measurement_gain=measurement_gain,
     )
-    return design_pfc(model, delay_frames, version=version, source=source)
+    return design_pfc(model, delay_frames, delay_fraction=delay_fraction, version=version, source=source)

@@ -12,8 +12,9 @@ Conventions
   ``p(x) = sum_q p[q] x^q`` with ``x = z^-1`` (ascending powers of the delay
   operator). ``modes`` is usually the half plane ``(N, N//2+1)``.
 * The plant seen by the wavefront sensor is
-  ``r = g (phi - D(z) d) + v`` with ``D(z) = z^-D`` (``D = delay_frames``, the
-  project's timing; ALGORITHMS.md's latency is ``m = D - 1``), ``g`` the
+  ``r = g (phi - D(z) d) + v`` with ``D(z) = (1 - delta) z^-D + delta z^-(D+1)``
+  (``D = delay_frames``, the project's timing; ALGORITHMS.md's latency is
+  ``m = D - 1``; ``delta = delay_fraction`` in [0, 1), 0 by default), ``g`` the
   measurement gain per mode (trap 11) and ``d = C(z) r`` the command.
 * ``ETF = 1 / (1 + g D C)``: residual (WFS-seen and true) over phase.
   ``NTF = -D C / (1 + g D C)``: true residual phase over measurement noise.
@@ -40,6 +41,7 @@ __all__ = [
     "noise_power_gain",
     "leaky_integrator_poly",
     "pfc_poly",
+    "pfc_betas",
     "integrator_etf_closed_form",
     "integrator_noise_variance",
 ]
@@ -95,26 +97,43 @@ def _check_delay(delay_frames: int) -> int:
     return int(delay_frames)
 
 
-def delay_poly(delay_frames: int, mode_shape: tuple[int, ...] = ()) -> np.ndarray:
-    """``D(x) = x^D`` as a polynomial (integer loop delay ``D`` frames)."""
+def _check_fraction(delay_fraction: float) -> float:
+    if not (np.isfinite(delay_fraction) and 0.0 <= delay_fraction < 1.0):
+        raise TransferError(f"delay_fraction must be in [0, 1), got {delay_fraction!r}")
+    return float(delay_fraction)
+
+
+def delay_poly(delay_frames: int, mode_shape: tuple[int, ...] = (), delay_fraction: float = 0.0) -> np.ndarray:
+    """``D(x) = (1 - delta) x^D + delta x^(D+1)`` as a polynomial (``x = z^-1``)."""
     d = _check_delay(delay_frames)
-    p = np.zeros((d + 1, *mode_shape))
-    p[d] = 1.0
+    delta = _check_fraction(delay_fraction)
+    p = np.zeros((d + 2 if delta else d + 1, *mode_shape))
+    p[d] = 1.0 - delta
+    if delta:
+        p[d + 1] = delta
     return p
 
 
-# --------------------------------------------------------------------------- closed loop
-def closed_loop_poly(num: np.ndarray, den: np.ndarray, delay_frames: int, measurement_gain=1.0) -> np.ndarray:
-    """Characteristic polynomial ``den(x) + g x^D num(x)`` of the loop, per mode."""
+def _delay_response(delay_frames: int, delay_fraction: float, f: np.ndarray) -> np.ndarray:
+    x = z_inverse(f)
     d = _check_delay(delay_frames)
+    delta = _check_fraction(delay_fraction)
+    return (1.0 - delta) * x**d + delta * x ** (d + 1)
+
+
+# --------------------------------------------------------------------------- closed loop
+def closed_loop_poly(num: np.ndarray, den: np.ndarray, delay_frames: int, measurement_gain=1.0,
+                     delay_fraction: float = 0.0) -> np.ndarray:
+    """Characteristic polynomial ``den(x) + g D(x) num(x)`` of the loop, per mode."""
     num = np.asarray(num)
     g = np.asarray(measurement_gain)
-    shifted = np.zeros((num.shape[0] + d, *np.broadcast_shapes(num.shape[1:], g.shape)), dtype=complex)
-    shifted[d:] = g * num
-    return poly_add(den, shifted)
+    dp = delay_poly(delay_frames, delay_fraction=delay_fraction)
+    dp = dp.reshape(dp.shape + (1,) * (num.ndim - 1))
+    return poly_add(den, poly_mul(dp, g * num))
 
 
-def closed_loop_poles(num: np.ndarray, den: np.ndarray, delay_frames: int, measurement_gain=1.0) -> np.ndarray:
+def closed_loop_poles(num: np.ndarray, den: np.ndarray, delay_frames: int, measurement_gain=1.0,
+                      delay_fraction: float = 0.0) -> np.ndarray:
     """Closed-loop poles in ``z`` per mode: ``(*modes, order)`` (batched companion eigenvalues).
 
     The characteristic polynomial in ``x = z^-1`` is ``1 + c1 x + ... + cn x^n``
@@ -122,7 +141,7 @@ def closed_loop_poles(num: np.ndarray, den: np.ndarray, delay_frames: int, measu
     roots of ``z^n + c1 z^(n-1) + ... + cn``. Trailing zero coefficients (in
     every mode) are dropped; a mode whose order is lower simply gets poles at 0.
     """
-    char = closed_loop_poly(num, den, delay_frames, measurement_gain)
+    char = closed_loop_poly(num, den, delay_frames, measurement_gain, delay_fraction)
     lead = char[0]
     if np.any(lead == 0):
         raise TransferError("controller denominator has a zero constant term (non-causal loop)")
@@ -145,9 +164,10 @@ def closed_loop_poles(num: np.ndarray, den: np.ndarray, delay_frames: int, measu
     return poles.reshape(*mode_shape, n)
 
 
-def is_stable(num, den, delay_frames: int, measurement_gain=1.0, margin: float = 1e-9) -> np.ndarray:
+def is_stable(num, den, delay_frames: int, measurement_gain=1.0, margin: float = 1e-9,
+              delay_fraction: float = 0.0) -> np.ndarray:
     """Per-mode bool: all closed-loop poles strictly inside ``|z| < 1 - margin``."""
-    poles = closed_loop_poles(num, den, delay_frames, measurement_gain)
+    poles = closed_loop_poles(num, den, delay_frames, measurement_gain, delay_fraction)
     if poles.shape[-1] == 0:
         return np.ones(poles.shape[:-1], dtype=bool)
     return np.abs(poles).max(axis=-1) < 1.0 - margin
@@ -158,27 +178,28 @@ def controller_response(num, den, freqs_cycles_per_frame) -> np.ndarray:
     return poly_eval(num, freqs_cycles_per_frame) / poly_eval(den, freqs_cycles_per_frame)
 
 
-def etf(num, den, delay_frames: int, freqs_cycles_per_frame, measurement_gain=1.0) -> np.ndarray:
+def etf(num, den, delay_frames: int, freqs_cycles_per_frame, measurement_gain=1.0,
+        delay_fraction: float = 0.0) -> np.ndarray:
     """Error transfer function ``1 / (1 + g D C)`` on a frequency grid: ``(F, *modes)``."""
-    d = _check_delay(delay_frames)
     f = np.atleast_1d(np.asarray(freqs_cycles_per_frame, dtype=float))
     nu = poly_eval(num, f)
     de = poly_eval(den, f)
-    zd = z_inverse(f).reshape((-1,) + (1,) * (nu.ndim - 1)) ** d
+    zd = _delay_response(delay_frames, delay_fraction, f).reshape((-1,) + (1,) * (nu.ndim - 1))
     return de / (de + np.asarray(measurement_gain) * zd * nu)
 
 
-def ntf(num, den, delay_frames: int, freqs_cycles_per_frame, measurement_gain=1.0) -> np.ndarray:
+def ntf(num, den, delay_frames: int, freqs_cycles_per_frame, measurement_gain=1.0,
+        delay_fraction: float = 0.0) -> np.ndarray:
     """Noise transfer function ``-D C / (1 + g D C)`` (noise to true residual phase)."""
-    d = _check_delay(delay_frames)
     f = np.atleast_1d(np.asarray(freqs_cycles_per_frame, dtype=float))
     nu = poly_eval(num, f)
     de = poly_eval(den, f)
-    zd = z_inverse(f).reshape((-1,) + (1,) * (nu.ndim - 1)) ** d
+    zd = _delay_response(delay_frames, delay_fraction, f).reshape((-1,) + (1,) * (nu.ndim - 1))
     return -zd * nu / (de + np.asarray(measurement_gain) * zd * nu)
 
 
-def noise_power_gain(num, den, delay_frames: int, measurement_gain=1.0, n_freq: int = 1 << 16) -> np.ndarray:
+def noise_power_gain(num, den, delay_frames: int, measurement_gain=1.0, n_freq: int = 1 << 16,
+                     delay_fraction: float = 0.0) -> np.ndarray:
     """Variance of the true residual per unit white measurement noise: mean ``|NTF|^2``.
 
     Evaluated on ``n_freq`` uniformly spaced frequencies (exact for the
@@ -186,7 +207,7 @@ def noise_power_gain(num, den, delay_frames: int, measurement_gain=1.0, n_freq: 
     stable loops whose poles are not within ``~10/n_freq`` of the unit circle).
     """
     f = (np.arange(n_freq) + 0.5) / n_freq - 0.5
-    return np.mean(np.abs(ntf(num, den, delay_frames, f, measurement_gain)) ** 2, axis=0)
+    return np.mean(np.abs(ntf(num, den, delay_frames, f, measurement_gain, delay_fraction)) ** 2, axis=0)
 
 
 # --------------------------------------------------------------------------- controllers
@@ -200,16 +221,27 @@ def leaky_integrator_poly(gain, leak) -> tuple[np.ndarray, np.ndarray]:
     return num, den
 
 
-def pfc_poly(alphas: np.ndarray, gains: np.ndarray, delay_frames: int, measurement_gain=1.0):
-    """``(num, den)`` of the residual-driven Kalman predictor of ALGORITHMS.md §4 (delta = 0).
+def pfc_betas(alphas: np.ndarray, delay_frames: int, delay_fraction: float = 0.0) -> np.ndarray:
+    """Prediction factors ``beta_j = (1 - delta) alpha_j^m + delta alpha_j^(m+1)``, ``m = D - 1``."""
+    m = _check_delay(delay_frames) - 1
+    delta = _check_fraction(delay_fraction)
+    alphas = np.asarray(alphas, dtype=complex)
+    return (1.0 - delta) * alphas**m + delta * alphas ** (m + 1)
 
-    With ``m = D - 1``, ``beta_j = alpha_j^m`` and
-    ``F(x) = sum_j K_j sum_{i<m} alpha_j^i x^(i+1)``::
 
-        C(x) = [sum_j beta_j K_j / (1 - alpha_j x)] / [1 + g F(x)]
+def pfc_poly(alphas: np.ndarray, gains: np.ndarray, delay_frames: int, measurement_gain=1.0,
+             delay_fraction: float = 0.0):
+    """``(num, den)`` of the residual-driven Kalman predictor of ALGORITHMS.md §4.
+
+    With ``beta_j`` from :func:`pfc_betas` and the delay polynomial ``D(x)``::
+
+        C(x) = [sum_j beta_j K_j / (1 - alpha_j x)]
+               / [1 + g sum_j K_j (x - beta_j D(x)) / (1 - alpha_j x)]
 
     i.e. ``num = sum_j beta_j K_j prod_{i != j} (1 - alpha_i x)`` and
-    ``den = (1 + g F) prod_j (1 - alpha_j x)``. For ``D = 2`` this is the
+    ``den = prod_j (1 - alpha_j x) + g sum_j K_j (x - beta_j D(x)) prod_{i != j} (1 - alpha_i x)``.
+    For ``delta = 0`` the factor ``(x - alpha^m x^(m+1)) / (1 - alpha x)`` is the
+    polynomial ``sum_{i<m} alpha^i x^(i+1)``, and for ``D = 2`` this is the
     paper's closed form with a PLUS in the denominator.
 
     Parameters
@@ -219,13 +251,14 @@ def pfc_poly(alphas: np.ndarray, gains: np.ndarray, delay_frames: int, measureme
     delay_frames : int
         Loop delay ``D`` (frames).
     measurement_gain : scalar or (*modes)
+    delay_fraction : float
+        Fractional part ``delta`` of the delay, in [0, 1).
     """
-    d = _check_delay(delay_frames)
-    m = d - 1
     alphas = np.asarray(alphas, dtype=complex)
     gains = np.asarray(gains, dtype=complex)
     if alphas.shape != gains.shape or alphas.ndim < 1:
         raise TransferError(f"alphas {alphas.shape} and gains {gains.shape} must have the same (L, ...) shape")
+    beta = pfc_betas(alphas, delay_frames, delay_fraction)
     L = alphas.shape[0]
     mode_shape = alphas.shape[1:]
     one = np.ones((1, *mode_shape), dtype=complex)
@@ -233,18 +266,20 @@ def pfc_poly(alphas: np.ndarray, gains: np.ndarray, delay_frames: int, measureme
     a_all = one
     for fct in factors:
         a_all = poly_mul(a_all, fct)
+    dp = delay_poly(delay_frames, mode_shape, delay_fraction)
+    x1 = np.zeros((2, *mode_shape), dtype=complex)
+    x1[1] = 1.0
+    g = np.asarray(measurement_gain)
     num = np.zeros((max(L, 1), *mode_shape), dtype=complex)
+    den = a_all
     for j in range(L):
         others = one
         for i in range(L):
             if i != j:
                 others = poly_mul(others, factors[i])
-        num = poly_add(num, (alphas[j] ** m * gains[j])[None] * others)
-    f_poly = np.zeros((m + 1, *mode_shape), dtype=complex)
-    for i in range(m):
-        f_poly[i + 1] = np.sum(gains * alphas**i, axis=0)
-    g = np.asarray(measurement_gain)
-    den = poly_mul(poly_add(one, g * f_poly), a_all)
+        num = poly_add(num, (beta[j] * gains[j])[None] * others)
+        u_j = poly_add(x1, -beta[j][None] * dp)
+        den = poly_add(den, poly_mul((g * gains[j])[None] * u_j, others))
     return num, den
 
 

@@ -57,6 +57,8 @@ def test_rejects_bad_shapes(paper_set):
         _replace(paper_set, kind="dc-lqg").validate()
     with pytest.raises(CoefficientError, match="delay_frames must be 1, 2 or 3"):
         _replace(paper_set, delay_frames=5).validate()
+    with pytest.raises(CoefficientError, match="delay_fraction must be in"):
+        _replace(paper_set, delay_fraction=1.5).validate()
 
 
 def test_rejects_non_finite(paper_set):
@@ -137,7 +139,7 @@ def test_to_dict_round_trip(paper_set):
         assert isinstance(val, (int, float, str, list, np.ndarray)), key
     assert d["wind_layers"][0] == {"velocity_subap_per_frame": [0.25, 0.0], "power_fraction": 1.0, "alpha_magnitude": 0.999}
     back = CoefficientSet.from_dict(d)
-    for name in ("version", "kind", "n", "delay_frames", "wind_layers", "source", "created_unix"):
+    for name in ("version", "kind", "n", "delay_frames", "delay_fraction", "wind_layers", "source", "created_unix"):
         assert getattr(back, name) == getattr(paper_set, name), name
     for name in ("alphas", "gains", "controlled", "measurement_gain"):
         np.testing.assert_array_equal(getattr(back, name), getattr(paper_set, name))

@@ -211,13 +211,13 @@ def test_start_from_gives_continuous_command():
 
 
 def test_predictive_step_reuses_buffer_and_matches_transfer_function():
-    """Impulse response of step() equals the inverse z-transform of C(z) (all delays)."""
+    """Impulse response of step() equals the inverse z-transform of C(z) (all delays, fractional too)."""
     n = 8
     V = von_karman_mode_variance(n, 20.0, 10.0)
-    for delay in (1, 2, 3):
+    for delay, delta in ((1, 0.0), (2, 0.0), (3, 0.0), (1, 0.5), (2, 0.25)):
         # Fast poles (0.9) so that 512 samples hold the whole impulse response.
         model = frozen_flow_model(n, V, 0.5, [WindLayer((0.3, -0.2), 1.0, 0.9)], static_alpha=0.9)
-        cs = design_pfc(model, delay)
+        cs = design_pfc(model, delay, delay_fraction=delta)
         pc = PredictiveController(cs)
         T = 512
         imp = np.zeros((T, 8, 5), dtype=complex)
@@ -232,3 +232,29 @@ def test_predictive_step_reuses_buffer_and_matches_transfer_function():
         f = np.arange(T) / T
         h = np.fft.fft(imp, axis=0)  # sum_t h[t] exp(-2 i pi f t) = C(e^{2 i pi f})
         np.testing.assert_allclose(h, pc.transfer_function(f), atol=1e-6 * np.abs(h).max())
+
+
+def test_fractional_delay_etf_interpolates_and_stays_stable():
+    """delta > 0: stable designs, and the notch of a noiseless layer sits where the model puts it."""
+    n = 16
+    grid = FourierGrid(n)
+    V = von_karman_mode_variance(n, 40.0, 100.0)
+    model = frozen_flow_model(n, V, white_noise_mode_variance(n, 2.0), [WindLayer((0.3, 0.0), 1.0)])
+    row, col, _ = grid.index(4, 0)
+    f0 = np.array([-4 * 0.3 / n])
+    depth = []
+    for delta in (0.0, 0.5, 0.9):
+        pc = PredictiveController(design_pfc(model, 2, delay_fraction=delta))
+        assert pc.is_stable() and pc.delay_fraction == delta
+        depth.append(np.abs(pc.etf(f0)[0, row, col]) ** 2)
+    # A fractional delay (two-tap command) cannot be inverted exactly: the notch at the layer's
+    # frequency is shallower than for an integer delay, but still deep.
+    assert depth[0] < min(depth[1], depth[2])
+    assert max(depth) < 1e-2
+    li = LeakyIntegrator(n, 0.3, 0.99, 2, delay_fraction=0.5)
+    f = np.array([0.05])
+    x = np.exp(-2j * np.pi * f)
+    expected = (1 - 0.99 * x) / (1 - 0.99 * x + 0.3 * (0.5 * x**2 + 0.5 * x**3))
+    np.testing.assert_allclose(li.etf(f)[0, row, col], expected[0], rtol=1e-12)
+    with pytest.raises(ControllerError, match="delay_fraction"):
+        LeakyIntegrator(n, 0.3, 0.99, 2, delay_fraction=1.0)

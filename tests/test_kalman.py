@@ -273,35 +273,47 @@ def _simulate_truth(model, T, rng):
     return y
 
 
-def _explicit_kf_residuals(model, y, delay):
-    """Closed loop with a textbook Kalman filter on pseudo-open-loop measurements (scipy DARE)."""
+def _explicit_kf_residuals(model, y, delay, delta=0.0):
+    """Closed loop with a textbook Kalman filter on pseudo-open-loop measurements (scipy DARE).
+
+    The command active at frame t is (1 - delta) d[t-D] + delta d[t-D-1]. The filter runs on
+    the full (L+1)-state model of every controlled mode (batched over modes), independent of
+    the controller's residual-form recursion.
+    """
     m = delay - 1
     T = y.shape[0]
     L = model.n_layers
-    grid = FourierGrid(model.n)
-    r_out = np.zeros_like(y)
-    for row in range(grid.half_shape[0]):
-        for col in range(grid.half_shape[1]):
-            g = model.measurement_gain[row, col]
-            alpha = model.alphas[:, row, col]
-            if not model.controlled[row, col]:
-                r_out[:, row, col] = y[:, row, col]
-                continue
-            A, C, _, kf, _ = _scipy_gains(alpha, model.driving_variance[:, row, col], model.noise_variance[row, col], g)
-            xp = np.zeros(L + 1, dtype=complex)  # x[t | t-1]
-            d = np.zeros(T, dtype=complex)
-            for t in range(T):
-                r = y[t, row, col] - (g * d[t - delay] if t >= delay else 0.0)
-                pol = r + (g * d[t - delay] if t >= delay else 0.0)
-                xf = xp + kf * (pol - (C @ xp)[0])
-                d[t] = np.sum(alpha**m * xf[:L])
-                xp = A @ xf
-                r_out[t, row, col] = r
+    c = model.controlled
+    g = model.measurement_gain[c]
+    alpha = model.alphas[:, c].T  # (M, L)
+    M = alpha.shape[0]
+    A = np.zeros((M, L + 1, L + 1), dtype=complex)
+    kf = np.zeros((M, L + 1), dtype=complex)
+    for i in range(M):
+        A[i], _, _, kf[i], _ = _scipy_gains(
+            alpha[i], model.driving_variance[:, c][:, i], model.noise_variance[c][i], g[i]
+        )
+    beta = (1 - delta) * alpha**m + delta * alpha ** (m + 1)
+    yc = y[:, c]
+    xp = np.zeros((M, L + 1), dtype=complex)  # x[t | t-1]
+    d = np.zeros((T, M), dtype=complex)
+    r_c = np.zeros_like(yc)
+    for t in range(T):
+        active = (1 - delta) * (d[t - delay] if t >= delay else 0.0) + delta * (
+            d[t - delay - 1] if t >= delay + 1 else 0.0
+        )
+        r_c[t] = yc[t] - g * active
+        pol = r_c[t] + g * active
+        xf = xp + kf * (pol - g * xp[:, L])[:, None]
+        d[t] = np.sum(beta * xf[:, :L], axis=1)
+        xp = np.einsum("mij,mj->mi", A, xf)
+    r_out = y.copy()  # uncontrolled modes: no command, residual = measurement
+    r_out[:, c] = r_c
     return r_out
 
 
-@pytest.mark.parametrize("delay", [1, 2, 3])
-def test_residual_recursion_equals_explicit_kalman_filter(delay):
+@pytest.mark.parametrize("delay,delta", [(1, 0.0), (2, 0.0), (3, 0.0), (1, 0.4), (2, 0.3)])
+def test_residual_recursion_equals_explicit_kalman_filter(delay, delta):
     """The residual-driven controller and a textbook KF on POL give the same residuals (machine precision)."""
     n = 8
     grid = FourierGrid(n)
@@ -313,12 +325,15 @@ def test_residual_recursion_equals_explicit_kalman_filter(delay):
     rng = np.random.default_rng(10 + delay)
     T = 250
     y = _simulate_truth(model, T, rng)
-    r_ref = _explicit_kf_residuals(model, y, delay)
-    pc = PredictiveController(design_pfc(model, delay))
+    r_ref = _explicit_kf_residuals(model, y, delay, delta)
+    pc = PredictiveController(design_pfc(model, delay, delay_fraction=delta))
     d_hist = np.zeros((T, *grid.half_shape), dtype=complex)
     r_pc = np.zeros_like(y)
     for t in range(T):
-        r_pc[t] = y[t] - (g * d_hist[t - delay] if t >= delay else 0.0)
+        active = (1 - delta) * (d_hist[t - delay] if t >= delay else 0.0) + delta * (
+            d_hist[t - delay - 1] if t >= delay + 1 else 0.0
+        )
+        r_pc[t] = y[t] - g * active
         d_hist[t] = pc.step(r_pc[t])
     scale = np.max(np.abs(r_ref))
     assert np.max(np.abs(r_pc - r_ref)) < 1e-9 * scale
