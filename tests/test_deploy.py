@@ -145,3 +145,50 @@ def test_docker_config_makes_every_process_a_client_of_the_router_service():
         assert cfg.zenoh.connect == [f"tcp/router:{port}"], f"{name} must connect to the router only"
         assert cfg.zenoh.hub_listen == [], f"{name} must not listen: containers talk through the router"
         assert not cfg.zenoh.multicast_scouting  # containers get no multicast
+
+
+def test_the_compose_topology_runs_locally_through_pfc_router(tmp_path, procs):
+    """Router + clients, exactly as in docker-compose, with `pfc router` for the eclipse/zenoh image."""
+    import json
+    import time
+
+    from conftest import free_port, small_config, wait_until, write_config
+    from services import transport, wire
+    from services.config import load_config
+
+    port = free_port()
+    cfg = small_config(port, loop=f"dep{time.monotonic_ns() % 10**8}")
+    # the docker.toml zenoh section, with the router's host name replaced by loopback
+    docker = load_config(REPO / "configs" / "docker.toml").zenoh
+    cfg["zenoh"].update(mode=docker.mode, hub_listen=list(docker.hub_listen),
+                        connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False)
+    path = write_config(tmp_path / "deploy.toml", cfg)
+    c = load_config(path)
+    assert c.zenoh.mode == "client" and c.zenoh.hub_listen == []
+    procs.start("router", "--listen", f"tcp/127.0.0.1:{port}", name="router")
+    for name in ("bench", "fastloop", "windid", "recorder"):
+        procs.start("serve", name, "--config", str(path), name=name)
+    session = transport.open_session(c.zenoh, "pytest", timeout_s=20)  # a client too: retries until the router is up
+    try:
+        keys = wire.Keys(c.zenoh.loop)
+        assert transport.wait_for_alive(session, keys, ["bench", "fastloop", "windid", "recorder"], timeout_s=30)
+        sub = transport.ring_subscriber(session, keys.telemetry("residual"), capacity=1024)
+        frames: list[int] = []
+
+        def flowing():
+            while (s := sub.try_recv()) is not None:
+                frames.append(wire.decode_telemetry(s.payload, "residual").frame)
+            return len(frames) >= 50
+
+        wait_until(flowing, timeout_s=30, what="telemetry through the router")
+        assert all(b > a for a, b in zip(frames, frames[1:]))
+        # the services are connected to the router only: in client mode none of them listens
+        for name in ("bench", "fastloop", "windid", "recorder"):
+            zc = transport.zenoh_config(c.zenoh, name)
+            assert json.loads(zc.get_json("mode")) == "client"
+            assert json.loads(zc.get_json("listen/endpoints")) == []
+            assert json.loads(zc.get_json("connect/endpoints")) == [f"tcp/127.0.0.1:{port}"]
+        st = transport.get_status(session, keys, "*")
+        assert {"bench", "fastloop", "windid", "recorder"} <= set(st)
+    finally:
+        session.close()
