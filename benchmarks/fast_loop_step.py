@@ -105,10 +105,9 @@ class Baseline:
         self.d_hist = [np.zeros((n, n), complex) for _ in range(loop.delay_frames)]
         self.wcmd_hist = [np.zeros(self.rec.shape[0]) for _ in range(loop.delay_frames)]
         self.tt_hist = [np.zeros(2) for _ in range(loop.delay_frames)]
-        self.woofer_pol = full_plane(
-            loop._woofer_pol.T.copy().view(complex).reshape(-1, n, n // 2 + 1), n
-        )  # (n_act, N, N)
-        self.tilt_pol = full_plane(loop._tilt_pol, n)
+        pm = loop._pol_matrix.T.copy().view(complex).reshape(-1, n, n // 2 + 1)  # (n_act + 2, N, N//2+1)
+        self.woofer_pol = full_plane(pm[:-2], n)  # (n_act, N, N)
+        self.tilt_pol = full_plane(pm[-2:], n)
 
     def step(self, sx, sy):
         n = self.n
@@ -149,10 +148,14 @@ class Baseline:
 
 
 def slope_sequence(n: int, frames: int, seed: int = 0) -> np.ndarray:
-    """Smooth random slopes (2, frames, N, N) nm/subap: the numbers do not matter, the work does."""
+    """Closed-loop-like residual slopes (2, frames, N, N) nm/subap: white, zero mean, a few nm.
+
+    Small enough that nothing clips (as in a working loop; the benchmark
+    reports the clip counts), so the timed path is the normal one.
+    """
     rng = np.random.default_rng(seed)
-    base = rng.normal(size=(2, 8, n, n)) * 5.0
-    return np.stack([base[:, i % 8] + 0.1 * i for i in range(frames)], axis=1)
+    s = rng.normal(size=(2, frames, n, n)) * 2.0
+    return s - s.mean(axis=(-2, -1), keepdims=True)
 
 
 def check_same_commands(n: int, frames: int = 64) -> None:
@@ -204,6 +207,9 @@ def bench_size(n: int, steps: int, warmup: int, repeats: int) -> dict:
 
         tf = time_steps(fast, slopes, warmup, steps)
         stage = np.median(np.array(stages[warmup:]), axis=0) / 1e3
+        clips = loop.dm_chain.clip_counts
+        if clips["woofer_total"] or clips["tweeter_total"]:
+            print(f"warning: N={n}: the DMs clipped during the timed run: {clips}", file=sys.stderr)
         fast_p50.append(np.percentile(tf, 50) / 1e3)
         fast_p99.append(np.percentile(tf, 99) / 1e3)
         base_p50.append(np.percentile(tb, 50) / 1e3)

@@ -190,6 +190,7 @@ class DmChain:
         planes = (np.broadcast_to(c[None, :], (n, n)), np.broadcast_to(c[:, None], (n, n)))
         #: (2, n_act): woofer commands (nm) that fit a unit x / y plane (1 nm/subap) over the pupil.
         self.tilt_commands = np.stack([woofer.fit(np.ascontiguousarray(p)) for p in planes])
+        self._tilt_t = np.ascontiguousarray(self.tilt_commands.T)  # (n_act, 2)
         self._tilt_tmp = np.zeros(woofer.n_actuators)
 
     # ---------------------------------------------------------------- properties
@@ -259,10 +260,7 @@ class DmChain:
         """
         w, t = self.split(position)
         if tip_tilt is not None:
-            tc = self.tilt_commands
-            np.multiply(tc[0], tip_tilt[0], out=self._tilt_tmp)
-            w += self._tilt_tmp
-            np.multiply(tc[1], tip_tilt[1], out=self._tilt_tmp)
+            np.matmul(self._tilt_t, np.asarray(tip_tilt, dtype=float), out=self._tilt_tmp)
             w += self._tilt_tmp
         return self._woofer.step(w), self._tweeter.step(t)
 

@@ -31,9 +31,9 @@ and added to the POL with the delayed tilt commands, so the POL stays the
 measured open-loop phase.
 
 Buffers: every array in a :class:`LoopOutput` is a buffer owned by the loop
-(or its chain / controller) and overwritten by the next step; the
+(or its reconstructor, chain or controller), valid until the next step; the
 :class:`LoopOutput` object itself is reused. Copy what you keep. ``step``
-allocates nothing of grid size apart from the FTR's FFT output. No I/O.
+allocates nothing of grid size apart from what the FTR allocates. No I/O.
 """
 
 from __future__ import annotations
@@ -102,7 +102,8 @@ class LoopOutput:
     tweeter_command : (N, N) float
         Tweeter command, nm.
     residual_modes : (N, N//2+1) complex
-        ``r[n]``, FTR modes of the measured residual (unnormalised FFT, nm).
+        ``r[n]``, FTR modes of the measured residual (unnormalised FFT, nm):
+        the reconstructor's output array for this frame.
     pol_modes : (N, N//2+1) complex
         ``r[n] + g d[n-D]``.
     command_modes : (N, N//2+1) complex
@@ -217,20 +218,21 @@ class FastLoop:
         self.tip_tilt_leak = float(tip_tilt_leak)
         self._tt_res = np.zeros(2)
         self._tt_cmd = np.zeros(2)
-        self._tt_ring = np.zeros((self.delay_frames, 2))
 
         self._ring = np.zeros((self.delay_frames, *half), dtype=complex)  # d[n-D] .. d[n-1]
         self._head = 0  # slot of d[n-D], overwritten by d[n]
-        self._residual = np.zeros(half, dtype=complex)
         self._pol = np.zeros(half, dtype=complex)
         self._pol_tmp = np.zeros(half, dtype=complex)
         self._zero_modes = np.zeros(half, dtype=complex)
         self._position = np.zeros((n, n))
         self._inverse = _make_inverse(n)
         self._t = np.zeros(len(TIMING_STAGES), dtype=np.int64)
-        self._w_ring = np.zeros((self.delay_frames, dm_chain.woofer.n_actuators))
-        self._woofer_pol, self._tilt_pol = self._woofer_pol_terms(reconstructor, dm_chain)
-        self._pol_w = np.zeros(self._woofer_pol.shape[0])
+        # Actuator ring: woofer command (n_act) then tilt command (2) of the last D frames.
+        self._act_ring = np.zeros((self.delay_frames, dm_chain.woofer.n_actuators + 2))
+        woofer_pol, tilt_pol = self._woofer_pol_terms(reconstructor, dm_chain)
+        tilt_ri = tilt_pol.reshape(2, -1).view(np.float64).T  # (2 * half_size, 2)
+        self._pol_matrix = np.ascontiguousarray(np.hstack([woofer_pol, tilt_ri]))
+        self._pol_w = np.zeros(self._pol_matrix.shape[0])
         self._pol_w_c = self._pol_w.view(complex).reshape(half)
 
         out = LoopOutput()
@@ -238,7 +240,7 @@ class FastLoop:
         out.loop_closed = True
         out.woofer_command = dm_chain.woofer_command
         out.tweeter_command = dm_chain.tweeter_command
-        out.residual_modes = self._residual
+        out.residual_modes = self._zero_modes
         out.pol_modes = self._pol
         out.command_modes = self._zero_modes
         out.position = self._position
@@ -316,63 +318,62 @@ class FastLoop:
         Raises the reconstructor's error (a ValueError) for slopes of the wrong
         shape or with NaN/inf inside the aperture, before any state changes.
         """
-        t = self._t
         clock = time.perf_counter_ns
         t0 = clock()
         r = self.reconstructor.reconstruct_modes(sx, sy)
-        np.copyto(self._residual, r)
-        if self.tip_tilt:
-            self._tt_res[:] = self.reconstructor.last_tip_tilt
         t1 = clock()
 
-        ring = self._ring
-        oldest = ring[self._head]  # d[n-D]
+        head = self._head
+        oldest = self._ring[head]  # d[n-D]
+        pol = self._pol
         if self._gain is None:
-            np.add(self._residual, oldest, out=self._pol)
+            np.add(r, oldest, out=pol)
         else:
             np.multiply(oldest, self._gain, out=self._pol_tmp)
-            np.add(self._residual, self._pol_tmp, out=self._pol)
-        np.matmul(self._woofer_pol, self._w_ring[self._head], out=self._pol_w)
-        self._pol += self._pol_w_c
-        if self.tip_tilt:
-            tt_old = self._tt_ring[self._head]
-            if tt_old[0] != 0.0 or tt_old[1] != 0.0:
-                for i in range(2):
-                    np.multiply(self._tilt_pol[i], tt_old[i], out=self._pol_tmp)
-                    self._pol += self._pol_tmp
+            np.add(r, self._pol_tmp, out=pol)
+        act = self._act_ring[head]  # woofer command and tilt command of frame n-D
+        np.matmul(self._pol_matrix, act, out=self._pol_w)
+        pol += self._pol_w_c
 
         out = self._out
+        out.residual_modes = r
+        chain = self.dm_chain
         if self.loop_closed:
-            d = self.controller.step(self._residual)
+            d = self.controller.step(r)
             np.copyto(oldest, d)  # the slot of d[n-D] now holds d[n]
             t2 = clock()
             self._inverse(oldest, self._position)
             t3 = clock()
             if self.tip_tilt:
+                tx, ty = self.reconstructor.last_tip_tilt
                 tt = self._tt_cmd
-                tt *= self.tip_tilt_leak
-                tt += self.tip_tilt_gain * self._tt_res
-                self._tt_ring[self._head] = tt
-                self.dm_chain.step(self._position, tt)
+                tt[0] = self.tip_tilt_leak * tt[0] + self.tip_tilt_gain * tx
+                tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
+                self._tt_res[0] = tx
+                self._tt_res[1] = ty
+                chain.step(self._position, tt)
+                act[-2:] = tt
             else:
-                self.dm_chain.step(self._position)
-            self._w_ring[self._head] = self.dm_chain.woofer_command
+                chain.step(self._position)
+            act[:-2] = chain.woofer_command
             t4 = clock()
             out.command_modes = oldest
             self._counters["closed_frames"] += 1
         else:
+            if self.tip_tilt:
+                self._tt_res[:] = self.reconstructor.last_tip_tilt
             oldest.fill(0.0)
-            self._tt_ring[self._head] = 0.0
-            self._w_ring[self._head] = 0.0
+            act.fill(0.0)
             t2 = t3 = t4 = clock()
             out.command_modes = self._zero_modes
             self._counters["open_frames"] += 1
-        self._head = (self._head + 1) % self.delay_frames
+        self._head = (head + 1) % self.delay_frames
 
         out.frame = self.frame
         out.loop_closed = self.loop_closed
         self.frame += 1
         self._counters["frames"] += 1
+        t = self._t
         t[0] = t1 - t0
         t[1] = t2 - t1
         t[2] = t3 - t2
@@ -418,10 +419,8 @@ class FastLoop:
         self.controller.reset()
         self.dm_chain.reset()
         self._ring.fill(0.0)
-        self._tt_ring.fill(0.0)
-        self._w_ring.fill(0.0)
+        self._act_ring.fill(0.0)
         self._head = 0
-        self._residual.fill(0.0)
         self._pol.fill(0.0)
         self._position.fill(0.0)
         self._tt_cmd.fill(0.0)

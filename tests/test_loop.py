@@ -183,10 +183,10 @@ def test_outputs_are_reused_buffers_and_timings_filled():
     phase = smooth_phase(6)
     sx, sy = plant.slopes(phase)
     o1 = loop.step(sx, sy)
-    buffers = (o1.woofer_command, o1.tweeter_command, o1.residual_modes, o1.pol_modes, o1.position)
+    buffers = (o1.woofer_command, o1.tweeter_command, o1.pol_modes, o1.position)
     o2 = loop.step(sx, sy)
     assert o2 is o1 and o2.frame == 1
-    for a, b in zip(buffers, (o2.woofer_command, o2.tweeter_command, o2.residual_modes, o2.pol_modes, o2.position)):
+    for a, b in zip(buffers, (o2.woofer_command, o2.tweeter_command, o2.pol_modes, o2.position)):
         assert a is b
     assert o2.timings_ns.shape == (len(TIMING_STAGES),)
     assert o2.timings_ns[-1] >= o2.timings_ns[:-1].sum() > 0
