@@ -141,7 +141,14 @@ def _bad_slopes_messages():
     yield wire.encode_slopes(1, sx, inf), "nonfinite"
 
 
-@pytest.mark.parametrize("payload,reason", list(_bad_slopes_messages()))
+_BAD_SLOPES = list(_bad_slopes_messages())
+
+
+# Ids must not come from the payloads: they hold a timestamp, and pytest-xdist
+# workers must collect identical test ids.
+@pytest.mark.parametrize(
+    "payload,reason", _BAD_SLOPES, ids=[f"{i}-{r}" for i, (_, r) in enumerate(_BAD_SLOPES)]
+)
 def test_bad_slopes_are_rejected_with_a_reason(payload, reason):
     with pytest.raises(WireError) as ei:
         wire.decode_slopes(payload, N)
