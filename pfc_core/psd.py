@@ -17,7 +17,7 @@ Frequencies are in cycles/frame. By default the bins are in ``np.fft.fftfreq``
 order (``0, 1/S, ..., -1/S``); ``shifted=True`` returns them ascending
 (``np.fft.fftshift`` order, ``-1/2 .. 1/2 - 1/S``).
 
-All modes are transformed by one FFT call over a ``(n_seg, S, M)`` stack.
+All modes are transformed by one FFT call over an ``(M, n_seg, S)`` stack.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 __all__ = ["PsdError", "n_segments", "blackman_window", "welch_psd", "window_line_kernel"]
 
@@ -114,13 +115,13 @@ def welch_psd(
         x2 = x2 - x2.mean(axis=0)
     nseg = n_segments(n_frames, s)
     hop = s // 2
-    # (n_seg, S, M) strided view, windowed into a fresh array: one FFT call for all modes
-    starts = hop * np.arange(nseg)
-    idx = starts[:, None] + np.arange(s)[None, :]
-    w = blackman_window(s).astype(x2.real.dtype)
-    segs = x2[idx] * w[None, :, None]
-    spec = np.fft.fft(segs, axis=1)
-    power = np.einsum("ijk,ijk->jk", spec.real, spec.real) + np.einsum("ijk,ijk->jk", spec.imag, spec.imag)
+    # (M, n_seg, S) stack with time last (contiguous FFT axis: ~3x faster than FFT along a
+    # strided axis), windowed into a fresh array: one FFT call for all modes and segments
+    xt = np.ascontiguousarray(x2.T)
+    w = blackman_window(s).astype(xt.real.dtype)
+    segs = sliding_window_view(xt, s, axis=1)[:, ::hop][:, :nseg] * w
+    spec = np.fft.fft(segs, axis=-1)
+    power = np.einsum("mij,mij->jm", spec.real, spec.real) + np.einsum("mij,mij->jm", spec.imag, spec.imag)
     power = power.astype(np.float64) / (nseg * s * float(np.sum(w.astype(np.float64) ** 2)))
     freqs = np.fft.fftfreq(s)
     if shifted:

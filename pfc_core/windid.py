@@ -260,6 +260,13 @@ def _alpha_grid(n_alpha: int = 16) -> tuple[float, ...]:
     return tuple(1.0 - np.geomspace(1.0 - ALPHA_MIN, 1.0 - ALPHA_MAX, n_alpha))
 
 
+def _kernel_nearest(table: np.ndarray, rows, offset_bins: np.ndarray) -> np.ndarray:
+    """Kernel rows at the nearest tabulated offset (1/32 bin): one gather, no interpolation."""
+    length = table.shape[1]
+    idx = np.rint(offset_bins / _TABLE_STEP).astype(np.intp) % length
+    return table[:, idx] if rows is None else table[rows, idx]
+
+
 def _wrap(f):
     """Frequencies wrapped into [-1/2, 1/2) cycles/frame."""
     return (np.asarray(f) + 0.5) % 1.0 - 0.5
@@ -306,63 +313,74 @@ def _find_peaks(
     out = _Peaks(*(np.full((m, max_peaks), np.nan) for _ in range(4)))
     out.power[:] = 0.0
     blocked = np.zeros_like(resid, dtype=bool)
-    active = np.ones(m, dtype=bool)
+    act = np.arange(m)  # modes still searched; all work below is on these columns only
     bins = np.arange(s)
+    n_d = len(d_grid)
+    step = d_grid[1] - d_grid[0]
+    alphas_a = np.asarray(alphas)
     for p in range(max_peaks):
-        cm = np.where(blocked, -np.inf, corr)
-        i0 = np.argmax(cm, axis=0)
-        c0 = cm[i0, cols]
-        active &= c0 > threshold
-        if not active.any():
+        if act.size == 0:
             break
-        cm1 = corr[(i0 - 1) % s, cols]
-        cp1 = corr[(i0 + 1) % s, cols]
-        den = cm1 - 2.0 * corr[i0, cols] + cp1
+        na = act.size
+        ca = np.arange(na)
+        cm = np.where(blocked[:, act], -np.inf, corr[:, act])
+        i0 = np.argmax(cm, axis=0)
+        keep_on = cm[i0, ca] > threshold[act]
+        act, i0, cm = act[keep_on], i0[keep_on], cm[:, keep_on]
+        if act.size == 0:
+            break
+        na = act.size
+        ca = np.arange(na)
+        c_0 = cm[i0, ca]
+        cm1 = corr[(i0 - 1) % s, act]
+        cp1 = corr[(i0 + 1) % s, act]
+        den = cm1 - 2.0 * c_0 + cp1
         with np.errstate(divide="ignore", invalid="ignore"):
             dpar = np.where(den < 0, 0.5 * (cm1 - cp1) / den, 0.0)
-        dpar = np.clip(dpar, -0.5, 0.5)
+        # centres on the table's 1/32-bin lattice, so the kernel is a plain gather; the
+        # parabola through the sse below refines the centre off the lattice
+        dpar = np.rint(np.clip(dpar, -0.5, 0.5) / _TABLE_STEP) * _TABLE_STEP
         # local data and candidate line centres (bins), fitted on the |alpha| x offset grid
-        y = resid[(i0[:, None] + j[None, :]) % s, cols[:, None]]  # (M, J)
-        centre = i0[:, None] + dpar[:, None] + d_grid[None, :]  # (M, D)
-        off = j[None, None, :] + i0[:, None, None] - centre[:, :, None]  # (M, D, J)
-        g = _kernel_lookup(table, None, off)  # (A, M, D, J)
+        y = resid[(i0[:, None] + j[None, :]) % s, act[:, None]]  # (Ma, J)
+        centre = i0[:, None] + dpar[:, None] + d_grid[None, :]  # (Ma, D)
+        off = j[None, None, :] - (dpar[:, None, None] + d_grid[None, :, None])  # (Ma, D, J)
+        g = _kernel_nearest(table, None, off)  # (A, Ma, D, J)
         gy = np.einsum("amdj,mj->amd", g, y)
         gg = np.einsum("amdj,amdj->amd", g, g)
         yy = np.einsum("mj,mj->m", y, y)
         var = gy / gg
         sse = np.where(var > 0, yy[None, :, None] - gy * var, yy[None, :, None])
-        flat = sse.transpose(1, 0, 2).reshape(m, -1)
-        best = np.argmin(flat, axis=1)
-        ia, idd = np.divmod(best, len(d_grid))
+        best = np.argmin(sse.transpose(1, 0, 2).reshape(na, -1), axis=1)
+        ia, idd = np.divmod(best, n_d)
         # sub-grid refinement of the centre: parabola through the sse of the neighbouring offsets
-        sa = sse[ia, cols, :]  # (M, D)
-        lo = np.clip(idd - 1, 0, len(d_grid) - 1)
-        hi = np.clip(idd + 1, 0, len(d_grid) - 1)
-        s_m, s_0, s_p = sa[cols, lo], sa[cols, idd], sa[cols, hi]
+        sa = sse[ia, ca, :]  # (Ma, D)
+        s_m = sa[ca, np.clip(idd - 1, 0, n_d - 1)]
+        s_0 = sa[ca, idd]
+        s_p = sa[ca, np.clip(idd + 1, 0, n_d - 1)]
         den2 = s_m - 2 * s_0 + s_p
-        interior = (idd > 0) & (idd < len(d_grid) - 1) & (den2 > 0)
+        interior = (idd > 0) & (idd < n_d - 1) & (den2 > 0)
         with np.errstate(divide="ignore", invalid="ignore"):
             shift = np.where(interior, 0.5 * (s_m - s_p) / den2, 0.0)
-        step = d_grid[1] - d_grid[0]
-        c_best = centre[cols, idd] + np.clip(shift, -0.5, 0.5) * step
-        v_best = var[ia, cols, idd]
-        ok = active & (v_best > 0)
-        rel = np.sqrt(np.clip(sse[ia, cols, idd], 0, None) / np.maximum(yy, 1e-300))
+        c_best = centre[ca, idd] + np.clip(shift, -0.5, 0.5) * step
+        v_best = var[ia, ca, idd]
+        ok = v_best > 0
+        rel = np.sqrt(np.clip(s_0, 0, None) / np.maximum(yy, 1e-300))
 
-        out.freq[ok, p] = _wrap(c_best[ok] / s)
-        out.alpha[ok, p] = np.asarray(alphas)[ia[ok]]
-        out.power[ok, p] = v_best[ok]
-        out.residual[ok, p] = rel[ok]
+        # a mode whose best candidate failed the fit has no further peaks either
+        act, ia, c_best, v_best, rel = act[ok], ia[ok], c_best[ok], v_best[ok], rel[ok]
+        if act.size == 0:
+            break
+        out.freq[act, p] = _wrap(c_best / s)
+        out.alpha[act, p] = alphas_a[ia]
+        out.power[act, p] = v_best
+        out.residual[act, p] = rel
 
         # subtract the fitted line everywhere and block its main lobe from further searches
-        if ok.any():
-            model = _kernel_lookup(table, ia[None, ok], bins[:, None] - c_best[None, ok])
-            resid[:, ok] -= v_best[None, ok] * model
-            corr[:, ok] = correlate(resid[:, ok])
-            dist = np.abs(((bins[:, None] - np.round(c_best[None, ok])) + s / 2) % s - s / 2)
-            blocked[:, ok] |= dist <= halfwidth
-        # a mode whose best candidate failed the fit has no further peaks either
-        active &= ok
+        model = _kernel_nearest(table, ia[None, :], bins[:, None] - c_best[None, :])
+        resid[:, act] -= v_best[None, :] * model
+        corr[:, act] = correlate(resid[:, act])
+        dist = np.abs(((bins[:, None] - np.round(c_best[None, :])) + s / 2) % s - s / 2)
+        blocked[:, act] |= dist <= halfwidth
     return out
 
 
@@ -399,20 +417,19 @@ def _metric_map(
     possible_bin = np.abs(centres) > low_cut
     # per mode and frequency bin: code = 1024 * matched + possible, so one gather and one sum
     # give both counts (matched needs a peak within tol_m of the bin centre)
-    occ = np.zeros((k.size, n_bins), dtype=bool)
-    reach = int(np.ceil(tol_m.max() / width)) + 1
-    rows = np.arange(k.size)
-    for p in range(peak_freq.shape[1]):
-        f = peak_freq[:, p]
-        good = np.flatnonzero(np.isfinite(f))
-        if good.size == 0:
-            continue
-        b0 = np.floor((f[good] + 0.5) / width).astype(np.int64)
-        for j in range(-reach, reach + 1):
-            b = b0 + j
-            d = np.abs(_wrap((b + 0.5) * width - 0.5 - f[good]))
-            hit = d <= tol_m[good] + 0.5 * width
-            occ[rows[good][hit], b[hit] & (n_bins - 1)] = True
+    # occupancy: bin b of mode m is True if a peak lies within tol_m of the bin centre.
+    # Each peak covers a run of bins [lo, hi]; runs are drawn with a difference array on
+    # three periods (the run may wrap around +-1/2) and folded back.
+    m_idx, p_idx = np.nonzero(np.isfinite(peak_freq))
+    f = peak_freq[m_idx, p_idx]
+    half_w = tol_m[m_idx] + 0.5 * width
+    lo = np.ceil((f - half_w + 0.5) / width - 0.5).astype(np.int64) + n_bins
+    hi = np.floor((f + half_w + 0.5) / width - 0.5).astype(np.int64) + n_bins
+    ext = np.zeros((k.size, 3 * n_bins + 1), dtype=np.int32)
+    np.add.at(ext, (m_idx, np.clip(lo, 0, 3 * n_bins)), 1)
+    np.add.at(ext, (m_idx, np.clip(hi + 1, 0, 3 * n_bins)), -1)
+    run = np.cumsum(ext[:, : 3 * n_bins], axis=1)
+    occ = (run[:, :n_bins] + run[:, n_bins : 2 * n_bins] + run[:, 2 * n_bins :]) > 0
     code = (possible_bin[None, :] * (1 + 1024 * occ)).astype(np.int32)
     code_flat = code.ravel()
     base = (np.arange(k.size) * n_bins).astype(np.int32)
@@ -443,16 +460,21 @@ def _match(
     ip = np.argmin(ad, axis=1) if peak_freq.shape[1] else np.zeros(k.size, dtype=int)
     dmin = ad[np.arange(k.size), ip] if peak_freq.shape[1] else np.full(k.size, np.inf)
     possible = np.abs(fpred) > low_cut
-    within = dmin <= tol
+    within = dmin <= tol  # tol: scalar or per mode
     return fpred, possible, within, ip, np.where(within, d[np.arange(k.size), ip], 0.0)
 
 
-def _refine_velocity(peak_freq, k, l, n, v0, tol, low_cut, iterations: int = 5):
-    """Least-squares velocity from the matched peak frequencies, iterated with re-matching."""
+def _refine_velocity(peak_freq, k, l, n, v0, tol, low_cut, step: float = 0.0, iterations: int = 6):
+    """Least-squares velocity from the matched peak frequencies, iterated with re-matching.
+
+    The first match uses the grid-widened tolerance of :func:`_metric_map` (the
+    start is a grid node up to ``step/2`` off), the following ones the strict one.
+    """
     v = np.array(v0, dtype=float)
     a = np.stack([k, l], axis=1).astype(float) / n
-    for _ in range(iterations):
-        _, possible, within, _, d = _match(peak_freq, k, l, n, tuple(v), tol, low_cut)
+    wide = tol + (np.abs(k) + np.abs(l)) * step / (2.0 * n)
+    for it in range(iterations):
+        _, possible, within, _, d = _match(peak_freq, k, l, n, tuple(v), wide if it == 0 else tol, low_cut)
         use = possible & within
         if use.sum() < 3:
             break
@@ -499,7 +521,7 @@ def identify_wind(
     max_layers: int = 5,
     frame_rate_hz: float | None = None,
     velocity_max: float = 1.0,
-    velocity_step: float = 0.02,
+    velocity_step: float = 0.04,
     metric_threshold: float = 0.7,
     max_peaks: int = 6,
     tolerance_bins: float = 1.0,
@@ -661,7 +683,7 @@ def identify_wind(
                 )
             break
         v0 = (vgrid[best[1]], vgrid[best[0]])
-        v = _refine_velocity(fsub, kk[rows], ll[rows], n, v0, tol, low_cut)
+        v = _refine_velocity(fsub, kk[rows], ll[rows], n, v0, tol, low_cut, step=float(velocity_step))
         _, poss, within, ip, _ = _match(fsub, kk[rows], ll[rows], n, tuple(v), tol, low_cut)
         n_poss = int(poss.sum())
         n_match = int((poss & within).sum())
