@@ -55,6 +55,7 @@ __all__ = [
     "RecorderService",
     "request_recording",
     "main",
+    "serve",
     "add_arguments",
 ]
 
@@ -506,6 +507,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--output", metavar="FILE", default=None, help="start recording into FILE at once")
     p.add_argument("--frames", type=int, default=None, metavar="N", help="frames to record with --output (default: until stopped)")
     p.add_argument("--streams", nargs="+", default=None, metavar="STREAM", help="telemetry streams (default: config's recorder.streams)")
+
+
+def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
+    """`pfc serve recorder` entry point (services/cli_serve.py table)."""
+    path = getattr(args, "config", None)
+    text = Path(path).read_text() if path else ""
+    svc = RecorderService(
+        cfg, text, output=getattr(args, "output", None), frames=getattr(args, "frames", None),
+        streams=getattr(args, "streams", None),
+    )
+    return svc.main()
 
 
 def main(args: argparse.Namespace) -> int:
