@@ -12,6 +12,8 @@ Frequencies are in cycles/frame, sorted ascending from -1/2 to 1/2, two-sided
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
 from pfc_core.aperture import masked_rms
@@ -99,17 +101,20 @@ def power_etf(model_etf: np.ndarray) -> np.ndarray:
 
 
 def etf_disagreement(freqs: np.ndarray, measured: np.ndarray, model: np.ndarray, *,
-                     fmax: float = 0.2, exclude: tuple[float, float] | None = None,
+                     fmax: float = 0.2, exclude: Sequence[tuple[float, float]] = (),
                      floor: float = 0.0) -> float:
     """Worst factor between measured and model power ETFs for ``|f| < fmax``.
 
-    Returns ``max(max(m/M, M/m))`` over the bins kept, where bins inside the
-    optional ``exclude = (f_center, half_width)`` window are skipped and values
-    are floored at ``floor`` (a PSD ratio cannot resolve depths below the noise).
+    Returns ``max(max(m/M, M/m))`` over the bins kept. Bins inside any
+    ``(f_center, half_width)`` window of ``exclude`` are skipped (notches a
+    PSD ratio cannot resolve: the depth is set by leakage, noise and the
+    removed mean), and values are floored at ``floor``.
     """
     keep = np.abs(freqs) < fmax
-    if exclude is not None:
-        keep &= np.abs(freqs - exclude[0]) > exclude[1]
+    for center, half_width in exclude:
+        keep &= np.abs(freqs - center) > half_width
+    if not keep.any():
+        raise ValueError("no frequency bin left to compare")
     m = np.maximum(measured[keep], floor)
     mod = np.maximum(model[keep], floor)
     tiny = np.finfo(float).tiny

@@ -48,6 +48,8 @@ DIVERGENCE_FACTOR = 4.0
 #: A mode is flagged unstable when its residual power over the last quarter of
 #: the run exceeds its pseudo-open-loop power by this factor.
 MODE_GROWTH_FACTOR = 10.0
+#: ... over at least this many frames (shorter runs skip the per-mode check).
+MODE_CHECK_MIN_FRAMES = 128
 
 
 @dataclass
@@ -61,7 +63,8 @@ class RunResult:
         stability, scenario, software version (see :func:`run_closed_loop`).
     telemetry : dict[str, np.ndarray]
         ``frame`` (T,), ``rms_wfs_nm``, ``rms_pol_nm``, ``rms_true_nm`` (T,)
-        float, and when kept ``residual`` / ``pol`` (T, N, N//2+1) complex64
+        float, ``tilt_residual`` / ``tilt_pol`` (T, 2) mean x/y slopes
+        (nm/subap) that the FTR's tip/tilt management took out, and when kept ``residual`` / ``pol`` (T, N, N//2+1) complex64
         half-plane modes.
     camera : dict
         Far-field results from the bench's camera (PSF, radial profile) when
@@ -284,12 +287,15 @@ def run_closed_loop(
     residual, pol, rms_true = residual[:done], pol[:done], rms_true[:done]
     rms_wfs = _wfs_rms(residual, tilt_res[:done] if manage_tt else None, loop.reconstructor, ap_mask)
     rms_pol = _wfs_rms(pol, tilt_pol[:done] if manage_tt else None, loop.reconstructor, ap_mask)
-    tele = {"frame": np.arange(done), "rms_wfs_nm": rms_wfs, "rms_pol_nm": rms_pol, "rms_true_nm": rms_true}
+    tele = {"frame": np.arange(done), "rms_wfs_nm": rms_wfs, "rms_pol_nm": rms_pol, "rms_true_nm": rms_true,
+            "tilt_residual": tilt_res[:done], "tilt_pol": tilt_pol[:done]}
     if keep_modes:
         tele["residual"] = residual
         tele["pol"] = pol
 
-    unstable_modes = _unstable_modes(grid, res_power, pol_power, loop) if diverged_at is None and not open_loop else []
+    # The per-mode check needs enough frames for a power estimate per mode.
+    mode_check = diverged_at is None and not open_loop and done - last_quarter >= MODE_CHECK_MIN_FRAMES
+    unstable_modes = _unstable_modes(grid, res_power, pol_power, loop) if mode_check else []
     stable = diverged_at is None and not unstable_modes
     skip_eff = min(skip, max(done - 1, 0))
     camera = _camera_results(bench)
@@ -315,6 +321,7 @@ def run_closed_loop(
         "stable": bool(stable),
         "diverged_at_frame": diverged_at,
         "unstable_modes": unstable_modes,
+        "mode_check": bool(mode_check),
         "coefficient_version": getattr(coeffs, "version", None),
         "filter_wind": None if filter_wind is None else [float(filter_wind[0]), float(filter_wind[1])],
         "scenario": scenario_description(cfg),

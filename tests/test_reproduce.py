@@ -1,0 +1,68 @@
+"""`pfc reproduce --quick` on a tiny scenario writes the report, the results and every figure."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services.cli import main
+from tests.test_runner import TINY
+
+FIGURES = ("fig1_rms_timelines.png", "fig2_etf.png", "fig3_psd.png", "fig4_wrong_wind.png",
+           "fig5_delays.png", "fig6_psf_profile.png")
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("reproduce")
+    cfg = d / "tiny.toml"
+    cfg.write_text(TINY)
+    out = d / "out"
+    rc = main(["reproduce", "--config", str(cfg), "--out", str(out), "--quick", "--frames", "128", "--workers", "2"])
+    return rc, out
+
+
+def test_quick_reproduce_writes_report_results_and_figures(quick_run):
+    rc, out = quick_run
+    assert rc == 0
+    for name in FIGURES:
+        p = out / name
+        assert p.is_file() and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    report = (out / "REPORT.md").read_text()
+    for needle in ("Calibration", "Integrator versus PFC", "Error transfer functions", "Temporal PSDs",
+                   "wrong wind", "Delays", "Error budget", "16x16 phase grid", "pfc-rtc", "Acceptance"):
+        assert needle in report, needle
+    res = json.loads((out / "results.json").read_text())
+    assert res["scenario"]["grid_size"] == 16
+    assert res["software_version"].startswith("pfc-rtc")
+    assert res["frames_per_run"] == 128
+    # every run's summary carries the scenario and the software version
+    assert all(r["software_version"].startswith("pfc-rtc") for r in res["runs"].values())
+    assert set(res["acceptance"]) >= {"calibration_total_180nm", "ratio_integrator_over_pfc_ge_3",
+                                      "etf_6_0_notch_le_1e-2", "direction_errors_le_45deg_stable"}
+    # calibration is measured, not copied: the tiny scenario's total is its own 100 nm
+    assert res["calibration"]["plate_still_total_wfs_nm"] == pytest.approx(100.0, rel=0.03)
+
+
+def test_bench_run_cli_writes_summary_and_telemetry(tmp_path):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    out = tmp_path / "run"
+    rc = main(["bench", "run", "--config", str(cfg), "--controller", "integrator", "--frames", "64",
+               "--wind", "0.1,0.05", "--out", str(out), "--json", "--no-progress"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] == 64 and s["scenario"]["layers"][0]["velocity_subap_per_frame"] == [0.1, 0.05]
+    from services.recording import open_recording
+
+    rec = open_recording(out / "telemetry.h5")
+    assert rec.config().bench.atmosphere.layers[0].velocity_subap_per_frame == (0.1, 0.05)
+
+
+def test_bad_scenario_fails_at_start_naming_the_field(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(TINY.replace("[bench.wfs]", "[bench.wfs]\nnoise_rmss_nm = 1.0"))
+    assert main(["bench", "run", "--config", str(cfg), "--frames", "10"]) == 2
+    err = capsys.readouterr().err
+    assert "bench.wfs.noise_rmss_nm" in err
