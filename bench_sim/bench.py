@@ -36,7 +36,7 @@ import numpy as np
 
 from bench_sim.atmosphere import Atmosphere, fft_screen
 from bench_sim.camera import FarFieldCamera
-from bench_sim.mirrors import Tweeter, Woofer
+from bench_sim.mirrors import TipTiltMirror, Tweeter, Woofer
 from bench_sim.wfs import ShackHartmann
 from pfc_core.aperture import masked_rms, pupil_mask
 from pfc_core.dm import WooferModel
@@ -123,6 +123,7 @@ class Bench:
                                         pupil_shape=sysc.pupil_shape, obstruction=sysc.central_obstruction)
         self.woofer = Woofer(self.woofer_model, self.wfs, wc.stroke_nm)
         self.tweeter = Tweeter(n, os_, tc.stroke_nm)
+        self.tip_tilt = TipTiltMirror(n, os_, bc.dm.tip_tilt.stroke_nm)
 
         cc = bc.camera
         ncp = np.zeros(self.fine_pupil.shape)
@@ -168,11 +169,12 @@ class Bench:
         z = np.zeros((self.n, self.n))
         self._woofer_cmd = np.zeros(self.woofer.n_actuators)
         self._tweeter_cmd = z.copy()
+        self._tip_tilt_cmd = np.zeros(2)
         self._dm_sx = z.copy()
         self._dm_sy = z.copy()
         self._cache_frame = -1
         self._cache: tuple[np.ndarray, np.ndarray] | None = None
-        self.woofer.clipped_total = self.tweeter.clipped_total = 0
+        self.woofer.clipped_total = self.tweeter.clipped_total = self.tip_tilt.clipped_total = 0
         self.camera.reset()
 
     @property
@@ -188,7 +190,11 @@ class Bench:
     @property
     def clip_counts(self) -> dict[str, int]:
         """Actuators clipped at the mirrors' stroke since the last reset."""
-        return {"woofer": self.woofer.clipped_total, "tweeter": self.tweeter.clipped_total}
+        return {
+            "woofer": self.woofer.clipped_total,
+            "tweeter": self.tweeter.clipped_total,
+            "tip_tilt": self.tip_tilt.clipped_total,
+        }
 
     # ------------------------------------------------------------------ per frame
     def open_loop_slopes(self, frame: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -211,20 +217,24 @@ class Bench:
             self._cache_frame = self.frame
         return self._cache[0].copy(), self._cache[1].copy()
 
-    def apply(self, woofer_command, tweeter_command) -> None:
-        """Commands (nm) computed from the current frame; they shape the mirrors from ``frame + D``.
+    def apply(self, woofer_command, tweeter_command, tip_tilt_command=None) -> None:
+        """Commands computed from the current frame; they shape the mirrors from ``frame + D``.
 
-        Validated and clipped at the stroke now; a second call in the same
-        frame replaces the first.
+        ``woofer_command`` (n_act,) and ``tweeter_command`` (N, N) are in nm,
+        ``tip_tilt_command`` ``(tx, ty)`` in nm/subap (None: flat). Validated
+        and clipped at the stroke now; a second call in the same frame
+        replaces the first.
         """
         w = self.woofer.clip(woofer_command)
         t = self.tweeter.clip(tweeter_command)
+        p = self.tip_tilt.clip(tip_tilt_command)
         wx, wy = self.woofer.slopes(w)
         tx, ty = self.tweeter.slopes(t)
+        px, py = self.tip_tilt.slopes(p)
         active = self.frame + self.delay_frames
         if self._pending and self._pending[-1][0] == active:
             self._pending.pop()
-        self._pending.append((active, w, t, wx + tx, wy + ty))
+        self._pending.append((active, w, t, p, wx + tx + px, wy + ty + py))
 
     def advance(self) -> None:
         """Move to the next frame (camera exposure of the frame being left, if due)."""
@@ -232,7 +242,9 @@ class Bench:
             self.camera.expose(self.true_residual_phase())
         self.frame += 1
         while self._pending and self._pending[0][0] <= self.frame:
-            _, self._woofer_cmd, self._tweeter_cmd, self._dm_sx, self._dm_sy = self._pending.popleft()
+            _, self._woofer_cmd, self._tweeter_cmd, self._tip_tilt_cmd, self._dm_sx, self._dm_sy = (
+                self._pending.popleft()
+            )
 
     # ------------------------------------------------------------------ truth
     def atmosphere_phase(self) -> np.ndarray:
@@ -240,8 +252,12 @@ class Bench:
         return self.atmosphere.phase(self.frame)
 
     def dm_surface(self) -> np.ndarray:
-        """Woofer + tweeter surface (nm) on the fine pupil grid at the current frame."""
-        return self.woofer.surface(self._woofer_cmd) + self.tweeter.surface(self._tweeter_cmd)
+        """Woofer + tweeter + tip/tilt surface (nm) on the fine pupil grid at the current frame."""
+        return (
+            self.woofer.surface(self._woofer_cmd)
+            + self.tweeter.surface(self._tweeter_cmd)
+            + self.tip_tilt.surface(self._tip_tilt_cmd)
+        )
 
     def true_residual_phase(self) -> np.ndarray:
         """Residual phase (nm) on the fine grid, atmosphere - both mirrors, no noise.

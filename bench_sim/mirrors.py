@@ -22,7 +22,7 @@ import numpy as np
 
 from bench_sim.wfs import ShackHartmann
 
-__all__ = ["Woofer", "Tweeter", "MirrorError", "fried_slopes", "box_upsampler"]
+__all__ = ["Woofer", "Tweeter", "TipTiltMirror", "MirrorError", "fried_slopes", "box_upsampler"]
 
 
 class MirrorError(ValueError):
@@ -174,3 +174,54 @@ class Woofer:
     def surface(self, command: np.ndarray) -> np.ndarray:
         """Surface (nm) on the fine pupil grid."""
         return np.tensordot(command, self.influence_fine, axes=1)
+
+
+class TipTiltMirror:
+    """A fast tip/tilt mirror: a plane over the pupil.
+
+    A periodic tweeter cannot make a global tilt when the pupil fills the FFT
+    grid (the plane would jump at the seam), and a woofer pinned at the pupil
+    edge cannot either, so tilt has its own mirror, as on most AO benches.
+    Commands are the plane's slopes ``(tx, ty)`` in nm of phase per
+    subaperture; its Shack–Hartmann response is exactly that constant slope in
+    every subaperture, which the loop's tip/tilt management measures.
+
+    Parameters
+    ----------
+    n, oversampling : int
+        Grid size and fine samples per subaperture (the fine grid is
+        ``N*os + 1`` points, corner frame, centred on ``N/2``).
+    stroke_nm : float
+        Limit on ``|tx|`` and ``|ty|`` (nm/subap).
+    """
+
+    def __init__(self, n: int, oversampling: int, stroke_nm: float = np.inf) -> None:
+        if stroke_nm <= 0:
+            raise MirrorError(f"tip/tilt stroke_nm must be > 0, got {stroke_nm}")
+        self.n = int(n)
+        self.stroke_nm = float(stroke_nm)
+        pos = np.arange(n * oversampling + 1) / oversampling - n / 2.0
+        self._x = pos[None, :]
+        self._y = pos[:, None]
+        self.clipped_last = 0
+        self.clipped_total = 0
+
+    def clip(self, command) -> np.ndarray:
+        """Validated, stroke-limited copy of a ``(2,)`` command (nm/subap); counts clips."""
+        c = np.zeros(2) if command is None else np.asarray(command, dtype=float).ravel()
+        if c.shape != (2,):
+            raise MirrorError(f"tip/tilt command must have 2 values (tx, ty), got shape {np.shape(command)}")
+        if not np.all(np.isfinite(c)):
+            raise MirrorError("tip/tilt command contains NaN or inf")
+        over = np.abs(c) > self.stroke_nm
+        self.clipped_last = int(over.sum())
+        self.clipped_total += self.clipped_last
+        return np.clip(c, -self.stroke_nm, self.stroke_nm)
+
+    def slopes(self, command: np.ndarray) -> tuple[float, float]:
+        """WFS slopes (nm/subap) of the plane: the command itself, in every subaperture."""
+        return float(command[0]), float(command[1])
+
+    def surface(self, command: np.ndarray) -> np.ndarray:
+        """Surface (nm) on the fine pupil grid."""
+        return command[0] * self._x + command[1] * self._y

@@ -138,9 +138,18 @@ class TweeterConfig(_Strict):
     stroke_nm: Annotated[float, Field(gt=0, description="actuator command limit, +/- nm of phase")] = 500.0
 
 
+class TipTiltConfig(_Strict):
+    """Tip/tilt mirror: a plane over the pupil (the global tilt a periodic tweeter cannot make)."""
+
+    gain: Annotated[float, Field(ge=0, lt=1, description="tip/tilt integrator gain (two-frame stable below 1)")] = 0.25
+    leak: Annotated[float, Field(gt=0, le=1, description="tip/tilt integrator leak per frame")] = 0.99
+    stroke_nm: Annotated[float, Field(gt=0, description="limit on each plane slope, +/- nm of phase per subaperture")] = 200.0
+
+
 class DmConfig(_Strict):
     woofer: WooferConfig = WooferConfig()
     tweeter: TweeterConfig = TweeterConfig()
+    tip_tilt: TipTiltConfig = TipTiltConfig()
 
 
 class CameraConfig(_Strict):
