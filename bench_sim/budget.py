@@ -6,7 +6,8 @@ Terms and how each is estimated
   (the paper measured it the same way: 10.0 nm).
 * **Mirror fitting** — RMS over the fine pupil of the part of the open-loop
   phase the mirrors cannot represent: the phase minus its least-squares fit by
-  the tweeter's pixels and the woofer's influence functions together.
+  the tweeter's pixels, the woofer's influence functions and the tip/tilt
+  mirror's planes (when the bench has one) together.
 * **Spatial aliasing** — the same high-pass part (phase minus tweeter fit)
   seen by the WFS (noise-free slopes) and reconstructed by the loop's FTR: the
   phase the loop wrongly puts on the mirrors.
@@ -86,14 +87,21 @@ class ErrorBudget:
         return d
 
 
-def time_delay_term(resid_moving_nm: float, resid_still_nm: float) -> float:
-    """``sqrt(max(0, moving^2 - still^2))`` (nm): the residual the wind's motion adds."""
-    return math.sqrt(max(0.0, resid_moving_nm**2 - resid_still_nm**2))
+def time_delay_term(resid_moving_nm: float, resid_still_nm: float) -> float | None:
+    """``sqrt(moving^2 - still^2)`` (nm): the residual the wind's motion adds.
+
+    ``None`` when the still-plate residual exceeds the moving one: the
+    controller is then limited by something other than the delay and the
+    term is not defined (reported as such, never as 0).
+    """
+    if resid_still_nm > resid_moving_nm:
+        return None
+    return math.sqrt(resid_moving_nm**2 - resid_still_nm**2)
 
 
-def mirror_fit(fine_phases: np.ndarray, n: int, oversampling: int, woofer_influence: np.ndarray | None = None,
+def mirror_fit(fine_phases: np.ndarray, n: int, oversampling: int, extra_influence: np.ndarray | None = None,
                ridge: float = 1e-9) -> np.ndarray:
-    """Least-squares fit of fine-grid phases by the tweeter pixels plus the woofer's influence functions.
+    """Least-squares fit of fine-grid phases by the tweeter pixels plus the other mirrors' influence functions.
 
     The tweeter surface is ``U C U^T`` (``U`` the box upsampler of
     :mod:`bench_sim.mirrors`), so its Gram matrix is ``kron(U^T U, U^T U)``;
@@ -106,8 +114,9 @@ def mirror_fit(fine_phases: np.ndarray, n: int, oversampling: int, woofer_influe
     ----------
     fine_phases : (F, M, M) nm
     n, oversampling : int
-    woofer_influence : (A, M, M), optional
-        Woofer influence functions on the fine grid (nm per nm of command).
+    extra_influence : (A, M, M), optional
+        Influence functions of the other mirrors on the fine grid (woofer
+        actuators, tip/tilt planes), nm per unit command.
     ridge : float
         Relative Tikhonov term: the woofer lies almost inside the tweeter's span.
 
@@ -121,10 +130,10 @@ def mirror_fit(fine_phases: np.ndarray, n: int, oversampling: int, woofer_influe
     utu = u.T @ u
     g_tt = np.kron(utu, utu)                             # (N^2, N^2), row-major C.ravel()
     rhs_t = np.einsum("ai,fab,bj->fij", u, fine_phases, u).reshape(len(fine_phases), -1)
-    if woofer_influence is None or len(woofer_influence) == 0:
+    if extra_influence is None or len(extra_influence) == 0:
         gram, rhs = g_tt, rhs_t
     else:
-        w = np.asarray(woofer_influence, float)
+        w = np.asarray(extra_influence, float)
         a_ = w.shape[0]
         g_tw = np.einsum("ai,kab,bj->ijk", u, w, u).reshape(n * n, a_)
         g_ww = np.einsum("kab,lab->kl", w, w)
@@ -135,12 +144,12 @@ def mirror_fit(fine_phases: np.ndarray, n: int, oversampling: int, woofer_influe
     c_t = coef[:, : n * n].reshape(-1, n, n)
     fit = u @ c_t @ u.T
     if gram.shape[0] > n * n:
-        fit = fit + np.einsum("fk,kab->fab", coef[:, n * n:], woofer_influence)
+        fit = fit + np.einsum("fk,kab->fab", coef[:, n * n:], extra_influence)
     return fit
 
 
 def fitting_and_aliasing(fine_phases: np.ndarray, *, n: int, oversampling: int, wfs, reconstructor,
-                         woofer_influence: np.ndarray | None = None, fine_pupil: np.ndarray | None = None,
+                         extra_influence: np.ndarray | None = None, fine_pupil: np.ndarray | None = None,
                          aperture: np.ndarray | None = None) -> tuple[float, float]:
     """Fitting and aliasing RMS (nm) from open-loop fine-grid phases.
 
@@ -155,8 +164,9 @@ def fitting_and_aliasing(fine_phases: np.ndarray, *, n: int, oversampling: int, 
         The bench's sensor (noise-free slopes of the high-pass part).
     reconstructor : pfc_core.ftr.FourierReconstructor
         The loop's reconstructor.
-    woofer_influence : (A, M, M), optional
-        The woofer's influence functions on the fine grid (part of the fit).
+    extra_influence : (A, M, M), optional
+        The other mirrors' influence functions on the fine grid (woofer
+        actuators, tip/tilt planes): part of the fit.
     fine_pupil : (M, M) bool, optional
         Fine-grid points over which fitting RMS is taken (default: all).
     aperture : (N, N) bool, optional
@@ -174,7 +184,7 @@ def fitting_and_aliasing(fine_phases: np.ndarray, *, n: int, oversampling: int, 
     m = n * oversampling + 1
     if phases.shape[-2:] != (m, m):
         raise ValueError(f"fine phases must end with ({m}, {m}) for N={n}, oversampling={oversampling}; got {phases.shape}")
-    high = phases - mirror_fit(phases, n, oversampling, woofer_influence)
+    high = phases - mirror_fit(phases, n, oversampling, extra_influence)
     pupil = np.ones((m, m), bool) if fine_pupil is None else np.asarray(fine_pupil, bool)
     fitting = float(np.sqrt(np.mean(masked_rms(high, pupil) ** 2)))
     ap = np.ones((n, n), bool) if aperture is None else np.asarray(aperture, bool)
@@ -182,7 +192,7 @@ def fitting_and_aliasing(fine_phases: np.ndarray, *, n: int, oversampling: int, 
     return fitting, float(np.sqrt(np.mean(np.square(alias))))
 
 
-def error_budget(cfg, controller: str, *, sensing_nm: float, time_delay_nm: float, fitting_nm: float,
+def error_budget(cfg, controller: str, *, sensing_nm: float, time_delay_nm: float | None, fitting_nm: float,
                  aliasing_nm: float) -> ErrorBudget:
     """Assemble a controller's budget (the paper's table 2 column pair) from the estimated terms."""
     from bench_sim.camera import marechal_strehl
@@ -196,14 +206,16 @@ def error_budget(cfg, controller: str, *, sensing_nm: float, time_delay_nm: floa
                    "fine-grid phase minus its least-squares woofer + tweeter fit"),
         BudgetTerm("spatial_aliasing", aliasing_nm, PAPER_TABLE2["spatial_aliasing"][col], False,
                    "FTR reconstruction of the WFS slopes of that high-pass part"),
-        BudgetTerm("time_delay", time_delay_nm, PAPER_TABLE2["time_delay"][col], True,
-                   "sqrt(resid_wfs(v)^2 - resid_wfs(still)^2), same controller"),
+        BudgetTerm("time_delay", float("nan") if time_delay_nm is None else time_delay_nm,
+                   PAPER_TABLE2["time_delay"][col], True,
+                   "sqrt(resid_wfs(v)^2 - resid_wfs(still)^2), same controller"
+                   + (" -- UNDEFINED: still-plate residual > moving" if time_delay_nm is None else "")),
         BudgetTerm("static_ncp_and_calibration", ncp, math.hypot(PAPER_TABLE2["static_uncorrectable"][col],
                                                                  PAPER_TABLE2["calibration"][col]), False,
                    "bench.camera.non_common_path_rms_nm (the paper's static 49.5 nm and calibration 44.0 nm "
                    "in quadrature)"),
     )
-    wfs = math.sqrt(sum(t.value_nm**2 for t in terms if t.seen_by_wfs))
+    wfs = math.sqrt(sum(t.value_nm**2 for t in terms if t.seen_by_wfs))  # nan if the delay term is undefined
     ff = math.sqrt(sum(t.value_nm**2 for t in terms))
     lam = float(cfg.bench.camera.wavelength_nm)
     return ErrorBudget(controller, terms, wfs, ff, float(marechal_strehl(ff, lam)), lam)

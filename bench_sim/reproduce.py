@@ -495,9 +495,13 @@ def _experiment6(ctx: _Context) -> dict:
     period = bench.atmosphere.max_period_frames or 1.0
     frames = np.linspace(0, max(0.0, period - 1), 6).astype(int)
     phases = np.stack([bench.atmosphere.phase(int(f)) for f in frames])
+    extra = [bench.woofer.influence_fine]
+    tt = getattr(bench, "tip_tilt", None)  # a tip/tilt mirror, when the bench has one
+    if tt is not None and hasattr(tt, "surface"):
+        extra.append(np.stack([tt.surface(np.array([1.0, 0.0])), tt.surface(np.array([0.0, 1.0]))]))
     fit, alias = fitting_and_aliasing(phases, n=bench.n, oversampling=bench.os, wfs=bench.wfs,
-                                      reconstructor=bench.reconstructor, fine_pupil=bench.fine_pupil,
-                                      aperture=bench.aperture)
+                                      reconstructor=bench.reconstructor, extra_influence=np.concatenate(extra),
+                                      fine_pupil=bench.fine_pupil, aperture=bench.aperture)
     sensing = ctx.s("cal_noatm_open")["rms_residual_wfs_nm"] or 0.0
     out: dict[str, Any] = {"fitting_nm": fit, "aliasing_nm": alias, "sensing_nm": sensing,
                            "paper_fitting_rule_nm": 0.0441 * ctx.s("cal_still_open")["rms_total_wfs_nm"],
@@ -513,7 +517,8 @@ def _experiment6(ctx: _Context) -> dict:
         out[ctrl] = d
     ti = out["integrator"]["terms"][3]["value_nm"]
     tp = out["pfc"]["terms"][3]["value_nm"]
-    out["time_delay_removed_fraction"] = (ti - tp) / ti if ti > 0 else None
+    ok = math.isfinite(ti) and math.isfinite(tp) and ti > 0
+    out["time_delay_removed_fraction"] = (ti - tp) / ti if ok else None
     return out
 
 

@@ -164,3 +164,23 @@ def test_rms_timeline_parseval_and_aperture():
     ap = np.zeros((16, 16), bool)
     ap[4:12, 4:12] = True
     np.testing.assert_allclose(rms_timeline(modes, ap), maps[:, 4:12, 4:12].reshape(5, -1).std(axis=1), rtol=1e-10)
+
+
+# --------------------------------------------------------------------------- budget
+def test_mirror_fit_reproduces_mirror_surfaces_and_leaves_the_rest():
+    from bench_sim.budget import mirror_fit, time_delay_term
+    from bench_sim.mirrors import box_upsampler
+
+    n, os_ = 8, 2
+    m = n * os_ + 1
+    rng = np.random.default_rng(0)
+    u = box_upsampler(n, os_)
+    pos = np.arange(m) / os_ - n / 2
+    plane = np.broadcast_to(pos[None, :], (m, m))  # a tilt: not a periodic tweeter surface
+    surf = u @ rng.normal(size=(n, n)) @ u.T + 3.0 * plane
+    fit = mirror_fit(surf[None], n, os_, plane[None])
+    np.testing.assert_allclose(fit[0], surf, atol=1e-6 * np.abs(surf).max())
+    # without the tilt mirror the plane cannot be fitted: a residual remains
+    assert np.abs(mirror_fit(surf[None], n, os_)[0] - surf).max() > 0.1
+    assert time_delay_term(5.0, 3.0) == pytest.approx(4.0)
+    assert time_delay_term(3.0, 5.0) is None  # still plate worse than moving: undefined, not 0
