@@ -105,9 +105,15 @@ class Baseline:
         self.d_hist = [np.zeros((n, n), complex) for _ in range(loop.delay_frames)]
         self.wcmd_hist = [np.zeros(self.rec.shape[0]) for _ in range(loop.delay_frames)]
         self.tt_hist = [np.zeros(2) for _ in range(loop.delay_frames)]
-        pm = loop._pol_matrix.T.copy().view(complex).reshape(-1, n, n // 2 + 1)  # (n_act + 2, N, N//2+1)
+        # POL terms for the woofer in the modes its compensation does not cover (dense, full plane)
+        pm = np.zeros((self.rec.shape[0] + 2, n * (n // 2 + 1)), complex)
+        pm[:, loop._pol_index] = loop._pol_matrix.T
+        pm = pm.reshape(-1, n, n // 2 + 1)
         self.woofer_pol = full_plane(pm[:-2], n)  # (n_act, N, N)
         self.tilt_pol = full_plane(pm[-2:], n)
+        # woofer model on the grid + its WFS compensation patterns, per actuator and per unit tilt
+        tw = chain._tw_matrix.T.reshape(-1, n, n)
+        self.tw_w, self.tw_t = tw[:-2], tw[-2:]
 
     def step(self, sx, sy):
         n = self.n
@@ -137,7 +143,8 @@ class Baseline:
         position = np.fft.ifft2(d).real
         self.tt = self.ttl * self.tt + self.ttg * tilt
         w_share = self.rec @ position.ravel() + self.tt[0] * self.tilt_cmds[0] + self.tt[1] * self.tilt_cmds[1]
-        t_share = position - np.tensordot(self.rec @ position.ravel(), self.ifs, axes=1)
+        w_d = self.rec @ position.ravel()
+        t_share = position - np.tensordot(w_d, self.tw_w, axes=1) - np.tensordot(self.tt, self.tw_t, axes=1)
         self.w = np.clip(w_share + self.lw * (self.w - self.w_prev), -self.sw, self.sw)
         self.t = np.clip(t_share + self.lt * (self.t - self.t_prev), -self.st, self.st)
         self.w_prev, self.t_prev = w_share, t_share

@@ -192,6 +192,8 @@ class DmChain:
         self.tilt_commands = np.stack([woofer.fit(np.ascontiguousarray(p)) for p in planes])
         self._tilt_t = np.ascontiguousarray(self.tilt_commands.T)  # (n_act, 2)
         self._tilt_tmp = np.zeros(woofer.n_actuators)
+        self._tw_matrix = None  # (N*N, n_act + 2) when the WFS compensation is installed
+        self._act = np.zeros(woofer.n_actuators + 2)
 
     # ---------------------------------------------------------------- properties
     @property
@@ -229,16 +231,69 @@ class DmChain:
             "tweeter_total": self._tweeter.total_clipped,
         }
 
+    # ------------------------------------------------------------- compensation
+    def set_tilt_commands(self, commands: np.ndarray) -> None:
+        """Replace the woofer commands (2, n_act) nm made per unit x / y tilt command (nm/subap).
+
+        The default is the woofer's fit of the unit planes over the pupil; a
+        loop may rescale them so that the wavefront sensor measures exactly the
+        commanded mean slopes (:class:`pfc_core.loop.FastLoop` does).
+        """
+        c = np.asarray(commands, dtype=float)
+        if c.shape != (2, self.woofer.n_actuators) or not np.all(np.isfinite(c)):
+            raise DmChainError(f"tilt commands must be finite with shape (2, {self.woofer.n_actuators}), got {c.shape}")
+        self.tilt_commands = c.copy()
+        self._tilt_t = np.ascontiguousarray(self.tilt_commands.T)
+
+    def set_wfs_compensation(self, patterns: np.ndarray | None) -> None:
+        """Tweeter patterns that make the woofer look, to the WFS, like its periodic grid model.
+
+        The split assumes the woofer makes ``IF w`` on the periodic phase grid.
+        A real woofer is not periodic (its surface at corner N is not the one
+        at corner 0), so on a pupil that fills the grid the wavefront sensor
+        sees each actuator differently from ``IF_a``; left alone, that changes
+        the loop's plant in the high spatial frequencies along the axes
+        (ALGORITHMS.md trap 11). With patterns ``P`` (n_act + 2, N, N) — one per
+        woofer actuator, then per unit x / y tilt command — the tweeter share
+        becomes ``d - IF w_d - P [w_d; t]``, which cancels that difference in
+        every mode the patterns cover. :class:`pfc_core.loop.FastLoop` computes
+        them from its reconstructor. ``None`` removes the compensation.
+        """
+        if patterns is None:
+            self._tw_matrix = None
+            return
+        p = np.asarray(patterns, dtype=float)
+        n, na = self.n, self.woofer.n_actuators
+        if p.shape != (na + 2, n, n) or not np.all(np.isfinite(p)):
+            raise DmChainError(f"compensation patterns must be finite with shape {(na + 2, n, n)}, got {p.shape}")
+        m = p.reshape(na + 2, n * n).copy()
+        m[:na] += self.woofer.influence_on_grid.reshape(na, n * n)
+        self._tw_matrix = np.ascontiguousarray(m.T)  # (N*N, n_act + 2)
+
     # -------------------------------------------------------------------- frame
-    def split(self, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Woofer share ``R d`` (n_act,) and tweeter share ``d - IF R d`` (N, N), in the buffers."""
+    def split(self, position: np.ndarray, tip_tilt=None) -> tuple[np.ndarray, np.ndarray]:
+        """Woofer share ``w_d = R d`` (n_act,) and tweeter share (N, N), in the buffers.
+
+        The tweeter share is ``d - IF w_d`` (minus the compensation patterns,
+        see :meth:`set_wfs_compensation`). The woofer's tilt share is not
+        included (see :meth:`step`).
+        """
         d = position
         if d.shape != (self.n, self.n):
             raise DmChainError(f"position must have shape {(self.n, self.n)}, got {d.shape}")
         if d.dtype != np.float64 or not d.flags.c_contiguous:
             d = np.ascontiguousarray(d, dtype=np.float64)
         np.matmul(self._rec, d.reshape(-1), out=self.woofer_share)
-        self.woofer.surface_on_grid(self.woofer_share, out=self._woofer_surface)
+        if self._tw_matrix is None:
+            self.woofer.surface_on_grid(self.woofer_share, out=self._woofer_surface)
+        else:
+            act = self._act
+            act[:-2] = self.woofer_share
+            if tip_tilt is None:
+                act[-2:] = 0.0
+            else:
+                act[-2:] = tip_tilt
+            np.matmul(self._tw_matrix, act, out=self._woofer_surface.reshape(-1))
         np.subtract(d, self._woofer_surface, out=self.tweeter_share)
         return self.woofer_share, self.tweeter_share
 
@@ -258,7 +313,7 @@ class DmChain:
         tweeter_command : (N, N) nm
             The chain's buffers (overwritten next frame).
         """
-        w, t = self.split(position)
+        w, t = self.split(position, tip_tilt)
         if tip_tilt is not None:
             np.matmul(self._tilt_t, np.asarray(tip_tilt, dtype=float), out=self._tilt_tmp)
             w += self._tilt_tmp

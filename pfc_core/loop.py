@@ -23,7 +23,8 @@ its modes exclude the global tilt, which a periodic FTR and tweeter cannot
 represent on a pupil that fills the grid. The loop then closes a separate
 leaky integrator on the removed mean slopes (``tip_tilt_gain``,
 ``tip_tilt_leak``), whatever the main controller, and sends the plane to the
-woofer (:meth:`pfc_core.dm_chain.DmChain.step`). It runs while the loop is
+woofer (:meth:`pfc_core.dm_chain.DmChain.step`), with tilt commands scaled at
+construction so the WFS measures the commanded mean slopes. It runs while the loop is
 closed and is flattened with the DMs. The woofer's tilt surface is not a pure
 plane (pinned edges); what the FTR sees of it per unit command is precomputed
 (Fried slopes of the woofer surface on the corners, through the loop's own FTR)
@@ -49,6 +50,9 @@ __all__ = ["LoopError", "LoopOutput", "FastLoop", "TIMING_STAGES"]
 
 #: Names of the entries of :attr:`LoopOutput.timings_ns`.
 TIMING_STAGES = ("ftr", "controller", "position", "dm_chain", "total")
+
+# Below this measurement gain a mode is not compensated for the woofer (1/g amplification).
+_MIN_COMPENSATED_GAIN = 0.2
 
 
 class LoopError(ValueError):
@@ -156,9 +160,17 @@ class FastLoop:
     tip_tilt_gain, tip_tilt_leak : float
         Leaky integrator on the managed tip/tilt (used only when
         ``reconstructor.tip_tilt`` is true).
+    compensate_woofer : bool
+        Install on ``dm_chain`` the tweeter patterns that make the real,
+        non-periodic woofer look to this FTR like its periodic model (see
+        :meth:`pfc_core.dm_chain.DmChain.set_wfs_compensation`), in every
+        mode where the measurement gain is >= 0.2. The plant is then ``g d``
+        as the controllers' designs assume (trap 11).
 
     Attributes
     ----------
+    compensated_modes : (N, N//2+1) bool
+        Modes where the woofer compensation applies.
     n : int
     frame : int
         Frames stepped so far.
@@ -178,6 +190,7 @@ class FastLoop:
         *,
         tip_tilt_gain: float = 0.25,
         tip_tilt_leak: float = 0.99,
+        compensate_woofer: bool = True,
     ) -> None:
         n = int(getattr(reconstructor, "n", -1))
         try:
@@ -229,11 +242,9 @@ class FastLoop:
         self._t = np.zeros(len(TIMING_STAGES), dtype=np.int64)
         # Actuator ring: woofer command (n_act) then tilt command (2) of the last D frames.
         self._act_ring = np.zeros((self.delay_frames, dm_chain.woofer.n_actuators + 2))
-        woofer_pol, tilt_pol = self._woofer_pol_terms(reconstructor, dm_chain)
-        tilt_ri = tilt_pol.reshape(2, -1).view(np.float64).T  # (2 * half_size, 2)
-        self._pol_matrix = np.ascontiguousarray(np.hstack([woofer_pol, tilt_ri]))
-        self._pol_w = np.zeros(self._pol_matrix.shape[0])
-        self._pol_w_c = self._pol_w.view(complex).reshape(half)
+        if self.tip_tilt:
+            self._calibrate_tilt(reconstructor, dm_chain)
+        self._setup_woofer_terms(reconstructor, dm_chain, compensate_woofer)
 
         out = LoopOutput()
         out.frame = -1
@@ -265,38 +276,80 @@ class FastLoop:
         if cd != self.delay_frames:
             raise LoopError(f"controller was designed for delay {cd} frames, the loop has {self.delay_frames}")
 
-    def _woofer_pol_terms(self, reconstructor, dm_chain) -> tuple[np.ndarray, np.ndarray]:
-        """POL corrections for the woofer, per unit actuator command and per unit tilt command.
-
-        The POL adds ``g d`` for the commands in flight, which assumes the mirrors
-        make ``d`` on the periodic grid. The woofer is not periodic (its surface at
-        corner N differs from corner 0) and the WFS sees it through its own
-        slopes, so per actuator ``a`` the FTR really measures ``M_a`` (Fried slopes
-        of the woofer surface on corners 0..N, through this FTR) where ``g d``
-        counted ``g FFT(IF_a)``. Returns ``C = M - g FFT(IF)`` as a real
-        ``(2 * half_size, n_act)`` matrix (real and imaginary parts interleaved,
-        for one real mat-vec per frame) and ``E = g FFT(IF tilt_commands)``
-        ``(2, N, N//2+1)``, the part of the woofer's tilt surface that ``g d``
-        did not count.
-        """
+    @staticmethod
+    def _woofer_slopes(reconstructor, dm_chain) -> tuple[np.ndarray, np.ndarray]:
+        """Fried slopes (n_act, N, N) of each woofer actuator's real surface on corners 0..N."""
         n = dm_chain.n
-        woofer = dm_chain.woofer
         corners = np.arange(n + 1, dtype=float)
         yy, xx = np.meshgrid(corners, corners, indexing="ij")
-        ifs = woofer.influence(yy, xx)  # (n_act, N+1, N+1)
+        ifs = dm_chain.woofer.influence(yy, xx)  # (n_act, N+1, N+1)
         dx = ifs[:, :, 1:] - ifs[:, :, :-1]
         dy = ifs[:, 1:, :] - ifs[:, :-1, :]
-        sx = 0.5 * (dx[:, :-1, :] + dx[:, 1:, :])
-        sy = 0.5 * (dy[:, :, :-1] + dy[:, :, 1:])
+        return 0.5 * (dx[:, :-1, :] + dx[:, 1:, :]), 0.5 * (dy[:, :, :-1] + dy[:, :, 1:])
+
+    def _calibrate_tilt(self, reconstructor, dm_chain) -> None:
+        """Scale the woofer's tilt commands so the WFS measures the commanded mean slopes."""
+        sx, sy = self._woofer_slopes(reconstructor, dm_chain)
+        ap = getattr(reconstructor, "aperture", None)
+        if ap is None:
+            mean_x, mean_y = sx.mean(axis=(1, 2)), sy.mean(axis=(1, 2))
+        else:
+            mean_x, mean_y = sx[:, ap].mean(axis=1), sy[:, ap].mean(axis=1)
+        tc = dm_chain.tilt_commands  # (2, n_act)
+        resp = np.stack([tc @ mean_x, tc @ mean_y], axis=1)  # resp[i, j]: slope j per unit command i
+        if abs(np.linalg.det(resp)) < 1e-6:
+            raise LoopError("the woofer cannot make a tilt the WFS sees; tip/tilt management needs a woofer")
+        dm_chain.set_tilt_commands(np.linalg.solve(resp, tc))
+
+    def _woofer_terms(self, reconstructor, dm_chain) -> tuple[np.ndarray, np.ndarray]:
+        """What the FTR sees of the real woofer beyond its periodic model, per unit command.
+
+        The split and the POL assume the mirrors make ``d`` on the periodic
+        grid, seen by the FTR as ``g d``. The woofer is not periodic (its
+        surface at corner N differs from corner 0) and the WFS sees it through
+        its own slopes: per actuator ``a`` the FTR measures ``M_a`` (Fried slopes
+        of the woofer surface on corners 0..N, through this FTR) where the
+        model counts ``g FFT(IF_a)``.
+
+        Returns
+        -------
+        c : (n_act, N, N//2+1) complex
+            ``M_a - g FFT(IF_a)`` (zero where the FTR sees nothing).
+        e : (2, N, N//2+1) complex
+            ``g FFT(IF tilt_command)`` per unit x / y tilt command: the woofer's
+            tilt surface that ``g d`` does not count.
+        """
+        woofer = dm_chain.woofer
+        sx, sy = self._woofer_slopes(reconstructor, dm_chain)
         g = 1.0 if self._gain is None else self._gain
-        fif = np.fft.rfft2(woofer.influence_on_grid)
+        seen = np.asarray(reconstructor.controlled, dtype=bool)
+        fif = np.where(seen, np.fft.rfft2(woofer.influence_on_grid), 0.0)
         meas = np.stack([reconstructor.reconstruct_modes(sx[a], sy[a]).copy() for a in range(woofer.n_actuators)])
-        seen = np.asarray(reconstructor.controlled, dtype=bool)  # the POL is 0 where the FTR sees nothing
-        fif = np.where(seen, fif, 0.0)
-        c = meas - g * fif  # (n_act, N, N//2+1)
-        c_ri = np.ascontiguousarray(c.reshape(woofer.n_actuators, -1).view(np.float64).T)
+        c = np.where(seen, meas - g * fif, 0.0)
         e = g * np.tensordot(dm_chain.tilt_commands, fif, axes=1)
-        return c_ri, e
+        return c, e
+
+    def _setup_woofer_terms(self, reconstructor, dm_chain, compensate: bool) -> None:
+        """Install the tweeter compensation on the chain and keep the POL terms it does not cover."""
+        half = self.grid.half_shape
+        c, e = self._woofer_terms(reconstructor, dm_chain)
+        g = np.ones(half) if self._gain is None else self._gain
+        seen = np.asarray(reconstructor.controlled, dtype=bool)
+        # Compensate where the measurement gain is not small (dividing by g amplifies).
+        ok = seen & (np.abs(g) >= _MIN_COMPENSATED_GAIN) if compensate else np.zeros(half, bool)
+        if ok.any():
+            m_tilt = np.tensordot(dm_chain.tilt_commands, c, axes=1) + e  # M tilt_command
+            q = np.concatenate([c, m_tilt]) / np.where(ok, g, 1.0)
+            q = np.where(ok, q, 0.0)
+            dm_chain.set_wfs_compensation(np.fft.irfft2(q, s=(self.n, self.n)))
+        else:
+            dm_chain.set_wfs_compensation(None)
+        self.compensated_modes = ok
+        # POL: where compensated the mirrors look exactly like g d; elsewhere add C w + E t.
+        rest = ~ok & seen
+        terms = np.concatenate([c, e])[:, rest]  # (n_act + 2, n_rest)
+        self._pol_index = np.flatnonzero(rest.ravel())
+        self._pol_matrix = np.ascontiguousarray(terms.T)  # complex (n_rest, n_act + 2)
 
     @property
     def last_command_modes(self) -> np.ndarray:
@@ -332,8 +385,8 @@ class FastLoop:
             np.multiply(oldest, self._gain, out=self._pol_tmp)
             np.add(r, self._pol_tmp, out=pol)
         act = self._act_ring[head]  # woofer command and tilt command of frame n-D
-        np.matmul(self._pol_matrix, act, out=self._pol_w)
-        pol += self._pol_w_c
+        if self._pol_index.size:
+            pol.reshape(-1)[self._pol_index] += self._pol_matrix @ act
 
         out = self._out
         out.residual_modes = r

@@ -226,3 +226,35 @@ def test_construction_errors():
     loop = FastLoop(ftr, ctrl, chain, 2)
     with pytest.raises(LoopError, match="step"):
         loop.set_controller(object())
+
+
+def test_woofer_compensation_makes_the_plant_g_d():
+    """The FTR sees the real (non-periodic) woofer + tweeter as g d in every compensated mode."""
+    ftr = FourierReconstructor(N, "mod-hud", tip_tilt=True)
+    g = ftr.transfer("fried").real
+    woofer = WooferModel(N)
+    chain = DmChain(woofer, 0.99, 0.995, 1e6, 1e6)
+    loop = FastLoop(ftr, LeakyIntegrator(N, 0.3, 0.99, 2, controlled=ftr.controlled), chain, 2, measurement_gain=g)
+    ok = loop.compensated_modes
+    assert ok.sum() > 0.8 * ftr.controlled.sum()
+    plant = Plant(woofer, 1)
+    d = smooth_phase(8)
+    want = g * np.fft.rfft2(d)
+    measured_tilt = []
+    for tilt in (np.zeros(2), np.array([3.0, -2.0])):
+        chain.reset()
+        w, t = chain.step(d, tilt)
+        plant.apply(w, t)
+        sx, sy = plant.slopes(np.zeros((N, N)))
+        seen = -ftr.reconstruct_modes(sx, sy)  # what the FTR measures of the mirrors
+        np.testing.assert_allclose(seen[ok], want[ok], atol=1e-9 * np.abs(want).max())
+        measured_tilt.append(-np.array(ftr.last_tip_tilt))
+    # the tilt command reaches the WFS as exactly the commanded mean slopes
+    response = measured_tilt[1] - measured_tilt[0]
+    np.testing.assert_allclose(response, [3.0, -2.0], rtol=1e-9)  # calibrated by the loop
+    # without the compensation the woofer's edges change what the FTR sees
+    chain.set_wfs_compensation(None)
+    chain.reset()
+    plant.apply(*chain.step(d))
+    seen = -ftr.reconstruct_modes(*plant.slopes(np.zeros((N, N))))
+    assert np.abs(seen - want)[ok].max() > 1e-2 * np.abs(want).max()
