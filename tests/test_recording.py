@@ -46,26 +46,24 @@ def test_round_trip_streams_config_and_frames(tmp_path):
 
 
 def test_coefficients_by_version_round_trip(tmp_path):
-    d = {
-        "version": 7,
-        "kind": "pfc",
-        "n": 16,
-        "alphas": (np.arange(2 * 16 * 9).reshape(2, 16, 9) * (0.01 + 0.02j)).astype(np.complex128),
-        "controlled": np.ones((16, 9), bool),
-        "wind_layers": [{"velocity_subap_per_frame": [0.25, 0.0], "power_fraction": 1.0}],
-        "source": "unit test",
-    }
+    from pfc_core.coefficients import CoefficientSet
+    from services.assembly import known_wind_coefficients
+    from services.config import load_config_text
+
+    cs = known_wind_coefficients(load_config_text(TOML), [((0.25, 0.0), 1.0)], version=7)
     path = tmp_path / "c.h5"
     with _writer(path) as w:
-        w.add_coefficients(d)
-        w.add_coefficients(dict(d, version=8, source="second"))
+        w.add_coefficients(cs)
+        w.add_coefficients(cs.with_version(8))
+        w.add_coefficients(cs)  # same version again: kept once
         w.append("rms", 0, np.zeros(2))
     rec = open_recording(path)
     assert sorted(rec.coefficients) == [7, 8]
     c7 = rec.coefficients[7]
-    c7 = c7.to_dict() if hasattr(c7, "to_dict") else c7
-    np.testing.assert_array_equal(c7["alphas"], d["alphas"])
-    assert c7["source"] == "unit test"
+    assert isinstance(c7, CoefficientSet)
+    np.testing.assert_array_equal(c7.alphas, cs.alphas)
+    np.testing.assert_array_equal(c7.gains, cs.gains)
+    assert c7.wind_layers == cs.wind_layers and c7.source == cs.source and c7.kind == cs.kind
 
 
 def test_bad_usage_is_reported(tmp_path):
