@@ -38,11 +38,18 @@ line's slope sum, so every periodic line integral closes.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.fft as _sfft
 
 from pfc_core.aperture import ApertureError, fills_grid, touches_edge, validate_aperture
 from pfc_core.fourier import FourierGrid
+
+try:  # scipy's pocketfft binding: takes an output buffer, skips the public wrapper (~3x at N=36)
+    from scipy.fft._pocketfft import pypocketfft as _pocketfft
+except Exception:  # pragma: no cover - depends on the scipy build
+    _pocketfft = None
 
 __all__ = [
     "GEOMETRIES",
@@ -248,6 +255,7 @@ class FourierReconstructor:
     def _setup_buffers(self) -> None:
         n = self.n
         self._s = np.zeros((2, n, n))  # working slopes (x, y), reused every frame
+        self._x = np.zeros((2, n, n // 2 + 1), dtype=complex)  # their FFT, for reconstruct_modes(out=...)
         self._tt = np.zeros(2)  # last removed mean slopes (x, y), nm/subap
         ap = self.aperture
         self._count = n * n if ap is None else int(ap.sum())
@@ -299,7 +307,9 @@ class FourierReconstructor:
         raise FTRInputError("slopes are too large: their sum overflows")
 
     # ------------------------------------------------------------- fast path
-    def reconstruct_modes(self, sx: np.ndarray, sy: np.ndarray, check: bool = True) -> np.ndarray:
+    def reconstruct_modes(
+        self, sx: np.ndarray, sy: np.ndarray, check: bool = True, out: np.ndarray | None = None
+    ) -> np.ndarray:
         """Reconstructed phase modes of one frame (the per-frame fast path).
 
         Parameters
@@ -310,6 +320,9 @@ class FourierReconstructor:
         check : bool
             Validate shapes, dtype and finiteness. The fast loop may pass
             False for input it has already validated.
+        out : complex array (N, N//2+1), optional
+            Write the result here instead (the fast loop's buffer): then
+            nothing is allocated and the FFT runs into an internal buffer.
 
         Returns
         -------
@@ -317,7 +330,7 @@ class FourierReconstructor:
             ``Phi_hat`` in the unnormalised ``rfft2`` convention of
             :mod:`pfc_core.fourier` (nm), zero at uncontrolled modes. A new
             array each call (a view of the FFT's own output; nothing else is
-            allocated per frame).
+            allocated per frame), or ``out``.
         """
         if check:
             sx = self._check_map(sx, "sx", allow_stack=False)
@@ -332,14 +345,29 @@ class FourierReconstructor:
             s.fill(0.0)
             np.copyto(s[0], sx, where=ap)
             np.copyto(s[1], sy, where=ap)
-        if check:
-            self._check_finite(s)
         if self.tip_tilt:
-            self._remove_tip_tilt(s)
+            # One reduction gives the mean slopes and the finiteness check.
+            tt = self._tt
+            np.sum(s, axis=(1, 2), out=tt)
+            if check and not (math.isfinite(tt[0]) and math.isfinite(tt[1])):
+                self._check_finite(s)
+            tt /= self._count
+            if ap is not None:
+                np.subtract(s[0], tt[0], out=s[0], where=ap)
+                np.subtract(s[1], tt[1], out=s[1], where=ap)
+            # On the full grid a constant only moves the (0, 0) bin, which the filters zero.
+        elif check:
+            self._check_finite(s)
         if self.slope_management:
             self._manage_frame(s)
+        if out is not None and _pocketfft is not None:
+            x = _pocketfft.r2c(s, (1, 2), True, 0, self._x, 1)
+            np.multiply(x, self._h, out=x)
+            return np.add(x[0], x[1], out=out)
         x = _sfft.rfft2(s)
         np.multiply(x, self._h, out=x)
+        if out is not None:
+            return np.add(x[0], x[1], out=out)
         np.add(x[0], x[1], out=x[0])
         return x[0]
 
