@@ -112,7 +112,7 @@ class Baseline:
         self.woofer_pol = full_plane(pm[:-2], n)  # (n_act, N, N)
         self.tilt_pol = full_plane(pm[-2:], n)
         # woofer model on the grid + its WFS compensation patterns, per actuator and per unit tilt
-        tw = chain._tw_matrix.T.reshape(-1, n, n)
+        tw = chain._tw_matrix.reshape(-1, n, n)
         self.tw_w, self.tw_t = tw[:-2], tw[-2:]
 
     def step(self, sx, sy):

@@ -192,7 +192,7 @@ class DmChain:
         self.tilt_commands = np.stack([woofer.fit(np.ascontiguousarray(p)) for p in planes])
         self._tilt_t = np.ascontiguousarray(self.tilt_commands.T)  # (n_act, 2)
         self._tilt_tmp = np.zeros(woofer.n_actuators)
-        self._tw_matrix = None  # (N*N, n_act + 2) when the WFS compensation is installed
+        self._tw_matrix = None  # (n_act + 2, N*N) when the WFS compensation is installed
         self._act = np.zeros(woofer.n_actuators + 2)
 
     # ---------------------------------------------------------------- properties
@@ -268,7 +268,7 @@ class DmChain:
             raise DmChainError(f"compensation patterns must be finite with shape {(na + 2, n, n)}, got {p.shape}")
         m = p.reshape(na + 2, n * n).copy()
         m[:na] += self.woofer.influence_on_grid.reshape(na, n * n)
-        self._tw_matrix = np.ascontiguousarray(m.T)  # (N*N, n_act + 2)
+        self._tw_matrix = np.ascontiguousarray(m)  # (n_act + 2, N*N): act @ matrix is the fast layout
 
     # -------------------------------------------------------------------- frame
     def split(self, position: np.ndarray, tip_tilt=None) -> tuple[np.ndarray, np.ndarray]:
@@ -293,7 +293,7 @@ class DmChain:
                 act[-2:] = 0.0
             else:
                 act[-2:] = tip_tilt
-            np.matmul(self._tw_matrix, act, out=self._woofer_surface.reshape(-1))
+            np.dot(act, self._tw_matrix, out=self._woofer_surface.reshape(-1))
         np.subtract(d, self._woofer_surface, out=self.tweeter_share)
         return self.woofer_share, self.tweeter_share
 

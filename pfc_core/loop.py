@@ -106,8 +106,7 @@ class LoopOutput:
     tweeter_command : (N, N) float
         Tweeter command, nm.
     residual_modes : (N, N//2+1) complex
-        ``r[n]``, FTR modes of the measured residual (unnormalised FFT, nm):
-        the reconstructor's output array for this frame.
+        ``r[n]``, FTR modes of the measured residual (unnormalised FFT, nm).
     pol_modes : (N, N//2+1) complex
         ``r[n] + g d[n-D]``.
     command_modes : (N, N//2+1) complex
@@ -242,6 +241,13 @@ class FastLoop:
         self._t = np.zeros(len(TIMING_STAGES), dtype=np.int64)
         # Actuator ring: woofer command (n_act) then tilt command (2) of the last D frames.
         self._act_ring = np.zeros((self.delay_frames, dm_chain.woofer.n_actuators + 2))
+        self._residual = np.zeros(half, dtype=complex)
+        try:  # reconstructors that can write into our buffer save an allocation per frame
+            zero = np.zeros((n, n))
+            reconstructor.reconstruct_modes(zero, zero, out=self._residual)
+            self._ftr_out = True
+        except TypeError:
+            self._ftr_out = False
         if self.tip_tilt:
             self._calibrate_tilt(reconstructor, dm_chain)
         self._setup_woofer_terms(reconstructor, dm_chain, compensate_woofer)
@@ -373,7 +379,10 @@ class FastLoop:
         """
         clock = time.perf_counter_ns
         t0 = clock()
-        r = self.reconstructor.reconstruct_modes(sx, sy)
+        if self._ftr_out:
+            r = self.reconstructor.reconstruct_modes(sx, sy, out=self._residual)
+        else:
+            r = self.reconstructor.reconstruct_modes(sx, sy)
         t1 = clock()
 
         head = self._head
@@ -476,6 +485,7 @@ class FastLoop:
         self._head = 0
         self._pol.fill(0.0)
         self._position.fill(0.0)
+        self._residual.fill(0.0)
         self._tt_cmd.fill(0.0)
         self._tt_res.fill(0.0)
         self.loop_closed = True
