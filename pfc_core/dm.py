@@ -57,6 +57,9 @@ from pfc_core.aperture import fried_phase_points, pupil_mask
 
 __all__ = ["DmGeometryError", "WooferModel", "TweeterModel"]
 
+# Up to this many reconstructor entries the dense mat-vec beats the separable route.
+_DENSE_FIT_MAX = 50_000
+
 
 class DmGeometryError(ValueError):
     """A mirror description or a command that cannot be used."""
@@ -182,6 +185,64 @@ class WooferModel:
         rec[:, fit.ravel()] = pinv_fit
         rec.setflags(write=False)
         self.reconstructor = rec
+        self._separable = self._separable_reconstructor(fit, kept, s)
+
+    # ------------------------------------------------------------- fast fit
+    def _separable_reconstructor(self, fit: np.ndarray, kept: int, s: np.ndarray):
+        """Factors of ``reconstructor`` when the fit region is a rectangle, else None.
+
+        The influence matrix is then a Kronecker product ``Fy (x) Fx`` whose SVD
+        is the product of the per-axis SVDs (singular values ``sy_i sx_j``), so
+        ``R d = Vy [(Uy^T D Ux) * S] Vx^T`` with ``S = 1 / (sy_i sx_j)`` on the
+        kept pairs: ``O(A N^2)`` work and ``O(A N)`` memory instead of
+        ``A^2 N^2``. Used only if it reproduces the dense matrix (a cut that
+        splits equal singular values has no unique answer).
+        """
+        rows = np.flatnonzero(fit.any(axis=1))
+        cols = np.flatnonzero(fit.any(axis=0))
+        y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        if rows.size != y1 - y0 or cols.size != x1 - x0 or not fit[y0:y1, x0:x1].all() or fit.sum() != rows.size * cols.size:
+            return None
+        uy, sy, vyt = np.linalg.svd(self._factor[:, y0:y1].T, full_matrices=False)  # (ny, A), (A,), (A, A)
+        ux, sx, vxt = np.linalg.svd(self._factor[:, x0:x1].T, full_matrices=False)
+        prod = np.outer(sy, sx)
+        cut = np.sort(prod.ravel())[::-1][kept - 1]
+        keep = prod >= cut * (1 - 1e-12)
+        if keep.sum() != kept:
+            return None
+        scale = np.where(keep, 1.0 / prod, 0.0)
+        parts = (np.ascontiguousarray(uy.T), np.ascontiguousarray(ux), scale, np.ascontiguousarray(vyt.T), np.ascontiguousarray(vxt))
+        probe = np.random.default_rng(0).normal(size=(3, self.n, self.n))
+        for d in probe:
+            if not np.allclose(self._apply_separable(parts, (y0, y1, x0, x1), d), self.reconstructor @ d.ravel(),
+                               rtol=1e-9, atol=1e-9 * np.abs(d).max()):
+                return None
+        return parts, (y0, y1, x0, x1)
+
+    @staticmethod
+    def _apply_separable(parts, box, d: np.ndarray) -> np.ndarray:
+        uyt, ux, scale, vy, vxt = parts
+        y0, y1, x0, x1 = box
+        g = (uyt @ d[y0:y1, x0:x1]) @ ux  # (A, A)
+        g *= scale
+        return (vy @ g @ vxt).reshape(-1)
+
+    def fit_fast(self, phase: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """``reconstructor @ phase.ravel()`` by the cheapest exact route (no checks; (N, N) float64).
+
+        Uses the separable factors on a rectangular fit region (square pupils)
+        when the dense matrix is large (measured crossover near N = 50 with 16
+        actuators), the dense matrix otherwise. Results agree to rounding.
+        """
+        if self._separable is None or self.reconstructor.size <= _DENSE_FIT_MAX:
+            if out is None:
+                return self.reconstructor @ phase.reshape(-1)
+            return np.matmul(self.reconstructor, phase.reshape(-1), out=out)
+        w = self._apply_separable(*self._separable, phase)
+        if out is None:
+            return w
+        out[...] = w
+        return out
 
     # ------------------------------------------------------------------ geometry
     def _axis_factor(self, u: np.ndarray) -> np.ndarray:

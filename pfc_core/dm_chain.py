@@ -283,7 +283,7 @@ class DmChain:
             raise DmChainError(f"position must have shape {(self.n, self.n)}, got {d.shape}")
         if d.dtype != np.float64 or not d.flags.c_contiguous:
             d = np.ascontiguousarray(d, dtype=np.float64)
-        np.matmul(self._rec, d.reshape(-1), out=self.woofer_share)
+        self.woofer.fit_fast(d, out=self.woofer_share)
         if self._tw_matrix is None:
             self.woofer.surface_on_grid(self.woofer_share, out=self._woofer_surface)
         else:

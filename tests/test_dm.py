@@ -159,3 +159,12 @@ def test_tweeter_shack_hartmann_response_is_fried():
     fried_y = 0.5 * ((r(cmd, 1, 0) - cmd) + (r(cmd, 1, 1) - r(cmd, 0, 1)))
     np.testing.assert_allclose(sx, fried_x, atol=1e-12)
     np.testing.assert_allclose(sy, fried_y, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [16, 64])
+def test_fast_fit_matches_the_dense_reconstructor(n):
+    w = WooferModel(n)
+    assert w._separable is not None  # square pupil: Kronecker structure used
+    d = np.random.default_rng(n).normal(size=(n, n)) * 50
+    np.testing.assert_allclose(w.fit_fast(d), w.reconstructor @ d.ravel(), atol=1e-10)
+    assert WooferModel(n + 4, pupil_diameter_subap=n, pupil_shape="circular")._separable is None
