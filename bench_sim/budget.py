@@ -203,7 +203,7 @@ def error_budget(cfg, controller: str, *, sensing_nm: float, time_delay_nm: floa
         BudgetTerm("wavefront_sensing", sensing_nm, PAPER_TABLE2["wavefront_sensing"][col], True,
                    "WFS-measured RMS, no atmosphere, loop open"),
         BudgetTerm("mirror_fitting", fitting_nm, PAPER_TABLE2["mirror_fitting"][col], False,
-                   "fine-grid phase minus its least-squares woofer + tweeter fit"),
+                   "fine-grid phase minus its least-squares fit by all mirrors"),
         BudgetTerm("spatial_aliasing", aliasing_nm, PAPER_TABLE2["spatial_aliasing"][col], False,
                    "FTR reconstruction of the WFS slopes of that high-pass part"),
         BudgetTerm("time_delay", float("nan") if time_delay_nm is None else time_delay_nm,
