@@ -242,6 +242,7 @@ class PredictiveController(Controller):
         L = alphas.shape[0]
         self._t = np.zeros((L, *self._half), dtype=complex)
         self._tmp_l = np.zeros_like(self._t)
+        self._b_rows = list(zip(self._b, self._tmp_l))
         self._e_hist = [np.zeros(self._half, dtype=complex) for _ in range(max(m, 1))]
         self._head = 0  # index of e[t-1] in the ring buffer
         self._tmp = np.zeros(self._half, dtype=complex)
@@ -268,7 +269,8 @@ class PredictiveController(Controller):
             e = residual_modes
         t = self._t
         np.multiply(t, self._alphas, out=t)
-        np.multiply(self._b, e, out=self._tmp_l)
+        for b_j, tmp_j in self._b_rows:  # per layer: a broadcast (L, ...) x (...) product allocates a buffer
+            np.multiply(b_j, e, out=tmp_j)
         np.add(t, self._tmp_l, out=t)
         np.add.reduce(t, axis=0, out=self._d)
         return self._d
