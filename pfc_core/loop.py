@@ -219,6 +219,8 @@ class FastLoop:
             if not np.all(np.isfinite(g)):
                 raise LoopError("measurement_gain contains non-finite values")
             self._gain = None if np.all(g == 1.0) else g
+        # complex copy for the per-frame POL product: a float x complex ufunc would cast through a buffer
+        self._gain_c = None if self._gain is None else self._gain.astype(complex)
         self._check_controller(controller)
         self.controller = controller
         self.tip_tilt = bool(getattr(reconstructor, "tip_tilt", False))
@@ -391,7 +393,7 @@ class FastLoop:
         if self._gain is None:
             np.add(r, oldest, out=pol)
         else:
-            np.multiply(oldest, self._gain, out=self._pol_tmp)
+            np.multiply(oldest, self._gain_c, out=self._pol_tmp)
             np.add(r, self._pol_tmp, out=pol)
         act = self._act_ring[head]  # woofer command and tilt command of frame n-D
         if self._pol_index.size:
