@@ -258,3 +258,25 @@ def test_woofer_compensation_makes_the_plant_g_d():
     plant.apply(*chain.step(d))
     seen = -ftr.reconstruct_modes(*plant.slopes(np.zeros((N, N))))
     assert np.abs(seen - want)[ok].max() > 1e-2 * np.abs(want).max()
+
+
+def test_step_allocates_no_grid_sized_array():
+    import tracemalloc
+
+    n = 32
+    ftr = FourierReconstructor(n, "mod-hud", tip_tilt=True)
+    chain = DmChain(WooferModel(n), 0.99, 0.995, 1e6, 1e6)
+    loop = FastLoop(ftr, LeakyIntegrator(n, 0.3, 0.99, 2, controlled=ftr.controlled), chain, 2,
+                    measurement_gain=ftr.transfer("fried").real)
+    rng = np.random.default_rng(0)
+    slopes = rng.normal(size=(4, 2, n, n))
+    for i in range(5):
+        loop.step(*slopes[i % 4])
+    tracemalloc.start()
+    try:
+        for i in range(20):
+            loop.step(*slopes[i % 4])
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < n * n * 8 / 2  # less than half of one (N, N) float map
