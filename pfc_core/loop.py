@@ -22,8 +22,9 @@ Tip/tilt: when the reconstructor manages tip/tilt (``reconstructor.tip_tilt``)
 its modes exclude the global tilt, which a periodic FTR and tweeter cannot
 represent on a pupil that fills the grid. The loop then closes a separate
 leaky integrator on the removed mean slopes (``tip_tilt_gain``,
-``tip_tilt_leak``), whatever the main controller, and sends the plane to the
-woofer (:meth:`pfc_core.dm_chain.DmChain.step`), with tilt commands scaled at
+``tip_tilt_leak``), whatever the main controller, and sends the plane to a
+tip/tilt mirror (``tip_tilt_mirror=True``: :attr:`LoopOutput.tip_tilt_command`)
+or else to the woofer (:meth:`pfc_core.dm_chain.DmChain.step`), with tilt commands scaled at
 construction so the WFS measures the commanded mean slopes. It runs while the loop is
 closed and is flattened with the DMs. The woofer's tilt surface is not a pure
 plane (pinned edges); what the FTR sees of it per unit command is precomputed
@@ -116,7 +117,10 @@ class LoopOutput:
     tip_tilt_residual : (2,) float
         Removed mean slopes ``(tx, ty)`` nm/subap (zeros without tip/tilt management).
     tip_tilt_command : (2,) float
-        Plane slopes sent to the woofer, nm/subap.
+        Command for a tip/tilt mirror: plane slopes ``(tx, ty)`` nm/subap.
+        Zeros when the tilt goes to the woofer, so it is always safe to forward.
+    tip_tilt_state : (2,) float
+        The tip/tilt integrator, nm/subap (wherever it is sent).
     timings_ns : (5,) int64
         Durations of the stages :data:`TIMING_STAGES` in ns.
     """
@@ -132,6 +136,7 @@ class LoopOutput:
         "position",
         "tip_tilt_residual",
         "tip_tilt_command",
+        "tip_tilt_state",
         "timings_ns",
     )
 
@@ -166,6 +171,11 @@ class FastLoop:
         mode where the measurement gain is >= 0.2. The plant is then ``g d``
         as the controllers' designs assume (trap 11).
 
+    tip_tilt_mirror : bool
+        Send the tip/tilt loop's command to a separate tip/tilt mirror
+        (:attr:`LoopOutput.tip_tilt_command`, a plane of those slopes) instead
+        of the woofer.
+
     Attributes
     ----------
     compensated_modes : (N, N//2+1) bool
@@ -190,6 +200,7 @@ class FastLoop:
         tip_tilt_gain: float = 0.25,
         tip_tilt_leak: float = 0.99,
         compensate_woofer: bool = True,
+        tip_tilt_mirror: bool = False,
     ) -> None:
         n = int(getattr(reconstructor, "n", -1))
         try:
@@ -231,7 +242,9 @@ class FastLoop:
         self.tip_tilt_gain = float(tip_tilt_gain)
         self.tip_tilt_leak = float(tip_tilt_leak)
         self._tt_res = np.zeros(2)
-        self._tt_cmd = np.zeros(2)
+        self._tt_cmd = np.zeros(2)  # the tip/tilt integrator
+        self.tip_tilt_mirror = bool(tip_tilt_mirror) and self.tip_tilt
+        self._tt_mirror_cmd = np.zeros(2)  # what a tip/tilt mirror gets (zeros in woofer mode)
 
         self._ring = np.zeros((self.delay_frames, *half), dtype=complex)  # d[n-D] .. d[n-1]
         self._head = 0  # slot of d[n-D], overwritten by d[n]
@@ -250,7 +263,7 @@ class FastLoop:
             self._ftr_out = True
         except TypeError:
             self._ftr_out = False
-        if self.tip_tilt:
+        if self.tip_tilt and not self.tip_tilt_mirror:
             self._calibrate_tilt(reconstructor, dm_chain)
         self._setup_woofer_terms(reconstructor, dm_chain, compensate_woofer)
 
@@ -264,7 +277,8 @@ class FastLoop:
         out.command_modes = self._zero_modes
         out.position = self._position
         out.tip_tilt_residual = self._tt_res
-        out.tip_tilt_command = self._tt_cmd
+        out.tip_tilt_command = self._tt_mirror_cmd
+        out.tip_tilt_state = self._tt_cmd
         out.timings_ns = self._t
         self._out = out
 
@@ -415,8 +429,12 @@ class FastLoop:
                 tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
                 self._tt_res[0] = tx
                 self._tt_res[1] = ty
-                chain.step(self._position, tt)
-                act[-2:] = tt
+                if self.tip_tilt_mirror:
+                    self._tt_mirror_cmd[:] = tt  # a plane: the FTR's modes never see it
+                    chain.step(self._position)
+                else:
+                    chain.step(self._position, tt)
+                    act[-2:] = tt
             else:
                 chain.step(self._position)
             act[:-2] = chain.woofer_command
@@ -469,6 +487,7 @@ class FastLoop:
         self.dm_chain.reset()
         self._position.fill(0.0)
         self._tt_cmd.fill(0.0)
+        self._tt_mirror_cmd.fill(0.0)
 
     def close_loop(self) -> None:
         """Close the loop from flat mirrors with a reset controller."""
@@ -476,6 +495,7 @@ class FastLoop:
             self.controller.reset()
             self.dm_chain.reset()
             self._tt_cmd.fill(0.0)
+            self._tt_mirror_cmd.fill(0.0)
             self.loop_closed = True
 
     def reset(self) -> None:
@@ -489,5 +509,6 @@ class FastLoop:
         self._position.fill(0.0)
         self._residual.fill(0.0)
         self._tt_cmd.fill(0.0)
+        self._tt_mirror_cmd.fill(0.0)
         self._tt_res.fill(0.0)
         self.loop_closed = True

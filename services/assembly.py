@@ -236,7 +236,13 @@ def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | N
     return PredictiveController(coefficients)
 
 
-def build_fast_loop(cfg: PfcConfig, controller=None, coefficients: CoefficientSet | None = None) -> FastLoop:
+def build_fast_loop(
+    cfg: PfcConfig,
+    controller=None,
+    coefficients: CoefficientSet | None = None,
+    *,
+    tip_tilt_mirror: bool = False,
+) -> FastLoop:
     """The complete fast loop for ``cfg``.
 
     Parameters
@@ -247,6 +253,11 @@ def build_fast_loop(cfg: PfcConfig, controller=None, coefficients: CoefficientSe
         None for ``controller.initial``.
     coefficients : CoefficientSet, optional
         For ``"dc-lqg"`` / ``"pfc"`` (default: designed from the config).
+    tip_tilt_mirror : bool
+        Send the tip/tilt loop to a tip/tilt mirror (forward
+        ``LoopOutput.tip_tilt_command`` to it) instead of the woofer. The tilt
+        integrator uses ``bench.dm.tip_tilt`` gain and leak when the config has
+        that section, else ``controller.integrator``.
     """
     cfg = _check_cfg(cfg)
     ftr = build_reconstructor(cfg)
@@ -258,13 +269,14 @@ def build_fast_loop(cfg: PfcConfig, controller=None, coefficients: CoefficientSe
         raise AssemblyError("pass coefficients with a controller kind, not with a ready controller")
     else:
         ctrl = controller
-    ic = cfg.controller.integrator
+    tt = getattr(cfg.bench.dm, "tip_tilt", None) or cfg.controller.integrator
     return FastLoop(
         ftr,
         ctrl,
         build_dm_chain(cfg),
         cfg.system.delay_frames,
         measurement_gain=measurement_gain(ftr),
-        tip_tilt_gain=ic.gain,
-        tip_tilt_leak=ic.leak,
+        tip_tilt_gain=tt.gain,
+        tip_tilt_leak=tt.leak,
+        tip_tilt_mirror=tip_tilt_mirror,
     )

@@ -112,7 +112,10 @@ def test_controller_errors(cfg):
 def test_build_fast_loop(cfg):
     loop = assembly.build_fast_loop(cfg)
     assert isinstance(loop, FastLoop) and loop.controller.kind == "integrator"  # controller.initial
-    assert loop.tip_tilt and loop.tip_tilt_gain == 0.3 and loop.tip_tilt_leak == 0.97
+    tt = cfg.bench.dm.tip_tilt
+    assert loop.tip_tilt and (loop.tip_tilt_gain, loop.tip_tilt_leak) == (tt.gain, tt.leak)
+    assert not loop.tip_tilt_mirror
+    assert assembly.build_fast_loop(cfg, tip_tilt_mirror=True).tip_tilt_mirror
     cs = assembly.known_wind_coefficients(cfg, version=3)
     loop2 = assembly.build_fast_loop(cfg, "pfc", cs)
     assert loop2.controller.coefficients is cs

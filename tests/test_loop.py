@@ -280,3 +280,35 @@ def test_step_allocates_no_grid_sized_array():
     finally:
         tracemalloc.stop()
     assert peak < n * n * 8 / 2  # less than half of one (N, N) float map
+
+
+def test_tip_tilt_loop_on_a_tip_tilt_mirror_or_on_the_woofer():
+    """A static tilted phase: the tilt loop nulls the measured mean slopes either way."""
+    n = N
+    tilt = np.array([2.0, -1.5])  # nm/subap
+    for mirror in (True, False):
+        ftr = FourierReconstructor(n, "fried", tip_tilt=True)
+        woofer = WooferModel(n)
+        chain = DmChain(woofer, 0.99, 0.995, 1e6, 1e6)
+        loop = FastLoop(ftr, LeakyIntegrator(n, 0.3, 1.0, 2, controlled=ftr.controlled), chain, 2,
+                        tip_tilt_gain=0.3, tip_tilt_leak=1.0, tip_tilt_mirror=mirror)
+        plant = Plant(woofer, 2)
+        tt_queue = [np.zeros(2), np.zeros(2)]
+        phase = smooth_phase(9)
+        for _ in range(200):
+            sx, sy = plant.slopes(phase)
+            # true tilt of the phase (not periodic: added to the slopes) minus a tip/tilt mirror's plane
+            sx = sx + tilt[0] - tt_queue[0][0]
+            sy = sy + tilt[1] - tt_queue[0][1]
+            out = loop.step(sx, sy)
+            plant.apply(out.woofer_command, out.tweeter_command)
+            tt_queue = tt_queue[1:] + [out.tip_tilt_command.copy()]
+        # the measured tilt (phase + the non-periodic woofer's own mean slope) is nulled
+        assert np.abs(out.tip_tilt_residual).max() < 1e-6
+        assert loop.grid.rms_from_modes(out.residual_modes) < 1e-6 * phase.std()
+        if mirror:
+            np.testing.assert_array_equal(out.tip_tilt_command, out.tip_tilt_state)
+            assert np.abs(out.tip_tilt_command).max() > 0.1
+        else:
+            assert not out.tip_tilt_command.any()  # nothing for a tip/tilt mirror
+            assert np.abs(out.tip_tilt_state).max() > 0.1
