@@ -47,16 +47,27 @@ class AtmosphereError(ValueError):
     """An atmosphere that cannot be built (bad sizes, velocities or scaling)."""
 
 
-def von_karman_psd(f_cycles_per_subap: np.ndarray, outer_scale_subap: float | None) -> np.ndarray:
-    """Shape of the von Kármán phase PSD, ``(f^2 + 1/L0^2)^(-11/6)``.
+def von_karman_psd(
+    f_cycles_per_subap: np.ndarray, outer_scale_subap: float | None, inner_scale_subap: float | None = None
+) -> np.ndarray:
+    """Shape of the von Kármán phase PSD, ``(f^2 + 1/L0^2)^(-11/6) exp(-(f/f_m)^2)``.
 
     The Kolmogorov constant ``0.0229 r0^(-5/3)`` is left out on purpose: every
     plate is rescaled to a WFS-measured RMS, so only the shape matters.
     ``outer_scale_subap=None`` gives Kolmogorov (the caller removes f = 0).
+    ``inner_scale_subap`` ``l0`` adds the Tatarskii cut-off
+    ``f_m = 5.92 / (2 pi l0)`` cycles/subap (None or 0: none): a machined
+    phase plate has a finest structure, and it sets how much power lies above
+    the subapertures' Nyquist frequency (the bench's fitting and aliasing terms).
     """
+    f = np.asarray(f_cycles_per_subap, dtype=float)
     f0sq = 0.0 if outer_scale_subap is None else 1.0 / outer_scale_subap**2
     with np.errstate(divide="ignore"):
-        return (np.asarray(f_cycles_per_subap, dtype=float) ** 2 + f0sq) ** (-11.0 / 6.0)
+        psd = (f**2 + f0sq) ** (-11.0 / 6.0)
+    if inner_scale_subap:
+        fm = 5.92 / (2.0 * np.pi * inner_scale_subap)
+        psd = psd * np.exp(-((f / fm) ** 2))
+    return psd
 
 
 def fft_screen(
@@ -65,6 +76,7 @@ def fft_screen(
     outer_scale_subap: float | None,
     rng: np.random.Generator,
     subharmonic_levels: int = 3,
+    inner_scale_subap: float | None = None,
 ) -> np.ndarray:
     """Random phase screen (arbitrary units) by the FFT method.
 
@@ -94,7 +106,7 @@ def fft_screen(
     fx = np.fft.fftfreq(nx, spacing_subap)
     dfy, dfx = 1.0 / (ny * spacing_subap), 1.0 / (nx * spacing_subap)
     f = np.hypot(fy[:, None], fx[None, :])
-    psd = von_karman_psd(f, outer_scale_subap)
+    psd = von_karman_psd(f, outer_scale_subap, inner_scale_subap)
     psd[0, 0] = 0.0
     # Real part of a complex Gaussian sum: each frequency carries variance psd*df^2.
     coeff = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) * np.sqrt(psd * dfx * dfy)
@@ -144,6 +156,8 @@ class PhasePlate:
         von Kármán outer scale (None: Kolmogorov).
     seed : int or numpy SeedSequence
         Same seed, same plate.
+    inner_scale_subap : float or None
+        Inner scale of the plate (see :func:`von_karman_psd`); None: none.
 
     Attributes
     ----------
@@ -165,6 +179,7 @@ class PhasePlate:
         boundary: str = "reset",
         outer_scale_subap: float | None = 60.0,
         seed: int | np.random.SeedSequence = 1,
+        inner_scale_subap: float | None = None,
     ) -> None:
         if boundary not in ("reset", "wrap"):
             raise AtmosphereError(f"boundary must be 'reset' or 'wrap', got {boundary!r}")
@@ -192,12 +207,14 @@ class PhasePlate:
         self._u = v / speed if speed > 0 else np.zeros(2)
         if self.periodic:
             side = self.length * self.os
-            raw = fft_screen((side, side), 1.0 / self.os, outer_scale_subap, rng, subharmonic_levels=0)
+            raw = fft_screen((side, side), 1.0 / self.os, outer_scale_subap, rng, subharmonic_levels=0,
+                             inner_scale_subap=inner_scale_subap)
             self._p0 = np.zeros(2)
         else:
             # Travel + window + one sample for the bilinear neighbour + margin.
             side = (self.length + self.n + 2) * self.os
-            raw = fft_screen((side, side), 1.0 / self.os, outer_scale_subap, rng, subharmonic_levels=3)
+            raw = fft_screen((side, side), 1.0 / self.os, outer_scale_subap, rng, subharmonic_levels=3,
+                             inner_scale_subap=inner_scale_subap)
             # The window moves by -u*s on the plate (s = travelled distance): start
             # on the side it moves away from so the whole travel stays inside.
             self._p0 = np.maximum(0.0, self._u * self.length) * self.os + 0.5 * self.os
@@ -315,7 +332,7 @@ class Atmosphere:
         enabled = cfg.enabled and cfg.total_rms_nm > 0
         for layer, ss in zip(cfg.layers if enabled else [], seeds[:-1]):
             plate = PhasePlate(n_subap, oversampling, cfg.plate_length_subap, layer.velocity_subap_per_frame,
-                               cfg.boundary, L0, ss)
+                               cfg.boundary, L0, ss, cfg.inner_scale_subap or None)
             plate.prepare_slopes(slope_field)
             self.layers.append(plate)
         self.static: PhasePlate | None = None

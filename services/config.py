@@ -88,6 +88,11 @@ class AtmosphereConfig(_Strict):
     outer_scale_subap: Annotated[
         float, Field(gt=0, description="von Kármán outer scale in subapertures (inf: Kolmogorov)")
     ] = 60.0
+    inner_scale_subap: Annotated[
+        float,
+        Field(ge=0, description="inner scale of the plate in subapertures (Tatarskii cut-off; 0: none); "
+                                "sets the power above the subapertures' Nyquist frequency"),
+    ] = 0.0
     plate_length_subap: Annotated[
         int, Field(ge=8, description="travel before a reset, or period of a wrapping plate, in subapertures "
                                      "(paper: 160)")

@@ -172,3 +172,16 @@ def test_bad_plate_arguments():
         PhasePlate(16, 2, 10, (0.1, 0), "wrap")
     with pytest.raises(AtmosphereError, match="velocity"):
         PhasePlate(16, 2, 40, (np.nan, 0), "reset")
+
+
+def test_inner_scale_follows_the_tatarskii_cut_off():
+    # Same random draws with and without an inner scale: the PSD ratio must be
+    # exp(-(f / f_m)^2) with f_m = 5.92 / (2 pi l0), and untouched at low f.
+    shape, spacing, l0 = (256, 256), 0.25, 2.0
+    plain = fft_screen(shape, spacing, 100.0, np.random.default_rng(7), subharmonic_levels=0)
+    cut = fft_screen(shape, spacing, 100.0, np.random.default_rng(7), subharmonic_levels=0, inner_scale_subap=l0)
+    f = np.hypot(*np.meshgrid(np.fft.fftfreq(256, spacing), np.fft.fftfreq(256, spacing), indexing="ij"))
+    ratio = np.abs(np.fft.fft2(cut)) ** 2 / np.maximum(np.abs(np.fft.fft2(plain)) ** 2, 1e-300)
+    fm = 5.92 / (2 * np.pi * l0)
+    sel = (f > 0) & (f < 1.5)
+    np.testing.assert_allclose(ratio[sel], np.exp(-((f[sel] / fm) ** 2)), rtol=1e-6)
