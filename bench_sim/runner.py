@@ -251,7 +251,7 @@ def run_closed_loop(
     for i in range(n_frames):
         sx, sy = bench.measure()
         out = loop.step(sx, sy)
-        bench.apply(out.woofer_command, out.tweeter_command)
+        bench.apply(out.woofer_command, out.tweeter_command, out.tip_tilt_command)
         r_modes = out.residual_modes
         p_modes = out.pol_modes
         residual[i] = r_modes

@@ -241,7 +241,7 @@ def build_fast_loop(
     controller=None,
     coefficients: CoefficientSet | None = None,
     *,
-    tip_tilt_mirror: bool = False,
+    tip_tilt_mirror: bool = True,
 ) -> FastLoop:
     """The complete fast loop for ``cfg``.
 
@@ -254,7 +254,7 @@ def build_fast_loop(
     coefficients : CoefficientSet, optional
         For ``"dc-lqg"`` / ``"pfc"`` (default: designed from the config).
     tip_tilt_mirror : bool
-        Send the tip/tilt loop to a tip/tilt mirror (forward
+        Send the tip/tilt loop to a tip/tilt mirror (default; forward
         ``LoopOutput.tip_tilt_command`` to it) instead of the woofer. The tilt
         integrator uses ``bench.dm.tip_tilt`` gain and leak when the config has
         that section, else ``controller.integrator``.

@@ -182,14 +182,14 @@ class BenchService(Service):
     def _apply_and_advance(self, frame: int, got) -> None:
         if got is not None:
             self.counts["in_time"] += 1
-            self.bench.apply(got.woofer, got.tweeter)
+            self.bench.apply(got.woofer, got.tweeter, got.tip_tilt)
             self._last_applied = frame
         else:
             self.counts["missing"] += 1
             late = self._late
             if late is not None and late.frame > self._last_applied:
                 # a real DM takes a command when it comes: late means one more frame of delay
-                self.bench.apply(late.woofer, late.tweeter)
+                self.bench.apply(late.woofer, late.tweeter, late.tip_tilt)
                 self._last_applied = late.frame
         self._late = None
         self.bench.advance()

@@ -198,6 +198,7 @@ class FastLoopService(Service):
                     frame,
                     out.woofer_command,
                     out.tweeter_command,
+                    out.tip_tilt_command,
                     t_slopes_ns=msg.t_ns,
                     controller=self.controller_kind,
                     version=self.version,
@@ -218,7 +219,9 @@ class FastLoopService(Service):
                     self.version,
                     out.residual_modes.copy() if want else None,
                     (out.pol_modes if out.pol_modes is not None else out.residual_modes).copy() if want_pol else None,
-                    (np.array(out.woofer_command), np.array(out.tweeter_command)) if want else None,
+                    (np.array(out.woofer_command), np.array(out.tweeter_command), np.array(out.tip_tilt_command))
+                    if want
+                    else None,
                     ((t1 - t0) / 1e3, (t2 - t_recv) / 1e3, msg.t_ns, time.time_ns()) if want else None,
                 )
                 try:
@@ -294,7 +297,7 @@ class FastLoopService(Service):
                     self.pub_tel["commands"].put(
                         wire.encode_telemetry(
                             "commands", frame, controller=kind, version=version,
-                            arrays={"woofer": cmds[0], "tweeter": cmds[1]},
+                            arrays={"woofer": cmds[0], "tweeter": cmds[1], "tip_tilt": cmds[2]},
                         )
                     )
                 if timing is not None:

@@ -280,9 +280,11 @@ class SlopesMsg:
 class CommandsMsg:
     """The DM commands computed from WFS frame ``frame``.
 
-    ``woofer``: (n_act,) nm; ``tweeter``: (N, N) nm; ``t_slopes_ns`` echoes the
-    slopes message's timestamp; ``controller`` and ``version`` are what
-    produced them (``version`` = -1 when no coefficient set is in force).
+    ``woofer``: (n_act,) nm; ``tweeter``: (N, N) nm; ``tip_tilt``: (2,)
+    ``(tx, ty)`` nm/subap for the tip/tilt mirror (zeros when the loop puts the
+    tilt on the woofer); ``t_slopes_ns`` echoes the slopes message's
+    timestamp; ``controller`` and ``version`` are what produced them
+    (``version`` = -1 when no coefficient set is in force).
     """
 
     frame: int
@@ -290,6 +292,7 @@ class CommandsMsg:
     t_slopes_ns: int
     woofer: np.ndarray
     tweeter: np.ndarray
+    tip_tilt: np.ndarray
     controller: str
     version: int
 
@@ -331,13 +334,17 @@ def encode_commands(
     frame: int,
     woofer: np.ndarray,
     tweeter: np.ndarray,
+    tip_tilt: np.ndarray,
     *,
     t_slopes_ns: int = 0,
     controller: str = "",
     version: int = -1,
     t_ns: int | None = None,
 ) -> bytes:
-    """Commands message for both DMs, computed from WFS frame ``frame``."""
+    """Commands message for the DMs, computed from WFS frame ``frame``.
+
+    ``woofer`` (n_act,) nm, ``tweeter`` (N, N) nm, ``tip_tilt`` (2,) nm/subap.
+    """
     return pack(
         {
             "schema": SCHEMA_VERSION,
@@ -349,12 +356,13 @@ def encode_commands(
             "version": int(version),
             "woofer": encode_array(woofer),
             "tweeter": encode_array(tweeter),
+            "tip_tilt": encode_array(tip_tilt),
         }
     )
 
 
 def decode_commands(payload: Any, n: int, n_woofer: int) -> CommandsMsg:
-    """Decode and validate a commands message: woofer (n_woofer,), tweeter (n, n), finite."""
+    """Decode and validate a commands message: woofer (n_woofer,), tweeter (n, n), tip_tilt (2,), finite."""
     m = unpack(payload, "commands")
     controller = m.get("controller")
     if not isinstance(controller, str):
@@ -368,6 +376,7 @@ def decode_commands(payload: Any, n: int, n_woofer: int) -> CommandsMsg:
         t_slopes_ns=_int_field(m, "t_slopes_ns"),
         woofer=decode_array(m.get("woofer"), "woofer", shape=(n_woofer,), dtypes=_FLOAT_DTYPES, finite=True),
         tweeter=decode_array(m.get("tweeter"), "tweeter", shape=(n, n), dtypes=_FLOAT_DTYPES, finite=True),
+        tip_tilt=decode_array(m.get("tip_tilt"), "tip_tilt", shape=(2,), dtypes=_FLOAT_DTYPES, finite=True),
         controller=controller,
         version=version,
     )

@@ -114,8 +114,8 @@ def test_build_fast_loop(cfg):
     assert isinstance(loop, FastLoop) and loop.controller.kind == "integrator"  # controller.initial
     tt = cfg.bench.dm.tip_tilt
     assert loop.tip_tilt and (loop.tip_tilt_gain, loop.tip_tilt_leak) == (tt.gain, tt.leak)
-    assert not loop.tip_tilt_mirror
-    assert assembly.build_fast_loop(cfg, tip_tilt_mirror=True).tip_tilt_mirror
+    assert loop.tip_tilt_mirror  # default: the bench's tip/tilt mirror takes the tilt
+    assert not assembly.build_fast_loop(cfg, tip_tilt_mirror=False).tip_tilt_mirror
     cs = assembly.known_wind_coefficients(cfg, version=3)
     loop2 = assembly.build_fast_loop(cfg, "pfc", cs)
     assert loop2.controller.coefficients is cs

@@ -91,6 +91,7 @@ def test_telemetry_arrives_with_increasing_frames(running):
     res = transport.ring_subscriber(zclient, keys.telemetry("residual"), 1024)
     timing = transport.ring_subscriber(zclient, keys.telemetry("timing"), 1024)
     pol = transport.ring_subscriber(zclient, keys.telemetry("pol"), 1024)
+    cmds = transport.ring_subscriber(zclient, keys.telemetry("commands"), 1024)
     msgs = _collect(res, 40)
     frames = [m.frame for m in msgs]
     assert all(b > a for a, b in zip(frames, frames[1:])), frames
@@ -103,6 +104,11 @@ def test_telemetry_arrives_with_increasing_frames(running):
     assert all(m.fields["step_us"] > 0 and m.fields["recv_to_publish_us"] >= m.fields["step_us"] for m in t)
     p = _collect(pol, 5)
     assert all(m.arrays["modes"].shape == (16, 9) for m in p)
+    # the tilt goes to the bench's tip/tilt mirror (the default), so the commands carry it
+    c = _collect(cmds, 20)
+    tt = np.array([m.arrays["tip_tilt"] for m in c])
+    assert tt.shape == (20, 2) and np.isfinite(tt).all() and np.abs(tt).max() > 0
+    assert all(m.arrays["woofer"].shape == (16,) and m.arrays["tweeter"].shape == (16, 16) for m in c)
 
     st = transport.get_status(zclient, keys)
     assert set(st) >= {"fastloop", "bench"}
@@ -146,7 +152,8 @@ def test_swaps_take_effect_on_the_next_frame_and_bad_ones_are_refused(running):
     assert r.applied and r.frame > 0 and r.controller == "integrator", r
     opened = transport.request(zclient, keys, wire.LoopRequest(state="open"))
     closed = transport.request(zclient, keys, wire.LoopRequest(state="close"))
-    assert opened.applied and closed.applied and closed.frame > opened.frame
+    # equal when both were installed between the same two frames (the open was in force for none)
+    assert opened.applied and closed.applied and closed.frame >= opened.frame
     st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
     assert st["leak"] == 0.98 and st["gain"] == 0.25 and st["loop_closed"] is True
     assert st["frames_lost"] == 0
@@ -188,7 +195,9 @@ def test_garbage_on_every_input_is_rejected_and_counted(running):
     nan[1, 2] = np.nan
     slopes = [b"", b"\xc1\xc1", msgpack.packb({"schema": 99, "type": "slopes"}),
               wire.encode_slopes(10**9, nan, z), wire.encode_slopes(10**9, np.zeros((4, 4)), np.zeros((4, 4)))]
-    commands = [b"junk", wire.encode_commands(10**9, np.zeros(3), z), wire.encode_commands(10**9, np.zeros(16), nan)]
+    commands = [b"junk", wire.encode_commands(10**9, np.zeros(3), z, np.zeros(2)),
+                wire.encode_commands(10**9, np.zeros(16), nan, np.zeros(2)),
+                wire.encode_commands(10**9, np.zeros(16), z, np.array([np.nan, 0.0]))]
     # spaced out: the inputs are RingChannels that keep only the freshest few samples
     for p in slopes:
         zclient.put(keys.slopes, p)
@@ -230,7 +239,7 @@ def test_garbage_on_every_input_is_rejected_and_counted(running):
     assert after["fastloop"]["frames"] > before
     assert after["fastloop"]["frames_lost"] == 0
     assert after["bench"]["counts"]["missing"] == 0
-    assert after["bench"]["clip_counts"] == {"woofer": 0, "tweeter": 0}
+    assert after["bench"]["clip_counts"] == {"woofer": 0, "tweeter": 0, "tip_tilt": 0}
 
 
 def test_shutdown_is_clean_and_leaves_no_process(procs, system_config, zclient):

@@ -109,12 +109,17 @@ def test_slopes_layout_is_the_documented_one():
 def test_commands_round_trip():
     w = _rng().normal(size=12)
     t = _rng().normal(size=(N, N))
-    msg = wire.decode_commands(
-        wire.encode_commands(9, w, t, t_slopes_ns=5, controller="pfc", version=3), N, 12
-    )
+    tt = np.array([1.25, -0.5])
+    payload = wire.encode_commands(9, w, t, tt, t_slopes_ns=5, controller="pfc", version=3)
+    msg = wire.decode_commands(payload, N, 12)
     assert (msg.frame, msg.t_slopes_ns, msg.controller, msg.version) == (9, 5, "pfc", 3)
     np.testing.assert_array_equal(msg.woofer, w)
     np.testing.assert_array_equal(msg.tweeter, t)
+    np.testing.assert_array_equal(msg.tip_tilt, tt)
+    # the documented layout: a (2,) little-endian float array map, (tx, ty)
+    m = msgpack.unpackb(payload)
+    assert m["tip_tilt"]["shape"] == [2] and m["tip_tilt"]["dtype"] in ("<f8", "<f4")
+    assert np.frombuffer(m["tip_tilt"]["data"], m["tip_tilt"]["dtype"]).tolist() == [1.25, -0.5]
 
 
 def _bad_slopes_messages():
@@ -158,18 +163,36 @@ def test_bad_slopes_are_rejected_with_a_reason(payload, reason):
 
 def test_bad_commands_are_rejected():
     t = np.zeros((N, N))
+    tt = np.zeros(2)
     with pytest.raises(WireError, match="woofer"):
-        wire.decode_commands(wire.encode_commands(1, np.zeros(5), t), N, 12)
+        wire.decode_commands(wire.encode_commands(1, np.zeros(5), t, tt), N, 12)
     with pytest.raises(WireError, match="tweeter"):
-        wire.decode_commands(wire.encode_commands(1, np.zeros(12), np.zeros((N, 2))), N, 12)
+        wire.decode_commands(wire.encode_commands(1, np.zeros(12), np.zeros((N, 2)), tt), N, 12)
     w = np.zeros(12)
     w[0] = np.inf
     with pytest.raises(WireError) as ei:
-        wire.decode_commands(wire.encode_commands(1, w, t), N, 12)
+        wire.decode_commands(wire.encode_commands(1, w, t, tt), N, 12)
     assert ei.value.reason == "nonfinite"
     with pytest.raises(WireError) as ei:
         wire.decode_commands(wire.encode_slopes(1, t, t), N, 12)
     assert ei.value.reason == "type"
+
+
+@pytest.mark.parametrize(
+    "tip_tilt,reason",
+    [(np.zeros(3), "shape"), (np.zeros((2, 1)), "shape"), (np.array([0.0, np.nan]), "nonfinite"),
+     (np.array([np.inf, 0.0]), "nonfinite"), (np.zeros(2, dtype=np.int64), "dtype"), (None, "field")],
+    ids=["three", "column", "nan", "inf", "int", "missing"],
+)
+def test_bad_tip_tilt_is_rejected(tip_tilt, reason):
+    good = msgpack.unpackb(wire.encode_commands(1, np.zeros(12), np.zeros((N, N)), np.zeros(2)))
+    if tip_tilt is None:
+        del good["tip_tilt"]  # required: an old producer without the field is refused, not read as flat
+    else:
+        good["tip_tilt"] = wire.encode_array(tip_tilt)
+    with pytest.raises(WireError, match="tip_tilt") as ei:
+        wire.decode_commands(msgpack.packb(good), N, 12)
+    assert ei.value.reason == reason
 
 
 def test_frame_codecs_are_cheap():
