@@ -34,7 +34,7 @@ import numpy as np
 from bench_sim.analysis import rms_timeline, time_rms
 from pfc_core.aperture import masked_rms
 from pfc_core.fourier import FourierGrid, from_modes
-from services.config import ConfigError, PfcConfig
+from services.config import ConfigError, PfcConfig, dump_config_toml
 
 __all__ = ["RunResult", "run_closed_loop", "with_overrides", "scenario_description", "CONTROLLERS"]
 
@@ -435,7 +435,7 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
         "pol": (half, np.complex64, {"units": "nm, half-plane modes (unnormalised rfft2)", "layout": "[l, k]"}),
         "rms": ((3,), np.float32, {"units": "nm", "layout": "rms_wfs_nm, rms_pol_nm, rms_true_nm"}),
     }
-    text = config_text if config_text is not None else _dump_toml(cfg)
+    text = config_text if config_text is not None else dump_config_toml(cfg)
     t = result.telemetry
     path.parent.mkdir(parents=True, exist_ok=True)
     with RecordingWriter(path, text, result.summary["software_version"], streams,
@@ -446,39 +446,3 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
         w.append_block("rms", frames, np.stack([t["rms_wfs_nm"], t["rms_pol_nm"], t["rms_true_nm"]], axis=1))
         if coeffs is not None:
             w.add_coefficients(coeffs)
-
-
-def _dump_toml(cfg: PfcConfig) -> str:
-    """Minimal TOML writer for the (nested dict / list / scalar) config tree."""
-    return _toml_table(cfg.model_dump(mode="json"), [])
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    if v is None:
-        raise ValueError("TOML cannot encode None")
-    raise TypeError(type(v))
-
-
-def _toml_table(d: dict, path: list[str]) -> str:
-    scalars = {k: v for k, v in d.items() if not isinstance(v, dict) and v is not None}
-    tables = {k: v for k, v in d.items() if isinstance(v, dict)}
-    out = []
-    if path and scalars:
-        out.append(f"[{'.'.join(path)}]")
-    for k, v in scalars.items():
-        out.append(f"{k} = {_toml_value(v)}")
-    if out:
-        out.append("")
-    for k, v in tables.items():
-        out.append(_toml_table(v, path + [k]))
-    return "\n".join(out)

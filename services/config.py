@@ -17,7 +17,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-__all__ = ["PfcConfig", "ConfigError", "load_config", "load_config_text"]
+__all__ = ["PfcConfig", "ConfigError", "load_config", "load_config_text", "dump_config_toml"]
 
 
 class _Strict(BaseModel):
@@ -286,3 +286,14 @@ def load_config(path: str | Path | None) -> PfcConfig:
     if not p.is_file():
         raise ConfigError(f"configuration file not found: {p}")
     return load_config_text(p.read_text(), str(p))
+
+
+def dump_config_toml(config: "PfcConfig | dict") -> str:
+    """TOML text of a configuration (a model or a plain nested dict), readable by :func:`load_config_text`.
+
+    Recorded in every output so that a run can be replayed with exactly its scenario.
+    """
+    import tomli_w
+
+    data = config.model_dump(mode="json", exclude_none=True) if isinstance(config, BaseModel) else config
+    return tomli_w.dumps(data)
