@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pfc_core import transfer
+from pfc_core import _kernels, transfer
 from pfc_core.coefficients import CoefficientError, CoefficientSet
 from pfc_core.fourier import FourierGrid
 
@@ -154,11 +154,16 @@ class LeakyIntegrator(Controller):
         self._gains = np.where(controlled, self.gain * pmg, 0.0).astype(complex)
         self._c = np.zeros(self._half, dtype=complex)
         self._tmp = np.zeros(self._half, dtype=complex)
+        self._kernel = _kernels.get("integrator_step") if _kernels.enabled() else None
 
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:
             self._check_input(residual_modes, "residual_modes")
         c = self._c
+        k = self._kernel
+        if k is not None and residual_modes.dtype == np.complex128 and residual_modes.flags.c_contiguous:
+            k(residual_modes, self._gains, c, self.leak)
+            return c
         np.multiply(c, self.leak, out=c)
         np.multiply(self._gains, residual_modes, out=self._tmp)
         np.add(c, self._tmp, out=c)
@@ -247,6 +252,14 @@ class PredictiveController(Controller):
         self._head = 0  # index of e[t-1] in the ring buffer
         self._tmp = np.zeros(self._half, dtype=complex)
         self._d = np.zeros(self._half, dtype=complex)
+        # Compiled path (integer delay): the whole recursion per mode in one call, same arithmetic.
+        self._kernel = None
+        if not self._frac and _kernels.enabled():
+            self._kernel = _kernels.get("pfc_step")
+            self._c_stack = np.ascontiguousarray(np.array(self._c, dtype=complex).reshape(m, *self._half))
+            self._hist_stack = np.zeros((max(m, 1), *self._half), dtype=complex)
+            # The ring buffer lives in the stack; the list holds views of it so both paths share state.
+            self._e_hist = list(self._hist_stack)
 
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:
@@ -254,6 +267,12 @@ class PredictiveController(Controller):
         if self._frac:
             return self._step_fractional(residual_modes)
         m = self._m
+        k = self._kernel
+        if k is not None and residual_modes.dtype == np.complex128 and residual_modes.flags.c_contiguous:
+            k(residual_modes, self._c_stack, self._hist_stack, self._head, self._alphas, self._b, self._t, self._d)
+            if m:
+                self._head = (self._head - 1) % m
+            return self._d
         hist = self._e_hist
         if m:
             # e[t] = r[t] - sum_i c_i e[t-1-i]; the slot of e[t-m] is then reused for e[t].

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pfc_core import _kernels
 from pfc_core.dm import WooferModel
 
 __all__ = ["DmChainError", "DmChain"]
@@ -81,12 +82,27 @@ class _Integrator:
         self.last_clipped = 0
         self.total_clipped = 0
         self.exact = not plain  # c == previous share (no clip since reset)
+        self._kernel = _kernels.get("integrate") if _kernels.enabled() else None
+        if self._kernel is not None:  # flat views for the compiled step (same memory)
+            self._c_flat = self.command.reshape(-1)
+            self._prev_flat = self.prev_share.reshape(-1)
+            self._clips_flat = self.clip_total_per_actuator.reshape(-1)
 
     def reset(self) -> None:
         self.command.fill(0.0)
         self.prev_share.fill(0.0)
         self.last_clipped = 0
         self.exact = not self.plain
+
+    def step_flat(self, share_flat: np.ndarray) -> np.ndarray:
+        """Compiled :meth:`step` on a flat C-contiguous float64 share (same memory layout as the command)."""
+        mode = 0 if self.exact else (1 if self.plain else 2)
+        k = self._kernel(self._c_flat, share_flat, self._prev_flat, self.leak, self.stroke, mode, self._clips_flat)
+        if k:
+            self.exact = False
+            self.total_clipped += k
+        self.last_clipped = k
+        return self.command
 
     def step(self, share: np.ndarray) -> np.ndarray:
         c = self.command
@@ -194,6 +210,16 @@ class DmChain:
         self._tilt_tmp = np.zeros(woofer.n_actuators)
         self._tw_matrix = None  # (n_act + 2, N*N) when the WFS compensation is installed
         self._act = np.zeros(woofer.n_actuators + 2)
+        # Compiled path (pfc_core._kernels): split + tilt + both integrators in two calls.
+        self._k_split = _kernels.get("chain_split") if _kernels.enabled() else None
+        if self._k_split is not None:
+            na = woofer.n_actuators
+            # Without compensation the tweeter subtracts the woofer model IF w (tilt rows zero).
+            self._k_tw_plain = np.zeros((na + 2, n * n))
+            self._k_tw_plain[:na] = woofer.influence_on_grid.reshape(na, n * n)
+            self._k_tw = self._k_tw_plain
+            self._k_tt = np.zeros(2)
+            self._t_share_flat = self.tweeter_share.reshape(-1)
 
     # ---------------------------------------------------------------- properties
     @property
@@ -261,6 +287,8 @@ class DmChain:
         """
         if patterns is None:
             self._tw_matrix = None
+            if self._k_split is not None:
+                self._k_tw = self._k_tw_plain
             return
         p = np.asarray(patterns, dtype=float)
         n, na = self.n, self.woofer.n_actuators
@@ -269,6 +297,8 @@ class DmChain:
         m = p.reshape(na + 2, n * n).copy()
         m[:na] += self.woofer.influence_on_grid.reshape(na, n * n)
         self._tw_matrix = np.ascontiguousarray(m)  # (n_act + 2, N*N): act @ matrix is the fast layout
+        if self._k_split is not None:
+            self._k_tw = self._tw_matrix
 
     # -------------------------------------------------------------------- frame
     def split(self, position: np.ndarray, tip_tilt=None) -> tuple[np.ndarray, np.ndarray]:
@@ -313,11 +343,28 @@ class DmChain:
         tweeter_command : (N, N) nm
             The chain's buffers (overwritten next frame).
         """
+        if self._k_split is not None:
+            d = position
+            if d.shape == (self.n, self.n) and d.dtype == np.float64 and d.flags.c_contiguous:
+                return self._step_compiled(d, tip_tilt)
         w, t = self.split(position, tip_tilt)
         if tip_tilt is not None:
             np.matmul(self._tilt_t, np.asarray(tip_tilt, dtype=float), out=self._tilt_tmp)
             w += self._tilt_tmp
         return self._woofer.step(w), self._tweeter.step(t)
+
+    def _step_compiled(self, d: np.ndarray, tip_tilt) -> tuple[np.ndarray, np.ndarray]:
+        if tip_tilt is None:
+            use_tt = False
+        else:
+            use_tt = True
+            tt = self._k_tt
+            tt[0] = tip_tilt[0]
+            tt[1] = tip_tilt[1]
+        self.woofer.fit_fast(d, out=self.woofer_share)  # BLAS (or Kronecker factors): a reduction
+        self._k_split(d.reshape(-1), self.woofer_share, self._k_tw, self._act, self._tilt_t, self._k_tt, use_tt,
+                      self._t_share_flat)
+        return self._woofer.step_flat(self.woofer_share), self._tweeter.step_flat(self._t_share_flat)
 
     def reset(self) -> None:
         """Flatten both mirrors and clear the differentiators' memory (clip totals are kept)."""

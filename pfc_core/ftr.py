@@ -43,6 +43,7 @@ import math
 import numpy as np
 import scipy.fft as _sfft
 
+from pfc_core import _kernels
 from pfc_core.aperture import ApertureError, fills_grid, touches_edge, validate_aperture
 from pfc_core.fourier import FourierGrid
 
@@ -257,6 +258,14 @@ class FourierReconstructor:
         self._s = np.zeros((2, n, n))  # working slopes (x, y), reused every frame
         self._x = np.zeros((2, n, n // 2 + 1), dtype=complex)  # their FFT, for reconstruct_modes(out=...)
         self._tt = np.zeros(2)  # last removed mean slopes (x, y), nm/subap
+        self._load_sums = np.zeros(2)  # slope sums of the compiled load (finiteness check without tip/tilt)
+        # Compiled fast path (pfc_core._kernels), chosen at construction: the load of a full-grid
+        # frame (copy + sums) and the filter combination after the FFT, one call each.
+        self._k_load = self._k_combine = None
+        if _kernels.enabled() and _pocketfft is not None:
+            if self.aperture is None:
+                self._k_load = _kernels.get("ftr_load")
+            self._k_combine = _kernels.get("ftr_combine")
         ap = self.aperture
         self._count = n * n if ap is None else int(ap.sum())
         if not self.slope_management:
@@ -337,6 +346,32 @@ class FourierReconstructor:
             sy = self._check_map(sy, "sy", allow_stack=False)
         s = self._s
         ap = self.aperture
+        k_load = self._k_load
+        if (
+            k_load is not None
+            and self._kernel_out_ok(out)
+            and sx.dtype == np.float64
+            and sy.dtype == np.float64
+            and sx.flags.c_contiguous
+            and sy.flags.c_contiguous
+            and sx.shape == s.shape[1:]
+            and sy.shape == s.shape[1:]
+        ):
+            # Full grid: a constant only moves the zeroed (0, 0) bin, and that bin of the
+            # forward FFT is each map's sum: the mean slopes and the finiteness check for free.
+            k_load(sx, sy, s)
+            x = _pocketfft.r2c(s, (1, 2), True, 0, self._x, 1)
+            sums = self._tt if self.tip_tilt else self._load_sums
+            if not self._k_combine(x, self._h, out, sums, float(self._count)):
+                if check:
+                    self._check_finite(s)  # raises, naming the bad map
+                # unchecked non-finite input: what the numpy path gives (NaNs propagate)
+                if self.tip_tilt:
+                    np.sum(s, axis=(1, 2), out=self._tt)
+                    self._tt /= self._count
+                np.multiply(x, self._h, out=x)
+                np.add(x[0], x[1], out=out)
+            return out
         if ap is None:
             np.copyto(s[0], sx)
             np.copyto(s[1], sy)
@@ -362,6 +397,10 @@ class FourierReconstructor:
             self._manage_frame(s)
         if out is not None and _pocketfft is not None:
             x = _pocketfft.r2c(s, (1, 2), True, 0, self._x, 1)
+            if self._k_combine is not None and self._kernel_out_ok(out):
+                # (the sums it also returns are not wanted here: tip/tilt was handled above)
+                if self._k_combine(x, self._h, out, self._load_sums, 1.0):
+                    return out
             np.multiply(x, self._h, out=x)
             return np.add(x[0], x[1], out=out)
         x = _sfft.rfft2(s)
@@ -370,6 +409,17 @@ class FourierReconstructor:
             return np.add(x[0], x[1], out=out)
         np.add(x[0], x[1], out=x[0])
         return x[0]
+
+    def _kernel_out_ok(self, out) -> bool:
+        """Whether ``out`` can be handed to the compiled combination (it does no bounds checks)."""
+        return (
+            out is not None
+            and isinstance(out, np.ndarray)
+            and out.dtype == np.complex128
+            and out.shape == self._x.shape[1:]
+            and out.flags.c_contiguous
+            and out.flags.writeable
+        )
 
     def _remove_tip_tilt(self, s: np.ndarray) -> None:
         ap = self.aperture

@@ -44,6 +44,7 @@ import time
 
 import numpy as np
 
+from pfc_core import _kernels
 from pfc_core.dm_chain import DmChain
 from pfc_core.fourier import FourierGrid
 
@@ -266,6 +267,14 @@ class FastLoop:
         if self.tip_tilt and not self.tip_tilt_mirror:
             self._calibrate_tilt(reconstructor, dm_chain)
         self._setup_woofer_terms(reconstructor, dm_chain, compensate_woofer)
+        # Compiled POL (pfc_core._kernels): r + g d[n-D] and the woofer terms in one call.
+        self._k_pol = _kernels.get("loop_pol") if _kernels.enabled() else None
+        if self._k_pol is not None:
+            self._k_gain = self._gain_c if self._gain_c is not None else np.ones(half, dtype=complex)
+            self._k_pol_index = np.ascontiguousarray(self._pol_index, dtype=np.int64)
+            self._k_pol_matrix = self._pol_matrix.astype(complex, copy=False)
+            if self._k_pol_matrix.shape[0] == 0:
+                self._k_pol_matrix = np.zeros((0, self._act_ring.shape[1]), dtype=complex)
 
         out = LoopOutput()
         out.frame = -1
@@ -404,14 +413,18 @@ class FastLoop:
         head = self._head
         oldest = self._ring[head]  # d[n-D]
         pol = self._pol
-        if self._gain is None:
-            np.add(r, oldest, out=pol)
-        else:
-            np.multiply(oldest, self._gain_c, out=self._pol_tmp)
-            np.add(r, self._pol_tmp, out=pol)
         act = self._act_ring[head]  # woofer command and tilt command of frame n-D
-        if self._pol_index.size:
-            pol.reshape(-1)[self._pol_index] += self._pol_matrix @ act
+        if self._k_pol is not None and r.dtype == np.complex128 and r.flags.c_contiguous and r.shape == pol.shape:
+            self._k_pol(r, oldest, self._k_gain, self._gain is not None, pol, self._k_pol_index,
+                        self._k_pol_matrix, act)
+        else:
+            if self._gain is None:
+                np.add(r, oldest, out=pol)
+            else:
+                np.multiply(oldest, self._gain_c, out=self._pol_tmp)
+                np.add(r, self._pol_tmp, out=pol)
+            if self._pol_index.size:
+                pol.reshape(-1)[self._pol_index] += self._pol_matrix @ act
 
         out = self._out
         out.residual_modes = r
@@ -464,6 +477,25 @@ class FastLoop:
         return out
 
     # ------------------------------------------------------------ between frames
+    @property
+    def compiled(self) -> bool:
+        """True if this loop runs the compiled kernels (numba; see :mod:`pfc_core._kernels`)."""
+        return self._k_pol is not None
+
+    def warm_up(self) -> float:
+        """Compile (or load from numba's cache) every fast-loop kernel; returns the seconds it took.
+
+        Call it once before the first timed frame (the service does, before it
+        subscribes). The loop's state is untouched. Construction already
+        requests the kernels its objects use, so this normally returns at
+        once; it also builds those of a controller installed later. No-op on
+        the numpy path.
+        """
+        t0 = time.perf_counter()
+        if self.compiled:
+            _kernels.warm_up()
+        return time.perf_counter() - t0
+
     def set_controller(self, controller, bumpless: bool = True) -> None:
         """Install another controller between two frames.
 

@@ -28,8 +28,11 @@ def test_no_clipping_commands_equal_shares_exactly(woofer):
         w_share = woofer.reconstructor @ d.ravel()
         t_share = d - woofer.surface_on_grid(w_share)
         # bit-exact: the leak-matched differentiator cancels the integrator
-        assert np.array_equal(w_cmd, w_share)
-        assert np.array_equal(t_cmd, t_share)
+        assert np.array_equal(w_cmd, chain.woofer_share)
+        assert np.array_equal(t_cmd, chain.tweeter_share)
+        # the shares themselves: equal to rounding (the compiled split sums in another order)
+        np.testing.assert_allclose(w_cmd, w_share, rtol=0, atol=1e-12 * np.abs(d).max())
+        np.testing.assert_allclose(t_cmd, t_share, rtol=0, atol=1e-12 * np.abs(d).max())
         # the mirrors together make exactly the controller's position
         np.testing.assert_allclose(woofer.surface_on_grid(w_cmd) + t_cmd, d, rtol=0, atol=1e-10)
     assert chain.clip_counts == {"woofer": 0, "tweeter": 0, "woofer_total": 0, "tweeter_total": 0}
@@ -158,7 +161,8 @@ def test_reset_flattens_and_keeps_totals(woofer):
     assert chain.clip_counts["tweeter_total"] == total
     d = np.random.default_rng(0).normal(size=(N, N))
     w, t = chain.step(d)
-    np.testing.assert_array_equal(w, woofer.reconstructor @ d.ravel())
+    np.testing.assert_array_equal(w, chain.woofer_share)  # exact again after the reset
+    np.testing.assert_allclose(w, woofer.reconstructor @ d.ravel(), rtol=0, atol=1e-12 * np.abs(d).max())
 
 
 def test_step_reuses_buffers(woofer):

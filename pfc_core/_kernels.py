@@ -1,0 +1,306 @@
+"""Compiled per-frame kernels for the fast loop (numba), with a pure-numpy fallback elsewhere.
+
+The fast loop's step is a few dozen small array operations; with numpy each
+costs about a microsecond of call overhead whatever its size, which at
+N <= 64 is most of the frame. These kernels fuse the per-mode and
+per-actuator work of one module's step into one compiled call. Each kernel
+does exactly the arithmetic of the numpy code it replaces, in the same order
+per element (``fastmath=False``: no reassociation, no FMA contraction), so
+the two paths agree to rounding; only sums over many terms (mat-vec
+products, the mean slopes) may group their terms differently.
+
+Selection: :func:`enabled` is true when numba imports and the environment
+variable ``PFC_NO_NUMBA`` is not set to a true value ("1", "true", "yes").
+It is read when a fast-loop object (reconstructor, controller, DM chain,
+loop) is *constructed*, so one process can build objects on either path
+(the tests compare them). There is no other global switch.
+
+Compilation: the kernels are compiled on first request (:func:`get`), with
+explicit signatures (so a wrong argument type raises instead of silently
+compiling a new specialisation inside a timed frame) and ``cache=True`` (the
+machine code is kept in ``__pycache__`` and loaded in later processes in
+milliseconds). The objects request their kernels in their constructors;
+:meth:`pfc_core.loop.FastLoop.warm_up` makes sure everything is built.
+
+This module is pure numerics (no I/O); the kernels write into the buffers
+they are given and allocate nothing.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+
+__all__ = ["enabled", "numba_available", "get", "warm_up", "KERNEL_NAMES"]
+
+_TRUE = {"1", "true", "yes", "on"}
+_lock = threading.Lock()
+_compiled: dict[str, object] = {}
+_numba = None  # the module once imported, False if it is not importable
+
+
+def _import_numba():
+    global _numba
+    if _numba is None:
+        try:
+            import numba  # noqa: PLC0415 - imported lazily: ~0.3 s that only the fast path needs
+
+            _numba = numba
+        except Exception:  # pragma: no cover - depends on the environment
+            _numba = False
+    return _numba
+
+
+def numba_available() -> bool:
+    """True if numba can be imported (whatever ``PFC_NO_NUMBA`` says)."""
+    return bool(_import_numba())
+
+
+def enabled() -> bool:
+    """True if new fast-loop objects should use the compiled kernels.
+
+    False when ``PFC_NO_NUMBA`` is "1"/"true"/"yes"/"on" or numba is not importable.
+    """
+    if os.environ.get("PFC_NO_NUMBA", "").strip().lower() in _TRUE:
+        return False
+    return numba_available()
+
+
+# --------------------------------------------------------------------------- kernels
+# Plain Python functions; `get` compiles them. Shapes: half plane (N, H) with
+# H = N//2 + 1, layers (L, N, H), flat maps (N*N,).
+
+
+def _ftr_load(sx, sy, s):
+    """Copy the two slope maps into the FTR's (2, N, N) working buffer."""
+    n0, n1 = sx.shape
+    for i in range(n0):
+        for j in range(n1):
+            s[0, i, j] = sx[i, j]
+            s[1, i, j] = sy[i, j]
+
+
+def _ftr_combine(x, h, out, sums, count):
+    """``out = h[0] x[0] + h[1] x[1]`` after the forward FFT ``x`` (2, N, H) of the slopes.
+
+    The (0, 0) bins are the sums of the two slope maps: they go to
+    ``sums / count`` (2,) (the mean slopes; a reduction would be a sequential
+    dependency chain here). Returns False, leaving ``out`` untouched, if
+    either sum is not finite (a NaN/inf in the slopes, or overflow).
+    """
+    s0 = x[0, 0, 0].real
+    s1 = x[1, 0, 0].real
+    if not (np.isfinite(s0) and np.isfinite(s1)):
+        return False
+    sums[0] = s0 / count
+    sums[1] = s1 / count
+    n0, n1 = out.shape
+    for i in range(n0):
+        for j in range(n1):
+            out[i, j] = x[0, i, j] * h[0, i, j] + x[1, i, j] * h[1, i, j]
+    return True
+
+
+def _pfc_step(r, c, hist, head, alphas, b, t, d):
+    """One step of the telescoped PFC recursion (see PredictiveController), in place.
+
+    ``c`` (m, N, H): innovation coefficients; ``hist`` (max(m, 1), N, H): ring
+    of past innovations, ``hist[(head + i) % m]`` = e[t-1-i]; the slot of
+    e[t-m] receives e[t] (the caller moves ``head``). ``t`` (L, N, H) layer
+    predictions, ``d`` (N, H) output.
+    """
+    m = c.shape[0]
+    nl = t.shape[0]
+    n0, n1 = r.shape
+    slot = (head + m - 1) % m if m > 0 else 0
+    for i in range(n0):
+        for j in range(n1):
+            if m > 0:
+                acc = c[0, i, j] * hist[head, i, j]
+                for k in range(1, m):
+                    acc = acc + c[k, i, j] * hist[(head + k) % m, i, j]
+                e = r[i, j] - acc
+                hist[slot, i, j] = e
+            else:
+                e = r[i, j]
+            tj = t[0, i, j] * alphas[0, i, j] + b[0, i, j] * e
+            t[0, i, j] = tj
+            acc_d = tj
+            for layer in range(1, nl):
+                tj = t[layer, i, j] * alphas[layer, i, j] + b[layer, i, j] * e
+                t[layer, i, j] = tj
+                acc_d = acc_d + tj
+            d[i, j] = acc_d
+
+
+def _integrator_step(r, gains, c, leak):
+    """``c = leak c + gains r`` per mode (the leaky-integrator controller)."""
+    n0, n1 = r.shape
+    for i in range(n0):
+        for j in range(n1):
+            c[i, j] = c[i, j] * leak + gains[i, j] * r[i, j]
+
+
+def _loop_pol(r, oldest, gain, use_gain, pol, index, matrix, act):
+    """POL: ``pol = r + g d[n-D]``, plus ``matrix @ act`` at the flat ``index`` (woofer terms)."""
+    n0, n1 = r.shape
+    if use_gain:
+        for i in range(n0):
+            for j in range(n1):
+                pol[i, j] = r[i, j] + oldest[i, j] * gain[i, j]
+    else:
+        for i in range(n0):
+            for j in range(n1):
+                pol[i, j] = r[i, j] + oldest[i, j]
+    na = act.shape[0]
+    for k in range(index.shape[0]):
+        acc = 0j
+        for a in range(na):
+            acc += matrix[k, a] * act[a]
+        p = index[k]
+        i = p // n1
+        pol[i, p - i * n1] += acc
+
+
+def _chain_split(d, w_share, tw, act, tilt_t, tt, use_tt, t_share):
+    """Tweeter share of the flat position ``d`` (N*N,) and the woofer's tilt, in place.
+
+    ``w_share`` holds ``w_d = R d`` on entry (BLAS computes it: a mat-vec is a
+    reduction, which compiled code without reassociation runs as one serial
+    chain). ``act = [w_d, tt or 0]``, ``t_share = d - act @ tw``, then the
+    tilt goes to the woofer only: ``w_share = w_d + tilt_t @ tt``.
+    """
+    na = w_share.shape[0]
+    npx = d.shape[0]
+    for a in range(na):
+        act[a] = w_share[a]
+    if use_tt:
+        act[na] = tt[0]
+        act[na + 1] = tt[1]
+    else:
+        act[na] = 0.0
+        act[na + 1] = 0.0
+    for p in range(npx):
+        t_share[p] = 0.0
+    for a in range(tw.shape[0]):
+        ca = act[a]
+        for p in range(npx):
+            t_share[p] += ca * tw[a, p]
+    for p in range(npx):
+        t_share[p] = d[p] - t_share[p]
+    if use_tt:
+        for a in range(na):
+            w_share[a] += tilt_t[a, 0] * tt[0] + tilt_t[a, 1] * tt[1]
+
+
+def _integrate(c, share, prev, leak, stroke, mode, clip_total):
+    """One DM's differentiator + leaky integrator with clipping (see dm_chain._Integrator).
+
+    ``mode`` 0: exact (no clip since reset, ``c = share``); 1: plain
+    differencing; 2: leak-matched. Returns the number of actuators clipped;
+    on a first clip in mode 0 the differentiator memory takes the share.
+    """
+    npx = c.shape[0]
+    if mode == 0:
+        for p in range(npx):
+            c[p] = share[p]
+    elif mode == 1:
+        for p in range(npx):
+            c[p] = c[p] * leak + share[p] - prev[p]
+            prev[p] = share[p]
+    else:
+        for p in range(npx):
+            c[p] = (c[p] - prev[p]) * leak + share[p]
+            prev[p] = share[p]
+    over = False
+    for p in range(npx):
+        if c[p] > stroke or c[p] < -stroke:
+            over = True
+            break
+    if not over:
+        return 0
+    if mode == 0:
+        for p in range(npx):
+            prev[p] = share[p]
+    k = 0
+    for p in range(npx):
+        v = c[p]
+        if abs(v) > stroke:
+            k += 1
+            clip_total[p] += 1
+        if v > stroke:
+            c[p] = stroke
+        elif v < -stroke:
+            c[p] = -stroke
+    return k
+
+
+_PY = {
+    "ftr_load": _ftr_load,
+    "ftr_combine": _ftr_combine,
+    "pfc_step": _pfc_step,
+    "integrator_step": _integrator_step,
+    "loop_pol": _loop_pol,
+    "chain_split": _chain_split,
+    "integrate": _integrate,
+}
+
+#: Names accepted by :func:`get`.
+KERNEL_NAMES = tuple(_PY)
+
+
+def _signatures(nb):
+    t = nb.types
+    f1, f2, f3 = t.float64[::1], t.float64[:, ::1], t.float64[:, :, ::1]
+    c2, c3 = t.complex128[:, ::1], t.complex128[:, :, ::1]
+    i1 = t.int64[::1]
+
+    def ro(dtype, ndim):  # read-only inputs: writable arrays convert to these too
+        return t.Array(dtype, ndim, "C", readonly=True)
+
+    rf1, rf2 = ro(t.float64, 1), ro(t.float64, 2)
+    rc2, rc3 = ro(t.complex128, 2), ro(t.complex128, 3)
+    ri1 = ro(t.int64, 1)
+    return {
+        "ftr_load": t.void(rf2, rf2, f3),
+        "ftr_combine": t.boolean(rc3, rc3, c2, f1, t.float64),
+        "pfc_step": t.void(rc2, rc3, c3, t.int64, rc3, rc3, c3, c2),
+        "integrator_step": t.void(rc2, rc2, c2, t.float64),
+        "loop_pol": t.void(rc2, rc2, rc2, t.boolean, c2, ri1, rc2, rf1),
+        "chain_split": t.void(rf1, f1, rf2, f1, rf2, rf1, t.boolean, f1),
+        "integrate": t.int64(f1, rf1, f1, t.float64, t.float64, t.int64, i1),
+    }
+
+
+def get(name: str):
+    """The compiled kernel ``name`` (compiled, or loaded from the cache, on first request).
+
+    Raises
+    ------
+    KeyError
+        Unknown kernel name.
+    RuntimeError
+        numba is not importable.
+    """
+    fn = _compiled.get(name)
+    if fn is not None:
+        return fn
+    py = _PY[name]
+    nb = _import_numba()
+    if not nb:
+        raise RuntimeError("numba is not available; the numpy path must be used")
+    with _lock:
+        fn = _compiled.get(name)
+        if fn is None:
+            fn = nb.njit(_signatures(nb)[name], cache=True, fastmath=False, nogil=True)(py)
+            _compiled[name] = fn
+    return fn
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel; no-op once done or when numba is absent."""
+    if numba_available():
+        for name in KERNEL_NAMES:
+            get(name)

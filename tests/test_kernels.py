@@ -1,0 +1,250 @@
+"""Compiled (numba) and numpy paths of the fast loop give the same numbers.
+
+Each object picks its path at construction from pfc_core._kernels.enabled()
+(PFC_NO_NUMBA=1 forces numpy), so every test builds a twin on each path and
+feeds both the same input. Agreement is to rounding: the kernels do the same
+per-element arithmetic, only long sums may group their terms differently.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pfc_core import _kernels
+from pfc_core.controllers import LeakyIntegrator, PredictiveController
+from pfc_core.dm import WooferModel
+from pfc_core.dm_chain import DmChain
+from pfc_core.fourier import FourierGrid
+from pfc_core.ftr import FourierReconstructor, FTRInputError, forward_slopes
+from pfc_core.kalman import WindLayer, design_pfc, frozen_flow_model
+from pfc_core.loop import FastLoop
+from pfc_core.priors import von_karman_mode_variance, white_noise_mode_variance
+
+pytestmark = pytest.mark.skipif(not _kernels.numba_available(), reason="numba is not installed")
+
+N = 16
+TOL = 1e-12
+
+
+def _twins(monkeypatch, factory):
+    """(numpy-path object, compiled-path object) from the same factory."""
+    monkeypatch.setenv("PFC_NO_NUMBA", "1")
+    a = factory()
+    monkeypatch.setenv("PFC_NO_NUMBA", "0")
+    b = factory()
+    return a, b
+
+
+def _close(a, b, scale=None):
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape
+    if b.size == 0:
+        return
+    s = max(np.abs(b).max(), 1.0) if scale is None else scale
+    np.testing.assert_allclose(a, b, rtol=0, atol=TOL * s)
+
+
+def _crandn(rng, shape):
+    return rng.normal(size=shape) + 1j * rng.normal(size=shape)
+
+
+def test_switch_follows_the_environment(monkeypatch):
+    monkeypatch.setenv("PFC_NO_NUMBA", "1")
+    assert not _kernels.enabled()
+    assert LeakyIntegrator(N, 0.3, 0.99, 2)._kernel is None
+    monkeypatch.setenv("PFC_NO_NUMBA", "")
+    assert _kernels.enabled()
+    assert LeakyIntegrator(N, 0.3, 0.99, 2)._kernel is not None
+    with pytest.raises(KeyError):
+        _kernels.get("no_such_kernel")
+
+
+def test_kernels_refuse_wrong_types_instead_of_compiling():
+    # explicit signatures: a wrong dtype or layout is an error, never a silent compile mid-frame
+    k = _kernels.get("integrator_step")
+    z = np.zeros((N, N // 2 + 1), complex)
+    with pytest.raises(TypeError):
+        k(z.astype(np.complex64), z, z, 0.5)
+    with pytest.raises(TypeError):
+        k(np.zeros((N // 2 + 1, N), complex).T, z, z, 0.5)
+
+
+@pytest.mark.parametrize("tip_tilt", [True, False])
+@pytest.mark.parametrize("geometry", ["mod-hud", "fried"])
+def test_ftr_same_modes_and_tilt(monkeypatch, tip_tilt, geometry):
+    a, b = _twins(monkeypatch, lambda: FourierReconstructor(N, geometry, tip_tilt=tip_tilt))
+    assert b._k_load is not None and a._k_load is None
+    rng = np.random.default_rng(3)
+    ra = np.zeros((N, N // 2 + 1), complex)
+    rb = np.zeros_like(ra)
+    for _ in range(5):
+        sx, sy = rng.normal(size=(2, N, N)) * 7.0 + rng.normal(size=(2, 1, 1)) * 3.0
+        a.reconstruct_modes(sx, sy, out=ra)
+        b.reconstruct_modes(sx, sy, out=rb)
+        _close(rb, ra)
+        _close(b.last_tip_tilt, a.last_tip_tilt, scale=10.0)
+        # the no-out call (numpy on both) is unchanged
+        _close(b.reconstruct_modes(sx, sy), ra)
+    # an independent forward model: a periodic phase comes back from its own Fried slopes
+    grid = FourierGrid(N)
+    phase = np.fft.irfft2(np.where(grid.waffle_mask, 0, _crandn(rng, grid.half_shape)), s=(N, N))
+    b.reconstruct_modes(*forward_slopes(phase, geometry), out=rb)
+    if geometry == "fried":
+        _close(np.where(b.controlled, rb, 0), np.where(b.controlled, np.fft.rfft2(phase), 0))
+
+
+def test_ftr_bad_slopes_raise_on_both_paths(monkeypatch):
+    a, b = _twins(monkeypatch, lambda: FourierReconstructor(N, "mod-hud", tip_tilt=True))
+    out = np.zeros((N, N // 2 + 1), complex)
+    sx = np.zeros((N, N))
+    sy = np.zeros((N, N))
+    sy[3, 4] = np.nan
+    for ftr in (a, b):
+        out[...] = 1.0
+        with pytest.raises(FTRInputError, match="sy contains 1 NaN"):
+            ftr.reconstruct_modes(sx, sy, out=out)
+        assert np.all(out == 1.0)  # nothing written before the error
+    # non-contiguous / float32 input takes the numpy route on the compiled object: same result
+    rng = np.random.default_rng(0)
+    big = rng.normal(size=(N, 2 * N))
+    a.reconstruct_modes(big[:, ::2], big[:, 1::2].astype(np.float32), out=out)
+    ref = out.copy()
+    b.reconstruct_modes(big[:, ::2], big[:, 1::2].astype(np.float32), out=out)
+    _close(out, ref)
+
+
+def _pfc_set(delay, n=N):
+    V = von_karman_mode_variance(n, 40.0, 120.0)
+    nv = white_noise_mode_variance(n, 5.0)
+    layers = [WindLayer((0.25, 0.0), 0.5, 0.999), WindLayer((0.0, 0.125), 0.3, 0.998), WindLayer((-0.05, 0.05), 0.2)]
+    return design_pfc(frozen_flow_model(n, V, nv, layers, static_fraction=0.1), delay)
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_pfc_same_commands_and_state(monkeypatch, delay):
+    cs = _pfc_set(delay)
+    a, b = _twins(monkeypatch, lambda: PredictiveController(cs))
+    assert b._kernel is not None and a._kernel is None
+    rng = np.random.default_rng(delay)
+    for i in range(40):
+        r = _crandn(rng, (N, N // 2 + 1)) * 10.0
+        _close(b.step(r), a.step(r))
+        if i == 20:  # bumpless restart mid-run on both
+            cmd = a.state()["command"]
+            a.start_from(cmd)
+            b.start_from(cmd)
+    sa, sb = a.state(), b.state()
+    for key in sa:
+        _close(sb[key], sa[key])
+    a.reset()
+    b.reset()
+    r = _crandn(rng, (N, N // 2 + 1))
+    _close(b.step(r), a.step(r))
+
+
+def test_integrator_same_commands(monkeypatch):
+    grid = FourierGrid(N)
+    pmg = np.random.default_rng(1).uniform(0.5, 1.5, grid.half_shape)
+    a, b = _twins(monkeypatch, lambda: LeakyIntegrator(N, 0.3, 0.99, 2, per_mode_gain=pmg))
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        r = _crandn(rng, grid.half_shape)
+        _close(b.step(r), a.step(r))
+
+
+@pytest.mark.parametrize("compensate", [False, True])
+@pytest.mark.parametrize("plain", [False, True])
+def test_dm_chain_same_commands_with_clipping(monkeypatch, compensate, plain):
+    woofer = WooferModel(N)
+    rng = np.random.default_rng(5)
+    patterns = rng.normal(size=(woofer.n_actuators + 2, N, N)) * 0.1
+
+    def make():
+        c = DmChain(woofer, 0.99, 0.995, 12.0, 25.0, plain_difference=plain)
+        if compensate:
+            c.set_wfs_compensation(patterns)
+        return c
+
+    a, b = _twins(monkeypatch, make)
+    assert b._k_split is not None and a._k_split is None
+    # a random walk plus a growing smooth bump: both mirrors drift into their strokes and clip
+    bump = np.outer(np.hanning(N), np.hanning(N))
+    walk = np.cumsum(rng.normal(size=(120, N, N)) * 3.0, axis=0) + np.arange(120)[:, None, None] * bump
+    for i, d in enumerate(walk):
+        tt = rng.normal(size=2) if i % 3 else None
+        wa, ta = a.step(d, tt)
+        wb, tb = b.step(d, tt)
+        _close(wb, wa, scale=100.0)
+        _close(tb, ta, scale=100.0)
+        assert b.clip_counts == a.clip_counts
+    assert a.clip_counts["tweeter_total"] > 0 and a.clip_counts["woofer_total"] > 0
+    np.testing.assert_array_equal(b.tweeter_clips_per_actuator, a.tweeter_clips_per_actuator)
+    np.testing.assert_array_equal(b.woofer_clips_per_actuator, a.woofer_clips_per_actuator)
+    a.reset()
+    b.reset()
+    wa, ta = a.step(walk[0])
+    wb, tb = b.step(walk[0])
+    _close(wb, wa, scale=100.0)
+    _close(tb, ta, scale=100.0)
+
+
+class _Plant:
+    """Fried-slope bench with a D-frame delay; the woofer as its (periodic) grid model."""
+
+    def __init__(self, woofer, delay):
+        self.woofer = woofer
+        self.queue = [(np.zeros(woofer.n_actuators), np.zeros((N, N))) for _ in range(delay)]
+
+    def slopes(self, phase):
+        w, t = self.queue.pop(0)
+        return forward_slopes(phase - t - self.woofer.surface_on_grid(w), "fried")
+
+    def apply(self, w, t):
+        self.queue.append((w.copy(), t.copy()))
+
+
+@pytest.mark.parametrize("delay", [2, 3])
+def test_closed_loop_same_on_both_paths(monkeypatch, delay):
+    """PFC + tip/tilt through the whole FastLoop on a frozen-flow screen, open/close and a swap."""
+    woofer = WooferModel(N)
+    cs = _pfc_set(delay)
+
+    def make():
+        ftr = FourierReconstructor(N, "mod-hud", tip_tilt=True)
+        chain = DmChain(woofer, 0.99, 0.995, 1e4, 1e4)
+        gain = np.where(ftr.controlled, 0.9, 1.0)
+        return FastLoop(ftr, PredictiveController(cs), chain, delay, measurement_gain=gain)
+
+    a, b = _twins(monkeypatch, make)
+    assert b.compiled and not a.compiled
+    assert b.warm_up() >= 0.0 and a.warm_up() >= 0.0
+    pa, pb = _Plant(woofer, delay), _Plant(woofer, delay)
+    rng = np.random.default_rng(7)
+    grid = FourierGrid(N)
+    modes = _crandn(rng, grid.half_shape) / np.maximum(np.hypot(grid.k, grid.l), 1) ** 2
+    screen = np.fft.irfft2(np.where(grid.piston_mask, 0, modes), s=(N, N)) * 50.0
+    tilt = np.add.outer(np.arange(N) * 0.3, np.arange(N) * -0.2)
+    rms = []
+    for i in range(90):
+        phase = np.fft.irfft2(np.fft.rfft2(screen) * np.exp(-2j * np.pi * grid.k * 0.25 * i / N), s=(N, N))
+        phase = phase + tilt * np.sin(0.1 * i)
+        oa = a.step(*pa.slopes(phase))
+        ob = b.step(*pb.slopes(phase))
+        for name in ("woofer_command", "tweeter_command", "residual_modes", "pol_modes", "command_modes",
+                     "position", "tip_tilt_residual", "tip_tilt_state"):
+            _close(getattr(ob, name), getattr(oa, name), scale=1e3)
+        pa.apply(oa.woofer_command, oa.tweeter_command)
+        pb.apply(ob.woofer_command, ob.tweeter_command)
+        rms.append(np.sqrt(np.mean(np.abs(oa.residual_modes) ** 2)))
+        if i == 40:
+            a.open_loop()
+            b.open_loop()
+        if i == 50:
+            a.close_loop()
+            b.close_loop()
+        if i == 70:
+            a.set_controller(PredictiveController(cs))
+            b.set_controller(PredictiveController(cs))
+    assert a.counters == b.counters
+    assert rms[35] < 0.5 * rms[45]  # the loop does close (open-loop frames are worse)
