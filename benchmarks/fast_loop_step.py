@@ -182,7 +182,8 @@ def check_same_commands(n: int, frames: int = 64) -> None:
                            rtol=1e-8, atol=1e-8 * np.abs(half_pol).max()), f"POL differs at frame {i}"
 
 
-def time_steps(step, slopes, warmup: int, steps: int) -> np.ndarray:
+def time_steps(step, slopes, warmup: int, steps: int, after=None) -> np.ndarray:
+    """Per-step wall times (ns) of ``step(sx, sy)``; ``after(result)`` runs outside the timed region."""
     clock = time.perf_counter_ns
     frames = slopes.shape[1]
     for i in range(warmup):
@@ -192,8 +193,10 @@ def time_steps(step, slopes, warmup: int, steps: int) -> np.ndarray:
         sx = slopes[0, i % frames]
         sy = slopes[1, i % frames]
         t0 = clock()
-        step(sx, sy)
+        res = step(sx, sy)
         out[i] = clock() - t0
+        if after is not None:
+            after(res)
     return out
 
 
@@ -204,16 +207,17 @@ def bench_size(n: int, steps: int, warmup: int, repeats: int) -> dict:
     stage = None
     for _ in range(repeats):
         loop = build_fast_loop(cfg, "pfc")
+        loop.warm_up()  # kernels compiled / loaded from the cache before anything is timed
         base = Baseline(build_fast_loop(cfg, "pfc"))
         tb = time_steps(base.step, slopes, warmup, max(steps // 4, 500))
-        stages = []
+        stages = np.empty((steps, 5))
+        k = iter(range(steps))
 
-        def fast(sx, sy):
-            o = loop.step(sx, sy)
-            stages.append(o.timings_ns.copy())
+        def keep(o):
+            stages[next(k)] = o.timings_ns
 
-        tf = time_steps(fast, slopes, warmup, steps)
-        stage = np.median(np.array(stages[warmup:]), axis=0) / 1e3
+        tf = time_steps(loop.step, slopes, warmup, steps, after=keep)
+        stage = np.median(stages, axis=0) / 1e3
         clips = loop.dm_chain.clip_counts
         if clips["woofer_total"] or clips["tweeter_total"]:
             print(f"warning: N={n}: the DMs clipped during the timed run: {clips}", file=sys.stderr)
@@ -242,8 +246,16 @@ def main(argv=None) -> int:
     for n in args.sizes:
         check_same_commands(n)
     print(f"commands identical to the baseline (allclose, 64 frames) at N = {args.sizes}")
+    from pfc_core import _kernels
+
+    if _kernels.enabled():
+        import numba
+
+        path = f"compiled kernels (numba {numba.__version__})"
+    else:
+        path = "numpy path (numba missing or PFC_NO_NUMBA=1)"
     print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}, "
-          f"{os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}")
+          f"{os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}; fast loop: {path}")
     print()
     print("   N | fast p50 | fast p99 | base p50 | base p99 | p50 ratio | stages p50 (ftr/ctrl/pos/chain) us")
     print("-----+----------+----------+----------+----------+-----------+-----------------------------------")

@@ -164,34 +164,19 @@ def _loop_pol(r, oldest, gain, use_gain, pol, index, matrix, act):
         pol[i, p - i * n1] += acc
 
 
-def _chain_split(d, w_share, tw, act, tilt_t, tt, use_tt, t_share):
-    """Tweeter share of the flat position ``d`` (N*N,) and the woofer's tilt, in place.
+def _chain_split(d, surface, w_share, tilt_t, tt, use_tt, t_share):
+    """Tweeter share ``t_share = d - surface`` (flat N*N) and the woofer's tilt, in place.
 
-    ``w_share`` holds ``w_d = R d`` on entry (BLAS computes it: a mat-vec is a
-    reduction, which compiled code without reassociation runs as one serial
-    chain). ``act = [w_d, tt or 0]``, ``t_share = d - act @ tw``, then the
-    tilt goes to the woofer only: ``w_share = w_d + tilt_t @ tt``.
+    ``surface = [w_d, tt] @ tw`` comes from BLAS (as ``w_d = R d``): a mat-vec
+    is a reduction, which compiled code without reassociation runs as one
+    serial chain, slower than BLAS. The tilt goes to the woofer only:
+    ``w_share = w_d + tilt_t @ tt``.
     """
-    na = w_share.shape[0]
     npx = d.shape[0]
-    for a in range(na):
-        act[a] = w_share[a]
-    if use_tt:
-        act[na] = tt[0]
-        act[na + 1] = tt[1]
-    else:
-        act[na] = 0.0
-        act[na + 1] = 0.0
     for p in range(npx):
-        t_share[p] = 0.0
-    for a in range(tw.shape[0]):
-        ca = act[a]
-        for p in range(npx):
-            t_share[p] += ca * tw[a, p]
-    for p in range(npx):
-        t_share[p] = d[p] - t_share[p]
+        t_share[p] = d[p] - surface[p]
     if use_tt:
-        for a in range(na):
+        for a in range(w_share.shape[0]):
             w_share[a] += tilt_t[a, 0] * tt[0] + tilt_t[a, 1] * tt[1]
 
 
@@ -269,7 +254,7 @@ def _signatures(nb):
         "pfc_step": t.void(rc2, rc3, c3, t.int64, rc3, rc3, c3, c2),
         "integrator_step": t.void(rc2, rc2, c2, t.float64),
         "loop_pol": t.void(rc2, rc2, rc2, t.boolean, c2, ri1, rc2, rf1),
-        "chain_split": t.void(rf1, f1, rf2, f1, rf2, rf1, t.boolean, f1),
+        "chain_split": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1),
         "integrate": t.int64(f1, rf1, f1, t.float64, t.float64, t.int64, i1),
     }
 

@@ -361,9 +361,14 @@ class DmChain:
             tt = self._k_tt
             tt[0] = tip_tilt[0]
             tt[1] = tip_tilt[1]
-        self.woofer.fit_fast(d, out=self.woofer_share)  # BLAS (or Kronecker factors): a reduction
-        self._k_split(d.reshape(-1), self.woofer_share, self._k_tw, self._act, self._tilt_t, self._k_tt, use_tt,
-                      self._t_share_flat)
+        w = self.woofer_share
+        self.woofer.fit_fast(d, out=w)  # BLAS (or the Kronecker factors): reductions stay in BLAS
+        act = self._act
+        act[:-2] = w
+        act[-2:] = self._k_tt if use_tt else 0.0
+        surface = self._woofer_surface.reshape(-1)
+        np.dot(act, self._k_tw, out=surface)
+        self._k_split(d.reshape(-1), surface, w, self._tilt_t, self._k_tt, use_tt, self._t_share_flat)
         return self._woofer.step_flat(self.woofer_share), self._tweeter.step_flat(self._t_share_flat)
 
     def reset(self) -> None:
