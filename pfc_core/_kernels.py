@@ -33,7 +33,7 @@ import threading
 
 import numpy as np
 
-__all__ = ["enabled", "numba_available", "get", "warm_up", "KERNEL_NAMES"]
+__all__ = ["enabled", "numba_available", "get", "entry", "warm_up", "KERNEL_NAMES"]
 
 _TRUE = {"1", "true", "yes", "on"}
 _lock = threading.Lock()
@@ -282,6 +282,23 @@ def get(name: str):
             fn = nb.njit(_signatures(nb)[name], cache=True, fastmath=False, nogil=True)(py)
             _compiled[name] = fn
     return fn
+
+
+def entry(name: str):
+    """The native entry point of kernel ``name``: the compiled code without numba's dispatch.
+
+    numba's dispatcher resolves the type of every argument on every call
+    (measured ~0.13 us per array argument and more for read-only ones, ~5 us
+    per frame over the fast loop's calls at N = 36); the entry point of the
+    one explicit signature only unboxes them (~0.05 us each). It does **not**
+    check types: callers pass only buffers they allocated with the kernel's
+    dtypes and layouts, and inputs they have validated (dtype float64 /
+    complex128, C-contiguous, expected shape). Use :func:`get` otherwise.
+
+    Raises as :func:`get`.
+    """
+    fn = get(name)
+    return fn.overloads[fn.signatures[0]].entry_point
 
 
 def warm_up() -> None:

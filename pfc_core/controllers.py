@@ -154,7 +154,7 @@ class LeakyIntegrator(Controller):
         self._gains = np.where(controlled, self.gain * pmg, 0.0).astype(complex)
         self._c = np.zeros(self._half, dtype=complex)
         self._tmp = np.zeros(self._half, dtype=complex)
-        self._kernel = _kernels.get("integrator_step") if _kernels.enabled() else None
+        self._kernel = _kernels.entry("integrator_step") if _kernels.enabled() else None
 
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:
@@ -255,7 +255,7 @@ class PredictiveController(Controller):
         # Compiled path (integer delay): the whole recursion per mode in one call, same arithmetic.
         self._kernel = None
         if not self._frac and _kernels.enabled():
-            self._kernel = _kernels.get("pfc_step")
+            self._kernel = _kernels.entry("pfc_step")
             self._c_stack = np.ascontiguousarray(np.array(self._c, dtype=complex).reshape(m, *self._half))
             self._hist_stack = np.zeros((max(m, 1), *self._half), dtype=complex)
             # The ring buffer lives in the stack; the list holds views of it so both paths share state.

@@ -82,7 +82,7 @@ class _Integrator:
         self.last_clipped = 0
         self.total_clipped = 0
         self.exact = not plain  # c == previous share (no clip since reset)
-        self._kernel = _kernels.get("integrate") if _kernels.enabled() else None
+        self._kernel = _kernels.entry("integrate") if _kernels.enabled() else None
         if self._kernel is not None:  # flat views for the compiled step (same memory)
             self._c_flat = self.command.reshape(-1)
             self._prev_flat = self.prev_share.reshape(-1)
@@ -211,7 +211,7 @@ class DmChain:
         self._tw_matrix = None  # (n_act + 2, N*N) when the WFS compensation is installed
         self._act = np.zeros(woofer.n_actuators + 2)
         # Compiled path (pfc_core._kernels): split + tilt + both integrators in two calls.
-        self._k_split = _kernels.get("chain_split") if _kernels.enabled() else None
+        self._k_split = _kernels.entry("chain_split") if _kernels.enabled() else None
         if self._k_split is not None:
             na = woofer.n_actuators
             # Without compensation the tweeter subtracts the woofer model IF w (tilt rows zero).

@@ -264,8 +264,8 @@ class FourierReconstructor:
         self._k_load = self._k_combine = None
         if _kernels.enabled() and _pocketfft is not None:
             if self.aperture is None:
-                self._k_load = _kernels.get("ftr_load")
-            self._k_combine = _kernels.get("ftr_combine")
+                self._k_load = _kernels.entry("ftr_load")
+            self._k_combine = _kernels.entry("ftr_combine")
         ap = self.aperture
         self._count = n * n if ap is None else int(ap.sum())
         if not self.slope_management:

@@ -268,7 +268,7 @@ class FastLoop:
             self._calibrate_tilt(reconstructor, dm_chain)
         self._setup_woofer_terms(reconstructor, dm_chain, compensate_woofer)
         # Compiled POL (pfc_core._kernels): r + g d[n-D] and the woofer terms in one call.
-        self._k_pol = _kernels.get("loop_pol") if _kernels.enabled() else None
+        self._k_pol = _kernels.entry("loop_pol") if _kernels.enabled() else None
         if self._k_pol is not None:
             self._k_gain = self._gain_c if self._gain_c is not None else np.ones(half, dtype=complex)
             self._k_pol_index = np.ascontiguousarray(self._pol_index, dtype=np.int64)
