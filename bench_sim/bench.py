@@ -217,13 +217,18 @@ class Bench:
             self._cache_frame = self.frame
         return self._cache[0].copy(), self._cache[1].copy()
 
-    def apply(self, woofer_command, tweeter_command, tip_tilt_command=None) -> None:
+    def apply(self, woofer_command, tweeter_command, tip_tilt_command=None, *, frame: int | None = None) -> None:
         """Commands computed from the current frame; they shape the mirrors from ``frame + D``.
 
         ``woofer_command`` (n_act,) and ``tweeter_command`` (N, N) are in nm,
         ``tip_tilt_command`` ``(tx, ty)`` in nm/subap (None: flat). Validated
-        and clipped at the stroke now; a second call in the same frame
+        and clipped at the stroke now; a second call for the same frame
         replaces the first.
+
+        ``frame`` (keyword): the WFS frame the commands were computed from, for
+        a free-running bench that takes them after it has moved on (default:
+        the current frame). They shape the mirrors from ``frame + D``, or from
+        the next frame if that is already past.
         """
         w = self.woofer.clip(woofer_command)
         t = self.tweeter.clip(tweeter_command)
@@ -231,10 +236,42 @@ class Bench:
         wx, wy = self.woofer.slopes(w)
         tx, ty = self.tweeter.slopes(t)
         px, py = self.tip_tilt.slopes(p)
-        active = self.frame + self.delay_frames
-        if self._pending and self._pending[-1][0] == active:
-            self._pending.pop()
+        source = self.frame if frame is None else int(frame)
+        active = max(source + self.delay_frames, self.frame + 1)
+        while self._pending and self._pending[-1][0] >= active:
+            self._pending.pop()  # a newer command replaces anything not yet in force
         self._pending.append((active, w, t, p, wx + tx + px, wy + ty + py))
+
+    # ------------------------------------------------------------------ free-running precompute
+    def open_loop_measurement(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """The part of WFS frame ``frame`` that does not depend on the mirrors (nm/subap, (N, N)).
+
+        Atmosphere slopes on the aperture plus that frame's noise, so that at
+        frame ``n`` :meth:`measure` equals ``open_loop_measurement(n) -
+        mirror_slopes()`` (same noise numbers; equal to rounding). A
+        free-running bench prepares it while it waits for commands: the DMs'
+        effect is linear, so only a subtraction is left for the frame itself.
+
+        The noise is drawn one frame per call, the same numbers as the
+        blocks :meth:`measure` draws (a generator fills arrays sequentially)
+        but without a block's cost landing on one frame. Call it once per
+        frame, in increasing frame order, and do not mix it with
+        :meth:`measure` on the same bench (both consume the noise generator).
+        """
+        ax, ay = self.atmosphere.slopes(int(frame))
+        sx = ax * self.aperture
+        sy = ay * self.aperture
+        if self.wfs.slope_noise_rms != 0.0:
+            v = self._rng.standard_normal((2, self.n, self.n))
+            v *= self.wfs.aperture
+            v = v * self.wfs.slope_noise_rms  # same operation order as ShackHartmann.noise
+            sx += v[0]
+            sy += v[1]
+        return sx, sy
+
+    def mirror_slopes(self) -> tuple[np.ndarray, np.ndarray]:
+        """WFS slopes (nm/subap, (N, N)) of the mirrors shaping the current frame, zero off the aperture."""
+        return self._dm_sx * self.aperture, self._dm_sy * self.aperture
 
     def advance(self) -> None:
         """Move to the next frame (camera exposure of the frame being left, if due)."""

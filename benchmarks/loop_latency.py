@@ -44,6 +44,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _cpu_s(pid: int) -> float | None:
+    """CPU seconds (user + system, all threads, waited-for children) of a live process, from /proc."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    ticks = sum(int(x) for x in fields[11:15])
+    return round(ticks / os.sysconf("SC_CLK_TCK"), 2)
+
+
 def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -69,22 +79,27 @@ def _dump(d: dict, prefix: str = "") -> str:
     return out
 
 
-def _config(base: Path, rate: float, port: int, loop: str) -> str:
+def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | None = None) -> str:
     d = tomllib.loads(base.read_text())
     d.setdefault("system", {})["frame_rate_hz"] = float(rate)
     d.setdefault("bench", {})["clock"] = "free"
-    d["zenoh"] = {"loop": loop, "mode": "peer", "hub": "bench", "hub_listen": [f"tcp/127.0.0.1:{port}"],
+    # The fast loop is the hub (the default): it is up before the bench, so every
+    # other process can connect and be waited for before frame 0.
+    d["zenoh"] = {"loop": loop, "mode": "peer", "hub": "fastloop", "hub_listen": [f"tcp/127.0.0.1:{port}"],
                   "connect": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False}
+    if telemetry:
+        d.setdefault("telemetry", {}).update(telemetry)
     return _dump(d)
 
 
-def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: bool = True) -> dict:
+def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: bool = True,
+            windid: bool = True, recorder: bool = True, telemetry: dict | None = None) -> dict:
     from services import transport, wire
     from services.config import load_config
 
     port = _free_port()
     cfg_path = workdir / f"latency_{int(rate)}.toml"
-    cfg_path.write_text(_config(base, rate, port, f"lat{int(rate)}"))
+    cfg_path.write_text(_config(base, rate, port, f"lat{int(rate)}-{os.getpid()}", telemetry))
     cfg = load_config(cfg_path)
     keys = wire.Keys(cfg.zenoh.loop)
     frames = int(rate * duration_s)
@@ -100,18 +115,30 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         return p
 
     start("serve", "fastloop", "--config", str(cfg_path), name="fastloop")
-    start("serve", "windid", "--config", str(cfg_path), name="windid")
-    start("serve", "recorder", "--config", str(cfg_path), "--output", str(workdir / f"rec_{int(rate)}.h5"), name="recorder")
+    others = ["fastloop"]
+    if windid:
+        start("serve", "windid", "--config", str(cfg_path), name="windid")
+        others.append("windid")
+    if recorder:
+        # records the whole run (residual, pol, timing: the configuration's recorder.streams)
+        start("serve", "recorder", "--config", str(cfg_path), "--output", str(workdir / f"rec_{int(rate)}.h5"),
+              name="recorder")
+        others.append("recorder")
     session = None
+    fl_status: dict = {}
+    cpu: dict = {}
     try:
         session = transport.open_session(cfg.zenoh, "bench-client", hub=False)
-        transport.wait_for_alive(session, keys, ["fastloop", "windid", "recorder"], timeout_s=60)
+        if not transport.wait_for_alive(session, keys, others, timeout_s=60):
+            raise RuntimeError(f"services {others} did not come up; logs in {workdir}")
         sub = transport.ring_subscriber(session, keys.telemetry("bench"), capacity=4096)
         bench = start("serve", "bench", "--config", str(cfg_path), "--frames", str(frames), name="bench")
         lat: dict[int, float] = {}
         swap_reply = None
         t0 = time.monotonic()
+        bench_cpu = None
         while bench.poll() is None and time.monotonic() - t0 < duration_s + 60:
+            bench_cpu = _cpu_s(bench.pid) or bench_cpu
             s = sub.try_recv()
             if s is None:
                 if swap and swap_reply is None and lat and max(lat) > frames // 2:
@@ -121,7 +148,9 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
             m = wire.decode_telemetry(s.payload, "bench")
             for f, v in zip(m.arrays["frame"], m.arrays["latency_us"]):
                 lat[int(f)] = float(v)
-            status = None
+        fl_status = transport.get_status(session, keys, "*", 3.0)
+        cpu = {name: _cpu_s(p.pid) for name, p in procs if name != "bench"}
+        cpu["bench"] = bench_cpu
         # the bench exits after --frames; its final counts are in its log line "bench done: {...}"
         bench.wait(30)
         while (s := sub.try_recv()) is not None:
@@ -161,6 +190,16 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         "latency_us_p999": float(np.percentile(finite, 99.9)) if finite.size else None,
         "latency_samples": int(finite.size),
         "swap": None,
+        # CPU seconds per process (with its threads and children) over the whole process life
+        "cpu_s": cpu,
+        "services": {
+            name: {k: st.get(k) for k in keys_ if k in st}
+            for name, st in fl_status.items()
+            for keys_ in [("frames", "frames_lost", "frames_skipped", "telemetry_dropped", "step_us_p50", "step_us_p99",
+                           "recv_to_publish_us_p50", "recv_to_publish_us_p99", "decode_us_p50", "decode_us_p99",
+                           "encode_us_p50", "put_us_p50", "put_us_p99", "identifications", "last_error",
+                           "version", "controller", "state", "streams", "dropped", "rejected")]
+        },
     }
     if swap_reply is not None:
         sf = swap_reply.frame
@@ -172,6 +211,74 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         }
     res["_latencies"] = finite
     return res
+
+
+# --------------------------------------------------------------------------- transport floor
+def _floor_zcfg(port: int, hub: bool):
+    from services.config import ZenohConfig
+
+    ep = [f"tcp/127.0.0.1:{port}"]
+    return ZenohConfig(loop="floor", mode="peer", hub="bench", hub_listen=ep, connect=ep, multicast_scouting=False)
+
+
+def _echo(port: int, duration_s: float) -> int:
+    """The fast loop's transport without its work: spin on try_recv, answer each message at once."""
+    from services import transport
+
+    with transport.open_session(_floor_zcfg(port, False), "fastloop", hub=False) as s:
+        sub = transport.ring_subscriber(s, "floor/slopes", 4)
+        pub = transport.declare_publisher(s, "floor/commands", "loop")
+        t_end = time.monotonic() + duration_s + 10
+        while time.monotonic() < t_end:
+            x = sub.try_recv()
+            if x is None:
+                time.sleep(0)
+                continue
+            pub.put(x.payload.to_bytes())
+    return 0
+
+
+def floor(rate: float, duration_s: float, size: int = 10_400) -> dict:
+    """Round trip through Zenoh alone: the bench's side (sleeping, callback timestamps) and an echo
+    spinning like the fast loop, same QoS and payload size as the slopes, no decoding or work.
+
+    This is the least slopes->commands latency any design on these processes can have here.
+    """
+    import zenoh
+
+    from services import transport
+
+    port = _free_port()
+    rx: list[tuple[int, int]] = []
+    with transport.open_session(_floor_zcfg(port, True), "bench", hub=True) as s:
+        sub = s.declare_subscriber(  # noqa: F841 - kept alive for the run
+            "floor/commands",
+            zenoh.handlers.Callback(lambda smp: rx.append((time.perf_counter_ns(), int.from_bytes(smp.payload.to_bytes()[:8], "little")))),
+        )
+        pub = transport.declare_publisher(s, "floor/slopes", "loop")
+        echo = subprocess.Popen([sys.executable, __file__, "--_echo", str(port), str(duration_s)], cwd=REPO,
+                                start_new_session=True)
+        try:
+            time.sleep(3.0)  # the echo's session and routes
+            body = bytes(size - 8)
+            n = int(rate * duration_s)
+            sent = np.zeros(n, dtype=np.int64)
+            t = time.perf_counter()
+            for i in range(n):
+                t += 1.0 / rate
+                rest = t - time.perf_counter()
+                if rest > 0:
+                    time.sleep(rest)
+                sent[i] = time.perf_counter_ns()
+                pub.put(i.to_bytes(8, "little") + body)
+            time.sleep(0.2)
+        finally:
+            echo.terminate()
+            echo.wait(15)
+    lat = np.array([(ta - sent[k]) / 1e3 for ta, k in rx if k < n])
+    return {"rate_hz": rate, "sent": n, "received": int(lat.size), "lost_fraction": 1 - lat.size / n,
+            "rtt_us_p50": float(np.percentile(lat, 50)), "rtt_us_p99": float(np.percentile(lat, 99)),
+            "in_period_fraction": float(np.sum(lat < 1e6 / rate)) / n}
 
 
 def histogram(results: list[dict], path: Path) -> None:
@@ -197,24 +304,45 @@ def histogram(results: list[dict], path: Path) -> None:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--_echo"]:
+        return _echo(int(argv[1]), float(argv[2]))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default=str(REPO / "configs" / "paper.toml"))
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 2000.0])
     ap.add_argument("--duration", type=float, default=10.0, help="seconds per rate (issue: 60)")
     ap.add_argument("--out", default=None, help="directory for latency.json and latency_hist.png")
     ap.add_argument("--no-swap", action="store_true")
+    ap.add_argument("--no-windid", action="store_true", help="diagnosis only: without the wind ID")
+    ap.add_argument("--no-recorder", action="store_true", help="diagnosis only: without the recorder")
+    ap.add_argument("--decimation", type=int, default=10,
+                    help="telemetry.decimation of residual/commands/timing/state (default 10; POL stays at every "
+                         "frame, the wind ID needs it)")
+    ap.add_argument("--pol-decimation", type=int, default=None, help="diagnosis only: override telemetry.pol_decimation")
+    ap.add_argument("--floor", action="store_true",
+                    help="also measure the transport floor: the same QoS and payload echoed without any work")
     a = ap.parse_args(argv)
+    tel = {k: v for k, v in (("decimation", a.decimation), ("pol_decimation", a.pol_decimation)) if v} or None
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="pfc-latency-"))
     out.mkdir(parents=True, exist_ok=True)
-    results = [measure(Path(a.config), r, a.duration, out, swap=not a.no_swap) for r in a.rates]
+    results = [measure(Path(a.config), r, a.duration, out, swap=not a.no_swap, windid=not a.no_windid,
+                       recorder=not a.no_recorder, telemetry=tel) for r in a.rates]
     histogram(results, out / "latency_hist.png")
     clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in results]
-    (out / "latency.json").write_text(json.dumps(clean, indent=1))
+    floors = [floor(r, min(a.duration, 20.0)) for r in a.rates] if a.floor else []
+    (out / "latency.json").write_text(json.dumps({"runs": clean, "floor": floors}, indent=1))
+    for f in floors:
+        print(f"floor {f['rate_hz']:.0f} Hz (Zenoh round trip, no work): p50 {f['rtt_us_p50']:.0f} us, "
+              f"p99 {f['rtt_us_p99']:.0f} us, lost {100 * f['lost_fraction']:.2f} %, "
+              f"back within the period {100 * f['in_period_fraction']:.2f} %")
     for r in clean:
         ok = (r["in_time_fraction"] >= 0.999 and (r["latency_us_p50"] or 1e9) <= 100 and (r["latency_us_p99"] or 1e9) <= 200)
         print(f"{r['rate_hz']:.0f} Hz, {r['frames']} frames: in time {100 * r['in_time_fraction']:.2f} %, "
               f"p50 {r['latency_us_p50']:.0f} us, p99 {r['latency_us_p99']:.0f} us, p99.9 {r['latency_us_p999']:.0f} us; "
               f"counts {r['counts']}; swap {r['swap']}; {'MEETS' if ok else 'MISSES'} targets")
+        print(f"    CPU seconds: {r['cpu_s']}")
+        for name, st in r["services"].items():
+            print(f"    {name}: {st}")
     print(f"results in {out}")
     return 0
 

@@ -15,9 +15,13 @@ Clocks (``cfg.bench.clock``)
 ``free``
     Frames are published at ``cfg.system.frame_rate_hz`` on an absolute
     schedule; the bench never waits. Commands of frame ``n`` received before
-    frame ``n + 1`` is produced are ``in_time``; later ones are ``late`` (the
-    freshest is applied when nothing in time arrived); frames without any are
-    ``missing``.
+    frame ``n + 1`` is put are ``in_time``; later ones are ``late`` (still
+    applied, for the earliest frame not yet computed); frames whose commands
+    were not in time are ``missing``. The frame's path is only a re-stamp and
+    a put: the slopes of frame ``n + 1`` (open-loop part drawn for that frame
+    minus the mirrors' linear response to the commands in force) are
+    computed and encoded (float32) after frame ``n``'s commands arrived,
+    while the bench would otherwise wait.
 
 Latency is measured with the bench's own monotonic clock: from just before
 the slopes of frame ``n`` are put to the arrival of the commands of frame
@@ -43,6 +47,10 @@ __all__ = ["BenchService", "LATENCY_BATCH", "serve"]
 
 LATENCY_BATCH = 100
 _LATENCY_RING = 1 << 16
+#: free clock: time kept after the commands' deadline to decode, apply and prepare the next frame
+_PREPARE_BUDGET_NS = 250_000
+#: latencies the status percentiles are taken over (a status query must not hold the GIL for ms)
+_STATUS_WINDOW = 4096
 
 
 class BenchService(Service):
@@ -74,6 +82,7 @@ class BenchService(Service):
         self._arrived = threading.Event()
         self._t_pub = np.zeros(_LATENCY_RING, dtype=np.int64)  # perf_counter_ns by frame % ring
         self._lat_us = np.full(_LATENCY_RING, np.nan)  # latency of the frame, by frame % ring
+        self._in_time = np.zeros(_LATENCY_RING, dtype=bool)  # free clock: commands of the frame in time
         self._batch_frames: list[int] = []
         self._batch_lat: list[float] = []
         self._last_applied = -1
@@ -99,7 +108,9 @@ class BenchService(Service):
     # ------------------------------------------------------------------ status
     def status(self) -> dict:
         s = super().status()
-        lat = self._lat_us[~np.isnan(self._lat_us)]
+        f = int(self.bench.frame)
+        recent = self._lat_us[np.arange(f - _STATUS_WINDOW, f) % _LATENCY_RING]
+        lat = recent[~np.isnan(recent)]
         s.update(
             clock=self.clock,
             frame=int(self.bench.frame),
@@ -242,31 +253,131 @@ class BenchService(Service):
                 break
             self._apply_and_advance(frame, got)
 
+    # ------------------------------------------------------------------ free-running clock
+    def _prepare(self) -> bytearray:
+        """Encoded slopes of the current frame: the open-loop part was drawn ahead, minus the mirrors.
+
+        float32 on the wire (half the bytes of float64; the fast loop widens them
+        into its own buffers). Re-stamped just before the put.
+        """
+        bench = self.bench
+        ox, oy = bench.open_loop_measurement(bench.frame)
+        mx, my = bench.mirror_slopes()
+        pair = self._pair
+        np.subtract(ox, mx, out=pair[0], casting="same_kind")
+        np.subtract(oy, my, out=pair[1], casting="same_kind")
+        return bytearray(wire.encode_slopes(bench.frame, pair[0], pair[1], t_ns=time.time_ns()))
+
+    def _collect(self, frame: int, deadline_ns: int) -> None:
+        """Take arriving commands until those of ``frame`` are in or ``deadline_ns`` (perf clock) passes.
+
+        Waiting is an ``Event.wait`` (the GIL is free for Zenoh's threads and
+        the other processes get the core); the callback only queues bytes.
+        """
+        perf = time.perf_counter_ns
+        while True:
+            self._arrived.clear()
+            self._take_arrivals()
+            if self._last_applied >= frame or self.stop.is_set():
+                return
+            remaining = deadline_ns - perf()
+            if remaining <= 0:
+                return
+            self._arrived.wait(remaining / 1e9)
+
+    def _take_arrivals(self) -> None:
+        """Decode queued commands, classify them (in time / late / stale) and apply them.
+
+        Commands of frame ``f`` are in time when they arrived before the slopes
+        of ``f + 1`` were put (with a one-frame delay, also before the bench
+        computed frame ``f + 1``). They are applied for ``f + D`` whenever they
+        come, unless newer ones were applied already.
+        """
+        bench = self.bench
+        current = bench.frame
+        while self._inbox:
+            t_arr, payload = self._inbox.popleft()
+            try:
+                msg = wire.decode_commands(payload, self.n, self.n_woofer)
+            except wire.WireError as exc:
+                self.reject("commands", exc)
+                continue
+            f = msg.frame
+            if f > current or f <= self._last_applied:
+                self.counts["stale"] += 1  # a duplicate, an older frame, or a frame not yet published
+                continue
+            i = f % _LATENCY_RING
+            lat = (t_arr - self._t_pub[i]) / 1e3
+            self._lat_us[i] = lat
+            self._batch_frames.append(f)
+            self._batch_lat.append(lat)
+            if f == current or (self.bench.delay_frames > 1 and t_arr < self._t_pub[(f + 1) % _LATENCY_RING]):
+                self.counts["in_time"] += 1
+                self._in_time[i] = True
+            else:
+                self.counts["late"] += 1
+            bench.apply(msg.woofer, msg.tweeter, msg.tip_tilt, frame=f)
+            self._last_applied = f
+
     def _run_free(self) -> None:
-        period = 1.0 / self.cfg.system.frame_rate_hz
-        t_next = time.perf_counter()
-        frame = None
+        """Free-running clock: put at the tick, wait (sleeping) for the commands, then prepare the next frame.
+
+        Per frame the path from the tick to the put is a re-stamp and a put:
+        the slopes of frame ``n + 1`` were computed after frame ``n``'s commands
+        came in (atmosphere and noise drawn for that frame, minus the mirrors'
+        slopes; the mirrors are linear in the commands). Deadline for that
+        work: ``period - prepare budget`` after the tick; commands arriving
+        later are still taken (and counted by their arrival time) at the
+        next frame.
+        """
+        period_ns = int(round(1e9 / self.cfg.system.frame_rate_hz))
+        budget_ns = min(period_ns // 2, _PREPARE_BUDGET_NS)
+        perf = time.perf_counter_ns
+        put = self.pub_slopes.put
+        bench = self.bench
+        self._pair = np.empty((2, self.n, self.n), dtype=np.float32)
+        payload = self._prepare()
+        t_tick = perf()
+        rate_t0, rate_f0 = t_tick, 0
         while not self._done():
-            if frame is not None:
-                self._apply_and_advance(frame, self._drain(frame))
-            now = time.perf_counter()
-            if now - t_next > period:
+            frame = bench.frame
+            rest = t_tick - perf()
+            if rest > 0:
+                # Sleep, not spin: on 2 cores the fast loop and Zenoh's I/O threads
+                # need the CPU more than the bench's schedule needs microseconds.
+                time.sleep(rest / 1e9)
+            wire.restamp_slopes(payload)
+            i = frame % _LATENCY_RING
+            self._in_time[i] = False
+            self._lat_us[i] = np.nan
+            self._t_pub[i] = perf()
+            put(payload)
+            self.counts["published"] += 1
+            self.log.frame = frame
+            if frame > 0 and not self._in_time[(frame - 1) % _LATENCY_RING]:
+                self._take_arrivals()  # anything that came just before this put
+                if not self._in_time[(frame - 1) % _LATENCY_RING]:
+                    self.counts["missing"] += 1
+            self._collect(frame, t_tick + period_ns - budget_ns)
+            bench.advance()
+            payload = self._prepare()
+            t_tick += period_ns
+            now = perf()
+            if now - t_tick > period_ns:
                 # fell behind by more than a frame: restart the schedule rather than burst
                 self.counts["overrun"] += 1
-                t_next = now
-            elif t_next > now:
-                time.sleep(t_next - now)
-            frame = self._publish()
-            t_next += period
-            # Sleep (not spin) until just before the next frame: on 2 cores the
-            # fast loop and Zenoh's I/O threads need the CPU more than we do.
-            rest = t_next - time.perf_counter()
-            if rest > 0:
-                time.sleep(rest)
-        if frame is not None:
-            # give the last frame its chance before counting
-            time.sleep(min(period, 0.05))
-            self._apply_and_advance(frame, self._drain(frame))
+                t_tick = now
+            if len(self._batch_frames) >= LATENCY_BATCH:
+                self._flush_batch()
+            if now - rate_t0 >= 1_000_000_000:
+                self.rate_hz = (self.counts["published"] - rate_f0) * 1e9 / (now - rate_t0)
+                rate_t0, rate_f0 = now, self.counts["published"]
+        # the last frame: its commands get one more period to arrive
+        last = bench.frame - 1
+        if last >= 0:
+            self._collect(last, perf() + period_ns)
+            if not self._in_time[last % _LATENCY_RING]:
+                self.counts["missing"] += 1
 
 
 def serve(cfg: PfcConfig, args) -> int:

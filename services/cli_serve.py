@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -113,7 +114,25 @@ def _add_client_options(p: argparse.ArgumentParser) -> None:
 
 
 # --------------------------------------------------------------------------- serve
+#: Thread pools of the numerical libraries, set before numpy is imported in a service.
+_SINGLE_THREADED = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _single_threaded_numerics() -> None:
+    """One BLAS/OpenMP thread per service process unless the user set otherwise.
+
+    On a 2-core machine a multi-threaded OpenBLAS in the fast loop, the bench
+    and the wind ID means busy-waiting worker threads fighting the loop and
+    Zenoh's I/O threads for the cores; a 16 x 1296 mat-vec gains nothing from
+    a second thread. It only works if numpy is not imported yet (it is not:
+    the CLI keeps heavy imports inside the handlers).
+    """
+    for name in _SINGLE_THREADED:
+        os.environ.setdefault(name, "1")
+
+
 def _cmd_serve(args) -> int:
+    _single_threaded_numerics()
     from services.config import load_config
 
     cfg = load_config(args.config)

@@ -50,6 +50,13 @@ __all__ = ["FastLoopService", "serve"]
 
 _INSTALL_TIMEOUT_S = 2.0
 _TIMING_RING = 8192
+#: free clock: start spinning for the next slopes this long before they are due
+_SPIN_GUARD_NS = 200_000
+#: the telemetry thread stops this long before the loop starts spinning for the next frame
+_TELEMETRY_MARGIN_NS = 50_000
+_FOREVER_NS = 1 << 62
+#: timings the status percentiles are taken over (cheap enough for the control thread)
+_STATUS_WINDOW = 2048
 
 
 @dataclass
@@ -86,6 +93,11 @@ class FastLoopService(Service):
         self._pending: collections.deque[_Change] = collections.deque()
         self._telemetry_q: queue.Queue = queue.Queue(maxsize=256)
         self._telemetry_thread: threading.Thread | None = None
+        # Telemetry is encoded and put only while the loop is not expecting slopes
+        # (perf-clock ns): a telemetry put holding the GIL when a frame arrives
+        # would delay that frame by up to the switch interval.
+        self._quiet_until_ns = _FOREVER_NS
+        self._published = threading.Event()
         self.last_frame = -1
         self.frames_done = 0
         self.frames_lost = 0
@@ -94,6 +106,8 @@ class FastLoopService(Service):
         self.swaps: list[dict] = []
         self._step_us = np.full(_TIMING_RING, np.nan)
         self._loop_us = np.full(_TIMING_RING, np.nan)
+        # received -> step (decode, install), encode, put: where the frame's time goes besides the step
+        self._stage_us = np.full((_TIMING_RING, 3), np.nan)
         self._rate_t0 = time.perf_counter()
         self._rate_f0 = 0
         self.rate_hz = 0.0
@@ -125,8 +139,11 @@ class FastLoopService(Service):
     # ------------------------------------------------------------------ status
     def status(self) -> dict:
         s = super().status()
-        st = self._step_us[~np.isnan(self._step_us)]
-        lt = self._loop_us[~np.isnan(self._loop_us)]
+        recent = np.arange(self.frames_done - _STATUS_WINDOW, self.frames_done + 1) % _TIMING_RING
+        st = self._step_us[recent]
+        st = st[~np.isnan(st)]
+        lt = self._loop_us[recent]
+        lt = lt[~np.isnan(lt)]
         s.update(
             frame=self.last_frame,
             frames=self.frames_done,
@@ -143,11 +160,21 @@ class FastLoopService(Service):
             step_us_p99=float(np.percentile(st, 99)) if st.size else None,
             recv_to_publish_us_p50=float(np.percentile(lt, 50)) if lt.size else None,
             recv_to_publish_us_p99=float(np.percentile(lt, 99)) if lt.size else None,
+            **self._stage_percentiles(recent),
             swaps=self.swaps[-20:],
             swaps_total=len(self.swaps),
             coefficient_versions={k: int(v.version) for k, v in self.latest.items()},
         )
         return s
+
+    def _stage_percentiles(self, recent: np.ndarray) -> dict:
+        out = {}
+        for j, name in enumerate(("decode", "encode", "put")):
+            v = self._stage_us[recent, j]
+            v = v[~np.isnan(v)]
+            out[f"{name}_us_p50"] = float(np.percentile(v, 50)) if v.size else None
+            out[f"{name}_us_p99"] = float(np.percentile(v, 99)) if v.size else None
+        return out
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
@@ -162,14 +189,30 @@ class FastLoopService(Service):
         perf = time.perf_counter_ns
         dec = self.cfg.telemetry.decimation
         pol_dec = self.cfg.telemetry.pol_decimation
+        # Free-running bench: the next slopes come one period after the last
+        # ones, so sleep until shortly before that and spin only in the window
+        # (on 2 cores a loop spinning all the time takes the core that Zenoh's
+        # I/O threads, the bench, the wind ID and the recorder need).
+        # Lockstep: the next slopes follow our commands at once: always spin.
+        period_ns = int(1e9 / self.cfg.system.frame_rate_hz) if self.cfg.bench.clock == "free" else 0
+        guard_ns = min(period_ns // 2, _SPIN_GUARD_NS)
+        wake_ns = 0  # perf time until which the loop may sleep
+        sx_buf = np.empty((self.n, self.n))
+        sy_buf = np.empty((self.n, self.n))
         while not stop.is_set():
             sample = sub.try_recv()
             if sample is None:
                 if pending:
                     self._install(self.last_frame + 1)
-                sleep(0)  # hand the GIL to Zenoh's callback/telemetry threads if they want it
+                rest = wake_ns - perf()
+                if rest > 0:
+                    sleep(rest / 1e9)
+                else:
+                    sleep(0)  # hand the GIL to Zenoh's callback/telemetry threads if they want it
                 continue
             t_recv = perf()
+            if period_ns:
+                wake_ns = t_recv + period_ns - guard_ns
             newer = sub.try_recv()
             if newer is None:
                 try:
@@ -191,25 +234,38 @@ class FastLoopService(Service):
                 self._install(frame)
             self.log.frame = frame
             t0 = perf()
-            out = self.loop.step(msg.sx, msg.sy)
+            if msg.sx.dtype == np.float64:
+                out = self.loop.step(msg.sx, msg.sy)
+            else:
+                # float32 on the wire; the loop's buffers are float64 (widening here is
+                # ~1 us, a float32 step would cast inside every stage)
+                np.copyto(sx_buf, msg.sx)
+                np.copyto(sy_buf, msg.sy)
+                out = self.loop.step(sx_buf, sy_buf)
             t1 = perf()
-            self.pub_commands.put(
-                wire.encode_commands(
-                    frame,
-                    out.woofer_command,
-                    out.tweeter_command,
-                    out.tip_tilt_command,
-                    t_slopes_ns=msg.t_ns,
-                    controller=self.controller_kind,
-                    version=self.version,
-                )
+            payload = wire.encode_commands(
+                frame,
+                out.woofer_command,
+                out.tweeter_command,
+                out.tip_tilt_command,
+                t_slopes_ns=msg.t_ns,
+                controller=self.controller_kind,
+                version=self.version,
             )
+            t_enc = perf()
+            self.pub_commands.put(payload)
             t2 = perf()
+            # the telemetry thread may work until we start spinning for the next frame
+            self._quiet_until_ns = wake_ns - _TELEMETRY_MARGIN_NS if period_ns else _FOREVER_NS
+            self._published.set()
             self.last_frame = frame
             self.frames_done += 1
             i = self.frames_done % _TIMING_RING
             self._step_us[i] = (t1 - t0) / 1e3
             self._loop_us[i] = (t2 - t_recv) / 1e3
+            self._stage_us[i, 0] = (t0 - t_recv) / 1e3
+            self._stage_us[i, 1] = (t_enc - t1) / 1e3
+            self._stage_us[i, 2] = (t2 - t_enc) / 1e3
             want = frame % dec == 0
             want_pol = frame % pol_dec == 0
             if want or want_pol:
@@ -270,6 +326,16 @@ class FastLoopService(Service):
             ch.done.set()
 
     # ------------------------------------------------------------------ telemetry thread
+    def _wait_quiet(self) -> None:
+        """Return when the loop is between frames with time to spare (at most ~20 ms of waiting)."""
+        for _ in range(20):
+            if time.perf_counter_ns() < self._quiet_until_ns or self.stop.is_set():
+                return
+            self._published.clear()
+            if time.perf_counter_ns() < self._quiet_until_ns:
+                return
+            self._published.wait(0.001)
+
     def _telemetry_loop(self) -> None:
         q = self._telemetry_q
         rms = self.grid.rms_from_modes
@@ -279,21 +345,25 @@ class FastLoopService(Service):
             except queue.Empty:
                 continue
             frame, kind, version, res, pol, cmds, timing = item
+            quiet = self._wait_quiet
             try:
+                if pol is not None:
+                    quiet()
+                    self.pub_tel["pol"].put(
+                        wire.encode_telemetry(
+                            "pol", frame, controller=kind, version=version, arrays={"modes": pol}, rms_nm=float(rms(pol))
+                        )
+                    )
                 if res is not None:
+                    quiet()
                     self.pub_tel["residual"].put(
                         wire.encode_telemetry(
                             "residual", frame, controller=kind, version=version,
                             arrays={"modes": res}, rms_nm=float(rms(res)),
                         )
                     )
-                if pol is not None:
-                    self.pub_tel["pol"].put(
-                        wire.encode_telemetry(
-                            "pol", frame, controller=kind, version=version, arrays={"modes": pol}, rms_nm=float(rms(pol))
-                        )
-                    )
                 if cmds is not None:
+                    quiet()
                     self.pub_tel["commands"].put(
                         wire.encode_telemetry(
                             "commands", frame, controller=kind, version=version,
@@ -302,6 +372,7 @@ class FastLoopService(Service):
                     )
                 if timing is not None:
                     step_us, loop_us, t_slopes_ns, t_pub_ns = timing
+                    quiet()
                     self.pub_tel["timing"].put(
                         wire.encode_telemetry(
                             "timing", frame, controller=kind, version=version,

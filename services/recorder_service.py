@@ -63,7 +63,7 @@ SERVICE = "recorder"
 #: telemetry samples buffered between the network and the writer (≈ 1.4 s of 3 streams at 2 kHz)
 RING_CAPACITY = 8192
 #: how long a new recording waits for a first sample of every requested stream
-STREAM_WAIT_S = 2.0
+STREAM_WAIT_S = 5.0
 
 
 # --------------------------------------------------------------------------- request message
@@ -509,8 +509,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--streams", nargs="+", default=None, metavar="STREAM", help="telemetry streams (default: config's recorder.streams)")
 
 
+def _lower_priority() -> None:
+    """Nice this process (and its Zenoh threads): on a shared 2-core machine the
+    scheduler must give the bench, the fast loop and their I/O threads the CPU
+    first; this service only loses (counted) samples if it falls behind."""
+    try:
+        os.nice(5)
+    except OSError:
+        pass
+
+
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
     """`pfc serve recorder` entry point (services/cli_serve.py table)."""
+    _lower_priority()
     path = getattr(args, "config", None)
     text = Path(path).read_text() if path else ""
     svc = RecorderService(

@@ -293,8 +293,9 @@ class Service:
     may extend :meth:`status`. Use :meth:`main` as the process entry point.
     """
 
-    #: control-thread poll period when nothing is pending (s)
-    control_poll_s = 0.001
+    #: control-thread poll period when nothing is pending (s); every wake-up takes the
+    #: GIL from the service's main loop, so not faster than control traffic needs
+    control_poll_s = 0.005
 
     def __init__(self, cfg: PfcConfig, name: str, *, hub: bool | None = None):
         self.cfg = cfg

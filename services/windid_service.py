@@ -34,6 +34,7 @@ import argparse
 import concurrent.futures as cf
 import multiprocessing as mp
 import os
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -144,6 +145,22 @@ def _worker_init() -> None:
         os.nice(10)  # the slow loop must never compete with the fast path for a core
     except OSError:
         pass
+    global _WATCHDOG
+    if _WATCHDOG is None:
+        # A pool worker whose service was killed (SIGKILL, a crash) would wait on
+        # its call queue forever: leave when the parent is gone.
+        parent = os.getppid()
+        _WATCHDOG = threading.Thread(target=_exit_with_parent, args=(parent,), name="windid-watchdog", daemon=True)
+        _WATCHDOG.start()
+
+
+_WATCHDOG = None
+
+
+def _exit_with_parent(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(0)
 
 
 def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int) -> dict:
@@ -485,8 +502,19 @@ class WindIdService(Service):
 
 
 # --------------------------------------------------------------------------- entry points
+def _lower_priority() -> None:
+    """Nice this process (and its Zenoh threads): on a shared 2-core machine the
+    scheduler must give the bench, the fast loop and their I/O threads the CPU
+    first; this service only loses (counted) samples if it falls behind."""
+    try:
+        os.nice(5)
+    except OSError:
+        pass
+
+
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
     """`pfc serve windid` entry point (services/cli_serve.py table)."""
+    _lower_priority()
     return WindIdService(cfg, interval_s=getattr(args, "interval", None)).main()
 
 

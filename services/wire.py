@@ -48,6 +48,7 @@ __all__ = [
     "CommandsMsg",
     "TelemetryMsg",
     "encode_slopes",
+    "restamp_slopes",
     "decode_slopes",
     "encode_commands",
     "decode_commands",
@@ -298,16 +299,35 @@ class CommandsMsg:
 
 
 def encode_slopes(frame: int, sx: np.ndarray, sy: np.ndarray, t_ns: int | None = None) -> bytes:
-    """Slopes message of WFS frame ``frame`` (``t_ns``: wall clock, ns since epoch)."""
+    """Slopes message of WFS frame ``frame`` (``t_ns``: wall clock, ns since epoch).
+
+    ``t_ns`` is the map's last entry, so a message prepared ahead of time can
+    be re-stamped at publication with :func:`restamp_slopes`.
+    """
     return pack(
         {
             "schema": SCHEMA_VERSION,
             "type": "slopes",
             "frame": int(frame),
-            "t_ns": time.time_ns() if t_ns is None else int(t_ns),
             "slopes": _encode_pair(sx, sy),
+            "t_ns": time.time_ns() if t_ns is None else int(t_ns),
         }
     )
+
+
+def restamp_slopes(payload: bytearray, t_ns: int | None = None) -> bytearray:
+    """Overwrite, in place, the ``t_ns`` of a slopes message made by :func:`encode_slopes`.
+
+    A free-running bench encodes frame ``n + 1`` while it waits, then stamps
+    it just before the put (no re-encoding on the frame's path). Works for any
+    wall-clock ``t_ns`` (>= 2**32 ns, packed as a msgpack uint64: the last 9
+    bytes of the message).
+    """
+    t = time.time_ns() if t_ns is None else int(t_ns)
+    if len(payload) < 9 or payload[-9] != 0xCF or not (2**32 <= t < 2**64):
+        raise ValueError("not a slopes message with a uint64 t_ns at its end (encode it with a wall-clock t_ns)")
+    payload[-8:] = t.to_bytes(8, "big")
+    return payload
 
 
 def _encode_pair(sx: np.ndarray, sy: np.ndarray) -> dict:

@@ -256,3 +256,65 @@ def test_shutdown_is_clean_and_leaves_no_process(procs, system_config, zclient):
     for name, _ in procs.procs:
         assert "stopped" in procs.log(name), procs.log(name)
     assert not any(p.poll() is None for _, p in procs.procs)
+
+
+def test_free_running_bench_precompute_is_the_measurement():
+    """What the free-running bench publishes (open-loop part drawn ahead, minus the mirrors) is
+    Bench.measure(), frame by frame, with commands applied for their own frame after the bench moved on."""
+    import pathlib
+    import tempfile
+
+    from bench_sim.bench import Bench
+    from services.config import load_config
+
+    with tempfile.TemporaryDirectory() as d:
+        cfg = load_config(write_config(pathlib.Path(d) / "c.toml", small_config(free_port())))
+    ref, ahead = Bench(cfg, camera=False), Bench(cfg, camera=False)
+    rng = np.random.default_rng(3)
+    n_act = ref.woofer.n_actuators
+    for n in range(80):
+        sx, sy = ref.measure()
+        ox, oy = ahead.open_loop_measurement(ahead.frame)
+        mx, my = ahead.mirror_slopes()
+        np.testing.assert_allclose(ox - mx, sx, atol=1e-9)
+        np.testing.assert_allclose(oy - my, sy, atol=1e-9)
+        w, t, tt = rng.normal(size=n_act), rng.normal(size=(16, 16)), rng.normal(size=2)
+        ref.apply(w, t, tt)
+        ref.advance()
+        ahead.advance()  # the free bench takes frame n's commands after it moved to n + 1 ...
+        ahead.apply(w, t, tt, frame=ahead.frame - 1)  # ... and they still land on n + D
+    assert ref.frame == ahead.frame == 80
+
+
+def test_free_running_bench_counts_every_frame(tmp_path, procs):
+    """A free-running bench (200 Hz, 300 frames) never waits: every frame is published, each one's
+    commands are counted in time or missing, latencies are measured, and the fast loop follows."""
+    import ast
+
+    from services.config import load_config
+
+    cfg_d = small_config(free_port(), loop=f"f{time.time_ns() % 10**9}",
+                         system={"frame_rate_hz": 200.0}, bench={"clock": "free"})
+    path = write_config(tmp_path / "free.toml", cfg_d)
+    cfg = load_config(path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    procs.start("serve", "fastloop", "--config", str(path), name="fastloop")
+    session = transport.open_session(cfg.zenoh, "pytest", hub=False)
+    try:
+        assert transport.wait_for_alive(session, keys, ["fastloop"], 60), procs.log("fastloop")
+        lat_sub = transport.ring_subscriber(session, keys.telemetry("bench"), 64)
+        bench = procs.start("serve", "bench", "--config", str(path), "--frames", "300", name="bench")
+        assert bench.wait(60) == 0, procs.log("bench")
+        lat = []
+        while (s := lat_sub.try_recv()) is not None:
+            lat.extend(wire.decode_telemetry(s.payload, "bench").arrays["latency_us"].tolist())
+        fl = transport.get_status(session, keys, "fastloop")["fastloop"]
+    finally:
+        session.close()
+    line = next(ln for ln in procs.log("bench").splitlines() if "bench done:" in ln)
+    counts = ast.literal_eval(line.split("bench done:", 1)[1].strip())
+    assert counts["published"] == 300
+    assert counts["in_time"] + counts["missing"] == 300, counts
+    assert counts["in_time"] > 0 and counts["stale"] == 0, counts
+    assert lat and all(0 < v < 1e6 for v in lat), lat[:10]
+    assert fl["frames"] > 0 and fl["rejected_total"] == 0, fl  # float32 slopes accepted

@@ -319,3 +319,17 @@ def test_bad_coefficient_sets_are_rejected():
     with pytest.raises(WireError) as ei:
         wire.decode_coefficients(b"\x00garbage")
     assert ei.value.reason == "garbage"
+
+
+def test_slopes_restamped_in_place_keep_everything_else():
+    sx, sy = _rng().normal(size=(2, N, N)).astype(np.float32)
+    buf = bytearray(wire.encode_slopes(4, sx, sy, t_ns=1_700_000_000_000_000_000))
+    wire.restamp_slopes(buf, 1_800_000_000_123_456_789)
+    msg = wire.decode_slopes(bytes(buf), N)
+    assert (msg.frame, msg.t_ns) == (4, 1_800_000_000_123_456_789)
+    assert msg.sx.dtype == np.float32
+    np.testing.assert_array_equal(msg.sx, sx)
+    np.testing.assert_array_equal(msg.sy, sy)
+    # a message whose t_ns is not a trailing uint64 is refused rather than corrupted
+    with pytest.raises(ValueError, match="uint64"):
+        wire.restamp_slopes(bytearray(wire.encode_slopes(4, sx, sy, t_ns=5)))
