@@ -154,6 +154,12 @@ def _loop_pol(r, oldest, gain, use_gain, pol, index, matrix, act):
         for i in range(n0):
             for j in range(n1):
                 pol[i, j] = r[i, j] + oldest[i, j]
+    _pol_woofer_terms(pol, index, matrix, act)
+
+
+def _pol_woofer_terms(pol, index, matrix, act):
+    """``pol.flat[index] += matrix @ act``: what the FTR sees of the woofer beyond ``g d``."""
+    n1 = pol.shape[1]
     na = act.shape[0]
     for k in range(index.shape[0]):
         acc = 0j
@@ -222,6 +228,76 @@ def _integrate(c, share, prev, leak, stroke, mode, clip_total):
     return k
 
 
+def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, index, matrix, act,
+                c, hist, head, alphas, b, t):
+    """Everything of a closed-loop PFC frame between the forward and the inverse FFT, one pass per mode.
+
+    Per mode: ``r = h[0] x[0] + h[1] x[1]`` (the FTR's combination, see
+    :func:`_ftr_combine`), ``pol = r + g d[n-D]`` with ``d[n-D]`` read from
+    ``oldest`` (see :func:`_loop_pol`), then the PFC recursion (see
+    :func:`_pfc_step`) whose output ``d[n]`` overwrites ``oldest`` (the loop's
+    ring slot); then the woofer POL terms. With ``want_sums`` the (0, 0) bins
+    give the mean slopes ``sums`` and the finiteness check: returns False,
+    with nothing written, if either is not finite.
+    """
+    if want_sums:
+        s0 = x[0, 0, 0].real
+        s1 = x[1, 0, 0].real
+        if not (np.isfinite(s0) and np.isfinite(s1)):
+            return False
+        sums[0] = s0 / count
+        sums[1] = s1 / count
+    m = c.shape[0]
+    nl = t.shape[0]
+    slot = (head + m - 1) % m if m > 0 else 0
+    n0, n1 = r.shape
+    for i in range(n0):
+        for j in range(n1):
+            rij = x[0, i, j] * h[0, i, j] + x[1, i, j] * h[1, i, j]
+            r[i, j] = rij
+            if use_gain:
+                pol[i, j] = rij + oldest[i, j] * gain[i, j]
+            else:
+                pol[i, j] = rij + oldest[i, j]
+            # the PFC recursion, exactly as in _pfc_step (a helper called per mode ran 15x slower)
+            if m > 0:
+                acc = c[0, i, j] * hist[head, i, j]
+                for k in range(1, m):
+                    acc = acc + c[k, i, j] * hist[(head + k) % m, i, j]
+                e = rij - acc
+                hist[slot, i, j] = e
+            else:
+                e = rij
+            tj = t[0, i, j] * alphas[0, i, j] + b[0, i, j] * e
+            t[0, i, j] = tj
+            acc_d = tj
+            for layer in range(1, nl):
+                tj = t[layer, i, j] * alphas[layer, i, j] + b[layer, i, j] * e
+                t[layer, i, j] = tj
+                acc_d = acc_d + tj
+            oldest[i, j] = acc_d
+    _pol_woofer_terms(pol, index, matrix, act)
+    return True
+
+
+def _chain_back(d, surface, w_share, tilt_t, tt, use_tt, t_share,
+                wc, wprev, wleak, wstroke, wmode, wclips,
+                tc, tprev, tleak, tstroke, tmode, tclips, act_out, clipped):
+    """The DM chain after the BLAS products: split (:func:`_chain_split`), both integrators
+    (:func:`_integrate`, woofer then tweeter), the woofer command (and, with ``use_tt``, the tilt
+    command) copied into ``act_out`` (the loop's actuator ring slot); clip counts into ``clipped`` (2,).
+    """
+    _chain_split(d, surface, w_share, tilt_t, tt, use_tt, t_share)
+    clipped[0] = _integrate(wc, w_share, wprev, wleak, wstroke, wmode, wclips)
+    clipped[1] = _integrate(tc, t_share, tprev, tleak, tstroke, tmode, tclips)
+    na = wc.shape[0]
+    for a in range(na):
+        act_out[a] = wc[a]
+    if use_tt:
+        act_out[na] = tt[0]
+        act_out[na + 1] = tt[1]
+
+
 _PY = {
     "ftr_load": _ftr_load,
     "ftr_combine": _ftr_combine,
@@ -230,7 +306,13 @@ _PY = {
     "loop_pol": _loop_pol,
     "chain_split": _chain_split,
     "integrate": _integrate,
+    "loop_front": _loop_front,
+    "chain_back": _chain_back,
 }
+
+# Helpers the kernels call: compiled first and bound to these module names (see `get`).
+_HELPERS = {"_pol_woofer_terms": _pol_woofer_terms,
+            "_chain_split": _chain_split, "_integrate": _integrate}
 
 #: Names accepted by :func:`get`.
 KERNEL_NAMES = tuple(_PY)
@@ -256,7 +338,27 @@ def _signatures(nb):
         "loop_pol": t.void(rc2, rc2, rc2, t.boolean, c2, ri1, rc2, rf1),
         "chain_split": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1),
         "integrate": t.int64(f1, rf1, f1, t.float64, t.float64, t.int64, i1),
+        "loop_front": t.boolean(rc3, rc3, t.float64, f1, t.boolean, c2, c2, rc2, t.boolean, c2, ri1, rc2, rf1,
+                                rc3, c3, t.int64, rc3, rc3, c3),
+        "chain_back": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1,
+                             f1, f1, t.float64, t.float64, t.int64, i1,
+                             f1, f1, t.float64, t.float64, t.int64, i1, f1, i1),
     }
+
+
+_helpers_bound = False
+
+
+def _bind_helpers(nb) -> None:
+    """Replace the helpers' module names by compiled versions, so kernels can call them (lock held)."""
+    global _helpers_bound
+    if _helpers_bound:
+        return
+    g = globals()
+    for hname, py in _HELPERS.items():
+        # inlined at the numba IR level: a call per mode with array arguments costs reference counting
+        g[hname] = nb.njit(inline="always", cache=True, fastmath=False, nogil=True)(py)
+    _helpers_bound = True
 
 
 def get(name: str):
@@ -277,6 +379,7 @@ def get(name: str):
     if not nb:
         raise RuntimeError("numba is not available; the numpy path must be used")
     with _lock:
+        _bind_helpers(nb)
         fn = _compiled.get(name)
         if fn is None:
             fn = nb.njit(_signatures(nb)[name], cache=True, fastmath=False, nogil=True)(py)

@@ -94,14 +94,22 @@ class _Integrator:
         self.last_clipped = 0
         self.exact = not self.plain
 
-    def step_flat(self, share_flat: np.ndarray) -> np.ndarray:
-        """Compiled :meth:`step` on a flat C-contiguous float64 share (same memory layout as the command)."""
-        mode = 0 if self.exact else (1 if self.plain else 2)
-        k = self._kernel(self._c_flat, share_flat, self._prev_flat, self.leak, self.stroke, mode, self._clips_flat)
+    @property
+    def mode(self) -> int:
+        """The compiled kernel's mode: 0 exact copy, 1 plain differencing, 2 leak-matched."""
+        return 0 if self.exact else (1 if self.plain else 2)
+
+    def clipped(self, k: int) -> None:
+        """Book ``k`` actuators clipped by a compiled step this frame."""
         if k:
             self.exact = False
             self.total_clipped += k
         self.last_clipped = k
+
+    def step_flat(self, share_flat: np.ndarray) -> np.ndarray:
+        """Compiled :meth:`step` on a flat C-contiguous float64 share (same memory layout as the command)."""
+        self.clipped(self._kernel(self._c_flat, share_flat, self._prev_flat, self.leak, self.stroke, self.mode,
+                                  self._clips_flat))
         return self.command
 
     def step(self, share: np.ndarray) -> np.ndarray:
@@ -199,7 +207,10 @@ class DmChain:
             self.plain_difference,
         )
         self._rec = np.ascontiguousarray(woofer.reconstructor)
-        self.woofer_share = np.zeros(woofer.n_actuators)
+        # [woofer share, tilt command]: the share is a view, so the compiled step's surface
+        # product act @ [IF + P; P_tilt] needs no copy
+        self._act = np.zeros(woofer.n_actuators + 2)
+        self.woofer_share = self._act[: woofer.n_actuators]
         self.tweeter_share = np.zeros((n, n))
         self._woofer_surface = np.zeros((n, n))
         c = np.arange(n) - (n - 1) / 2.0
@@ -209,17 +220,20 @@ class DmChain:
         self._tilt_t = np.ascontiguousarray(self.tilt_commands.T)  # (n_act, 2)
         self._tilt_tmp = np.zeros(woofer.n_actuators)
         self._tw_matrix = None  # (n_act + 2, N*N) when the WFS compensation is installed
-        self._act = np.zeros(woofer.n_actuators + 2)
-        # Compiled path (pfc_core._kernels): split + tilt + both integrators in two calls.
+        # Compiled path (pfc_core._kernels): split + tilt + both integrators in one call.
         self._k_split = _kernels.entry("chain_split") if _kernels.enabled() else None
+        self._k_back = _kernels.entry("chain_back") if self._k_split is not None else None
         if self._k_split is not None:
             na = woofer.n_actuators
             # Without compensation the tweeter subtracts the woofer model IF w (tilt rows zero).
             self._k_tw_plain = np.zeros((na + 2, n * n))
             self._k_tw_plain[:na] = woofer.influence_on_grid.reshape(na, n * n)
             self._k_tw = self._k_tw_plain
-            self._k_tt = np.zeros(2)
+            self._k_tt = self._act[na:]  # the tilt command, a view (see _act)
             self._t_share_flat = self.tweeter_share.reshape(-1)
+            self._surface_flat = self._woofer_surface.reshape(-1)
+            self._act_scratch = np.zeros(na + 2)  # act_out of a step outside a loop
+            self._clipped = np.zeros(2, dtype=np.int64)
 
     # ---------------------------------------------------------------- properties
     @property
@@ -353,23 +367,34 @@ class DmChain:
             w += self._tilt_tmp
         return self._woofer.step(w), self._tweeter.step(t)
 
-    def _step_compiled(self, d: np.ndarray, tip_tilt) -> tuple[np.ndarray, np.ndarray]:
+    def _step_compiled(self, d: np.ndarray, tip_tilt, act_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Compiled :meth:`step` on a validated C-contiguous float64 (N, N) ``d``.
+
+        ``act_out`` (n_act + 2,) float64, optional: receives the woofer command
+        (and the tilt command when ``tip_tilt`` is given; else its last two
+        entries are left alone), the fast loop's actuator ring slot.
+        """
+        tt = self._k_tt
         if tip_tilt is None:
             use_tt = False
+            tt[0] = 0.0
+            tt[1] = 0.0
         else:
             use_tt = True
-            tt = self._k_tt
             tt[0] = tip_tilt[0]
             tt[1] = tip_tilt[1]
         w = self.woofer_share
         self.woofer.fit_fast(d, out=w)  # BLAS (or the Kronecker factors): reductions stay in BLAS
-        act = self._act
-        act[:-2] = w
-        act[-2:] = self._k_tt if use_tt else 0.0
-        surface = self._woofer_surface.reshape(-1)
-        np.dot(act, self._k_tw, out=surface)
-        self._k_split(d.reshape(-1), surface, w, self._tilt_t, self._k_tt, use_tt, self._t_share_flat)
-        return self._woofer.step_flat(self.woofer_share), self._tweeter.step_flat(self._t_share_flat)
+        np.dot(self._act, self._k_tw, out=self._surface_flat)  # [w, tt] @ [IF + P; P_tilt]
+        wi, ti = self._woofer, self._tweeter
+        k = self._clipped
+        self._k_back(d.reshape(-1), self._surface_flat, w, self._tilt_t, tt, use_tt, self._t_share_flat,
+                     wi._c_flat, wi._prev_flat, wi.leak, wi.stroke, wi.mode, wi._clips_flat,
+                     ti._c_flat, ti._prev_flat, ti.leak, ti.stroke, ti.mode, ti._clips_flat,
+                     self._act_scratch if act_out is None else act_out, k)
+        wi.clipped(int(k[0]))
+        ti.clipped(int(k[1]))
+        return wi.command, ti.command
 
     def reset(self) -> None:
         """Flatten both mirrors and clear the differentiators' memory (clip totals are kept)."""

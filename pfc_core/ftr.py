@@ -345,7 +345,6 @@ class FourierReconstructor:
             sx = self._check_map(sx, "sx", allow_stack=False)
             sy = self._check_map(sy, "sy", allow_stack=False)
         s = self._s
-        ap = self.aperture
         k_load = self._k_load
         if (
             k_load is not None
@@ -372,6 +371,26 @@ class FourierReconstructor:
                 np.multiply(x, self._h, out=x)
                 np.add(x[0], x[1], out=out)
             return out
+        self._load_general(sx, sy, check)
+        if out is not None and _pocketfft is not None:
+            x = _pocketfft.r2c(s, (1, 2), True, 0, self._x, 1)
+            if self._k_combine is not None and self._kernel_out_ok(out):
+                # (the sums it also returns are not wanted here: tip/tilt was handled above)
+                if self._k_combine(x, self._h, out, self._load_sums, 1.0):
+                    return out
+            np.multiply(x, self._h, out=x)
+            return np.add(x[0], x[1], out=out)
+        x = _sfft.rfft2(s)
+        np.multiply(x, self._h, out=x)
+        if out is not None:
+            return np.add(x[0], x[1], out=out)
+        np.add(x[0], x[1], out=x[0])
+        return x[0]
+
+    def _load_general(self, sx: np.ndarray, sy: np.ndarray, check: bool) -> None:
+        """Slopes into the working buffer: aperture mask, tip/tilt removal, finiteness, management."""
+        s = self._s
+        ap = self.aperture
         if ap is None:
             np.copyto(s[0], sx)
             np.copyto(s[1], sy)
@@ -395,20 +414,30 @@ class FourierReconstructor:
             self._check_finite(s)
         if self.slope_management:
             self._manage_frame(s)
-        if out is not None and _pocketfft is not None:
-            x = _pocketfft.r2c(s, (1, 2), True, 0, self._x, 1)
-            if self._k_combine is not None and self._kernel_out_ok(out):
-                # (the sums it also returns are not wanted here: tip/tilt was handled above)
-                if self._k_combine(x, self._h, out, self._load_sums, 1.0):
-                    return out
-            np.multiply(x, self._h, out=x)
-            return np.add(x[0], x[1], out=out)
-        x = _sfft.rfft2(s)
-        np.multiply(x, self._h, out=x)
-        if out is not None:
-            return np.add(x[0], x[1], out=out)
-        np.add(x[0], x[1], out=x[0])
-        return x[0]
+
+    def _forward_fast(self, sx: np.ndarray, sy: np.ndarray) -> tuple[np.ndarray, bool]:
+        """First half of :meth:`reconstruct_modes` for a fused caller (the compiled fast loop).
+
+        ``sx``, ``sy`` must already be C-contiguous float64 (N, N) (the caller
+        checks; nothing else is validated here). Loads the frame and runs the
+        forward FFT into the internal (2, N, N//2+1) buffer, which is returned
+        with ``pending``: True on the full grid, where the mean slopes (into
+        :attr:`last_tip_tilt` if tip/tilt is managed) and the finiteness check
+        are left to the caller's combination from the (0, 0) bins
+        (``_kernels._loop_front``; on failure call :meth:`_check_finite` on
+        ``_s``, which raises); False when they were done here (raising on
+        non-finite slopes). The combination filters are ``_h``.
+        """
+        if self._k_load is not None:
+            self._k_load(sx, sy, self._s)
+            return _pocketfft.r2c(self._s, (1, 2), True, 0, self._x, 1), True
+        self._load_general(sx, sy, True)
+        return _pocketfft.r2c(self._s, (1, 2), True, 0, self._x, 1), False
+
+    @property
+    def fused_ok(self) -> bool:
+        """Whether :meth:`_forward_fast` can be used (compiled kernels and the pocketfft binding)."""
+        return self._k_combine is not None
 
     def _kernel_out_ok(self, out) -> bool:
         """Whether ``out`` can be handed to the compiled combination (it does no bounds checks)."""

@@ -45,8 +45,10 @@ import time
 import numpy as np
 
 from pfc_core import _kernels
+from pfc_core.controllers import PredictiveController
 from pfc_core.dm_chain import DmChain
 from pfc_core.fourier import FourierGrid
+from pfc_core.ftr import FourierReconstructor
 
 __all__ = ["LoopError", "LoopOutput", "FastLoop", "TIMING_STAGES"]
 
@@ -275,6 +277,21 @@ class FastLoop:
             self._k_pol_matrix = self._pol_matrix.astype(complex, copy=False)
             if self._k_pol_matrix.shape[0] == 0:
                 self._k_pol_matrix = np.zeros((0, self._act_ring.shape[1]), dtype=complex)
+        # Fused frame (closed loop, PFC with an integer delay, our FTR and a compiled chain):
+        # load + FFT, one kernel to the command, inverse FFT, BLAS products, one kernel to the commands.
+        self._k_front = None
+        if (
+            self._k_pol is not None
+            and self._ftr_out
+            and isinstance(reconstructor, FourierReconstructor)
+            and reconstructor.fused_ok
+            and dm_chain._k_back is not None
+        ):
+            self._k_front = _kernels.entry("loop_front")
+            self._count_f = float(reconstructor._count)
+            self._ftr_sums = reconstructor._tt if reconstructor.tip_tilt else reconstructor._load_sums
+        self._fused = False
+        self._update_fused()
 
         out = LoopOutput()
         out.frame = -1
@@ -296,6 +313,10 @@ class FastLoop:
         self._counters = {"frames": 0, "closed_frames": 0, "open_frames": 0, "controller_swaps": 0}
 
     # ------------------------------------------------------------------ helpers
+    def _update_fused(self) -> None:
+        c = self.controller
+        self._fused = self._k_front is not None and isinstance(c, PredictiveController) and c._kernel is not None
+
     def _check_controller(self, controller) -> None:
         for name in ("step", "reset", "start_from"):
             if not callable(getattr(controller, name, None)):
@@ -402,6 +423,19 @@ class FastLoop:
         Raises the reconstructor's error (a ValueError) for slopes of the wrong
         shape or with NaN/inf inside the aperture, before any state changes.
         """
+        if (
+            self._fused
+            and self.loop_closed
+            and type(sx) is np.ndarray
+            and type(sy) is np.ndarray
+            and sx.dtype == np.float64
+            and sy.dtype == np.float64
+            and sx.flags.c_contiguous
+            and sy.flags.c_contiguous
+            and sx.shape == self._position.shape
+            and sy.shape == self._position.shape
+        ):
+            return self._step_fused(sx, sy)
         clock = time.perf_counter_ns
         t0 = clock()
         if self._ftr_out:
@@ -476,6 +510,67 @@ class FastLoop:
         t[4] = t4 - t0
         return out
 
+    def _step_fused(self, sx: np.ndarray, sy: np.ndarray) -> LoopOutput:
+        """:meth:`step` of a closed PFC loop on validated slopes, in 2 kernels, 2 FFTs and 2 BLAS calls.
+
+        Same arithmetic per element as the general path (tests/test_kernels.py
+        compares them). Timing stages: ``ftr`` is the load and forward FFT,
+        ``controller`` the filter combination, POL and PFC update (one pass).
+        """
+        clock = time.perf_counter_ns
+        t0 = clock()
+        ftr = self.reconstructor
+        x, pending = ftr._forward_fast(sx, sy)  # raises on non-finite slopes unless pending
+        t1 = clock()
+        head = self._head
+        oldest = self._ring[head]  # d[n-D], overwritten by d[n]
+        act = self._act_ring[head]  # woofer and tilt commands of frame n-D, then of frame n
+        ctrl = self.controller
+        if not self._k_front(x, ftr._h, self._count_f, self._ftr_sums, pending, self._residual, oldest,
+                             self._k_gain, self._gain is not None, self._pol, self._k_pol_index,
+                             self._k_pol_matrix, act, ctrl._c_stack, ctrl._hist_stack, ctrl._head,
+                             ctrl._alphas, ctrl._b, ctrl._t):
+            ftr._check_finite(ftr._s)  # raises, naming the bad map; nothing was changed
+            raise LoopError("slopes are not finite")  # pragma: no cover - _check_finite raised
+        if ctrl._m:
+            ctrl._head = (ctrl._head - 1) % ctrl._m
+        t2 = clock()
+        self._inverse(oldest, self._position)
+        t3 = clock()
+        chain = self.dm_chain
+        if self.tip_tilt:
+            tx, ty = ftr._tt
+            tt = self._tt_cmd
+            tt[0] = self.tip_tilt_leak * tt[0] + self.tip_tilt_gain * tx
+            tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
+            self._tt_res[0] = tx
+            self._tt_res[1] = ty
+            if self.tip_tilt_mirror:
+                self._tt_mirror_cmd[0] = tt[0]  # a plane: the FTR's modes never see it
+                self._tt_mirror_cmd[1] = tt[1]
+                chain._step_compiled(self._position, None, act)
+            else:
+                chain._step_compiled(self._position, tt, act)
+        else:
+            chain._step_compiled(self._position, None, act)
+        t4 = clock()
+        out = self._out
+        out.residual_modes = self._residual
+        out.command_modes = oldest
+        self._counters["closed_frames"] += 1
+        self._head = (head + 1) % self.delay_frames
+        out.frame = self.frame
+        out.loop_closed = True
+        self.frame += 1
+        self._counters["frames"] += 1
+        t = self._t
+        t[0] = t1 - t0
+        t[1] = t2 - t1
+        t[2] = t3 - t2
+        t[3] = t4 - t3
+        t[4] = t4 - t0
+        return out
+
     # ------------------------------------------------------------ between frames
     @property
     def compiled(self) -> bool:
@@ -511,6 +606,7 @@ class FastLoop:
         else:
             controller.reset()
         self.controller = controller
+        self._update_fused()
         self._counters["controller_swaps"] += 1
 
     def open_loop(self) -> None:

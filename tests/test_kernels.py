@@ -204,20 +204,30 @@ class _Plant:
         self.queue.append((w.copy(), t.copy()))
 
 
-@pytest.mark.parametrize("delay", [2, 3])
-def test_closed_loop_same_on_both_paths(monkeypatch, delay):
-    """PFC + tip/tilt through the whole FastLoop on a frozen-flow screen, open/close and a swap."""
+@pytest.mark.parametrize(
+    "delay, mirror, compensate, stroke",
+    [(2, False, True, 1e4), (3, False, True, 1e4), (2, True, True, 1e4), (2, True, False, 1e4),
+     (1, False, False, 1e4), (2, True, True, 3.0)],
+)
+def test_closed_loop_same_on_both_paths(monkeypatch, delay, mirror, compensate, stroke):
+    """PFC + tip/tilt through the whole FastLoop on a frozen-flow screen, open/close and a swap.
+
+    The compiled loop runs its fused frame (two kernels) while closed; tip/tilt to the woofer
+    or to a mirror, with and without the woofer compensation, and with clipping mirrors.
+    """
     woofer = WooferModel(N)
     cs = _pfc_set(delay)
 
     def make():
         ftr = FourierReconstructor(N, "mod-hud", tip_tilt=True)
-        chain = DmChain(woofer, 0.99, 0.995, 1e4, 1e4)
+        chain = DmChain(woofer, 0.99, 0.995, stroke, stroke)
         gain = np.where(ftr.controlled, 0.9, 1.0)
-        return FastLoop(ftr, PredictiveController(cs), chain, delay, measurement_gain=gain)
+        return FastLoop(ftr, PredictiveController(cs), chain, delay, measurement_gain=gain,
+                        compensate_woofer=compensate, tip_tilt_mirror=mirror)
 
     a, b = _twins(monkeypatch, make)
     assert b.compiled and not a.compiled
+    assert b._fused and not a._fused
     assert b.warm_up() >= 0.0 and a.warm_up() >= 0.0
     pa, pb = _Plant(woofer, delay), _Plant(woofer, delay)
     rng = np.random.default_rng(7)
@@ -232,7 +242,7 @@ def test_closed_loop_same_on_both_paths(monkeypatch, delay):
         oa = a.step(*pa.slopes(phase))
         ob = b.step(*pb.slopes(phase))
         for name in ("woofer_command", "tweeter_command", "residual_modes", "pol_modes", "command_modes",
-                     "position", "tip_tilt_residual", "tip_tilt_state"):
+                     "position", "tip_tilt_residual", "tip_tilt_state", "tip_tilt_command"):
             _close(getattr(ob, name), getattr(oa, name), scale=1e3)
         pa.apply(oa.woofer_command, oa.tweeter_command)
         pb.apply(ob.woofer_command, ob.tweeter_command)
@@ -246,5 +256,50 @@ def test_closed_loop_same_on_both_paths(monkeypatch, delay):
         if i == 70:
             a.set_controller(PredictiveController(cs))
             b.set_controller(PredictiveController(cs))
+        assert b.dm_chain.clip_counts == a.dm_chain.clip_counts
     assert a.counters == b.counters
-    assert rms[35] < 0.5 * rms[45]  # the loop does close (open-loop frames are worse)
+    if stroke > 1e3:
+        assert a.counters["woofer_clips"] == 0 and a.counters["tweeter_clips"] == 0
+        assert rms[35] < 0.5 * rms[45]  # the loop does close (open-loop frames are worse)
+    else:
+        assert a.counters["tweeter_clips"] > 0  # the clipping branch of the fused chain ran
+
+
+def test_fused_frame_rejects_bad_slopes_without_changing_state(monkeypatch):
+    """Non-finite slopes raise before any state changes; other dtypes take the general path."""
+    woofer = WooferModel(N)
+    cs = _pfc_set(2)
+
+    def make():
+        ftr = FourierReconstructor(N, "mod-hud", tip_tilt=True)
+        return FastLoop(ftr, PredictiveController(cs), DmChain(woofer, 0.99, 0.995, 1e4, 1e4), 2,
+                        tip_tilt_mirror=True)
+
+    a, b = _twins(monkeypatch, make)
+    assert b._fused
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        sx, sy = rng.normal(size=(2, N, N)) + 0.4
+        a.step(sx, sy)
+        b.step(sx, sy)
+    before = {k: v.copy() for k, v in b.controller.state().items()}
+    ring, act, head = b._ring.copy(), b._act_ring.copy(), b._head
+    bad = rng.normal(size=(N, N))
+    bad[3, 4] = np.nan
+    with pytest.raises(FTRInputError, match="sy"):
+        b.step(np.ones((N, N)), bad)
+    with pytest.raises(FTRInputError, match="sx"):
+        b.step(np.where(np.isnan(bad), np.inf, bad), np.zeros((N, N)))
+    for k, v in b.controller.state().items():
+        np.testing.assert_array_equal(v, before[k])
+    np.testing.assert_array_equal(b._ring, ring)
+    np.testing.assert_array_equal(b._act_ring, act)
+    assert b._head == head and b.frame == a.frame
+    # float32 and non-contiguous slopes: the general (validating) path, same numbers
+    sx, sy = rng.normal(size=(2, N, N)) - 0.2
+    oa = a.step(sx.astype(np.float32), np.asfortranarray(sy))
+    ob = b.step(sx.astype(np.float32), np.asfortranarray(sy))
+    for name in ("woofer_command", "tweeter_command", "pol_modes", "command_modes", "tip_tilt_command"):
+        _close(getattr(ob, name), getattr(oa, name), scale=1e3)
+    with pytest.raises(FTRInputError):
+        b.step(np.zeros((N, N + 1)), np.zeros((N, N + 1)))
