@@ -2,14 +2,17 @@
 
 The measured step is :meth:`pfc_core.loop.FastLoop.step` as the services build
 it (:func:`services.assembly.build_fast_loop`): slopes -> FTR (mod-hud, tip/tilt
-managed) -> PFC with 3 frozen-flow layers + the static layer -> position
-(inverse FFT) -> leak-matched differentiators -> woofer/tweeter split -> per-DM
-leaky integrators with clipping, plus the POL and the tip/tilt loop.
+managed, sent to the tip/tilt mirror) -> PFC with 3 frozen-flow layers + the
+static layer -> position (inverse FFT) -> leak-matched differentiators ->
+woofer/tweeter split -> per-DM leaky integrators with clipping, plus the POL and
+the tip/tilt loop. The slopes have a varying non-zero mean, so the tilt path
+carries a signal.
 
 The baseline computes the same outputs the obvious way: complex ``fft2`` /
 ``ifft2`` on the full plane, no preallocation, a Python loop over the layers,
 fresh arrays everywhere. Both are run on the same slope sequence and their
-commands are compared (``allclose``) before anything is timed.
+commands (woofer, tweeter, tip/tilt mirror) and POL are compared (``allclose``)
+before anything is timed, for the timed loop and for its woofer-tilt variant.
 
 Usage::
 
@@ -102,6 +105,9 @@ class Baseline:
         self.t_prev = np.zeros((n, n))
         self.tt = np.zeros(2)
         self.ttg, self.ttl = loop.tip_tilt_gain, loop.tip_tilt_leak
+        # tip/tilt to its own mirror (as the services build the loop): a plane the FTR's modes never
+        # see, so neither the woofer, the tweeter share nor the POL carry it; else to the woofer
+        self.mirror = loop.tip_tilt_mirror
         self.d_hist = [np.zeros((n, n), complex) for _ in range(loop.delay_frames)]
         self.wcmd_hist = [np.zeros(self.rec.shape[0]) for _ in range(loop.delay_frames)]
         self.tt_hist = [np.zeros(2) for _ in range(loop.delay_frames)]
@@ -142,41 +148,58 @@ class Baseline:
         )
         position = np.fft.ifft2(d).real
         self.tt = self.ttl * self.tt + self.ttg * tilt
-        w_share = self.rec @ position.ravel() + self.tt[0] * self.tilt_cmds[0] + self.tt[1] * self.tilt_cmds[1]
+        woofer_tt = np.zeros(2) if self.mirror else self.tt
         w_d = self.rec @ position.ravel()
-        t_share = position - np.tensordot(w_d, self.tw_w, axes=1) - np.tensordot(self.tt, self.tw_t, axes=1)
+        w_share = w_d + woofer_tt[0] * self.tilt_cmds[0] + woofer_tt[1] * self.tilt_cmds[1]
+        t_share = position - np.tensordot(w_d, self.tw_w, axes=1) - np.tensordot(woofer_tt, self.tw_t, axes=1)
         self.w = np.clip(w_share + self.lw * (self.w - self.w_prev), -self.sw, self.sw)
         self.t = np.clip(t_share + self.lt * (self.t - self.t_prev), -self.st, self.st)
         self.w_prev, self.t_prev = w_share, t_share
         self.d_hist = self.d_hist[1:] + [d]
         self.wcmd_hist = self.wcmd_hist[1:] + [self.w.copy()]
-        self.tt_hist = self.tt_hist[1:] + [self.tt.copy()]
-        return self.w, self.t, pol
+        self.tt_hist = self.tt_hist[1:] + [woofer_tt.copy()]
+        return self.w, self.t, pol, (self.tt.copy() if self.mirror else np.zeros(2))
 
 
 def slope_sequence(n: int, frames: int, seed: int = 0) -> np.ndarray:
-    """Closed-loop-like residual slopes (2, frames, N, N) nm/subap: white, zero mean, a few nm.
+    """Closed-loop-like residual slopes (2, frames, N, N) nm/subap: white, a few nm, plus a tilt.
 
-    Small enough that nothing clips (as in a working loop; the benchmark
-    reports the clip counts), so the timed path is the normal one.
+    Each frame has a mean slope of a few tenths of nm/subap (varying from
+    frame to frame) so the tip/tilt path carries a signal. Small enough that
+    nothing clips (as in a working loop; the benchmark reports the clip
+    counts), so the timed path is the normal one.
     """
     rng = np.random.default_rng(seed)
     s = rng.normal(size=(2, frames, n, n)) * 2.0
-    return s - s.mean(axis=(-2, -1), keepdims=True)
+    s -= s.mean(axis=(-2, -1), keepdims=True)
+    k = np.arange(frames)
+    s[0] += (0.3 + 0.2 * np.sin(0.7 * k))[:, None, None]
+    s[1] += (-0.2 + 0.15 * np.cos(0.4 * k))[:, None, None]
+    return s
 
 
 def check_same_commands(n: int, frames: int = 64) -> None:
+    """The timed loop (tip/tilt mirror) and the woofer-tilt variant both match the baseline."""
+    for mirror in (True, False):
+        _check_same_commands(n, frames, mirror)
+
+
+def _check_same_commands(n: int, frames: int, mirror: bool) -> None:
     cfg = config_for(n)
-    loop = build_fast_loop(cfg, "pfc")
+    loop = build_fast_loop(cfg, "pfc", tip_tilt_mirror=mirror)
+    assert loop.tip_tilt_mirror == mirror
     base = Baseline(loop)
     slopes = slope_sequence(n, frames, seed=1)
     g = loop.grid
     for i in range(frames):
         out = loop.step(slopes[0, i], slopes[1, i])
-        w, t, pol = base.step(slopes[0, i], slopes[1, i])
+        w, t, pol, tt_mirror = base.step(slopes[0, i], slopes[1, i])
         scale = max(np.abs(t).max(), 1.0)
         assert np.allclose(out.woofer_command, w, rtol=1e-9, atol=1e-9 * scale), f"woofer differs at frame {i}"
         assert np.allclose(out.tweeter_command, t, rtol=1e-9, atol=1e-9 * scale), f"tweeter differs at frame {i}"
+        assert np.allclose(out.tip_tilt_command, tt_mirror, rtol=1e-9, atol=1e-12), f"tip/tilt differs at frame {i}"
+        if mirror and i > 0:
+            assert np.abs(out.tip_tilt_command).min() > 0.01, "the tilt path carries no signal"
         half_pol = pol[:, : n // 2 + 1]
         assert np.allclose(np.where(g.piston_mask, 0, out.pol_modes), np.where(g.piston_mask, 0, half_pol),
                            rtol=1e-8, atol=1e-8 * np.abs(half_pol).max()), f"POL differs at frame {i}"
