@@ -27,7 +27,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-__all__ = ["PsdError", "n_segments", "blackman_window", "welch_psd", "window_line_kernel"]
+__all__ = ["PsdError", "n_segments", "fit_segment_length", "blackman_window", "welch_psd", "window_line_kernel"]
 
 
 class PsdError(ValueError):
@@ -40,6 +40,18 @@ def n_segments(n_frames: int, segment_length: int) -> int:
 
 
 @lru_cache(maxsize=16)
+def fit_segment_length(requested: int, n_frames: int) -> int:
+    """Largest power of two <= ``requested`` (and >= 16) that still gives >= 3 half-overlapped segments.
+
+    Short recordings then get a coarser frequency resolution instead of an error.
+    """
+    cap = max(16, int(n_frames) // 2)
+    s = 1 << (int(max(requested, 16)).bit_length() - 1)
+    while s > cap:
+        s //= 2
+    return s
+
+
 def _blackman(segment_length: int) -> np.ndarray:
     w = np.blackman(segment_length)
     w.setflags(write=False)

@@ -48,6 +48,8 @@ __all__ = [
     "build_controller",
     "known_wind_coefficients",
     "build_fast_loop",
+    "wind_model_options",
+    "identify_and_design",
 ]
 
 CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc")
@@ -280,3 +282,64 @@ def build_fast_loop(
         tip_tilt_leak=tt.leak,
         tip_tilt_mirror=tip_tilt_mirror,
     )
+
+
+def wind_model_options(cfg: PfcConfig) -> dict:
+    """What the wind-ID Kalman model must know of the real loop (trap 11).
+
+    Its controlled modes and measurement gain (from the loop's own FTR) and the
+    static layer's alpha of ``controller.lqg``.
+    """
+    ftr = build_reconstructor(_check_cfg(cfg))
+    return {
+        "controlled": np.asarray(ftr.controlled, dtype=bool),
+        "measurement_gain": measurement_gain(ftr),
+        "static_alpha": cfg.controller.lqg.static_alpha,
+    }
+
+
+def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, source: str = "windid",
+                        segment_length: int | None = None):
+    """Fourier Wind Identification on POL telemetry, then the validated coefficient set, per ``cfg.windid``.
+
+    The one path used by ``pfc windid`` and the wind-ID service.
+
+    Parameters
+    ----------
+    pol : (T, N, N) real phase or (T, N, N//2+1) complex modes
+    version : int
+        Version stamped on the coefficient set.
+    segment_length : int, optional
+        Welch segment length (default ``windid.segment_length``), reduced to
+        fit the recording (:func:`pfc_core.psd.fit_segment_length`).
+
+    Returns
+    -------
+    result : pfc_core.windid.WindIdResult
+    outcome : pfc_core.windid.DesignOutcome
+        ``coefficients`` (None when nothing was found or the design failed) and ``reason``.
+    timings_s : dict
+        ``identify`` and ``design`` wall times.
+    """
+    import time
+
+    from pfc_core.psd import fit_segment_length
+    from pfc_core.windid import coefficients_from_identification, identify_wind
+
+    w = _check_cfg(cfg).windid
+    opts = wind_model_options(cfg)
+    seg = fit_segment_length(segment_length or w.segment_length, np.shape(pol)[0])
+    t0 = time.perf_counter()
+    result = identify_wind(
+        pol,
+        segment_length=seg,
+        max_layers=w.max_layers,
+        frame_rate_hz=cfg.system.frame_rate_hz,
+        velocity_max=w.velocity_max_subap_per_frame,
+        metric_threshold=w.metric_threshold,
+        controlled=opts["controlled"],
+    )
+    t1 = time.perf_counter()
+    outcome = coefficients_from_identification(result, cfg.system.delay_frames, version=version, source=source, **opts)
+    t2 = time.perf_counter()
+    return result, outcome, {"identify": t1 - t0, "design": t2 - t1}

@@ -54,19 +54,10 @@ def register(subparsers) -> None:
     p.set_defaults(handler=_windid)
 
 
-def _segment_length(requested: int, n_frames: int) -> int:
-    # the largest power of two not above the request that still gives >= 3 segments
-    cap = max(16, n_frames // 2)
-    s = 1 << int(max(requested, 16)).bit_length() - 1
-    while s > cap:
-        s //= 2
-    return s
-
-
 def _windid(args) -> int:
     import numpy as np
 
-    from pfc_core.windid import coefficients_from_identification, identify_wind
+    from services.assembly import identify_and_design
     from services.config import load_config
     from services.recording import open_recording
 
@@ -77,21 +68,11 @@ def _windid(args) -> int:
             raise ValueError(f"--frames must be >= 1, got {args.frames}")
         pol = pol[-args.frames :]
     cfg = load_config(args.config) if args.config else rec.config()
-    w = cfg.windid
-    seg = _segment_length(args.segment_length or w.segment_length, pol.shape[0])
-    opts = _model_options(cfg)
-    result = identify_wind(
-        np.asarray(pol),
-        segment_length=seg,
-        max_layers=w.max_layers,
-        frame_rate_hz=cfg.system.frame_rate_hz,
-        velocity_max=w.velocity_max_subap_per_frame,
-        metric_threshold=w.metric_threshold,
-        controlled=opts.get("controlled"),
+    result, outcome, _ = identify_and_design(
+        cfg, np.asarray(pol), version=args.version, source=f"pfc windid {Path(args.recording).name}",
+        segment_length=args.segment_length,
     )
-    outcome = coefficients_from_identification(
-        result, cfg.system.delay_frames, version=args.version, source=f"pfc windid {Path(args.recording).name}", **opts
-    )
+    seg = result.segment_length
     summary = _summary(args.recording, result, outcome, seg)
 
     if args.out:
@@ -112,15 +93,6 @@ def _windid(args) -> int:
     else:
         _print_human(summary)
     return 0 if outcome.coefficients is not None else EXIT_NOTHING_FOUND
-
-
-def _model_options(cfg) -> dict:
-    """Controlled modes and measurement gain of the loop that made the recording (trap 11)."""
-    from services import assembly
-
-    ftr = assembly.build_reconstructor(cfg)
-    return {"controlled": ftr.controlled, "measurement_gain": assembly.measurement_gain(ftr),
-            "static_alpha": cfg.controller.lqg.static_alpha}
 
 
 def _summary(path, result, outcome, seg) -> dict:

@@ -37,7 +37,6 @@ import os
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import zenoh
@@ -182,30 +181,12 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         ``identify_s``, ``design_s``, ``coefficients`` (``to_dict()`` or None),
         ``reason``.
     """
-    from pfc_core import windid
+    from services.assembly import identify_and_design
     from services.config import PfcConfig
 
     cfg = PfcConfig.model_validate_json(cfg_json)
-    w = cfg.windid
-    t0 = time.perf_counter()
-    seg = int(min(w.segment_length, 2 ** int(np.floor(np.log2(max(16, modes.shape[0] // 2))))))
-    opts = _model_options(cfg)
-    result = windid.identify_wind(
-        modes,
-        segment_length=seg,
-        max_layers=w.max_layers,
-        frame_rate_hz=cfg.system.frame_rate_hz,
-        velocity_max=w.velocity_max_subap_per_frame,
-        metric_threshold=w.metric_threshold,
-        controlled=opts.get("controlled"),
-    )
-    t1 = time.perf_counter()
-    out = windid.coefficients_from_identification(
-        result, cfg.system.delay_frames, version=version, source=f"windid frames..{last_frame}", **opts
-    )
-    t2 = time.perf_counter()
-    cs = out.coefficients if hasattr(out, "coefficients") else out[0]
-    reason = out.reason if hasattr(out, "reason") else out[1]
+    result, out, timings = identify_and_design(cfg, modes, version=version, source=f"windid frames..{last_frame}")
+    cs, reason = out.coefficients, out.reason
     layers = [
         {
             "vx": float(L.velocity_subap_per_frame[0]),
@@ -223,29 +204,12 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         "message": result.message,
         "metric": layers[0]["metric"] if layers else 0.0,
         "frames": int(modes.shape[0]),
-        "segment_length": seg,
+        "segment_length": int(result.segment_length),
         "last_frame": int(last_frame),
-        "identify_s": t1 - t0,
-        "design_s": t2 - t1,
+        "identify_s": timings["identify"],
+        "design_s": timings["design"],
         "coefficients": cs.to_dict() if cs is not None else None,
         "reason": reason,
-    }
-
-
-def _model_options(cfg: PfcConfig) -> dict:
-    """What the Kalman model must know of the real loop: its controlled modes and measurement gain.
-
-    Taken from the fast loop the configuration builds (:mod:`services.assembly`),
-    so the model matches the plant (trap 11).
-    """
-    try:
-        from services import assembly
-    except ImportError:  # pragma: no cover - assembly is part of the package; defaults then
-        return {}
-    rec = assembly.build_reconstructor(cfg)
-    return {
-        "controlled": np.asarray(rec.controlled, dtype=bool),
-        "measurement_gain": assembly.measurement_gain(rec),
     }
 
 
