@@ -55,6 +55,8 @@ _SPIN_GUARD_NS = 200_000
 #: the telemetry thread stops this long before the loop starts spinning for the next frame
 _TELEMETRY_MARGIN_NS = 50_000
 _FOREVER_NS = 1 << 62
+#: POL frames per telemetry message (see :class:`_PolBlock`)
+POL_BLOCK_FRAMES = 8
 #: timings the status percentiles are taken over (cheap enough for the control thread)
 _STATUS_WINDOW = 2048
 
@@ -69,6 +71,33 @@ class _Change:
     version: int
     done: threading.Event = field(default_factory=threading.Event)
     frame: int = -1
+
+
+class _PolBlock:
+    """POL frames waiting to go out as one telemetry block (owned by the telemetry thread)."""
+
+    def __init__(self, capacity: int, half_shape: tuple[int, int]):
+        self.capacity = capacity
+        self.modes = np.empty((capacity, *half_shape), dtype=np.complex128)
+        self.frames = np.empty(capacity, dtype=np.int64)
+        self.rms = np.empty(capacity)
+        self.count = 0
+        self.header = ("", -1)
+
+    def add(self, frame: int, kind: str, version: int, modes: np.ndarray, rms_nm: float) -> None:
+        i = self.count
+        self.modes[i] = modes
+        self.frames[i] = frame
+        self.rms[i] = rms_nm
+        self.header = (kind, version)
+        self.count = i + 1
+
+    def encode(self) -> bytes:
+        k = self.count
+        return wire.encode_telemetry_block(
+            "pol", self.frames[:k], controller=self.header[0], version=self.header[1],
+            arrays={"modes": self.modes[:k]}, per_frame_fields={"rms_nm": self.rms[:k]},
+        )
 
 
 class FastLoopService(Service):
@@ -336,24 +365,34 @@ class FastLoopService(Service):
                 return
             self._published.wait(0.001)
 
+    def _flush_pol(self, blk: "_PolBlock") -> None:
+        if blk.count:
+            self._wait_quiet()
+            self.pub_tel["pol"].put(blk.encode())
+            blk.count = 0
+
     def _telemetry_loop(self) -> None:
         q = self._telemetry_q
         rms = self.grid.rms_from_modes
+        blk = _PolBlock(POL_BLOCK_FRAMES, self.grid.half_shape)
         while not self.stop.is_set():
             try:
-                item = q.get(timeout=0.1)
+                item = q.get(timeout=0.05)
             except queue.Empty:
+                self._flush_pol(blk)  # the loop is idle: don't sit on a partial block
                 continue
             frame, kind, version, res, pol, cmds, timing = item
             quiet = self._wait_quiet
             try:
                 if pol is not None:
-                    quiet()
-                    self.pub_tel["pol"].put(
-                        wire.encode_telemetry(
-                            "pol", frame, controller=kind, version=version, arrays={"modes": pol}, rms_nm=float(rms(pol))
-                        )
-                    )
+                    # POL goes out every frame (the wind ID needs each one) in blocks of
+                    # POL_BLOCK_FRAMES frames: one message instead of K for the network and
+                    # for each subscriber; a block never mixes controllers or versions.
+                    if blk.count and blk.header != (kind, version):
+                        self._flush_pol(blk)
+                    blk.add(frame, kind, version, pol, float(rms(pol)))
+                    if blk.count == blk.capacity:
+                        self._flush_pol(blk)
                 if res is not None:
                     quiet()
                     self.pub_tel["residual"].put(

@@ -335,10 +335,15 @@ class RecorderService(Service):
 
     def _handle(self, sample) -> None:
         try:
-            msg = wire.decode_telemetry(sample.payload)
+            # blocks (the fast loop's POL) are recorded frame by frame like any stream
+            msgs = wire.split_telemetry_block(wire.decode_telemetry(sample.payload))
         except wire.WireError as exc:
             self.reject("telemetry", exc)
             return
+        for msg in msgs:
+            self._handle_one(msg)
+
+    def _handle_one(self, msg: wire.TelemetryMsg) -> None:
         st = self._stats.get(msg.stream)
         if st is None:
             st = self._stats[msg.stream] = _StreamStats(self._stream_step(msg.stream))

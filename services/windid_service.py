@@ -354,18 +354,23 @@ class WindIdService(Service):
                 break
             n += 1
             try:
-                msg = wire.decode_telemetry(sample.payload, "pol")
-                modes = msg.arrays.get("modes")
-                if modes is None and len(msg.arrays) == 1:
-                    modes = next(iter(msg.arrays.values()))
-                if modes is None or modes.shape != self.buffer.shape:
-                    raise wire.WireError("shape", f"pol modes {None if modes is None else modes.shape}, expected {self.buffer.shape}")
-                if modes.dtype.kind != "c" or not np.isfinite(modes).all():
-                    raise wire.WireError("nonfinite", "pol modes must be finite complex numbers")
+                # the fast loop sends POL in blocks of frames; any client may send single frames
+                msgs = wire.split_telemetry_block(wire.decode_telemetry(sample.payload, "pol"))
+                for msg in msgs:
+                    modes = msg.arrays.get("modes")
+                    if modes is None and len(msg.arrays) == 1:
+                        modes = next(iter(msg.arrays.values()))
+                    if modes is None or modes.shape != self.buffer.shape:
+                        raise wire.WireError(
+                            "shape", f"pol modes {None if modes is None else modes.shape}, expected {self.buffer.shape}"
+                        )
+                    if modes.dtype.kind != "c" or not np.isfinite(modes).all():
+                        raise wire.WireError("nonfinite", "pol modes must be finite complex numbers")
             except wire.WireError as exc:
                 self.reject("pol", exc)
                 continue
-            self.buffer.push(msg.frame, modes)
+            for msg in msgs:
+                self.buffer.push(msg.frame, msg.arrays.get("modes", next(iter(msg.arrays.values()))))
             self.log.frame = msg.frame
             self.controller_in_force = msg.controller
             self.version_in_force = msg.version

@@ -54,6 +54,8 @@ __all__ = [
     "decode_commands",
     "encode_telemetry",
     "decode_telemetry",
+    "encode_telemetry_block",
+    "split_telemetry_block",
     "ControllerRequest",
     "ValueRequest",
     "LoopRequest",
@@ -476,6 +478,75 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
         arrays=arrays,
         fields={k: v for k, v in m.items() if k not in _TELEMETRY_RESERVED},
     )
+
+
+def encode_telemetry_block(
+    stream: str,
+    frames: np.ndarray,
+    *,
+    controller: str = "",
+    version: int = -1,
+    arrays: dict[str, np.ndarray] | None = None,
+    per_frame_fields: dict[str, np.ndarray] | None = None,
+    t_ns: int | None = None,
+    **fields: Any,
+) -> bytes:
+    """Several frames of one stream in one telemetry message (fewer messages for full-rate streams).
+
+    ``frames`` (K,) increasing frame numbers; every array in ``arrays`` has a
+    leading axis of K; ``per_frame_fields`` are per-frame scalars, (K,) each.
+    On the wire: array ``frames`` (``<i8``), the arrays, the per-frame fields
+    as arrays, and the scalar field ``per_frame`` naming those; the header
+    ``frame`` is ``frames[0]``. :func:`split_telemetry_block` undoes it.
+    """
+    frames = np.asarray(frames, dtype=np.int64)
+    if frames.ndim != 1 or frames.size == 0:
+        raise ValueError(f"frames must be a non-empty 1-D array, got shape {frames.shape}")
+    k = frames.size
+    per = dict(per_frame_fields or {})
+    all_arrays = {"frames": frames}
+    for name, a in list((arrays or {}).items()) + list(per.items()):
+        a = np.asarray(a)
+        if name in all_arrays:
+            raise ValueError(f"array {name!r} given twice")
+        if a.ndim == 0 or a.shape[0] != k:
+            raise ValueError(f"{name} must have a leading axis of {k} frames, got shape {a.shape}")
+        all_arrays[name] = a
+    return encode_telemetry(
+        stream, int(frames[0]), controller=controller, version=version, arrays=all_arrays, t_ns=t_ns,
+        per_frame=sorted(per), **fields,
+    )
+
+
+def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
+    """Per-frame messages of a block made by :func:`encode_telemetry_block`; ``[msg]`` for a plain one.
+
+    Raises :class:`WireError` (``shape``/``field``) for an inconsistent block.
+    """
+    frames = msg.arrays.get("frames")
+    if frames is None or "per_frame" not in msg.fields:
+        return [msg]
+    per = msg.fields["per_frame"]
+    if not isinstance(per, list) or not all(isinstance(x, str) and x in msg.arrays for x in per):
+        raise WireError("field", f"per_frame must list arrays of the block, got {per!r}")
+    if frames.ndim != 1 or frames.dtype.kind not in "iu" or frames.size == 0:
+        raise WireError("shape", f"block frames must be a non-empty 1-D integer array, got {frames.dtype} {frames.shape}")
+    k = frames.size
+    for name, a in msg.arrays.items():
+        if a.ndim == 0 or a.shape[0] != k:
+            raise WireError("shape", f"block array {name} has shape {a.shape}, expected a leading axis of {k}")
+    if np.any(frames < 0) or np.any(np.diff(frames) <= 0):
+        raise WireError("field", "block frames must be increasing and >= 0")
+    fields = {key: v for key, v in msg.fields.items() if key != "per_frame"}
+    body = [n for n in msg.arrays if n != "frames" and n not in per]
+    out = []
+    for i, f in enumerate(frames.tolist()):
+        fi = dict(fields)
+        fi.update({name: msg.arrays[name][i].item() for name in per})
+        out.append(
+            TelemetryMsg(msg.stream, f, msg.t_ns, msg.controller, msg.version, {n: msg.arrays[n][i] for n in body}, fi)
+        )
+    return out
 
 
 # --------------------------------------------------------------------------- control messages

@@ -102,8 +102,11 @@ def test_telemetry_arrives_with_increasing_frames(running):
         assert np.isfinite(m.fields["rms_nm"]) and m.fields["rms_nm"] > 0
     t = _collect(timing, 5)
     assert all(m.fields["step_us"] > 0 and m.fields["recv_to_publish_us"] >= m.fields["step_us"] for m in t)
-    p = _collect(pol, 5)
-    assert all(m.arrays["modes"].shape == (16, 9) for m in p)
+    # POL: every frame, in blocks of frames (one message per block)
+    p = [f for m in _collect(pol, 3) for f in wire.split_telemetry_block(m)]
+    assert all(m.arrays["modes"].shape == (16, 9) and m.fields["rms_nm"] > 0 for m in p)
+    pf = [m.frame for m in p]
+    assert pf == list(range(pf[0], pf[0] + len(pf))), "POL of every frame, in order"
     # the tilt goes to the bench's tip/tilt mirror (the default), so the commands carry it
     c = _collect(cmds, 20)
     tt = np.array([m.arrays["tip_tilt"] for m in c])

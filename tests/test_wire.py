@@ -333,3 +333,32 @@ def test_slopes_restamped_in_place_keep_everything_else():
     # a message whose t_ns is not a trailing uint64 is refused rather than corrupted
     with pytest.raises(ValueError, match="uint64"):
         wire.restamp_slopes(bytearray(wire.encode_slopes(4, sx, sy, t_ns=5)))
+
+
+def test_telemetry_blocks_split_back_into_frames():
+    modes = _rng().normal(size=(3, N, N // 2 + 1)) + 1j * _rng().normal(size=(3, N, N // 2 + 1))
+    payload = wire.encode_telemetry_block(
+        "pol", [7, 8, 9], controller="pfc", version=4, arrays={"modes": modes},
+        per_frame_fields={"rms_nm": np.array([1.0, 2.0, 3.0])},
+    )
+    parts = wire.split_telemetry_block(wire.decode_telemetry(payload, "pol"))
+    assert [(m.frame, m.controller, m.version, m.fields["rms_nm"]) for m in parts] == [
+        (7, "pfc", 4, 1.0), (8, "pfc", 4, 2.0), (9, "pfc", 4, 3.0)]
+    for m, ref in zip(parts, modes):
+        np.testing.assert_array_equal(m.arrays["modes"], ref)
+        assert set(m.arrays) == {"modes"}
+    # a plain message is its own single part
+    one = wire.decode_telemetry(wire.encode_telemetry("pol", 3, arrays={"modes": modes[0]}, rms_nm=1.0))
+    assert wire.split_telemetry_block(one) == [one]
+    # inconsistent blocks are refused with a reason
+    m = msgpack.unpackb(payload)
+    m["arrays"]["modes"] = wire.encode_array(modes[:2])
+    with pytest.raises(WireError) as ei:
+        wire.split_telemetry_block(wire.decode_telemetry(msgpack.packb(m)))
+    assert ei.value.reason == "shape"
+    m = msgpack.unpackb(payload)
+    m["arrays"]["frames"] = wire.encode_array(np.array([7, 7, 9]))
+    with pytest.raises(WireError, match="increasing"):
+        wire.split_telemetry_block(wire.decode_telemetry(msgpack.packb(m)))
+    with pytest.raises(ValueError, match="leading axis"):
+        wire.encode_telemetry_block("pol", [1, 2], arrays={"modes": modes})
