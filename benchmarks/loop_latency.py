@@ -276,12 +276,12 @@ def floor(rate: float, duration_s: float, size: int = 10_400) -> dict:
             echo.terminate()
             echo.wait(15)
     lat = np.array([(ta - sent[k]) / 1e3 for ta, k in rx if k < n])
-    return {"rate_hz": rate, "sent": n, "received": int(lat.size), "lost_fraction": 1 - lat.size / n,
+    return {"_latencies": lat, "rate_hz": rate, "sent": n, "received": int(lat.size), "lost_fraction": 1 - lat.size / n,
             "rtt_us_p50": float(np.percentile(lat, 50)), "rtt_us_p99": float(np.percentile(lat, 99)),
             "in_period_fraction": float(np.sum(lat < 1e6 / rate)) / n}
 
 
-def histogram(results: list[dict], path: Path) -> None:
+def histogram(results: list[dict], path: Path, floors: list[dict] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -293,6 +293,9 @@ def histogram(results: list[dict], path: Path) -> None:
         if lat.size:
             ax.hist(np.clip(lat, 0, 3000), bins=np.linspace(0, 3000, 151), histtype="step", log=True,
                     label=f"{r['rate_hz']:.0f} Hz: p50 {r['latency_us_p50']:.0f} us, p99 {r['latency_us_p99']:.0f} us")
+    for f in floors or []:
+        ax.hist(np.clip(f["_latencies"], 0, 3000), bins=np.linspace(0, 3000, 151), histtype="step", log=True, ls=":",
+                label=f"transport floor {f['rate_hz']:.0f} Hz (echo, no work): p50 {f['rtt_us_p50']:.0f} us")
     for t, s in ((100, "p50 target"), (200, "p99 target")):
         ax.axvline(t, color="k", ls="--" if t == 100 else ":", lw=1)
     ax.set_xlabel("slopes published -> commands received at the bench (us, clipped at 3 ms)")
@@ -327,9 +330,10 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     results = [measure(Path(a.config), r, a.duration, out, swap=not a.no_swap, windid=not a.no_windid,
                        recorder=not a.no_recorder, telemetry=tel) for r in a.rates]
-    histogram(results, out / "latency_hist.png")
-    clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in results]
     floors = [floor(r, min(a.duration, 20.0)) for r in a.rates] if a.floor else []
+    histogram(results, out / "latency_hist.png", floors)
+    clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in results]
+    floors = [{k: v for k, v in f.items() if not k.startswith("_")} for f in floors]
     (out / "latency.json").write_text(json.dumps({"runs": clean, "floor": floors}, indent=1))
     for f in floors:
         print(f"floor {f['rate_hz']:.0f} Hz (Zenoh round trip, no work): p50 {f['rtt_us_p50']:.0f} us, "

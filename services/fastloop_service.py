@@ -356,9 +356,15 @@ class FastLoopService(Service):
 
     # ------------------------------------------------------------------ telemetry thread
     def _wait_quiet(self) -> None:
-        """Return when the loop is between frames with time to spare (at most ~20 ms of waiting)."""
+        """Return when the loop is between frames with time to spare (at most ~20 ms of waiting).
+
+        A loop that never has a quiet window (overloaded) would make telemetry
+        drop everything, the wind ID's POL included: once the queue is half
+        full, telemetry goes out regardless.
+        """
+        q = self._telemetry_q
         for _ in range(20):
-            if time.perf_counter_ns() < self._quiet_until_ns or self.stop.is_set():
+            if time.perf_counter_ns() < self._quiet_until_ns or self.stop.is_set() or 2 * q.qsize() > q.maxsize:
                 return
             self._published.clear()
             if time.perf_counter_ns() < self._quiet_until_ns:
