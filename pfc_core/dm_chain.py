@@ -228,7 +228,7 @@ class DmChain:
             # Without compensation the tweeter subtracts the woofer model IF w (tilt rows zero).
             self._k_tw_plain = np.zeros((na + 2, n * n))
             self._k_tw_plain[:na] = woofer.influence_on_grid.reshape(na, n * n)
-            self._k_tw = self._k_tw_plain
+            self._set_k_tw(self._k_tw_plain)
             self._k_tt = self._act[na:]  # the tilt command, a view (see _act)
             self._t_share_flat = self.tweeter_share.reshape(-1)
             self._surface_flat = self._woofer_surface.reshape(-1)
@@ -302,7 +302,7 @@ class DmChain:
         if patterns is None:
             self._tw_matrix = None
             if self._k_split is not None:
-                self._k_tw = self._k_tw_plain
+                self._set_k_tw(self._k_tw_plain)
             return
         p = np.asarray(patterns, dtype=float)
         n, na = self.n, self.woofer.n_actuators
@@ -312,7 +312,11 @@ class DmChain:
         m[:na] += self.woofer.influence_on_grid.reshape(na, n * n)
         self._tw_matrix = np.ascontiguousarray(m)  # (n_act + 2, N*N): act @ matrix is the fast layout
         if self._k_split is not None:
-            self._k_tw = self._tw_matrix
+            self._set_k_tw(self._tw_matrix)
+
+    def _set_k_tw(self, m: np.ndarray) -> None:
+        self._k_tw = m  # (n_act + 2, N*N) surface per [woofer command, tilt command]
+        self._k_tw_w = m[: self.woofer.n_actuators]  # without the tilt rows (a view)
 
     # -------------------------------------------------------------------- frame
     def split(self, position: np.ndarray, tip_tilt=None) -> tuple[np.ndarray, np.ndarray]:
@@ -385,7 +389,10 @@ class DmChain:
             tt[1] = tip_tilt[1]
         w = self.woofer_share
         self.woofer.fit_fast(d, out=w)  # BLAS (or the Kronecker factors): reductions stay in BLAS
-        np.dot(self._act, self._k_tw, out=self._surface_flat)  # [w, tt] @ [IF + P; P_tilt]
+        if use_tt:
+            np.dot(self._act, self._k_tw, out=self._surface_flat)  # [w, tt] @ [IF + P; P_tilt]
+        else:  # no tilt command (tip/tilt mirror): skip the tilt rows, 1/9 of the bytes read
+            np.dot(w, self._k_tw_w, out=self._surface_flat)
         wi, ti = self._woofer, self._tweeter
         k = self._clipped
         self._k_back(d.reshape(-1), self._surface_flat, w, self._tilt_t, tt, use_tt, self._t_share_flat,
