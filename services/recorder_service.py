@@ -63,7 +63,7 @@ SERVICE = "recorder"
 #: telemetry samples buffered between the network and the writer (≈ 1.4 s of 3 streams at 2 kHz)
 RING_CAPACITY = 8192
 #: how long a new recording waits for a first sample of every requested stream
-STREAM_WAIT_S = 5.0
+STREAM_WAIT_S = 3.0
 
 
 # --------------------------------------------------------------------------- request message
@@ -168,6 +168,7 @@ class _Job:
     frames: int | None  # None: until the service stops
     streams: list[str]
     requested_unix: float = field(default_factory=time.time)
+    first_seen_unix: float | None = None  # first sample of a requested stream
     state: str = "waiting"  # waiting -> recording -> done | failed
     start_frame: int | None = None
     writer: Any = None
@@ -374,12 +375,18 @@ class RecorderService(Service):
         if job.state != "waiting":
             return
         have = [s for s in job.streams if s in self._specs or any(m.stream == s for m in job.pending)]
-        waited = time.time() - job.requested_unix
-        if len(have) < len(job.streams) and waited < STREAM_WAIT_S:
-            return
+        now = time.time()
+        waited = now - job.requested_unix
         if not have:
             if waited >= STREAM_WAIT_S * 5:
                 self._finish_job("failed", f"no telemetry on {job.streams} within {waited:.1f} s")
+            return
+        if job.first_seen_unix is None:
+            job.first_seen_unix = now
+        # The other streams get STREAM_WAIT_S from the first one's arrival, not from the
+        # request: a system still starting up (or a recorder behind on its ring) must not
+        # make a recording without streams that were merely a little later.
+        if len(have) < len(job.streams) and now - job.first_seen_unix < STREAM_WAIT_S:
             return
         self._open_writer(job, have)
 
