@@ -6,7 +6,9 @@ Usage (with a system running, e.g. `pfc up`):
 
 Prints one line per message: frame, controller, coefficient version, the
 scalar fields and the arrays' shapes. The format is documented in
-docs/PROTOCOL.md; nothing here imports the project.
+docs/PROTOCOL.md; nothing here imports the project. `pol` comes in blocks of
+frames: its line shows `frames[K]` and `modes[K, N, N//2+1]`, frame i of the
+block being `frames[i]`.
 """
 
 import argparse
