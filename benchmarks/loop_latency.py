@@ -37,6 +37,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from services.config import dump_config_toml  # noqa: E402
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -54,31 +56,6 @@ def _cpu_s(pid: int) -> float | None:
     return round(ticks / os.sysconf("SC_CLK_TCK"), 2)
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r}")
-
-
-def _dump(d: dict, prefix: str = "") -> str:
-    scalars = {k: v for k, v in d.items() if not isinstance(v, dict) and not (isinstance(v, list) and v and isinstance(v[0], dict))}
-    out = "".join(f"{k} = {_toml_value(v)}\n" for k, v in scalars.items())
-    for k, v in d.items():
-        name = f"{prefix}.{k}" if prefix else k
-        if isinstance(v, dict):
-            out += f"\n[{name}]\n" + _dump(v, name)
-        elif isinstance(v, list) and v and isinstance(v[0], dict):
-            for item in v:
-                out += f"\n[[{name}]]\n" + _dump(item, name)
-    return out
-
-
 def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | None = None) -> str:
     d = tomllib.loads(base.read_text())
     d.setdefault("system", {})["frame_rate_hz"] = float(rate)
@@ -89,7 +66,7 @@ def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | Non
                   "connect": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False}
     if telemetry:
         d.setdefault("telemetry", {}).update(telemetry)
-    return _dump(d)
+    return dump_config_toml(d)
 
 
 def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: bool = True,

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from services.config import dump_config_toml
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -28,33 +30,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} to TOML")
-
-
-def to_toml(data: dict, prefix: str = "") -> str:
-    """Minimal TOML writer for nested dicts of scalars/lists (enough for test configs)."""
-    lines, tables = [], []
-    for k, v in data.items():
-        if isinstance(v, dict):
-            tables.append((k, v))
-        else:
-            lines.append(f"{k} = {_toml_value(v)}")
-    out = "\n".join(lines) + ("\n" if lines else "")
-    for k, v in tables:
-        name = f"{prefix}.{k}" if prefix else k
-        out += f"\n[{name}]\n" + to_toml(v, name)
-    return out
 
 
 def small_config(port: int, loop: str = "test", **overrides) -> dict:
@@ -79,7 +54,7 @@ def small_config(port: int, loop: str = "test", **overrides) -> dict:
 
 
 def write_config(path: Path, cfg: dict) -> Path:
-    path.write_text(to_toml(cfg))
+    path.write_text(dump_config_toml(cfg))
     return path
 
 
