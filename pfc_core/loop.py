@@ -497,18 +497,7 @@ class FastLoop:
             out.command_modes = self._zero_modes
             self._counters["open_frames"] += 1
         self._head = (head + 1) % self.delay_frames
-
-        out.frame = self.frame
-        out.loop_closed = self.loop_closed
-        self.frame += 1
-        self._counters["frames"] += 1
-        t = self._t
-        t[0] = t1 - t0
-        t[1] = t2 - t1
-        t[2] = t3 - t2
-        t[3] = t4 - t3
-        t[4] = t4 - t0
-        return out
+        return self._end_frame(out, t0, t1, t2, t3, t4)
 
     def _step_fused(self, sx: np.ndarray, sy: np.ndarray) -> LoopOutput:
         """:meth:`step` of a closed PFC loop on validated slopes, in 2 kernels, 2 FFTs and 2 BLAS calls.
@@ -559,8 +548,12 @@ class FastLoop:
         out.command_modes = oldest
         self._counters["closed_frames"] += 1
         self._head = (head + 1) % self.delay_frames
+        return self._end_frame(out, t0, t1, t2, t3, t4)
+
+    def _end_frame(self, out: LoopOutput, t0: int, t1: int, t2: int, t3: int, t4: int) -> LoopOutput:
+        """Frame bookkeeping shared by both step paths: frame number, counters, stage timings (ns)."""
         out.frame = self.frame
-        out.loop_closed = True
+        out.loop_closed = self.loop_closed
         self.frame += 1
         self._counters["frames"] += 1
         t = self._t

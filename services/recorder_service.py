@@ -44,7 +44,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from services import wire
+from services import transport, wire
 from services.config import PfcConfig, load_config
 from services.transport import Service
 
@@ -521,19 +521,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--streams", nargs="+", default=None, metavar="STREAM", help="telemetry streams (default: config's recorder.streams)")
 
 
-def _lower_priority() -> None:
-    """Nice this process (and its Zenoh threads): on a shared 2-core machine the
-    scheduler must give the bench, the fast loop and their I/O threads the CPU
-    first; this service only loses (counted) samples if it falls behind."""
-    try:
-        os.nice(5)
-    except OSError:
-        pass
-
-
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
     """`pfc serve recorder` entry point (services/cli_serve.py table)."""
-    _lower_priority()
+    transport.lower_priority()
     path = getattr(args, "config", None)
     text = Path(path).read_text() if path else ""
     svc = RecorderService(
@@ -564,8 +554,6 @@ def request_recording(
     Returns 0 when the recording completed, 1 when it was refused or failed,
     3 when no recorder answered.
     """
-    from services import transport
-
     out = sys.stdout if out is None else out
     cfg = load_config(config_path)
     keys = wire.Keys(cfg.zenoh.loop)

@@ -434,3 +434,16 @@ class Service:
             self.log.warning("could not reply on %s: %s", key, exc)
         finally:
             query_.drop()
+
+
+def lower_priority(niceness: int = 5) -> None:
+    """Nice this process (and its Zenoh threads, started after this call).
+
+    On a shared 2-core machine the scheduler must give the bench, the fast
+    loop and their I/O threads the CPU first; a slow-loop service (wind ID,
+    recorder) only loses counted samples if it falls behind.
+    """
+    try:
+        os.nice(niceness)
+    except OSError:
+        pass

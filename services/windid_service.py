@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from services import wire
+from services import transport, wire
 from services.config import PfcConfig, load_config
 from services.transport import Service, declare_publisher, get_status
 
@@ -471,19 +471,9 @@ class WindIdService(Service):
 
 
 # --------------------------------------------------------------------------- entry points
-def _lower_priority() -> None:
-    """Nice this process (and its Zenoh threads): on a shared 2-core machine the
-    scheduler must give the bench, the fast loop and their I/O threads the CPU
-    first; this service only loses (counted) samples if it falls behind."""
-    try:
-        os.nice(5)
-    except OSError:
-        pass
-
-
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
     """`pfc serve windid` entry point (services/cli_serve.py table)."""
-    _lower_priority()
+    transport.lower_priority()
     return WindIdService(cfg, interval_s=getattr(args, "interval", None)).main()
 
 
