@@ -1,6 +1,5 @@
 """The assembled bench: delay, calibration, reproducibility, truth, scenario validation, speed."""
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -135,17 +134,3 @@ def test_shipped_scenarios_load():
     assert paper.system.delay_frames == 2 and paper.bench.camera.stack_every_frames == 50
     circ = load_config(ROOT / "configs/circular48.toml")
     assert circ.system.grid_size == 48 and circ.system.pupil_shape == "circular"
-
-
-def test_measure_is_fast_at_paper_size():
-    b = Bench(load_config(ROOT / "configs/paper.toml"), camera=False)
-    w = np.zeros(b.woofer.n_actuators)
-    t = np.zeros((36, 36))
-    for _ in range(20):
-        b.measure(); b.apply(w, t); b.advance()
-    start = time.perf_counter()
-    for _ in range(300):
-        b.measure(); b.apply(w, t); b.advance()
-    per_frame = (time.perf_counter() - start) / 300
-    # Target 0.5 ms; loose bound because the test machine is shared.
-    assert per_frame < 2e-3

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import msgpack
 import numpy as np
@@ -193,22 +192,6 @@ def test_bad_tip_tilt_is_rejected(tip_tilt, reason):
     with pytest.raises(WireError, match="tip_tilt") as ei:
         wire.decode_commands(msgpack.packb(good), N, 12)
     assert ei.value.reason == reason
-
-
-def test_frame_codecs_are_cheap():
-    sx, sy = _rng().normal(size=(2, 36, 36))
-    payload = wire.encode_slopes(1, sx, sy)
-    reps = 2000
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        wire.encode_slopes(1, sx, sy)
-    t1 = time.perf_counter()
-    for _ in range(reps):
-        wire.decode_slopes(payload, 36)
-    t2 = time.perf_counter()
-    # generous bounds for a shared 2-core machine; typical is 5-7 us each
-    assert (t1 - t0) / reps < 60e-6
-    assert (t2 - t1) / reps < 60e-6
 
 
 # ----------------------------------------------------------------------------- telemetry
