@@ -11,14 +11,26 @@ The main entry points, re-exported here:
 * :func:`identify_wind`, :func:`coefficients_from_identification` — Fourier Wind Identification.
 """
 
-from pfc_core.aperture import pupil_mask
-from pfc_core.coefficients import CoefficientError, CoefficientSet, WindLayer
-from pfc_core.controllers import LeakyIntegrator, PredictiveController
-from pfc_core.fourier import FourierGrid
-from pfc_core.ftr import FourierReconstructor
-from pfc_core.kalman import design_pfc, frozen_flow_model
-from pfc_core.loop import FastLoop
-from pfc_core.windid import coefficients_from_identification, identify_wind
+from importlib import import_module
+
+# Where each re-exported name lives. Imported on first use, so that importing one
+# submodule (e.g. pfc_core.windid in a worker process) does not pull in the fast
+# loop's compiled kernels.
+_EXPORTS = {
+    "FourierGrid": "pfc_core.fourier",
+    "FourierReconstructor": "pfc_core.ftr",
+    "pupil_mask": "pfc_core.aperture",
+    "LeakyIntegrator": "pfc_core.controllers",
+    "PredictiveController": "pfc_core.controllers",
+    "WindLayer": "pfc_core.coefficients",
+    "frozen_flow_model": "pfc_core.kalman",
+    "design_pfc": "pfc_core.kalman",
+    "CoefficientSet": "pfc_core.coefficients",
+    "CoefficientError": "pfc_core.coefficients",
+    "FastLoop": "pfc_core.loop",
+    "identify_wind": "pfc_core.windid",
+    "coefficients_from_identification": "pfc_core.windid",
+}
 
 __all__ = [
     "FourierGrid",
@@ -35,3 +47,13 @@ __all__ = [
     "identify_wind",
     "coefficients_from_identification",
 ]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'pfc_core' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

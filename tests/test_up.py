@@ -35,7 +35,7 @@ def test_pfc_up_runs_the_story_prints_a_summary_exits_0_and_leaves_nothing(tmp_p
     path = write_config(tmp_path / "up.toml", cfg)
     out = tmp_path / "up.h5"
     p = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "up", "--config", str(path), "--duration", "8", "--record", str(out)],
+        [sys.executable, "-m", "services.cli", "up", "--config", str(path), "--duration", "20", "--record", str(out)],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     pids: set[int] = set()
