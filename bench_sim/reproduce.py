@@ -261,6 +261,14 @@ class _Context:
         n = self.cfg.system.grid_size
         return f"{self.config_path.name}, N={n} grid, {self.frames} frames/run, {self.version}"
 
+    def save_figure(self, fig, name: str) -> None:
+        """Lay out, write ``DIR/name`` and free the figure (every PNG of the report)."""
+        import matplotlib.pyplot as plt
+
+        fig.tight_layout()
+        fig.savefig(self.out / name, dpi=110)
+        plt.close(fig)
+
 
 # --------------------------------------------------------------------------- experiments
 def _within(value, target, tol) -> bool:
@@ -317,9 +325,7 @@ def _experiment1(ctx: _Context) -> dict:
     axes[-1, 0].set_xlabel("frame")
     fig.suptitle("RMS residual wavefront error (paper Fig. 'RMS residual': 35.0 nm -> 11.2 nm at 0.25)\n"
                  + ctx.caption(), fontsize=9)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig1_rms_timelines.png", dpi=110)
-    plt.close(fig)
+    ctx.save_figure(fig, "fig1_rms_timelines.png")
     return {"figure": "fig1_rms_timelines.png", "rows": rows,
             "paper": {"integrator_nm": 35.0, "pfc_nm": 11.2, "ratio": 3.1, "strehl": [0.479, 0.520]}}
 
@@ -382,9 +388,7 @@ def _experiment2(ctx: _Context) -> dict:
         ax.legend(fontsize=7)
     fig.suptitle("Error transfer functions from telemetry vs model (paper: PFC notch 0.5 -> 1e-3 at -0.042)\n"
                  + ctx.caption(), fontsize=9)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig2_etf.png", dpi=110)
-    plt.close(fig)
+    ctx.save_figure(fig, "fig2_etf.png")
     return res
 
 
@@ -423,9 +427,7 @@ def _experiment3(ctx: _Context) -> dict:
     axes[0].set_ylabel("residual PSD [nm^2 x FFT norm / bin]")
     fig.suptitle("Temporal PSDs of modes k=3,6,9, l=0 (paper: frozen-flow peaks at -0.021, -0.042, -0.062)\n"
                  + ctx.caption(), fontsize=9)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig3_psd.png", dpi=110)
-    plt.close(fig)
+    ctx.save_figure(fig, "fig3_psd.png")
     return res
 
 
@@ -454,9 +456,7 @@ def _experiment4(ctx: _Context) -> dict:
                  "paper: stable up to 45 deg, degrading to the integrator; " + ctx.caption(), fontsize=8)
     ax.legend(fontsize=8)
     plt.setp(ax.get_xticklabels(), rotation=20, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig4_wrong_wind.png", dpi=110)
-    plt.close(fig)
+    ctx.save_figure(fig, "fig4_wrong_wind.png")
     return {"figure": "fig4_wrong_wind.png", "rows": rows, "integrator_nm": integ, "pfc_true_wind_nm": pfc}
 
 
@@ -481,9 +481,7 @@ def _experiment5(ctx: _Context) -> dict:
     ax.set_ylabel("RMS residual (WFS) [nm]")
     ax.set_title("Delay 1-3 frames, wind 0.25 subap/frame (paper: stable for 1, 2, 3)\n" + ctx.caption(), fontsize=8)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig5_delays.png", dpi=110)
-    plt.close(fig)
+    ctx.save_figure(fig, "fig5_delays.png")
     return {"figure": "fig5_delays.png", "rows": rows}
 
 
@@ -540,9 +538,7 @@ def _psf_profiles(ctx: _Context) -> dict:
     ax.set_ylabel("PSF intensity / diffraction-limited peak")
     ax.set_title(f"Stacked far-field PSF, wind 0.25 (paper: Strehl 0.479 -> 0.520)\n{ctx.caption()}", fontsize=7)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig6_psf_profile.png", dpi=110)
-    plt.close(fig)
+    ctx.save_figure(fig, "fig6_psf_profile.png")
     out["figure"] = "fig6_psf_profile.png"
     return out
 

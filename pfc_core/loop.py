@@ -470,12 +470,7 @@ class FastLoop:
             self._inverse(oldest, self._position)
             t3 = clock()
             if self.tip_tilt:
-                tx, ty = self.reconstructor.last_tip_tilt
-                tt = self._tt_cmd
-                tt[0] = self.tip_tilt_leak * tt[0] + self.tip_tilt_gain * tx
-                tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
-                self._tt_res[0] = tx
-                self._tt_res[1] = ty
+                tt = self._update_tip_tilt(*self.reconstructor.last_tip_tilt)
                 if self.tip_tilt_mirror:
                     self._tt_mirror_cmd[:] = tt  # a plane: the FTR's modes never see it
                     chain.step(self._position)
@@ -528,12 +523,7 @@ class FastLoop:
         t3 = clock()
         chain = self.dm_chain
         if self.tip_tilt:
-            tx, ty = ftr._tt
-            tt = self._tt_cmd
-            tt[0] = self.tip_tilt_leak * tt[0] + self.tip_tilt_gain * tx
-            tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
-            self._tt_res[0] = tx
-            self._tt_res[1] = ty
+            tt = self._update_tip_tilt(*ftr._tt)
             if self.tip_tilt_mirror:
                 self._tt_mirror_cmd[0] = tt[0]  # a plane: the FTR's modes never see it
                 self._tt_mirror_cmd[1] = tt[1]
@@ -549,6 +539,15 @@ class FastLoop:
         self._counters["closed_frames"] += 1
         self._head = (head + 1) % self.delay_frames
         return self._end_frame(out, t0, t1, t2, t3, t4)
+
+    def _update_tip_tilt(self, tx: float, ty: float) -> np.ndarray:
+        """One step of the tip/tilt leaky integrator on the removed mean slopes (nm/subap); returns the command."""
+        tt = self._tt_cmd
+        tt[0] = self.tip_tilt_leak * tt[0] + self.tip_tilt_gain * tx
+        tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
+        self._tt_res[0] = tx
+        self._tt_res[1] = ty
+        return tt
 
     def _end_frame(self, out: LoopOutput, t0: int, t1: int, t2: int, t3: int, t4: int) -> LoopOutput:
         """Frame bookkeeping shared by both step paths: frame number, counters, stage timings (ns)."""

@@ -159,6 +159,15 @@ class BenchService(Service):
         self.log.frame = frame
         return frame
 
+    def _decoded_commands(self):
+        """Queued commands messages as ``(arrival_ns, CommandsMsg)``; bad ones are rejected and counted."""
+        while self._inbox:
+            t_arr, payload = self._inbox.popleft()
+            try:
+                yield t_arr, wire.decode_commands(payload, self.n, self.n_woofer)
+            except wire.WireError as exc:
+                self.reject("commands", exc)
+
     def _drain(self, frame: int):
         """Decode queued commands; returns the commands of ``frame`` if they are among them.
 
@@ -166,13 +175,7 @@ class BenchService(Service):
         kept in ``self._late`` in case nothing in time arrives.
         """
         got = None
-        while self._inbox:
-            t_arr, payload = self._inbox.popleft()
-            try:
-                msg = wire.decode_commands(payload, self.n, self.n_woofer)
-            except wire.WireError as exc:
-                self.reject("commands", exc)
-                continue
+        for t_arr, msg in self._decoded_commands():
             if msg.frame == frame:
                 if got is not None:
                     self.counts["stale"] += 1  # duplicate for the same frame
@@ -295,13 +298,7 @@ class BenchService(Service):
         """
         bench = self.bench
         current = bench.frame
-        while self._inbox:
-            t_arr, payload = self._inbox.popleft()
-            try:
-                msg = wire.decode_commands(payload, self.n, self.n_woofer)
-            except wire.WireError as exc:
-                self.reject("commands", exc)
-                continue
+        for t_arr, msg in self._decoded_commands():
             f = msg.frame
             if f > current or f <= self._last_applied:
                 self.counts["stale"] += 1  # a duplicate, an older frame, or a frame not yet published
