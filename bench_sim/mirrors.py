@@ -53,6 +53,16 @@ def fried_slopes(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return sx, sy
 
 
+def _stroke_limited(mirror, c: np.ndarray, name: str) -> np.ndarray:
+    """Finite check, clip count and stroke limit shared by every mirror; returns a new array."""
+    if not np.all(np.isfinite(c)):
+        raise MirrorError(f"{name} command contains NaN or inf")
+    over = np.abs(c) > mirror.stroke_nm
+    mirror.clipped_last = int(over.sum())
+    mirror.clipped_total += mirror.clipped_last
+    return np.clip(c, -mirror.stroke_nm, mirror.stroke_nm)
+
+
 def box_upsampler(n: int, oversampling: int) -> np.ndarray:
     """``(N*os + 1, N)`` matrix taking corner values to a fine axis (periodic boxes).
 
@@ -104,12 +114,7 @@ class Tweeter:
         c = np.asarray(command, dtype=float)
         if c.shape != (self.n, self.n):
             raise MirrorError(f"tweeter command must have shape ({self.n}, {self.n}), got {c.shape}")
-        if not np.all(np.isfinite(c)):
-            raise MirrorError("tweeter command contains NaN or inf")
-        over = np.abs(c) > self.stroke_nm
-        self.clipped_last = int(over.sum())
-        self.clipped_total += self.clipped_last
-        return np.clip(c, -self.stroke_nm, self.stroke_nm) if self.clipped_last else c.copy()
+        return _stroke_limited(self, c, "tweeter")
 
     def slopes(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """WFS slopes (nm/subap) of the tweeter surface: exact periodic Fried differences."""
@@ -159,12 +164,7 @@ class Woofer:
         c = np.asarray(command, dtype=float).ravel()
         if c.shape != (self.n_actuators,):
             raise MirrorError(f"woofer command must have {self.n_actuators} values, got shape {np.shape(command)}")
-        if not np.all(np.isfinite(c)):
-            raise MirrorError("woofer command contains NaN or inf")
-        over = np.abs(c) > self.stroke_nm
-        self.clipped_last = int(over.sum())
-        self.clipped_total += self.clipped_last
-        return np.clip(c, -self.stroke_nm, self.stroke_nm) if self.clipped_last else c.copy()
+        return _stroke_limited(self, c, "woofer")
 
     def slopes(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """WFS slopes (nm/subap) of the woofer surface: the precomputed linear response."""
@@ -211,12 +211,7 @@ class TipTiltMirror:
         c = np.zeros(2) if command is None else np.asarray(command, dtype=float).ravel()
         if c.shape != (2,):
             raise MirrorError(f"tip/tilt command must have 2 values (tx, ty), got shape {np.shape(command)}")
-        if not np.all(np.isfinite(c)):
-            raise MirrorError("tip/tilt command contains NaN or inf")
-        over = np.abs(c) > self.stroke_nm
-        self.clipped_last = int(over.sum())
-        self.clipped_total += self.clipped_last
-        return np.clip(c, -self.stroke_nm, self.stroke_nm)
+        return _stroke_limited(self, c, "tip/tilt")
 
     def slopes(self, command: np.ndarray) -> tuple[float, float]:
         """WFS slopes (nm/subap) of the plane: the command itself, in every subaperture."""
