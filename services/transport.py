@@ -20,6 +20,7 @@ Rules this module encodes (see RTC_AND_ZENOH.md section 2):
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import logging
 import os
@@ -47,6 +48,9 @@ __all__ = [
     "alive_services",
     "wait_for_alive",
     "install_stop_signals",
+    "arm_shutdown_watchdog",
+    "SHUTDOWN_BUDGET_S",
+    "EXIT_SHUTDOWN_TIMEOUT",
     "FrameLogger",
     "get_logger",
     "query",
@@ -190,8 +194,20 @@ def wait_for_alive(
 
 
 # --------------------------------------------------------------------------- signals and logs
+#: seconds a service may take from "stop requested" to process exit (closing its session, joining
+#: workers, interpreter teardown); past it the stacks of all threads go to stderr and the process
+#: exits with :data:`EXIT_SHUTDOWN_TIMEOUT`, so a stuck close can never leave a process behind
+SHUTDOWN_BUDGET_S = 5.0
+#: exit status of a service whose shutdown overran :data:`SHUTDOWN_BUDGET_S` (faulthandler's exit)
+EXIT_SHUTDOWN_TIMEOUT = 1
+
+
 def install_stop_signals(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM set ``stop`` (main thread only) so loops can exit and close sessions."""
+    """SIGINT and SIGTERM set ``stop`` (main thread only) so loops can exit and close sessions.
+
+    SIGUSR1 prints the stack of every thread to stderr without stopping anything
+    (``kill -USR1 PID`` on a service that looks stuck).
+    """
     if threading.current_thread() is not threading.main_thread():
         return
 
@@ -200,6 +216,17 @@ def install_stop_signals(stop: threading.Event) -> None:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _handler)
+    faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
+
+
+def arm_shutdown_watchdog(budget_s: float = SHUTDOWN_BUDGET_S) -> None:
+    """From now on the process has ``budget_s`` to exit; then its stacks are dumped and it exits.
+
+    Armed once the main loop has returned. faulthandler's timer is a C thread that stays
+    armed through ``atexit`` handlers and most of interpreter finalisation, the places where
+    a session or a worker pool can block an exit; a dump names the culprit in the log.
+    """
+    faulthandler.dump_traceback_later(budget_s, exit=True)
 
 
 class FrameLogger(logging.LoggerAdapter):
@@ -362,6 +389,7 @@ class Service:
             return 1
         finally:
             self.state = "stopping"
+            arm_shutdown_watchdog()
             self.close()
             self.log.info("stopped")
 

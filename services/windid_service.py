@@ -271,10 +271,16 @@ class WindIdService(Service):
         self.stop.set()
         if self._pool is not None:
             workers = list((getattr(self._pool, "_processes", None) or {}).values())
-            # the worker holds no session; terminate it so the exit never waits on a long fit
+            # The worker holds no session: end it first, so the pool's shutdown below never
+            # waits on a long fit nor on a worker that is still starting up on a loaded host.
             for p in workers:
                 if p.is_alive():
                     p.terminate()
+            for p in workers:
+                p.join(timeout=1.0)
+                if p.is_alive():
+                    p.kill()
+                    p.join(timeout=1.0)
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
         super().close()

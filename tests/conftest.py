@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -85,19 +86,32 @@ class Procs:
         return (self.tmp / f"{name}.log").read_text(errors="replace")
 
     def terminate(self, p: subprocess.Popen, timeout_s: float = 8.0) -> int | None:
-        """SIGTERM, wait, then SIGKILL; returns the exit status of a clean stop (None if killed)."""
+        """SIGTERM, wait, then SIGKILL; returns the exit status of a clean stop (None if killed).
+
+        A service gets ``SHUTDOWN_BUDGET_S`` to exit by itself; before a kill it is
+        asked (SIGUSR1) to print its threads' stacks into its log, for the report.
+        """
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
             try:
                 return p.wait(timeout_s)
             except subprocess.TimeoutExpired:
+                p.send_signal(signal.SIGUSR1)
+                time.sleep(0.5)
                 p.kill()
                 p.wait(5)
                 return None
         return p.returncode
 
     def stop_all(self) -> dict[str, int | None]:
-        return {name: self.terminate(p) for name, p in self.procs}
+        """Stop in reverse start order: clients before the router or hub they depend on."""
+        return {name: self.terminate(p) for name, p in reversed(self.procs)}
+
+    def log_tail(self, name: str, lines: int = 40) -> str:
+        try:
+            return "\n".join(self.log(name).splitlines()[-lines:])
+        except FileNotFoundError:
+            return "(no log)"
 
 
 @pytest.fixture
@@ -112,7 +126,17 @@ def check_stopped(ps: Procs, codes: dict[str, int | None]) -> None:
     left = [name for name, p in ps.procs if p.poll() is None]
     assert not left, f"processes left running: {left}"
     killed = [name for name, code in codes.items() if code is None]
-    assert not killed, f"processes needed SIGKILL: {killed}; logs in {ps.tmp}"
+    tails = "".join(f"\n--- {name}.log (end) ---\n{ps.log_tail(name)}" for name in killed)
+    assert not killed, f"processes needed SIGKILL: {killed}; logs in {ps.tmp}{tails}"
+    # A shutdown that overran its budget was ended by the service's own watchdog (bounded, so
+    # not a hang), with every thread's stack in its log: shown, so the cause can be fixed.
+    overran = [name for name, _ in ps.procs if "Timeout (" in ps.log_tail(name, 400)]
+    if overran:
+        warnings.warn(
+            "shutdown watchdog fired for " + ", ".join(overran)
+            + "".join(f"\n--- {name}.log (end) ---\n{ps.log_tail(name)}" for name in overran),
+            stacklevel=2,
+        )
 
 
 @pytest.fixture

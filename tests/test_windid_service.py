@@ -115,7 +115,8 @@ def test_wind_id_hot_swaps_pfc_in_by_itself_and_the_residual_falls(windy_system,
     assert abs(v0["vx"] - WIND[0]) < 0.03 and abs(v0["vy"] - WIND[1]) < 0.03, v0
     assert v0["metric"] >= cfg.windid.metric_threshold
     st = transport.get_status(zclient, keys, "windid")["windid"]
-    assert st["version_published"] == version and st["identifications"] >= 1
+    # at least the set that went in force; on a slow host a later interval may have published again
+    assert st["version_published"] >= version >= 0 and st["identifications"] >= 1, st
 
     # Killing the wind ID leaves the fast loop running on its last good coefficients.
     wid = next(p for n, p in procs.procs if n == "windid")
