@@ -23,7 +23,8 @@ its modes exclude the global tilt, which a periodic FTR and tweeter cannot
 represent on a pupil that fills the grid. The loop then closes a separate
 leaky integrator on the removed mean slopes (``tip_tilt_gain``,
 ``tip_tilt_leak``), whatever the main controller, and sends the plane to a
-tip/tilt mirror (``tip_tilt_mirror=True``: :attr:`LoopOutput.tip_tilt_command`)
+tip/tilt mirror (``tip_tilt_mirror=True``: :attr:`LoopOutput.tip_tilt_command`, which also
+takes back the mean slopes the woofer makes, so the tilt loop sees only its own plane)
 or else to the woofer (:meth:`pfc_core.dm_chain.DmChain.step`), with tilt commands scaled at
 construction so the WFS measures the commanded mean slopes. It runs while the loop is
 closed and is flattened with the DMs. The woofer's tilt surface is not a pure
@@ -120,7 +121,8 @@ class LoopOutput:
     tip_tilt_residual : (2,) float
         Removed mean slopes ``(tx, ty)`` nm/subap (zeros without tip/tilt management).
     tip_tilt_command : (2,) float
-        Command for a tip/tilt mirror: plane slopes ``(tx, ty)`` nm/subap.
+        Command for a tip/tilt mirror: plane slopes ``(tx, ty)`` nm/subap, the
+        tilt integrator minus the mean slopes of this frame's woofer command.
         Zeros when the tilt goes to the woofer, so it is always safe to forward.
     tip_tilt_state : (2,) float
         The tip/tilt integrator, nm/subap (wherever it is sent).
@@ -268,6 +270,13 @@ class FastLoop:
             self._ftr_out = False
         if self.tip_tilt and not self.tip_tilt_mirror:
             self._calibrate_tilt(reconstructor, dm_chain)
+        # With a tip/tilt mirror the woofer (pinned, not periodic) still makes mean slopes, which the
+        # tilt loop would see as disturbance of its own making (measured on the paper's bench: 12.7 nm
+        # of tilt residual instead of 11.8). The mirror takes them back: it is sent the tilt loop's
+        # command minus the woofer's mean slopes, so the WFS sees the tilt loop's plane alone.
+        self._tt_from_woofer = (
+            np.stack(self._woofer_mean_slopes(reconstructor, dm_chain)) if self.tip_tilt_mirror else None
+        )  # (2, n_act) nm/subap per nm of woofer command
         self._setup_woofer_terms(reconstructor, dm_chain, compensate_woofer)
         # Compiled POL (pfc_core._kernels): r + g d[n-D] and the woofer terms in one call.
         self._k_pol = _kernels.entry("loop_pol") if _kernels.enabled() else None
@@ -339,14 +348,21 @@ class FastLoop:
         dy = ifs[:, 1:, :] - ifs[:, :-1, :]
         return 0.5 * (dx[:, :-1, :] + dx[:, 1:, :]), 0.5 * (dy[:, :, :-1] + dy[:, :, 1:])
 
-    def _calibrate_tilt(self, reconstructor, dm_chain) -> None:
-        """Scale the woofer's tilt commands so the WFS measures the commanded mean slopes."""
-        sx, sy = self._woofer_slopes(reconstructor, dm_chain)
+    @classmethod
+    def _woofer_mean_slopes(cls, reconstructor, dm_chain) -> tuple[np.ndarray, np.ndarray]:
+        """Mean x and y slopes (n_act,) over the aperture the WFS sees per unit woofer actuator command.
+
+        This is what the FTR's tip/tilt management takes out of the woofer's surface.
+        """
+        sx, sy = cls._woofer_slopes(reconstructor, dm_chain)
         ap = getattr(reconstructor, "aperture", None)
         if ap is None:
-            mean_x, mean_y = sx.mean(axis=(1, 2)), sy.mean(axis=(1, 2))
-        else:
-            mean_x, mean_y = sx[:, ap].mean(axis=1), sy[:, ap].mean(axis=1)
+            return sx.mean(axis=(1, 2)), sy.mean(axis=(1, 2))
+        return sx[:, ap].mean(axis=1), sy[:, ap].mean(axis=1)
+
+    def _calibrate_tilt(self, reconstructor, dm_chain) -> None:
+        """Scale the woofer's tilt commands so the WFS measures the commanded mean slopes."""
+        mean_x, mean_y = self._woofer_mean_slopes(reconstructor, dm_chain)
         tc = dm_chain.tilt_commands  # (2, n_act)
         resp = np.stack([tc @ mean_x, tc @ mean_y], axis=1)  # resp[i, j]: slope j per unit command i
         if abs(np.linalg.det(resp)) < 1e-6:
@@ -472,8 +488,8 @@ class FastLoop:
             if self.tip_tilt:
                 tt = self._update_tip_tilt(*self.reconstructor.last_tip_tilt)
                 if self.tip_tilt_mirror:
-                    self._tt_mirror_cmd[:] = tt  # a plane: the FTR's modes never see it
                     chain.step(self._position)
+                    self._decouple_tip_tilt(tt, chain.woofer_command)
                 else:
                     chain.step(self._position, tt)
                     act[-2:] = tt
@@ -525,9 +541,8 @@ class FastLoop:
         if self.tip_tilt:
             tt = self._update_tip_tilt(*ftr._tt)
             if self.tip_tilt_mirror:
-                self._tt_mirror_cmd[0] = tt[0]  # a plane: the FTR's modes never see it
-                self._tt_mirror_cmd[1] = tt[1]
                 chain._step_compiled(self._position, None, act)
+                self._decouple_tip_tilt(tt, chain.woofer_command)
             else:
                 chain._step_compiled(self._position, tt, act)
         else:
@@ -548,6 +563,16 @@ class FastLoop:
         self._tt_res[0] = tx
         self._tt_res[1] = ty
         return tt
+
+    def _decouple_tip_tilt(self, tt: np.ndarray, woofer_command: np.ndarray) -> None:
+        """The tip/tilt mirror's command: the tilt loop's plane minus the woofer's mean slopes.
+
+        A plane, so the FTR's modes never see it; the woofer's mean slopes are what
+        tip/tilt management removes from the modes and the tilt loop would otherwise see.
+        """
+        m = self._tt_from_woofer
+        self._tt_mirror_cmd[0] = tt[0] - float(m[0] @ woofer_command)
+        self._tt_mirror_cmd[1] = tt[1] - float(m[1] @ woofer_command)
 
     def _end_frame(self, out: LoopOutput, t0: int, t1: int, t2: int, t3: int, t4: int) -> LoopOutput:
         """Frame bookkeeping shared by both step paths: frame number, counters, stage timings (ns)."""

@@ -307,8 +307,13 @@ def test_tip_tilt_loop_on_a_tip_tilt_mirror_or_on_the_woofer():
         assert np.abs(out.tip_tilt_residual).max() < 1e-6
         assert loop.grid.rms_from_modes(out.residual_modes) < 1e-6 * phase.std()
         if mirror:
-            np.testing.assert_array_equal(out.tip_tilt_command, out.tip_tilt_state)
-            assert np.abs(out.tip_tilt_command).max() > 0.1
+            # the mirror also takes back the woofer's mean slopes, so the tilt loop's state is
+            # the phase's tilt alone and the mirror's command differs from it by the woofer's
+            wx, wy = plant.woofer_slopes(out.woofer_command)
+            woofer_mean = np.array([wx.mean(), wy.mean()])
+            assert np.abs(woofer_mean).max() > 1e-3  # the check below is not vacuous
+            np.testing.assert_allclose(out.tip_tilt_state, tilt, atol=1e-6)
+            np.testing.assert_allclose(out.tip_tilt_command, out.tip_tilt_state - woofer_mean, atol=1e-9)
         else:
             assert not out.tip_tilt_command.any()  # nothing for a tip/tilt mirror
             assert np.abs(out.tip_tilt_state).max() > 0.1
