@@ -277,6 +277,7 @@ class FastLoop:
         self._tt_from_woofer = (
             np.stack(self._woofer_mean_slopes(reconstructor, dm_chain)) if self.tip_tilt_mirror else None
         )  # (2, n_act) nm/subap per nm of woofer command
+        self._tt_woofer_mean = np.zeros(2)
         self._setup_woofer_terms(reconstructor, dm_chain, compensate_woofer)
         # Compiled POL (pfc_core._kernels): r + g d[n-D] and the woofer terms in one call.
         self._k_pol = _kernels.entry("loop_pol") if _kernels.enabled() else None
@@ -570,9 +571,8 @@ class FastLoop:
         A plane, so the FTR's modes never see it; the woofer's mean slopes are what
         tip/tilt management removes from the modes and the tilt loop would otherwise see.
         """
-        m = self._tt_from_woofer
-        self._tt_mirror_cmd[0] = tt[0] - float(m[0] @ woofer_command)
-        self._tt_mirror_cmd[1] = tt[1] - float(m[1] @ woofer_command)
+        np.dot(self._tt_from_woofer, woofer_command, out=self._tt_woofer_mean)
+        np.subtract(tt, self._tt_woofer_mean, out=self._tt_mirror_cmd)
 
     def _end_frame(self, out: LoopOutput, t0: int, t1: int, t2: int, t3: int, t4: int) -> LoopOutput:
         """Frame bookkeeping shared by both step paths: frame number, counters, stage timings (ns)."""
