@@ -229,7 +229,7 @@ def _integrate(c, share, prev, leak, stroke, mode, clip_total):
 
 
 def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, index, matrix, act,
-                c, hist, head, alphas, b, t):
+                c, hist, head, alphas, b, t, tt, tt_mode, tt_gain, tt_leak, tt_out):
     """Everything of a closed-loop PFC frame between the forward and the inverse FFT, one pass per mode.
 
     Per mode: ``r = h[0] x[0] + h[1] x[1]`` (the FTR's combination, see
@@ -239,6 +239,13 @@ def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, in
     ring slot); then the woofer POL terms. With ``want_sums`` the (0, 0) bins
     give the mean slopes ``sums`` and the finiteness check: returns False,
     with nothing written, if either is not finite.
+
+    Tip/tilt (``tt_mode`` 1: to the woofer, 2: to a tip/tilt mirror; 0: not
+    managed): one step of the loop's leaky integrator on the mean slopes
+    ``sums``, as ``FastLoop._update_tip_tilt``. ``tt`` (6,) is the loop's
+    buffer ``[residual x, y, integrator x, y, mirror command x, y]``; the
+    command also goes to ``tt_out`` (2,) (the chain's tilt input) in mode 1,
+    to the mirror entries in mode 2.
     """
     if want_sums:
         s0 = x[0, 0, 0].real
@@ -247,6 +254,21 @@ def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, in
             return False
         sums[0] = s0 / count
         sums[1] = s1 / count
+    if tt_mode:
+        tx = sums[0]
+        ty = sums[1]
+        cx = tt_leak * tt[2] + tt_gain * tx
+        cy = tt_leak * tt[3] + tt_gain * ty
+        tt[0] = tx
+        tt[1] = ty
+        tt[2] = cx
+        tt[3] = cy
+        if tt_mode == 1:
+            tt_out[0] = cx
+            tt_out[1] = cy
+        else:
+            tt[4] = cx
+            tt[5] = cy
     m = c.shape[0]
     nl = t.shape[0]
     slot = (head + m - 1) % m if m > 0 else 0
@@ -286,16 +308,20 @@ def _chain_back(d, surface, w_share, tilt_t, tt, use_tt, t_share,
     """The DM chain after the BLAS products: split (:func:`_chain_split`), both integrators
     (:func:`_integrate`, woofer then tweeter), the woofer command (and, with ``use_tt``, the tilt
     command) copied into ``act_out`` (the loop's actuator ring slot); clip counts into ``clipped`` (2,).
+    Returns the total clipped (0 in a normal frame: the caller books the counts only when not).
     """
     _chain_split(d, surface, w_share, tilt_t, tt, use_tt, t_share)
-    clipped[0] = _integrate(wc, w_share, wprev, wleak, wstroke, wmode, wclips)
-    clipped[1] = _integrate(tc, t_share, tprev, tleak, tstroke, tmode, tclips)
+    kw = _integrate(wc, w_share, wprev, wleak, wstroke, wmode, wclips)
+    kt = _integrate(tc, t_share, tprev, tleak, tstroke, tmode, tclips)
+    clipped[0] = kw
+    clipped[1] = kt
     na = wc.shape[0]
     for a in range(na):
         act_out[a] = wc[a]
     if use_tt:
         act_out[na] = tt[0]
         act_out[na + 1] = tt[1]
+    return kw + kt
 
 
 _PY = {
@@ -339,8 +365,8 @@ def _signatures(nb):
         "chain_split": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1),
         "integrate": t.int64(f1, rf1, f1, t.float64, t.float64, t.int64, i1),
         "loop_front": t.boolean(rc3, rc3, t.float64, f1, t.boolean, c2, c2, rc2, t.boolean, c2, ri1, rc2, rf1,
-                                rc3, c3, t.int64, rc3, rc3, c3),
-        "chain_back": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1,
+                                rc3, c3, t.int64, rc3, rc3, c3, f1, t.int64, t.float64, t.float64, f1),
+        "chain_back": t.int64(rf1, rf1, f1, rf2, rf1, t.boolean, f1,
                              f1, f1, t.float64, t.float64, t.int64, i1,
                              f1, f1, t.float64, t.float64, t.int64, i1, f1, i1),
     }

@@ -57,8 +57,9 @@ from pfc_core.aperture import fried_phase_points, pupil_mask
 
 __all__ = ["DmGeometryError", "WooferModel", "TweeterModel"]
 
-# Up to this many reconstructor entries the dense mat-vec beats the separable route.
-_DENSE_FIT_MAX = 50_000
+# Up to this many reconstructor entries the dense mat-vec beats the separable route (three small
+# BLAS calls; measured with 16 actuators: 3.0 vs 3.3 us at N = 36, 5.0 vs 9.0 us at N = 64).
+_DENSE_FIT_MAX = 16_000
 
 
 class DmGeometryError(ValueError):
@@ -186,6 +187,7 @@ class WooferModel:
         rec.setflags(write=False)
         self.reconstructor = rec
         self._separable = self._separable_reconstructor(fit, kept, s)
+        self._setup_fast_fit()
 
     # ------------------------------------------------------------- fast fit
     def _separable_reconstructor(self, fit: np.ndarray, kept: int, s: np.ndarray):
@@ -227,22 +229,46 @@ class WooferModel:
         g *= scale
         return (vy @ g @ vxt).reshape(-1)
 
+    def _setup_fast_fit(self) -> None:
+        """Buffers of :meth:`fit_fast`'s separable route: three BLAS calls, nothing allocated per frame.
+
+        ``w = vec(Vy [(Uy^T D Ux) * S] Vx^T) = T vec(Uy^T D Ux)`` with the
+        (n_act, A^2) matrix ``T[(i, j), (k, l)] = Vy[i, k] S[k, l] Vx^T[l, j]``
+        (row-major ``vec``): the operator of :meth:`_apply_separable`, grouped
+        so that the small products are one mat-vec.
+        """
+        self._fit_dense = self._separable is None or self.reconstructor.size <= _DENSE_FIT_MAX
+        if self._separable is None:
+            return
+        (uyt, ux, scale, vy, vxt), (y0, y1, x0, x1) = self._separable
+        a = self.actuators_across
+        self._fit_full_box = (y0, y1, x0, x1) == (0, self.n, 0, self.n)
+        self._fit_box = (slice(y0, y1), slice(x0, x1))
+        self._fit_uyt, self._fit_ux = uyt, ux
+        self._fit_t = np.ascontiguousarray(np.kron(vy, vxt.T) * scale.reshape(1, -1))
+        self._fit_tmp = np.zeros((a, x1 - x0))  # Uy^T D
+        self._fit_g = np.zeros((a, a))  # Uy^T D Ux
+        self._fit_g_flat = self._fit_g.reshape(-1)
+
     def fit_fast(self, phase: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``reconstructor @ phase.ravel()`` by the cheapest exact route (no checks; (N, N) float64).
 
         Uses the separable factors on a rectangular fit region (square pupils)
-        when the dense matrix is large (measured crossover near N = 50 with 16
-        actuators), the dense matrix otherwise. Results agree to rounding.
+        when the dense matrix is large (at N = 64 with 16 actuators three small
+        BLAS calls read ~40 kB instead of the 0.5 MB matrix), the dense matrix
+        otherwise. Results agree to rounding. With ``out`` ((n_act,) float64,
+        C-contiguous) nothing is allocated.
         """
-        if self._separable is None or self.reconstructor.size <= _DENSE_FIT_MAX:
+        if self._fit_dense:
             if out is None:
                 return self.reconstructor @ phase.reshape(-1)
             return np.matmul(self.reconstructor, phase.reshape(-1), out=out)
-        w = self._apply_separable(*self._separable, phase)
+        box = phase if self._fit_full_box else phase[self._fit_box]
+        np.matmul(self._fit_uyt, box, out=self._fit_tmp)  # (A, nx)
+        np.matmul(self._fit_tmp, self._fit_ux, out=self._fit_g)  # (A, A)
         if out is None:
-            return w
-        out[...] = w
-        return out
+            return self._fit_t @ self._fit_g_flat
+        return np.matmul(self._fit_t, self._fit_g_flat, out=out)
 
     # ------------------------------------------------------------------ geometry
     def _axis_factor(self, u: np.ndarray) -> np.ndarray:

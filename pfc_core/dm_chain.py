@@ -95,9 +95,16 @@ class _Integrator:
         self.exact = not self.plain
 
     @property
-    def mode(self) -> int:
-        """The compiled kernel's mode: 0 exact copy, 1 plain differencing, 2 leak-matched."""
-        return 0 if self.exact else (1 if self.plain else 2)
+    def exact(self) -> bool:
+        """c == previous share (no clip since reset)."""
+        return self._exact
+
+    @exact.setter
+    def exact(self, value: bool) -> None:
+        self._exact = bool(value)
+        #: The compiled kernel's mode: 0 exact copy, 1 plain differencing, 2 leak-matched
+        #: (an attribute, not a property: it is read every frame).
+        self.mode = 0 if self._exact else (1 if self.plain else 2)
 
     def clipped(self, k: int) -> None:
         """Book ``k`` actuators clipped by a compiled step this frame."""
@@ -387,6 +394,14 @@ class DmChain:
             use_tt = True
             tt[0] = tip_tilt[0]
             tt[1] = tip_tilt[1]
+        return self._step_fused(d, d.reshape(-1), use_tt, self._act_scratch if act_out is None else act_out)
+
+    def _step_fused(self, d: np.ndarray, d_flat: np.ndarray, use_tt: bool, act_out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_step_compiled` with the tilt command already in ``_k_tt`` (read only if ``use_tt``).
+
+        For the fast loop's fused frame: ``d`` its position buffer and
+        ``d_flat`` a flat view of it, ``act_out`` its actuator ring slot.
+        """
         w = self.woofer_share
         self.woofer.fit_fast(d, out=w)  # BLAS (or the Kronecker factors): reductions stay in BLAS
         if use_tt:
@@ -394,13 +409,16 @@ class DmChain:
         else:  # no tilt command (tip/tilt mirror): skip the tilt rows, 1/9 of the bytes read
             np.dot(w, self._k_tw_w, out=self._surface_flat)
         wi, ti = self._woofer, self._tweeter
-        k = self._clipped
-        self._k_back(d.reshape(-1), self._surface_flat, w, self._tilt_t, tt, use_tt, self._t_share_flat,
-                     wi._c_flat, wi._prev_flat, wi.leak, wi.stroke, wi.mode, wi._clips_flat,
-                     ti._c_flat, ti._prev_flat, ti.leak, ti.stroke, ti.mode, ti._clips_flat,
-                     self._act_scratch if act_out is None else act_out, k)
-        wi.clipped(int(k[0]))
-        ti.clipped(int(k[1]))
+        if self._k_back(d_flat, self._surface_flat, w, self._tilt_t, self._k_tt, use_tt, self._t_share_flat,
+                        wi._c_flat, wi._prev_flat, wi.leak, wi.stroke, wi.mode, wi._clips_flat,
+                        ti._c_flat, ti._prev_flat, ti.leak, ti.stroke, ti.mode, ti._clips_flat,
+                        act_out, self._clipped):
+            k = self._clipped
+            wi.clipped(int(k[0]))
+            ti.clipped(int(k[1]))
+        else:
+            wi.last_clipped = 0
+            ti.last_clipped = 0
         return wi.command, ti.command
 
     def reset(self) -> None:

@@ -244,10 +244,13 @@ class FastLoop:
             raise LoopError(f"tip_tilt_leak must be in (0, 1], got {tip_tilt_leak!r}")
         self.tip_tilt_gain = float(tip_tilt_gain)
         self.tip_tilt_leak = float(tip_tilt_leak)
-        self._tt_res = np.zeros(2)
-        self._tt_cmd = np.zeros(2)  # the tip/tilt integrator
+        # [residual, integrator, mirror command], (x, y) each: one buffer for the fused frame's kernel
+        self._tt_buf = np.zeros(6)
+        self._tt_res = self._tt_buf[0:2]
+        self._tt_cmd = self._tt_buf[2:4]  # the tip/tilt integrator
         self.tip_tilt_mirror = bool(tip_tilt_mirror) and self.tip_tilt
-        self._tt_mirror_cmd = np.zeros(2)  # what a tip/tilt mirror gets (zeros in woofer mode)
+        self._tt_mirror_cmd = self._tt_buf[4:6]  # what a tip/tilt mirror gets (zeros in woofer mode)
+        self._tt_mode = 0 if not self.tip_tilt else (2 if self.tip_tilt_mirror else 1)
 
         self._ring = np.zeros((self.delay_frames, *half), dtype=complex)  # d[n-D] .. d[n-1]
         self._head = 0  # slot of d[n-D], overwritten by d[n]
@@ -290,6 +293,7 @@ class FastLoop:
             self._k_front = _kernels.entry("loop_front")
             self._count_f = float(reconstructor._count)
             self._ftr_sums = reconstructor._tt if reconstructor.tip_tilt else reconstructor._load_sums
+            self._position_flat = self._position.reshape(-1)
         self._fused = False
         self._update_fused()
 
@@ -495,11 +499,14 @@ class FastLoop:
         return self._end_frame(out, t0, t1, t2, t3, t4)
 
     def _step_fused(self, sx: np.ndarray, sy: np.ndarray) -> LoopOutput:
-        """:meth:`step` of a closed PFC loop on validated slopes, in 2 kernels, 2 FFTs and 2 BLAS calls.
+        """:meth:`step` of a closed PFC loop on validated slopes, in 2 kernels, 2 FFTs and 2-4 BLAS calls.
 
         Same arithmetic per element as the general path (tests/test_kernels.py
-        compares them). Timing stages: ``ftr`` is the load and forward FFT,
-        ``controller`` the filter combination, POL and PFC update (one pass).
+        compares them); the tip/tilt integrator runs inside ``loop_front``.
+        Timing stages: ``ftr`` is the load and forward FFT, ``controller`` the
+        filter combination, POL and PFC update (one pass). Each Python-level
+        operation here costs 0.05-0.3 us, a tenth of a percent of the frame
+        budget apiece: the buffers are bound once, nothing is looked up twice.
         """
         clock = time.perf_counter_ns
         t0 = clock()
@@ -510,35 +517,42 @@ class FastLoop:
         oldest = self._ring[head]  # d[n-D], overwritten by d[n]
         act = self._act_ring[head]  # woofer and tilt commands of frame n-D, then of frame n
         ctrl = self.controller
+        chain = self.dm_chain
+        tt_mode = self._tt_mode
         if not self._k_front(x, ftr._h, self._count_f, self._ftr_sums, pending, self._residual, oldest,
                              self._k_gain, self._gain is not None, self._pol, self._k_pol_index,
                              self._k_pol_matrix, act, ctrl._c_stack, ctrl._hist_stack, ctrl._head,
-                             ctrl._alphas, ctrl._b, ctrl._t):
+                             ctrl._alphas, ctrl._b, ctrl._t,
+                             self._tt_buf, tt_mode, self.tip_tilt_gain, self.tip_tilt_leak, chain._k_tt):
             ftr._check_finite(ftr._s)  # raises, naming the bad map; nothing was changed
             raise LoopError("slopes are not finite")  # pragma: no cover - _check_finite raised
-        if ctrl._m:
-            ctrl._head = (ctrl._head - 1) % ctrl._m
+        m = ctrl._m
+        if m:
+            ctrl._head = (ctrl._head - 1) % m
         t2 = clock()
-        self._inverse(oldest, self._position)
+        position = self._position
+        self._inverse(oldest, position)
         t3 = clock()
-        chain = self.dm_chain
-        if self.tip_tilt:
-            tt = self._update_tip_tilt(*ftr._tt)
-            if self.tip_tilt_mirror:
-                self._tt_mirror_cmd[0] = tt[0]  # a plane: the FTR's modes never see it
-                self._tt_mirror_cmd[1] = tt[1]
-                chain._step_compiled(self._position, None, act)
-            else:
-                chain._step_compiled(self._position, tt, act)
-        else:
-            chain._step_compiled(self._position, None, act)
+        # the tilt command is in the chain's input (tt_mode 1) or in the mirror command (2)
+        chain._step_fused(position, self._position_flat, tt_mode == 1, act)
         t4 = clock()
         out = self._out
         out.residual_modes = self._residual
         out.command_modes = oldest
-        self._counters["closed_frames"] += 1
         self._head = (head + 1) % self.delay_frames
-        return self._end_frame(out, t0, t1, t2, t3, t4)
+        out.frame = self.frame
+        out.loop_closed = True
+        self.frame += 1
+        c = self._counters
+        c["frames"] += 1
+        c["closed_frames"] += 1
+        t = self._t
+        t[0] = t1 - t0
+        t[1] = t2 - t1
+        t[2] = t3 - t2
+        t[3] = t4 - t3
+        t[4] = t4 - t0
+        return out
 
     def _update_tip_tilt(self, tx: float, ty: float) -> np.ndarray:
         """One step of the tip/tilt leaky integrator on the removed mean slopes (nm/subap); returns the command."""
