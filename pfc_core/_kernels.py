@@ -82,6 +82,14 @@ def _ftr_load(sx, sy, s):
             s[1, i, j] = sy[i, j]
 
 
+def _ftr_load_z(sx, sy, z):
+    """``z = sx + i sy`` (N, N): both slope maps in one complex buffer for one complex FFT."""
+    n0, n1 = sx.shape
+    for i in range(n0):
+        for j in range(n1):
+            z[i, j] = complex(sx[i, j], sy[i, j])
+
+
 def _ftr_combine(x, h, out, sums, count):
     """``out = h[0] x[0] + h[1] x[1]`` after the forward FFT ``x`` (2, N, H) of the slopes.
 
@@ -228,16 +236,24 @@ def _integrate(c, share, prev, leak, stroke, mode, clip_total):
     return k
 
 
-def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, index, matrix, act,
-                c, hist, head, alphas, b, t, tt, tt_mode, tt_gain, tt_leak, tt_out):
+def _loop_front(z, ab, count, sums, want_sums, r, oldest, gain, use_gain, pol, index, matrix, act,
+                c, hist, head, alphas, a0r, a0_real, b, t, tt, tt_mode, tt_gain, tt_leak, tt_out):
     """Everything of a closed-loop PFC frame between the forward and the inverse FFT, one pass per mode.
 
-    Per mode: ``r = h[0] x[0] + h[1] x[1]`` (the FTR's combination, see
-    :func:`_ftr_combine`), ``pol = r + g d[n-D]`` with ``d[n-D]`` read from
-    ``oldest`` (see :func:`_loop_pol`), then the PFC recursion (see
-    :func:`_pfc_step`) whose output ``d[n]`` overwrites ``oldest`` (the loop's
-    ring slot); then the woofer POL terms. With ``want_sums`` the (0, 0) bins
-    give the mean slopes ``sums`` and the finiteness check: returns False,
+    ``z`` (N, N) is the complex FFT of ``sx + i sy`` (both slope maps in one
+    transform, cheaper than two real ones); the FTR's filters come as
+    ``ab = [(h_x - i h_y) / 2, (h_x + i h_y) / 2]``, so that
+    ``h_x X + h_y Y = ab[0] z[k] + ab[1] conj(z[-k])`` with ``X``, ``Y`` the
+    real FFTs of the maps (the same filter combination as
+    :func:`_ftr_combine`, to rounding). Per mode then: ``pol = r + g d[n-D]``
+    (``g`` real) with ``d[n-D]`` read from ``oldest`` (see :func:`_loop_pol`),
+    then the PFC recursion (see :func:`_pfc_step`) whose output ``d[n]``
+    overwrites ``oldest`` (the loop's ring slot); then the woofer POL terms.
+    A real factor times a complex number is written as two real products
+    (``g``; the static layer's ``alpha`` as ``a0r`` when ``a0_real``): the
+    complex product with a zero imaginary part gives the same values (up to
+    the sign of zeros) with twice the work. With ``want_sums`` the (0, 0) bin
+    gives the mean slopes ``sums`` and the finiteness check: returns False,
     with nothing written, if either is not finite.
 
     Tip/tilt (``tt_mode`` 1: to the woofer, 2: to a tip/tilt mirror; 0: not
@@ -248,8 +264,8 @@ def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, in
     to the mirror entries in mode 2.
     """
     if want_sums:
-        s0 = x[0, 0, 0].real
-        s1 = x[1, 0, 0].real
+        s0 = z[0, 0].real
+        s1 = z[0, 0].imag
         if not (np.isfinite(s0) and np.isfinite(s1)):
             return False
         sums[0] = s0 / count
@@ -274,13 +290,17 @@ def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, in
     slot = (head + m - 1) % m if m > 0 else 0
     n0, n1 = r.shape
     for i in range(n0):
+        ic = n0 - i if i > 0 else 0  # row of -k
         for j in range(n1):
-            rij = x[0, i, j] * h[0, i, j] + x[1, i, j] * h[1, i, j]
+            jc = n0 - j if j > 0 else 0  # column of -k (the grid is square)
+            rij = ab[0, i, j] * z[i, j] + ab[1, i, j] * z[ic, jc].conjugate()
             r[i, j] = rij
+            o = oldest[i, j]
             if use_gain:
-                pol[i, j] = rij + oldest[i, j] * gain[i, j]
+                g = gain[i, j]
+                pol[i, j] = rij + complex(o.real * g, o.imag * g)
             else:
-                pol[i, j] = rij + oldest[i, j]
+                pol[i, j] = rij + o
             # the PFC recursion, exactly as in _pfc_step (a helper called per mode ran 15x slower)
             if m > 0:
                 acc = c[0, i, j] * hist[head, i, j]
@@ -290,7 +310,12 @@ def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, in
                 hist[slot, i, j] = e
             else:
                 e = rij
-            tj = t[0, i, j] * alphas[0, i, j] + b[0, i, j] * e
+            t0 = t[0, i, j]
+            if a0_real:
+                a = a0r[i, j]
+                tj = complex(t0.real * a, t0.imag * a) + b[0, i, j] * e
+            else:
+                tj = t0 * alphas[0, i, j] + b[0, i, j] * e
             t[0, i, j] = tj
             acc_d = tj
             for layer in range(1, nl):
@@ -326,6 +351,7 @@ def _chain_back(d, surface, w_share, tilt_t, tt, use_tt, t_share,
 
 _PY = {
     "ftr_load": _ftr_load,
+    "ftr_load_z": _ftr_load_z,
     "ftr_combine": _ftr_combine,
     "pfc_step": _pfc_step,
     "integrator_step": _integrator_step,
@@ -364,8 +390,10 @@ def _signatures(nb):
         "loop_pol": t.void(rc2, rc2, rc2, t.boolean, c2, ri1, rc2, rf1),
         "chain_split": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1),
         "integrate": t.int64(f1, rf1, f1, t.float64, t.float64, t.int64, i1),
-        "loop_front": t.boolean(rc3, rc3, t.float64, f1, t.boolean, c2, c2, rc2, t.boolean, c2, ri1, rc2, rf1,
-                                rc3, c3, t.int64, rc3, rc3, c3, f1, t.int64, t.float64, t.float64, f1),
+        "ftr_load_z": t.void(rf2, rf2, c2),
+        "loop_front": t.boolean(rc2, rc3, t.float64, f1, t.boolean, c2, c2, rf2, t.boolean, c2, ri1, rc2, rf1,
+                                rc3, c3, t.int64, rc3, rf2, t.boolean, rc3, c3,
+                                f1, t.int64, t.float64, t.float64, f1),
         "chain_back": t.int64(rf1, rf1, f1, rf2, rf1, t.boolean, f1,
                              f1, f1, t.float64, t.float64, t.int64, i1,
                              f1, f1, t.float64, t.float64, t.int64, i1, f1, i1),

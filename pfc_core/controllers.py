@@ -260,6 +260,10 @@ class PredictiveController(Controller):
             self._hist_stack = np.zeros((max(m, 1), *self._half), dtype=complex)
             # The ring buffer lives in the stack; the list holds views of it so both paths share state.
             self._e_hist = list(self._hist_stack)
+            # The static layer's alpha is real (a leak): the fused loop kernel then scales instead of
+            # multiplying complex numbers (same values; pfc_core._kernels._loop_front).
+            self._a0_real = bool(np.all(alphas[0].imag == 0))
+            self._a0r = np.ascontiguousarray(alphas[0].real)
 
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:

@@ -294,6 +294,7 @@ class FastLoop:
             self._count_f = float(reconstructor._count)
             self._ftr_sums = reconstructor._tt if reconstructor.tip_tilt else reconstructor._load_sums
             self._position_flat = self._position.reshape(-1)
+            self._k_gain_r = self._gain if self._gain is not None else np.ones(half)  # real: see loop_front
         self._fused = False
         self._update_fused()
 
@@ -511,7 +512,7 @@ class FastLoop:
         clock = time.perf_counter_ns
         t0 = clock()
         ftr = self.reconstructor
-        x, pending = ftr._forward_fast(sx, sy)  # raises on non-finite slopes unless pending
+        z, pending = ftr._forward_fused(sx, sy)  # raises on non-finite slopes unless pending
         t1 = clock()
         head = self._head
         oldest = self._ring[head]  # d[n-D], overwritten by d[n]
@@ -519,12 +520,12 @@ class FastLoop:
         ctrl = self.controller
         chain = self.dm_chain
         tt_mode = self._tt_mode
-        if not self._k_front(x, ftr._h, self._count_f, self._ftr_sums, pending, self._residual, oldest,
-                             self._k_gain, self._gain is not None, self._pol, self._k_pol_index,
+        if not self._k_front(z, ftr._ab, self._count_f, self._ftr_sums, pending, self._residual, oldest,
+                             self._k_gain_r, self._gain is not None, self._pol, self._k_pol_index,
                              self._k_pol_matrix, act, ctrl._c_stack, ctrl._hist_stack, ctrl._head,
-                             ctrl._alphas, ctrl._b, ctrl._t,
+                             ctrl._alphas, ctrl._a0r, ctrl._a0_real, ctrl._b, ctrl._t,
                              self._tt_buf, tt_mode, self.tip_tilt_gain, self.tip_tilt_leak, chain._k_tt):
-            ftr._check_finite(ftr._s)  # raises, naming the bad map; nothing was changed
+            ftr._check_fused(sx, sy)  # raises, naming the bad map; nothing was changed
             raise LoopError("slopes are not finite")  # pragma: no cover - _check_finite raised
         m = ctrl._m
         if m:

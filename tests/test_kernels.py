@@ -303,3 +303,36 @@ def test_fused_frame_rejects_bad_slopes_without_changing_state(monkeypatch):
         _close(getattr(ob, name), getattr(oa, name), scale=1e3)
     with pytest.raises(FTRInputError):
         b.step(np.zeros((N, N + 1)), np.zeros((N, N + 1)))
+
+
+@pytest.mark.parametrize("variant", ["aperture", "complex_static_alpha", "no_gain"])
+def test_fused_frame_variants_same_on_both_paths(monkeypatch, variant):
+    """The fused frame's other branches: a managed aperture (slopes loaded and managed by the FTR,
+    then packed for the one complex FFT), a static layer whose alpha is not real (complex product
+    instead of the real scaling) and no measurement gain (POL without the product)."""
+    from pfc_core.aperture import pupil_mask
+
+    woofer = WooferModel(N)
+    cs = _pfc_set(2)
+    ap = pupil_mask(N, N - 4.0, "circular", 0.0) if variant == "aperture" else None
+
+    def make():
+        ftr = FourierReconstructor(N, "mod-hud", aperture=ap, tip_tilt=True)
+        gain = None if variant == "no_gain" else np.where(ftr.controlled, 0.9, 1.0)
+        return FastLoop(ftr, PredictiveController(cs), DmChain(woofer, 0.99, 0.995, 1e4, 1e4), 2,
+                        measurement_gain=gain, tip_tilt_mirror=False)
+
+    a, b = _twins(monkeypatch, make)
+    assert b._fused and not a._fused
+    assert b.controller._a0_real  # the static layer: a real leak
+    if variant == "complex_static_alpha":
+        b.controller._a0_real = False
+    assert (b.reconstructor._k_load_z is None) == (variant == "aperture")
+    rng = np.random.default_rng(5)
+    for i in range(30):
+        sx, sy = rng.normal(size=(2, N, N)) * 3.0 + np.array([0.3, -0.2])[:, None, None] * np.sin(0.2 * i)
+        oa, ob = a.step(sx, sy), b.step(sx, sy)
+        for name in ("woofer_command", "tweeter_command", "residual_modes", "pol_modes", "command_modes",
+                     "position", "tip_tilt_residual", "tip_tilt_state", "tip_tilt_command"):
+            _close(getattr(ob, name), getattr(oa, name), scale=1e3)
+    assert np.abs(ob.tip_tilt_state).max() > 0.01  # the tilt path carried a signal
