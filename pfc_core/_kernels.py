@@ -220,6 +220,12 @@ def _integrate(c, share, prev, leak, stroke, mode, clip_total):
             break
     if not over:
         return 0
+    return _clip_tail(c, share, prev, stroke, mode, clip_total)
+
+
+def _clip_tail(c, share, prev, stroke, mode, clip_total):
+    """The clipping part of :func:`_integrate`, once some ``|c| > stroke``: returns the number clipped."""
+    npx = c.shape[0]
     if mode == 0:
         for p in range(npx):
             prev[p] = share[p]
@@ -335,9 +341,24 @@ def _chain_back(d, surface, w_share, tilt_t, tt, use_tt, t_share,
     command) copied into ``act_out`` (the loop's actuator ring slot); clip counts into ``clipped`` (2,).
     Returns the total clipped (0 in a normal frame: the caller books the counts only when not).
     """
-    _chain_split(d, surface, w_share, tilt_t, tt, use_tt, t_share)
-    kw = _integrate(wc, w_share, wprev, wleak, wstroke, wmode, wclips)
-    kt = _integrate(tc, t_share, tprev, tleak, tstroke, tmode, tclips)
+    if tmode == 0:
+        # exact tweeter (nothing clipped since reset, the usual case): split, copy and stroke check
+        # in one pass instead of three (same values as _chain_split + _integrate)
+        over = False
+        for p in range(d.shape[0]):
+            v = d[p] - surface[p]
+            t_share[p] = v
+            tc[p] = v
+            over = over | (v > tstroke) | (v < -tstroke)
+        if use_tt:
+            for a in range(w_share.shape[0]):
+                w_share[a] += tilt_t[a, 0] * tt[0] + tilt_t[a, 1] * tt[1]
+        kw = _integrate(wc, w_share, wprev, wleak, wstroke, wmode, wclips)
+        kt = _clip_tail(tc, t_share, tprev, tstroke, 0, tclips) if over else 0
+    else:
+        _chain_split(d, surface, w_share, tilt_t, tt, use_tt, t_share)
+        kw = _integrate(wc, w_share, wprev, wleak, wstroke, wmode, wclips)
+        kt = _integrate(tc, t_share, tprev, tleak, tstroke, tmode, tclips)
     clipped[0] = kw
     clipped[1] = kt
     na = wc.shape[0]
@@ -364,7 +385,7 @@ _PY = {
 
 # Helpers the kernels call: compiled first and bound to these module names (see `get`).
 _HELPERS = {"_pol_woofer_terms": _pol_woofer_terms,
-            "_chain_split": _chain_split, "_integrate": _integrate}
+            "_chain_split": _chain_split, "_integrate": _integrate, "_clip_tail": _clip_tail}
 
 #: Names accepted by :func:`get`.
 KERNEL_NAMES = tuple(_PY)
