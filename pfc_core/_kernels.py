@@ -242,11 +242,13 @@ def _clip_tail(c, share, prev, stroke, mode, clip_total):
     return k
 
 
-def _loop_front(z, ab, count, sums, want_sums, r, oldest, gain, use_gain, pol, index, matrix, act,
-                c, hist, head, alphas, a0r, a0_real, b, t, tt, tt_mode, tt_gain, tt_leak, tt_out):
+def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
+                ab, count, sums, r, gain, use_gain, pol, index, matrix,
+                c, hist, alphas, a0r, a0_real, b, t, tt, tt_mode, tt_out):
     """Everything of a closed-loop PFC frame between the forward and the inverse FFT, one pass per mode.
 
-    ``z`` (N, N) is the complex FFT of ``sx + i sy`` (both slope maps in one
+    The arguments that change from frame to frame come first, so that the
+    caller passes the others as one prepared tuple. ``z`` (N, N) is the complex FFT of ``sx + i sy`` (both slope maps in one
     transform, cheaper than two real ones); the FTR's filters come as
     ``ab = [(h_x - i h_y) / 2, (h_x + i h_y) / 2]``, so that
     ``h_x X + h_y Y = ab[0] z[k] + ab[1] conj(z[-k])`` with ``X``, ``Y`` the
@@ -333,13 +335,13 @@ def _loop_front(z, ab, count, sums, want_sums, r, oldest, gain, use_gain, pol, i
     return True
 
 
-def _chain_back(d, surface, w_share, tilt_t, tt, use_tt, t_share,
-                wc, wprev, wleak, wstroke, wmode, wclips,
-                tc, tprev, tleak, tstroke, tmode, tclips, act_out, clipped):
+def _chain_back(d, act_out, use_tt, wmode, tmode, surface, w_share, tilt_t, tt, t_share,
+                wc, wprev, wleak, wstroke, wclips, tc, tprev, tleak, tstroke, tclips, clipped):
     """The DM chain after the BLAS products: split (:func:`_chain_split`), both integrators
     (:func:`_integrate`, woofer then tweeter), the woofer command (and, with ``use_tt``, the tilt
     command) copied into ``act_out`` (the loop's actuator ring slot); clip counts into ``clipped`` (2,).
     Returns the total clipped (0 in a normal frame: the caller books the counts only when not).
+    The per-frame arguments come first (the rest is one prepared tuple at the call site).
     """
     if tmode == 0:
         # exact tweeter (nothing clipped since reset, the usual case): split, copy and stroke check
@@ -412,12 +414,11 @@ def _signatures(nb):
         "chain_split": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1),
         "integrate": t.int64(f1, rf1, f1, t.float64, t.float64, t.int64, i1),
         "ftr_load_z": t.void(rf2, rf2, c2),
-        "loop_front": t.boolean(rc2, rc3, t.float64, f1, t.boolean, c2, c2, rf2, t.boolean, c2, ri1, rc2, rf1,
-                                rc3, c3, t.int64, rc3, rf2, t.boolean, rc3, c3,
-                                f1, t.int64, t.float64, t.float64, f1),
-        "chain_back": t.int64(rf1, rf1, f1, rf2, rf1, t.boolean, f1,
-                             f1, f1, t.float64, t.float64, t.int64, i1,
-                             f1, f1, t.float64, t.float64, t.int64, i1, f1, i1),
+        "loop_front": t.boolean(rc2, t.boolean, c2, rf1, t.int64, t.float64, t.float64,
+                                rc3, t.float64, f1, c2, rf2, t.boolean, c2, ri1, rc2,
+                                rc3, c3, rc3, rf2, t.boolean, rc3, c3, f1, t.int64, f1),
+        "chain_back": t.int64(rf1, f1, t.boolean, t.int64, t.int64, rf1, f1, rf2, rf1, f1,
+                              f1, f1, t.float64, t.float64, i1, f1, f1, t.float64, t.float64, i1, i1),
     }
 
 

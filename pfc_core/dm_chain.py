@@ -241,6 +241,7 @@ class DmChain:
             self._surface_flat = self._woofer_surface.reshape(-1)
             self._act_scratch = np.zeros(na + 2)  # act_out of a step outside a loop
             self._clipped = np.zeros(2, dtype=np.int64)
+            self._set_k_back_args()
 
     # ---------------------------------------------------------------- properties
     @property
@@ -291,6 +292,16 @@ class DmChain:
             raise DmChainError(f"tilt commands must be finite with shape (2, {self.woofer.n_actuators}), got {c.shape}")
         self.tilt_commands = c.copy()
         self._tilt_t = np.ascontiguousarray(self.tilt_commands.T)
+        self._set_k_back_args()
+
+    def _set_k_back_args(self) -> None:
+        """The chain_back arguments that stay the same from frame to frame (one tuple, no lookups per frame)."""
+        if self._k_split is None:
+            return
+        wi, ti = self._woofer, self._tweeter
+        self._k_back_args = (self._surface_flat, self.woofer_share, self._tilt_t, self._k_tt, self._t_share_flat,
+                             wi._c_flat, wi._prev_flat, wi.leak, wi.stroke, wi._clips_flat,
+                             ti._c_flat, ti._prev_flat, ti.leak, ti.stroke, ti._clips_flat, self._clipped)
 
     def set_wfs_compensation(self, patterns: np.ndarray | None) -> None:
         """Tweeter patterns that make the woofer look, to the WFS, like its periodic grid model.
@@ -409,10 +420,7 @@ class DmChain:
         else:  # no tilt command (tip/tilt mirror): skip the tilt rows, 1/9 of the bytes read
             np.dot(w, self._k_tw_w, out=self._surface_flat)
         wi, ti = self._woofer, self._tweeter
-        if self._k_back(d_flat, self._surface_flat, w, self._tilt_t, self._k_tt, use_tt, self._t_share_flat,
-                        wi._c_flat, wi._prev_flat, wi.leak, wi.stroke, wi.mode, wi._clips_flat,
-                        ti._c_flat, ti._prev_flat, ti.leak, ti.stroke, ti.mode, ti._clips_flat,
-                        act_out, self._clipped):
+        if self._k_back(d_flat, act_out, use_tt, wi.mode, ti.mode, *self._k_back_args):
             k = self._clipped
             wi.clipped(int(k[0]))
             ti.clipped(int(k[1]))

@@ -55,6 +55,8 @@ __all__ = ["LoopError", "LoopOutput", "FastLoop", "TIMING_STAGES"]
 #: Names of the entries of :attr:`LoopOutput.timings_ns`.
 TIMING_STAGES = ("ftr", "controller", "position", "dm_chain", "total")
 
+_F64 = np.dtype(np.float64)
+
 # Below this measurement gain a mode is not compensated for the woofer (1/g amplification).
 _MIN_COMPENSATED_GAIN = 0.2
 
@@ -294,6 +296,9 @@ class FastLoop:
             self._count_f = float(reconstructor._count)
             self._ftr_sums = reconstructor._tt if reconstructor.tip_tilt else reconstructor._load_sums
             self._position_flat = self._position.reshape(-1)
+            self._ring_slots = list(self._ring)  # views, indexed per frame without making new ones
+            self._act_slots = list(self._act_ring)
+            self._tt_to_woofer = self._tt_mode == 1
             self._k_gain_r = self._gain if self._gain is not None else np.ones(half)  # real: see loop_front
         self._fused = False
         self._update_fused()
@@ -319,8 +324,18 @@ class FastLoop:
 
     # ------------------------------------------------------------------ helpers
     def _update_fused(self) -> None:
+        """Whether the fused frame applies, and its kernel's arguments that stay the same from frame to frame.
+
+        Call it after anything those arguments hold changes (the controller: :meth:`set_controller` does).
+        """
         c = self.controller
         self._fused = self._k_front is not None and isinstance(c, PredictiveController) and c._kernel is not None
+        if self._fused:
+            ftr = self.reconstructor
+            self._k_front_args = (ftr._ab, self._count_f, self._ftr_sums, self._residual, self._k_gain_r,
+                                  self._gain is not None, self._pol, self._k_pol_index, self._k_pol_matrix,
+                                  c._c_stack, c._hist_stack, c._alphas, c._a0r, c._a0_real, c._b, c._t,
+                                  self._tt_buf, self._tt_mode, self.dm_chain._k_tt)
 
     def _check_controller(self, controller) -> None:
         for name in ("step", "reset", "start_from"):
@@ -433,8 +448,8 @@ class FastLoop:
             and self.loop_closed
             and type(sx) is np.ndarray
             and type(sy) is np.ndarray
-            and sx.dtype == np.float64
-            and sy.dtype == np.float64
+            and sx.dtype is _F64  # identity: 0.2 us cheaper than ==; another float64 descriptor only
+            and sy.dtype is _F64  # sends the frame to the general path
             and sx.flags.c_contiguous
             and sy.flags.c_contiguous
             and sx.shape == self._position.shape
@@ -515,16 +530,11 @@ class FastLoop:
         z, pending = ftr._forward_fused(sx, sy)  # raises on non-finite slopes unless pending
         t1 = clock()
         head = self._head
-        oldest = self._ring[head]  # d[n-D], overwritten by d[n]
-        act = self._act_ring[head]  # woofer and tilt commands of frame n-D, then of frame n
+        oldest = self._ring_slots[head]  # d[n-D], overwritten by d[n]
+        act = self._act_slots[head]  # woofer and tilt commands of frame n-D, then of frame n
         ctrl = self.controller
-        chain = self.dm_chain
-        tt_mode = self._tt_mode
-        if not self._k_front(z, ftr._ab, self._count_f, self._ftr_sums, pending, self._residual, oldest,
-                             self._k_gain_r, self._gain is not None, self._pol, self._k_pol_index,
-                             self._k_pol_matrix, act, ctrl._c_stack, ctrl._hist_stack, ctrl._head,
-                             ctrl._alphas, ctrl._a0r, ctrl._a0_real, ctrl._b, ctrl._t,
-                             self._tt_buf, tt_mode, self.tip_tilt_gain, self.tip_tilt_leak, chain._k_tt):
+        if not self._k_front(z, pending, oldest, act, ctrl._head, self.tip_tilt_gain, self.tip_tilt_leak,
+                             *self._k_front_args):
             ftr._check_fused(sx, sy)  # raises, naming the bad map; nothing was changed
             raise LoopError("slopes are not finite")  # pragma: no cover - _check_finite raised
         m = ctrl._m
@@ -535,7 +545,7 @@ class FastLoop:
         self._inverse(oldest, position)
         t3 = clock()
         # the tilt command is in the chain's input (tt_mode 1) or in the mirror command (2)
-        chain._step_fused(position, self._position_flat, tt_mode == 1, act)
+        self.dm_chain._step_fused(position, self._position_flat, self._tt_to_woofer, act)
         t4 = clock()
         out = self._out
         out.residual_modes = self._residual

@@ -327,6 +327,7 @@ def test_fused_frame_variants_same_on_both_paths(monkeypatch, variant):
     assert b.controller._a0_real  # the static layer: a real leak
     if variant == "complex_static_alpha":
         b.controller._a0_real = False
+        b._update_fused()  # the fused kernel's prepared arguments hold the flag
     assert (b.reconstructor._k_load_z is None) == (variant == "aperture")
     rng = np.random.default_rng(5)
     for i in range(30):
