@@ -33,7 +33,7 @@ import threading
 
 import numpy as np
 
-__all__ = ["enabled", "numba_available", "get", "entry", "warm_up", "KERNEL_NAMES"]
+__all__ = ["enabled", "numba_available", "get", "entry", "warm_up", "KERNEL_NAMES", "LAYERED", "MAX_LAYERS"]
 
 _TRUE = {"1", "true", "yes", "on"}
 _lock = threading.Lock()
@@ -244,7 +244,7 @@ def _clip_tail(c, share, prev, stroke, mode, clip_total):
 
 def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
                 ab, count, sums, r, gain, use_gain, pol, index, matrix,
-                c, hist, alphas, a0r, a0_real, b, t, tt, tt_mode, tt_out):
+                c, hist, alphas, a0r, a0_real, b, t, tt, tt_mode, tt_out, layers):
     """Everything of a closed-loop PFC frame between the forward and the inverse FFT, one pass per mode.
 
     The arguments that change from frame to frame come first, so that the
@@ -270,6 +270,11 @@ def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
     buffer ``[residual x, y, integrator x, y, mirror command x, y]``; the
     command also goes to ``tt_out`` (2,) (the chain's tilt input) in mode 1,
     to the mirror entries in mode 2.
+
+    ``layers`` is a tuple of ``L`` (the number of PFC layers) zeros: its
+    length is a compile-time constant, so each ``L`` gets its own machine
+    code with the per-layer loop unrolled (measured 10.4 -> 8.8 us at N = 36,
+    25.4 -> 22.7 us at N = 64 with L = 4); :func:`get` ``(..., layers=L)``.
     """
     if want_sums:
         s0 = z[0, 0].real
@@ -294,7 +299,7 @@ def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
             tt[4] = cx
             tt[5] = cy
     m = c.shape[0]
-    nl = t.shape[0]
+    nl = len(layers)  # == t.shape[0]; a constant of this specialisation
     slot = (head + m - 1) % m if m > 0 else 0
     n0, n1 = r.shape
     for i in range(n0):
@@ -414,9 +419,11 @@ def _signatures(nb):
         "chain_split": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1),
         "integrate": t.int64(f1, rf1, f1, t.float64, t.float64, t.int64, i1),
         "ftr_load_z": t.void(rf2, rf2, c2),
-        "loop_front": t.boolean(rc2, t.boolean, c2, rf1, t.int64, t.float64, t.float64,
-                                rc3, t.float64, f1, c2, rf2, t.boolean, c2, ri1, rc2,
-                                rc3, c3, rc3, rf2, t.boolean, rc3, c3, f1, t.int64, f1),
+        # a function of the number of layers (see _loop_front)
+        "loop_front": lambda n_layers: t.boolean(rc2, t.boolean, c2, rf1, t.int64, t.float64, t.float64,
+                                                 rc3, t.float64, f1, c2, rf2, t.boolean, c2, ri1, rc2,
+                                                 rc3, c3, rc3, rf2, t.boolean, rc3, c3, f1, t.int64, f1,
+                                                 t.UniTuple(t.int64, n_layers)),
         "chain_back": t.int64(rf1, f1, t.boolean, t.int64, t.int64, rf1, f1, rf2, rf1, f1,
                               f1, f1, t.float64, t.float64, i1, f1, f1, t.float64, t.float64, i1, i1),
     }
@@ -437,17 +444,36 @@ def _bind_helpers(nb) -> None:
     _helpers_bound = True
 
 
-def get(name: str):
+#: Kernels specialised per number of PFC layers (``layers=`` of :func:`get`), and the default.
+LAYERED = ("loop_front",)
+_DEFAULT_LAYERS = 4
+#: Layer counts :func:`get` accepts for the layered kernels (one compilation each, cached).
+MAX_LAYERS = 16
+
+
+def get(name: str, layers: int | None = None):
     """The compiled kernel ``name`` (compiled, or loaded from the cache, on first request).
+
+    ``layers``: for the kernels in :data:`LAYERED`, the number of PFC layers
+    of the specialisation (default 4; 1 .. :data:`MAX_LAYERS`); ignored by the others.
 
     Raises
     ------
     KeyError
         Unknown kernel name.
+    ValueError
+        ``layers`` out of range.
     RuntimeError
         numba is not importable.
     """
-    fn = _compiled.get(name)
+    if name in LAYERED:
+        layers = _DEFAULT_LAYERS if layers is None else int(layers)
+        if not 1 <= layers <= MAX_LAYERS:
+            raise ValueError(f"layers must be in 1..{MAX_LAYERS}, got {layers}")
+        key = (name, layers)
+    else:
+        key = name
+    fn = _compiled.get(key)
     if fn is not None:
         return fn
     py = _PY[name]
@@ -456,32 +482,36 @@ def get(name: str):
         raise RuntimeError("numba is not available; the numpy path must be used")
     with _lock:
         _bind_helpers(nb)
-        fn = _compiled.get(name)
+        fn = _compiled.get(key)
         if fn is None:
-            fn = nb.njit(_signatures(nb)[name], cache=True, fastmath=False, nogil=True)(py)
-            _compiled[name] = fn
+            sig = _signatures(nb)[name]
+            if name in LAYERED:
+                sig = sig(layers)
+            fn = nb.njit(sig, cache=True, fastmath=False, nogil=True)(py)
+            _compiled[key] = fn
     return fn
 
 
-def entry(name: str):
+def entry(name: str, layers: int | None = None):
     """The native entry point of kernel ``name``: the compiled code without numba's dispatch.
 
     numba's dispatcher resolves the type of every argument on every call
     (measured ~0.13 us per array argument and more for read-only ones, ~5 us
     per frame over the fast loop's calls at N = 36); the entry point of the
-    one explicit signature only unboxes them (~0.05 us each). It does **not**
+    one explicit signature only unboxes them (~0.06 us each). It does **not**
     check types: callers pass only buffers they allocated with the kernel's
     dtypes and layouts, and inputs they have validated (dtype float64 /
     complex128, C-contiguous, expected shape). Use :func:`get` otherwise.
 
     Raises as :func:`get`.
     """
-    fn = get(name)
+    fn = get(name, layers)
     return fn.overloads[fn.signatures[0]].entry_point
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) every kernel; no-op once done or when numba is absent."""
+    """Compile (or load from the cache) every kernel (the layered ones for the default 4 layers; a
+    controller requests its own count); no-op once done or when numba is absent."""
     if numba_available():
         for name in KERNEL_NAMES:
             get(name)

@@ -264,6 +264,10 @@ class PredictiveController(Controller):
             # multiplying complex numbers (same values; pfc_core._kernels._loop_front).
             self._a0_real = bool(np.all(alphas[0].imag == 0))
             self._a0r = np.ascontiguousarray(alphas[0].real)
+            # The fused loop kernel specialised for this number of layers (compiled or loaded here,
+            # off the loop's frame path; see pfc_core._kernels._loop_front); None beyond its range.
+            self._k_front = _kernels.entry("loop_front", layers=L) if 1 <= L <= _kernels.MAX_LAYERS else None
+            self._k_front_layers = (0,) * L
 
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:

@@ -292,7 +292,7 @@ class FastLoop:
             and reconstructor.fused_ok
             and dm_chain._k_back is not None
         ):
-            self._k_front = _kernels.entry("loop_front")
+            self._k_front = True  # the controller brings its kernel (PredictiveController._k_front)
             self._count_f = float(reconstructor._count)
             self._ftr_sums = reconstructor._tt if reconstructor.tip_tilt else reconstructor._load_sums
             self._position_flat = self._position.reshape(-1)
@@ -329,13 +329,15 @@ class FastLoop:
         Call it after anything those arguments hold changes (the controller: :meth:`set_controller` does).
         """
         c = self.controller
-        self._fused = self._k_front is not None and isinstance(c, PredictiveController) and c._kernel is not None
+        self._fused = (self._k_front is not None and isinstance(c, PredictiveController) and c._kernel is not None
+                       and c._k_front is not None)
         if self._fused:
             ftr = self.reconstructor
+            self._k_front_call = c._k_front
             self._k_front_args = (ftr._ab, self._count_f, self._ftr_sums, self._residual, self._k_gain_r,
                                   self._gain is not None, self._pol, self._k_pol_index, self._k_pol_matrix,
                                   c._c_stack, c._hist_stack, c._alphas, c._a0r, c._a0_real, c._b, c._t,
-                                  self._tt_buf, self._tt_mode, self.dm_chain._k_tt)
+                                  self._tt_buf, self._tt_mode, self.dm_chain._k_tt, c._k_front_layers)
 
     def _check_controller(self, controller) -> None:
         for name in ("step", "reset", "start_from"):
@@ -533,7 +535,7 @@ class FastLoop:
         oldest = self._ring_slots[head]  # d[n-D], overwritten by d[n]
         act = self._act_slots[head]  # woofer and tilt commands of frame n-D, then of frame n
         ctrl = self.controller
-        if not self._k_front(z, pending, oldest, act, ctrl._head, self.tip_tilt_gain, self.tip_tilt_leak,
+        if not self._k_front_call(z, pending, oldest, act, ctrl._head, self.tip_tilt_gain, self.tip_tilt_leak,
                              *self._k_front_args):
             ftr._check_fused(sx, sy)  # raises, naming the bad map; nothing was changed
             raise LoopError("slopes are not finite")  # pragma: no cover - _check_finite raised

@@ -305,15 +305,22 @@ def test_fused_frame_rejects_bad_slopes_without_changing_state(monkeypatch):
         b.step(np.zeros((N, N + 1)), np.zeros((N, N + 1)))
 
 
-@pytest.mark.parametrize("variant", ["aperture", "complex_static_alpha", "no_gain"])
+@pytest.mark.parametrize("variant", ["aperture", "complex_static_alpha", "no_gain", "two_layers"])
 def test_fused_frame_variants_same_on_both_paths(monkeypatch, variant):
     """The fused frame's other branches: a managed aperture (slopes loaded and managed by the FTR,
     then packed for the one complex FFT), a static layer whose alpha is not real (complex product
-    instead of the real scaling) and no measurement gain (POL without the product)."""
+    instead of the real scaling), no measurement gain (POL without the product) and another
+    number of layers (its own specialisation of the kernel)."""
     from pfc_core.aperture import pupil_mask
 
     woofer = WooferModel(N)
-    cs = _pfc_set(2)
+    if variant == "two_layers":
+        model = frozen_flow_model(N, von_karman_mode_variance(N, 40.0, 120.0), white_noise_mode_variance(N, 5.0),
+                                  [WindLayer((0.2, -0.1), 1.0, 0.999)], static_fraction=0.2)
+        cs = design_pfc(model, 2)
+        assert cs.alphas.shape[0] == 2
+    else:
+        cs = _pfc_set(2)
     ap = pupil_mask(N, N - 4.0, "circular", 0.0) if variant == "aperture" else None
 
     def make():
