@@ -30,10 +30,11 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Iterable
 
 import numpy as np
 
-__all__ = ["enabled", "numba_available", "get", "entry", "warm_up", "KERNEL_NAMES"]
+__all__ = ["enabled", "numba_available", "get", "entry", "warm_up", "KERNEL_NAMES", "LAYERED", "MAX_LAYERS"]
 
 _TRUE = {"1", "true", "yes", "on"}
 _lock = threading.Lock()
@@ -80,6 +81,14 @@ def _ftr_load(sx, sy, s):
         for j in range(n1):
             s[0, i, j] = sx[i, j]
             s[1, i, j] = sy[i, j]
+
+
+def _ftr_load_z(sx, sy, z):
+    """``z = sx + i sy`` (N, N): both slope maps in one complex buffer for one complex FFT."""
+    n0, n1 = sx.shape
+    for i in range(n0):
+        for j in range(n1):
+            z[i, j] = complex(sx[i, j], sy[i, j])
 
 
 def _ftr_combine(x, h, out, sums, count):
@@ -212,6 +221,12 @@ def _integrate(c, share, prev, leak, stroke, mode, clip_total):
             break
     if not over:
         return 0
+    return _clip_tail(c, share, prev, stroke, mode, clip_total)
+
+
+def _clip_tail(c, share, prev, stroke, mode, clip_total):
+    """The clipping part of :func:`_integrate`, once some ``|c| > stroke``: returns the number clipped."""
+    npx = c.shape[0]
     if mode == 0:
         for p in range(npx):
             prev[p] = share[p]
@@ -228,37 +243,78 @@ def _integrate(c, share, prev, leak, stroke, mode, clip_total):
     return k
 
 
-def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, index, matrix, act,
-                c, hist, head, alphas, b, t):
+def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
+                ab, count, sums, r, gain, use_gain, pol, index, matrix,
+                c, hist, alphas, a0r, a0_real, b, t, tt, tt_mode, tt_out, layers):
     """Everything of a closed-loop PFC frame between the forward and the inverse FFT, one pass per mode.
 
-    Per mode: ``r = h[0] x[0] + h[1] x[1]`` (the FTR's combination, see
-    :func:`_ftr_combine`), ``pol = r + g d[n-D]`` with ``d[n-D]`` read from
-    ``oldest`` (see :func:`_loop_pol`), then the PFC recursion (see
-    :func:`_pfc_step`) whose output ``d[n]`` overwrites ``oldest`` (the loop's
-    ring slot); then the woofer POL terms. With ``want_sums`` the (0, 0) bins
-    give the mean slopes ``sums`` and the finiteness check: returns False,
+    The arguments that change from frame to frame come first, so that the
+    caller passes the others as one prepared tuple. ``z`` (N, N) is the complex FFT of ``sx + i sy`` (both slope maps in one
+    transform, cheaper than two real ones); the FTR's filters come as
+    ``ab = [(h_x - i h_y) / 2, (h_x + i h_y) / 2]``, so that
+    ``h_x X + h_y Y = ab[0] z[k] + ab[1] conj(z[-k])`` with ``X``, ``Y`` the
+    real FFTs of the maps (the same filter combination as
+    :func:`_ftr_combine`, to rounding). Per mode then: ``pol = r + g d[n-D]``
+    (``g`` real) with ``d[n-D]`` read from ``oldest`` (see :func:`_loop_pol`),
+    then the PFC recursion (see :func:`_pfc_step`) whose output ``d[n]``
+    overwrites ``oldest`` (the loop's ring slot); then the woofer POL terms.
+    A real factor times a complex number is written as two real products
+    (``g``; the static layer's ``alpha`` as ``a0r`` when ``a0_real``): the
+    complex product with a zero imaginary part gives the same values (up to
+    the sign of zeros) with twice the work. With ``want_sums`` the (0, 0) bin
+    gives the mean slopes ``sums`` and the finiteness check: returns False,
     with nothing written, if either is not finite.
+
+    Tip/tilt (``tt_mode`` 1: to the woofer, 2: to a tip/tilt mirror; 0: not
+    managed): one step of the loop's leaky integrator on the mean slopes
+    ``sums``, as ``FastLoop._update_tip_tilt``. ``tt`` (6,) is the loop's
+    buffer ``[residual x, y, integrator x, y, mirror command x, y]``; the
+    command also goes to ``tt_out`` (2,) (the chain's tilt input) in mode 1,
+    to the mirror entries in mode 2.
+
+    ``layers`` is a tuple of ``L`` (the number of PFC layers) zeros: its
+    length is a compile-time constant, so each ``L`` gets its own machine
+    code with the per-layer loop unrolled (measured 10.4 -> 8.8 us at N = 36,
+    25.4 -> 22.7 us at N = 64 with L = 4); :func:`get` ``(..., layers=L)``.
     """
     if want_sums:
-        s0 = x[0, 0, 0].real
-        s1 = x[1, 0, 0].real
+        s0 = z[0, 0].real
+        s1 = z[0, 0].imag
         if not (np.isfinite(s0) and np.isfinite(s1)):
             return False
         sums[0] = s0 / count
         sums[1] = s1 / count
+    if tt_mode:
+        tx = sums[0]
+        ty = sums[1]
+        cx = tt_leak * tt[2] + tt_gain * tx
+        cy = tt_leak * tt[3] + tt_gain * ty
+        tt[0] = tx
+        tt[1] = ty
+        tt[2] = cx
+        tt[3] = cy
+        if tt_mode == 1:
+            tt_out[0] = cx
+            tt_out[1] = cy
+        else:
+            tt[4] = cx
+            tt[5] = cy
     m = c.shape[0]
-    nl = t.shape[0]
+    nl = len(layers)  # == t.shape[0]; a constant of this specialisation
     slot = (head + m - 1) % m if m > 0 else 0
     n0, n1 = r.shape
     for i in range(n0):
+        ic = n0 - i if i > 0 else 0  # row of -k
         for j in range(n1):
-            rij = x[0, i, j] * h[0, i, j] + x[1, i, j] * h[1, i, j]
+            jc = n0 - j if j > 0 else 0  # column of -k (the grid is square)
+            rij = ab[0, i, j] * z[i, j] + ab[1, i, j] * z[ic, jc].conjugate()
             r[i, j] = rij
+            o = oldest[i, j]
             if use_gain:
-                pol[i, j] = rij + oldest[i, j] * gain[i, j]
+                g = gain[i, j]
+                pol[i, j] = rij + complex(o.real * g, o.imag * g)
             else:
-                pol[i, j] = rij + oldest[i, j]
+                pol[i, j] = rij + o
             # the PFC recursion, exactly as in _pfc_step (a helper called per mode ran 15x slower)
             if m > 0:
                 acc = c[0, i, j] * hist[head, i, j]
@@ -268,7 +324,12 @@ def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, in
                 hist[slot, i, j] = e
             else:
                 e = rij
-            tj = t[0, i, j] * alphas[0, i, j] + b[0, i, j] * e
+            t0 = t[0, i, j]
+            if a0_real:
+                a = a0r[i, j]
+                tj = complex(t0.real * a, t0.imag * a) + b[0, i, j] * e
+            else:
+                tj = t0 * alphas[0, i, j] + b[0, i, j] * e
             t[0, i, j] = tj
             acc_d = tj
             for layer in range(1, nl):
@@ -280,26 +341,46 @@ def _loop_front(x, h, count, sums, want_sums, r, oldest, gain, use_gain, pol, in
     return True
 
 
-def _chain_back(d, surface, w_share, tilt_t, tt, use_tt, t_share,
-                wc, wprev, wleak, wstroke, wmode, wclips,
-                tc, tprev, tleak, tstroke, tmode, tclips, act_out, clipped):
+def _chain_back(d, act_out, use_tt, wmode, tmode, surface, w_share, tilt_t, tt, t_share,
+                wc, wprev, wleak, wstroke, wclips, tc, tprev, tleak, tstroke, tclips, clipped):
     """The DM chain after the BLAS products: split (:func:`_chain_split`), both integrators
     (:func:`_integrate`, woofer then tweeter), the woofer command (and, with ``use_tt``, the tilt
     command) copied into ``act_out`` (the loop's actuator ring slot); clip counts into ``clipped`` (2,).
+    Returns the total clipped (0 in a normal frame: the caller books the counts only when not).
+    The per-frame arguments come first (the rest is one prepared tuple at the call site).
     """
-    _chain_split(d, surface, w_share, tilt_t, tt, use_tt, t_share)
-    clipped[0] = _integrate(wc, w_share, wprev, wleak, wstroke, wmode, wclips)
-    clipped[1] = _integrate(tc, t_share, tprev, tleak, tstroke, tmode, tclips)
+    if tmode == 0:
+        # exact tweeter (nothing clipped since reset, the usual case): split, copy and stroke check
+        # in one pass instead of three (same values as _chain_split + _integrate)
+        over = False
+        for p in range(d.shape[0]):
+            v = d[p] - surface[p]
+            t_share[p] = v
+            tc[p] = v
+            over = over | (v > tstroke) | (v < -tstroke)
+        if use_tt:
+            for a in range(w_share.shape[0]):
+                w_share[a] += tilt_t[a, 0] * tt[0] + tilt_t[a, 1] * tt[1]
+        kw = _integrate(wc, w_share, wprev, wleak, wstroke, wmode, wclips)
+        kt = _clip_tail(tc, t_share, tprev, tstroke, 0, tclips) if over else 0
+    else:
+        _chain_split(d, surface, w_share, tilt_t, tt, use_tt, t_share)
+        kw = _integrate(wc, w_share, wprev, wleak, wstroke, wmode, wclips)
+        kt = _integrate(tc, t_share, tprev, tleak, tstroke, tmode, tclips)
+    clipped[0] = kw
+    clipped[1] = kt
     na = wc.shape[0]
     for a in range(na):
         act_out[a] = wc[a]
     if use_tt:
         act_out[na] = tt[0]
         act_out[na + 1] = tt[1]
+    return kw + kt
 
 
 _PY = {
     "ftr_load": _ftr_load,
+    "ftr_load_z": _ftr_load_z,
     "ftr_combine": _ftr_combine,
     "pfc_step": _pfc_step,
     "integrator_step": _integrator_step,
@@ -312,7 +393,7 @@ _PY = {
 
 # Helpers the kernels call: compiled first and bound to these module names (see `get`).
 _HELPERS = {"_pol_woofer_terms": _pol_woofer_terms,
-            "_chain_split": _chain_split, "_integrate": _integrate}
+            "_chain_split": _chain_split, "_integrate": _integrate, "_clip_tail": _clip_tail}
 
 #: Names accepted by :func:`get`.
 KERNEL_NAMES = tuple(_PY)
@@ -338,11 +419,14 @@ def _signatures(nb):
         "loop_pol": t.void(rc2, rc2, rc2, t.boolean, c2, ri1, rc2, rf1),
         "chain_split": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1),
         "integrate": t.int64(f1, rf1, f1, t.float64, t.float64, t.int64, i1),
-        "loop_front": t.boolean(rc3, rc3, t.float64, f1, t.boolean, c2, c2, rc2, t.boolean, c2, ri1, rc2, rf1,
-                                rc3, c3, t.int64, rc3, rc3, c3),
-        "chain_back": t.void(rf1, rf1, f1, rf2, rf1, t.boolean, f1,
-                             f1, f1, t.float64, t.float64, t.int64, i1,
-                             f1, f1, t.float64, t.float64, t.int64, i1, f1, i1),
+        "ftr_load_z": t.void(rf2, rf2, c2),
+        # a function of the number of layers (see _loop_front)
+        "loop_front": lambda n_layers: t.boolean(rc2, t.boolean, c2, rf1, t.int64, t.float64, t.float64,
+                                                 rc3, t.float64, f1, c2, rf2, t.boolean, c2, ri1, rc2,
+                                                 rc3, c3, rc3, rf2, t.boolean, rc3, c3, f1, t.int64, f1,
+                                                 t.UniTuple(t.int64, n_layers)),
+        "chain_back": t.int64(rf1, f1, t.boolean, t.int64, t.int64, rf1, f1, rf2, rf1, f1,
+                              f1, f1, t.float64, t.float64, i1, f1, f1, t.float64, t.float64, i1, i1),
     }
 
 
@@ -361,17 +445,36 @@ def _bind_helpers(nb) -> None:
     _helpers_bound = True
 
 
-def get(name: str):
+#: Kernels specialised per number of PFC layers (``layers=`` of :func:`get`), and the default.
+LAYERED = ("loop_front",)
+_DEFAULT_LAYERS = 4
+#: Layer counts :func:`get` accepts for the layered kernels (one compilation each, cached).
+MAX_LAYERS = 16
+
+
+def get(name: str, layers: int | None = None):
     """The compiled kernel ``name`` (compiled, or loaded from the cache, on first request).
+
+    ``layers``: for the kernels in :data:`LAYERED`, the number of PFC layers
+    of the specialisation (default 4; 1 .. :data:`MAX_LAYERS`); ignored by the others.
 
     Raises
     ------
     KeyError
         Unknown kernel name.
+    ValueError
+        ``layers`` out of range.
     RuntimeError
         numba is not importable.
     """
-    fn = _compiled.get(name)
+    if name in LAYERED:
+        layers = _DEFAULT_LAYERS if layers is None else int(layers)
+        if not 1 <= layers <= MAX_LAYERS:
+            raise ValueError(f"layers must be in 1..{MAX_LAYERS}, got {layers}")
+        key = (name, layers)
+    else:
+        key = name
+    fn = _compiled.get(key)
     if fn is not None:
         return fn
     py = _PY[name]
@@ -380,32 +483,40 @@ def get(name: str):
         raise RuntimeError("numba is not available; the numpy path must be used")
     with _lock:
         _bind_helpers(nb)
-        fn = _compiled.get(name)
+        fn = _compiled.get(key)
         if fn is None:
-            fn = nb.njit(_signatures(nb)[name], cache=True, fastmath=False, nogil=True)(py)
-            _compiled[name] = fn
+            sig = _signatures(nb)[name]
+            if name in LAYERED:
+                sig = sig(layers)
+            fn = nb.njit(sig, cache=True, fastmath=False, nogil=True)(py)
+            _compiled[key] = fn
     return fn
 
 
-def entry(name: str):
+def entry(name: str, layers: int | None = None):
     """The native entry point of kernel ``name``: the compiled code without numba's dispatch.
 
     numba's dispatcher resolves the type of every argument on every call
     (measured ~0.13 us per array argument and more for read-only ones, ~5 us
     per frame over the fast loop's calls at N = 36); the entry point of the
-    one explicit signature only unboxes them (~0.05 us each). It does **not**
+    one explicit signature only unboxes them (~0.06 us each). It does **not**
     check types: callers pass only buffers they allocated with the kernel's
     dtypes and layouts, and inputs they have validated (dtype float64 /
     complex128, C-contiguous, expected shape). Use :func:`get` otherwise.
 
     Raises as :func:`get`.
     """
-    fn = get(name)
+    fn = get(name, layers)
     return fn.overloads[fn.signatures[0]].entry_point
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel; no-op once done or when numba is absent."""
+def warm_up(layers: Iterable[int] = ()) -> None:
+    """Compile (or load from the cache) every kernel, the layered ones for the default 4 layers and
+    for each count in ``layers`` (a controller requests its own count when it is built); no-op for
+    what is done already or when numba is absent."""
     if numba_available():
         for name in KERNEL_NAMES:
             get(name)
+        for name in LAYERED:
+            for n_layers in layers:
+                get(name, n_layers)

@@ -260,6 +260,14 @@ class PredictiveController(Controller):
             self._hist_stack = np.zeros((max(m, 1), *self._half), dtype=complex)
             # The ring buffer lives in the stack; the list holds views of it so both paths share state.
             self._e_hist = list(self._hist_stack)
+            # The static layer's alpha is real (a leak): the fused loop kernel then scales instead of
+            # multiplying complex numbers (same values; pfc_core._kernels._loop_front).
+            self._a0_real = bool(np.all(alphas[0].imag == 0))
+            self._a0r = np.ascontiguousarray(alphas[0].real)
+            # The fused loop kernel specialised for this number of layers (compiled or loaded here,
+            # off the loop's frame path; see pfc_core._kernels._loop_front); None beyond its range.
+            self._k_front = _kernels.entry("loop_front", layers=L) if 1 <= L <= _kernels.MAX_LAYERS else None
+            self._k_front_layers = (0,) * L
 
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:

@@ -42,6 +42,7 @@ allocates nothing of grid size apart from what the FTR allocates. No I/O.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -55,6 +56,8 @@ __all__ = ["LoopError", "LoopOutput", "FastLoop", "TIMING_STAGES"]
 
 #: Names of the entries of :attr:`LoopOutput.timings_ns`.
 TIMING_STAGES = ("ftr", "controller", "position", "dm_chain", "total")
+
+_F64 = np.dtype(np.float64)
 
 # Below this measurement gain a mode is not compensated for the woofer (1/g amplification).
 _MIN_COMPENSATED_GAIN = 0.2
@@ -246,10 +249,13 @@ class FastLoop:
             raise LoopError(f"tip_tilt_leak must be in (0, 1], got {tip_tilt_leak!r}")
         self.tip_tilt_gain = float(tip_tilt_gain)
         self.tip_tilt_leak = float(tip_tilt_leak)
-        self._tt_res = np.zeros(2)
-        self._tt_cmd = np.zeros(2)  # the tip/tilt integrator
+        # [residual, integrator, mirror command], (x, y) each: one buffer for the fused frame's kernel
+        self._tt_buf = np.zeros(6)
+        self._tt_res = self._tt_buf[0:2]
+        self._tt_cmd = self._tt_buf[2:4]  # the tip/tilt integrator
         self.tip_tilt_mirror = bool(tip_tilt_mirror) and self.tip_tilt
-        self._tt_mirror_cmd = np.zeros(2)  # what a tip/tilt mirror gets (zeros in woofer mode)
+        self._tt_mirror_cmd = self._tt_buf[4:6]  # what a tip/tilt mirror gets (zeros in woofer mode)
+        self._tt_mode = 0 if not self.tip_tilt else (2 if self.tip_tilt_mirror else 1)
 
         self._ring = np.zeros((self.delay_frames, *half), dtype=complex)  # d[n-D] .. d[n-1]
         self._head = 0  # slot of d[n-D], overwritten by d[n]
@@ -297,9 +303,14 @@ class FastLoop:
             and reconstructor.fused_ok
             and dm_chain._k_back is not None
         ):
-            self._k_front = _kernels.entry("loop_front")
+            self._k_front = True  # the controller brings its kernel (PredictiveController._k_front)
             self._count_f = float(reconstructor._count)
             self._ftr_sums = reconstructor._tt if reconstructor.tip_tilt else reconstructor._load_sums
+            self._position_flat = self._position.reshape(-1)
+            self._ring_slots = list(self._ring)  # views, indexed per frame without making new ones
+            self._act_slots = list(self._act_ring)
+            self._tt_to_woofer = self._tt_mode == 1
+            self._k_gain_r = self._gain if self._gain is not None else np.ones(half)  # real: see loop_front
         self._fused = False
         self._update_fused()
 
@@ -324,8 +335,20 @@ class FastLoop:
 
     # ------------------------------------------------------------------ helpers
     def _update_fused(self) -> None:
+        """Whether the fused frame applies, and its kernel's arguments that stay the same from frame to frame.
+
+        Call it after anything those arguments hold changes (the controller: :meth:`set_controller` does).
+        """
         c = self.controller
-        self._fused = self._k_front is not None and isinstance(c, PredictiveController) and c._kernel is not None
+        self._fused = (self._k_front is not None and isinstance(c, PredictiveController) and c._kernel is not None
+                       and c._k_front is not None)
+        if self._fused:
+            ftr = self.reconstructor
+            self._k_front_call = c._k_front
+            self._k_front_args = (ftr._ab, self._count_f, self._ftr_sums, self._residual, self._k_gain_r,
+                                  self._gain is not None, self._pol, self._k_pol_index, self._k_pol_matrix,
+                                  c._c_stack, c._hist_stack, c._alphas, c._a0r, c._a0_real, c._b, c._t,
+                                  self._tt_buf, self._tt_mode, self.dm_chain._k_tt, c._k_front_layers)
 
     def _check_controller(self, controller) -> None:
         for name in ("step", "reset", "start_from"):
@@ -445,8 +468,8 @@ class FastLoop:
             and self.loop_closed
             and type(sx) is np.ndarray
             and type(sy) is np.ndarray
-            and sx.dtype == np.float64
-            and sy.dtype == np.float64
+            and sx.dtype is _F64  # identity: 0.2 us cheaper than ==; another float64 descriptor only
+            and sy.dtype is _F64  # sends the frame to the general path
             and sx.flags.c_contiguous
             and sy.flags.c_contiguous
             and sx.shape == self._position.shape
@@ -512,49 +535,58 @@ class FastLoop:
         return self._end_frame(out, t0, t1, t2, t3, t4)
 
     def _step_fused(self, sx: np.ndarray, sy: np.ndarray) -> LoopOutput:
-        """:meth:`step` of a closed PFC loop on validated slopes, in 2 kernels, 2 FFTs and 2 BLAS calls.
+        """:meth:`step` of a closed PFC loop on validated slopes, in 2 kernels, 2 FFTs and 2-4 BLAS calls.
 
         Same arithmetic per element as the general path (tests/test_kernels.py
-        compares them). Timing stages: ``ftr`` is the load and forward FFT,
-        ``controller`` the filter combination, POL and PFC update (one pass).
+        compares them); the tip/tilt integrator runs inside ``loop_front``.
+        Timing stages: ``ftr`` is the load and forward FFT, ``controller`` the
+        filter combination, POL and PFC update (one pass). Each Python-level
+        operation here costs 0.05-0.3 us, a tenth of a percent of the frame
+        budget apiece: the buffers are bound once, nothing is looked up twice.
         """
         clock = time.perf_counter_ns
         t0 = clock()
         ftr = self.reconstructor
-        x, pending = ftr._forward_fast(sx, sy)  # raises on non-finite slopes unless pending
+        z, pending = ftr._forward_fused(sx, sy)  # raises on non-finite slopes unless pending
         t1 = clock()
         head = self._head
-        oldest = self._ring[head]  # d[n-D], overwritten by d[n]
-        act = self._act_ring[head]  # woofer and tilt commands of frame n-D, then of frame n
+        oldest = self._ring_slots[head]  # d[n-D], overwritten by d[n]
+        act = self._act_slots[head]  # woofer and tilt commands of frame n-D, then of frame n
         ctrl = self.controller
-        if not self._k_front(x, ftr._h, self._count_f, self._ftr_sums, pending, self._residual, oldest,
-                             self._k_gain, self._gain is not None, self._pol, self._k_pol_index,
-                             self._k_pol_matrix, act, ctrl._c_stack, ctrl._hist_stack, ctrl._head,
-                             ctrl._alphas, ctrl._b, ctrl._t):
-            ftr._check_finite(ftr._s)  # raises, naming the bad map; nothing was changed
+        if not self._k_front_call(z, pending, oldest, act, ctrl._head, self.tip_tilt_gain, self.tip_tilt_leak,
+                             *self._k_front_args):
+            ftr._check_fused(sx, sy)  # raises, naming the bad map; nothing was changed
             raise LoopError("slopes are not finite")  # pragma: no cover - _check_finite raised
-        if ctrl._m:
-            ctrl._head = (ctrl._head - 1) % ctrl._m
+        m = ctrl._m
+        if m:
+            ctrl._head = (ctrl._head - 1) % m
         t2 = clock()
-        self._inverse(oldest, self._position)
+        position = self._position
+        self._inverse(oldest, position)
         t3 = clock()
+        # the tilt command is in the chain's input (tt_mode 1) or in the mirror command (2)
         chain = self.dm_chain
-        if self.tip_tilt:
-            tt = self._update_tip_tilt(*ftr._tt)
-            if self.tip_tilt_mirror:
-                chain._step_compiled(self._position, None, act)
-                self._decouple_tip_tilt(tt, chain.woofer_command)
-            else:
-                chain._step_compiled(self._position, tt, act)
-        else:
-            chain._step_compiled(self._position, None, act)
+        chain._step_fused(position, self._position_flat, self._tt_to_woofer, act)
+        if self._tt_mode == 2:
+            self._decouple_tip_tilt(self._tt_cmd, chain.woofer_command)
         t4 = clock()
         out = self._out
         out.residual_modes = self._residual
         out.command_modes = oldest
-        self._counters["closed_frames"] += 1
         self._head = (head + 1) % self.delay_frames
-        return self._end_frame(out, t0, t1, t2, t3, t4)
+        out.frame = self.frame
+        out.loop_closed = True
+        self.frame += 1
+        c = self._counters
+        c["frames"] += 1
+        c["closed_frames"] += 1
+        t = self._t
+        t[0] = t1 - t0
+        t[1] = t2 - t1
+        t[2] = t3 - t2
+        t[3] = t4 - t3
+        t[4] = t4 - t0
+        return out
 
     def _update_tip_tilt(self, tx: float, ty: float) -> np.ndarray:
         """One step of the tip/tilt leaky integrator on the removed mean slopes (nm/subap); returns the command."""
@@ -594,18 +626,21 @@ class FastLoop:
         """True if this loop runs the compiled kernels (numba; see :mod:`pfc_core._kernels`)."""
         return self._k_pol is not None
 
-    def warm_up(self) -> float:
+    def warm_up(self, layers: Iterable[int] = ()) -> float:
         """Compile (or load from numba's cache) every fast-loop kernel; returns the seconds it took.
 
         Call it once before the first timed frame (the service does, before it
         subscribes). The loop's state is untouched. Construction already
         requests the kernels its objects use, so this normally returns at
-        once; it also builds those of a controller installed later. No-op on
-        the numpy path.
+        once. ``layers``: also the layer counts (static layer included) of
+        controllers that may be installed later, e.g. by a wind-ID hot swap:
+        building the fused kernel of a new count takes seconds the first time
+        and milliseconds from numba's cache, holding the interpreter either way,
+        so a swap would cost frames. No-op on the numpy path.
         """
         t0 = time.perf_counter()
         if self.compiled:
-            _kernels.warm_up()
+            _kernels.warm_up(layers)
         return time.perf_counter() - t0
 
     def set_controller(self, controller, bumpless: bool = True) -> None:

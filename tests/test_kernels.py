@@ -303,3 +303,58 @@ def test_fused_frame_rejects_bad_slopes_without_changing_state(monkeypatch):
         _close(getattr(ob, name), getattr(oa, name), scale=1e3)
     with pytest.raises(FTRInputError):
         b.step(np.zeros((N, N + 1)), np.zeros((N, N + 1)))
+
+
+@pytest.mark.parametrize("variant", ["aperture", "complex_static_alpha", "no_gain", "two_layers"])
+def test_fused_frame_variants_same_on_both_paths(monkeypatch, variant):
+    """The fused frame's other branches: a managed aperture (slopes loaded and managed by the FTR,
+    then packed for the one complex FFT), a static layer whose alpha is not real (complex product
+    instead of the real scaling), no measurement gain (POL without the product) and another
+    number of layers (its own specialisation of the kernel)."""
+    from pfc_core.aperture import pupil_mask
+
+    woofer = WooferModel(N)
+    if variant == "two_layers":
+        model = frozen_flow_model(N, von_karman_mode_variance(N, 40.0, 120.0), white_noise_mode_variance(N, 5.0),
+                                  [WindLayer((0.2, -0.1), 1.0, 0.999)], static_fraction=0.2)
+        cs = design_pfc(model, 2)
+        assert cs.alphas.shape[0] == 2
+    else:
+        cs = _pfc_set(2)
+    ap = pupil_mask(N, N - 4.0, "circular", 0.0) if variant == "aperture" else None
+
+    def make():
+        ftr = FourierReconstructor(N, "mod-hud", aperture=ap, tip_tilt=True)
+        gain = None if variant == "no_gain" else np.where(ftr.controlled, 0.9, 1.0)
+        return FastLoop(ftr, PredictiveController(cs), DmChain(woofer, 0.99, 0.995, 1e4, 1e4), 2,
+                        measurement_gain=gain, tip_tilt_mirror=False)
+
+    a, b = _twins(monkeypatch, make)
+    assert b._fused and not a._fused
+    assert b.controller._a0_real  # the static layer: a real leak
+    if variant == "complex_static_alpha":
+        b.controller._a0_real = False
+        b._update_fused()  # the fused kernel's prepared arguments hold the flag
+    assert (b.reconstructor._k_load_z is None) == (variant == "aperture")
+    rng = np.random.default_rng(5)
+    for i in range(30):
+        sx, sy = rng.normal(size=(2, N, N)) * 3.0 + np.array([0.3, -0.2])[:, None, None] * np.sin(0.2 * i)
+        oa, ob = a.step(sx, sy), b.step(sx, sy)
+        for name in ("woofer_command", "tweeter_command", "residual_modes", "pol_modes", "command_modes",
+                     "position", "tip_tilt_residual", "tip_tilt_state", "tip_tilt_command"):
+            _close(getattr(ob, name), getattr(oa, name), scale=1e3)
+    assert np.abs(ob.tip_tilt_state).max() > 0.01  # the tilt path carried a signal
+
+
+@pytest.mark.skipif(not _kernels.numba_available(), reason="numba not importable")
+def test_warm_up_builds_the_fused_kernel_of_the_layer_counts_a_swap_may_bring():
+    # A controller of another layer count installed by a hot swap must find its fused kernel
+    # built: compiling it then would hold the interpreter for seconds in the running loop.
+    from pfc_core.loop import FastLoop
+
+    ftr = FourierReconstructor(N, "mod-hud", tip_tilt=True)
+    loop = FastLoop(ftr, PredictiveController(_pfc_set(2)), DmChain(WooferModel(N), 0.99, 0.995, 1e6, 1e6), 2)
+    counts = (1, 2)  # counts the suite builds anyway: no extra compilation on a fresh checkout
+    loop.warm_up(layers=counts)
+    for n_layers in counts:
+        assert ("loop_front", n_layers) in _kernels._compiled
