@@ -108,6 +108,8 @@ class Baseline:
         # tip/tilt to its own mirror (as the services build the loop): a plane the FTR's modes never
         # see, so neither the woofer, the tweeter share nor the POL carry it; else to the woofer
         self.mirror = loop.tip_tilt_mirror
+        # the mirror also takes back the woofer's mean slopes (precomputed by the loop, per actuator)
+        self.woofer_mean_slopes = loop._tt_from_woofer
         self.d_hist = [np.zeros((n, n), complex) for _ in range(loop.delay_frames)]
         self.wcmd_hist = [np.zeros(self.rec.shape[0]) for _ in range(loop.delay_frames)]
         self.tt_hist = [np.zeros(2) for _ in range(loop.delay_frames)]
@@ -158,7 +160,7 @@ class Baseline:
         self.d_hist = self.d_hist[1:] + [d]
         self.wcmd_hist = self.wcmd_hist[1:] + [self.w.copy()]
         self.tt_hist = self.tt_hist[1:] + [woofer_tt.copy()]
-        return self.w, self.t, pol, (self.tt.copy() if self.mirror else np.zeros(2))
+        return self.w, self.t, pol, (self.tt - self.woofer_mean_slopes @ self.w if self.mirror else np.zeros(2))
 
 
 def slope_sequence(n: int, frames: int, seed: int = 0) -> np.ndarray:
