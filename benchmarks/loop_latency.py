@@ -109,6 +109,8 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         if not transport.wait_for_alive(session, keys, others, timeout_s=60):
             raise RuntimeError(f"services {others} did not come up; logs in {workdir}")
         sub = transport.ring_subscriber(session, keys.telemetry("bench"), capacity=4096)
+        cpu0 = {name: _cpu_s(p.pid) for name, p in procs}
+        t_cpu0 = time.monotonic()
         bench = start("serve", "bench", "--config", str(cfg_path), "--frames", str(frames), name="bench")
         lat: dict[int, float] = {}
         swap_reply = None
@@ -125,9 +127,14 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
             m = wire.decode_telemetry(s.payload, "bench")
             for f, v in zip(m.arrays["frame"], m.arrays["latency_us"]):
                 lat[int(f)] = float(v)
+        t_cpu1 = time.monotonic()
+        cpu_end = {name: _cpu_s(p.pid) for name, p in procs if name != "bench"}
         fl_status = transport.get_status(session, keys, "*", 3.0)
-        cpu = {name: _cpu_s(p.pid) for name, p in procs if name != "bench"}
+        cpu = dict(cpu_end)
         cpu["bench"] = bench_cpu
+        # cores used while the bench ran (start-up excluded; the bench's own includes its start-up)
+        run_cores = {name: round((cpu_end[name] - cpu0[name]) / (t_cpu1 - t_cpu0), 2)
+                     for name in cpu_end if cpu_end[name] is not None and cpu0.get(name) is not None}
         # the bench exits after --frames; its final counts are in its log line "bench done: {...}"
         bench.wait(30)
         while (s := sub.try_recv()) is not None:
@@ -169,6 +176,8 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         "swap": None,
         # CPU seconds per process (with its threads and children) over the whole process life
         "cpu_s": cpu,
+        # cores (CPU s per wall s) used by each service while the bench ran
+        "cores_during_run": run_cores,
         "services": {
             name: {k: st.get(k) for k in keys_ if k in st}
             for name, st in fl_status.items()
@@ -199,9 +208,10 @@ def _floor_zcfg(port: int, hub: bool):
 
 
 def _echo(port: int, duration_s: float) -> int:
-    """The fast loop's transport without its work: spin on try_recv, answer each message at once."""
+    """The fast loop's transport without its work: spin on try_recv (yielding), answer each message at once."""
     from services import transport
 
+    transport.tight_timers()
     with transport.open_session(_floor_zcfg(port, False), "fastloop", hub=False) as s:
         sub = transport.ring_subscriber(s, "floor/slopes", 4)
         pub = transport.declare_publisher(s, "floor/commands", "loop")
@@ -209,15 +219,16 @@ def _echo(port: int, duration_s: float) -> int:
         while time.monotonic() < t_end:
             x = sub.try_recv()
             if x is None:
-                time.sleep(0)
+                os.sched_yield()  # like the fast loop's window (time.sleep(0) is a ~100 us sleep here)
                 continue
             pub.put(x.payload.to_bytes())
     return 0
 
 
 def floor(rate: float, duration_s: float, size: int = 10_400) -> dict:
-    """Round trip through Zenoh alone: the bench's side (sleeping, callback timestamps) and an echo
-    spinning like the fast loop, same QoS and payload size as the slopes, no decoding or work.
+    """Round trip through Zenoh alone: the bench's side (callback timestamps, awake and yielding until
+    the reply is in, asleep until the next tick) and an echo spinning (yielding) like the fast loop in
+    its window, same QoS and payload size as the slopes, no decoding or work.
 
     This is the least slopes->commands latency any design on these processes can have here.
     """
@@ -227,6 +238,8 @@ def floor(rate: float, duration_s: float, size: int = 10_400) -> dict:
 
     port = _free_port()
     rx: list[tuple[int, int]] = []
+    transport.tight_timers()
+    sys.setswitchinterval(5e-5)
     with transport.open_session(_floor_zcfg(port, True), "bench", hub=True) as s:
         sub = s.declare_subscriber(  # noqa: F841 - kept alive for the run
             "floor/commands",
@@ -248,6 +261,9 @@ def floor(rate: float, duration_s: float, size: int = 10_400) -> dict:
                     time.sleep(rest)
                 sent[i] = time.perf_counter_ns()
                 pub.put(i.to_bytes(8, "little") + body)
+                awake = sent[i] + int(0.6e9 / rate)
+                while len(rx) <= i and time.perf_counter_ns() < awake:
+                    os.sched_yield()
             time.sleep(0.2)
         finally:
             echo.terminate()
@@ -321,7 +337,7 @@ def main(argv=None) -> int:
         print(f"{r['rate_hz']:.0f} Hz, {r['frames']} frames: in time {100 * r['in_time_fraction']:.2f} %, "
               f"p50 {r['latency_us_p50']:.0f} us, p99 {r['latency_us_p99']:.0f} us, p99.9 {r['latency_us_p999']:.0f} us; "
               f"counts {r['counts']}; swap {r['swap']}; {'MEETS' if ok else 'MISSES'} targets")
-        print(f"    CPU seconds: {r['cpu_s']}")
+        print(f"    CPU seconds: {r['cpu_s']}; cores used during the run: {r['cores_during_run']}")
         for name, st in r["services"].items():
             print(f"    {name}: {st}")
     print(f"results in {out}")

@@ -33,6 +33,7 @@ wind ID's way of hot-swapping -- and is kept for later ``pfc swap`` requests.
 from __future__ import annotations
 
 import collections
+import os
 import queue
 import sys
 import threading
@@ -44,14 +45,18 @@ import numpy as np
 
 from services import wire
 from services.config import IntegratorConfig, PfcConfig
-from services.transport import Service, declare_publisher, ring_subscriber
+from services.transport import Service, declare_publisher, realtime_priority, ring_subscriber, tight_timers
 
 __all__ = ["FastLoopService", "serve"]
 
 _INSTALL_TIMEOUT_S = 2.0
 _TIMING_RING = 8192
-#: free clock: start spinning for the next slopes this long before they are due
-_SPIN_GUARD_NS = 200_000
+#: free clock: start spinning for the next slopes this long before they are expected (tick +
+#: the 25th percentile of the recent tick -> receive delays; the wake-up after a sleep is exact
+#: to ~50 us once the timer slack is tight, see transport.tight_timers)
+_SPIN_GUARD_NS = 100_000
+#: frames between two updates of the expected tick -> receive delay
+_EXPECT_EVERY = 256
 #: the telemetry thread stops this long before the loop starts spinning for the next frame
 _TELEMETRY_MARGIN_NS = 50_000
 _FOREVER_NS = 1 << 62
@@ -103,8 +108,19 @@ class _PolBlock:
 class FastLoopService(Service):
     """Fast-loop process: ``FastLoopService(cfg).main()``."""
 
+    #: free-running bench: sleep between frames until the spin window (True), or stay awake,
+    #: yielding the CPU, all the time (False). Awake makes the frame's own work 2-5x faster on
+    #: this VM (benchmarks/paced_cost.py: decode / encode / put right after a 1 ms sleep), but
+    #: a loop that takes a whole core leaves the bench, Zenoh's threads, the wind ID and the
+    #: recorder one core between them, and it was not better in the loop benchmark.
+    sleep_between_frames = True
+
     def __init__(self, cfg: PfcConfig):
         super().__init__(cfg, "fastloop")
+        tight_timers()  # before the session opens: Zenoh's threads inherit it
+        # Free-running bench: wake-ups of the loop and of its Zenoh threads must not wait
+        # for another task's time slice. Not in lockstep, where the loop spins all the time.
+        self.realtime = cfg.bench.clock == "free" and realtime_priority(2)
         from services import assembly
         from pfc_core.fourier import FourierGrid
 
@@ -218,14 +234,25 @@ class FastLoopService(Service):
         perf = time.perf_counter_ns
         dec = self.cfg.telemetry.decimation
         pol_dec = self.cfg.telemetry.pol_decimation
-        # Free-running bench: the next slopes come one period after the last
-        # ones, so sleep until shortly before that and spin only in the window
-        # (on 2 cores a loop spinning all the time takes the core that Zenoh's
-        # I/O threads, the bench, the wind ID and the recorder need).
-        # Lockstep: the next slopes follow our commands at once: always spin.
+        # Free-running bench: the next slopes come one period after the bench's
+        # tick of the last ones (their t_ns), so sleep until shortly before that
+        # and spin only in the window (on 2 cores a loop spinning all the time
+        # takes the core that Zenoh's I/O threads, the bench, the wind ID and the
+        # recorder need). Lockstep: the next slopes follow our commands at once:
+        # always spin.
+        # The spin is try_recv + os.sched_yield(): the yield releases the GIL and
+        # lets any runnable thread on this CPU (Zenoh's) go first, but the
+        # process stays awake. time.sleep(0) is not a yield on Linux: it is a
+        # ~100 us timed sleep (timer slack + wake-up), which alone doubled the
+        # round trip (benchmarks/zenoh_floor.py).
         period_ns = int(1e9 / self.cfg.system.frame_rate_hz) if self.cfg.bench.clock == "free" else 0
         guard_ns = min(period_ns // 2, _SPIN_GUARD_NS)
         wake_ns = 0  # perf time until which the loop may sleep
+        yield_cpu = os.sched_yield
+        nap = self.sleep_between_frames
+        wall = time.time_ns
+        delays = np.zeros(_EXPECT_EVERY, dtype=np.int64)  # tick (bench's t_ns) -> received, ns
+        expect_ns = 0
         sx_buf = np.empty((self.n, self.n))
         sy_buf = np.empty((self.n, self.n))
         while not stop.is_set():
@@ -233,15 +260,14 @@ class FastLoopService(Service):
             if sample is None:
                 if pending:
                     self._install(self.last_frame + 1)
-                rest = wake_ns - perf()
-                if rest > 0:
-                    sleep(rest / 1e9)
-                else:
-                    sleep(0)  # hand the GIL to Zenoh's callback/telemetry threads if they want it
+                if nap:
+                    rest = wake_ns - perf()
+                    if rest > 0:
+                        sleep(rest / 1e9)
+                        continue
+                yield_cpu()
                 continue
             t_recv = perf()
-            if period_ns:
-                wake_ns = t_recv + period_ns - guard_ns
             newer = sub.try_recv()
             if newer is None:
                 try:
@@ -254,6 +280,17 @@ class FastLoopService(Service):
                 if msg is None:
                     continue
             frame = msg.frame
+            if period_ns:
+                # the next slopes are due one period after this frame's tick (bench's
+                # wall-clock stamp) plus the usual transport delay; clamped so a bad
+                # stamp can't make the loop oversleep
+                now_wall = wall()
+                k = self.frames_done % _EXPECT_EVERY
+                delays[k] = now_wall - msg.t_ns - (perf() - t_recv)
+                if k == _EXPECT_EVERY - 1:
+                    expect_ns = int(min(max(np.percentile(delays, 25), 0), period_ns // 2))
+                ahead = msg.t_ns + period_ns + expect_ns - guard_ns - now_wall
+                wake_ns = t_recv + min(max(ahead, 0), period_ns - guard_ns)
             if frame <= self.last_frame and frame != 0:
                 self.reject("slopes", wire.WireError("stale", f"frame {frame} after {self.last_frame}"))
                 continue

@@ -48,6 +48,9 @@ __all__ = [
     "wait_for_alive",
     "install_stop_signals",
     "FrameLogger",
+    "tight_timers",
+    "realtime_priority",
+    "lower_priority",
     "get_logger",
     "query",
     "request",
@@ -434,6 +437,41 @@ class Service:
             self.log.warning("could not reply on %s: %s", key, exc)
         finally:
             query_.drop()
+
+
+def tight_timers(slack_ns: int = 1) -> None:
+    """Make this thread's sleeps wake on time (Linux timer slack; threads started later inherit it).
+
+    Linux lets a sleep end up to the timer slack (default 50 us) late, and a
+    ``time.sleep`` of a few hundred us then wakes 50-100 us late: call this in
+    the bench and the fast loop before the session opens, so their schedule
+    sleeps and Zenoh's threads use exact timers. No effect (and no error) where
+    ``prctl`` is missing.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, int(slack_ns), 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+def realtime_priority(priority: int = 1) -> bool:
+    """Run this thread (and the threads it starts later: Zenoh's) at ``SCHED_FIFO`` ``priority``.
+
+    For the free-running bench and fast loop on a machine with few cores: a
+    real-time thread that wakes up (a sample arrived, its sleep ended) runs at
+    once instead of waiting for the running normal task's time slice (~1-3 ms
+    on this kernel). The caller must only spin while yielding and sleep or
+    block between frames (a FIFO thread that never blocks takes its core from
+    every normal task; the kernel's RT throttling still leaves them 5 %).
+    Returns False (and changes nothing) without the permission.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        return True
+    except (OSError, AttributeError):
+        return False
 
 
 def lower_priority(niceness: int = 5) -> None:
