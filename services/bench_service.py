@@ -33,8 +33,7 @@ Every ``LATENCY_BATCH`` frames the per-frame latencies go out on
 from __future__ import annotations
 
 import collections
-import os
-import sys
+import gc
 import threading
 import time
 
@@ -43,7 +42,7 @@ import zenoh
 
 from services import wire
 from services.config import PfcConfig
-from services.transport import Service, declare_publisher, realtime_priority, tight_timers
+from services.transport import Service, declare_publisher, tight_timers
 
 __all__ = ["BenchService", "LATENCY_BATCH", "serve"]
 
@@ -51,13 +50,6 @@ LATENCY_BATCH = 100
 _LATENCY_RING = 1 << 16
 #: free clock: time kept after the commands' deadline to decode, apply and prepare the next frame
 _PREPARE_BUDGET_NS = 250_000
-#: free clock: wake this long before the tick and spin (yielding) to it, so the put runs on an awake CPU
-_TICK_WARM_NS = 50_000
-#: free clock: stay awake (yielding) for the frame's commands from this long before they are
-#: expected (the 25th percentile of the recent latencies); before that, sleep on an Event
-_AWAKE_LEAD_NS = 150_000
-#: frames between two updates of the expected latency
-_EXPECT_EVERY = 256
 #: latencies the status percentiles are taken over (a status query must not hold the GIL for ms)
 _STATUS_WINDOW = 4096
 
@@ -79,8 +71,6 @@ class BenchService(Service):
     def __init__(self, cfg: PfcConfig, *, frames: int = 0, wait_for: tuple[str, ...] = ("fastloop",)):
         super().__init__(cfg, "bench")
         tight_timers()  # before the session opens: Zenoh's threads inherit it
-        # free clock: the tick and the commands' arrival must not wait for another task's slice
-        self.realtime = cfg.bench.clock == "free" and realtime_priority(1)
         from bench_sim.bench import Bench  # heavy import: only in the process that runs it
 
         self.bench = Bench(cfg, camera=False)
@@ -149,6 +139,10 @@ class BenchService(Service):
                 self.stop.wait(0.05)
         if self.stop.is_set():
             return
+        # a full garbage collection over the process's ~130 000 objects takes 70-180 ms here:
+        # what exists now lives as long as the process, so keep it out of the collector
+        gc.collect()
+        gc.freeze()
         self.log.info("running, %s clock", self.clock)
         self.state = "running"
         if self.clock == "lockstep":
@@ -283,42 +277,27 @@ class BenchService(Service):
         np.subtract(oy, my, out=pair[1], casting="same_kind")
         return bytearray(wire.encode_slopes(bench.frame, pair[0], pair[1], t_ns=time.time_ns()))
 
-    def _collect(self, frame: int, deadline_ns: int, awake_from_ns: int | None = None) -> None:
+    def _collect(self, frame: int, deadline_ns: int) -> None:
         """Take arriving commands until those of ``frame`` are in or ``deadline_ns`` (perf clock) passes.
 
-        Before ``awake_from_ns`` the bench sleeps on an ``Event`` (set by the
-        callback, which only queues bytes); from then on it waits awake,
-        spinning on ``os.sched_yield()`` (it releases the GIL for the callback
-        and lets Zenoh's threads on this CPU run first): on this VM a reply
-        into a process that sleeps costs ~100-200 us more than into one that
-        is awake (benchmarks/zenoh_floor.py), but a bench spinning for the
-        whole round trip takes the CPU the fast loop needs. ``None``: never
-        spin (the lockstep-like wait).
+        Waiting is an ``Event.wait`` (the GIL is free for Zenoh's threads and
+        the other processes get the core); the callback only queues bytes.
+        Staying awake instead (spinning on ``os.sched_yield()`` from shortly
+        before the commands were expected) would save ~100 us of the last hop
+        on an idle machine (benchmarks/zenoh_floor.py), but in the loop
+        benchmark, where bench and fast loop already use ~1.5 of the 2 cores,
+        it changed nothing but the CPU used.
         """
         perf = time.perf_counter_ns
-        arrived = self._arrived
-        yield_cpu = os.sched_yield
         while True:
-            arrived.clear()
+            self._arrived.clear()
             self._take_arrivals()
             if self._last_applied >= frame or self.stop.is_set():
                 return
-            now = perf()
-            remaining = deadline_ns - now
+            remaining = deadline_ns - perf()
             if remaining <= 0:
                 return
-            if awake_from_ns is not None and now >= awake_from_ns:
-                while not arrived.is_set() and perf() < deadline_ns:
-                    yield_cpu()
-                continue
-            until = deadline_ns if awake_from_ns is None else min(deadline_ns, awake_from_ns)
-            arrived.wait((until - now) / 1e9)
-
-    def _expected_latency_ns(self, frame: int) -> int:
-        """25th percentile of the latencies of the last ``_EXPECT_EVERY`` frames (ns; 0 if none yet)."""
-        recent = self._lat_us[np.arange(frame - _EXPECT_EVERY, frame) % _LATENCY_RING]
-        recent = recent[~np.isnan(recent)]
-        return int(np.percentile(recent, 25) * 1e3) if recent.size else 0
+            self._arrived.wait(remaining / 1e9)
 
     def _take_arrivals(self) -> None:
         """Decode queued commands, classify them (in time / late / stale) and apply them.
@@ -361,9 +340,6 @@ class BenchService(Service):
         """
         period_ns = int(round(1e9 / self.cfg.system.frame_rate_hz))
         budget_ns = min(period_ns // 2, _PREPARE_BUDGET_NS)
-        # the commands' callback must get the GIL from a main thread that spins (yielding)
-        sys.setswitchinterval(5e-5)
-        yield_cpu = os.sched_yield
         perf = time.perf_counter_ns
         put = self.pub_slopes.put
         bench = self.bench
@@ -371,17 +347,14 @@ class BenchService(Service):
         payload = self._prepare()
         t_tick = perf()
         rate_t0, rate_f0 = t_tick, 0
-        lead_ns = 0  # stay awake for the commands from this long after the put
         while not self._done():
             frame = bench.frame
-            rest = t_tick - _TICK_WARM_NS - perf()
+            rest = t_tick - perf()
             if rest > 0:
                 # Sleep, not spin: on 2 cores the fast loop and Zenoh's I/O threads
-                # need the CPU more than the bench's schedule needs microseconds;
-                # only the last ~50 us before the tick are spent awake.
+                # need the CPU more than the bench's schedule needs microseconds
+                # (the timer slack is tight, so the sleep ends on time).
                 time.sleep(rest / 1e9)
-            while perf() < t_tick:
-                yield_cpu()
             wire.restamp_slopes(payload)
             i = frame % _LATENCY_RING
             self._in_time[i] = False
@@ -394,9 +367,7 @@ class BenchService(Service):
                 self._take_arrivals()  # anything that came just before this put
                 if not self._in_time[(frame - 1) % _LATENCY_RING]:
                     self.counts["missing"] += 1
-            if frame % _EXPECT_EVERY == 0:
-                lead_ns = max(0, self._expected_latency_ns(frame) - _AWAKE_LEAD_NS)
-            self._collect(frame, t_tick + period_ns - budget_ns, self._t_pub[i] + lead_ns)
+            self._collect(frame, t_tick + period_ns - budget_ns)
             bench.advance()
             payload = self._prepare()
             t_tick += period_ns

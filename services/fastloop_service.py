@@ -33,6 +33,7 @@ wind ID's way of hot-swapping -- and is kept for later ``pfc swap`` requests.
 from __future__ import annotations
 
 import collections
+import gc
 import os
 import queue
 import sys
@@ -45,7 +46,7 @@ import numpy as np
 
 from services import wire
 from services.config import IntegratorConfig, PfcConfig
-from services.transport import Service, declare_publisher, realtime_priority, ring_subscriber, tight_timers
+from services.transport import Service, declare_publisher, ring_subscriber, tight_timers
 
 __all__ = ["FastLoopService", "serve"]
 
@@ -57,6 +58,11 @@ _TIMING_RING = 8192
 _SPIN_GUARD_NS = 100_000
 #: frames between two updates of the expected tick -> receive delay
 _EXPECT_EVERY = 256
+#: free clock: spin at most this long per frame; after that wait in short sleeps (a loop
+#: spinning for late slopes takes the core the late bench needs)
+_SPIN_MAX_NS = 150_000
+#: free clock: the short sleep once the spin budget is spent
+_NAP_NS = 50_000
 #: the telemetry thread stops this long before the loop starts spinning for the next frame
 _TELEMETRY_MARGIN_NS = 50_000
 _FOREVER_NS = 1 << 62
@@ -118,9 +124,9 @@ class FastLoopService(Service):
     def __init__(self, cfg: PfcConfig):
         super().__init__(cfg, "fastloop")
         tight_timers()  # before the session opens: Zenoh's threads inherit it
-        # Free-running bench: wake-ups of the loop and of its Zenoh threads must not wait
-        # for another task's time slice. Not in lockstep, where the loop spins all the time.
-        self.realtime = cfg.bench.clock == "free" and realtime_priority(2)
+        # Not SCHED_FIFO: it cut the loop's p99 from ~60 to ~5 ms, but at 1 kHz the loop and its
+        # threads take ~1 core, and as FIFO they starved the wind ID's worker, the recorder
+        # and (spinning for late slopes) the bench (docs/BENCHMARKS.md, "Real-time loop").
         from services import assembly
         from pfc_core.fourier import FourierGrid
 
@@ -226,6 +232,11 @@ class FastLoopService(Service):
         # A short switch interval bounds how long the telemetry/control threads
         # can keep the GIL from the loop (default 5 ms would be 5-10 frames).
         sys.setswitchinterval(2e-4)
+        # A full garbage collection walks every object of the process (numpy, numba, Zenoh,
+        # pydantic: ~130 000) and took 67 ms here, in the middle of some frame. Everything
+        # allocated so far lives as long as the process: freeze it out of the collector.
+        gc.collect()
+        gc.freeze()
         self.log.info("fast loop ready: N=%d, D=%d, controller %s", self.n, self.delay, self.controller_kind)
         sub = self.sub_slopes
         pending = self._pending
@@ -249,7 +260,7 @@ class FastLoopService(Service):
         guard_ns = min(period_ns // 2, _SPIN_GUARD_NS)
         wake_ns = 0  # perf time until which the loop may sleep
         yield_cpu = os.sched_yield
-        nap = self.sleep_between_frames
+        nap = self.sleep_between_frames and period_ns > 0
         wall = time.time_ns
         delays = np.zeros(_EXPECT_EVERY, dtype=np.int64)  # tick (bench's t_ns) -> received, ns
         expect_ns = 0
@@ -261,9 +272,13 @@ class FastLoopService(Service):
                 if pending:
                     self._install(self.last_frame + 1)
                 if nap:
-                    rest = wake_ns - perf()
+                    now = perf()
+                    rest = wake_ns - now
                     if rest > 0:
                         sleep(rest / 1e9)
+                        continue
+                    if now - wake_ns > _SPIN_MAX_NS:
+                        sleep(_NAP_NS / 1e9)
                         continue
                 yield_cpu()
                 continue

@@ -49,7 +49,6 @@ __all__ = [
     "install_stop_signals",
     "FrameLogger",
     "tight_timers",
-    "realtime_priority",
     "lower_priority",
     "get_logger",
     "query",
@@ -126,6 +125,11 @@ def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) ->
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(zcfg.multicast_scouting)))
+    # Zenoh 1.10 moves payloads > 3 kB between local peers through shared memory by default.
+    # A subscriber that falls behind (a starved recorder) then read buffers the publisher had
+    # already reused: corrupt POL blocks ("extra data" from msgpack). It gains no latency here
+    # (benchmarks/zenoh_floor.py, shm=False), so it is off.
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 
@@ -454,24 +458,6 @@ def tight_timers(slack_ns: int = 1) -> None:
         ctypes.CDLL(None, use_errno=True).prctl(29, int(slack_ns), 0, 0, 0)  # PR_SET_TIMERSLACK
     except (OSError, AttributeError):
         pass
-
-
-def realtime_priority(priority: int = 1) -> bool:
-    """Run this thread (and the threads it starts later: Zenoh's) at ``SCHED_FIFO`` ``priority``.
-
-    For the free-running bench and fast loop on a machine with few cores: a
-    real-time thread that wakes up (a sample arrived, its sleep ended) runs at
-    once instead of waiting for the running normal task's time slice (~1-3 ms
-    on this kernel). The caller must only spin while yielding and sleep or
-    block between frames (a FIFO thread that never blocks takes its core from
-    every normal task; the kernel's RT throttling still leaves them 5 %).
-    Returns False (and changes nothing) without the permission.
-    """
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-        return True
-    except (OSError, AttributeError):
-        return False
 
 
 def lower_priority(niceness: int = 5) -> None:
