@@ -7,8 +7,12 @@ non-blocking read (never sleeps). The round-trip difference between the
 modes is the price of a wake-up; a hypervisor that must take a halted vCPU
 out of the guest's idle loop makes it large.
 
-Also: the cost of one cheap system call (``os.getppid``) and of an empty
-non-blocking read, and an in-process thread wake-up (``threading.Event``).
+Also: the cost of one cheap system call (``os.getppid``), of an empty
+non-blocking read, of ``time.sleep(0)`` (on Linux a real ~100 us sleep, not a
+yield) and ``os.sched_yield()``, the overshoot of a 500 us sleep, and an
+in-process thread wake-up (``threading.Event``). ``--gaps``: the blocking pipe
+ping-pong with 0-2000 us of sleep between round trips, without and with
+SCHED_IDLE busy loops keeping the vCPUs from halting.
 
 Usage (under the bench lock; each case takes ~1-2 s)::
 
@@ -143,8 +147,7 @@ def _syscall_ns(n: int = 200_000) -> dict:
     for _ in range(n):
         f()
     t_sys = (perf() - t0) / n
-    g = os.getcwd.__class__  # a builtin that does no system call, to subtract the call overhead
-    h = abs
+    h = abs  # a builtin that does no system call: the call overhead to subtract
     t0 = perf()
     for _ in range(n):
         h(1)
@@ -168,7 +171,6 @@ def _syscall_ns(n: int = 200_000) -> dict:
     for _ in range(n // 4):
         os.sched_yield()
     t_yield = (perf() - t0) / (n // 4)
-    del g
     return {"getppid_ns": round(t_sys - t_call), "empty_nonblocking_read_ns": round(t_read),
             "sleep0_ns": round(t_sleep0), "sched_yield_ns": round(t_yield), "python_call_ns": round(t_call)}
 

@@ -7,11 +7,13 @@ decides *when* things happen.
 Threads
 -------
 main (the loop)
-    Spins on ``try_recv()`` of the slopes ``RingChannel`` (taking the freshest
+    Polls ``try_recv()`` of the slopes ``RingChannel`` (taking the freshest
     if several are queued), decodes, installs any staged change, steps the
     loop, publishes the commands, hands a copy of what telemetry needs to a
-    bounded queue (dropped and counted when full), and goes back to spinning.
-    It never blocks on anything but the GIL.
+    bounded queue (dropped and counted when full), and goes back to polling.
+    Between polls it yields the CPU (``os.sched_yield``); with a free-running
+    bench it sleeps until shortly before the next slopes are expected and
+    spins for at most ``_SPIN_MAX_NS`` before polling in short sleeps.
 control (``Service`` base)
     Answers ``control/controller|gain|leak|loop`` and ``status/fastloop``
     queries and receives ``control/coefficients`` puts. It decodes and
