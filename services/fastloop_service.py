@@ -11,9 +11,10 @@ main (the loop)
     if several are queued), decodes, installs any staged change, steps the
     loop, publishes the commands, hands a copy of what telemetry needs to a
     bounded queue (dropped and counted when full), and goes back to polling.
-    Between polls it yields the CPU (``os.sched_yield``); with a free-running
-    bench it sleeps until shortly before the next slopes are expected and
-    spins for at most ``_SPIN_MAX_NS`` before polling in short sleeps.
+    With a free-running bench it sleeps until shortly before the next slopes
+    are expected, spins (yielding the CPU, ``os.sched_yield``) for at most
+    ``_SPIN_MAX_NS``, then polls in short sleeps; in lockstep it polls with
+    ``time.sleep(0)`` (a ~100 us nap) as before.
 control (``Service`` base)
     Answers ``control/controller|gain|leak|loop`` and ``status/fastloop``
     queries and receives ``control/coefficients`` puts. It decodes and
@@ -252,7 +253,7 @@ class FastLoopService(Service):
         # and spin only in the window (on 2 cores a loop spinning all the time
         # takes the core that Zenoh's I/O threads, the bench, the wind ID and the
         # recorder need). Lockstep: the next slopes follow our commands at once:
-        # always spin.
+        # always poll.
         # The spin is try_recv + os.sched_yield(): the yield releases the GIL and
         # lets any runnable thread on this CPU (Zenoh's) go first, but the
         # process stays awake. time.sleep(0) is not a yield on Linux: it is a
@@ -261,7 +262,10 @@ class FastLoopService(Service):
         period_ns = int(1e9 / self.cfg.system.frame_rate_hz) if self.cfg.bench.clock == "free" else 0
         guard_ns = min(period_ns // 2, _SPIN_GUARD_NS)
         wake_ns = 0  # perf time until which the loop may sleep
-        yield_cpu = os.sched_yield
+        # Lockstep keeps its old poll: time.sleep(0), a ~100 us nap that leaves the
+        # core to others (two lockstep test systems side by side with yielding
+        # spinners took both cores and the bench missed its 0.5 s timeout).
+        yield_cpu = os.sched_yield if period_ns else (lambda: sleep(0))
         nap = self.sleep_between_frames and period_ns > 0
         wall = time.time_ns
         delays = np.zeros(_EXPECT_EVERY, dtype=np.int64)  # tick (bench's t_ns) -> received, ns
