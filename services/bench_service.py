@@ -70,7 +70,8 @@ class BenchService(Service):
 
     def __init__(self, cfg: PfcConfig, *, frames: int = 0, wait_for: tuple[str, ...] = ("fastloop",)):
         super().__init__(cfg, "bench")
-        tight_timers()  # before the session opens: Zenoh's threads inherit it
+        if cfg.bench.clock == "free":
+            tight_timers()  # before the session opens: Zenoh's threads inherit it
         from bench_sim.bench import Bench  # heavy import: only in the process that runs it
 
         self.bench = Bench(cfg, camera=False)

@@ -126,7 +126,10 @@ class FastLoopService(Service):
 
     def __init__(self, cfg: PfcConfig):
         super().__init__(cfg, "fastloop")
-        tight_timers()  # before the session opens: Zenoh's threads inherit it
+        if cfg.bench.clock == "free":
+            # before the session opens: Zenoh's threads inherit it. Not in lockstep, whose
+            # time.sleep(0) poll would then stop being a ~100 us nap and become a spin.
+            tight_timers()
         # Not SCHED_FIFO: it cut the loop's p99 from ~60 to ~5 ms, but at 1 kHz the loop and its
         # threads take ~1 core, and as FIFO they starved the wind ID's worker, the recorder
         # and (spinning for late slopes) the bench (docs/BENCHMARKS.md, "Real-time loop").

@@ -125,11 +125,6 @@ def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) ->
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(zcfg.multicast_scouting)))
-    # Zenoh 1.10 moves payloads > 3 kB between local peers through shared memory by default.
-    # A subscriber that falls behind (a starved recorder) then read buffers the publisher had
-    # already reused: corrupt POL blocks ("extra data" from msgpack). It gains no latency here
-    # (benchmarks/zenoh_floor.py, shm=False), so it is off.
-    conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 

@@ -326,15 +326,6 @@ def test_free_running_bench_counts_every_frame(tmp_path, procs):
     assert fl["frames"] > 0 and fl["rejected_total"] == 0, fl  # float32 slopes accepted
 
 
-def test_sessions_have_zenoh_shared_memory_off():
-    """Every process's config turns Zenoh's implicit shared memory off (a slow subscriber read reused buffers)."""
-    from services.config import ZenohConfig
-
-    z = ZenohConfig(loop="x", hub="fastloop", hub_listen=["tcp/127.0.0.1:7999"], connect=["tcp/127.0.0.1:7999"])
-    for name in ("fastloop", "bench", "recorder"):
-        assert transport.zenoh_config(z, name).get_json("transport/shared_memory/enabled") == "false"
-
-
 def test_tight_timers_sets_this_threads_timer_slack():
     """transport.tight_timers sets the calling thread's Linux timer slack (what its sleeps may overshoot by)."""
     import ctypes
