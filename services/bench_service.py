@@ -33,6 +33,7 @@ Every ``LATENCY_BATCH`` frames the per-frame latencies go out on
 from __future__ import annotations
 
 import collections
+import gc
 import threading
 import time
 
@@ -41,7 +42,7 @@ import zenoh
 
 from services import wire
 from services.config import PfcConfig
-from services.transport import Service, declare_publisher
+from services.transport import Service, declare_publisher, tight_timers
 
 __all__ = ["BenchService", "LATENCY_BATCH", "serve"]
 
@@ -69,6 +70,8 @@ class BenchService(Service):
 
     def __init__(self, cfg: PfcConfig, *, frames: int = 0, wait_for: tuple[str, ...] = ("fastloop",)):
         super().__init__(cfg, "bench")
+        if cfg.bench.clock == "free":
+            tight_timers()  # before the session opens: Zenoh's threads inherit it
         from bench_sim.bench import Bench  # heavy import: only in the process that runs it
 
         self.bench = Bench(cfg, camera=False)
@@ -137,6 +140,10 @@ class BenchService(Service):
                 self.stop.wait(0.05)
         if self.stop.is_set():
             return
+        # a full garbage collection over the process's ~130 000 objects takes 70-180 ms here:
+        # what exists now lives as long as the process, so keep it out of the collector
+        gc.collect()
+        gc.freeze()
         self.log.info("running, %s clock", self.clock)
         self.state = "running"
         if self.clock == "lockstep":
@@ -276,6 +283,11 @@ class BenchService(Service):
 
         Waiting is an ``Event.wait`` (the GIL is free for Zenoh's threads and
         the other processes get the core); the callback only queues bytes.
+        Staying awake instead (spinning on ``os.sched_yield()`` from shortly
+        before the commands were expected) would save ~100 us of the last hop
+        on an idle machine (benchmarks/zenoh_floor.py), but in the loop
+        benchmark, where bench and fast loop already use ~1.5 of the 2 cores,
+        it changed nothing but the CPU used.
         """
         perf = time.perf_counter_ns
         while True:
@@ -341,7 +353,8 @@ class BenchService(Service):
             rest = t_tick - perf()
             if rest > 0:
                 # Sleep, not spin: on 2 cores the fast loop and Zenoh's I/O threads
-                # need the CPU more than the bench's schedule needs microseconds.
+                # need the CPU more than the bench's schedule needs microseconds
+                # (the timer slack is tight, so the sleep ends on time).
                 time.sleep(rest / 1e9)
             wire.restamp_slopes(payload)
             i = frame % _LATENCY_RING

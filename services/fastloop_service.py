@@ -7,11 +7,14 @@ decides *when* things happen.
 Threads
 -------
 main (the loop)
-    Spins on ``try_recv()`` of the slopes ``RingChannel`` (taking the freshest
+    Polls ``try_recv()`` of the slopes ``RingChannel`` (taking the freshest
     if several are queued), decodes, installs any staged change, steps the
     loop, publishes the commands, hands a copy of what telemetry needs to a
-    bounded queue (dropped and counted when full), and goes back to spinning.
-    It never blocks on anything but the GIL.
+    bounded queue (dropped and counted when full), and goes back to polling.
+    With a free-running bench it sleeps until shortly before the next slopes
+    are expected, spins (yielding the CPU, ``os.sched_yield``) for at most
+    ``_SPIN_MAX_NS``, then polls in short sleeps; in lockstep it polls with
+    ``time.sleep(0)`` (a ~100 us nap) as before.
 control (``Service`` base)
     Answers ``control/controller|gain|leak|loop`` and ``status/fastloop``
     queries and receives ``control/coefficients`` puts. It decodes and
@@ -33,6 +36,8 @@ wind ID's way of hot-swapping -- and is kept for later ``pfc swap`` requests.
 from __future__ import annotations
 
 import collections
+import gc
+import os
 import queue
 import sys
 import threading
@@ -44,14 +49,23 @@ import numpy as np
 
 from services import wire
 from services.config import IntegratorConfig, PfcConfig
-from services.transport import Service, declare_publisher, ring_subscriber
+from services.transport import Service, declare_publisher, ring_subscriber, tight_timers
 
 __all__ = ["FastLoopService", "serve"]
 
 _INSTALL_TIMEOUT_S = 2.0
 _TIMING_RING = 8192
-#: free clock: start spinning for the next slopes this long before they are due
-_SPIN_GUARD_NS = 200_000
+#: free clock: start spinning for the next slopes this long before they are expected (tick +
+#: the 25th percentile of the recent tick -> receive delays; the wake-up after a sleep is exact
+#: to ~50 us once the timer slack is tight, see transport.tight_timers)
+_SPIN_GUARD_NS = 100_000
+#: frames between two updates of the expected tick -> receive delay
+_EXPECT_EVERY = 256
+#: free clock: spin at most this long per frame; after that wait in short sleeps (a loop
+#: spinning for late slopes takes the core the late bench needs)
+_SPIN_MAX_NS = 150_000
+#: free clock: the short sleep once the spin budget is spent
+_NAP_NS = 50_000
 #: the telemetry thread stops this long before the loop starts spinning for the next frame
 _TELEMETRY_MARGIN_NS = 50_000
 _FOREVER_NS = 1 << 62
@@ -103,8 +117,22 @@ class _PolBlock:
 class FastLoopService(Service):
     """Fast-loop process: ``FastLoopService(cfg).main()``."""
 
+    #: free-running bench: sleep between frames until the spin window (True), or stay awake,
+    #: yielding the CPU, all the time (False). Awake makes the frame's own work 2-5x faster on
+    #: this VM (benchmarks/paced_cost.py: decode / encode / put right after a 1 ms sleep), but
+    #: a loop that takes a whole core leaves the bench, Zenoh's threads, the wind ID and the
+    #: recorder one core between them, and it was not better in the loop benchmark.
+    sleep_between_frames = True
+
     def __init__(self, cfg: PfcConfig):
         super().__init__(cfg, "fastloop")
+        if cfg.bench.clock == "free":
+            # before the session opens: Zenoh's threads inherit it. Not in lockstep, whose
+            # time.sleep(0) poll would then stop being a ~100 us nap and become a spin.
+            tight_timers()
+        # Not SCHED_FIFO: it cut the loop's p99 from ~60 to ~5 ms, but at 1 kHz the loop and its
+        # threads take ~1 core, and as FIFO they starved the wind ID's worker, the recorder
+        # and (spinning for late slopes) the bench (docs/BENCHMARKS.md, "Real-time loop").
         from services import assembly
         from pfc_core.fourier import FourierGrid
 
@@ -210,6 +238,11 @@ class FastLoopService(Service):
         # A short switch interval bounds how long the telemetry/control threads
         # can keep the GIL from the loop (default 5 ms would be 5-10 frames).
         sys.setswitchinterval(2e-4)
+        # A full garbage collection walks every object of the process (numpy, numba, Zenoh,
+        # pydantic: ~130 000) and took 67 ms here, in the middle of some frame. Everything
+        # allocated so far lives as long as the process: freeze it out of the collector.
+        gc.collect()
+        gc.freeze()
         self.log.info("fast loop ready: N=%d, D=%d, controller %s", self.n, self.delay, self.controller_kind)
         sub = self.sub_slopes
         pending = self._pending
@@ -218,14 +251,28 @@ class FastLoopService(Service):
         perf = time.perf_counter_ns
         dec = self.cfg.telemetry.decimation
         pol_dec = self.cfg.telemetry.pol_decimation
-        # Free-running bench: the next slopes come one period after the last
-        # ones, so sleep until shortly before that and spin only in the window
-        # (on 2 cores a loop spinning all the time takes the core that Zenoh's
-        # I/O threads, the bench, the wind ID and the recorder need).
-        # Lockstep: the next slopes follow our commands at once: always spin.
+        # Free-running bench: the next slopes come one period after the bench's
+        # tick of the last ones (their t_ns), so sleep until shortly before that
+        # and spin only in the window (on 2 cores a loop spinning all the time
+        # takes the core that Zenoh's I/O threads, the bench, the wind ID and the
+        # recorder need). Lockstep: the next slopes follow our commands at once:
+        # always poll.
+        # The spin is try_recv + os.sched_yield(): the yield releases the GIL and
+        # lets any runnable thread on this CPU (Zenoh's) go first, but the
+        # process stays awake. time.sleep(0) is not a yield on Linux: it is a
+        # ~100 us timed sleep (timer slack + wake-up), which alone doubled the
+        # round trip (benchmarks/zenoh_floor.py).
         period_ns = int(1e9 / self.cfg.system.frame_rate_hz) if self.cfg.bench.clock == "free" else 0
         guard_ns = min(period_ns // 2, _SPIN_GUARD_NS)
         wake_ns = 0  # perf time until which the loop may sleep
+        # Lockstep keeps its old poll: time.sleep(0), a ~100 us nap that leaves the
+        # core to others (two lockstep test systems side by side with yielding
+        # spinners took both cores and the bench missed its 0.5 s timeout).
+        yield_cpu = os.sched_yield if period_ns else (lambda: sleep(0))
+        nap = self.sleep_between_frames and period_ns > 0
+        wall = time.time_ns
+        delays = np.zeros(_EXPECT_EVERY, dtype=np.int64)  # tick (bench's t_ns) -> received, ns
+        expect_ns = 0
         sx_buf = np.empty((self.n, self.n))
         sy_buf = np.empty((self.n, self.n))
         while not stop.is_set():
@@ -233,15 +280,18 @@ class FastLoopService(Service):
             if sample is None:
                 if pending:
                     self._install(self.last_frame + 1)
-                rest = wake_ns - perf()
-                if rest > 0:
-                    sleep(rest / 1e9)
-                else:
-                    sleep(0)  # hand the GIL to Zenoh's callback/telemetry threads if they want it
+                if nap:
+                    now = perf()
+                    rest = wake_ns - now
+                    if rest > 0:
+                        sleep(rest / 1e9)
+                        continue
+                    if now - wake_ns > _SPIN_MAX_NS:
+                        sleep(_NAP_NS / 1e9)
+                        continue
+                yield_cpu()
                 continue
             t_recv = perf()
-            if period_ns:
-                wake_ns = t_recv + period_ns - guard_ns
             newer = sub.try_recv()
             if newer is None:
                 try:
@@ -254,6 +304,17 @@ class FastLoopService(Service):
                 if msg is None:
                     continue
             frame = msg.frame
+            if period_ns:
+                # the next slopes are due one period after this frame's tick (bench's
+                # wall-clock stamp) plus the usual transport delay; clamped so a bad
+                # stamp can't make the loop oversleep
+                now_wall = wall()
+                k = self.frames_done % _EXPECT_EVERY
+                delays[k] = now_wall - msg.t_ns - (perf() - t_recv)
+                if k == _EXPECT_EVERY - 1:
+                    expect_ns = int(min(max(np.percentile(delays, 25), 0), period_ns // 2))
+                ahead = msg.t_ns + period_ns + expect_ns - guard_ns - now_wall
+                wake_ns = t_recv + min(max(ahead, 0), period_ns - guard_ns)
             if frame <= self.last_frame and frame != 0:
                 self.reject("slopes", wire.WireError("stale", f"frame {frame} after {self.last_frame}"))
                 continue

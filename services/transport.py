@@ -52,6 +52,8 @@ __all__ = [
     "SHUTDOWN_BUDGET_S",
     "EXIT_SHUTDOWN_TIMEOUT",
     "FrameLogger",
+    "tight_timers",
+    "lower_priority",
     "get_logger",
     "query",
     "request",
@@ -462,6 +464,23 @@ class Service:
             self.log.warning("could not reply on %s: %s", key, exc)
         finally:
             query_.drop()
+
+
+def tight_timers(slack_ns: int = 1) -> None:
+    """Make this thread's sleeps wake on time (Linux timer slack; threads started later inherit it).
+
+    Linux lets a sleep end up to the timer slack (default 50 us) late, and a
+    ``time.sleep`` of a few hundred us then wakes 50-100 us late: call this in
+    the bench and the fast loop before the session opens, so their schedule
+    sleeps and Zenoh's threads use exact timers. No effect (and no error) where
+    ``prctl`` is missing.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, int(slack_ns), 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
 
 
 def lower_priority(niceness: int = 5) -> None:
