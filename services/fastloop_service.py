@@ -143,6 +143,11 @@ class FastLoopService(Service):
         self.integrator = cfg.controller.integrator
         kind = cfg.controller.initial
         self.loop = assembly.build_fast_loop(cfg, kind)
+        # Every layer count a swap can bring (the wind ID's sets, the bench's known wind, DC-LQG's
+        # static layer alone) is built now, before the token: a kernel built during a hot swap
+        # would hold the interpreter for milliseconds (cache) to seconds (first compile).
+        most_layers = max(cfg.windid.max_layers, len(cfg.bench.atmosphere.layers)) + 1
+        self.warm_up_s = self.loop.warm_up(layers=range(1, most_layers + 1))
         self.controller_kind = kind
         self.version = self._version_of(getattr(self.loop, "controller", None))
         self.latest: dict[str, Any] = {}  # kind -> last accepted CoefficientSet
@@ -207,6 +212,7 @@ class FastLoopService(Service):
             frames_lost=self.frames_lost,
             frames_skipped=self.frames_skipped,
             frame_rate_hz=round(self.rate_hz, 2),
+            kernel_warm_up_s=round(self.warm_up_s, 3),
             controller=self.controller_kind,
             version=self.version,
             loop_closed=bool(getattr(self.loop, "loop_closed", True)),

@@ -129,6 +129,11 @@ def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) ->
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(zcfg.multicast_scouting)))
+    # Zenoh's shared memory (on by default for large messages between local peers) gave no
+    # latency gain here, and a starved subscriber (the recorder, with the loop at real-time
+    # priority) read buffers the publisher had already reused: 433 corrupt POL messages in one
+    # 60 s run, all rejected by the wire checks. Telemetry must not depend on a reader's pace.
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 
