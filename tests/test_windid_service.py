@@ -124,17 +124,13 @@ def test_wind_id_hot_swaps_pfc_in_by_itself_and_the_residual_falls(windy_system,
     wid.wait(10)
     wait_until(lambda: "windid" not in transport.alive_services(zclient, keys, 0.5), timeout_s=10,
                what="the wind ID's liveliness token to go")
-    f0 = watch.drain()[-1][0]
+    f0, _, _, last_version = watch.drain()[-1]  # the wind ID may have swapped again before it died
+    assert last_version >= version
     wait_until(lambda: watch.drain()[-1][0] > f0 + 300, timeout_s=30, what="frames after killing the wind ID")
     tail = [r for r in watch.rows if r[0] > f0]
-    assert all(c == "pfc" and v == version for _, _, c, v in tail)
+    assert tail and all(c == "pfc" and v == last_version for _, _, c, v in tail)
     fl = transport.get_status(zclient, keys, "fastloop")["fastloop"]
-    assert fl["controller"] == "pfc" and fl["version"] == version and fl["state"] == "running"
+    assert fl["controller"] == "pfc" and fl["version"] == last_version and fl["state"] == "running"
 
     # A strong single wind with a two-frame delay: prediction must remove delay error.
-    # Known issue (see the final report of the services engineer): with the current
-    # pfc_core/bench_sim, even the known-wind PFC is worse than the integrator offline
-    # (bench_sim.runner.run_closed_loop on configs/paper.toml: 34.7 nm vs 61.6 nm), so
-    # this is reported as an expected failure, with the numbers, until the numerics are fixed.
-    if not rms_after < 0.9 * rms_before:
-        pytest.xfail(f"RMS did not fall after the hot swap: {rms_before:.1f} -> {rms_after:.1f} nm (numerics issue)")
+    assert rms_after < 0.9 * rms_before, f"RMS did not fall after the hot swap: {rms_before:.1f} -> {rms_after:.1f} nm"
