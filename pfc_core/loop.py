@@ -574,19 +574,8 @@ class FastLoop:
         out.residual_modes = self._residual
         out.command_modes = oldest
         self._head = (head + 1) % self.delay_frames
-        out.frame = self.frame
-        out.loop_closed = True
-        self.frame += 1
-        c = self._counters
-        c["frames"] += 1
-        c["closed_frames"] += 1
-        t = self._t
-        t[0] = t1 - t0
-        t[1] = t2 - t1
-        t[2] = t3 - t2
-        t[3] = t4 - t3
-        t[4] = t4 - t0
-        return out
+        self._counters["closed_frames"] += 1
+        return self._end_frame(out, t0, t1, t2, t3, t4)
 
     def _update_tip_tilt(self, tx: float, ty: float) -> np.ndarray:
         """One step of the tip/tilt leaky integrator on the removed mean slopes (nm/subap); returns the command."""
