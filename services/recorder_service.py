@@ -107,7 +107,9 @@ def decode_record_request(payload: Any) -> RecordRequest:
 # --------------------------------------------------------------------------- per-stream bookkeeping
 @dataclass
 class _StreamStats:
-    step: int  # expected frame increment (telemetry decimation)
+    #: expected frame increment (telemetry decimation); 0 for streams that are not sent at a
+    #: fixed frame step (the bench's latency batches, the wind ID's results): no gap is a drop
+    step: int
     received: int = 0
     dropped: int = 0
     last_frame: int = -1
@@ -115,7 +117,7 @@ class _StreamStats:
     def see(self, frame: int) -> int:
         """Account for one sample; returns the number of frames missing before it."""
         missing = 0
-        if self.last_frame >= 0 and frame > self.last_frame:
+        if self.step > 0 and self.last_frame >= 0 and frame > self.last_frame:
             missing = max(0, (frame - self.last_frame) // self.step - 1)
             self.dropped += missing
         self.received += 1
@@ -332,6 +334,8 @@ class RecorderService(Service):
 
     def _stream_step(self, stream: str) -> int:
         t = self.cfg.telemetry
+        if stream not in wire.TELEMETRY_STREAMS:
+            return 0  # not a per-frame stream of the fast loop
         return t.pol_decimation if stream == "pol" else t.decimation
 
     def _handle(self, sample) -> None:

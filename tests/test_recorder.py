@@ -141,3 +141,16 @@ def test_bad_record_requests_are_refused_and_the_recorder_keeps_serving(hub, pro
     st = transport.get_status(session, keys, "recorder")["recorder"]
     assert st["state"] == "running" and st["rejected_total"] >= 3
     wait_until(lambda: "recorder" in transport.alive_services(session, keys, 0.5), timeout_s=5, what="recorder alive")
+
+
+def test_drops_are_frame_gaps_of_the_per_frame_streams_only():
+    from services.recorder_service import _StreamStats
+
+    per_frame = _StreamStats(step=10)  # e.g. residual at decimation 10
+    for frame in (0, 10, 40, 50):
+        per_frame.see(frame)
+    assert per_frame.dropped == 2 and per_frame.received == 4
+    batched = _StreamStats(step=0)  # the bench's latency batches, the wind ID's results
+    for frame in (63, 127, 4000):
+        batched.see(frame)
+    assert batched.dropped == 0 and batched.received == 3 and batched.last_frame == 4000
