@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import collections
 import gc
+import sys
 import threading
 import time
 
@@ -390,10 +391,25 @@ class BenchService(Service):
                 self.counts["missing"] += 1
 
 
+#: services the bench can wait for before frame 0 (``--wait-for``)
+_WAITABLE = frozenset({"fastloop", "windid", "recorder"})
+
+
 def serve(cfg: PfcConfig, args) -> int:
-    """Entry point of ``pfc serve bench`` (options: ``--frames``, ``--clock``, ``--no-wait``)."""
+    """Entry point of ``pfc serve bench`` (options: ``--frames``, ``--clock``, ``--no-wait``, ``--wait-for``)."""
     clock = getattr(args, "clock", None)
     if clock:
         cfg = cfg.model_copy(update={"bench": cfg.bench.model_copy(update={"clock": clock})})
-    wait_for = () if getattr(args, "no_wait", False) else ("fastloop",)
+    names = getattr(args, "wait_for", None)
+    if getattr(args, "no_wait", False):
+        wait_for: tuple[str, ...] = ()
+    elif names:
+        wait_for = tuple(n.strip() for n in str(names).split(",") if n.strip())
+        unknown = sorted(set(wait_for) - _WAITABLE)
+        if unknown:
+            print(f"pfc serve bench: --wait-for: unknown service(s) {', '.join(unknown)}; "
+                  f"expected some of {', '.join(sorted(_WAITABLE))}", file=sys.stderr)
+            return 2
+    else:
+        wait_for = ("fastloop",)
     return BenchService(cfg, frames=int(getattr(args, "frames", 0) or 0), wait_for=wait_for).main()

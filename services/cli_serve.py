@@ -46,6 +46,8 @@ SERVE_TARGETS: dict[str, ServeTarget] = {
             _FRAMES,
             (("--clock",), dict(choices=["lockstep", "free"], default=None, help="override bench.clock")),
             (("--no-wait",), dict(action="store_true", help="start without waiting for the fast loop")),
+            (("--wait-for",), dict(default=None, metavar="NAMES",
+                                   help="comma-separated services to wait for before frame 0 (default: fastloop)")),
         ),
     ),
     "fastloop": ServeTarget(

@@ -220,19 +220,29 @@ def install_stop_signals(stop: threading.Event) -> None:
 
     def _handler(signum, _frame):  # noqa: ARG001 - signal handler signature
         stop.set()
+        arm_shutdown_watchdog()  # the budget runs from the request, through the loop's exit
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _handler)
     faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
 
 
+_watchdog_armed = False
+
+
 def arm_shutdown_watchdog(budget_s: float = SHUTDOWN_BUDGET_S) -> None:
     """From now on the process has ``budget_s`` to exit; then its stacks are dumped and it exits.
 
-    Armed once the main loop has returned. faulthandler's timer is a C thread that stays
-    armed through ``atexit`` handlers and most of interpreter finalisation, the places where
-    a session or a worker pool can block an exit; a dump names the culprit in the log.
+    Armed by a stop signal, or when a service's main loop returns by itself; a
+    second call keeps the first deadline. faulthandler's timer is a C thread that
+    stays armed through ``atexit`` handlers and most of interpreter finalisation,
+    the places where a session or a worker pool can block an exit; a dump names
+    the culprit in the log.
     """
+    global _watchdog_armed
+    if _watchdog_armed:
+        return
+    _watchdog_armed = True
     faulthandler.dump_traceback_later(budget_s, exit=True)
 
 

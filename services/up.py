@@ -76,6 +76,10 @@ def _service_argv(name: str, config_path: str, record_path: str | None) -> list[
     argv = [sys.executable, "-m", "services.cli", "serve", name, "--config", config_path]
     if name == "recorder" and record_path:
         argv += ["--output", str(Path(record_path).resolve())]
+    if name == "bench" and record_path:
+        # frame 0 only once the recorder listens: it must see the first coefficient set put,
+        # which the wind ID may send before a slow recorder is up
+        argv += ["--wait-for", "fastloop,recorder"]
     return argv
 
 

@@ -73,3 +73,12 @@ def test_pfc_up_reports_a_bad_config_without_starting_anything(tmp_path):
                        cwd=REPO, capture_output=True, text=True, timeout=30)
     assert r.returncode == 2
     assert "grid_size" in r.stderr
+
+
+def test_bench_wait_for_names_an_unknown_service_and_starts_nothing():
+    r = subprocess.run(
+        [sys.executable, "-m", "services.cli", "serve", "bench", "--wait-for", "fastloop,recordr"],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )
+    assert r.returncode == 2
+    assert "unknown service(s) recordr" in r.stderr and "recorder" in r.stderr
