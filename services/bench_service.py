@@ -87,6 +87,10 @@ class BenchService(Service):
         self._t_pub = np.zeros(_LATENCY_RING, dtype=np.int64)  # perf_counter_ns by frame % ring
         self._lat_us = np.full(_LATENCY_RING, np.nan)  # latency of the frame, by frame % ring
         self._in_time = np.zeros(_LATENCY_RING, dtype=bool)  # free clock: commands of the frame in time
+        # free clock: the frame was already counted missing. Its commands can still carry an arrival
+        # stamp from before the next put (the subscriber callback stamps, then the GIL moves on
+        # before it queues them): they are then late for this bench, never in time as well.
+        self._counted_missing = np.zeros(_LATENCY_RING, dtype=bool)
         self._batch_frames: list[int] = []
         self._batch_lat: list[float] = []
         self._last_applied = -1
@@ -321,7 +325,8 @@ class BenchService(Service):
             self._lat_us[i] = lat
             self._batch_frames.append(f)
             self._batch_lat.append(lat)
-            if f == current or (self.bench.delay_frames > 1 and t_arr < self._t_pub[(f + 1) % _LATENCY_RING]):
+            on_time = f == current or (self.bench.delay_frames > 1 and t_arr < self._t_pub[(f + 1) % _LATENCY_RING])
+            if on_time and not self._counted_missing[i]:
                 self.counts["in_time"] += 1
                 self._in_time[i] = True
             else:
@@ -360,6 +365,7 @@ class BenchService(Service):
             wire.restamp_slopes(payload)
             i = frame % _LATENCY_RING
             self._in_time[i] = False
+            self._counted_missing[i] = False
             self._lat_us[i] = np.nan
             self._t_pub[i] = perf()
             put(payload)
@@ -369,6 +375,7 @@ class BenchService(Service):
                 self._take_arrivals()  # anything that came just before this put
                 if not self._in_time[(frame - 1) % _LATENCY_RING]:
                     self.counts["missing"] += 1
+                    self._counted_missing[(frame - 1) % _LATENCY_RING] = True
             self._collect(frame, t_tick + period_ns - budget_ns)
             bench.advance()
             payload = self._prepare()
@@ -389,6 +396,7 @@ class BenchService(Service):
             self._collect(last, perf() + period_ns)
             if not self._in_time[last % _LATENCY_RING]:
                 self.counts["missing"] += 1
+                self._counted_missing[last % _LATENCY_RING] = True
 
 
 #: services the bench can wait for before frame 0 (``--wait-for``)

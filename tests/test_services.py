@@ -346,3 +346,25 @@ def test_tight_timers_sets_this_threads_timer_slack():
     t.join()
     assert out["before"] != 7
     assert out["after"] == 7
+
+
+def test_free_bench_never_counts_a_frame_both_missing_and_in_time(tmp_path):
+    """Commands stamped before the next put but queued after the bench counted the frame missing
+    (the subscriber callback stamps, then the GIL moves on) are late, not in time as well."""
+    from services.bench_service import _LATENCY_RING, BenchService
+    from services.config import load_config
+
+    cfg = load_config(write_config(tmp_path / "free.toml", small_config(
+        free_port(), system={"frame_rate_hz": 200.0, "delay_frames": 2}, bench={"clock": "free"})))
+    svc = BenchService(cfg)  # not opened: no session, only the counting logic
+    n, n_w = svc.n, svc.n_woofer
+    svc._t_pub[0], svc._t_pub[1] = 1_000, 2_000  # frames 0 and 1 put at t = 1 and 2 us
+    svc.bench.advance()  # the bench is at frame 1; frame 0's commands are not in
+    svc.counts["missing"] += 1  # what the free clock does at the put of frame 1 ...
+    svc._counted_missing[0] = True  # ... and marks
+    late_queued = wire.encode_commands(0, np.zeros(n_w), np.zeros((n, n)), np.zeros(2))
+    svc._inbox.append((1_500, late_queued))  # stamped before frame 1's put, queued after the check
+    svc._take_arrivals()
+    assert svc.counts["in_time"] == 0 and svc.counts["late"] == 1 and svc.counts["missing"] == 1
+    assert not svc._in_time[0 % _LATENCY_RING]
+    svc.close()
