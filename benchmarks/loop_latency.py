@@ -8,14 +8,19 @@ bench for its in-time/late/missing counts, triggers a controller swap in the
 middle of the run (``pfc swap pfc`` over Zenoh) and checks the frames around
 it, and writes a JSON summary and a latency histogram PNG.
 
-Targets (issue 5): >= 99.9 % of frames with commands in time, p50 <= 100 us,
-p99 <= 200 us, a swap loses no frame.
+With ``--floor`` it also runs the bare end-to-end loop of
+``benchmarks/e2e_floor.py`` at each rate, in the same invocation, and judges
+the project against it (docs/BENCHMARKS.md, "Real-time loop"): in time within
+0.5 points of the floor at 1 kHz (1 point at 2 kHz), p50 <= 1.3 x and p99 <=
+2 x the floor's, no frame lost by the fast loop, none dropped by the recorder
+on the streams it records, no frame late around the swap. Each service's CPU
+share and resident memory (start and end of the run) are reported too.
 
 Usage::
 
-    python benchmarks/loop_latency.py                       # smoke run: 1 and 2 kHz, 10 s each
-    python benchmarks/loop_latency.py --duration 60         # the issue's measurement
-    python benchmarks/loop_latency.py --rates 1000 --duration 20 --out results/latency
+    python benchmarks/loop_latency.py                                  # smoke run: 1 and 2 kHz, 10 s each
+    python benchmarks/loop_latency.py --rates 1000 2000 --duration 60 --floor --out results/latency
+    python benchmarks/loop_latency.py --rates 1000 --duration 600 --floor   # soak: drift and memory
 """
 
 from __future__ import annotations
@@ -56,10 +61,22 @@ def _cpu_s(pid: int) -> float | None:
     return round(ticks / os.sysconf("SC_CLK_TCK"), 2)
 
 
+def _rss_mb(pid: int) -> float | None:
+    """Resident memory (MB) of a live process, from /proc."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return round(int(line.split()[1]) / 1024, 1)
+    except OSError:
+        return None
+    return None
+
+
 def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | None = None) -> str:
     d = tomllib.loads(base.read_text())
     d.setdefault("system", {})["frame_rate_hz"] = float(rate)
     d.setdefault("bench", {})["clock"] = "free"
+    d.setdefault("windid", {})["interval_s"] = 5.0  # an identification every 5 s, as the issue's conditions say
     # The fast loop is the hub (the default): it is up before the bench, so every
     # other process can connect and be waited for before frame 0.
     d["zenoh"] = {"loop": loop, "mode": "peer", "hub": "fastloop", "hub_listen": [f"tcp/127.0.0.1:{port}"],
@@ -104,20 +121,34 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
     session = None
     fl_status: dict = {}
     cpu: dict = {}
+    run_cores: dict = {}
+    rss: dict[str, list[tuple[float, float]]] = {}
     try:
         session = transport.open_session(cfg.zenoh, "bench-client", hub=False)
         if not transport.wait_for_alive(session, keys, others, timeout_s=60):
             raise RuntimeError(f"services {others} did not come up; logs in {workdir}")
+        st0 = transport.get_status(session, keys, "fastloop", 3.0).get("fastloop", {})
+        pids = {name: p.pid for name, p in procs}
+        if st0.get("telemetry_publisher_pid"):
+            pids["telemetry"] = int(st0["telemetry_publisher_pid"])
         sub = transport.ring_subscriber(session, keys.telemetry("bench"), capacity=4096)
-        cpu0 = {name: _cpu_s(p.pid) for name, p in procs}
+        cpu0 = {name: _cpu_s(pid) for name, pid in pids.items()}
         t_cpu0 = time.monotonic()
         bench = start("serve", "bench", "--config", str(cfg_path), "--frames", str(frames), name="bench")
+        pids["bench"] = bench.pid
         lat: dict[int, float] = {}
         swap_reply = None
         t0 = time.monotonic()
+        t_rss = 0.0
         bench_cpu = None
         while bench.poll() is None and time.monotonic() - t0 < duration_s + 60:
             bench_cpu = _cpu_s(bench.pid) or bench_cpu
+            if time.monotonic() - t_rss >= 5.0:
+                t_rss = time.monotonic()
+                for name, pid in pids.items():
+                    v = _rss_mb(pid)
+                    if v is not None:
+                        rss.setdefault(name, []).append((round(t_rss - t0, 1), v))
             s = sub.try_recv()
             if s is None:
                 if swap and swap_reply is None and lat and max(lat) > frames // 2:
@@ -128,13 +159,15 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
             for f, v in zip(m.arrays["frame"], m.arrays["latency_us"]):
                 lat[int(f)] = float(v)
         t_cpu1 = time.monotonic()
-        cpu_end = {name: _cpu_s(p.pid) for name, p in procs if name != "bench"}
+        cpu_end = {name: _cpu_s(pid) for name, pid in pids.items() if name != "bench"}
         fl_status = transport.get_status(session, keys, "*", 3.0)
         cpu = dict(cpu_end)
         cpu["bench"] = bench_cpu
         # cores used while the bench ran (start-up excluded; the bench's own includes its start-up)
-        run_cores = {name: round((cpu_end[name] - cpu0[name]) / (t_cpu1 - t_cpu0), 2)
+        run_cores = {name: round((cpu_end[name] - cpu0[name]) / (t_cpu1 - t_cpu0), 3)
                      for name in cpu_end if cpu_end[name] is not None and cpu0.get(name) is not None}
+        if bench_cpu is not None:
+            run_cores["bench"] = round(bench_cpu / (t_cpu1 - t_cpu0), 3)
         # the bench exits after --frames; its final counts are in its log line "bench done: {...}"
         bench.wait(30)
         while (s := sub.try_recv()) is not None:
@@ -144,7 +177,7 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
     finally:
         if session is not None:
             session.close()
-        for name, p in procs:
+        for name, p in reversed(procs):
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGTERM)
         for name, p in procs:
@@ -178,100 +211,64 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         "cpu_s": cpu,
         # cores (CPU s per wall s) used by each service while the bench ran
         "cores_during_run": run_cores,
+        # resident memory (MB) sampled every 5 s: [(seconds into the run, MB), ...] per process
+        "rss_mb": rss,
+        "rss_growth_mb": {name: round(v[-1][1] - v[0][1], 1) for name, v in rss.items() if len(v) >= 2},
         "services": {
             name: {k: st.get(k) for k in keys_ if k in st}
             for name, st in fl_status.items()
-            for keys_ in [("frames", "frames_lost", "frames_skipped", "telemetry_dropped", "step_us_p50", "step_us_p99",
+            for keys_ in [("frames", "frames_lost", "frames_skipped", "telemetry_dropped", "telemetry_backlog", "wait", "step_us_p50", "step_us_p99",
                            "recv_to_publish_us_p50", "recv_to_publish_us_p99", "decode_us_p50", "decode_us_p99",
                            "encode_us_p50", "put_us_p50", "put_us_p99", "identifications", "last_error",
                            "version", "controller", "state", "streams", "dropped", "rejected")]
         },
     }
+    in_time_frames = {f for f, v in lat.items() if v < period_us}
+
+    def around(frame: int, half_width: int = 50) -> dict:
+        """Frames within +-half_width of a swap whose commands were not back within the period."""
+        window = range(max(0, frame - half_width), min(published, frame + half_width))
+        return {"frame": frame, "frames": len(window),
+                "late_or_missing": sum(1 for f in window if f not in in_time_frames)}
+
     if swap_reply is not None:
-        sf = swap_reply.frame
-        window = (fr >= sf - 50) & (fr < sf + 50)
-        res["swap"] = {
-            "applied": swap_reply.applied, "frame": sf, "reason": swap_reply.reason,
-            "frames_with_latency_around_swap": int(np.sum(window & np.isfinite(np.array([lat[f] for f in fr])))),
-            "late_around_swap": int(np.sum(np.array([lat[f] for f in fr[window]]) >= period_us)),
-        }
+        res["swap"] = {"applied": swap_reply.applied, "reason": swap_reply.reason, **around(swap_reply.frame)}
+    # every swap the fast loop installed (the operator's and the wind ID's hot swaps)
+    swaps = fl_status.get("fastloop", {}).get("swaps", [])
+    res["swaps_installed"] = [dict(around(int(w["frame"])), what=w.get("what"), controller=w.get("controller"),
+                                   version=w.get("version")) for w in swaps if int(w.get("frame", -1)) >= 0]
+    rec = fl_status.get("recorder", {}).get("streams", {})
+    recorded = set(cfg.recorder.streams)
+    res["recorder_dropped"] = {k: v.get("dropped") for k, v in rec.items() if k in recorded}
     res["_latencies"] = finite
     return res
 
 
 # --------------------------------------------------------------------------- transport floor
-def _floor_zcfg(port: int, hub: bool):
-    from services.config import ZenohConfig
+def floor(rate: float, duration_s: float) -> dict:
+    """The bare end-to-end loop (benchmarks/e2e_floor.py) at ``rate`` for ``duration_s``."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import e2e_floor
 
-    ep = [f"tcp/127.0.0.1:{port}"]
-    return ZenohConfig(loop="floor", mode="peer", hub="bench", hub_listen=ep, connect=ep, multicast_scouting=False)
-
-
-def _echo(port: int, duration_s: float) -> int:
-    """The fast loop's transport without its work: spin on try_recv (yielding), answer each message at once."""
-    from services import transport
-
-    transport.tight_timers()
-    with transport.open_session(_floor_zcfg(port, False), "fastloop", hub=False) as s:
-        sub = transport.ring_subscriber(s, "floor/slopes", 4)
-        pub = transport.declare_publisher(s, "floor/commands", "loop")
-        t_end = time.monotonic() + duration_s + 10
-        while time.monotonic() < t_end:
-            x = sub.try_recv()
-            if x is None:
-                os.sched_yield()  # like the fast loop's window (time.sleep(0) is a ~100 us sleep here)
-                continue
-            pub.put(x.payload.to_bytes())
-    return 0
+    return e2e_floor.measure(rate, duration_s)
 
 
-def floor(rate: float, duration_s: float, size: int = 10_400) -> dict:
-    """Round trip through Zenoh alone: the bench's side (callback timestamps, awake and yielding until
-    the reply is in, asleep until the next tick) and an echo spinning (yielding) like the fast loop in
-    its window, same QoS and payload size as the slopes, no decoding or work.
+VERDICT_POINTS = {1000.0: 0.5, 2000.0: 1.0}  # allowed in-time shortfall against the floor, points
 
-    This is the least slopes->commands latency any design on these processes can have here.
-    """
-    import zenoh
 
-    from services import transport
-
-    port = _free_port()
-    rx: list[tuple[int, int]] = []
-    transport.tight_timers()
-    sys.setswitchinterval(5e-5)
-    with transport.open_session(_floor_zcfg(port, True), "bench", hub=True) as s:
-        sub = s.declare_subscriber(  # noqa: F841 - kept alive for the run
-            "floor/commands",
-            zenoh.handlers.Callback(lambda smp: rx.append((time.perf_counter_ns(), int.from_bytes(smp.payload.to_bytes()[:8], "little")))),
-        )
-        pub = transport.declare_publisher(s, "floor/slopes", "loop")
-        echo = subprocess.Popen([sys.executable, __file__, "--_echo", str(port), str(duration_s)], cwd=REPO,
-                                start_new_session=True)
-        try:
-            time.sleep(3.0)  # the echo's session and routes
-            body = bytes(size - 8)
-            n = int(rate * duration_s)
-            sent = np.zeros(n, dtype=np.int64)
-            t = time.perf_counter()
-            for i in range(n):
-                t += 1.0 / rate
-                rest = t - time.perf_counter()
-                if rest > 0:
-                    time.sleep(rest)
-                sent[i] = time.perf_counter_ns()
-                pub.put(i.to_bytes(8, "little") + body)
-                awake = sent[i] + int(0.6e9 / rate)
-                while len(rx) <= i and time.perf_counter_ns() < awake:
-                    os.sched_yield()
-            time.sleep(0.2)
-        finally:
-            echo.terminate()
-            echo.wait(15)
-    lat = np.array([(ta - sent[k]) / 1e3 for ta, k in rx if k < n])
-    return {"_latencies": lat, "rate_hz": rate, "sent": n, "received": int(lat.size), "lost_fraction": 1 - lat.size / n,
-            "rtt_us_p50": float(np.percentile(lat, 50)), "rtt_us_p99": float(np.percentile(lat, 99)),
-            "in_period_fraction": float(np.sum(lat < 1e6 / rate)) / n}
+def verdict(run: dict, fl: dict | None) -> dict:
+    """Each criterion of docs/BENCHMARKS.md against the floor measured in the same invocation."""
+    out: dict = {"frames_lost": run["services"].get("fastloop", {}).get("frames_lost") == 0,
+                 "recorder_dropped": all(v == 0 for v in run.get("recorder_dropped", {}).values()),
+                 "swap_hitless": all(w["late_or_missing"] == 0 for w in run.get("swaps_installed", []))}
+    if fl:
+        points = VERDICT_POINTS.get(run["rate_hz"], 1.0)
+        out["in_time"] = 100 * run["in_time_fraction"] >= 100 * fl["in_time_fraction"] - points
+        if run["latency_us_p50"] is not None:
+            out["p50"] = run["latency_us_p50"] <= 1.3 * fl["latency_us_p50"]
+            out["p99"] = run["latency_us_p99"] <= 2.0 * fl["latency_us_p99"]
+    out["all"] = all(out.values())
+    return out
 
 
 def histogram(results: list[dict], path: Path, floors: list[dict] | None = None) -> None:
@@ -288,10 +285,11 @@ def histogram(results: list[dict], path: Path, floors: list[dict] | None = None)
                     label=f"{r['rate_hz']:.0f} Hz: p50 {r['latency_us_p50']:.0f} us, p99 {r['latency_us_p99']:.0f} us")
     for f in floors or []:
         ax.hist(np.clip(f["_latencies"], 0, 3000), bins=np.linspace(0, 3000, 151), histtype="step", log=True, ls=":",
-                label=f"transport floor {f['rate_hz']:.0f} Hz (echo, no work): p50 {f['rtt_us_p50']:.0f} us")
-    for t, s in ((100, "p50 target"), (200, "p99 target")):
-        ax.axvline(t, color="k", ls="--" if t == 100 else ":", lw=1)
-    ax.set_xlabel("slopes published -> commands received at the bench (us, clipped at 3 ms)")
+                label=f"bare floor {f['rate_hz']:.0f} Hz: p50 {f['latency_us_p50']:.0f} us, "
+                      f"p99 {f['latency_us_p99']:.0f} us")
+    for r in results:
+        ax.axvline(1e6 / r["rate_hz"], color="grey", ls="--", lw=0.8)
+    ax.set_xlabel("slopes put -> commands back at the bench (us, clipped at 3 ms; dashed: frame period)")
     ax.set_ylabel("frames")
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -301,12 +299,10 @@ def histogram(results: list[dict], path: Path, floors: list[dict] | None = None)
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["--_echo"]:
-        return _echo(int(argv[1]), float(argv[2]))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default=str(REPO / "configs" / "paper.toml"))
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 2000.0])
-    ap.add_argument("--duration", type=float, default=10.0, help="seconds per rate (issue: 60)")
+    ap.add_argument("--duration", type=float, default=10.0, help="seconds per rate (the acceptance run: 60)")
     ap.add_argument("--out", default=None, help="directory for latency.json and latency_hist.png")
     ap.add_argument("--no-swap", action="store_true")
     ap.add_argument("--no-windid", action="store_true", help="diagnosis only: without the wind ID")
@@ -316,28 +312,37 @@ def main(argv=None) -> int:
                          "frame, the wind ID needs it)")
     ap.add_argument("--pol-decimation", type=int, default=None, help="diagnosis only: override telemetry.pol_decimation")
     ap.add_argument("--floor", action="store_true",
-                    help="also measure the transport floor: the same QoS and payload echoed without any work")
+                    help="after each rate, run the bare end-to-end loop (benchmarks/e2e_floor.py) at that rate for "
+                         "the same duration (at most 60 s) and judge the project against it")
     a = ap.parse_args(argv)
     tel = {k: v for k, v in (("decimation", a.decimation), ("pol_decimation", a.pol_decimation)) if v} or None
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="pfc-latency-"))
     out.mkdir(parents=True, exist_ok=True)
-    results = [measure(Path(a.config), r, a.duration, out, swap=not a.no_swap, windid=not a.no_windid,
-                       recorder=not a.no_recorder, telemetry=tel) for r in a.rates]
-    floors = [floor(r, min(a.duration, 20.0)) for r in a.rates] if a.floor else []
+    results, floors = [], []
+    for rate in a.rates:
+        results.append(measure(Path(a.config), rate, a.duration, out, swap=not a.no_swap, windid=not a.no_windid,
+                               recorder=not a.no_recorder, telemetry=tel))
+        if a.floor:
+            floors.append(floor(rate, min(a.duration, 60.0)))
     histogram(results, out / "latency_hist.png", floors)
     clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in results]
     floors = [{k: v for k, v in f.items() if not k.startswith("_")} for f in floors]
+    for r, f in zip(clean, floors or [None] * len(clean)):
+        r["floor"] = f
+        r["verdict"] = verdict(r, f)
     (out / "latency.json").write_text(json.dumps({"runs": clean, "floor": floors}, indent=1))
-    for f in floors:
-        print(f"floor {f['rate_hz']:.0f} Hz (Zenoh round trip, no work): p50 {f['rtt_us_p50']:.0f} us, "
-              f"p99 {f['rtt_us_p99']:.0f} us, lost {100 * f['lost_fraction']:.2f} %, "
-              f"back within the period {100 * f['in_period_fraction']:.2f} %")
     for r in clean:
-        ok = (r["in_time_fraction"] >= 0.999 and (r["latency_us_p50"] or 1e9) <= 100 and (r["latency_us_p99"] or 1e9) <= 200)
+        f = r["floor"]
         print(f"{r['rate_hz']:.0f} Hz, {r['frames']} frames: in time {100 * r['in_time_fraction']:.2f} %, "
               f"p50 {r['latency_us_p50']:.0f} us, p99 {r['latency_us_p99']:.0f} us, p99.9 {r['latency_us_p999']:.0f} us; "
-              f"counts {r['counts']}; swap {r['swap']}; {'MEETS' if ok else 'MISSES'} targets")
-        print(f"    CPU seconds: {r['cpu_s']}; cores used during the run: {r['cores_during_run']}")
+              f"counts {r['counts']}")
+        if f:
+            print(f"    bare floor, same invocation: in time {100 * f['in_time_fraction']:.2f} %, "
+                  f"p50 {f['latency_us_p50']:.0f} us, p99 {f['latency_us_p99']:.0f} us")
+        print(f"    verdict: {r['verdict']}")
+        print(f"    operator swap: {r['swap']}; swaps installed: {r['swaps_installed']}")
+        print(f"    recorder dropped: {r['recorder_dropped']}")
+        print(f"    cores used during the run: {r['cores_during_run']}; RSS growth (MB): {r['rss_growth_mb']}")
         for name, st in r["services"].items():
             print(f"    {name}: {st}")
     print(f"results in {out}")

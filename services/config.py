@@ -15,7 +15,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 __all__ = ["PfcConfig", "ConfigError", "load_config", "load_config_text", "dump_config_toml"]
 
@@ -232,9 +232,41 @@ class ZenohConfig(_Strict):
     ] = 1.0
 
 
+def _power_of_two(v: int) -> int:
+    if v & (v - 1):
+        raise ValueError(f"must be a power of two, got {v}")
+    return v
+
+
 class TelemetryConfig(_Strict):
+    """What the fast loop publishes (``telemetry/*``, docs/PROTOCOL.md) and how it leaves the loop.
+
+    Every frame goes into a shared-memory ring of ``ring_frames`` frames that a
+    separate publisher process empties; ``decimation`` thins the residual,
+    commands, timing and state streams, ``pol_decimation`` the POL stream (the
+    wind ID needs every POL frame: keep it at 1 where the wind ID runs).
+    """
+
     decimation: Annotated[int, Field(ge=1)] = 1
     pol_decimation: Annotated[int, Field(ge=1)] = 1
+    ring_frames: Annotated[
+        int, Field(ge=64, le=65536, description="frames the telemetry ring holds (a power of two)"),
+        AfterValidator(_power_of_two),
+    ] = 2048
+
+
+class FastLoopConfig(_Strict):
+    """How the fast-loop process waits for the next slopes.
+
+    ``spin``: stay awake polling, so a frame is taken within microseconds of
+    its arrival with warm caches; the loop keeps one core busy. ``nap``: sleep until shortly before
+    the next slopes are due (free clock) or in ~100 us naps (lockstep), for a
+    shared machine where a core cannot be given to the loop. ``auto``: spin
+    with a free-running bench, nap in lockstep (where the bench waits for the
+    loop anyway and test systems may run side by side).
+    """
+
+    wait: Literal["auto", "spin", "nap"] = "auto"
 
 
 class RecorderConfig(_Strict):
@@ -251,6 +283,7 @@ class PfcConfig(_Strict):
     windid: WindIdConfig = WindIdConfig()
     zenoh: ZenohConfig = ZenohConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
+    fastloop: FastLoopConfig = FastLoopConfig()
     recorder: RecorderConfig = RecorderConfig()
 
 

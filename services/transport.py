@@ -54,6 +54,8 @@ __all__ = [
     "FrameLogger",
     "tight_timers",
     "lower_priority",
+    "background_priority",
+    "BACKGROUND_THREAD_CAPS",
     "get_logger",
     "query",
     "request",
@@ -496,6 +498,53 @@ def tight_timers(slack_ns: int = 1) -> None:
         ctypes.CDLL(None, use_errno=True).prctl(29, int(slack_ns), 0, 0, 0)  # PR_SET_TIMERSLACK
     except (OSError, AttributeError):
         pass
+
+
+#: environment that keeps a background process's numerical libraries on one thread each
+BACKGROUND_THREAD_CAPS = {
+    "OPENBLAS_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
+
+
+def background_priority() -> bool:
+    """Run this whole process at ``SCHED_IDLE``, the lowest CPU priority Linux has; True if it took.
+
+    For the slow services (wind ID, recorder, telemetry publisher, viewer). On
+    two cores the fast loop keeps one core spinning and the bench and Zenoh's
+    threads need the other at the moment a frame arrives. A ``nice 19``
+    neighbour still takes its time slice first and costs the loop ~20 % of its
+    frames; a ``SCHED_IDLE`` one is preempted at once (docs/BENCHMARKS.md,
+    "Real-time loop"). Linux applies the policy per thread, so every thread
+    that exists now is moved and those created later inherit it: call it
+    first thing, before the Zenoh session opens. BLAS and numba thread pools
+    are capped to one thread where they can still be (``threadpoolctl``; the
+    environment caps in :data:`BACKGROUND_THREAD_CAPS` for pools not yet made).
+    """
+    for k, v in BACKGROUND_THREAD_CAPS.items():
+        os.environ.setdefault(k, v)
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except Exception:  # noqa: BLE001 - optional: without it the environment caps apply to new pools
+        pass
+    ok = True
+    policy = getattr(os, "SCHED_IDLE", None)
+    if policy is None:
+        return False
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, policy, os.sched_param(0))
+        except OSError:
+            ok = False
+    return ok
 
 
 def lower_priority(niceness: int = 5) -> None:

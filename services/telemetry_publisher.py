@@ -1,0 +1,242 @@
+"""The fast loop's telemetry publisher: a process of its own that empties the telemetry ring.
+
+The fast loop (:mod:`services.fastloop_service`) writes every frame into a
+:class:`~services.telemetry_ring.TelemetryRing` and spawns this process at
+start-up with the ring's descriptor. Here, at the lowest CPU priority
+(``SCHED_IDLE``, :func:`services.transport.background_priority`), the ring is
+polled every few milliseconds and the records are turned into the
+``telemetry/*`` messages of docs/PROTOCOL.md:
+
+* ``pol`` every ``telemetry.pol_decimation``-th frame, in blocks of
+  :data:`POL_BLOCK_FRAMES` frames (one message instead of K for the network and
+  every subscriber; a block never mixes controllers or versions);
+* ``residual``, ``commands``, ``timing`` and ``state`` every
+  ``telemetry.decimation``-th frame.
+
+Publishing uses the ``reliable`` QoS (congestion control ``BLOCK``): a slow
+subscriber such as the recorder slows this process down, never the loop. If
+this process falls more than the ring's capacity behind, the oldest records
+are lost; they are counted (``dropped`` in the ring header, shown as the fast
+loop's ``telemetry_dropped``) and never published torn.
+
+Run by the fast loop only: ``python -m services.telemetry_publisher --fd FD
+--capacity C --n-woofer W --parent PID`` with the configuration TOML on
+standard input. It exits when the parent is gone or on SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services import transport, wire
+from services.config import PfcConfig, dump_config_toml, load_config_text
+from services.telemetry_ring import FLOAT_FIELDS, HEADER_FIELDS, INT_FIELDS, RingLayout, TelemetryRing
+
+__all__ = ["POL_BLOCK_FRAMES", "TelemetryPublisher", "spawn", "wait_ready", "main"]
+
+#: POL frames per telemetry message
+POL_BLOCK_FRAMES = 8
+#: how often the ring is polled (s): a block of POL every 8 ms at 1 kHz needs no faster
+_POLL_S = 0.002
+
+_I = {name: i for i, name in enumerate(INT_FIELDS)}
+_F = {name: i for i, name in enumerate(FLOAT_FIELDS)}
+_H = {name: i for i, name in enumerate(HEADER_FIELDS)}
+
+
+class _PolBlock:
+    """POL frames waiting to go out as one telemetry block."""
+
+    def __init__(self, capacity: int, half_shape: tuple[int, int]):
+        self.capacity = capacity
+        self.modes = np.empty((capacity, *half_shape), dtype=np.complex128)
+        self.frames = np.empty(capacity, dtype=np.int64)
+        self.count = 0
+        self.header = ("", -1)
+
+    def add(self, frame: int, kind: str, version: int, modes: np.ndarray) -> None:
+        i = self.count
+        self.modes[i] = modes
+        self.frames[i] = frame
+        self.header = (kind, version)
+        self.count = i + 1
+
+
+class TelemetryPublisher:
+    """Reads records from a ring and publishes them (see the module docstring)."""
+
+    def __init__(self, cfg: PfcConfig, ring: TelemetryRing, session, parent_pid: int | None = None):
+        from pfc_core.fourier import FourierGrid
+
+        self.cfg = cfg
+        self.ring = ring
+        self.keys = wire.Keys(cfg.zenoh.loop)
+        self.grid = FourierGrid(cfg.system.grid_size)
+        self.parent_pid = parent_pid
+        self.stop = threading.Event()
+        self.pub = {s: transport.declare_publisher(session, self.keys.telemetry(s), "reliable")
+                    for s in wire.TELEMETRY_STREAMS}
+        self.block = _PolBlock(POL_BLOCK_FRAMES, self.grid.half_shape)
+        self.next_index = ring.written  # records written before we came up are not replayed twice
+        self.dec = cfg.telemetry.decimation
+        self.pol_dec = cfg.telemetry.pol_decimation
+        self.kinds = wire.CONTROLLER_KINDS
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> None:
+        header = self.ring.header
+        header[_H["reader_pid"]] = os.getpid()
+        header[_H["reader_ready"]] = 1
+        while not self.stop.is_set():
+            if self.parent_pid is not None and os.getppid() != self.parent_pid:
+                break  # the fast loop is gone: nothing more will be written
+            if not self.drain():
+                self._flush_pol()  # the loop is idle: don't sit on a partial block
+                self.stop.wait(_POLL_S)
+        self.drain()
+        self._flush_pol()
+
+    def drain(self) -> int:
+        """Publish every record written since the last call; returns how many were taken."""
+        ring, header = self.ring, self.ring.header
+        written = int(header[_H["written"]])
+        start = self.next_index
+        if written - start > ring.capacity - 1:
+            # fell behind by a whole ring: the oldest records are gone
+            lost = written - (ring.capacity - 1) - start
+            header[_H["dropped"]] += lost
+            start += lost
+        for index in range(start, written):
+            self._publish(index)
+        self.next_index = written
+        header[_H["read"]] = written
+        return written - start
+
+    def _publish(self, index: int) -> None:
+        ints, floats, residual, pol, woofer, tweeter, tip_tilt = (
+            a[index & (self.ring.capacity - 1)] for a in (
+                self.ring.ints, self.ring.floats, self.ring.residual, self.ring.pol, self.ring.woofer,
+                self.ring.tweeter, self.ring.tip_tilt)
+        )
+        iv = ints.copy()
+        frame = int(iv[_I["frame"]])
+        want = frame % self.dec == 0
+        want_pol = frame % self.pol_dec == 0
+        if not (want or want_pol):
+            return
+        code = int(iv[_I["controller"]])
+        kind = self.kinds[code] if 0 <= code < len(self.kinds) else ""
+        version = int(iv[_I["version"]])
+        fv = floats.copy()
+        res = residual.copy() if want else None
+        if want_pol:
+            blk = self.block
+            if blk.count and blk.header != (kind, version):
+                self._flush_pol()
+            blk.add(frame, kind, version, pol)
+        cmds = (woofer.copy(), tweeter.copy(), tip_tilt.copy()) if want else None
+        if self.ring.overwritten(index):
+            # the loop lapped us while we copied: this record may be torn
+            self.ring.header[_H["dropped"]] += 1
+            if want_pol:
+                self.block.count -= 1
+            return
+        if want_pol and self.block.count == self.block.capacity:
+            self._flush_pol()
+        if not want:
+            return
+        put = self._put
+        put("residual", wire.encode_telemetry(
+            "residual", frame, controller=kind, version=version, arrays={"modes": res},
+            rms_nm=float(self.grid.rms_from_modes(res))))
+        put("commands", wire.encode_telemetry(
+            "commands", frame, controller=kind, version=version,
+            arrays={"woofer": cmds[0], "tweeter": cmds[1], "tip_tilt": cmds[2]}))
+        put("timing", wire.encode_telemetry(
+            "timing", frame, controller=kind, version=version,
+            step_us=float(fv[_F["step_us"]]), recv_to_publish_us=float(fv[_F["recv_to_publish_us"]]),
+            t_slopes_ns=int(iv[_I["t_slopes_ns"]]), t_commands_ns=int(iv[_I["t_commands_ns"]])))
+        put("state", wire.encode_telemetry(
+            "state", frame, controller=kind, version=version,
+            loop_closed=bool(iv[_I["loop_closed"]]), gain=float(fv[_F["gain"]]), leak=float(fv[_F["leak"]]),
+            telemetry_dropped=int(self.ring.header[_H["dropped"]]), frames_lost=int(iv[_I["frames_lost"]]),
+            rejected_total=int(iv[_I["rejected_total"]])))
+
+    def _flush_pol(self) -> None:
+        blk = self.block
+        if not blk.count:
+            return
+        k = blk.count
+        self._put("pol", wire.encode_telemetry_block(
+            "pol", blk.frames[:k], controller=blk.header[0], version=blk.header[1],
+            arrays={"modes": blk.modes[:k]},
+            per_frame_fields={"rms_nm": self.grid.rms_from_modes(blk.modes[:k])}))
+        blk.count = 0
+
+    def _put(self, stream: str, payload: bytes) -> None:
+        self.pub[stream].put(payload)
+        self.ring.header[_H["published_messages"]] += 1
+
+
+def spawn(cfg: PfcConfig, ring: TelemetryRing) -> subprocess.Popen:
+    """Start the publisher process on ``ring`` (it inherits the ring's descriptor and gets ``cfg`` on stdin)."""
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
+    layout = ring.layout
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.telemetry_publisher", "--fd", str(ring.fd), "--capacity",
+         str(layout.capacity), "--n-woofer", str(layout.n_woofer), "--parent", str(os.getpid())],
+        stdin=subprocess.PIPE, pass_fds=(ring.fd,), env=env,
+    )
+    proc.stdin.write(dump_config_toml(cfg).encode())
+    proc.stdin.close()
+    return proc
+
+
+def wait_ready(ring: TelemetryRing, proc: subprocess.Popen, timeout_s: float, stop: threading.Event | None = None) -> bool:
+    """Wait until the publisher has its session and publishers (True), or it died / timed out (False)."""
+    deadline = time.monotonic() + timeout_s
+    while not ring.header[_H["reader_ready"]]:
+        if proc.poll() is not None or time.monotonic() > deadline or (stop is not None and stop.is_set()):
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m services.telemetry_publisher", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--fd", type=int, required=True, help="inherited descriptor of the telemetry ring")
+    ap.add_argument("--capacity", type=int, required=True)
+    ap.add_argument("--n-woofer", type=int, required=True)
+    ap.add_argument("--parent", type=int, default=None, help="exit when this process is no longer our parent")
+    a = ap.parse_args(argv)
+    transport.background_priority()
+    cfg = load_config_text(sys.stdin.read(), "<fast loop's configuration>")
+    log = transport.get_logger("fastloop-telemetry")
+    ring = TelemetryRing.attach(RingLayout(a.capacity, cfg.system.grid_size, a.n_woofer), a.fd)
+    stop = threading.Event()
+    transport.install_stop_signals(stop)
+    with transport.open_session(cfg.zenoh, "fastloop-telemetry") as session:
+        pub = TelemetryPublisher(cfg, ring, session, parent_pid=a.parent)
+        pub.stop = stop
+        log.info("publishing telemetry from a ring of %d frames", a.capacity)
+        try:
+            pub.run()
+        finally:
+            arm = getattr(transport, "arm_shutdown_watchdog", None)
+            if arm is not None:
+                arm()
+    log.info("stopped (%d records dropped)", int(ring.header[_H["dropped"]]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""A shared-memory ring of the fast loop's per-frame telemetry: one writer, one reader.
+
+The fast loop must never wait for telemetry. It copies what a frame produced
+(residual and POL modes, DM commands, timings, a few counters) into the next
+slot of a preallocated ring in shared memory and moves on; a separate process
+(:mod:`services.telemetry_publisher`) reads the ring, encodes the telemetry
+messages and publishes them on Zenoh. That process has its own interpreter, so
+encoding and publishing never hold the loop's GIL, and it runs at the lowest
+CPU priority. This is the shape of CACAO's shared-memory streams, reduced to
+what one reader needs.
+
+Memory is an anonymous ``memfd`` mapping: nothing appears in the file system
+and nothing leaks when the loop is killed. The writer hands the descriptor to
+the reader at spawn (``pass_fds``); both sides compute the same layout from
+``(capacity, n, n_woofer)``.
+
+Ordering: the writer fills slot ``i % capacity`` and only then publishes
+``i + 1`` as the write count (x86 and ARM64 stores of one aligned int64 are
+atomic; numpy writes them in program order, and the reader checks the count
+again after copying, so a slot overwritten while it was read is dropped and
+counted, never published torn).
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["RingLayout", "TelemetryRing", "INT_FIELDS", "FLOAT_FIELDS", "HEADER_FIELDS"]
+
+#: per-frame integers, in slot order
+INT_FIELDS = (
+    "frame",
+    "controller",  # index into services.wire.CONTROLLER_KINDS
+    "version",
+    "t_slopes_ns",
+    "t_commands_ns",
+    "loop_closed",
+    "frames_lost",
+    "rejected_total",
+)
+#: per-frame floats, in slot order
+FLOAT_FIELDS = ("step_us", "recv_to_publish_us", "gain", "leak")
+#: ring header (int64): written by the writer (count) and by the reader (the rest)
+HEADER_FIELDS = ("written", "read", "dropped", "published_messages", "reader_pid", "reader_ready")
+
+_PAGE = mmap.PAGESIZE
+
+
+@dataclass(frozen=True)
+class RingLayout:
+    """Byte layout of a ring of ``capacity`` frames for an ``n x n`` loop with ``n_woofer`` actuators."""
+
+    capacity: int
+    n: int
+    n_woofer: int
+
+    def __post_init__(self) -> None:
+        if self.capacity < 2 or self.capacity & (self.capacity - 1):
+            raise ValueError(f"ring capacity must be a power of two >= 2, got {self.capacity}")
+        if self.n < 2 or self.n_woofer < 0:
+            raise ValueError(f"invalid ring geometry n={self.n}, n_woofer={self.n_woofer}")
+
+    def arrays(self) -> list[tuple[str, tuple[int, ...], np.dtype]]:
+        c, n, m = self.capacity, self.n, self.n // 2 + 1
+        return [
+            ("header", (len(HEADER_FIELDS),), np.dtype(np.int64)),
+            ("ints", (c, len(INT_FIELDS)), np.dtype(np.int64)),
+            ("floats", (c, len(FLOAT_FIELDS)), np.dtype(np.float64)),
+            ("residual", (c, n, m), np.dtype(np.complex128)),
+            ("pol", (c, n, m), np.dtype(np.complex128)),
+            ("woofer", (c, self.n_woofer), np.dtype(np.float64)),
+            ("tweeter", (c, n, n), np.dtype(np.float64)),
+            ("tip_tilt", (c, 2), np.dtype(np.float64)),
+        ]
+
+    def offsets(self) -> tuple[dict[str, int], int]:
+        """Offset of each array (64-byte aligned) and the total size rounded up to a page."""
+        out, pos = {}, 0
+        for name, shape, dt in self.arrays():
+            out[name] = pos
+            pos += int(np.prod(shape)) * dt.itemsize
+            pos = (pos + 63) // 64 * 64
+        return out, (pos + _PAGE - 1) // _PAGE * _PAGE
+
+    @property
+    def nbytes(self) -> int:
+        return self.offsets()[1]
+
+
+class TelemetryRing:
+    """The ring's arrays over one shared mapping (see the module docstring).
+
+    Use :meth:`create` in the writer and :meth:`attach` in the reader.
+
+    Attributes
+    ----------
+    header : (len(HEADER_FIELDS),) int64
+    ints : (capacity, len(INT_FIELDS)) int64
+    floats : (capacity, len(FLOAT_FIELDS)) float64
+    residual, pol : (capacity, N, N//2+1) complex128
+        Residual and pseudo-open-loop modes (nm, unnormalised half plane).
+    woofer : (capacity, n_woofer) float64
+    tweeter : (capacity, N, N) float64
+    tip_tilt : (capacity, 2) float64
+        DM commands (nm; tip/tilt in nm/subap).
+    """
+
+    def __init__(self, layout: RingLayout, fd: int, owner: bool):
+        self.layout = layout
+        self.fd = fd
+        self.owner = owner
+        offsets, size = layout.offsets()
+        self._map = mmap.mmap(fd, size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+        for name, shape, dt in layout.arrays():
+            setattr(self, name, np.ndarray(shape, dtype=dt, buffer=self._map, offset=offsets[name]))
+        self.capacity = layout.capacity
+        self._mask = layout.capacity - 1
+        # the writer's per-slot views, made once (a view per frame would cost more than the copy)
+        self._slots = [
+            (self.ints[i], self.floats[i], self.residual[i], self.pol[i], self.woofer[i], self.tweeter[i],
+             self.tip_tilt[i])
+            for i in range(layout.capacity)
+        ] if owner else []
+
+    @classmethod
+    def create(cls, layout: RingLayout, name: str = "pfc-telemetry") -> "TelemetryRing":
+        """A new zeroed ring (the writer's side); its ``fd`` is inheritable for the reader."""
+        fd = os.memfd_create(name, 0)  # no MFD_CLOEXEC: the reader inherits it through pass_fds
+        os.ftruncate(fd, layout.nbytes)
+        return cls(layout, fd, owner=True)
+
+    @classmethod
+    def attach(cls, layout: RingLayout, fd: int) -> "TelemetryRing":
+        """The reader's view of a ring made by :meth:`create` (``fd`` inherited)."""
+        if os.fstat(fd).st_size < layout.nbytes:
+            raise ValueError(f"telemetry ring fd {fd} is smaller than its layout ({layout.nbytes} bytes)")
+        return cls(layout, fd, owner=False)
+
+    # ------------------------------------------------------------------ writer
+    @property
+    def written(self) -> int:
+        return int(self.header[0])
+
+    def slot(self, index: int):
+        """Views ``(ints, floats, residual, pol, woofer, tweeter, tip_tilt)`` of frame record ``index``."""
+        return self._slots[index & self._mask]
+
+    def commit(self, index: int) -> None:
+        """Publish record ``index`` (after its slot was filled): the reader may take it."""
+        self.header[0] = index + 1
+
+    # ------------------------------------------------------------------ reader
+    def overwritten(self, index: int) -> bool:
+        """Whether record ``index`` may have been overwritten by a newer one (call after copying it)."""
+        # the writer may be filling record `written` right now: that is slot index + capacity when equal
+        return int(self.header[0]) >= index + self.capacity
+
+    def close(self) -> None:
+        for name, _, _ in self.layout.arrays():
+            setattr(self, name, None)
+        self._slots = []
+        try:
+            self._map.close()
+        except BufferError:  # a caller still holds a view; the mapping goes with the process
+            pass
+        try:
+            os.close(self.fd)
+        except OSError:
+            pass

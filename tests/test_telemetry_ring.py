@@ -1,0 +1,207 @@
+"""The fast loop's telemetry path: shared-memory ring -> publisher process -> Zenoh.
+
+The ring is checked on its own (layout, commit order, lapping), then with the
+real publisher process on a real Zenoh session: every POL frame arrives once
+and in order with the values written, the decimated streams carry the right
+frames and fields, and records the publisher could not keep up with are
+counted, never published torn.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import free_port, small_config, wait_until
+from services import telemetry_publisher, transport, wire
+from services.config import load_config_text, dump_config_toml
+from services.telemetry_ring import FLOAT_FIELDS, HEADER_FIELDS, INT_FIELDS, RingLayout, TelemetryRing
+
+H = {name: i for i, name in enumerate(HEADER_FIELDS)}
+N, N_WOOFER = 16, 5
+
+
+def _fill(ring: TelemetryRing, index: int, frame: int, kind: str = "pfc", version: int = 3) -> None:
+    """Record ``index`` for ``frame`` with values derived from the frame number."""
+    ints, floats, residual, pol, woofer, tweeter, tip_tilt = ring.slot(index)
+    residual[...] = frame + 1j * np.arange(residual.size).reshape(residual.shape)
+    pol[...] = -frame + 0.5j
+    woofer[...] = frame + np.arange(woofer.size)
+    tweeter[...] = 2.0 * frame
+    tip_tilt[...] = (frame, -frame)
+    ints[:] = (frame, wire.CONTROLLER_KINDS.index(kind), version, 1000 + frame, 2000 + frame, 1, 7, 9)
+    floats[:] = (10.0 + frame, 20.0 + frame, 0.5, 0.99)
+    ring.commit(index)
+
+
+def test_ring_layout_commit_and_lapping():
+    layout = RingLayout(8, N, N_WOOFER)
+    assert layout.nbytes % os.sysconf("SC_PAGE_SIZE") == 0
+    writer = TelemetryRing.create(layout)
+    reader = TelemetryRing.attach(layout, os.dup(writer.fd))
+    try:
+        assert reader.written == 0
+        _fill(writer, 0, frame=5)
+        assert reader.written == 1  # the reader's mapping sees the writer's commit
+        assert reader.ints[0, INT_FIELDS.index("frame")] == 5
+        assert reader.floats[0, FLOAT_FIELDS.index("step_us")] == 15.0
+        np.testing.assert_array_equal(reader.tweeter[0], np.full((N, N), 10.0))
+        for i in range(1, 7):
+            _fill(writer, i, frame=5 + i)
+        assert not reader.overwritten(0)
+        # with 8 committed the writer may already be filling record 8, in slot 0
+        _fill(writer, 7, frame=12)
+        assert reader.overwritten(0) and not reader.overwritten(1)
+        _fill(writer, 8, frame=13)
+        assert reader.ints[0, INT_FIELDS.index("frame")] == 13  # slot 0 holds record 8 now
+    finally:
+        reader.close()
+        writer.close()
+
+
+@pytest.mark.parametrize("capacity", [1, 3, 6])
+def test_ring_capacity_must_be_a_power_of_two(capacity):
+    with pytest.raises(ValueError, match="power of two"):
+        RingLayout(capacity, N, N_WOOFER)
+
+
+def test_attach_refuses_a_too_small_mapping():
+    small = TelemetryRing.create(RingLayout(4, N, N_WOOFER))
+    try:
+        with pytest.raises(ValueError, match="smaller than its layout"):
+            TelemetryRing.attach(RingLayout(64, N, N_WOOFER), small.fd)
+    finally:
+        small.close()
+
+
+class _System:
+    """A hub session standing in for the fast loop, a ring, and the real publisher process."""
+
+    def __init__(self, tmp_path, capacity: int, decimation: int):
+        port = free_port()
+        d = small_config(port, loop=f"ring{port}")
+        d["telemetry"] = {"decimation": decimation, "ring_frames": max(capacity, 64)}
+        self.cfg = load_config_text(dump_config_toml(d))
+        self.keys = wire.Keys(self.cfg.zenoh.loop)
+        self.session = transport.open_session(self.cfg.zenoh, "fastloop")
+        self.subs = {s: self.session.declare_subscriber(self.keys.telemetry(s), zenoh.handlers.FifoChannel(100_000))
+                     for s in wire.TELEMETRY_STREAMS}
+        self.ring = TelemetryRing.create(RingLayout(capacity, N, N_WOOFER))
+        self.proc = telemetry_publisher.spawn(self.cfg, self.ring)
+        assert telemetry_publisher.wait_ready(self.ring, self.proc, 30.0), "publisher did not start"
+        self.received: dict[str, list[wire.TelemetryMsg]] = {s: [] for s in wire.TELEMETRY_STREAMS}
+
+    def collect(self) -> None:
+        for stream, sub in self.subs.items():
+            while (s := sub.try_recv()) is not None:
+                for m in wire.split_telemetry_block(wire.decode_telemetry(s.payload, stream)):
+                    self.received[stream].append(m)
+
+    def pol_frames(self) -> list[int]:
+        self.collect()
+        return [m.frame for m in self.received["pol"]]
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except Exception:
+                self.proc.kill()
+                self.proc.wait(5)
+        self.session.close()
+        self.ring.close()
+
+
+@pytest.fixture
+def system(tmp_path, request):
+    capacity, decimation = request.param
+    s = _System(tmp_path, capacity, decimation)
+    yield s
+    s.close()
+    assert s.proc.returncode is not None
+
+
+@pytest.mark.parametrize("system", [(256, 10)], indirect=True)
+def test_publisher_sends_every_pol_frame_once_in_order_and_decimates_the_rest(system):
+    # a first record proves the routes are up (a put before the subscriber is known is lost)
+    _fill(system.ring, 0, frame=0)
+    wait_until(lambda: system.pol_frames(), 20, what="the first POL frame")
+    frames = 200
+    for i in range(1, frames):
+        _fill(system.ring, i, frame=i, version=3 if i < 120 else 4)
+        if i % 16 == 0:
+            time.sleep(0.002)  # a paced writer, like the loop
+    wait_until(lambda: len(system.pol_frames()) >= frames, 20, what=lambda: f"{len(system.pol_frames())} POL frames")
+    time.sleep(0.2)
+    system.collect()
+    pol = system.received["pol"]
+    assert [m.frame for m in pol] == list(range(frames))
+    grid_rms = __import__("pfc_core.fourier", fromlist=["FourierGrid"]).FourierGrid(N).rms_from_modes
+    for m in pol[::37]:
+        np.testing.assert_array_equal(m.arrays["modes"], np.full((N, N // 2 + 1), -m.frame + 0.5j))
+        assert m.fields["rms_nm"] == pytest.approx(float(grid_rms(m.arrays["modes"])))
+        assert m.controller == "pfc" and m.version == (3 if m.frame < 120 else 4)
+    res = system.received["residual"]
+    assert [m.frame for m in res] == list(range(0, frames, 10))
+    for m in res:
+        assert m.arrays["modes"][0, 0] == m.frame
+    cmds = system.received["commands"]
+    assert [m.frame for m in cmds] == list(range(0, frames, 10))
+    f = cmds[5].frame
+    np.testing.assert_array_equal(cmds[5].arrays["woofer"], f + np.arange(N_WOOFER))
+    np.testing.assert_array_equal(cmds[5].arrays["tip_tilt"], [f, -f])
+    timing = system.received["timing"][3]
+    assert (timing.fields["step_us"], timing.fields["t_slopes_ns"]) == (10.0 + timing.frame, 1000 + timing.frame)
+    state = system.received["state"][3]
+    assert state.fields["frames_lost"] == 7 and state.fields["rejected_total"] == 9 and state.fields["loop_closed"]
+    assert system.ring.header[H["dropped"]] == 0
+
+
+@pytest.mark.parametrize("system", [(64, 1)], indirect=True)
+def test_records_the_publisher_could_not_keep_up_with_are_counted_not_published(system):
+    _fill(system.ring, 0, frame=0)
+    wait_until(lambda: system.pol_frames(), 20, what="the first POL frame")
+    os.kill(system.proc.pid, signal.SIGSTOP)  # a publisher that falls behind
+    try:
+        total = 1 + 64 + 40
+        for i in range(1, total):
+            _fill(system.ring, i, frame=i)
+    finally:
+        os.kill(system.proc.pid, signal.SIGCONT)
+    wait_until(lambda: system.ring.header[H["read"]] == total, 20, what="the publisher to catch up")
+    time.sleep(0.3)
+    frames = system.pol_frames()
+    # it keeps the newest capacity - 1 records (the slot being written is never read)
+    kept = list(range(total - 63, total))
+    assert frames == [0] + kept
+    assert system.ring.header[H["dropped"]] == total - 1 - len(kept)
+    assert len(set(frames)) == len(frames)
+
+
+def test_background_priority_moves_every_thread_to_sched_idle(tmp_path):
+    """The slow services' priority: SCHED_IDLE on every thread, those that existed before the call too."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, threading, time\n"
+        "ev = threading.Event()\n"
+        "t = threading.Thread(target=ev.wait, daemon=True); t.start()\n"
+        "from services import transport\n"
+        "ok = transport.background_priority()\n"
+        "late = threading.Thread(target=ev.wait, daemon=True); late.start()\n"
+        "pol = {int(tid): os.sched_getscheduler(int(tid)) for tid in os.listdir('/proc/self/task')}\n"
+        "print(ok, len(pol), sorted(set(pol.values())), os.environ['OPENBLAS_NUM_THREADS'])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         cwd=str(__import__("conftest").REPO)).stdout.split()
+    assert out[0] == "True"
+    assert int(out[1]) >= 3
+    assert out[2:4] == [f"[{os.SCHED_IDLE}]", "1"]
