@@ -46,7 +46,10 @@ def small_config(port: int, loop: str = "test", **overrides) -> dict:
             "loop": loop,
             "hub_listen": [f"tcp/127.0.0.1:{port}"],
             "connect": [f"tcp/127.0.0.1:{port}"],
-            "command_timeout_s": 0.5,
+            # lockstep: a frame counts as missing only after the loop was silent this long. A live
+            # loop on a loaded 2-core machine (CI runs two test workers) can be descheduled for
+            # longer than half a second; "missing == 0" must mean the loop kept up, not luck.
+            "command_timeout_s": 5.0,
         },
     }
     for section, values in overrides.items():
