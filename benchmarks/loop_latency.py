@@ -72,6 +72,15 @@ def _rss_mb(pid: int) -> float | None:
     return None
 
 
+def _growth(samples: dict[str, list[tuple[float, float]]], after_s: float) -> dict[str, float]:
+    out = {}
+    for name, v in samples.items():
+        settled = [mb for t, mb in v if t >= after_s]
+        if len(settled) >= 2:
+            out[name] = round(settled[-1] - settled[0], 1)
+    return out
+
+
 def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | None = None) -> str:
     d = tomllib.loads(base.read_text())
     d.setdefault("system", {})["frame_rate_hz"] = float(rate)
@@ -213,7 +222,8 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         "cores_during_run": run_cores,
         # resident memory (MB) sampled every 5 s: [(seconds into the run, MB), ...] per process
         "rss_mb": rss,
-        "rss_growth_mb": {name: round(v[-1][1] - v[0][1], 1) for name, v in rss.items() if len(v) >= 2},
+        # growth after start-up: from the first sample at least a third into the run (or 60 s) to the last
+        "rss_growth_mb": _growth(rss, min(60.0, duration_s / 3)),
         "services": {
             name: {k: st.get(k) for k in keys_ if k in st}
             for name, st in fl_status.items()

@@ -201,6 +201,8 @@ class CoefficientSet:
             raise CoefficientError(
                 f"coefficient set was designed for a {self.delay_frames}-frame delay, the loop runs {delay_frames}"
             )
+        if plant_gain is None and self._validated:
+            return  # a set is a value: its arrays were frozen when it was first accepted
         grid = FourierGrid(int(self.n))
         half = grid.half_shape
         alphas = np.asarray(self.alphas)
@@ -255,6 +257,20 @@ class CoefficientSet:
             if not np.all(np.isfinite(gp)):
                 raise CoefficientError("plant_gain contains non-finite values")
         self._check_stability(grid, controlled, gp)
+        if plant_gain is None:
+            self._freeze()
+
+    @property
+    def _validated(self) -> bool:
+        return self.__dict__.get("_accepted", False)
+
+    def _freeze(self) -> None:
+        """Make the accepted set immutable, so that accepting it again needs no new check."""
+        for name in ("alphas", "gains", "controlled", "measurement_gain"):
+            arr = getattr(self, name)
+            if isinstance(arr, np.ndarray):
+                arr.setflags(write=False)
+        object.__setattr__(self, "_accepted", True)
 
     def _check_stability(self, grid: FourierGrid, controlled: np.ndarray, plant_gain: np.ndarray) -> None:
         if not np.any(controlled):

@@ -46,6 +46,7 @@ __all__ = [
     "measurement_gain",
     "mode_priors",
     "build_controller",
+    "default_coefficients",
     "known_wind_coefficients",
     "build_fast_loop",
     "wind_model_options",
@@ -202,6 +203,27 @@ def known_wind_coefficients(
     return design_pfc(model, delay, version=version, source=f"known wind {speeds} subap/frame")
 
 
+def default_coefficients(cfg: PfcConfig, kind: str) -> CoefficientSet:
+    """The set a ``pfc`` or ``dc-lqg`` controller runs before the wind ID has sent one.
+
+    ``"pfc"``: :func:`known_wind_coefficients` (the bench's own layers);
+    ``"dc-lqg"``: the static layer designed from the priors
+    (``controller.lqg.static_alpha``). A design takes seconds: the fast-loop
+    service makes them in a worker process, off the loop's interpreter.
+    """
+    cfg = _check_cfg(cfg)
+    if kind == "pfc":
+        return known_wind_coefficients(cfg)
+    if kind != "dc-lqg":
+        raise AssemblyError(f"no default coefficient set for controller kind {kind!r}")
+    ftr = build_reconstructor(cfg)
+    v, noise = mode_priors(cfg, ftr)
+    return design_dc_lqg(
+        cfg.system.grid_size, v, noise, cfg.controller.lqg.static_alpha, cfg.system.delay_frames,
+        controlled=ftr.controlled, measurement_gain=measurement_gain(ftr), source="priors (dc-lqg)",
+    )
+
+
 def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | None = None) -> Controller:
     """A controller of ``kind`` for the configured loop.
 
@@ -221,15 +243,7 @@ def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | N
         ic = cfg.controller.integrator
         return LeakyIntegrator(n, ic.gain, ic.leak, delay, controlled=ftr.controlled, measurement_gain=measurement_gain(ftr))
     if coefficients is None:
-        if kind == "pfc":
-            coefficients = known_wind_coefficients(cfg)
-        else:
-            ftr = build_reconstructor(cfg)
-            v, noise = mode_priors(cfg, ftr)
-            coefficients = design_dc_lqg(
-                n, v, noise, cfg.controller.lqg.static_alpha, delay,
-                controlled=ftr.controlled, measurement_gain=measurement_gain(ftr), source="priors (dc-lqg)",
-            )
+        coefficients = default_coefficients(cfg, kind)
     if not isinstance(coefficients, CoefficientSet):
         raise AssemblyError(f"coefficients must be a CoefficientSet, got {type(coefficients).__name__}")
     if coefficients.kind != kind:

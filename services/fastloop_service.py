@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import collections
 import gc
+import multiprocessing as mp
 import os
 import subprocess
 import sys
@@ -51,7 +52,7 @@ from typing import Any, Callable
 import numpy as np
 
 from services import wire
-from services.config import IntegratorConfig, PfcConfig
+from services.config import IntegratorConfig, PfcConfig, dump_config_toml, load_config_text
 from services.telemetry_ring import HEADER_FIELDS, RingLayout, TelemetryRing
 from services.transport import Service, declare_publisher, ring_subscriber, tight_timers
 
@@ -65,6 +66,29 @@ _STATUS_WINDOW = 2048
 _PUBLISHER_START_S = 30.0
 _H = {name: i for i, name in enumerate(HEADER_FIELDS)}
 _KIND_CODE = {k: i for i, k in enumerate(wire.CONTROLLER_KINDS)}
+
+
+#: how long a swap waits for a default coefficient set still being designed at start-up
+_DEFAULT_DESIGN_WAIT_S = 60.0
+
+
+def _design_default_sets(config_toml: str, out) -> None:
+    """Worker process: send the encoded sets a swap to ``pfc`` / ``dc-lqg`` runs before the wind ID sent one.
+
+    Designing one takes seconds of CPU; done on the loop's control thread it would
+    hold the loop's GIL for all that time, so it is done here, at ``SCHED_IDLE``.
+    Sends ``{kind: bytes}``, or ``{"error": message}``.
+    """
+    from services import assembly, transport
+
+    transport.background_priority()
+    try:
+        cfg = load_config_text(config_toml, "<fast loop's configuration>")
+        out.send({kind: wire.encode_coefficients(assembly.default_coefficients(cfg, kind))
+                  for kind in ("pfc", "dc-lqg")})
+    except Exception as exc:  # noqa: BLE001 - reported to the request that needs the set
+        out.send({"error": f"{type(exc).__name__}: {exc}"})
+    out.close()
 
 
 @dataclass
@@ -111,6 +135,14 @@ class FastLoopService(Service):
         self.latest: dict[str, Any] = {}  # kind -> last accepted CoefficientSet
         self.wire_version = -1  # newest coefficient version received on the wire
         self._pending: collections.deque[_Change] = collections.deque()
+        # the default pfc / dc-lqg sets, designed in a worker process while the loop runs
+        ctx = mp.get_context("spawn")
+        self._design_rx, tx = ctx.Pipe(duplex=False)
+        self._design_proc = ctx.Process(target=_design_default_sets, args=(dump_config_toml(cfg), tx),
+                                        name="fastloop-design", daemon=True)
+        self._design_proc.start()
+        tx.close()
+        self._default_sets: dict[str, Any] = {}
         self.ring: TelemetryRing | None = None
         self._publisher: subprocess.Popen | None = None
         self._ring_index = 0
@@ -159,8 +191,27 @@ class FastLoopService(Service):
         self.log.info("telemetry publisher up (pid %d, ring of %d frames, %.0f MB)",
                       self._publisher.pid, layout.capacity, layout.nbytes / 2**20)
 
+    def _default_set(self, kind: str):
+        """The default coefficient set of ``kind`` (waits, off the loop's GIL, while it is still being made)."""
+        if not self._default_sets:
+            try:
+                ready = self._design_rx.poll(_DEFAULT_DESIGN_WAIT_S)  # a select(): the GIL is free meanwhile
+                encoded = self._design_rx.recv() if ready else None
+            except (EOFError, OSError):
+                encoded = {"error": "the design worker died"}
+            if encoded is None:
+                raise ValueError(f"the default {kind} coefficient set is still being designed; try again")
+            if "error" in encoded:
+                raise ValueError(f"the default {kind} coefficient set could not be designed: {encoded['error']}")
+            for k, payload in encoded.items():
+                self._default_sets[k] = wire.decode_coefficients(payload, n=self.n, delay_frames=self.delay)
+        return self._default_sets[kind]
+
     def close(self) -> None:
         self.stop.set()
+        if self._design_proc.is_alive():
+            self._design_proc.terminate()
+            self._design_proc.join(2.0)
         p = self._publisher
         if p is not None and p.poll() is None:
             p.terminate()  # it drains what is left in the ring, then exits
@@ -439,7 +490,7 @@ class FastLoopService(Service):
         kind = req.controller
         if kind == "integrator":
             return self._reply("controller", self._stage(self._integrator_change("controller", self.integrator)))
-        cs = self.latest.get(kind)
+        cs = self.latest.get(kind) or self._default_set(kind)
         ctrl = self.assembly.build_controller(self.cfg, kind, coefficients=cs)
         version = self._version_of(ctrl)
         return self._reply(

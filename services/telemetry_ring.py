@@ -131,7 +131,10 @@ class TelemetryRing:
         """A new zeroed ring (the writer's side); its ``fd`` is inheritable for the reader."""
         fd = os.memfd_create(name, 0)  # no MFD_CLOEXEC: the reader inherits it through pass_fds
         os.ftruncate(fd, layout.nbytes)
-        return cls(layout, fd, owner=True)
+        ring = cls(layout, fd, owner=True)
+        # touch every page now: a first write to a page costs a page fault, which must not land on a frame
+        np.frombuffer(ring._map, dtype=np.uint8).fill(0)
+        return ring
 
     @classmethod
     def attach(cls, layout: RingLayout, fd: int) -> "TelemetryRing":

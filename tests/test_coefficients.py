@@ -174,3 +174,27 @@ def test_trap_measurement_gain_mismatch_checked_against_real_plant():
     assert np.max(np.abs(honest.closed_loop_poles(plant_gain=0.2)[honest.controlled])) < 1
     with pytest.raises(CoefficientError, match="plant_gain"):
         naive.validate(plant_gain=np.full((N, N // 2 + 1), np.nan))
+
+
+def test_an_accepted_set_is_frozen_and_accepted_again_without_a_new_check(paper_set, monkeypatch):
+    """validate() is a pure function of an immutable value: the second call skips the stability check
+    but still refuses a loop of another grid or delay."""
+    cs = paper_set.with_version(11)  # a fresh object on the same (shared) arrays
+    cs.validate()
+    assert not cs.gains.flags.writeable and not cs.alphas.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        cs.gains[0, 1, 1] = 0.0
+    calls = []
+    monkeypatch.setattr(CoefficientSet, "_check_stability", lambda *a, **k: calls.append(1))
+    cs.validate(n=N, delay_frames=2)
+    assert calls == []
+    with pytest.raises(CoefficientError, match="grid"):
+        cs.validate(n=48)
+    with pytest.raises(CoefficientError, match="delay"):
+        cs.validate(delay_frames=3)
+    # a plant other than the designed one is always checked anew
+    cs.validate(plant_gain=0.5)
+    assert calls == [1]
+    # and a new object (another version) is checked anew too
+    cs.with_version(12).validate()
+    assert calls == [1, 1]

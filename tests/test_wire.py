@@ -268,7 +268,12 @@ def test_coefficients_round_trip_and_file(tmp_path):
     assert (back.version, back.kind, back.n, back.delay_frames, back.source) == (1, "dc-lqg", 8, 2, "test")
     np.testing.assert_array_equal(back.gains, cs.gains)
     np.testing.assert_array_equal(back.controlled, cs.controlled)
-    back.gains[0, 1, 1] = 0.0  # decoded arrays are writable copies, not views of the payload
+    # an accepted set is an immutable value (accepting it again needs no new check) ...
+    with pytest.raises(ValueError, match="read-only"):
+        back.gains[0, 1, 1] = 0.0
+    # ... and its arrays are copies, not views of the payload
+    raw = wire.decode_coefficients(wire.encode_coefficients(cs), validate=False)
+    raw.gains[0, 1, 1] = 0.0
     path = wire.save_coefficients(tmp_path / "c.msgpack", cs)
     assert path.read_bytes() == wire.encode_coefficients(cs)
     loaded = wire.load_coefficients(path)
