@@ -368,3 +368,36 @@ def test_free_bench_never_counts_a_frame_both_missing_and_in_time(tmp_path):
     assert svc.counts["in_time"] == 0 and svc.counts["late"] == 1 and svc.counts["missing"] == 1
     assert not svc._in_time[0 % _LATENCY_RING]
     svc.close()
+
+
+def _policies(pid: int) -> set[int]:
+    """Scheduling policies of every thread of a live process."""
+    import os
+
+    return {os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+
+
+def test_telemetry_leaves_through_a_sched_idle_publisher_process_and_the_loop_stays_normal(running):
+    """The loop process runs at normal priority; its telemetry publisher (a child) at SCHED_IDLE, every thread."""
+    import os
+
+    path, cfg, zclient, keys, procs = running
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert st["telemetry_publisher"] == "running" and st["telemetry_dropped"] == 0
+    pub_pid = st["telemetry_publisher_pid"]
+    assert _policies(pub_pid) == {os.SCHED_IDLE}
+    assert os.SCHED_IDLE not in _policies(st["pid"])
+    # the lockstep test system naps between frames; a free-running one would spin
+    assert st["wait"] == "nap"
+
+
+def test_the_wind_id_runs_at_sched_idle(procs, system_config):
+    import os
+
+    path, cfg = system_config
+    keys = wire.Keys(cfg.zenoh.loop)
+    with transport.open_session(cfg.zenoh, "fastloop") as hub:  # stands in for the loop: the peers' hub
+        p = procs.start("serve", "windid", "--config", str(path), name="windid")
+        assert transport.wait_for_alive(hub, keys, ["windid"], timeout_s=60), procs.log("windid")
+        assert _policies(p.pid) == {os.SCHED_IDLE}
+        procs.terminate(p)
