@@ -18,6 +18,7 @@ import numpy as np
 from pfc_core import _kernels, transfer
 from pfc_core.coefficients import CoefficientError, CoefficientSet
 from pfc_core.fourier import FourierGrid
+from pfc_core.fused import FusedPredictor
 
 __all__ = ["Controller", "ControllerError", "LeakyIntegrator", "PredictiveController"]
 
@@ -268,6 +269,27 @@ class PredictiveController(Controller):
             # off the loop's frame path; see pfc_core._kernels._loop_front); None beyond its range.
             self._k_front = _kernels.entry("loop_front", layers=L) if 1 <= L <= _kernels.MAX_LAYERS else None
             self._k_front_layers = (0,) * L
+
+    def fused_plan(self) -> "FusedPredictor | None":
+        """What the fused fast-loop frame may use of this controller (:mod:`pfc_core.fused`), or None.
+
+        None on the numpy path, with a fractional delay, or for more layers
+        than the fused kernel is compiled for.
+        """
+        if self._kernel is None or self._k_front is None:
+            return None
+        return FusedPredictor(
+            kernel=self._k_front, filters=self._c_stack, history=self._hist_stack, alphas=self._alphas,
+            static_alpha=self._a0r, static_alpha_is_real=self._a0_real, gains=self._b, layers=self._t,
+            layer_count_token=self._k_front_layers, head=self._history_head, advance=self._advance_history,
+        )
+
+    def _history_head(self) -> int:
+        return self._head
+
+    def _advance_history(self) -> None:
+        if self._m:
+            self._head = (self._head - 1) % self._m
 
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:

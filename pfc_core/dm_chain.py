@@ -40,6 +40,7 @@ import numpy as np
 
 from pfc_core import _kernels
 from pfc_core.dm import WooferModel
+from pfc_core.fused import FusedChain
 
 __all__ = ["DmChainError", "DmChain"]
 
@@ -406,6 +407,12 @@ class DmChain:
             tt[0] = tip_tilt[0]
             tt[1] = tip_tilt[1]
         return self._step_fused(d, d.reshape(-1), use_tt, self._act_scratch if act_out is None else act_out)
+
+    def fused_plan(self) -> "FusedChain | None":
+        """What the fused fast-loop frame may use of this chain (:mod:`pfc_core.fused`), or None."""
+        if self._k_back is None:
+            return None
+        return FusedChain(step=self._step_fused, tilt_command=self._k_tt)
 
     def _step_fused(self, d: np.ndarray, d_flat: np.ndarray, use_tt: bool, act_out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`_step_compiled` with the tilt command already in ``_k_tt`` (read only if ``use_tt``).

@@ -46,6 +46,7 @@ import scipy.fft as _sfft
 from pfc_core import _kernels
 from pfc_core.aperture import ApertureError, fills_grid, touches_edge, validate_aperture
 from pfc_core.fourier import FourierGrid
+from pfc_core.fused import FusedReconstruction
 
 try:  # scipy's pocketfft binding: takes an output buffer, skips the public wrapper (~3x at N=36)
     from scipy.fft._pocketfft import pypocketfft as _pocketfft
@@ -452,6 +453,15 @@ class FourierReconstructor:
     def fused_ok(self) -> bool:
         """Whether :meth:`_forward_fused` can be used (compiled kernels and the pocketfft binding)."""
         return self._k_combine is not None
+
+    def fused_plan(self) -> "FusedReconstruction | None":
+        """What the fused fast-loop frame may use of this reconstructor (:mod:`pfc_core.fused`), or None."""
+        if not self.fused_ok:
+            return None
+        return FusedReconstruction(
+            forward=self._forward_fused, check=self._check_fused, filters=self._ab, count=float(self._count),
+            mean_slopes=self._tt if self.tip_tilt else self._load_sums,
+        )
 
     def _kernel_out_ok(self, out) -> bool:
         """Whether ``out`` can be handed to the compiled combination (it does no bounds checks)."""

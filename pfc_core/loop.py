@@ -295,17 +295,13 @@ class FastLoop:
                 self._k_pol_matrix = np.zeros((0, self._act_ring.shape[1]), dtype=complex)
         # Fused frame (closed loop, PFC with an integer delay, our FTR and a compiled chain):
         # load + FFT, one kernel to the command, inverse FFT, BLAS products, one kernel to the commands.
-        self._k_front = None
-        if (
-            self._k_pol is not None
-            and self._ftr_out
-            and isinstance(reconstructor, FourierReconstructor)
-            and reconstructor.fused_ok
-            and dm_chain._k_back is not None
-        ):
-            self._k_front = True  # the controller brings its kernel (PredictiveController._k_front)
-            self._count_f = float(reconstructor._count)
-            self._ftr_sums = reconstructor._tt if reconstructor.tip_tilt else reconstructor._load_sums
+        # Each part exports what it lends to it as a plan (pfc_core.fused); the controller's comes
+        # with the controller (_update_fused).
+        self._ftr_plan = self._chain_plan = self._ctrl_plan = None
+        if self._k_pol is not None and self._ftr_out and isinstance(reconstructor, FourierReconstructor):
+            self._ftr_plan = reconstructor.fused_plan()
+            self._chain_plan = dm_chain.fused_plan()
+        if self._ftr_plan is not None and self._chain_plan is not None:
             self._position_flat = self._position.reshape(-1)
             self._ring_slots = list(self._ring)  # views, indexed per frame without making new ones
             self._act_slots = list(self._act_ring)
@@ -340,15 +336,18 @@ class FastLoop:
         Call it after anything those arguments hold changes (the controller: :meth:`set_controller` does).
         """
         c = self.controller
-        self._fused = (self._k_front is not None and isinstance(c, PredictiveController) and c._kernel is not None
-                       and c._k_front is not None)
+        plan_of = getattr(c, "fused_plan", None)
+        p = plan_of() if (self._ftr_plan is not None and self._chain_plan is not None and plan_of is not None) else None
+        self._ctrl_plan = p
+        self._fused = p is not None
         if self._fused:
-            ftr = self.reconstructor
-            self._k_front_call = c._k_front
-            self._k_front_args = (ftr._ab, self._count_f, self._ftr_sums, self._residual, self._k_gain_r,
+            f = self._ftr_plan
+            self._k_front_call = p.kernel
+            self._k_front_args = (f.filters, f.count, f.mean_slopes, self._residual, self._k_gain_r,
                                   self._gain is not None, self._pol, self._k_pol_index, self._k_pol_matrix,
-                                  c._c_stack, c._hist_stack, c._alphas, c._a0r, c._a0_real, c._b, c._t,
-                                  self._tt_buf, self._tt_mode, self.dm_chain._k_tt, c._k_front_layers)
+                                  p.filters, p.history, p.alphas, p.static_alpha, p.static_alpha_is_real, p.gains,
+                                  p.layers, self._tt_buf, self._tt_mode, self._chain_plan.tilt_command,
+                                  p.layer_count_token)
 
     def _check_controller(self, controller) -> None:
         for name in ("step", "reset", "start_from"):
@@ -546,27 +545,25 @@ class FastLoop:
         """
         clock = time.perf_counter_ns
         t0 = clock()
-        ftr = self.reconstructor
-        z, pending = ftr._forward_fused(sx, sy)  # raises on non-finite slopes unless pending
+        ftr = self._ftr_plan
+        z, pending = ftr.forward(sx, sy)  # raises on non-finite slopes unless pending
         t1 = clock()
         head = self._head
         oldest = self._ring_slots[head]  # d[n-D], overwritten by d[n]
         act = self._act_slots[head]  # woofer and tilt commands of frame n-D, then of frame n
-        ctrl = self.controller
-        if not self._k_front_call(z, pending, oldest, act, ctrl._head, self.tip_tilt_gain, self.tip_tilt_leak,
-                             *self._k_front_args):
-            ftr._check_fused(sx, sy)  # raises, naming the bad map; nothing was changed
-            raise LoopError("slopes are not finite")  # pragma: no cover - _check_finite raised
-        m = ctrl._m
-        if m:
-            ctrl._head = (ctrl._head - 1) % m
+        ctrl = self._ctrl_plan
+        if not self._k_front_call(z, pending, oldest, act, ctrl.head(), self.tip_tilt_gain, self.tip_tilt_leak,
+                                  *self._k_front_args):
+            ftr.check(sx, sy)  # raises, naming the bad map; nothing was changed
+            raise LoopError("slopes are not finite")  # pragma: no cover - check raised
+        ctrl.advance()
         t2 = clock()
         position = self._position
         self._inverse(oldest, position)
         t3 = clock()
         # the tilt command is in the chain's input (tt_mode 1) or in the mirror command (2)
         chain = self.dm_chain
-        chain._step_fused(position, self._position_flat, self._tt_to_woofer, act)
+        self._chain_plan.step(position, self._position_flat, self._tt_to_woofer, act)
         if self._tt_mode == 2:
             self._decouple_tip_tilt(self._tt_cmd, chain.woofer_command)
         t4 = clock()

@@ -358,3 +358,48 @@ def test_warm_up_builds_the_fused_kernel_of_the_layer_counts_a_swap_may_bring():
     loop.warm_up(layers=counts)
     for n_layers in counts:
         assert ("loop_front", n_layers) in _kernels._compiled
+
+
+def test_fused_frame_contract_each_part_exports_a_plan_and_the_loop_reads_nothing_else(monkeypatch):
+    """The fused frame uses only what the reconstructor, controller and chain export (pfc_core.fused):
+    the plans hold the parts' own buffers with the documented shapes, the fused step moves the
+    controller's innovation ring only through the plan, and loop.py touches no other class's privates."""
+    import re
+    from pathlib import Path
+
+    import pfc_core.loop as loop_mod
+    from pfc_core.fused import FusedChain, FusedPredictor, FusedReconstruction
+
+    if not _kernels.enabled():
+        pytest.skip("compiled kernels disabled")
+    half = FourierGrid(N).half_shape
+    woofer = WooferModel(N)
+    for delay in (1, 2, 3):
+        cs = _pfc_set(delay)
+        ctrl = PredictiveController(cs)
+        ftr = FourierReconstructor(N, "mod-hud", tip_tilt=True)
+        chain = DmChain(woofer, 0.99, 0.995, 1e4, 1e4)
+        fp, cp, kp = ftr.fused_plan(), ctrl.fused_plan(), chain.fused_plan()
+        assert isinstance(fp, FusedReconstruction) and isinstance(cp, FusedPredictor) and isinstance(kp, FusedChain)
+        assert fp.filters.shape == (2, *half) and fp.filters.dtype == complex and fp.mean_slopes.shape == (2,)
+        assert fp.count == N * N
+        layers = cs.alphas.shape[0]
+        assert cp.layers.shape == cp.alphas.shape == cp.gains.shape == (layers, *half)
+        assert cp.filters.shape == (delay - 1, *half) and cp.history.shape == (max(delay - 1, 1), *half)
+        assert cp.layer_count_token == (0,) * layers and kp.tilt_command.shape == (2,)
+        loop = FastLoop(ftr, ctrl, chain, delay)
+        assert loop._fused
+        heads = [cp.head()]
+        rng = np.random.default_rng(delay)
+        for _ in range(4):
+            loop.step(*rng.normal(size=(2, N, N)))
+            heads.append(cp.head())
+            np.testing.assert_array_equal(cp.layers, ctrl.state()["layer_prediction"])  # the controller's own state
+        m = delay - 1
+        assert heads == ([(-i) % m for i in range(5)] if m else [0] * 5)
+    # a controller without a plan (the integrator) takes the general path
+    loop.set_controller(LeakyIntegrator(N, 0.3, 0.99, delay, controlled=ftr.controlled))
+    assert not loop._fused
+    source = Path(loop_mod.__file__).read_text()
+    peeks = re.findall(r"\b(?:ftr|ctrl|chain|reconstructor|dm_chain|controller|c)\._[a-z]\w*", source)
+    assert not peeks, f"loop.py reads private attributes of other classes: {sorted(set(peeks))}"
