@@ -264,9 +264,24 @@ class FastLoopConfig(_Strict):
     shared machine where a core cannot be given to the loop. ``auto``: spin
     with a free-running bench, nap in lockstep (where the bench waits for the
     loop anyway and test systems may run side by side).
+
+    Frame trust: a slopes frame older than the last one is stale; one more than
+    ``frame_window`` ahead is rejected (so a single bad frame number can neither
+    stall nor halt the loop) unless ``resync_frames`` consecutive frames make
+    the same jump, which is a real gap (the loop fell behind).
     """
 
     wait: Literal["auto", "spin", "nap"] = "auto"
+    max_abs_slope_nm: Annotated[
+        float, Field(gt=0, allow_inf_nan=False,
+                     description="slopes beyond this magnitude (nm/subap) are rejected before the loop sees them"),
+    ] = 1.0e4
+    frame_window: Annotated[
+        int, Field(ge=1, le=1_000_000, description="a frame more than this far ahead of the last one is not trusted"),
+    ] = 256
+    resync_frames: Annotated[
+        int, Field(ge=2, le=1000, description="consecutive frames beyond the window that make a real jump"),
+    ] = 3
 
 
 class RecorderConfig(_Strict):

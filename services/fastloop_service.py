@@ -53,6 +53,7 @@ import numpy as np
 
 from services import wire
 from services.config import IntegratorConfig, PfcConfig, dump_config_toml, load_config_text
+from services.frame_trust import FrameGate
 from services.telemetry_ring import HEADER_FIELDS, RingLayout, TelemetryRing
 from services.transport import Service, declare_publisher, ring_subscriber, tight_timers
 
@@ -155,6 +156,9 @@ class FastLoopService(Service):
         self._loop_us = np.full(_TIMING_RING, np.nan)
         # received -> step (decode, install), encode, put: where the frame's time goes besides the step
         self._stage_us = np.full((_TIMING_RING, 3), np.nan)
+        fc = cfg.fastloop
+        self._max_abs_slope = fc.max_abs_slope_nm
+        self._gate = FrameGate(fc.frame_window, fc.resync_frames)
         self._sx = np.empty((self.n, self.n))
         self._sy = np.empty((self.n, self.n))
         self._rate_t0 = time.perf_counter()
@@ -315,18 +319,25 @@ class FastLoopService(Service):
                 nap(0)  # ~100 us with the default timer slack
 
     def _decode(self, sample) -> "wire.SlopesMsg | None":
-        """The freshest valid slopes among the arrived samples (bad ones are counted and skipped)."""
+        """The freshest valid, trusted slopes among the arrived samples.
+
+        Every sample is decoded and checked: a bad or untrusted one is counted and
+        never hides a good frame that came with it; good frames superseded by a
+        fresher one are counted as skipped.
+        """
         newer = self.sub_slopes.try_recv()
         samples = [sample] if newer is None else [sample, newer]
         if newer is not None:
             while (more := self.sub_slopes.try_recv()) is not None:
                 samples.append(more)
         msg = None
-        for s in samples:  # all decoded: every bad one is counted, the newest good one wins
+        for s in samples:
             try:
-                m = wire.decode_slopes(s.payload.to_bytes(), self.n)
+                m = wire.decode_slopes(s.payload.to_bytes(), self.n, max_abs=self._max_abs_slope)
             except wire.WireError as exc:
                 self.reject("slopes", exc)
+                continue
+            if not self._trusted(m.frame):
                 continue
             if msg is not None:
                 self.frames_skipped += 1
@@ -339,9 +350,6 @@ class FastLoopService(Service):
         if msg is None:
             return
         frame = msg.frame
-        if frame <= self.last_frame and frame != 0:
-            self.reject("slopes", wire.WireError("stale", f"frame {frame} after {self.last_frame}"))
-            return
         if self.last_frame >= 0 and frame > self.last_frame + 1:
             self.frames_lost += frame - self.last_frame - 1
         if self._pending:
@@ -349,14 +357,19 @@ class FastLoopService(Service):
         self.log.frame = frame
         perf = time.perf_counter_ns
         t0 = perf()
-        if msg.sx.dtype == np.float64:
-            out = self.loop.step(msg.sx, msg.sy)
-        else:
-            # float32 on the wire; the loop's buffers are float64 (widening here is
-            # ~1 us, a float32 step would cast inside every stage)
-            np.copyto(self._sx, msg.sx)
-            np.copyto(self._sy, msg.sy)
-            out = self.loop.step(self._sx, self._sy)
+        try:
+            if msg.sx.dtype == np.float64:
+                out = self.loop.step(msg.sx, msg.sy)
+            else:
+                # float32 on the wire; the loop's buffers are float64 (widening here is
+                # ~1 us, a float32 step would cast inside every stage)
+                np.copyto(self._sx, msg.sx)
+                np.copyto(self._sy, msg.sy)
+                out = self.loop.step(self._sx, self._sy)
+        except (ValueError, ArithmeticError) as exc:
+            # what the loop refuses (it raises before changing its state) costs this frame, not the run
+            self.reject("slopes", wire.WireError("invalid", f"frame {frame}: {exc}"))
+            return
         t1 = perf()
         payload = wire.encode_commands(
             frame, out.woofer_command, out.tweeter_command, out.tip_tilt_command,
@@ -379,6 +392,16 @@ class FastLoopService(Service):
             if now - self._rate_t0 >= 1.0:
                 self.rate_hz = (self.frames_done - self._rate_f0) / (now - self._rate_t0)
                 self._rate_t0, self._rate_f0 = now, self.frames_done
+
+    def _trusted(self, frame: int) -> bool:
+        """Frame-number rules (:mod:`services.frame_trust`); a rejected frame is counted."""
+        refused = self._gate.check(frame, self.last_frame)
+        if refused is None:
+            if self.last_frame >= 0 and frame > self.last_frame + self._gate.window:
+                self.log.warning("frames jumped from %d to %d: taken as a gap", self.last_frame, frame)
+            return True
+        self.reject("slopes", wire.WireError(*refused))
+        return False
 
     def _hand_off(self, frame: int, out, t_slopes_ns: int, step_us: float, loop_us: float) -> None:
         """Copy the frame's telemetry into the ring (the publisher process takes it from there)."""

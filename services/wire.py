@@ -345,10 +345,21 @@ def _encode_pair(sx: np.ndarray, sy: np.ndarray) -> dict:
     return {"dtype": pair.dtype.str, "shape": list(pair.shape), "data": pair.tobytes()}
 
 
-def decode_slopes(payload: Any, n: int) -> SlopesMsg:
-    """Decode and validate a slopes message for an ``n x n`` grid (float32/64, finite)."""
+def decode_slopes(payload: Any, n: int, *, max_abs: float | None = None) -> SlopesMsg:
+    """Decode and validate a slopes message for an ``n x n`` grid (float32/64, finite).
+
+    ``max_abs`` (nm/subap): also reject (reason ``"range"``) slopes whose magnitude
+    exceeds what the WFS can measure; finite but absurd values would otherwise
+    overflow the reconstructor's sums or saturate the mirrors.
+    """
     m = unpack(payload, "slopes")
-    pair = decode_array(m.get("slopes"), "slopes", shape=(2, n, n), dtypes=_FLOAT_DTYPES, finite=True)
+    pair = decode_array(m.get("slopes"), "slopes", shape=(2, n, n), dtypes=_FLOAT_DTYPES, finite=max_abs is None)
+    if max_abs is not None:
+        peak = float(np.max(np.abs(pair))) if pair.size else 0.0  # one pass: NaN and inf give a non-finite peak
+        if not math.isfinite(peak):
+            raise WireError("nonfinite", "slopes contains NaN or infinite values")
+        if peak > max_abs:
+            raise WireError("range", f"slopes reach {peak:.3g} nm/subap, beyond the physical range {max_abs:g}")
     return SlopesMsg(_int_field(m, "frame"), _int_field(m, "t_ns"), pair[0], pair[1])
 
 

@@ -401,3 +401,32 @@ def test_the_wind_id_runs_at_sched_idle(procs, system_config):
         assert transport.wait_for_alive(hub, keys, ["windid"], timeout_s=60), procs.log("windid")
         assert _policies(p.pid) == {os.SCHED_IDLE}
         procs.terminate(p)
+
+
+def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_the_loop(running):
+    """Frame trust and physical range: a frame 1000 ahead, a frame near 2**63 and finite 1.8e308
+    slopes are each rejected and counted; the lockstep loop keeps every frame of the real bench."""
+    path, cfg, zclient, keys, _ = running
+    n = cfg.system.grid_size
+    st0 = transport.get_status(zclient, keys)
+    frame = st0["fastloop"]["frame"]
+    z = np.zeros((n, n))
+    huge = np.full((n, n), 1.797e308)
+    for payload in (wire.encode_slopes(frame + 1000, z, z), wire.encode_slopes(2**63 - 1, z, z),
+                    wire.encode_slopes(frame + 3, huge, huge)):
+        zclient.put(keys.slopes, payload)
+        time.sleep(0.05)
+
+    def counted():
+        st = transport.get_status(zclient, keys)
+        r = st["fastloop"]["rejected"]
+        return r.get("slopes:window", 0) >= 2 and r.get("slopes:range", 0) >= 1 and st
+
+    st1 = wait_until(counted, 30, what="the window and range rejections in the status")
+    after = wait_until(
+        lambda: (s := transport.get_status(zclient, keys)) and s["fastloop"]["frames"] > st1["fastloop"]["frames"] + 50 and s,
+        60, what="frames after the bad ones",
+    )
+    assert after["fastloop"]["frames_lost"] == st0["fastloop"]["frames_lost"] == 0
+    assert after["bench"]["counts"]["missing"] == 0
+    assert after["fastloop"]["frame"] < 10**6  # the loop follows the real bench, not the bad numbers
