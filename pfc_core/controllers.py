@@ -90,6 +90,16 @@ class Controller:
         )
         return bool(np.all(ok))
 
+    def stability_radius(self) -> float:
+        """Largest closed-loop pole modulus over the controlled modes (< 1: stable; 1 - it: the margin)."""
+        num, den = self.polynomials()
+        c = self.controlled
+        if not np.any(c):
+            return 0.0
+        poles = transfer.closed_loop_poles(num[:, c], den[:, c], self.delay_frames, self.measurement_gain[c],
+                                           self.delay_fraction)
+        return float(np.abs(poles).max()) if poles.size else 0.0
+
     def _check_input(self, a: np.ndarray, name: str) -> None:
         if a.shape != self._half:
             raise ControllerError(f"{name} has shape {a.shape}, expected the half plane {self._half}")

@@ -282,6 +282,10 @@ class FastLoopConfig(_Strict):
     resync_frames: Annotated[
         int, Field(ge=2, le=1000, description="consecutive frames beyond the window that make a real jump"),
     ] = 3
+    gain_margin: Annotated[
+        float, Field(ge=1, le=10, allow_inf_nan=False,
+                     description="an integrator gain/leak is taken only if the loop is still stable at this times the gain"),
+    ] = 1.5
 
 
 class RecorderConfig(_Strict):

@@ -478,11 +478,25 @@ class FastLoopService(Service):
 
         return handler
 
+    def _integrator_controller(self, icfg: IntegratorConfig):
+        """The integrator of ``icfg``, if the loop keeps ``fastloop.gain_margin`` with it (else ValueError)."""
+        def build(gain: float):
+            ic = icfg.model_copy(update={"gain": gain})
+            return self.assembly.build_controller(
+                self.cfg.model_copy(update={"controller": self.cfg.controller.model_copy(update={"integrator": ic})}),
+                "integrator")
+
+        margin = self.cfg.fastloop.gain_margin
+        radius = build(icfg.gain * margin).stability_radius()
+        if radius >= 1.0:
+            # the exact closed loop (this delay, the FTR's per-mode gains) at margin x the gain
+            raise ValueError(
+                f"integrator gain {icfg.gain:g}, leak {icfg.leak:g} with a {self.delay}-frame delay: the loop would "
+                f"be unstable at {margin:g} x that gain (pole at |z| = {radius:.3f}); refused")
+        return build(icfg.gain)
+
     def _integrator_change(self, what: str, icfg: IntegratorConfig) -> _Change:
-        cfg = self.cfg.model_copy(
-            update={"controller": self.cfg.controller.model_copy(update={"integrator": icfg})}
-        )
-        ctrl = self.assembly.build_controller(cfg, "integrator")
+        ctrl = self._integrator_controller(icfg)
 
         def apply() -> None:
             self.loop.set_controller(ctrl, bumpless=True)
@@ -505,6 +519,7 @@ class FastLoopService(Service):
                 msg = exc.errors()[0]["msg"] if hasattr(exc, "errors") else str(exc)
                 raise ValueError(f"{name} {req.value}: {msg}") from None
             if self.controller_kind != "integrator":
+                self._integrator_controller(icfg)  # refused now, not at the next swap
                 # remembered for the next swap to the integrator
                 self.integrator = icfg
                 return self._reply(name, applied=True, reason="stored; the integrator is not running, used when swapped in")

@@ -36,6 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 __all__ = [
     "SCHEMA_VERSION",
+    "MAX_WIRE_INT",
     "TELEMETRY_STREAMS",
     "CONTROLLER_KINDS",
     "WireError",
@@ -260,8 +261,8 @@ def unpack(payload: Any, expected_type: str | None = None) -> dict:
 
 def _int_field(m: dict, name: str, minimum: int = 0) -> int:
     v = m.get(name)
-    if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
-        raise WireError("field", f"{name} must be an integer >= {minimum}, got {v!r}")
+    if not isinstance(v, int) or isinstance(v, bool) or not minimum <= v <= MAX_WIRE_INT:
+        raise WireError("field", f"{name} must be an integer in [{minimum}, 2**63 - 1], got {v!r}")
     return v
 
 
@@ -401,8 +402,8 @@ def decode_commands(payload: Any, n: int, n_woofer: int) -> CommandsMsg:
     if not isinstance(controller, str):
         raise WireError("field", f"controller must be a string, got {controller!r}")
     version = m.get("version")
-    if not isinstance(version, int) or isinstance(version, bool) or version < -1:
-        raise WireError("field", f"version must be an integer >= -1, got {version!r}")
+    if not isinstance(version, int) or isinstance(version, bool) or not -1 <= version <= MAX_WIRE_INT:
+        raise WireError("field", f"version must be an integer in [-1, 2**63 - 1], got {version!r}")
     return CommandsMsg(
         frame=_int_field(m, "frame"),
         t_ns=_int_field(m, "t_ns"),
@@ -475,8 +476,8 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
         raise WireError("field", "arrays must be a map")
     arrays = {str(k): decode_array(v, f"arrays.{k}") for k, v in arrays_m.items()}
     version = m.get("version")
-    if not isinstance(version, int) or isinstance(version, bool):
-        raise WireError("field", f"version must be an integer, got {version!r}")
+    if not isinstance(version, int) or isinstance(version, bool) or not -1 <= version <= MAX_WIRE_INT:
+        raise WireError("field", f"version must be an integer in [-1, 2**63 - 1], got {version!r}")
     controller = m.get("controller")
     if not isinstance(controller, str):
         raise WireError("field", f"controller must be a string, got {controller!r}")
@@ -561,8 +562,14 @@ def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
 
 
 # --------------------------------------------------------------------------- control messages
+#: versions and frame numbers on the wire fit a signed 64-bit integer (every store and array the
+#: receivers keep them in); anything larger is refused at the door
+MAX_WIRE_INT = 2**63 - 1
+
+
 class _Msg(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: a number is a number ("0.3" and true are not gains), fields are never coerced
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class ControllerRequest(_Msg):
@@ -605,9 +612,9 @@ class ControlReply(_Msg):
     request: str
     applied: bool
     reason: str = ""
-    frame: int = -1
+    frame: int = Field(default=-1, ge=-2, le=MAX_WIRE_INT)
     controller: str = ""
-    version: int = -1
+    version: int = Field(default=-1, ge=-1, le=MAX_WIRE_INT)
 
 
 def _model_to_msg(model: _Msg) -> bytes:
@@ -691,10 +698,10 @@ def _plain(v: Any) -> Any:
 class CoefficientHeader(_Msg):
     """Scalar part of a coefficient set on the wire (arrays are checked by CoefficientSet.validate)."""
 
-    model_config = ConfigDict(extra="allow", frozen=True)
-    version: int = Field(ge=0)
+    model_config = ConfigDict(extra="allow", frozen=True, strict=True)
+    version: int = Field(ge=0, le=MAX_WIRE_INT)
     kind: Literal["pfc", "dc-lqg"]
-    n: int = Field(ge=4)
+    n: int = Field(ge=4, le=4096)
     delay_frames: int = Field(ge=1, le=3)
 
 

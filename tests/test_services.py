@@ -430,3 +430,23 @@ def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_th
     assert after["fastloop"]["frames_lost"] == st0["fastloop"]["frames_lost"] == 0
     assert after["bench"]["counts"]["missing"] == 0
     assert after["fastloop"]["frame"] < 10**6  # the loop follows the real bench, not the bad numbers
+
+
+def test_an_integrator_gain_that_would_leave_no_stability_margin_is_refused(running):
+    """The exact closed loop decides (delay, the FTR's per-mode gains, fastloop.gain_margin), for the
+    running integrator and for one stored while another controller runs."""
+    path, cfg, zclient, keys, _ = running
+    before = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    for gain in (1.0, 1.2, 1.99, 0.7):  # unstable at D = 2 (or within the 1.5x margin: 0.7 -> 1.05)
+        r = transport.request(zclient, keys, wire.ValueRequest(type="gain", value=gain), 10.0)
+        assert not r.applied and "unstable" in r.reason, (gain, r)
+    r = transport.request(zclient, keys, wire.ValueRequest(type="gain", value=0.5), 10.0)
+    assert r.applied, r
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert st["gain"] == 0.5
+    assert transport.request(zclient, keys, wire.ControllerRequest(controller="dc-lqg"), 60.0).applied
+    r = transport.request(zclient, keys, wire.ValueRequest(type="gain", value=1.5), 10.0)
+    assert not r.applied and "unstable" in r.reason, r
+    # leave the shared system as found
+    assert transport.request(zclient, keys, wire.ValueRequest(type="gain", value=before["gain"]), 10.0).applied
+    assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator"), 10.0).applied

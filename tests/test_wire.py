@@ -350,3 +350,48 @@ def test_telemetry_blocks_split_back_into_frames():
         wire.split_telemetry_block(wire.decode_telemetry(msgpack.packb(m)))
     with pytest.raises(ValueError, match="leading axis"):
         wire.encode_telemetry_block("pol", [1, 2], arrays={"modes": modes})
+
+
+@pytest.mark.parametrize("value", ["0.3", True, None, [0.3]])
+def test_requests_take_numbers_only(value):
+    payload = msgpack.packb({"schema": wire.SCHEMA_VERSION, "type": "gain", "value": value})
+    with pytest.raises(wire.WireError):
+        wire.decode_request(payload, "gain")
+    ok = msgpack.packb({"schema": wire.SCHEMA_VERSION, "type": "gain", "value": 1})
+    assert wire.decode_request(ok, "gain").value == 1.0
+
+
+@pytest.mark.parametrize("version", [2**63, 2**64 - 1])
+def test_versions_and_frames_beyond_int64_are_refused(version):
+    z = np.zeros((4, 4))
+    cmd = msgpack.unpackb(wire.encode_commands(1, np.zeros(2), z, np.zeros(2)))
+    cmd["version"] = version
+    with pytest.raises(wire.WireError, match="version"):
+        wire.decode_commands(msgpack.packb(cmd), 4, 2)
+    tel = msgpack.unpackb(wire.encode_telemetry("residual", 3))
+    tel["version"] = version
+    with pytest.raises(wire.WireError, match="version"):
+        wire.decode_telemetry(msgpack.packb(tel))
+    tel["version"], tel["frame"] = 1, version
+    with pytest.raises(wire.WireError, match="frame"):
+        wire.decode_telemetry(msgpack.packb(tel))
+    cs = msgpack.unpackb(wire.encode_coefficients(_coefficient_set()))
+    cs["set"]["version"] = version
+    with pytest.raises(wire.WireError, match="version"):
+        wire.decode_coefficients(msgpack.packb(cs))
+
+
+def test_slopes_beyond_the_physical_range_are_refused_with_their_own_reason():
+    z = np.zeros((4, 4))
+    big = np.full((4, 4), 1.797e308)
+    with pytest.raises(wire.WireError) as e:
+        wire.decode_slopes(wire.encode_slopes(1, big, z), 4, max_abs=1e4)
+    assert e.value.reason == "range"
+    nan = z.copy()
+    nan[0, 0] = np.nan
+    with pytest.raises(wire.WireError) as e:
+        wire.decode_slopes(wire.encode_slopes(1, z, nan), 4, max_abs=1e4)
+    assert e.value.reason == "nonfinite"
+    ok = wire.decode_slopes(wire.encode_slopes(1, z + 9999.0, z), 4, max_abs=1e4)
+    assert ok.sx[0, 0] == 9999.0
+    assert wire.decode_slopes(wire.encode_slopes(1, big, z), 4).sx[0, 0] == 1.797e308  # no bound asked
