@@ -72,7 +72,7 @@ def _add_config(p: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers) -> None:
-    """Add ``serve``, ``swap``, ``set``, ``loop``, ``status`` and ``tail`` to the ``pfc`` parser."""
+    """Add ``serve``, ``swap``, ``set``, ``loop``, ``auto``, ``status`` and ``tail`` to the ``pfc`` parser."""
     serve = subparsers.add_parser("serve", help="run one service of the real-time system")
     targets = serve.add_subparsers(dest="target", metavar="TARGET")
     for name, target in SERVE_TARGETS.items():
@@ -97,6 +97,13 @@ def register(subparsers) -> None:
     p.add_argument("state", choices=["open", "close"])
     _add_client_options(p)
     p.set_defaults(handler=_cmd_loop)
+
+    p = subparsers.add_parser("auto", help="let the wind ID's coefficient sets drive the loop (on) or pin it (off)")
+    p.add_argument("state", choices=["on", "off"],
+                   help="on: the wind ID's sets go in as they come; off: keep the running controller (a manual "
+                        "swap also pins it) and only keep the wind ID's sets for `pfc swap`")
+    _add_client_options(p)
+    p.set_defaults(handler=_cmd_auto)
 
     p = subparsers.add_parser("status", help="print every service's state as reported over Zenoh")
     _add_client_options(p)
@@ -210,6 +217,12 @@ def _cmd_loop(args) -> int:
     from services import wire
 
     return _request(args, wire.LoopRequest(state=args.state))
+
+
+def _cmd_auto(args) -> int:
+    from services import wire
+
+    return _request(args, wire.AutoRequest(state=args.state))
 
 
 def _fmt(v) -> str:

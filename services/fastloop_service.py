@@ -77,12 +77,16 @@ def _design_default_sets(config_toml: str, out) -> None:
     """Worker process: send the encoded sets a swap to ``pfc`` / ``dc-lqg`` runs before the wind ID sent one.
 
     Designing one takes seconds of CPU; done on the loop's control thread it would
-    hold the loop's GIL for all that time, so it is done here, at ``SCHED_IDLE``.
+    hold the loop's GIL for all that time, so it is done here, niced (not ``SCHED_IDLE``:
+    it runs once, at start-up, and must finish even on a machine kept busy by others).
     Sends ``{kind: bytes}``, or ``{"error": message}``.
     """
-    from services import assembly, transport
+    from services import assembly
 
-    transport.background_priority()
+    try:
+        os.nice(10)
+    except OSError:
+        pass
     try:
         cfg = load_config_text(config_toml, "<fast loop's configuration>")
         out.send({kind: wire.encode_coefficients(assembly.default_coefficients(cfg, kind))
@@ -135,6 +139,8 @@ class FastLoopService(Service):
         self.version = self._version_of(getattr(self.loop, "controller", None))
         self.latest: dict[str, Any] = {}  # kind -> last accepted CoefficientSet
         self.wire_version = -1  # newest coefficient version received on the wire
+        # operator intent: a manual controller selection pins the controller until `pfc auto on`
+        self.auto = True
         self._pending: collections.deque[_Change] = collections.deque()
         # the default pfc / dc-lqg sets, designed in a worker process while the loop runs
         ctx = mp.get_context("spawn")
@@ -176,7 +182,7 @@ class FastLoopService(Service):
         self.sub_slopes = ring_subscriber(self.session, k.slopes, capacity=4)
         self.pub_commands = declare_publisher(self.session, k.commands, "loop")
         self.pub_ack = declare_publisher(self.session, k.coefficients_ack, "control")
-        for name in ("controller", "gain", "leak", "loop"):
+        for name in ("controller", "gain", "leak", "loop", "auto"):
             self.add_queryable(k.control(name), self._make_control_handler(name))
         self.add_subscription(k.coefficients, self._on_coefficients)
         self._start_publisher()
@@ -249,6 +255,7 @@ class FastLoopService(Service):
             wait="spin" if self.spin else "nap",
             controller=self.controller_kind,
             version=self.version,
+            auto=self.auto,
             loop_closed=bool(getattr(self.loop, "loop_closed", True)),
             gain=self.integrator.gain,
             leak=self.integrator.leak,
@@ -505,6 +512,8 @@ class FastLoopService(Service):
         return _Change(what, apply, "integrator", -1)
 
     def _handle(self, name: str, req) -> bytes:
+        if name == "auto":
+            return self._set_auto(req.state == "on")
         if name == "loop":
             closing = req.state == "close"
             fn = self.loop.close_loop if closing else self.loop.open_loop
@@ -524,16 +533,35 @@ class FastLoopService(Service):
                 self.integrator = icfg
                 return self._reply(name, applied=True, reason="stored; the integrator is not running, used when swapped in")
             return self._reply(name, self._stage(self._integrator_change(name, icfg)))
-        # controller selection
+        # controller selection: the operator's choice, which pins the controller
         kind = req.controller
         if kind == "integrator":
-            return self._reply("controller", self._stage(self._integrator_change("controller", self.integrator)))
-        cs = self.latest.get(kind) or self._default_set(kind)
-        ctrl = self.assembly.build_controller(self.cfg, kind, coefficients=cs)
-        version = self._version_of(ctrl)
-        return self._reply(
-            "controller", self._stage(_Change("controller", lambda: self.loop.set_controller(ctrl, bumpless=True), kind, version))
-        )
+            ch = self._stage(self._integrator_change("controller", self.integrator))
+        else:
+            cs = self.latest.get(kind) or self._default_set(kind)
+            ctrl = self.assembly.build_controller(self.cfg, kind, coefficients=cs)
+            ch = self._stage(_Change("controller", lambda: self.loop.set_controller(ctrl, bumpless=True), kind,
+                                     self._version_of(ctrl)))
+        if ch.frame >= 0 and self.auto:
+            self.auto = False
+            self.log.info("controller %s pinned by the operator: wind-ID sets are kept, not installed, until "
+                          "`pfc auto on`", kind)
+        return self._reply("controller", ch)
+
+    def _set_auto(self, on: bool) -> bytes:
+        """``pfc auto on|off``; back to auto, the wind ID's newest set (if any) goes in at once."""
+        self.auto = on
+        if not on:
+            return self._reply("auto", applied=True, reason="controller pinned: wind-ID sets are kept, not installed")
+        proposals = [cs for kind, cs in self.latest.items() if kind in ("pfc", "dc-lqg")]
+        newest = max(proposals, key=lambda cs: cs.version, default=None)
+        if newest is None or (newest.kind == self.controller_kind and newest.version == self.version):
+            return self._reply("auto", applied=True, reason="automatic: the wind ID's next set goes in")
+        ctrl = self.assembly.build_controller(self.cfg, newest.kind, coefficients=newest)
+        ch = self._stage(_Change("coefficients", lambda: self.loop.set_controller(ctrl, bumpless=True), newest.kind,
+                                 int(newest.version)))
+        return self._reply("auto", ch, reason=f"automatic: the wind ID's set version {newest.version} installed"
+                           if ch.frame >= 0 else "")
 
     def _on_coefficients(self, sample) -> None:
         try:
@@ -549,6 +577,12 @@ class FastLoopService(Service):
             return
         self.wire_version = int(cs.version)
         self.latest[cs.kind] = cs
+        if not self.auto:
+            self.pub_ack.put(self._reply(
+                "coefficients", applied=False,
+                reason=f"kept, not installed: the operator pinned the controller ({self.controller_kind}); "
+                       "`pfc auto on` hands it back"))
+            return
         ch = self._stage(
             _Change("coefficients", lambda: self.loop.set_controller(ctrl, bumpless=True), cs.kind, int(cs.version))
         )

@@ -60,6 +60,7 @@ __all__ = [
     "ControllerRequest",
     "ValueRequest",
     "LoopRequest",
+    "AutoRequest",
     "ControlReply",
     "encode_request",
     "decode_request",
@@ -593,11 +594,23 @@ class LoopRequest(_Msg):
     state: Literal["open", "close"]
 
 
+class AutoRequest(_Msg):
+    """``control/auto``: ``on`` lets the wind ID's coefficient sets take over the loop; ``off`` pins it.
+
+    A manual controller selection pins the controller as well; while pinned, sets
+    from the wind ID are checked and kept (for ``pfc swap``) but not installed.
+    """
+
+    type: Literal["auto"] = "auto"
+    state: Literal["on", "off"]
+
+
 _REQUESTS: dict[str, type[_Msg]] = {
     "controller": ControllerRequest,
     "gain": ValueRequest,
     "leak": ValueRequest,
     "loop": LoopRequest,
+    "auto": AutoRequest,
 }
 
 

@@ -135,7 +135,8 @@ def test_swaps_take_effect_on_the_next_frame_and_bad_ones_are_refused(running):
     res = transport.ring_subscriber(zclient, keys.telemetry("residual"), 4096)
     before = _collect(res, 3)  # the subscription is live before the swap is requested
 
-    reply = transport.request(zclient, keys, wire.ControllerRequest(controller="pfc"))
+    # (the default PFC set is designed in a worker at start-up: the first swap may wait for it)
+    reply = transport.request(zclient, keys, wire.ControllerRequest(controller="pfc"), 60.0)
     assert reply.applied and reply.controller == "pfc" and reply.frame > 0, reply
     swap = reply.frame
     msgs = before + _collect(res, 0, until=lambda m: m.frame >= swap + 5)
@@ -165,15 +166,22 @@ def test_swaps_take_effect_on_the_next_frame_and_bad_ones_are_refused(running):
     assert st["frames_lost"] == 0
     assert transport.request(zclient, keys, wire.ValueRequest(type="leak", value=cfg.controller.integrator.leak)).applied
 
-    # a coefficient set put on control/coefficients is validated, installed and acknowledged
+    # the operator's swaps pinned the controller: a coefficient set put on control/coefficients (as the
+    # wind ID does) is validated and kept, not installed, and the reply says why
+    assert transport.get_status(zclient, keys, "fastloop")["fastloop"]["auto"] is False
     acks = transport.ring_subscriber(zclient, keys.coefficients_ack, 16)
     pub = transport.declare_publisher(zclient, keys.coefficients, "control")
     cs = assembly.known_wind_coefficients(cfg).with_version(7)
     pub.put(wire.encode_coefficients(cs))
-    ack = wait_until(acks.try_recv, 30, what="coefficient ack")
-    ack = wire.decode_reply(ack.payload)
-    assert ack.applied and ack.version == 7 and ack.controller == cs.kind and ack.frame > 0, ack
-    later = _collect(res, 0, until=lambda m: m.frame >= ack.frame)
+    ack = wire.decode_reply(wait_until(acks.try_recv, 30, what="coefficient ack").payload)
+    assert not ack.applied and "pinned" in ack.reason and ack.controller == "integrator", ack
+    # `pfc auto on` hands the loop back: the kept set is installed and acknowledged with its first frame
+    out = _pfc(path, "auto", "on")
+    assert out.returncode == 0 and out.stdout.startswith("applied: auto from frame"), out.stdout + out.stderr
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert st["auto"] is True and st["version"] == 7 and st["controller"] == cs.kind, st
+    first = st["swaps"][-1]["frame"]
+    later = _collect(res, 0, until=lambda m: m.frame >= first)
     assert later[-1].version == 7 and later[-1].controller == cs.kind
 
     # unstable (gains x 50), for another grid, or not newer: refused, version 7 stays in force
