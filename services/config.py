@@ -265,6 +265,10 @@ class FastLoopConfig(_Strict):
     with a free-running bench, nap in lockstep (where the bench waits for the
     loop anyway and test systems may run side by side).
 
+    Divergence watchdog: for ``divergence_watch_frames`` after a swap, a
+    residual RMS above ``divergence_factor`` times its level before the swap
+    for ``divergence_frames`` frames puts the previous controller back.
+
     Frame trust: a slopes frame older than the last one is stale; one more than
     ``frame_window`` ahead is rejected (so a single bad frame number can neither
     stall nor halt the loop) unless ``resync_frames`` consecutive frames make
@@ -282,6 +286,12 @@ class FastLoopConfig(_Strict):
     resync_frames: Annotated[
         int, Field(ge=2, le=1000, description="consecutive frames beyond the window that make a real jump"),
     ] = 3
+    divergence_factor: Annotated[
+        float, Field(gt=1, le=1000, allow_inf_nan=False,
+                     description="after a swap, a residual RMS this many times its pre-swap level is a divergence"),
+    ] = 3.0
+    divergence_frames: Annotated[int, Field(ge=1, le=10_000, description="consecutive frames that make a divergence")] = 10
+    divergence_watch_frames: Annotated[int, Field(ge=1, le=10_000_000, description="frames a swap is watched for")] = 4096
     gain_margin: Annotated[
         float, Field(ge=1, le=10, allow_inf_nan=False,
                      description="an integrator gain/leak is taken only if the loop is still stable at this times the gain"),

@@ -53,6 +53,7 @@ import numpy as np
 
 from services import wire
 from services.config import IntegratorConfig, PfcConfig, dump_config_toml, load_config_text
+from pfc_core.watchdog import DivergenceWatchdog
 from services.frame_trust import FrameGate
 from services.telemetry_ring import HEADER_FIELDS, RingLayout, TelemetryRing
 from services.transport import Service, declare_publisher, ring_subscriber, tight_timers
@@ -165,6 +166,10 @@ class FastLoopService(Service):
         fc = cfg.fastloop
         self._max_abs_slope = fc.max_abs_slope_nm
         self._gate = FrameGate(fc.frame_window, fc.resync_frames)
+        self._watchdog = DivergenceWatchdog(fc.divergence_factor, fc.divergence_frames,
+                                            watch_frames=max(fc.divergence_watch_frames, fc.divergence_frames))
+        self._last_good: tuple[Any, str, int] | None = None  # (controller, kind, version) before the last swap
+        self.reverts: list[dict] = []
         self._sx = np.empty((self.n, self.n))
         self._sy = np.empty((self.n, self.n))
         self._rate_t0 = time.perf_counter()
@@ -182,6 +187,7 @@ class FastLoopService(Service):
         self.sub_slopes = ring_subscriber(self.session, k.slopes, capacity=4)
         self.pub_commands = declare_publisher(self.session, k.commands, "loop")
         self.pub_ack = declare_publisher(self.session, k.coefficients_ack, "control")
+        self.pub_watchdog = declare_publisher(self.session, k.telemetry("watchdog"), "control")
         for name in ("controller", "gain", "leak", "loop", "auto"):
             self.add_queryable(k.control(name), self._make_control_handler(name))
         self.add_subscription(k.coefficients, self._on_coefficients)
@@ -271,6 +277,8 @@ class FastLoopService(Service):
             **self._stage_percentiles(recent),
             swaps=self.swaps[-20:],
             swaps_total=len(self.swaps),
+            reverts=self.reverts[-20:],
+            watching_swap=self._watchdog.watching,
             coefficient_versions={k: int(v.version) for k, v in self.latest.items()},
         )
         return s
@@ -394,6 +402,9 @@ class FastLoopService(Service):
         self._stage_us[i, 1] = (t_enc - t1) / 1e3
         self._stage_us[i, 2] = (t2 - t_enc) / 1e3
         self._hand_off(frame, out, msg.t_ns, (t1 - t0) / 1e3, (t2 - t_recv) / 1e3)
+        r = out.residual_modes
+        if self._watchdog.observe(float(np.vdot(r, r).real)):
+            self._revert(frame)
         if self.frames_done % 256 == 0:
             now = time.perf_counter()
             if now - self._rate_t0 >= 1.0:
@@ -428,10 +439,35 @@ class FastLoopService(Service):
         ring.commit(index)
         self._ring_index = index + 1
 
+    def _revert(self, frame: int) -> None:
+        """The controller installed last diverged: put the one before it back, and say so."""
+        bad = {"controller": self.controller_kind, "version": self.version}
+        if self._last_good is None:
+            self.log.error("divergence after the swap to %s v%d, and no previous controller to return to",
+                           bad["controller"], bad["version"])
+            return
+        ctrl, kind, version = self._last_good
+        self._last_good = None
+        self.loop.set_controller(ctrl, bumpless=True)
+        self.controller_kind, self.version = kind, version
+        event = {"frame": frame + 1, "reverted_from": bad, "controller": kind, "version": version}
+        self.reverts.append(event)
+        self.swaps.append({"what": "revert", "frame": frame + 1, "controller": kind, "version": version})
+        self.log.warning("divergence: %s v%d made the residual run away; back to %s v%d from frame %d",
+                         bad["controller"], bad["version"], kind, version, frame + 1)
+        try:
+            self.pub_watchdog.put(wire.encode_telemetry(
+                "watchdog", frame + 1, controller=kind, version=version,
+                reverted_from_controller=bad["controller"], reverted_from_version=bad["version"]))
+        except Exception as exc:  # noqa: BLE001 - the report must not take the loop down
+            self.log.warning("could not publish the watchdog event: %s", exc)
+
     def _install(self, frame: int) -> None:
         """Apply every staged change; ``frame`` is the first one computed with it."""
         while self._pending:
             ch = self._pending.popleft()
+            swaps_controller = ch.what in ("controller", "coefficients", "gain", "leak")
+            previous = (self.loop.controller, self.controller_kind, self.version)
             try:
                 ch.apply()
             except Exception as exc:  # noqa: BLE001 - keep running on the previous state
@@ -439,8 +475,12 @@ class FastLoopService(Service):
                 ch.frame = -2
                 ch.done.set()
                 continue
-            if ch.what in ("controller", "coefficients", "gain", "leak"):
+            if swaps_controller:
                 self.controller_kind, self.version = ch.controller, ch.version
+                self._last_good = previous
+                self._watchdog.arm()
+            else:
+                self._watchdog.disarm()  # the operator changed the loop itself (open / close)
             ch.frame = frame
             self.swaps.append({"what": ch.what, "frame": frame, "controller": ch.controller, "version": ch.version})
             self.log.info("installed %s: controller %s, version %d, from frame %d", ch.what, ch.controller, ch.version, frame)

@@ -458,3 +458,36 @@ def test_an_integrator_gain_that_would_leave_no_stability_margin_is_refused(runn
     # leave the shared system as found
     assert transport.request(zclient, keys, wire.ValueRequest(type="gain", value=before["gain"]), 10.0).applied
     assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator"), 10.0).applied
+
+
+def test_a_set_that_diverges_on_the_real_plant_is_replaced_by_the_last_good_controller(running):
+    """A set stable on its own model (it claims a plant gain 20x too small, with gains 20x too large)
+    passes validation but runs away on the bench: the watchdog puts the previous controller back
+    within a bounded number of frames and reports it on telemetry/watchdog and in the status."""
+    import dataclasses
+
+    from services import assembly
+
+    path, cfg, zclient, keys, _ = running
+    events = transport.ring_subscriber(zclient, keys.telemetry("watchdog"), 16)
+    assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator"), 10.0).applied
+    assert transport.request(zclient, keys, wire.AutoRequest(state="on"), 10.0).applied
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    good_kind, good_version = st["controller"], st["version"]
+    base = assembly.known_wind_coefficients(cfg)
+    bad = dataclasses.replace(base, version=max(st["coefficient_versions"].values(), default=0) + 100,
+                              gains=np.asarray(base.gains) * 20, measurement_gain=np.asarray(base.measurement_gain) / 20)
+    bad.validate(n=cfg.system.grid_size, delay_frames=cfg.system.delay_frames)  # stable on paper
+    acks = transport.ring_subscriber(zclient, keys.coefficients_ack, 16)
+    transport.declare_publisher(zclient, keys.coefficients, "control").put(wire.encode_coefficients(bad))
+    ack = wire.decode_reply(wait_until(acks.try_recv, 30, what="the bad set's ack").payload)
+    assert ack.applied and ack.version == bad.version, ack
+    ev = wire.decode_telemetry(wait_until(events.try_recv, 60, what="a watchdog event").payload, "watchdog")
+    assert ev.fields["reverted_from_version"] == bad.version
+    assert (ev.controller, ev.version) == (good_kind, good_version)
+    assert ev.frame - ack.frame <= cfg.fastloop.divergence_frames + 50  # bounded: it runs away within frames
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert (st["controller"], st["version"]) == (good_kind, good_version)
+    assert st["reverts"][-1]["reverted_from"]["version"] == bad.version
+    # leave the shared system as found
+    assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator"), 10.0).applied

@@ -1,0 +1,58 @@
+"""The divergence watchdog (pfc_core.watchdog) on synthetic residual-power sequences."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from pfc_core.watchdog import DivergenceWatchdog
+
+
+def _feed(w, powers):
+    return [i for i, p in enumerate(powers) if w.observe(p)]
+
+
+def test_a_run_away_after_a_swap_trips_after_the_configured_frames():
+    w = DivergenceWatchdog(factor=3.0, frames=5, baseline_frames=16, watch_frames=100)
+    assert _feed(w, [1.0] * 200) == []
+    assert w.baseline == pytest.approx(1.0)
+    w.arm()
+    # 9x the power = 3x the RMS: not above the threshold; 9.5x is
+    assert _feed(w, [9.0] * 20) == []
+    tripped = _feed(w, [9.5] * 20)
+    assert tripped == [4]  # the fifth consecutive frame above
+    assert not w.watching
+
+
+def test_isolated_spikes_do_not_trip_and_the_watch_ends():
+    w = DivergenceWatchdog(factor=2.0, frames=3, baseline_frames=8, watch_frames=50)
+    _feed(w, [1.0] * 50)
+    w.arm()
+    assert _feed(w, [100.0, 100.0, 1.0] * 16 + [1.0, 1.0]) == []
+    assert not w.watching
+    # not watching any more: a high level is the new normal, the baseline follows it
+    _feed(w, [100.0] * 200)
+    assert w.baseline == pytest.approx(100.0, rel=1e-3)
+
+
+def test_non_finite_power_trips_at_once_and_never_enters_the_baseline():
+    w = DivergenceWatchdog(frames=10)
+    _feed(w, [2.0] * 10)
+    assert _feed(w, [math.nan]) == []  # not watching: ignored
+    assert w.baseline == pytest.approx(2.0)
+    w.arm()
+    assert _feed(w, [2.0, math.inf]) == [1]
+
+
+def test_arming_before_any_baseline_watches_nothing():
+    w = DivergenceWatchdog()
+    w.arm()
+    assert not w.watching and _feed(w, [1e9] * 20) == []
+
+
+def test_bad_parameters():
+    with pytest.raises(ValueError):
+        DivergenceWatchdog(factor=1.0)
+    with pytest.raises(ValueError):
+        DivergenceWatchdog(frames=10, watch_frames=5)
