@@ -7,10 +7,15 @@
 * ``pfc swap {integrator,dc-lqg,pfc}``, ``pfc set gain|leak VALUE``,
   ``pfc loop open|close`` send a request to the fast loop and print its reply
   (applied, from which frame, or rejected and why); exit status 0 if applied, 1 if not.
-* ``pfc status`` prints every service's state as reported over Zenoh.
+* ``pfc status`` prints every service's state as reported over Zenoh, one
+  aligned row per service (``--json``: the status maps; ``--service NAME``: a
+  health check, exit status 1 unless NAME is alive and answers).
 * ``pfc tail STREAM`` prints one line per telemetry message.
 
-Every command takes ``--config FILE`` to find the endpoints and the loop name.
+Every client command takes ``--config FILE`` to find the endpoints and the
+loop name, and ``--connect ENDPOINT`` / ``--loop NAME`` (or the environment
+variables ``PFC_CONNECT`` / ``PFC_LOOP``) to override them: `pfc up` prints
+the values of the system it started. Order: option, environment, file.
 """
 
 from __future__ import annotations
@@ -100,7 +105,9 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("status", help="print every service's state as reported over Zenoh")
     _add_client_options(p)
-    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--json", action="store_true", help="machine-readable output (the status maps as sent)")
+    p.add_argument("--service", default=None, metavar="NAME",
+                   help="only this service; exit 1 unless it is alive and answers (a health check)")
     p.set_defaults(handler=_cmd_status)
 
     p = subparsers.add_parser("tail", help="print live telemetry, one line per message")
@@ -110,9 +117,46 @@ def register(subparsers) -> None:
     p.set_defaults(handler=_cmd_tail)
 
 
+def add_endpoint_options(p: argparse.ArgumentParser) -> None:
+    """``--connect`` and ``--loop`` of a client command (see :func:`client_config`)."""
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
+                        "default: $PFC_CONNECT, comma-separated, else the config's zenoh.connect)")
+    p.add_argument("--loop", default=None, metavar="NAME",
+                   help="loop name (default: $PFC_LOOP, else the config's zenoh.loop)")
+
+
 def _add_client_options(p: argparse.ArgumentParser) -> None:
     _add_config(p)
+    add_endpoint_options(p)
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the services (default 5)")
+
+
+def client_config(args):
+    """The configuration of a client command: ``--config`` with ``--connect``/``--loop`` (or
+    ``PFC_CONNECT``/``PFC_LOOP``) applied; validated like a file (a bad loop name is an error)."""
+    from services.config import ConfigError, PfcConfig, load_config
+    from pydantic import ValidationError
+
+    cfg = load_config(getattr(args, "config", None))
+    connect = getattr(args, "connect", None)
+    if not connect and os.environ.get("PFC_CONNECT", "").strip():
+        connect = [e.strip() for e in os.environ["PFC_CONNECT"].split(",") if e.strip()]
+    loop = getattr(args, "loop", None) or os.environ.get("PFC_LOOP", "").strip() or None
+    update: dict = {}
+    if connect:
+        update["connect"] = list(connect)
+    if loop:
+        update["loop"] = loop
+    if not update:
+        return cfg
+    data = cfg.model_dump()
+    data["zenoh"] = {**data["zenoh"], **update}
+    try:
+        return PfcConfig.model_validate(data)
+    except ValidationError as exc:
+        bad = "; ".join(f"zenoh.{e['loc'][-1]}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"--connect/--loop (or PFC_CONNECT/PFC_LOOP): {bad}") from None
 
 
 # --------------------------------------------------------------------------- serve
@@ -155,9 +199,8 @@ class _Client:
 
     def __init__(self, args):
         from services import transport, wire
-        from services.config import load_config
 
-        self.cfg = load_config(args.config)
+        self.cfg = client_config(args)
         self.keys = wire.Keys(self.cfg.zenoh.loop)
         self.timeout = float(args.timeout)
         self.transport = transport
@@ -220,29 +263,129 @@ def _fmt(v) -> str:
     return json.dumps(v, default=str) if isinstance(v, (dict, list)) else str(v)
 
 
+#: unit of a field or array from its name's suffix (the project names quantities with their unit)
+_SUFFIX_UNITS = (("_nm", "nm"), ("_us", "us"), ("_ns", "ns"), ("_s", "s"), ("_hz", "Hz"))
+#: arrays whose names carry no unit suffix
+_ARRAY_UNITS = {"woofer": "nm", "tweeter": "nm", "tip_tilt": "nm/subap", "modes": "nm", "slopes": "nm/subap"}
+
+
+def unit_of(name: str) -> str:
+    """Unit of a telemetry field or array named ``name`` ("" for counts, flags and ratios)."""
+    if name in _ARRAY_UNITS:
+        return _ARRAY_UNITS[name]
+    for suffix, unit in _SUFFIX_UNITS:
+        if name.endswith(suffix):
+            return unit
+    return ""
+
+
+def format_field(name: str, v) -> str:
+    """``name=value unit`` (no unit for counts, flags and dimensionless values)."""
+    unit = unit_of(name) if isinstance(v, (int, float)) and not isinstance(v, bool) else ""
+    if name.startswith("t_") and name.endswith("_ns"):
+        return f"{name}={v}"  # a timestamp, not a quantity
+    return f"{name}={_fmt(v)}" + (f" {unit}" if unit else "")
+
+
+def format_array(name: str, a) -> str:
+    """``name[shape]`` and, for float data, its RMS with its unit.
+
+    Fourier ``modes`` (unnormalised rfft2 half plane) are summarised by the
+    RMS of the map they stand for (Parseval, piston excluded), in nm.
+    """
+    import numpy as np
+
+    desc = f"{name}{list(a.shape)}"
+    if a.dtype.kind not in "fc" or not a.size:
+        return desc
+    if name == "modes" and a.ndim >= 2 and a.shape[-1] == a.shape[-2] // 2 + 1:
+        from pfc_core.fourier import FourierGrid
+
+        rms = float(np.sqrt(np.mean(FourierGrid(a.shape[-2]).rms_from_modes(a) ** 2)))
+        return f"{desc} grid_rms={rms:.4g} nm"
+    unit = unit_of(name)
+    rms = float(np.sqrt(np.mean(np.abs(a) ** 2)))
+    return f"{desc} rms={rms:.4g}" + (f" {unit}" if unit else "")
+
+
+def _num(v, spec: str, unit: str = "") -> str:
+    return "-" if not isinstance(v, (int, float)) or isinstance(v, bool) else f"{v:{spec}}{unit}"
+
+
+def _status_row(name: str, s: dict | None) -> list[str]:
+    """``service, state, frame, rate, controller, counters`` of one service's status map."""
+    if s is None:
+        return [name, "alive", "-", "-", "-", "no status reply"]
+    if "error" in s and len(s) == 1:
+        return [name, "error", "-", "-", "-", str(s["error"])[:60]]
+    ctl = "-"
+    if s.get("controller"):
+        ctl = f"{s['controller']} v{s.get('version', '?')}"
+    elif s.get("controller_in_force"):
+        ctl = f"{s['controller_in_force']} v{s.get('version_in_force', '?')}"
+    c: list[str] = []
+    if name == "bench":
+        n = s.get("counts") or {}
+        c += [f"{s.get('clock', '?')} clock", f"in time {n.get('in_time', 0)}", f"late {n.get('late', 0)}",
+              f"missing {n.get('missing', 0)}", f"latency p50 {_num(s.get('latency_us_p50'), '.0f', ' us')}"]
+    elif name == "fastloop":
+        c += [f"loop {'closed' if s.get('loop_closed', True) else 'OPEN'}", f"frames {s.get('frames', 0)}",
+              f"lost {s.get('frames_lost', 0)}", f"step p50 {_num(s.get('step_us_p50'), '.0f', ' us')}",
+              f"swaps {s.get('swaps_total', 0)}", f"gain {_num(s.get('gain'), '.3g')}"]
+    elif name == "windid":
+        c += [f"identifications {s.get('identifications', 0)}",
+              f"buffer {s.get('buffer_frames', 0)}/{s.get('buffer_capacity', 0)} frames",
+              f"every {_num(s.get('interval_s'), 'g', ' s')}", "busy" if s.get("busy") else "idle"]
+        if s.get("last_error"):
+            c.append(f"error: {str(s['last_error'])[:40]}")
+    elif name == "recorder":
+        rec = s.get("recording") or {}
+        c += [f"recording {rec.get('path', '?')}" if rec else "idle",
+              f"completed {s.get('recordings_completed', 0)}"]
+        dropped = sum(int(v.get("dropped", 0)) for v in (s.get("streams") or {}).values())
+        c.append(f"dropped {dropped} msgs")
+    if s.get("rejected_total"):
+        c.append(f"rejected {s['rejected_total']} msgs")
+    c.append(f"up {_num(s.get('uptime_s'), '.0f', ' s')}")
+    return [name, str(s.get("state", "?")), str(s.get("frame", "-")),
+            _num(s.get("frame_rate_hz"), ".0f", " Hz"), ctl, ", ".join(c)]
+
+
+def format_status_table(alive: set[str], status: dict[str, dict]) -> list[str]:
+    """`pfc status` as aligned lines: a header, then one row per service."""
+    rows = [["SERVICE", "STATE", "FRAME", "RATE", "CONTROLLER", "COUNTERS"]]
+    for name in sorted(set(status) | alive):
+        rows.append(_status_row(name, status.get(name)))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
+    return ["  ".join(cell.ljust(w) for cell, w in zip(r[:-1], widths)) + "  " + r[-1] for r in rows]
+
+
 def _cmd_status(args) -> int:
     with _Client(args) as c:
-        time.sleep(min(0.3, c.timeout))  # let the other peers' declarations reach us
-        alive = c.transport.alive_services(c.session, c.keys, min(1.0, c.timeout))
-        status = c.transport.get_status(c.session, c.keys, "*", c.timeout)
+        if args.service:
+            # a health check: one service, alive and answering, or exit 1
+            ok = c.wait_for(args.service)
+            status = c.transport.get_status(c.session, c.keys, args.service, c.timeout) if ok else {}
+            alive = {args.service} if ok else set()
+        else:
+            time.sleep(min(0.3, c.timeout))  # let the other peers' declarations reach us
+            alive = c.transport.alive_services(c.session, c.keys, min(1.0, c.timeout))
+            status = c.transport.get_status(c.session, c.keys, "*", c.timeout)
+    healthy = bool(status) and (not args.service or (
+        args.service in status and "error" not in status[args.service]
+        and status[args.service].get("state") not in ("stopping", "stopped")))
     if args.json:
         print(json.dumps({"alive": sorted(alive), "status": status}, default=str, indent=1))
-        return 0
+        return 0 if healthy else 1
     print(f"loop {c.keys.loop}: alive {', '.join(sorted(alive)) or '(none)'}")
-    for name in sorted(set(status) | alive):
-        s = status.get(name)
-        if s is None:
-            print(f"  {name}: alive, no status reply")
-            continue
-        fields = {k: v for k, v in s.items() if k not in ("schema", "type", "service", "t_ns")}
-        print(f"  {name}: " + ", ".join(f"{k}={_fmt(v)}" for k, v in fields.items()))
-    return 0 if status else 1
+    if status or alive:
+        for line in format_status_table(alive, status):
+            print("  " + line)
+    return 0 if healthy else 1
 
 
 def _cmd_tail(args) -> int:
     import threading
-
-    import numpy as np
 
     from services import transport, wire
 
@@ -263,12 +406,8 @@ def _cmd_tail(args) -> int:
                 print(f"{sample.key_expr}: undecodable: {exc}", flush=True)
                 continue
             parts = [f"{m.stream}", f"frame={m.frame}", f"controller={m.controller}", f"version={m.version}"]
-            parts += [f"{k}={_fmt(v)}" for k, v in m.fields.items()]
-            for name, a in m.arrays.items():
-                desc = f"{name}{list(a.shape)}"
-                if a.dtype.kind in "fc" and a.size:
-                    desc += f" rms={float(np.sqrt(np.mean(np.abs(a) ** 2))):.4g}"
-                parts.append(desc)
+            parts += [format_field(k, v) for k, v in m.fields.items()]
+            parts += [format_array(name, a) for name, a in m.arrays.items()]
             print(" ".join(parts), flush=True)
             count += 1
     return 0

@@ -22,30 +22,51 @@ def _cmd_router(args: argparse.Namespace) -> int:
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
-    from services.up import run_up
+    import sys
 
-    return run_up(
-        config_path=args.config,
-        duration_s=args.duration,
-        record_path=args.record,
-        quiet=args.quiet,
-        status_interval_s=args.status_interval,
-    )
+    from services.up import PortInUse, run_up
+
+    try:
+        return run_up(
+            config_path=args.config,
+            duration_s=args.duration,
+            record_path=args.record,
+            quiet=args.quiet,
+            status_interval_s=args.status_interval,
+            port=args.port,
+            loop=args.loop,
+            log_dir=args.logs,
+        )
+    except PortInUse as exc:
+        print(f"pfc up: error: {exc}", file=sys.stderr)
+        return 2
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
+    import tempfile
+    from pathlib import Path
+
+    from services.cli_serve import client_config
+    from services.config import dump_config_toml
     from services.recorder_service import request_recording
 
-    return request_recording(
-        config_path=args.config,
-        path=args.file,
-        frames=args.frames,
-        streams=args.streams,
-        timeout_s=args.timeout,
-    )
+    cfg = client_config(args)
+    with tempfile.TemporaryDirectory(prefix="pfc-record-") as tmp:
+        # the recorder's client reads a file: this one carries --connect / --loop / PFC_* as well
+        path = Path(tmp) / "client.toml"
+        path.write_text(dump_config_toml(cfg))
+        return request_recording(
+            config_path=str(path),
+            path=args.file,
+            frames=args.frames,
+            streams=args.streams,
+            timeout_s=args.timeout,
+        )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from services.cli_serve import add_endpoint_options
+
     """Add ``router``, ``up`` and ``record`` to the ``pfc`` dispatcher."""
     p = sub.add_parser(
         "router",
@@ -76,6 +97,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record", metavar="FILE", default=None, help="also run the recorder and write telemetry to FILE (HDF5)")
     p.add_argument("--quiet", action="store_true", help="no live status line, summary only")
     p.add_argument("--status-interval", type=float, default=0.5, metavar="S", help="status line refresh period")
+    p.add_argument("--port", type=int, default=None, metavar="N",
+                   help="hub port of this system (default: the config's zenoh.hub_listen if it sets one, else a "
+                        "free port); a port in use stops pfc up before anything starts")
+    p.add_argument("--loop", default=None, metavar="NAME",
+                   help="loop name (key prefix pfc/NAME/; default: the config's zenoh.loop if it sets one, "
+                        "else up-<pid>)")
+    p.add_argument("--logs", default=None, metavar="DIR",
+                   help="directory for the services' logs and the config they ran with (default: a new "
+                        "pfc-up-* directory in the temporary directory; always kept)")
     p.set_defaults(handler=_cmd_up)
 
     p = sub.add_parser(
@@ -86,6 +116,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", metavar="FILE", help="HDF5 file to write (path as seen by the recorder)")
     p.add_argument("--frames", type=int, required=True, metavar="N", help="number of frames to record")
     p.add_argument("--config", default=None, help="scenario TOML giving the Zenoh endpoints and loop name")
+    add_endpoint_options(p)
     p.add_argument("--streams", nargs="+", default=None, metavar="STREAM", help="telemetry streams (default: config's recorder.streams)")
     p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds")
     p.set_defaults(handler=_cmd_record)

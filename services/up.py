@@ -27,7 +27,9 @@ RMS residual before and after.
 from __future__ import annotations
 
 import os
+import re
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -39,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_up", "Child", "UpSummary", "launch_children", "stop_children"]
+__all__ = ["run_up", "Child", "UpSummary", "launch_children", "stop_children", "own_network", "PortInUse"]
 
 #: services launched, in start order
 CORE_SERVICES = ("bench", "fastloop", "windid")
@@ -134,7 +136,91 @@ def stop_children(children: list[Child], grace_s: float = GRACE_S) -> None:
             c.exit_code = c.proc.returncode
 
 
+# --------------------------------------------------------------------------- own network
+class PortInUse(ValueError):
+    """The hub endpoint the user asked for is taken (another system listens there)."""
+
+
+_TCP = re.compile(r"^tcp/(?P<host>\[[^\]]+\]|[^:/]+):(?P<port>\d+)$")
+
+
+def _free_port(host: str) -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def _port_taken(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        # SO_REUSEADDR: a port in TIME_WAIT after a finished run is free; a listening one is not
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return True
+    return False
+
+
+def own_network(cfg, port: int | None = None, loop: str | None = None):
+    """The configuration of one `pfc up` system: its own hub port and loop name.
+
+    Two systems on one machine mix when they share a hub endpoint and a loop
+    name (the second one's services join the first one's network and publish
+    under the same keys). So, in peer mode:
+
+    * the loop name is ``loop``, else the config's ``zenoh.loop`` if the file
+      sets it, else ``up-<pid>`` (unique on the machine);
+    * the hub port is ``port``, else the config's ``zenoh.hub_listen`` port if
+      the file sets it, else a free port; a fixed port that is taken raises
+      :class:`PortInUse` before anything starts. Every process connects to the
+      hub endpoint.
+
+    Client mode (a router topology) keeps its endpoints; only the loop name applies.
+
+    Returns
+    -------
+    (PfcConfig, str)
+        The configuration to give the services, and the hub endpoint clients connect to.
+    """
+    from services.config import PfcConfig
+
+    z = cfg.zenoh
+    if loop is None:
+        loop = z.loop if "loop" in z.model_fields_set else f"up-{os.getpid()}"
+    update: dict = {"loop": loop}
+    if z.mode == "client":
+        endpoint = z.connect[0] if z.connect else ""
+    else:
+        base = z.hub_listen[0] if z.hub_listen else "tcp/127.0.0.1:0"
+        m = _TCP.match(base)
+        if m is None:
+            raise ValueError(f"zenoh.hub_listen: pfc up needs a tcp/HOST:PORT endpoint, got {base!r}")
+        host = m["host"].strip("[]")
+        fixed = port if port else (int(m["port"]) if "hub_listen" in z.model_fields_set else 0)
+        if fixed:
+            if _port_taken(host, fixed):
+                raise PortInUse(
+                    f"port {fixed} on {host} is already in use (another `pfc up` or Zenoh process?); "
+                    "nothing was started. Run without --port (and without zenoh.hub_listen in the config) "
+                    "to take a free port, or pick another one."
+                )
+            chosen = fixed
+        else:
+            chosen = _free_port(host)
+        endpoint = f"tcp/{m['host']}:{chosen}"
+        update.update(hub_listen=[endpoint], connect=[endpoint])
+    data = cfg.model_dump()
+    data["zenoh"] = {**z.model_dump(), **update}
+    return PfcConfig.model_validate(data), endpoint
+
+
 # --------------------------------------------------------------------------- observation
+def _signed(v: float, decimals: int = 3) -> str:
+    """``+0.250`` / ``-0.125``; a value that rounds to zero prints ``+0.000``, never ``-0.000``."""
+    r = round(float(v), decimals)
+    return f"{(r if r != 0 else 0.0):+.{decimals}f}"
+
+
 @dataclass
 class UpSummary:
     """What `pfc up` learnt during the run (plain values, printed at the end)."""
@@ -157,6 +243,9 @@ class UpSummary:
     version: int = -1
     crashed: list[str] = field(default_factory=list)
     record_path: str | None = None
+    #: what came from another system on this loop's keys and was not counted
+    foreign: list[str] = field(default_factory=list)
+    log_dir: str | None = None
 
     def lines(self) -> list[str]:
         def nm(v):
@@ -171,7 +260,7 @@ class UpSummary:
         )
         if self.wind:
             ws = "; ".join(
-                f"v = ({w['vx']:+.3f}, {w['vy']:+.3f}) subap/frame, metric {w['metric']:.2f}" for w in self.wind
+                f"v = ({_signed(w['vx'])}, {_signed(w['vy'])}) subap/frame, metric {w['metric']:.2f}" for w in self.wind
             )
             out.append(f"  identified wind: {ws}")
         else:
@@ -190,15 +279,19 @@ class UpSummary:
             out.append(f"  slopes -> commands at the bench: p50 {self.latency_us_p50:.0f} us, p99 {self.latency_us_p99:.0f} us")
         if self.record_path:
             out.append(f"  recording: {self.record_path}")
+        if self.foreign:
+            out.append(f"  FOREIGN (another system on this loop, not counted): {'; '.join(self.foreign)}")
         if self.crashed:
             out.append(f"  CRASHED: {', '.join(self.crashed)}")
+        if self.log_dir:
+            out.append(f"  service logs: {self.log_dir}")
         return out
 
 
 class _Observer:
     """The up process's own Zenoh session: telemetry and status of the running system."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, own_pids: dict[str, int] | None = None):
         from services import transport, wire
 
         self.wire = wire
@@ -220,6 +313,10 @@ class _Observer:
         self.acks_rejected = 0
         self.swap_frames: list[int] = []
         self._last_kind = None
+        #: service name -> pid of the process this run launched; status from any other pid is foreign
+        self.own_pids: dict[str, int] = dict(own_pids or {})
+        self.foreign_status: dict[str, set[int]] = {}
+        self.foreign_frames = 0
 
     def close(self) -> None:
         try:
@@ -233,6 +330,11 @@ class _Observer:
             try:
                 m = wire.decode_telemetry(s.payload, "residual")
             except wire.WireError:
+                continue
+            if m.frame <= self.last_frame:
+                # one fast loop publishes its frames in increasing order: a repeated or earlier
+                # frame is another fast loop publishing under the same keys
+                self.foreign_frames += 1
                 continue
             rms = m.fields.get("rms_nm")
             if isinstance(rms, (int, float)):
@@ -268,10 +370,32 @@ class _Observer:
             return set()
 
     def status(self, service: str) -> dict:
+        """The status map of *our* ``service``: replies from a process this run did not launch are
+        set aside (and reported), so counters never mix two systems."""
         try:
-            return self.transport.get_status(self.session, self.keys, service, timeout_s=0.5).get(service, {})
+            replies = self.transport.query(self.session, self.keys.status(service), None, timeout_s=0.5)
         except Exception:  # noqa: BLE001
             return {}
+        own = self.own_pids.get(service)
+        for _key, payload, ok in replies:
+            if not ok:
+                continue
+            try:
+                st = self.wire.decode_status(payload)
+            except self.wire.WireError:
+                continue
+            pid = st.get("pid")
+            if own is None or pid == own:
+                return st
+            self.foreign_status.setdefault(service, set()).add(int(pid) if isinstance(pid, int) else -1)
+        return {}
+
+    def foreign(self) -> list[str]:
+        out = [f"{n} status from pid {', '.join(str(p) for p in sorted(ps))}"
+               for n, ps in sorted(self.foreign_status.items())]
+        if self.foreign_frames:
+            out.append(f"{self.foreign_frames} residual frames out of sequence")
+        return out
 
     def rms_window(self, lo: int, hi: int | None = None) -> float | None:
         """Median of the per-frame RMS residual over frames ``[lo, hi)``.
@@ -288,9 +412,13 @@ def _status_line(obs: _Observer, bench: dict, fast: dict, alive: set[str], names
     rms = obs.rms[-1][1] if obs.rms else None
     lat = bench.get("latency_us_p50")
     svc = " ".join(f"{n}{'+' if n in alive else '-'}" for n in names)
+    if obs.last_frame < 0:
+        waiting = [n for n in names if n not in alive]
+        what = f"waiting for {', '.join(waiting)}" if waiting else "waiting for frame 0"
+        return f"t={t:5.1f}s | starting: {what} | {svc}"
     parts = [
         f"t={t:5.1f}s",
-        f"frame {bench.get('frame', obs.last_frame)}",
+        f"frame {max(obs.last_frame, int(bench.get('frame') or -1))}",
         f"{bench.get('frame_rate_hz') or 0:6.0f} fps",
         f"lat {lat:.0f}us" if isinstance(lat, (int, float)) else "lat -",
         f"RMS {rms:6.1f} nm" if rms is not None else "RMS -",
@@ -310,28 +438,41 @@ def run_up(
     quiet: bool = False,
     status_interval_s: float = 0.5,
     log_dir: str | Path | None = None,
+    port: int | None = None,
+    loop: str | None = None,
     out=None,
 ) -> int:
     """Launch the system, watch it, stop it, print the summary.
 
+    ``port`` / ``loop``: the hub port and loop name of this system (default: a
+    free port and ``up-<pid>``, see :func:`own_network`). ``log_dir``: where
+    the services' logs and the configuration they ran with go (default: a new
+    directory under the temporary directory); it is kept after every exit.
+
     Returns 0 on a clean run, 1 if a child crashed or the loop never ran.
     """
-    from services.config import load_config
+    from services.config import dump_config_toml, load_config
+    from services.kernel_cache import layer_counts, precompile
 
     out = sys.stdout if out is None else out
     cfg = load_config(config_path)  # fails here, with the field named, before anything starts
-    config_path = str(Path(config_path).resolve())
+    cfg, endpoint = own_network(cfg, port=port, loop=loop)  # a taken port fails here too
+    loop_name = cfg.zenoh.loop
     names = list(CORE_SERVICES) + (["recorder"] if record_path else [])
     if record_path:
         parent = Path(record_path).resolve().parent
         if not parent.is_dir():
             raise FileNotFoundError(f"--record: directory {parent} does not exist")
-    tmp = None
     if log_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="pfc-up-")
-        log_dir = Path(tmp.name)
-    log_dir = Path(log_dir)
+        log_dir = tempfile.mkdtemp(prefix=f"pfc-up-{loop_name}-")
+    log_dir = Path(log_dir).resolve()
     log_dir.mkdir(parents=True, exist_ok=True)
+    # the services run with exactly this file: this system's port and loop name
+    run_config = log_dir / "config.toml"
+    run_config.write_text(
+        f"# pfc up: {Path(config_path).resolve()} with this system's own Zenoh endpoint and loop name\n"
+        + dump_config_toml(cfg)
+    )
 
     stop = threading.Event()
     got_signal: list[int] = []
@@ -345,28 +486,36 @@ def run_up(
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, _on_signal)
 
-    summary = UpSummary(record_path=str(Path(record_path).resolve()) if record_path else None)
+    summary = UpSummary(record_path=str(Path(record_path).resolve()) if record_path else None, log_dir=str(log_dir))
     children: list[Child] = []
     obs: _Observer | None = None
     tty = hasattr(out, "isatty") and out.isatty()
     t_start = time.monotonic()
     try:
+        # once here, with progress, instead of three services compiling the same kernels at once
+        precompile(layer_counts(cfg), out=out, prefix="pfc up")
         if cfg.zenoh.mode == "peer" and cfg.zenoh.hub == "up":
             obs = _Observer(cfg)  # the hub first, so the services find it at once
-        children = launch_children(names, config_path, log_dir, record_path)
+        children = launch_children(names, str(run_config), log_dir, record_path)
         if obs is None:
             obs = _Observer(cfg)
+        obs.own_pids = {c.name: c.pid for c in children}
         print(
-            f"pfc up: {', '.join(f'{c.name}[{c.pid}]' for c in children)}; loop '{cfg.zenoh.loop}', "
-            f"hub {cfg.zenoh.hub} on {','.join(cfg.zenoh.hub_listen)}; "
+            f"pfc up: {', '.join(f'{c.name}[{c.pid}]' for c in children)}; loop '{loop_name}', "
+            f"hub {cfg.zenoh.hub} on {endpoint}; "
             + ("until interrupted" if duration_s <= 0 else f"{duration_s:g} s"),
+            file=out, flush=True,
+        )
+        print(
+            f"pfc up: clients: --connect {endpoint} --loop {loop_name}   "
+            f"(or: export PFC_CONNECT={endpoint} PFC_LOOP={loop_name}); logs in {log_dir}",
             file=out, flush=True,
         )
         t_run = None  # set when frames start to flow
         next_status = 0.0
         bench_st: dict = {}
         fast_st: dict = {}
-        last_print = 0.0
+        last_print = -1e9
         while not stop.is_set():
             obs.drain()
             now = time.monotonic()
@@ -379,9 +528,10 @@ def run_up(
                           + c.log_tail(), file=out, flush=True)
             if any(c.crashed and c.name in ("bench", "fastloop") for c in children):
                 break
-            if t_run is None and obs.last_frame >= 0:
+            first = t_run is None and obs.last_frame >= 0
+            if first:
                 t_run = now
-            if now >= next_status:
+            if now >= next_status or first:
                 next_status = now + status_interval_s
                 bench_st = obs.status("bench") or bench_st
                 fast_st = obs.status("fastloop") or fast_st
@@ -389,7 +539,7 @@ def run_up(
                     line = _status_line(obs, bench_st, fast_st, obs.alive(), names, now - t_start)
                     if tty:
                         print("\r" + line[:160].ljust(160), end="", file=out, flush=True)
-                    elif now - last_print >= max(2.0, status_interval_s):
+                    elif first or now - last_print >= max(2.0, status_interval_s):
                         print(line, file=out, flush=True)
                         last_print = now
             if duration_s > 0 and t_run is not None and now - t_run >= duration_s:
@@ -412,10 +562,6 @@ def run_up(
             obs.close()
         for sig, h in previous.items():
             signal.signal(sig, h)
-        if tmp is not None and not summary.crashed:
-            tmp.cleanup()
-        elif tmp is not None:
-            print(f"pfc up: service logs kept in {log_dir}", file=out)
     for c in children:
         # a child that had to be killed, or failed on the way out, is worth saying
         if not c.crashed and c.exit_code not in (0, -signal.SIGTERM, None):
@@ -436,6 +582,16 @@ def _fill_summary(s: UpSummary, obs: _Observer, bench: dict, fast: dict, run_s: 
     s.version = int(fast.get("version", obs.version) if fast.get("version") is not None else obs.version)
     s.swaps_applied = len(obs.acks_applied)
     s.swaps_rejected = obs.acks_rejected
+    s.foreign = obs.foreign()
+    acks = obs.acks_applied
+    log = fast.get("swaps")
+    if isinstance(log, list) and int(fast.get("swaps_total") or 0) <= len(log):
+        # our fast loop's own list of what it installed decides; an ack it did not send is foreign
+        own = {(int(w.get("frame", -1)), int(w.get("version", -1))) for w in log if w.get("what") == "coefficients"}
+        acks = [a for a in obs.acks_applied if (int(a.get("frame", -1)), int(a.get("version", -1))) in own]
+        s.swaps_applied = len(own)
+        if len(acks) < len(obs.acks_applied):
+            s.foreign.append(f"{len(obs.acks_applied) - len(acks)} coefficient acks")
     s.wind = obs.wind
     s.wind_message = obs.wind_message
     counts = bench.get("counts") or {}
@@ -445,9 +601,9 @@ def _fill_summary(s: UpSummary, obs: _Observer, bench: dict, fast: dict, run_s: 
     s.latency_us_p99 = bench.get("latency_us_p99")
     first = obs.rms[0][0] if obs.rms else 0
     swap = None
-    if obs.acks_applied:
-        swap = min(int(a["frame"]) for a in obs.acks_applied if a.get("frame", -1) >= 0) if any(
-            a.get("frame", -1) >= 0 for a in obs.acks_applied) else None
+    if acks:
+        swap = min(int(a["frame"]) for a in acks if a.get("frame", -1) >= 0) if any(
+            a.get("frame", -1) >= 0 for a in acks) else None
     if swap is None and obs.swap_frames:
         swap = obs.swap_frames[0]
     s.swap_frame = swap

@@ -1,0 +1,95 @@
+"""Build numba's on-disk cache of the fast-loop kernels once, visibly, before the services need it.
+
+On a first run (fresh clone, new install, new ``NUMBA_CACHE_DIR``) every
+kernel of :mod:`pfc_core._kernels` is compiled: seconds each on a loaded
+2-core machine, and every process that builds a fast loop (the bench's FTR,
+the fast loop, the wind ID) would compile the same kernels at the same time.
+:func:`precompile` does it once in the launching process, with a progress
+line, so the services that start afterwards only load the machine code from
+the cache (milliseconds). On later runs it costs the cache look-ups only.
+
+Where the cache lives is numba's choice: ``__pycache__`` next to
+``pfc_core/_kernels.py`` when that is writable, otherwise numba's user-wide
+cache directory; ``NUMBA_CACHE_DIR`` overrides both (e.g. a read-only install
+or an image that ships a pre-built cache, see the Dockerfile). numba keys
+each entry by the source file's path, its modification time and size, the
+signature and the CPU, so a stale entry is never loaded.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Iterable
+from typing import TextIO
+
+__all__ = ["precompile", "layer_counts"]
+
+#: a kernel that takes longer than this to load was compiled (a cache hit takes milliseconds)
+_COMPILED_S = 0.25
+
+
+def layer_counts(cfg) -> range:
+    """Layer counts the fast loop warms up for ``cfg`` (static layer included), as FastLoopService does."""
+    most = max(cfg.windid.max_layers, len(cfg.bench.atmosphere.layers)) + 1
+    return range(1, most + 1)
+
+
+def _cache_missing(kernels) -> bool:
+    """True if numba has no cache index for some kernel (a first run: everything will compile)."""
+    try:
+        import os
+
+        from numba.core.caching import FunctionCache
+
+        return any(not os.path.exists(FunctionCache(py)._index_path) for py in kernels._PY.values())
+    except Exception:  # noqa: BLE001 - numba internals; the timing test below still announces
+        return False
+
+
+def precompile(layers: Iterable[int] = (), out: TextIO | None = None, prefix: str = "pfc") -> float:
+    """Compile (or load from the cache) every kernel; print progress while it compiles.
+
+    Parameters
+    ----------
+    layers
+        Layer counts of the layered kernels to build besides the default.
+    out
+        Where progress goes (default ``sys.stderr``); nothing is printed when
+        everything comes from the cache.
+    prefix
+        Start of each progress line (the command's name).
+
+    Returns
+    -------
+    float
+        Seconds spent (import of numba included). 0 when numba is absent or
+        ``PFC_NO_NUMBA`` is set.
+    """
+    from pfc_core import _kernels
+
+    out = sys.stderr if out is None else out
+    t0 = time.perf_counter()
+    if not _kernels.enabled():
+        return 0.0
+    jobs = [(name, None) for name in _kernels.KERNEL_NAMES]
+    jobs += [(name, n) for name in _kernels.LAYERED for n in layers]
+    announced = False
+    if _cache_missing(_kernels):
+        announced = True
+        print(f"{prefix}: compiling kernels (first run only; cached for later runs) ...", file=out, flush=True)
+    tty = hasattr(out, "isatty") and out.isatty()
+    for k, (name, n) in enumerate(jobs, 1):
+        t = time.perf_counter()
+        _kernels.get(name, n)
+        if time.perf_counter() - t > _COMPILED_S and k > 1 and not announced:
+            announced = True
+            print(f"{prefix}: compiling kernels (first run only; cached for later runs) ...", file=out, flush=True)
+        if announced:
+            label = name if n is None else f"{name}[{n} layers]"
+            line = f"{prefix}:   {k}/{len(jobs)} {label} ({time.perf_counter() - t0:.1f} s)"
+            print(("\r" + line.ljust(70)) if tty else line, end="" if tty else "\n", file=out, flush=True)
+    total = time.perf_counter() - t0
+    if announced:
+        print(("\n" if tty else "") + f"{prefix}: kernels compiled in {total:.1f} s", file=out, flush=True)
+    return total
