@@ -8,7 +8,8 @@ FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
-    MPLBACKEND=Agg
+    MPLBACKEND=Agg \
+    NUMBA_CACHE_DIR=/var/cache/pfc-numba
 
 WORKDIR /app
 COPY pyproject.toml README.md ./
@@ -16,10 +17,16 @@ COPY pfc_core ./pfc_core
 COPY bench_sim ./bench_sim
 COPY services ./services
 RUN pip install .
+# Compile the fast-loop kernels into the image (numba's cache, keyed by source path,
+# mtime and CPU), so a container starts in seconds; from / so that the installed
+# package is imported, as the `pfc` entry point does. Writable by the service user:
+# on a host CPU other than the build host's numba compiles once more and caches it.
+RUN cd / && python -c "from services.kernel_cache import precompile; precompile(range(1, 5))"
 COPY configs ./configs
 
-# Unprivileged user; recordings go to a mounted volume.
-RUN useradd --create-home --uid 1000 pfc && mkdir -p /data && chown pfc /data
+# Unprivileged user; recordings go to a volume (a new named volume takes /data's owner).
+RUN useradd --create-home --uid 1000 pfc && mkdir -p /data && chown pfc /data \
+    && chown -R pfc "$NUMBA_CACHE_DIR"
 USER pfc
 VOLUME ["/data"]
 

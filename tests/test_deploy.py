@@ -192,3 +192,77 @@ def test_the_compose_topology_runs_locally_through_pfc_router(tmp_path, procs):
         assert {"bench", "fastloop", "windid", "recorder"} <= set(st)
     finally:
         session.close()
+
+
+# --------------------------------------------------------------------------- compose validity and health
+def test_compose_file_is_valid_against_the_compose_specification():
+    """Validated with the Compose Specification's JSON schema (as vendored by check-jsonschema)."""
+    import json
+    from importlib import resources
+
+    jsonschema = pytest.importorskip("jsonschema")
+    pytest.importorskip("check_jsonschema")
+    schema = json.loads(
+        resources.files("check_jsonschema.builtin_schemas.vendor").joinpath("compose-spec.json").read_text()
+    )
+    compose = _compose()
+    errors = sorted(jsonschema.Draft7Validator(schema).iter_errors(compose), key=lambda e: list(e.path))
+    assert not errors, "\n".join(f"{'/'.join(map(str, e.path))}: {e.message}" for e in errors)
+    # the validator does fail on a broken file (a test that cannot fail is a defect)
+    broken = dict(compose, services={"x": {"image": "a", "depends_on": {"y": {"condition": "healthy"}}}})
+    assert list(jsonschema.Draft7Validator(schema).iter_errors(broken))
+
+
+def test_compose_file_reads_in_compose_v1_too():
+    # docker-compose v1 rejects a top-level `name:` (a Compose v2 addition)
+    compose = _compose()
+    assert "name" not in compose and "version" not in compose
+
+
+def test_every_pfc_service_has_a_pfc_status_healthcheck_for_itself():
+    from services.cli import build_parser
+    from services.config import load_config
+
+    parser = build_parser()
+    for name, service in _pfc_services(_compose()).items():
+        if name == "tools":
+            continue
+        hc = service.get("healthcheck")
+        assert hc, f"{name} has no healthcheck"
+        test = hc["test"]
+        assert test[0] == "CMD" and test[1] == "pfc", f"{name}: healthcheck must run pfc, got {test}"
+        args = parser.parse_args(test[2:])
+        assert test[2] == "status" and args.service == name, f"{name}: healthcheck checks {args.service!r}"
+        load_config(_host_path(_config_arg(test[2:])))
+        assert _config_arg(test[2:]) == _config_arg(_command(service))
+
+
+def test_dependencies_wait_for_health_and_recordings_are_a_named_volume():
+    compose = _compose()
+    services = compose["services"]
+    for name, service in _pfc_services(compose).items():
+        deps = service.get("depends_on", {})
+        assert isinstance(deps, dict), f"{name}: depends_on needs conditions"
+        for dep, cond in deps.items():
+            want = "service_healthy" if "healthcheck" in services[dep] else "service_started"
+            assert cond.get("condition") == want, f"{name} -> {dep}: {cond}"
+    assert services["bench"]["depends_on"]["fastloop"]["condition"] == "service_healthy"
+    vols = [v for s in services.values() for v in s.get("volumes", [])]
+    assert "recordings:/data" in vols
+    assert "recordings" in compose.get("volumes", {})
+    # only the Zenoh port is published
+    ports = [p for s in services.values() for p in s.get("ports", [])]
+    assert ports == ["7447:7447"], ports
+
+
+def test_pfc_status_service_exits_1_when_the_service_is_not_there(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import free_port, small_config, write_config
+
+    path = write_config(tmp_path / "none.toml", small_config(free_port(), loop="nobodyhere"))
+    r = subprocess.run([sys.executable, "-m", "services.cli", "status", "--config", str(path), "--service",
+                        "fastloop", "--timeout", "1", "--json"], cwd=REPO, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 1, r.stdout + r.stderr
