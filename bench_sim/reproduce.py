@@ -127,7 +127,7 @@ def _jobs(quick: bool) -> list[Job]:
         wrong.append((f"dir_{deg}", (0.25 * math.cos(a), 0.25 * math.sin(a))))
     for name, fw in wrong:
         jobs.append(Job(f"wrong_{name}", "pfc", {"wind": (0.25, 0.0), "filter_wind": fw}))
-    for d in ((1, 3) if not quick else (3,)):
+    for d in (1, 3):  # with the configured delay (2): fig. 5 always shows 1, 2 and 3
         jobs.append(Job(f"int_delay{d}", "integrator", {"wind": (0.25, 0.0), "delay_frames": d}))
         jobs.append(Job(f"pfc_delay{d}", "pfc", {"wind": (0.25, 0.0), "delay_frames": d}))
     return jobs
@@ -392,6 +392,22 @@ def _experiment2(ctx: _Context) -> dict:
     return res
 
 
+def modal_psd_nm2_per_cpf(power_per_bin: np.ndarray, n: int, segment_length: int) -> np.ndarray:
+    """Power per bin of an unnormalised-FFT mode series -> PSD of its amplitude in nm²/(cycles/frame).
+
+    A half-plane mode ``X`` of the unnormalised ``rfft2`` of an N x N map in
+    nm is ``N²`` times the complex amplitude of that Fourier component, so
+    the amplitude's power is ``|X|² / N⁴`` (nm²). Dividing the power per bin
+    (whose sum estimates the variance, :func:`bench_sim.analysis.temporal_psd`)
+    by the bin width ``1/segment_length`` cycles/frame gives a density.
+    Two-sided convention (complex series, frequencies in [-1/2, 1/2)):
+    ``sum(S) / segment_length`` = mean square of the amplitude, and by
+    Parseval the grid variance carried by the mode and its Hermitian partner
+    is twice that (once for a self-conjugate mode).
+    """
+    return np.asarray(power_per_bin) * segment_length / float(n) ** 4
+
+
 def _experiment3(ctx: _Context) -> dict:
     import matplotlib.pyplot as plt
 
@@ -407,7 +423,7 @@ def _experiment3(ctx: _Context) -> dict:
         for mode, c in zip(modes, colors):
             f, p = temporal_psd(ctx.runs[key]["series"][mode], seg)
             k = int(mode.split(",")[0])
-            ax.semilogy(f, p, color=c, lw=0.9, label=f"k={k}, l=0")
+            ax.semilogy(f, modal_psd_nm2_per_cpf(p, n, seg), color=c, lw=0.9, label=f"k={k}, l=0")
             expect = -k * 0.25 / n
             ax.axvline(expect, color=c, ls=":", lw=0.8)
             if key == "int_0.25":
@@ -424,7 +440,11 @@ def _experiment3(ctx: _Context) -> dict:
         ax.set_xlabel("temporal frequency [cycles/frame]")
         ax.set_title(f"{title}, wind 0.25 subap/frame (N={n})", fontsize=9)
         ax.legend(fontsize=8)
-    axes[0].set_ylabel("residual PSD [nm^2 x FFT norm / bin]")
+    axes[0].set_ylabel("residual PSD [nm$^2$/(cycles/frame)]")
+    fig.supxlabel("two-sided PSD of the mode's complex amplitude X/N$^2$ in nm (X: unnormalised FFT); its integral "
+                  "over -0.5..0.5 cycles/frame is the amplitude's mean square,\nso the mode and its Hermitian "
+                  "partner carry twice that of the grid variance. Dotted lines: frozen-flow frequency -k v / N.",
+                  fontsize=7)
     fig.suptitle("Temporal PSDs of modes k=3,6,9, l=0 (paper: frozen-flow peaks at -0.021, -0.042, -0.062)\n"
                  + ctx.caption(), fontsize=9)
     ctx.save_figure(fig, "fig3_psd.png")
@@ -444,18 +464,47 @@ def _experiment4(ctx: _Context) -> dict:
         rows.append({"case": name, "filter_wind": s["filter_wind"], "stable": s["stable"],
                      "rms_wfs_nm": s["rms_residual_wfs_nm"], "rms_true_nm": s["rms_residual_true_nm"],
                      "unstable_modes": s["unstable_modes"][:10]})
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    labels = ["true wind"] + [r["case"] for r in rows]
-    vals = [pfc] + [r["rms_wfs_nm"] or np.nan for r in rows]
-    cols = ["tab:blue"] + [("tab:blue" if r["stable"] else "tab:red") for r in rows]
-    ax.bar(labels, vals, color=cols)
-    ax.axhline(integ, color="tab:green", ls="--", label=f"integrator {_f(integ)} nm")
-    ax.set_ylabel("RMS residual (WFS) [nm]")
-    ax.set_yscale("log")
-    ax.set_title("PFC built for a wrong wind (true 0.25 subap/frame along +x); red = unstable\n"
-                 "paper: stable up to 45 deg, degrading to the integrator; " + ctx.caption(), fontsize=8)
-    ax.legend(fontsize=8)
-    plt.setp(ax.get_xticklabels(), rotation=20, fontsize=8)
+    true_v = np.array([0.25, 0.0])  # the wind of every wrong-wind run (see _jobs)
+    header = ["filter wind\n[subap/frame]", "direction error\n[deg]", "magnitude\n/ true",
+              "RMS residual\n(WFS) [nm]", "vs integrator", "stable"]
+
+    def row_cells(v, rms, stable):
+        v = np.asarray(v, dtype=float)
+        ang = math.degrees(math.atan2(v[1], v[0]) - math.atan2(true_v[1], true_v[0]))
+        ang = (ang + 180.0) % 360.0 - 180.0
+        ang = 180.0 if abs(abs(ang) - 180.0) < 1e-9 else ang
+        return [f"({_f(v[0] + 0.0, 3)}, {_f(v[1] + 0.0, 3)})", f"{ang + 0.0:.0f}",
+                f"{np.hypot(*v) / np.hypot(*true_v):.2f}", _f(rms),
+                _vs_integrator(integ, rms), "yes" if stable else "UNSTABLE"]
+
+    cells = [row_cells(true_v, pfc, ctx.s("pfc_0.25")["stable"])]
+    cells += [row_cells(r["filter_wind"], r["rms_wfs_nm"], r["stable"]) for r in
+              sorted(rows, key=lambda r: (abs(math.atan2(r["filter_wind"][1], r["filter_wind"][0])),
+                                          np.hypot(*r["filter_wind"])))]
+    cells.append(["integrator", "-", "-", _f(integ), "x1.00", "yes"])
+    fig, ax = plt.subplots(figsize=(8.5, 1.0 + 0.3 * (len(cells) + 2)))
+    ax.axis("off")
+    table = ax.table(cellText=cells, colLabels=header, loc="center", cellLoc="center",
+                     colWidths=[0.2, 0.15, 0.12, 0.17, 0.2, 0.14])
+    table.auto_set_font_size(False)
+    table.set_fontsize(10)
+    table.scale(1.0, 1.5)
+    for j in range(len(header)):
+        table[0, j].set_height(table[0, j].get_height() * 1.7)
+    for j in range(len(header)):
+        table[0, j].set_facecolor("0.85")
+        table[0, j].set_text_props(fontweight="bold")
+    for i, c in enumerate(cells, start=1):
+        if c[-1] == "UNSTABLE":
+            for j in range(len(header)):
+                table[i, j].set_facecolor("#f4b6b6")
+            table[i, len(header) - 1].set_text_props(color="darkred", fontweight="bold")
+        elif i == 1:
+            for j in range(len(header)):
+                table[i, j].set_facecolor("#cfe2f3")
+    ax.set_title("PFC built for a wrong wind; true wind (0.25, 0) subap/frame "
+                 "(blue: built for the true wind; red rows: unstable)\npaper: stable up to 45 deg of direction "
+                 "error, degrading towards the integrator\n" + ctx.caption(), fontsize=8)
     ctx.save_figure(fig, "fig4_wrong_wind.png")
     return {"figure": "fig4_wrong_wind.png", "rows": rows, "integrator_nm": integ, "pfc_true_wind_nm": pfc}
 
@@ -477,7 +526,16 @@ def _experiment5(ctx: _Context) -> dict:
     x = np.arange(len(rows))
     ax.bar(x - 0.2, [r["integrator_wfs_nm"] or np.nan for r in rows], 0.4, color="tab:green", label="integrator")
     ax.bar(x + 0.2, [r["pfc_wfs_nm"] or np.nan for r in rows], 0.4, color="tab:blue", label="PFC")
-    ax.set_xticks(x, [f"{r['delay_frames']} frame(s)" for r in rows])
+    ax.set_xticks(x, [f"{r['delay_frames']} frame{'s' if r['delay_frames'] > 1 else ''}" for r in rows])
+    for xi, r in zip(x, rows):
+        for dx, key in ((-0.2, "integrator"), (0.2, "pfc")):
+            v = r[f"{key}_wfs_nm"]
+            label = f"{_f(v)}" if r[f"{key}_stable"] else "UNSTABLE"
+            ax.annotate(label, (xi + dx, v if v else 0.0), ha="center", va="bottom", fontsize=8,
+                        xytext=(0, 2), textcoords="offset points",
+                        color="black" if r[f"{key}_stable"] else "tab:red")
+    ax.set_xlabel("loop delay")
+    ax.margins(y=0.15)
     ax.set_ylabel("RMS residual (WFS) [nm]")
     ax.set_title("Delay 1-3 frames, wind 0.25 subap/frame (paper: stable for 1, 2, 3)\n" + ctx.caption(), fontsize=8)
     ax.legend(fontsize=8)
@@ -534,6 +592,12 @@ def _psf_profiles(ctx: _Context) -> dict:
                                          f"{_f(s['strehl_marechal'], 3)} (Marechal)")
         out[name] = {"strehl_peak": s["strehl_peak"], "strehl_marechal": s["strehl_marechal"]}
     ax.set_xlim(0, 8)
+    shown = [p[np.asarray(r) <= 8] for key in ("int_0.25", "pfc_0.25")
+             for r, p in [ctx.runs[key]["profile"]] if r is not None]
+    shown = np.concatenate([np.asarray(v, dtype=float) for v in shown]) if shown else np.array([])
+    shown = shown[np.isfinite(shown) & (shown > 0)]
+    if shown.size:  # the axis spans the data (the profile's far wing sets the bottom), not matplotlib's decades
+        ax.set_ylim(shown.min() / 1.5, shown.max() * 1.5)
     ax.set_xlabel("radius [lambda/D]")
     ax.set_ylabel("PSF intensity / diffraction-limited peak")
     ax.set_title(f"Stacked far-field PSF, wind 0.25 (paper: Strehl 0.479 -> 0.520)\n{ctx.caption()}", fontsize=7)
@@ -571,11 +635,19 @@ def _acceptance(r: dict) -> dict:
 def _f(v, nd: int = 1) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "n/a"
-    return f"{v:.{nd}f}"
+    r = round(float(v), nd) if isinstance(v, float) else v
+    return f"{(r if r != 0 else 0 * r + 0.0):.{nd}f}"  # never "-0.0"
 
 
 def _e(v) -> str:
     return "n/a" if v is None else f"{v:.2e}"
+
+
+def _vs_integrator(integ, rms) -> str:
+    r = _ratio(integ, rms)
+    if r is None:
+        return "n/a"
+    return f"x{_f(r, 2)} lower" if r >= 1 else f"x{_f(1 / r, 2)} higher"
 
 
 def _ratio(a, b):

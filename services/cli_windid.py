@@ -129,7 +129,7 @@ def _print_human(summary: dict) -> None:
         print(summary["message"])
     for i, L in enumerate(summary["layers"]):
         vx, vy = L["velocity_subap_per_frame"]
-        print(f"  layer {i}: v = ({vx:+.4f}, {vy:+.4f}) subap/frame  metric {L['metric']:.3f} "
+        print(f"  layer {i}: v = ({_signed(vx, 4)}, {_signed(vy, 4)}) subap/frame  metric {L['metric']:.3f} "
               f"({L['n_matched']}/{L['n_possible']} modes)  |alpha| {L['alpha_magnitude']:.4f}  "
               f"power {L['power_fraction']:.2f}")
     print(summary["design"])
@@ -138,6 +138,12 @@ def _print_human(summary: dict) -> None:
 
 
 # --------------------------------------------------------------------------- figures
+def _signed(v: float, decimals: int = 3) -> str:
+    """``+0.250``; a value that rounds to zero prints ``+0.000``, never ``-0.000``."""
+    r = round(float(v), decimals)
+    return f"{(r if r != 0 else 0.0):+.{decimals}f}"
+
+
 def _full_plane(half, n: int, conj_sign: float = 1.0):
     """(N, N) map over (l, k) in ascending order from a half-plane array.
 
@@ -188,7 +194,7 @@ def _plot_matching(result, path: Path) -> Path:
         near0 = np.abs(g.frequency(v)) <= result.low_frequency_cut
         cat = np.where(result.best_matched, 3, np.where(near0, 1, 2))
         cat = np.where(countable, cat, 0)
-        title = (f"v = ({v[0]:+.3f}, {v[1]:+.3f}) subap/frame: "
+        title = (f"v = ({_signed(v[0])}, {_signed(v[1])}) subap/frame: "
                  f"{100 * result.layers[0].metric:.0f}% of possible modes matched")
     else:
         cat = np.where(countable, 2, 0)
@@ -212,22 +218,29 @@ def _plot_metric_map(result, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
+    import matplotlib.patheffects as pe
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, ax = plt.subplots(figsize=(5.6, 4.8), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(6.4, 5.4), constrained_layout=True)
     vx, vy = result.vx_grid, result.vy_grid
     dx = (vx[1] - vx[0]) / 2 if vx.size > 1 else 0.5
     im = ax.imshow(np.ma.masked_invalid(result.metric_map), origin="lower", vmin=0, vmax=1, cmap="viridis",
                    extent=(vx[0] - dx, vx[-1] + dx, vy[0] - dx, vy[-1] + dx))
-    fig.colorbar(im, ax=ax, label="fraction of possible modes matched")
+    cb = fig.colorbar(im, ax=ax)
+    cb.set_label("metric: fraction of possible modes matched", fontsize=11)
+    cb.ax.tick_params(labelsize=10)
+    outline = [pe.withStroke(linewidth=3, foreground="white")]
     for i, L in enumerate(result.layers):
-        ax.plot(*L.velocity_subap_per_frame, "r+", ms=12, mew=2)
-        ax.annotate(f"{i}: {L.metric:.2f}", L.velocity_subap_per_frame, color="r", xytext=(6, 6),
-                    textcoords="offset points", fontsize=8)
-    ax.set_xlabel("vx (subap/frame)")
-    ax.set_ylabel("vy (subap/frame)")
-    ax.set_title("wind metric")
+        v = L.velocity_subap_per_frame
+        ax.plot(*v, "+", color="tab:red", ms=16, mew=2.5)
+        ax.annotate(f"layer {i}: v = ({_signed(v[0])}, {_signed(v[1])})\nmetric {L.metric:.2f}", v,
+                    color="tab:red", xytext=(10, 10), textcoords="offset points", fontsize=11,
+                    fontweight="bold", path_effects=outline)
+    ax.set_xlabel("vx [subap/frame]", fontsize=12)
+    ax.set_ylabel("vy [subap/frame]", fontsize=12)
+    ax.tick_params(labelsize=10)
+    ax.set_title("wind identification metric over trial velocities", fontsize=12)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -66,3 +66,31 @@ def test_bad_scenario_fails_at_start_naming_the_field(tmp_path, capsys):
     assert main(["bench", "run", "--config", str(cfg), "--frames", "10"]) == 2
     err = capsys.readouterr().err
     assert "bench.wfs.noise_rmss_nm" in err
+
+
+def test_modal_psd_units_obey_parseval_against_the_map_variance():
+    """fig. 3's PSD in nm²/(cycles/frame): twice its integral (mode + Hermitian partner) is the variance
+    of the map the mode makes, computed on the map itself."""
+    import numpy as np
+
+    from bench_sim.analysis import temporal_psd
+    from bench_sim.reproduce import modal_psd_nm2_per_cpf
+
+    n, seg, frames, k = 16, 64, 512, 3
+    amplitude_nm, f_cpf = 7.0, -5 / seg  # a frozen-flow-like component moving toward +x
+    t = np.arange(frames)[:, None, None]
+    x = np.arange(n)[None, None, :]
+    maps = 2 * amplitude_nm * np.cos(2 * np.pi * k * x / n - 2 * np.pi * f_cpf * t) * np.ones((1, n, 1))
+    grid_variance = float(np.mean(maps**2))
+    modes = np.fft.rfft2(maps)[:, 0, k]  # unnormalised, as the telemetry
+    f, p = temporal_psd(modes, seg)
+    s = modal_psd_nm2_per_cpf(p, n, seg)
+    df = 1.0 / seg
+    assert np.isclose(2 * s.sum() * df, grid_variance, rtol=1e-9), (2 * s.sum() * df, grid_variance)
+    # the power sits at the component's frequency: X(t) = N² A exp(-2 pi i f t) for this wave
+    assert np.isclose(f[np.argmax(s)], -f_cpf)
+    # white noise: the integral estimates the amplitude's mean square
+    rng = np.random.default_rng(0)
+    noise = (rng.normal(size=8192) + 1j * rng.normal(size=8192)) * n**2  # |X/N²|² has mean 2
+    _, pn = temporal_psd(noise, seg)
+    assert abs(modal_psd_nm2_per_cpf(pn, n, seg).sum() * df - 2.0) < 0.1
