@@ -81,6 +81,11 @@ def _run(args) -> int:
     cfg = load_config(args.config)
     text = Path(args.config).read_text()
     controller = args.controller or cfg.controller.initial
+    if not args.no_progress:
+        from services.kernel_cache import precompile
+
+        # a first run compiles the kernels (seconds): say so instead of staying silent
+        precompile(out=sys.stderr, prefix="pfc bench run")
     coefficients = None
     if args.coefficients:
         from services.wire import load_coefficients
