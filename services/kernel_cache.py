@@ -18,9 +18,12 @@ signature and the CPU, so a stale entry is never loaded.
 
 from __future__ import annotations
 
+import hashlib
+import os
 import sys
 import time
 from collections.abc import Iterable
+from pathlib import Path
 from typing import TextIO
 
 __all__ = ["precompile", "layer_counts"]
@@ -35,19 +38,36 @@ def layer_counts(cfg) -> range:
     return range(1, most + 1)
 
 
+def _cache_dirs(py_file: str) -> list[Path]:
+    """Where numba looks for the cache of functions defined in ``py_file`` (its locators, in order)."""
+    src = os.path.dirname(os.path.abspath(py_file))
+    sub = f"{os.path.basename(src)}_{hashlib.sha1(src.encode()).hexdigest()}"
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return [Path(os.environ["NUMBA_CACHE_DIR"]) / sub]
+    user = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "numba" / sub
+    return [Path(src) / "__pycache__", user]
+
+
 def _cache_missing(kernels) -> bool:
-    """True if numba has no cache index for some kernel (a first run: everything will compile)."""
-    try:
-        import os
+    """True if numba's cache holds no index for some kernel: a first run, everything will compile.
 
-        from numba.core.caching import FunctionCache
+    Reads the directories numba's cache locators use (without importing numba,
+    ~0.5 s); an index per compiled function, named ``<module>.<function>-<line>.py<ver>.nbi``.
+    """
+    stem = Path(kernels.__file__).stem
+    names = {f"{stem}.{py.__name__}-" for py in kernels._PY.values()}
+    for d in _cache_dirs(kernels.__file__):
+        try:
+            found = {n for n in names for f in os.listdir(d) if f.startswith(n) and f.endswith(".nbi")}
+        except OSError:
+            continue
+        if found == names:
+            return False
+    return True
 
-        return any(not os.path.exists(FunctionCache(py)._index_path) for py in kernels._PY.values())
-    except Exception:  # noqa: BLE001 - numba internals; the timing test below still announces
-        return False
 
-
-def precompile(layers: Iterable[int] = (), out: TextIO | None = None, prefix: str = "pfc") -> float:
+def precompile(layers: Iterable[int] = (), out: TextIO | None = None, prefix: str = "pfc",
+               *, only_if_missing: bool = True) -> float:
     """Compile (or load from the cache) every kernel; print progress while it compiles.
 
     Parameters
@@ -59,6 +79,10 @@ def precompile(layers: Iterable[int] = (), out: TextIO | None = None, prefix: st
         everything comes from the cache.
     prefix
         Start of each progress line (the command's name).
+    only_if_missing
+        Do nothing when numba's cache already has an index for every kernel
+        (a later run: each process loads what it needs by itself, in
+        parallel, faster than loading everything here first).
 
     Returns
     -------
@@ -70,12 +94,15 @@ def precompile(layers: Iterable[int] = (), out: TextIO | None = None, prefix: st
 
     out = sys.stderr if out is None else out
     t0 = time.perf_counter()
+    missing = _cache_missing(_kernels)
+    if only_if_missing and not missing:
+        return time.perf_counter() - t0  # without importing numba
     if not _kernels.enabled():
         return 0.0
     jobs = [(name, None) for name in _kernels.KERNEL_NAMES]
     jobs += [(name, n) for name in _kernels.LAYERED for n in layers]
     announced = False
-    if _cache_missing(_kernels):
+    if missing:
         announced = True
         print(f"{prefix}: compiling kernels (first run only; cached for later runs) ...", file=out, flush=True)
     tty = hasattr(out, "isatty") and out.isatty()
