@@ -36,12 +36,14 @@ def up_first_frame_s(env: dict, config: str) -> float:
                           "--status-interval", "0.1"], cwd=REPO, env=env, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)
     first = None
+    lines = []
     for line in p.stdout:
+        lines.append(line)
         if first is None and re.search(r"\| frame \d+", line):
             first = time.perf_counter() - t0
     p.wait(timeout=120)
     if first is None:
-        raise RuntimeError("pfc up showed no frame")
+        raise RuntimeError("pfc up showed no frame:\n" + "".join(lines))
     return first
 
 
@@ -50,7 +52,7 @@ def main() -> int:
     ap.add_argument("--config", default="configs/paper.toml")
     ap.add_argument("--repeat", type=int, default=2, help="warm repetitions (the median is printed)")
     a = ap.parse_args()
-    for name, fn in (("pfc bench run --frames 16", bench_run_s), ("pfc up, first frame", up_first_frame_s)):
+    for name, fn in (("pfc up, first frame", up_first_frame_s), ("pfc bench run --frames 16", bench_run_s)):
         with tempfile.TemporaryDirectory(prefix="pfc-numba-") as cache:
             env = dict(os.environ, NUMBA_CACHE_DIR=cache)
             cold = fn(env, a.config)

@@ -500,6 +500,7 @@ def run_up(
         if obs is None:
             obs = _Observer(cfg)
         obs.own_pids = {c.name: c.pid for c in children}
+        t_launch = time.monotonic()  # the 60 s allowance for frame 0 starts after any compilation
         print(
             f"pfc up: {', '.join(f'{c.name}[{c.pid}]' for c in children)}; loop '{loop_name}', "
             f"hub {cfg.zenoh.hub} on {endpoint}; "
@@ -544,7 +545,7 @@ def run_up(
                         last_print = now
             if duration_s > 0 and t_run is not None and now - t_run >= duration_s:
                 break
-            if duration_s > 0 and t_run is None and now - t_start > duration_s + 60.0:
+            if duration_s > 0 and t_run is None and now - t_launch > duration_s + 60.0:
                 print("\npfc up: no telemetry from the fast loop within 60 s", file=out, flush=True)
                 summary.crashed.append("no frames")
                 break
