@@ -122,7 +122,8 @@ def test_telemetry_arrives_with_increasing_frames(running):
     # the CLI sees the same
     out = _pfc(path, "status")
     assert out.returncode == 0, out.stderr
-    assert "fastloop: state=running" in out.stdout and "bench: state=running" in out.stdout
+    rows = {line.split()[0]: line.split()[1] for line in out.stdout.splitlines()[2:] if line.strip()}
+    assert rows.get("fastloop") == "running" and rows.get("bench") == "running", out.stdout
     out = _pfc(path, "tail", "timing", "-n", "3")
     assert out.returncode == 0 and out.stdout.count("timing frame=") == 3, out.stdout + out.stderr
 
