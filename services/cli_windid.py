@@ -222,21 +222,23 @@ def _plot_metric_map(result, path: Path) -> Path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, ax = plt.subplots(figsize=(6.4, 5.4), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(7.2, 5.6), constrained_layout=True)
     vx, vy = result.vx_grid, result.vy_grid
     dx = (vx[1] - vx[0]) / 2 if vx.size > 1 else 0.5
     im = ax.imshow(np.ma.masked_invalid(result.metric_map), origin="lower", vmin=0, vmax=1, cmap="viridis",
                    extent=(vx[0] - dx, vx[-1] + dx, vy[0] - dx, vy[-1] + dx))
-    cb = fig.colorbar(im, ax=ax)
+    cb = fig.colorbar(im, ax=ax, shrink=0.85)
     cb.set_label("metric: fraction of possible modes matched", fontsize=11)
     cb.ax.tick_params(labelsize=10)
-    outline = [pe.withStroke(linewidth=3, foreground="white")]
+    outline = [pe.withStroke(linewidth=2, foreground="white")]
     for i, L in enumerate(result.layers):
         v = L.velocity_subap_per_frame
         ax.plot(*v, "+", color="tab:red", ms=16, mew=2.5)
         ax.annotate(f"layer {i}: v = ({_signed(v[0])}, {_signed(v[1])})\nmetric {L.metric:.2f}", v,
-                    color="tab:red", xytext=(10, 10), textcoords="offset points", fontsize=11,
-                    fontweight="bold", path_effects=outline)
+                    color="tab:red", xytext=(12, 14 + 34 * i), textcoords="offset points", fontsize=11,
+                    fontweight="bold", path_effects=outline,
+                    bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="tab:red", alpha=0.85),
+                    arrowprops=dict(arrowstyle="-", color="tab:red", lw=1))
     ax.set_xlabel("vx [subap/frame]", fontsize=12)
     ax.set_ylabel("vy [subap/frame]", fontsize=12)
     ax.tick_params(labelsize=10)
