@@ -310,6 +310,12 @@ def _experiment1(ctx: _Context) -> dict:
         ax.plot(rp["rms_wfs_nm"], color="tab:blue", lw=0.8, label=f"PFC (true wind): {_f(sp['rms_residual_wfs_nm'])} nm")
         ax.set_ylabel("RMS residual (WFS) [nm]")
         ax.set_yscale("log")
+        # plain numbers on the log axis (10, 20, 50, ... nm), not 2 x 10^1
+        from matplotlib.ticker import FixedLocator, NullFormatter, ScalarFormatter
+
+        ax.yaxis.set_major_locator(FixedLocator([5, 10, 20, 35, 50, 100, 200, 500, 1000]))
+        ax.yaxis.set_major_formatter(ScalarFormatter())
+        ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_title(f"wind {v} subap/frame, delay {ctx.cfg.system.delay_frames} frames", fontsize=9)
         ax.legend(fontsize=8, loc="upper right")
         ratio = _ratio(si["rms_residual_wfs_nm"], sp["rms_residual_wfs_nm"])
