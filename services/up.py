@@ -8,6 +8,16 @@ process named ``cfg.zenoh.hub`` (the bench by default, or ``up`` itself)
 listens on ``cfg.zenoh.hub_listen``, the others connect to it. No router and
 no containers.
 
+Every run is its own system (:func:`own_network`): a free hub port and the
+loop name ``up-<pid>`` unless the user fixes them (``--port``/``--loop`` or
+the config's ``[zenoh]``; a fixed port in use stops the run before anything
+starts). The services run with that configuration, written with their logs
+into the log directory, which is kept after every exit and named in the
+summary. Counters come only from the status replies of the processes this run
+launched (by pid), and residual frames out of sequence are set aside; either
+is reported as FOREIGN. Kernels missing from numba's cache are compiled once
+here, with progress, before the services start (:mod:`services.kernel_cache`).
+
 This process is a supervisor and an observer, never on the fast path: it
 reads ``telemetry/residual`` (RMS per frame, controller and coefficient
 version in force), ``telemetry/windid`` (what the wind ID found),
