@@ -82,3 +82,45 @@ def test_bench_wait_for_names_an_unknown_service_and_starts_nothing():
     )
     assert r.returncode == 2
     assert "unknown service(s) recordr" in r.stderr and "recorder" in r.stderr
+
+
+def test_own_network_gives_each_run_its_own_port_and_loop_and_honours_fixed_ones():
+    import socket
+
+    from services.config import PfcConfig, load_config_text
+    from services.up import PortInUse, own_network
+
+    cfg, ep = own_network(PfcConfig())
+    assert cfg.zenoh.loop == f"up-{os.getpid()}"
+    assert cfg.zenoh.hub_listen == [ep] and cfg.zenoh.connect == [ep] and ep != "tcp/127.0.0.1:7447"
+    port = free_port()
+    fixed = load_config_text(f'[zenoh]\nloop = "mine"\nhub_listen = ["tcp/127.0.0.1:{port}"]\n')
+    cfg3, ep3 = own_network(fixed)
+    assert (cfg3.zenoh.loop, ep3) == ("mine", f"tcp/127.0.0.1:{port}")
+    assert own_network(PfcConfig(), loop="other", port=port)[0].zenoh.loop == "other"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        taken = s.getsockname()[1]
+        with pytest.raises(PortInUse, match=f"port {taken}"):
+            own_network(PfcConfig(), port=taken)
+    client = load_config_text('[zenoh]\nmode = "client"\nhub_listen = []\nconnect = ["tcp/router:7447"]\n')
+    cfg4, ep4 = own_network(client)
+    assert ep4 == "tcp/router:7447" and cfg4.zenoh.connect == ["tcp/router:7447"]
+
+
+def test_status_of_a_process_this_run_did_not_launch_is_foreign(system_config, procs):
+    from services import transport, wire
+    from services.up import _Observer
+
+    path, cfg = system_config
+    p = procs.start("serve", "fastloop", "--config", str(path), name="fastloop")
+    obs = _Observer(cfg, own_pids={"fastloop": p.pid + 1_000_000})
+    try:
+        assert transport.wait_for_alive(obs.session, wire.Keys(cfg.zenoh.loop), ["fastloop"], 30)
+        assert obs.status("fastloop") == {}
+        assert obs.foreign() == [f"fastloop status from pid {p.pid}"]
+        obs.own_pids["fastloop"] = p.pid
+        assert obs.status("fastloop").get("pid") == p.pid
+    finally:
+        obs.close()
