@@ -255,6 +255,26 @@ class TelemetryConfig(_Strict):
     ] = 2048
 
 
+class SchedulingConfig(_Strict):
+    """CPU priority of the slow services (wind ID, recorder, telemetry publisher, viewer).
+
+    ``idle``: ``SCHED_IDLE``, preempted at once whenever the bench or the loop
+    wakes up; the free-running loop keeps its deadlines beside them, but on a
+    machine kept busy by other work they may not run at all. ``nice``: niceness
+    10, a fair share below normal tasks. ``auto``: ``idle`` with a free-running
+    bench (a real bench always is), ``nice`` in lockstep, where nothing has a
+    deadline and the bench waits for the loop anyway.
+    """
+
+    slow_services: Literal["auto", "idle", "nice"] = "auto"
+
+    def resolved(self, clock: str) -> str:
+        """``idle`` or ``nice`` for a bench clock."""
+        if self.slow_services != "auto":
+            return self.slow_services
+        return "idle" if clock == "free" else "nice"
+
+
 class FastLoopConfig(_Strict):
     """How the fast-loop process waits for the next slopes.
 
@@ -313,6 +333,7 @@ class PfcConfig(_Strict):
     zenoh: ZenohConfig = ZenohConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     fastloop: FastLoopConfig = FastLoopConfig()
+    scheduling: SchedulingConfig = SchedulingConfig()
     recorder: RecorderConfig = RecorderConfig()
 
 

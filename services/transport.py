@@ -509,8 +509,10 @@ BACKGROUND_THREAD_CAPS = {
 }
 
 
-def background_priority() -> bool:
-    """Run this whole process at ``SCHED_IDLE``, the lowest CPU priority Linux has; True if it took.
+def background_priority(mode: str = "idle") -> bool:
+    """Run this whole process at ``SCHED_IDLE`` (``mode="idle"``), or niced by 10 (``"nice"``); True if it took.
+
+    ``mode`` is ``cfg.scheduling.resolved(cfg.bench.clock)`` in the services.
 
     For the slow services (wind ID, recorder, telemetry publisher, viewer). On
     two cores the fast loop keeps one core spinning and the bench and Zenoh's
@@ -531,10 +533,16 @@ def background_priority() -> bool:
         threadpool_limits(1)
     except Exception:  # noqa: BLE001 - optional: without it the environment caps apply to new pools
         pass
+    if mode not in ("idle", "nice"):
+        raise ValueError(f"background priority mode must be 'idle' or 'nice', got {mode!r}")
     ok = True
     policy = getattr(os, "SCHED_IDLE", None)
-    if policy is None:
-        return False
+    if mode == "nice" or policy is None:
+        try:
+            os.nice(10)  # this thread; the threads created after it inherit it
+        except OSError:
+            return False
+        return mode == "nice"
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:

@@ -9,7 +9,7 @@ main thread
     frames of pseudo-open-loop modes in a ring buffer, and every
     ``cfg.windid.interval_s`` (or on a ``control/identify`` request) hands a
     copy to the worker.
-worker process (spawned, ``SCHED_IDLE`` like the service)
+worker process (spawned, at the service's CPU priority)
     :func:`pfc_core.windid.identify_wind` then
     :func:`pfc_core.windid.coefficients_from_identification` (which validates
     the set, closed-loop stability included). In its own process the numerics
@@ -140,9 +140,7 @@ def wind_changed(old: list[tuple[float, float]], new: list[tuple[float, float]],
 
 # --------------------------------------------------------------------------- worker (runs in the spawned process)
 def _worker_init() -> None:
-    # the slow loop must never compete with the fast path for a core (inherited from the
-    # service already; again here in case the pool was made by a caller that is not idle)
-    transport.background_priority()
+    # the worker inherits the service's CPU priority (SCHED_IDLE or niced, cfg.scheduling)
     global _WATCHDOG
     if _WATCHDOG is None:
         # A pool worker whose service was killed (SIGKILL, a crash) would wait on
@@ -478,7 +476,7 @@ class WindIdService(Service):
 # --------------------------------------------------------------------------- entry points
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
     """`pfc serve windid` entry point (services/cli_serve.py table)."""
-    transport.background_priority()
+    transport.background_priority(cfg.scheduling.resolved(cfg.bench.clock))
     return WindIdService(cfg, interval_s=getattr(args, "interval", None)).main()
 
 

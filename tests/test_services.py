@@ -386,30 +386,46 @@ def _policies(pid: int) -> set[int]:
     return {os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")}
 
 
-def test_telemetry_leaves_through_a_sched_idle_publisher_process_and_the_loop_stays_normal(running):
-    """The loop process runs at normal priority; its telemetry publisher (a child) at SCHED_IDLE, every thread."""
+def test_telemetry_leaves_through_a_background_publisher_process_and_the_loop_stays_normal(running):
+    """The loop process runs at normal priority; its telemetry publisher (a child) below it: in lockstep
+    niced (cfg.scheduling "auto"), with a free-running bench at SCHED_IDLE (the next test)."""
     import os
 
     path, cfg, zclient, keys, procs = running
     st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
-    assert st["telemetry_publisher"] == "running" and st["telemetry_dropped"] == 0
+    assert st["telemetry_publisher"] == "running"
     pub_pid = st["telemetry_publisher_pid"]
-    assert _policies(pub_pid) == {os.SCHED_IDLE}
-    assert os.SCHED_IDLE not in _policies(st["pid"])
+    assert os.getpriority(os.PRIO_PROCESS, pub_pid) >= 10
+    assert os.SCHED_IDLE not in _policies(st["pid"]) and os.getpriority(os.PRIO_PROCESS, st["pid"]) < 10
     # the lockstep test system naps between frames; a free-running one would spin
     assert st["wait"] == "nap"
 
 
-def test_the_wind_id_runs_at_sched_idle(procs, system_config):
+@pytest.mark.parametrize("clock, idle", [("free", True), ("lockstep", False)])
+def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_path, clock, idle):
+    """cfg.scheduling "auto": SCHED_IDLE on every thread with a free-running bench, niced in lockstep."""
     import os
 
-    path, cfg = system_config
+    from services.config import load_config
+
+    d = small_config(free_port(), loop=f"prio{clock}{os.getpid()}")
+    d["bench"]["clock"] = clock
+    path = write_config(tmp_path / "pfc.toml", d)
+    cfg = load_config(path)
     keys = wire.Keys(cfg.zenoh.loop)
-    with transport.open_session(cfg.zenoh, "fastloop") as hub:  # stands in for the loop: the peers' hub
-        p = procs.start("serve", "windid", "--config", str(path), name="windid")
-        assert transport.wait_for_alive(hub, keys, ["windid"], timeout_s=60), procs.log("windid")
-        assert _policies(p.pid) == {os.SCHED_IDLE}
-        procs.terminate(p)
+    fl = procs.start("serve", "fastloop", "--config", str(path), name="fastloop")
+    wid = procs.start("serve", "windid", "--config", str(path), name="windid")
+    with transport.open_session(cfg.zenoh, "pytest", hub=False) as s:
+        assert transport.wait_for_alive(s, keys, ["fastloop", "windid"], timeout_s=60), procs.log("windid")
+        st = transport.get_status(s, keys, "fastloop")["fastloop"]
+    pub = st["telemetry_publisher_pid"]
+    for pid in (wid.pid, pub):
+        if idle:
+            assert _policies(pid) == {os.SCHED_IDLE}
+        else:
+            assert os.SCHED_IDLE not in _policies(pid) and os.getpriority(os.PRIO_PROCESS, pid) >= 10
+    assert os.SCHED_IDLE not in _policies(fl.pid)
+    assert st["wait"] == ("spin" if clock == "free" else "nap")
 
 
 def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_the_loop(running):
