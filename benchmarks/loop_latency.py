@@ -81,8 +81,15 @@ def _growth(samples: dict[str, list[tuple[float, float]]], after_s: float) -> di
     return out
 
 
-def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | None = None) -> str:
+def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | None = None,
+            overrides: list[str] = ()) -> str:
     d = tomllib.loads(base.read_text())
+    for item in overrides:  # "section.key=value", value as TOML (e.g. fastloop.wait="nap")
+        dotted, _, value = item.partition("=")
+        section, _, key = dotted.partition(".")
+        if not (section and key and value):
+            raise SystemExit(f"--set {item!r}: expected section.key=value")
+        d.setdefault(section, {})[key] = tomllib.loads(f"v = {value}")["v"]
     d.setdefault("system", {})["frame_rate_hz"] = float(rate)
     d.setdefault("bench", {})["clock"] = "free"
     d.setdefault("windid", {})["interval_s"] = 5.0  # an identification every 5 s, as the conditions say
@@ -96,13 +103,14 @@ def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | Non
 
 
 def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: bool = True,
-            windid: bool = True, recorder: bool = True, telemetry: dict | None = None) -> dict:
+            windid: bool = True, recorder: bool = True, telemetry: dict | None = None,
+            overrides: list[str] = ()) -> dict:
     from services import transport, wire
     from services.config import load_config
 
     port = _free_port()
     cfg_path = workdir / f"latency_{int(rate)}.toml"
-    cfg_path.write_text(_config(base, rate, port, f"lat{int(rate)}-{os.getpid()}", telemetry))
+    cfg_path.write_text(_config(base, rate, port, f"lat{int(rate)}-{os.getpid()}", telemetry, overrides))
     cfg = load_config(cfg_path)
     keys = wire.Keys(cfg.zenoh.loop)
     frames = int(rate * duration_s)
@@ -324,6 +332,9 @@ def main(argv=None) -> int:
     ap.add_argument("--floor", action="store_true",
                     help="after each rate, run the bare end-to-end loop (benchmarks/e2e_floor.py) at that rate for "
                          "the same duration (at most 60 s) and judge the project against it")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="diagnosis: override a configuration value for every service, value in TOML syntax, "
+                         "e.g. --set 'fastloop.wait=\"nap\"' or --set 'scheduling.slow_services=\"nice\"' (repeatable)")
     a = ap.parse_args(argv)
     tel = {k: v for k, v in (("decimation", a.decimation), ("pol_decimation", a.pol_decimation)) if v} or None
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="pfc-latency-"))
@@ -331,7 +342,7 @@ def main(argv=None) -> int:
     results, floors = [], []
     for rate in a.rates:
         results.append(measure(Path(a.config), rate, a.duration, out, swap=not a.no_swap, windid=not a.no_windid,
-                               recorder=not a.no_recorder, telemetry=tel))
+                               recorder=not a.no_recorder, telemetry=tel, overrides=a.set))
         if a.floor:
             floors.append(floor(rate, min(a.duration, 60.0)))
     histogram(results, out / "latency_hist.png", floors)
