@@ -23,13 +23,22 @@ operator, so the open-loop slopes are gathered from precomputed slope fields
 (:meth:`bench_sim.wfs.ShackHartmann.slope_field`) with the same weights. That
 is what makes a frame cost microseconds instead of a fine-grid convolution.
 
+The motion is deterministic and, for rational velocities, periodic in frames
+(a reset plate repeats every ``plate_length / |v|`` frames, a wrapping one when
+both components have travelled whole periods). When one period of the summed
+open-loop slopes fits in ``table_max_bytes`` the atmosphere tabulates it once
+and a frame is a row copy (:attr:`Atmosphere.table_frames`); otherwise it
+gathers per frame as above.
+
 Units: phase in nm, positions in subapertures (``*_subap``) or fine samples
 (``*_fine``), velocities in subapertures/frame.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from fractions import Fraction
 from typing import Callable, Sequence
 
 import numpy as np
@@ -40,7 +49,13 @@ __all__ = [
     "PhasePlate",
     "Atmosphere",
     "AtmosphereError",
+    "TABLE_MAX_BYTES",
 ]
+
+#: largest open-loop slope table an atmosphere builds (bytes); above it, slopes are gathered per frame
+TABLE_MAX_BYTES = 256 * 2**20
+#: largest repeat period (frames) looked for in a plate's motion
+_MAX_REPEAT_FRAMES = 10**6
 
 
 class AtmosphereError(ValueError):
@@ -287,6 +302,28 @@ class PhasePlate:
         sy = self._bilinear_slice(self._fields.sy, py, px, self.n, self.os)
         return self.scale * sx, self.scale * sy
 
+    def repeat_frames(self) -> int | None:
+        """Smallest ``P >= 1`` with the window at frame ``f + P`` where it is at ``f``, for every ``f``.
+
+        1 for a still plate; None when the velocity is not a ratio of small
+        integers (no repeat within ``_MAX_REPEAT_FRAMES`` frames).
+        """
+        if self.speed == 0.0:
+            return 1
+        if self.periodic:
+            rates = [abs(c) / self.length for c in self.velocity if c != 0.0]
+        else:
+            rates = [self.speed / self.length]
+        period = 1
+        for rate in rates:
+            q = Fraction(rate).limit_denominator(_MAX_REPEAT_FRAMES)
+            if abs(float(q) - rate) > 1e-12 * rate:
+                return None
+            period = math.lcm(period, q.denominator)
+            if period > _MAX_REPEAT_FRAMES:
+                return None
+        return period
+
     def calibration_frames(self, count: int = 32) -> np.ndarray:
         """Frames spread evenly over one travel (a single frame for a still plate)."""
         if self.period_frames is None:
@@ -311,6 +348,17 @@ class Atmosphere:
         removed). Calibration makes the average over the travel of
         ``measured_rms**2`` equal ``total_rms_nm**2``, each layer holding its
         ``power_fraction`` of it.
+    table_max_bytes : int
+        Tabulate one repeat period of the open-loop slopes when it fits in
+        this many bytes (0: never).
+
+    Attributes
+    ----------
+    table_frames : int or None
+        Rows of the open-loop slope table (the repeat period in frames), None
+        when slopes are gathered per frame.
+    table_nbytes : int
+        Memory held by the table (0 without one).
     """
 
     def __init__(
@@ -320,6 +368,7 @@ class Atmosphere:
         oversampling: int,
         slope_field: Callable[[np.ndarray, bool], tuple[np.ndarray, np.ndarray]],
         measured_rms: Callable[[np.ndarray, np.ndarray], float],
+        table_max_bytes: int = TABLE_MAX_BYTES,
     ) -> None:
         self.cfg = cfg
         self.n = n_subap
@@ -340,6 +389,9 @@ class Atmosphere:
             self.static = PhasePlate(n_subap, oversampling, n_subap + 2, (0.0, 0.0), "reset", L0, seeds[-1])
             self.static.prepare_slopes(slope_field)
         self._calibrate(measured_rms)
+        self._table: np.ndarray | None = None
+        self.table_frames: int | None = None
+        self._tabulate(int(table_max_bytes))
 
     def _calibrate(self, measured_rms: Callable[[np.ndarray, np.ndarray], float]) -> None:
         for layer, lc in zip(self.layers, self.cfg.layers):
@@ -353,21 +405,57 @@ class Atmosphere:
             ms = measured_rms(*self.static.slopes(0)) ** 2
             self.static.scale = self.cfg.static_aberration_rms_nm / np.sqrt(ms)
 
+    def repeat_frames(self) -> int | None:
+        """Repeat period (frames) of the summed open-loop slopes: lcm of the moving layers' (None if any has none)."""
+        period = 1
+        for plate in self._active():
+            p = plate.repeat_frames()
+            if p is None:
+                return None
+            period = math.lcm(period, p)
+        return period
+
+    def _tabulate(self, max_bytes: int) -> None:
+        # After calibration: the table holds the scaled slopes.
+        period = self.repeat_frames()
+        if period is None or period * 2 * self.n * self.n * 8 > max_bytes:
+            return
+        table = np.empty((period, 2, self.n, self.n))
+        for f in range(period):
+            self._gather(f, table[f])
+        self._table, self.table_frames = table, period
+
+    @property
+    def table_nbytes(self) -> int:
+        return 0 if self._table is None else int(self._table.nbytes)
+
     @property
     def max_period_frames(self) -> float | None:
         """Longest reset/wrap period among the layers (None if all are still)."""
         p = [l.period_frames for l in self.layers if l.period_frames is not None]
         return max(p) if p else None
 
-    def slopes(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """Noise-free open-loop slopes (nm/subap) of all layers and the static aberration."""
-        sx = np.zeros((self.n, self.n))
-        sy = np.zeros((self.n, self.n))
+    def slopes(self, frame: int, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free open-loop slopes (nm/subap) of all layers and the static aberration.
+
+        Fresh ``(N, N)`` arrays, or views of ``out`` (a ``(2, N, N)`` float64
+        array written in place) when it is given.
+        """
+        if out is None:
+            out = np.empty((2, self.n, self.n))
+        if self._table is not None:
+            np.copyto(out, self._table[int(frame) % self.table_frames])
+        else:
+            self._gather(int(frame), out)
+        return out[0], out[1]
+
+    def _gather(self, frame: int, out: np.ndarray) -> None:
+        """Sum of the layers' interpolated slopes at ``frame`` into ``out`` (2, N, N)."""
+        out[...] = 0.0
         for plate in self._active():
             ax, ay = plate.slopes(frame)
-            sx += ax
-            sy += ay
-        return sx, sy
+            out[0] += ax
+            out[1] += ay
 
     def phase(self, frame: int) -> np.ndarray:
         """Open-loop phase (nm) on the fine pupil grid ``(N*os + 1, N*os + 1)``."""

@@ -20,12 +20,20 @@ management (mean slopes -> plane), on the illuminated aperture (slope
 management when it does not fill the grid), RMS over the pupil's
 subaperture-grid points with pupil piston removed.
 
-The per-frame cost is a few strided slices: the atmosphere's open-loop
-slopes are gathered from precomputed slope fields (bilinear in the sub-pixel
-position), and the mirrors' slopes are linear maps computed once per command.
-The fine-grid residual phase (what the WFS cannot see: fitting and aliasing
-errors) is computed only on request (:meth:`true_residual_phase`, camera
-exposures).
+The per-frame cost is a handful of whole-array operations on ``(2, N, N)``
+buffers: the atmosphere's open-loop slopes are a row of a table made once
+over the plate's repeat period (or, when that table would be too big,
+gathered from precomputed slope fields, bilinear in the sub-pixel position;
+:mod:`bench_sim.atmosphere`); the noise is read from a seeded pool
+(:class:`bench_sim.wfs.NoisePool`, a function of the frame number); the
+mirrors' slopes are linear maps applied once per command into a reused
+buffer, already masked to the aperture. The fine-grid residual phase (what the
+WFS cannot see: fitting and aliasing errors) is computed only on request
+(:meth:`true_residual_phase`, camera exposures).
+
+Memory: the slope table holds ``period * 2 N^2`` float64 (640 frames, 13 MB
+for ``configs/paper.toml``; at most ``open_loop_table_max_bytes``), the noise
+pool ``2048 * 2 N^2`` float32 (21 MB at N = 36).
 """
 
 from __future__ import annotations
@@ -34,10 +42,10 @@ from collections import deque
 
 import numpy as np
 
-from bench_sim.atmosphere import Atmosphere, fft_screen
+from bench_sim.atmosphere import TABLE_MAX_BYTES, Atmosphere, fft_screen
 from bench_sim.camera import FarFieldCamera
 from bench_sim.mirrors import TipTiltMirror, Tweeter, Woofer
-from bench_sim.wfs import ShackHartmann
+from bench_sim.wfs import NoisePool, ShackHartmann
 from pfc_core.aperture import masked_rms, pupil_mask
 from pfc_core.dm import WooferModel
 from pfc_core.ftr import FourierReconstructor
@@ -84,6 +92,8 @@ class Bench:
         ``bench.camera.stack_every_frames`` frames (in :meth:`advance`, on the
         frame being left). The runner may reset the stack after a warm-up
         with ``bench.camera.reset()``.
+    open_loop_table_max_bytes : int
+        Largest open-loop slope table to build (0: gather every frame).
 
     Attributes
     ----------
@@ -99,7 +109,7 @@ class Bench:
         The FTR used for calibration (the loop builds its own from the same config).
     """
 
-    def __init__(self, config, camera: bool = True) -> None:
+    def __init__(self, config, camera: bool = True, *, open_loop_table_max_bytes: int = TABLE_MAX_BYTES) -> None:
         self.config = config
         sysc, bc = config.system, config.bench
         self.n = n = sysc.grid_size
@@ -114,9 +124,12 @@ class Bench:
         self.reconstructor = FourierReconstructor(n, sysc.reconstructor, aperture=self.aperture, tip_tilt=True)
         self.wfs = ShackHartmann(n, os_, self.aperture)
 
-        self.atmosphere = Atmosphere(bc.atmosphere, n, os_, self.wfs.slope_field, self.wfs_measured_rms)
+        self.atmosphere = Atmosphere(bc.atmosphere, n, os_, self.wfs.slope_field, self.wfs_measured_rms,
+                                     table_max_bytes=open_loop_table_max_bytes)
         self.wfs.set_noise(self._calibrate_noise(bc.wfs.noise_rms_nm, bc.wfs.seed))
         self.slope_noise_rms = self.wfs.slope_noise_rms
+        self.noise = NoisePool(self.aperture, self.slope_noise_rms, [bc.wfs.seed, 0x5EED])
+        self._aperture2 = np.broadcast_to(self.aperture, (2, n, n)).astype(float)
 
         wc, tc = bc.dm.woofer, bc.dm.tweeter
         self.woofer_model = WooferModel(n, wc.actuators_across, sysc.pupil_diameter_subap, wc.modes_kept,
@@ -124,6 +137,7 @@ class Bench:
         self.woofer = Woofer(self.woofer_model, self.wfs, wc.stroke_nm)
         self.tweeter = Tweeter(n, os_, tc.stroke_nm)
         self.tip_tilt = TipTiltMirror(n, os_, bc.dm.tip_tilt.stroke_nm)
+        self._tip_tilt_slopes = np.zeros((2, 1, 1))  # (tx, ty), broadcast over the grid
 
         cc = bc.camera
         ncp = np.zeros(self.fine_pupil.shape)
@@ -164,16 +178,16 @@ class Bench:
     def reset(self) -> None:
         """Back to frame 0: flat mirrors, no pending command, noise and camera restarted."""
         self.frame = 0
-        self._rng = np.random.default_rng(np.random.SeedSequence([self.config.bench.wfs.seed, 0x5EED]))
         self._pending: deque = deque()
-        z = np.zeros((self.n, self.n))
         self._woofer_cmd = np.zeros(self.woofer.n_actuators)
-        self._tweeter_cmd = z.copy()
+        self._tweeter_cmd = np.zeros((self.n, self.n))
         self._tip_tilt_cmd = np.zeros(2)
-        self._dm_sx = z.copy()
-        self._dm_sy = z.copy()
+        # Mirror slopes (2, N, N), masked to the aperture, of the commands in force; the pending
+        # commands' buffers come from (and go back to) a free list, so apply() allocates none.
+        self._dm = np.zeros((2, self.n, self.n))
+        self._free_slopes: list[np.ndarray] = []
         self._cache_frame = -1
-        self._cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._cache: np.ndarray | None = None
         self.woofer.clipped_total = self.tweeter.clipped_total = self.tip_tilt.clipped_total = 0
         self.camera.reset()
 
@@ -207,13 +221,13 @@ class Bench:
         """WFS slopes (nm/subap, (N, N)) of the current frame: atmosphere - mirrors + noise.
 
         Repeated calls within a frame return the same measurement (fresh arrays).
+        It is ``open_loop_measurement(frame) - mirror_slopes()``.
         """
         if self._cache_frame != self.frame:
-            ax, ay = self.atmosphere.slopes(self.frame)
-            nx, ny = self.wfs.noise(self._rng)
-            sx = (ax - self._dm_sx) * self.aperture + nx
-            sy = (ay - self._dm_sy) * self.aperture + ny
-            self._cache = (sx, sy)
+            m = np.empty((2, self.n, self.n))
+            self.open_loop_measurement(self.frame, out=m)
+            m -= self._dm
+            self._cache = m
             self._cache_frame = self.frame
         return self._cache[0].copy(), self._cache[1].copy()
 
@@ -233,45 +247,52 @@ class Bench:
         w = self.woofer.clip(woofer_command)
         t = self.tweeter.clip(tweeter_command)
         p = self.tip_tilt.clip(tip_tilt_command)
-        wx, wy = self.woofer.slopes(w)
-        tx, ty = self.tweeter.slopes(t)
-        px, py = self.tip_tilt.slopes(p)
+        s = self._free_slopes.pop() if self._free_slopes else np.empty((2, self.n, self.n))
+        self.woofer.slopes_into(w, s)
+        self.tweeter.add_slopes(t, s)
+        tt = self._tip_tilt_slopes
+        tt[0, 0, 0], tt[1, 0, 0] = self.tip_tilt.slopes(p)
+        np.add(s, tt, out=s)
+        np.multiply(s, self._aperture2, out=s)
         source = self.frame if frame is None else int(frame)
         active = max(source + self.delay_frames, self.frame + 1)
         while self._pending and self._pending[-1][0] >= active:
-            self._pending.pop()  # a newer command replaces anything not yet in force
-        self._pending.append((active, w, t, p, wx + tx + px, wy + ty + py))
+            self._free_slopes.append(self._pending.pop()[4])  # a newer command replaces anything not yet in force
+        self._pending.append((active, w, t, p, s))
 
     # ------------------------------------------------------------------ free-running precompute
-    def open_loop_measurement(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+    def open_loop_measurement(self, frame: int, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The part of WFS frame ``frame`` that does not depend on the mirrors (nm/subap, (N, N)).
 
         Atmosphere slopes on the aperture plus that frame's noise, so that at
         frame ``n`` :meth:`measure` equals ``open_loop_measurement(n) -
-        mirror_slopes()`` (same noise numbers; equal to rounding). A
-        free-running bench prepares it while it waits for commands: the DMs'
-        effect is linear, so only a subtraction is left for the frame itself.
+        mirror_slopes()``. A free-running bench prepares it while it waits for
+        commands: the DMs' effect is linear, so only a subtraction is left for
+        the frame itself. Every mirror-independent term of a frame is added
+        here, and only here.
 
-        The noise is drawn one frame per call, the same numbers as the
-        blocks :meth:`measure` draws (a generator fills arrays sequentially)
-        but without a block's cost landing on one frame. Call it once per
-        frame, in increasing frame order, and do not mix it with
-        :meth:`measure` on the same bench (both consume the noise generator).
+        The noise is a function of ``frame`` alone (:class:`bench_sim.wfs.NoisePool`),
+        so calls may come in any order and repeat. Returns fresh arrays, or
+        views of ``out`` (a C-contiguous float64 ``(2, N, N)`` array, written
+        in place) when it is given.
         """
-        ax, ay = self.atmosphere.slopes(int(frame))
-        sx = ax * self.aperture
-        sy = ay * self.aperture
-        if self.wfs.slope_noise_rms != 0.0:
-            v = self._rng.standard_normal((2, self.n, self.n))
-            v *= self.wfs.aperture
-            v = v * self.wfs.slope_noise_rms  # same operation order as ShackHartmann.noise
-            sx += v[0]
-            sy += v[1]
-        return sx, sy
+        f = int(frame)
+        m = np.empty((2, self.n, self.n)) if out is None else out
+        self.atmosphere.slopes(f, out=m)
+        np.multiply(m, self._aperture2, out=m)
+        self.noise.add_to(f, m)
+        return m[0], m[1]
 
-    def mirror_slopes(self) -> tuple[np.ndarray, np.ndarray]:
-        """WFS slopes (nm/subap, (N, N)) of the mirrors shaping the current frame, zero off the aperture."""
-        return self._dm_sx * self.aperture, self._dm_sy * self.aperture
+    def mirror_slopes(self, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """WFS slopes (nm/subap, (N, N)) of the mirrors shaping the current frame, zero off the aperture.
+
+        Fresh arrays, or views of ``out`` (``(2, N, N)``, overwritten) when it is given.
+        """
+        if out is None:
+            out = self._dm.copy()
+        else:
+            np.copyto(out, self._dm)
+        return out[0], out[1]
 
     def advance(self) -> None:
         """Move to the next frame (camera exposure of the frame being left, if due)."""
@@ -279,9 +300,8 @@ class Bench:
             self.camera.expose(self.true_residual_phase())
         self.frame += 1
         while self._pending and self._pending[0][0] <= self.frame:
-            _, self._woofer_cmd, self._tweeter_cmd, self._tip_tilt_cmd, self._dm_sx, self._dm_sy = (
-                self._pending.popleft()
-            )
+            self._free_slopes.append(self._dm)
+            _, self._woofer_cmd, self._tweeter_cmd, self._tip_tilt_cmd, self._dm = self._pending.popleft()
 
     # ------------------------------------------------------------------ truth
     def atmosphere_phase(self) -> np.ndarray:

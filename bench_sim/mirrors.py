@@ -11,7 +11,9 @@
   exactly the Fried model of its commands.
 
 Mirror slopes are linear in the commands, so both are precomputed: the
-woofer's slope responses per actuator and the tweeter's Fried differences.
+woofer's slope responses per actuator (a dense ``(A, 2 N^2)`` matrix) and the
+tweeter's Fried differences (slices of a preallocated wrapped copy). The
+bench adds them into one buffer per command (``slopes_into`` / ``add_slopes``).
 Commands are in nm of phase (surface as it appears in the wavefront); each
 mirror clips at its stroke and counts the clipped actuators.
 """
@@ -55,12 +57,19 @@ def fried_slopes(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _stroke_limited(mirror, c: np.ndarray, name: str) -> np.ndarray:
     """Finite check, clip count and stroke limit shared by every mirror; returns a new array."""
-    if not np.all(np.isfinite(c)):
+    a = np.abs(c)
+    peak = a.max()
+    # One reduction decides: the peak is NaN or inf exactly when some value is.
+    if not peak < np.inf:
         raise MirrorError(f"{name} command contains NaN or inf")
-    over = np.abs(c) > mirror.stroke_nm
-    mirror.clipped_last = int(over.sum())
+    stroke = mirror.stroke_nm
+    if peak <= stroke:
+        mirror.clipped_last = 0
+        return c.copy()
+    mirror.clipped_last = int(np.count_nonzero(a > stroke))
     mirror.clipped_total += mirror.clipped_last
-    return np.clip(c, -mirror.stroke_nm, mirror.stroke_nm)
+    out = np.minimum(c, stroke)
+    return np.maximum(out, -stroke, out=out)
 
 
 def box_upsampler(n: int, oversampling: int) -> np.ndarray:
@@ -106,6 +115,19 @@ class Tweeter:
         self._ib = ((r2 + oversampling) // (2 * oversampling)) % n     # floor((r + os/2) / os)
         if not np.allclose(0.5 * (np.eye(n)[self._ia] + np.eye(n)[self._ib]), u):
             raise MirrorError("tweeter pixel map is not a one- or two-pixel box")  # cannot happen
+        # Scratch for add_slopes: the command with its first row and column repeated after the
+        # last (the periodic wrap), the pair sums along each axis and the slopes; the views
+        # into them are made once (a slice costs as much as the arithmetic at this size).
+        w = np.empty((n + 1, n + 1))
+        self._wrapped = w
+        self._w_core, self._w_last_row, self._w_first_row = w[:n, :n], w[n, :n], w[0, :n]
+        self._w_last_col, self._w_first_col = w[:, n], w[:, 0]
+        self._w_top, self._w_bottom, self._w_left, self._w_right = w[:-1, :], w[1:, :], w[:, :-1], w[:, 1:]
+        v = np.empty((n, n + 1))    # v[y, x] = c[y, x] + c[y + 1, x]
+        h = np.empty((n + 1, n))    # h[y, x] = c[y, x] + c[y, x + 1]
+        self._v, self._v_left, self._v_right = v, v[:, :-1], v[:, 1:]
+        self._h, self._h_top, self._h_bottom = h, h[:-1, :], h[1:, :]
+        self._two_slopes = np.empty((2, n, n))
         self.clipped_last = 0
         self.clipped_total = 0
 
@@ -119,6 +141,19 @@ class Tweeter:
     def slopes(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """WFS slopes (nm/subap) of the tweeter surface: exact periodic Fried differences."""
         return fried_slopes(command)
+
+    def add_slopes(self, command: np.ndarray, out: np.ndarray) -> None:
+        """Add :meth:`slopes` of a ``(N, N)`` command to ``out`` ``(2, N, N)``, allocating nothing."""
+        np.copyto(self._w_core, command)
+        np.copyto(self._w_last_row, self._w_first_row)
+        np.copyto(self._w_last_col, self._w_first_col)
+        s2 = self._two_slopes                                # twice the Fried slopes
+        np.add(self._w_top, self._w_bottom, out=self._v)
+        np.subtract(self._v_right, self._v_left, out=s2[0])
+        np.add(self._w_left, self._w_right, out=self._h)
+        np.subtract(self._h_bottom, self._h_top, out=s2[1])
+        np.multiply(s2, 0.5, out=s2)
+        np.add(out, s2, out=out)
 
     def surface(self, command: np.ndarray) -> np.ndarray:
         """Surface (nm) on the fine pupil grid ``(N*os+1, N*os+1)``."""
@@ -155,7 +190,24 @@ class Woofer:
         self.influence_fine = infl                      # (A, m, m)
         sx, sy = wfs.slopes(infl, masked=False)         # (A, N, N) each
         self._resp = np.stack([sx, sy], axis=1).reshape(self.n_actuators, -1)  # (A, 2 N N)
-        self._n = wfs.n
+        self._n = n = wfs.n
+        # The model's influence functions are products of one profile per axis; when they are,
+        # the slopes of a command are two small matrix products (sx = M W D^T, sy = D W M^T with
+        # M, D the profiles' subaperture means and differences) instead of a (2 N^2, A) product.
+        self._separable = None
+        a = int(round(np.sqrt(self.n_actuators)))
+        if a * a == self.n_actuators:
+            diag = infl[np.arange(a) * (a + 1)]          # actuators (i, i): F_i(y) F_i(x)
+            f = np.sqrt(np.maximum(np.einsum("kii->ki", diag), 0.0))  # F_i on the fine axis (>= 0)
+            if np.allclose(infl, (f[:, None, :, None] * f[None, :, None, :]).reshape(infl.shape),
+                           rtol=1e-12, atol=1e-12 * np.abs(infl).max()):
+                mean, diff = wfs.separable_factors(f)  # (a, N) each
+                self._separable = (
+                    np.ascontiguousarray(np.stack([mean.T, diff.T])),   # (2, N, a): left factors of sx, sy
+                    np.ascontiguousarray(np.stack([diff, mean])),       # (2, a, N): right factors
+                    np.empty((2, a, n)),                                 # W @ right
+                )
+                self._a = a
         self.clipped_last = 0
         self.clipped_total = 0
 
@@ -170,6 +222,17 @@ class Woofer:
         """WFS slopes (nm/subap) of the woofer surface: the precomputed linear response."""
         s = (command @ self._resp).reshape(2, self._n, self._n)
         return s[0], s[1]
+
+    def slopes_into(self, command: np.ndarray, out: np.ndarray) -> None:
+        """Write :meth:`slopes` of ``command`` into ``out``, a C-contiguous float64 ``(2, N, N)`` array."""
+        if out.shape != (2, self._n, self._n) or not out.flags.c_contiguous:
+            raise MirrorError(f"out must be a C-contiguous (2, {self._n}, {self._n}) array, got {out.shape}")
+        if self._separable is None:
+            np.matmul(command, self._resp, out=out.reshape(-1))
+            return
+        left, right, mid = self._separable
+        np.matmul(command.reshape(self._a, self._a), right, out=mid)
+        np.matmul(left, mid, out=out)
 
     def surface(self, command: np.ndarray) -> np.ndarray:
         """Surface (nm) on the fine pupil grid."""
@@ -211,6 +274,11 @@ class TipTiltMirror:
         c = np.zeros(2) if command is None else np.asarray(command, dtype=float).ravel()
         if c.shape != (2,):
             raise MirrorError(f"tip/tilt command must have 2 values (tx, ty), got shape {np.shape(command)}")
+        tx, ty = abs(float(c[0])), abs(float(c[1]))
+        # Two scalars: Python comparisons beat array reductions (NaN and inf fail them too).
+        if tx < np.inf and ty < np.inf and tx <= self.stroke_nm and ty <= self.stroke_nm:
+            self.clipped_last = 0
+            return c.copy()
         return _stroke_limited(self, c, "tip/tilt")
 
     def slopes(self, command: np.ndarray) -> tuple[float, float]:

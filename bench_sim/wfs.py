@@ -13,16 +13,21 @@ and aliasing errors appear as on a real bench.
 
 Slopes outside the illuminated aperture are zero. Measurement noise is white
 Gaussian, independent per subaperture and axis, with a slope RMS chosen by
-the bench so that the FTR-reconstructed noise has the configured RMS.
+the bench so that the FTR-reconstructed noise has the configured RMS. The
+bench's per-frame noise comes from a :class:`NoisePool`: a fixed, seeded pool
+of standard normals read at a pseudo-random offset and sign that depend only
+on the frame number, so a frame costs two array operations instead of a
+generator call.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ShackHartmann", "WfsError"]
+__all__ = ["ShackHartmann", "NoisePool", "WfsError"]
 
 _NOISE_BLOCK = 64  # frames of noise drawn per generator call
+_MASK64 = (1 << 64) - 1
 
 
 class WfsError(ValueError):
@@ -111,6 +116,24 @@ class ShackHartmann:
             sy += w * dy[:rows, r : r + cols]
         return sx, sy
 
+    def separable_factors(self, profiles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Axis factors of the slopes of separable surfaces ``p_a(y) p_b(x)``.
+
+        ``profiles`` ``(k, N*os + 1)`` are 1-D fine profiles. Returns
+        ``(mean, diff)``, each ``(k, N)``: ``mean[a, Y]`` is the trapezoidal
+        mean of ``p_a`` over subaperture row ``Y``, ``diff[a, X]`` its
+        difference across subaperture column ``X``. The unmasked slopes of the
+        surface ``p_a(y) p_b(x)`` are then ``sx = outer(mean[a], diff[b])`` and
+        ``sy = outer(diff[a], mean[b])``.
+        """
+        p = np.asarray(profiles, dtype=float)
+        if p.ndim != 2 or p.shape[1] != self.fine_size:
+            raise WfsError(f"profiles must have shape (k, {self.fine_size}), got {p.shape}")
+        o, n = self.os, self.n
+        mean = sum(w * p[:, r : r + n * o : o] for r, w in enumerate(self._weights))
+        diff = p[:, o::o] - p[:, : n * o : o]
+        return mean, diff
+
     def slopes(self, fine_phase: np.ndarray, masked: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free slopes (nm/subap, ``(N, N)``) of a fine pupil phase ``(..., N*os+1, N*os+1)``.
 
@@ -154,3 +177,89 @@ class ShackHartmann:
         v = self._block[self._block_pos] * self.slope_noise_rms
         self._block_pos += 1
         return v[0], v[1]
+
+
+def _mix64(x: int) -> int:
+    """A 64-bit integer hash (the splitmix64 finaliser): consecutive inputs give unrelated outputs."""
+    x = (x + 0x9E3779B97F4A7C15) & _MASK64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return x ^ (x >> 31)
+
+
+class NoisePool:
+    """White slope noise of every frame, read from a fixed pool of standard normals.
+
+    The pool holds ``pool_frames`` frames' worth of independent standard
+    normals (float32, normalised to zero mean and unit variance), drawn once
+    from ``seed``. Frame ``f``'s noise is the contiguous run of ``2 N^2``
+    values starting at a pseudo-random offset, times a pseudo-random sign,
+    times the per-axis RMS on the aperture (zero elsewhere); offset and sign
+    are a hash of ``(seed, f)``. So the noise is a function of the frame number
+    alone (the same for any call order, and after a reset), and within a
+    frame the values are independent. Two frames whose runs overlap share
+    values at shifted positions; the random sign makes that correlation zero
+    on average, so the noise spectrum is white in expectation.
+
+    Parameters
+    ----------
+    aperture : (N, N) bool
+        Illuminated subapertures.
+    slope_noise_rms : float
+        Per-axis RMS (nm/subap).
+    seed : int or sequence of int
+        Seeds the pool and the per-frame offsets.
+    pool_frames : int
+        Size of the pool in frames (memory: ``pool_frames * 2 N^2 * 4`` bytes).
+    """
+
+    def __init__(self, aperture: np.ndarray, slope_noise_rms: float, seed, pool_frames: int = 2048) -> None:
+        aperture = np.asarray(aperture)
+        if aperture.ndim != 2 or aperture.shape[0] != aperture.shape[1] or aperture.dtype != bool:
+            raise WfsError(f"aperture must be a square bool array, got {aperture.dtype} {aperture.shape}")
+        if not np.isfinite(slope_noise_rms) or slope_noise_rms < 0:
+            raise WfsError(f"slope_noise_rms must be finite and >= 0, got {slope_noise_rms}")
+        if pool_frames < 2:
+            raise WfsError(f"pool_frames must be >= 2, got {pool_frames}")
+        n = aperture.shape[0]
+        self.n = n
+        self.slope_noise_rms = float(slope_noise_rms)
+        self.frame_size = 2 * n * n
+        ss = np.random.SeedSequence(seed)
+        self._key = int(ss.generate_state(1, np.uint64)[0])
+        rng = np.random.default_rng(ss)
+        pool = rng.standard_normal(pool_frames * self.frame_size, dtype=np.float32)
+        pool -= pool.mean(dtype=np.float64)
+        pool /= pool.std(dtype=np.float64)
+        self.pool = pool
+        self._span = pool.size - self.frame_size + 1   # number of distinct offsets
+        gain = np.broadcast_to(aperture * self.slope_noise_rms, (2, n, n)).reshape(-1)
+        self._gain = (gain.copy(), -gain)              # by sign bit
+        self._scratch = np.empty(self.frame_size)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the pool (bytes)."""
+        return int(self.pool.nbytes)
+
+    def _draw(self, frame: int) -> tuple[int, int]:
+        h = _mix64((int(frame) ^ self._key) & _MASK64)
+        return (h >> 1) % self._span, h & 1
+
+    def add_to(self, frame: int, out: np.ndarray) -> None:
+        """Add frame ``frame``'s noise (nm/subap) to ``out``, a C-contiguous float64 ``(2, N, N)`` array."""
+        if self.slope_noise_rms == 0.0:
+            return
+        if out.shape != (2, self.n, self.n) or not out.flags.c_contiguous:
+            raise WfsError(f"out must be a C-contiguous (2, {self.n}, {self.n}) array, got {out.shape}")
+        offset, sign = self._draw(frame)
+        v = self._scratch
+        np.multiply(self.pool[offset : offset + self.frame_size], self._gain[sign], out=v)
+        flat = out.reshape(-1)
+        np.add(flat, v, out=flat)
+
+    def frame(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``frame``'s noise (nm/subap, two fresh ``(N, N)`` arrays, x then y)."""
+        out = np.zeros((2, self.n, self.n))
+        self.add_to(frame, out)
+        return out[0], out[1]

@@ -276,11 +276,10 @@ class BenchService(Service):
         into its own buffers). Re-stamped just before the put.
         """
         bench = self.bench
-        ox, oy = bench.open_loop_measurement(bench.frame)
-        mx, my = bench.mirror_slopes()
+        bench.open_loop_measurement(bench.frame, out=self._open_loop)
+        bench.mirror_slopes(out=self._mirrors)
         pair = self._pair
-        np.subtract(ox, mx, out=pair[0], casting="same_kind")
-        np.subtract(oy, my, out=pair[1], casting="same_kind")
+        np.subtract(self._open_loop, self._mirrors, out=pair, casting="same_kind")
         return bytearray(wire.encode_slopes(bench.frame, pair[0], pair[1], t_ns=time.time_ns()))
 
     def _collect(self, frame: int, deadline_ns: int) -> None:
@@ -350,6 +349,9 @@ class BenchService(Service):
         perf = time.perf_counter_ns
         put = self.pub_slopes.put
         bench = self.bench
+        # _prepare's buffers: open-loop part and mirrors (float64), the float32 slopes it encodes
+        self._open_loop = np.empty((2, self.n, self.n))
+        self._mirrors = np.empty((2, self.n, self.n))
         self._pair = np.empty((2, self.n, self.n), dtype=np.float32)
         payload = self._prepare()
         t_tick = perf()
