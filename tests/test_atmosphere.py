@@ -185,3 +185,59 @@ def test_inner_scale_follows_the_tatarskii_cut_off():
     fm = 5.92 / (2 * np.pi * l0)
     sel = (f > 0) & (f < 1.5)
     np.testing.assert_allclose(ratio[sel], np.exp(-((f[sel] / fm) ** 2)), rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "boundary, v, length, period",
+    [("reset", (0.25, 0.0), 160, 640), ("reset", (0.3, 0.4), 40, 80), ("reset", (0.3, 0.0), 160, 1600),
+     ("wrap", (0.2, 0.1), 40, 400), ("wrap", (-0.25, 0.0), 40, 160), ("reset", (0.0, 0.0), 40, 1),
+     ("reset", (0.1 * np.sqrt(2), 0.0), 40, None)],
+)
+def test_repeat_period_of_the_window(boundary, v, length, period):
+    p = PhasePlate(16, 2, length, v, boundary, 30.0, seed=1)
+    assert p.repeat_frames() == period
+    if period is not None:
+        for f in (0, 7, period // 3):
+            np.testing.assert_allclose(p.origin_fine(f + period), p.origin_fine(f), atol=1e-9)
+        if period > 1:  # and no shorter period: the window is elsewhere half-way through
+            assert not np.allclose(p.origin_fine(period // 2), p.origin_fine(0), atol=1e-9)
+
+
+_TWO_LAYERS = (
+    "[system]\ngrid_size=16\npupil_diameter_subap=16\n[bench.atmosphere]\nplate_length_subap=40\n"
+    "boundary='{boundary}'\nstatic_aberration_rms_nm={static}\n"
+    "[[bench.atmosphere.layers]]\nvelocity_subap_per_frame=[{v}]\npower_fraction=0.7\n"
+    "[[bench.atmosphere.layers]]\nvelocity_subap_per_frame=[-0.25, 0.0]\npower_fraction=0.3\n"
+    "[bench.wfs]\noversampling=2\nnoise_rms_nm=0\n"
+)
+
+
+@pytest.mark.parametrize("boundary, v, static, period",
+                         [("wrap", "0.2, 0.1", 0.0, 800), ("reset", "0.3, 0.4", 20.0, 160)])
+def test_slope_table_equals_the_per_frame_gather(boundary, v, static, period):
+    """The tabulated open-loop slopes are the plates' bilinear gathers, over and past a period
+    (wrap: lcm of 200, 400 and 160 frames; reset: lcm of 40 / 0.5 and 40 / 0.25)."""
+    cfg = load_config_text(_TWO_LAYERS.format(boundary=boundary, v=v, static=static), "table")
+    bench = Bench(cfg, camera=False)
+    atm = bench.atmosphere
+    assert atm.table_frames == period and atm.table_nbytes == period * 2 * 16 * 16 * 8
+    out = np.empty((2, 16, 16))
+    for f in [0, 1, 5, period - 1, period, period + 3, 3 * period + 17, 10**6 + 1]:
+        ref = sum(np.stack(p.slopes(f)) for p in list(atm.layers) + ([atm.static] if atm.static else []))
+        # equal to the rounding of the window position (~1e-10 subap at frame 1e6)
+        np.testing.assert_allclose(np.stack(atm.slopes(f)), ref, rtol=1e-8, atol=1e-8)
+        sx, sy = atm.slopes(f, out=out)
+        assert np.shares_memory(sx, out) and np.shares_memory(sy, out)
+        np.testing.assert_allclose(out, ref, rtol=1e-8, atol=1e-8)
+    # Too big for the budget: no table, the same slopes gathered per frame.
+    small = Bench(cfg, camera=False, open_loop_table_max_bytes=period * 2 * 16 * 16 * 8 - 1).atmosphere
+    assert small.table_frames is None and small.table_nbytes == 0
+    for f in [0, 3, period + 3]:
+        np.testing.assert_allclose(np.stack(small.slopes(f)), np.stack(atm.slopes(f)), rtol=1e-12, atol=1e-9)
+
+
+def test_no_table_without_a_repeat_period():
+    # A reset plate moving along (0.2, 0.1): speed sqrt(0.05), no whole number of frames per travel.
+    cfg = load_config_text(_TWO_LAYERS.format(boundary="reset", v="0.2, 0.1", static=0.0), "irrational")
+    atm = Bench(cfg, camera=False).atmosphere
+    assert atm.repeat_frames() is None and atm.table_frames is None

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bench_sim.mirrors import MirrorError, Tweeter, Woofer, fried_slopes
+from bench_sim.mirrors import MirrorError, TipTiltMirror, Tweeter, Woofer, fried_slopes
 from bench_sim.wfs import ShackHartmann
 from pfc_core.dm import WooferModel
 from pfc_core.ftr import forward_slopes
@@ -69,3 +69,54 @@ def test_bad_commands():
     wo = Woofer(WooferModel(8, 4, 8), ShackHartmann(8, 2))
     with pytest.raises(MirrorError, match="16 values"):
         wo.clip(np.zeros(15))
+
+
+def test_in_place_slopes_equal_the_reference_forms():
+    """Woofer (separable products) and tweeter (wrapped Fried differences) into a buffer, added on
+    what is there, against the dense response, the SH of the fine surface and fried_slopes."""
+    n, os_ = 16, 3
+    wfs = ShackHartmann(n, os_)
+    wo, tw = Woofer(WooferModel(n, 4, 14), wfs), Tweeter(n, os_)
+    assert wo._separable is not None
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        c, t = rng.standard_normal(16) * 100, rng.standard_normal((n, n)) * 40
+        out = np.full((2, n, n), np.nan)
+        wo.slopes_into(c, out)
+        np.testing.assert_allclose(out, np.stack(wfs.slopes(wo.surface(c), masked=False)), atol=1e-9)
+        np.testing.assert_allclose(out, np.stack(wo.slopes(c)), atol=1e-9)
+        base = rng.standard_normal((2, n, n))
+        acc = base.copy()
+        tw.add_slopes(t, acc)
+        np.testing.assert_allclose(acc - base, np.stack(fried_slopes(t)), atol=1e-12)
+    with pytest.raises(MirrorError, match="C-contiguous"):
+        wo.slopes_into(c, np.zeros((2, n, 2 * n))[:, :, ::2])
+
+
+@pytest.mark.parametrize("stroke", [7.0, np.inf])
+def test_clip_counts_and_values_match_the_plain_rule(stroke):
+    """Count |c| > stroke, clip to +-stroke, a new array each time; values at the stroke are not clipped."""
+    tw = Tweeter(8, 2, stroke_nm=stroke)
+    wo = Woofer(WooferModel(8, 4, 8), ShackHartmann(8, 2), stroke_nm=stroke)
+    tt = TipTiltMirror(8, 2, stroke_nm=stroke)
+    rng = np.random.default_rng(6)
+    totals = dict(tw=0, wo=0, tt=0)
+    for k in range(20):
+        for name, mirror, shape in (("tw", tw, (8, 8)), ("wo", wo, (16,)), ("tt", tt, (2,))):
+            c = rng.standard_normal(shape) * (2.0 if k % 2 else 10.0)
+            if k == 4:
+                c.flat[0] = 7.0  # exactly at the stroke
+            out = mirror.clip(c.astype(np.float32) if k % 3 == 0 else c)
+            ref = np.asarray(c.astype(np.float32) if k % 3 == 0 else c, dtype=float)
+            expected = int(np.count_nonzero(np.abs(ref) > stroke))
+            totals[name] += expected
+            assert mirror.clipped_last == expected and mirror.clipped_total == totals[name]
+            np.testing.assert_array_equal(out, np.clip(ref, -stroke, stroke))
+            assert out.dtype == np.float64 and not np.shares_memory(out, c)
+    assert stroke == np.inf or min(totals.values()) > 0
+    for mirror, shape in ((tw, (8, 8)), (wo, (16,)), (tt, (2,))):
+        for bad in (np.nan, np.inf, -np.inf):
+            c = np.zeros(shape)
+            c.flat[-1] = bad
+            with pytest.raises(MirrorError, match="NaN or inf"):
+                mirror.clip(c)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bench_sim.wfs import ShackHartmann, WfsError
+from bench_sim.wfs import NoisePool, ShackHartmann, WfsError
 from pfc_core.aperture import pupil_mask
 
 
@@ -91,6 +91,65 @@ def test_outside_aperture_is_zero_and_noise_has_the_set_rms():
     noise = np.stack([np.stack(wfs.noise(rng)) for _ in range(200)])
     assert np.all(noise[..., ~ap] == 0)
     assert noise[..., ap].std() == pytest.approx(3.0, rel=0.02)
+
+
+def test_separable_factors_give_the_slopes_of_a_product_surface():
+    n, os_ = 10, 3
+    wfs = ShackHartmann(n, os_)
+    rng = np.random.default_rng(4)
+    prof = rng.standard_normal((3, n * os_ + 1))
+    mean, diff = wfs.separable_factors(prof)
+    for a in range(3):
+        for b in range(3):
+            sx, sy = wfs.slopes(np.outer(prof[a], prof[b]), masked=False)
+            np.testing.assert_allclose(sx, np.outer(mean[a], diff[b]), atol=1e-12)
+            np.testing.assert_allclose(sy, np.outer(diff[a], mean[b]), atol=1e-12)
+
+
+def _pool_frames(pool, frames):
+    out = np.zeros((len(frames), 2, pool.n, pool.n))
+    for i, f in enumerate(frames):
+        pool.add_to(f, out[i])
+    return out
+
+
+def test_noise_pool_is_white_with_the_set_rms_and_zero_off_the_aperture():
+    n = 24
+    ap = pupil_mask(n, 20, "circular")
+    pool = NoisePool(ap, 3.0, seed=5, pool_frames=64)   # small pool: most frames overlap others
+    v = _pool_frames(pool, range(3000))
+    assert np.all(v[..., ~ap] == 0)
+    on = v[..., ap]                                     # (frames, 2, subapertures)
+    for axis in range(2):
+        assert on[:, axis].std() == pytest.approx(3.0, rel=0.01)
+    assert abs(on.mean()) < 4 * 3.0 / np.sqrt(on.size)
+    # Uncorrelated in time (each subaperture, lags 1-5; and the mean slope, which sees every
+    # overlap of two frames' runs), between axes and between neighbours.
+    z = on / 3.0
+    bound = 4 / np.sqrt(z[:, 0].size)
+    for lag in range(1, 6):
+        assert abs(np.mean(z[lag:] * z[:-lag])) < bound
+    tilt = z.mean(axis=2)                               # (frames, 2), unit variance after scaling
+    tilt /= tilt.std(axis=0)
+    for lag in range(1, 6):
+        assert abs(np.mean(tilt[lag:] * tilt[:-lag])) < 4 / np.sqrt(len(tilt))
+    assert abs(np.mean(z[:, 0] * z[:, 1])) < bound
+    assert abs(np.mean(v[:, 0, :, 1:] * v[:, 0, :, :-1])) / 9.0 < 4 / np.sqrt(v[:, 0, :, 1:].size)
+
+
+def test_noise_pool_is_a_function_of_seed_and_frame():
+    ap = np.ones((8, 8), bool)
+    a, b = NoisePool(ap, 1.0, seed=[2, 7]), NoisePool(ap, 1.0, seed=[2, 7])
+    other = NoisePool(ap, 1.0, seed=[3, 7])
+    forward = _pool_frames(a, range(20))
+    backward = _pool_frames(b, range(19, -1, -1))[::-1]
+    np.testing.assert_array_equal(forward, backward)       # any call order, same noise per frame
+    np.testing.assert_array_equal(forward[4], np.stack(a.frame(4)))
+    assert not np.array_equal(forward[0], forward[1])
+    assert not np.array_equal(forward[0], _pool_frames(other, [0])[0])
+    np.testing.assert_array_equal(_pool_frames(NoisePool(ap, 0.0, seed=1), [3]), 0.0)
+    with pytest.raises(WfsError, match="C-contiguous"):
+        a.add_to(0, np.zeros((2, 8, 16))[:, :, ::2])
 
 
 def test_bad_input():
