@@ -449,9 +449,17 @@ class Atmosphere:
             self._gather(int(frame), out)
         return out[0], out[1]
 
-    def _gather(self, frame: int, out: np.ndarray) -> None:
-        """Sum of the layers' interpolated slopes at ``frame`` into ``out`` (2, N, N)."""
-        out[...] = 0.0
+    def add_slopes(self, frame: int, out: np.ndarray) -> None:
+        """Add :meth:`slopes` of ``frame`` to ``out`` (a ``(2, N, N)`` float64 array) in place."""
+        if self._table is not None:
+            np.add(out, self._table[int(frame) % self.table_frames], out=out)
+        else:
+            self._gather(int(frame), out, add=True)
+
+    def _gather(self, frame: int, out: np.ndarray, add: bool = False) -> None:
+        """Sum of the layers' interpolated slopes at ``frame`` into (or, ``add``, onto) ``out`` (2, N, N)."""
+        if not add:
+            out[...] = 0.0
         for plate in self._active():
             ax, ay = plate.slopes(frame)
             out[0] += ax

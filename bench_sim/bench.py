@@ -130,6 +130,7 @@ class Bench:
         self.slope_noise_rms = self.wfs.slope_noise_rms
         self.noise = NoisePool(self.aperture, self.slope_noise_rms, [bc.wfs.seed, 0x5EED])
         self._aperture2 = np.broadcast_to(self.aperture, (2, n, n)).astype(float)
+        self._aperture_full = bool(self.aperture.all())  # nothing to mask (a square pupil filling the grid)
 
         wc, tc = bc.dm.woofer, bc.dm.tweeter
         self.woofer_model = WooferModel(n, wc.actuators_across, sysc.pupil_diameter_subap, wc.modes_kept,
@@ -138,6 +139,7 @@ class Bench:
         self.tweeter = Tweeter(n, os_, tc.stroke_nm)
         self.tip_tilt = TipTiltMirror(n, os_, bc.dm.tip_tilt.stroke_nm)
         self._tip_tilt_slopes = np.zeros((2, 1, 1))  # (tx, ty), broadcast over the grid
+        self._woofer_slopes = np.empty((2, n, n))
 
         cc = bc.camera
         ncp = np.zeros(self.fine_pupil.shape)
@@ -248,12 +250,14 @@ class Bench:
         t = self.tweeter.clip(tweeter_command)
         p = self.tip_tilt.clip(tip_tilt_command)
         s = self._free_slopes.pop() if self._free_slopes else np.empty((2, self.n, self.n))
-        self.woofer.slopes_into(w, s)
-        self.tweeter.add_slopes(t, s)
+        self.tweeter.slopes_into(t, s)
+        self.woofer.slopes_into(w, self._woofer_slopes)
+        np.add(s, self._woofer_slopes, out=s)
         tt = self._tip_tilt_slopes
         tt[0, 0, 0], tt[1, 0, 0] = self.tip_tilt.slopes(p)
         np.add(s, tt, out=s)
-        np.multiply(s, self._aperture2, out=s)
+        if not self._aperture_full:
+            np.multiply(s, self._aperture2, out=s)
         source = self.frame if frame is None else int(frame)
         active = max(source + self.delay_frames, self.frame + 1)
         while self._pending and self._pending[-1][0] >= active:
@@ -278,9 +282,10 @@ class Bench:
         """
         f = int(frame)
         m = np.empty((2, self.n, self.n)) if out is None else out
-        self.atmosphere.slopes(f, out=m)
-        np.multiply(m, self._aperture2, out=m)
-        self.noise.add_to(f, m)
+        self.noise.write(f, m)                  # zero off the aperture already
+        self.atmosphere.add_slopes(f, m)
+        if not self._aperture_full:
+            np.multiply(m, self._aperture2, out=m)
         return m[0], m[1]
 
     def mirror_slopes(self, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@
 Mirror slopes are linear in the commands, so both are precomputed: the
 woofer's slope responses per actuator (a dense ``(A, 2 N^2)`` matrix) and the
 tweeter's Fried differences (slices of a preallocated wrapped copy). The
-bench adds them into one buffer per command (``slopes_into`` / ``add_slopes``).
+bench writes them into buffers it reuses (``slopes_into``).
 Commands are in nm of phase (surface as it appears in the wavefront); each
 mirror clips at its stroke and counts the clipped actuators.
 """
@@ -56,7 +56,7 @@ def fried_slopes(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _stroke_limited(mirror, c: np.ndarray, name: str) -> np.ndarray:
-    """Finite check, clip count and stroke limit shared by every mirror; returns a new array."""
+    """Finite check, clip count and stroke limit shared by every mirror, in place on ``c`` (the mirror's own copy)."""
     a = np.abs(c)
     peak = a.max()
     # One reduction decides: the peak is NaN or inf exactly when some value is.
@@ -65,11 +65,11 @@ def _stroke_limited(mirror, c: np.ndarray, name: str) -> np.ndarray:
     stroke = mirror.stroke_nm
     if peak <= stroke:
         mirror.clipped_last = 0
-        return c.copy()
+        return c
     mirror.clipped_last = int(np.count_nonzero(a > stroke))
     mirror.clipped_total += mirror.clipped_last
-    out = np.minimum(c, stroke)
-    return np.maximum(out, -stroke, out=out)
+    np.minimum(c, stroke, out=c)
+    return np.maximum(c, -stroke, out=c)
 
 
 def box_upsampler(n: int, oversampling: int) -> np.ndarray:
@@ -115,9 +115,9 @@ class Tweeter:
         self._ib = ((r2 + oversampling) // (2 * oversampling)) % n     # floor((r + os/2) / os)
         if not np.allclose(0.5 * (np.eye(n)[self._ia] + np.eye(n)[self._ib]), u):
             raise MirrorError("tweeter pixel map is not a one- or two-pixel box")  # cannot happen
-        # Scratch for add_slopes: the command with its first row and column repeated after the
-        # last (the periodic wrap), the pair sums along each axis and the slopes; the views
-        # into them are made once (a slice costs as much as the arithmetic at this size).
+        # Scratch for slopes_into: half the command with its first row and column repeated after
+        # the last (the periodic wrap) and the pair sums along each axis; the views into them are
+        # made once (a slice costs as much as the arithmetic at this size).
         w = np.empty((n + 1, n + 1))
         self._wrapped = w
         self._w_core, self._w_last_row, self._w_first_row = w[:n, :n], w[n, :n], w[0, :n]
@@ -127,13 +127,12 @@ class Tweeter:
         h = np.empty((n + 1, n))    # h[y, x] = c[y, x] + c[y, x + 1]
         self._v, self._v_left, self._v_right = v, v[:, :-1], v[:, 1:]
         self._h, self._h_top, self._h_bottom = h, h[:-1, :], h[1:, :]
-        self._two_slopes = np.empty((2, n, n))
         self.clipped_last = 0
         self.clipped_total = 0
 
     def clip(self, command: np.ndarray) -> np.ndarray:
         """Validated, stroke-limited copy of a ``(N, N)`` command (nm); counts clips."""
-        c = np.asarray(command, dtype=float)
+        c = np.array(command, dtype=float)
         if c.shape != (self.n, self.n):
             raise MirrorError(f"tweeter command must have shape ({self.n}, {self.n}), got {c.shape}")
         return _stroke_limited(self, c, "tweeter")
@@ -142,18 +141,15 @@ class Tweeter:
         """WFS slopes (nm/subap) of the tweeter surface: exact periodic Fried differences."""
         return fried_slopes(command)
 
-    def add_slopes(self, command: np.ndarray, out: np.ndarray) -> None:
-        """Add :meth:`slopes` of a ``(N, N)`` command to ``out`` ``(2, N, N)``, allocating nothing."""
-        np.copyto(self._w_core, command)
+    def slopes_into(self, command: np.ndarray, out: np.ndarray) -> None:
+        """Write :meth:`slopes` of a ``(N, N)`` command into ``out`` ``(2, N, N)``, allocating nothing."""
+        np.multiply(command, 0.5, out=self._w_core)
         np.copyto(self._w_last_row, self._w_first_row)
         np.copyto(self._w_last_col, self._w_first_col)
-        s2 = self._two_slopes                                # twice the Fried slopes
         np.add(self._w_top, self._w_bottom, out=self._v)
-        np.subtract(self._v_right, self._v_left, out=s2[0])
+        np.subtract(self._v_right, self._v_left, out=out[0])
         np.add(self._w_left, self._w_right, out=self._h)
-        np.subtract(self._h_bottom, self._h_top, out=s2[1])
-        np.multiply(s2, 0.5, out=s2)
-        np.add(out, s2, out=out)
+        np.subtract(self._h_bottom, self._h_top, out=out[1])
 
     def surface(self, command: np.ndarray) -> np.ndarray:
         """Surface (nm) on the fine pupil grid ``(N*os+1, N*os+1)``."""
@@ -213,7 +209,7 @@ class Woofer:
 
     def clip(self, command: np.ndarray) -> np.ndarray:
         """Validated, stroke-limited copy of an ``(n_actuators,)`` command (nm); counts clips."""
-        c = np.asarray(command, dtype=float).ravel()
+        c = np.array(command, dtype=float).ravel()
         if c.shape != (self.n_actuators,):
             raise MirrorError(f"woofer command must have {self.n_actuators} values, got shape {np.shape(command)}")
         return _stroke_limited(self, c, "woofer")
@@ -271,14 +267,14 @@ class TipTiltMirror:
 
     def clip(self, command) -> np.ndarray:
         """Validated, stroke-limited copy of a ``(2,)`` command (nm/subap); counts clips."""
-        c = np.zeros(2) if command is None else np.asarray(command, dtype=float).ravel()
+        c = np.zeros(2) if command is None else np.array(command, dtype=float).ravel()
         if c.shape != (2,):
             raise MirrorError(f"tip/tilt command must have 2 values (tx, ty), got shape {np.shape(command)}")
         tx, ty = abs(float(c[0])), abs(float(c[1]))
         # Two scalars: Python comparisons beat array reductions (NaN and inf fail them too).
         if tx < np.inf and ty < np.inf and tx <= self.stroke_nm and ty <= self.stroke_nm:
             self.clipped_last = 0
-            return c.copy()
+            return c
         return _stroke_limited(self, c, "tip/tilt")
 
     def slopes(self, command: np.ndarray) -> tuple[float, float]:

@@ -233,9 +233,13 @@ class NoisePool:
         pool /= pool.std(dtype=np.float64)
         self.pool = pool
         self._span = pool.size - self.frame_size + 1   # number of distinct offsets
-        gain = np.broadcast_to(aperture * self.slope_noise_rms, (2, n, n)).reshape(-1)
-        self._gain = (gain.copy(), -gain)              # by sign bit
-        self._scratch = np.empty(self.frame_size)
+        # Per-value gain: the RMS on the aperture, 0 off it, by sign bit; a plain scalar when the
+        # aperture is the whole grid (a cheaper product).
+        if aperture.all():
+            self._gain = (self.slope_noise_rms, -self.slope_noise_rms)
+        else:
+            gain = np.broadcast_to(aperture * self.slope_noise_rms, (2, n, n)).reshape(-1)
+            self._gain = (gain.copy(), -gain)
 
     @property
     def nbytes(self) -> int:
@@ -246,20 +250,18 @@ class NoisePool:
         h = _mix64((int(frame) ^ self._key) & _MASK64)
         return (h >> 1) % self._span, h & 1
 
-    def add_to(self, frame: int, out: np.ndarray) -> None:
-        """Add frame ``frame``'s noise (nm/subap) to ``out``, a C-contiguous float64 ``(2, N, N)`` array."""
-        if self.slope_noise_rms == 0.0:
-            return
+    def write(self, frame: int, out: np.ndarray) -> np.ndarray:
+        """Write frame ``frame``'s noise (nm/subap) into ``out``, a C-contiguous float64 ``(2, N, N)`` array."""
         if out.shape != (2, self.n, self.n) or not out.flags.c_contiguous:
             raise WfsError(f"out must be a C-contiguous (2, {self.n}, {self.n}) array, got {out.shape}")
+        if self.slope_noise_rms == 0.0:
+            out[...] = 0.0
+            return out
         offset, sign = self._draw(frame)
-        v = self._scratch
-        np.multiply(self.pool[offset : offset + self.frame_size], self._gain[sign], out=v)
-        flat = out.reshape(-1)
-        np.add(flat, v, out=flat)
+        np.multiply(self.pool[offset : offset + self.frame_size], self._gain[sign], out=out.reshape(-1))
+        return out
 
     def frame(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``frame``'s noise (nm/subap, two fresh ``(N, N)`` arrays, x then y)."""
-        out = np.zeros((2, self.n, self.n))
-        self.add_to(frame, out)
+        out = self.write(frame, np.empty((2, self.n, self.n)))
         return out[0], out[1]

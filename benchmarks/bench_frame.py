@@ -24,9 +24,10 @@ Usage::
     python benchmarks/bench_frame.py                  # paper.toml (N = 36) and circular48.toml (N = 48)
     python benchmarks/bench_frame.py --frames 5000 --repeats 5
 
-Prints p50 / p99 per frame (microseconds) for both paths, interleaved in
-blocks so that load on a shared machine hits both alike, and the memory of the
-new path's tables.
+Prints p50 / p99 per frame (microseconds, wall clock) for both paths,
+interleaved in blocks so that load on a shared machine hits both alike, the
+best block's mean CPU time per frame (the thread's own time: what the bench
+costs a core), and the memory of the new path's tables.
 """
 
 from __future__ import annotations
@@ -193,11 +194,13 @@ def check_equal(bench: Bench) -> float:
     return worst
 
 
-def time_frames(path, msgs, frames: int) -> np.ndarray:
-    """Per-frame wall time (us) of apply + advance + prepare, back to back."""
+def time_frames(path, msgs, frames: int) -> tuple[np.ndarray, float]:
+    """Per-frame wall time (us) of apply + advance + prepare, back to back, and the block's CPU time
+    per frame (us; the thread's own time, so time lost to other processes on a shared machine is out)."""
     perf = time.perf_counter_ns
     out = np.empty(frames)
     k = len(msgs)
+    cpu0 = time.thread_time_ns()
     for i in range(frames):
         m = msgs[i % k]
         t0 = perf()
@@ -205,7 +208,7 @@ def time_frames(path, msgs, frames: int) -> np.ndarray:
         path.advance()
         path.prepare()
         out[i] = perf() - t0
-    return out / 1e3
+    return out / 1e3, (time.thread_time_ns() - cpu0) / 1e3 / frames
 
 
 def time_codecs(bench: Bench, payloads, frames: int) -> dict[str, np.ndarray]:
@@ -251,10 +254,12 @@ def main(argv=None) -> int:
         old, new = StraightforwardFrame(bench), FastFrame(bench)
         time_frames(old, msgs, 300)  # warm-up
         time_frames(new, msgs, 300)
-        t_old, t_new = [], []
+        t_old, t_new, c_old, c_new = [], [], [], []
         for _ in range(args.repeats):
-            t_old.append(time_frames(old, msgs, args.frames))
-            t_new.append(time_frames(new, msgs, args.frames))
+            for path, t, c in ((old, t_old, c_old), (new, t_new, c_new)):
+                wall, cpu = time_frames(path, msgs, args.frames)
+                t.append(wall)
+                c.append(cpu)
         t_old, t_new = np.concatenate(t_old), np.concatenate(t_new)
         codecs = time_codecs(bench, payloads, args.frames)
         atm = bench.atmosphere
@@ -262,12 +267,12 @@ def main(argv=None) -> int:
                  if atm.table_frames else "no open-loop table (gathered per frame)")
         print(f"\n{name}: N = {bench.n}, {int(bench.aperture.sum())} subapertures; {table}; "
               f"noise pool {bench.noise.nbytes / 2**20:.1f} MiB; paths agree to {worst:.1e} nm/subap (noise off)")
-        print(f"  {'per frame (us)':34s}     p50     p99")
-        print(f"  {'straightforward apply+advance+prep':34s} {pct(t_old)}")
-        print(f"  {'bench (table, pool, in place)':34s} {pct(t_new)}")
-        print(f"  {'speed-up (p50)':34s} {np.percentile(t_old, 50) / np.percentile(t_new, 50):7.2f}")
+        print(f"  {'per frame (us)':38s}     p50     p99  cpu (best block mean)")
+        print(f"  {'straightforward apply+advance+prepare':38s} {pct(t_old)} {min(c_old):7.1f}")
+        print(f"  {'bench (table, pool, in place)':38s} {pct(t_new)} {min(c_new):7.1f}")
+        print(f"  {'speed-up (p50)':38s} {np.percentile(t_old, 50) / np.percentile(t_new, 50):7.2f}")
         for k, v in codecs.items():
-            print(f"  {'wire.' + k + ' (not in the above)':34s} {pct(v)}")
+            print(f"  {'wire.' + k + ' (not in the above)':38s} {pct(v)}")
     return 0
 
 

@@ -72,8 +72,8 @@ def test_bad_commands():
 
 
 def test_in_place_slopes_equal_the_reference_forms():
-    """Woofer (separable products) and tweeter (wrapped Fried differences) into a buffer, added on
-    what is there, against the dense response, the SH of the fine surface and fried_slopes."""
+    """Woofer (separable products) and tweeter (wrapped Fried differences) into a buffer, against
+    the dense response, the SH of the fine surface and fried_slopes."""
     n, os_ = 16, 3
     wfs = ShackHartmann(n, os_)
     wo, tw = Woofer(WooferModel(n, 4, 14), wfs), Tweeter(n, os_)
@@ -85,10 +85,9 @@ def test_in_place_slopes_equal_the_reference_forms():
         wo.slopes_into(c, out)
         np.testing.assert_allclose(out, np.stack(wfs.slopes(wo.surface(c), masked=False)), atol=1e-9)
         np.testing.assert_allclose(out, np.stack(wo.slopes(c)), atol=1e-9)
-        base = rng.standard_normal((2, n, n))
-        acc = base.copy()
-        tw.add_slopes(t, acc)
-        np.testing.assert_allclose(acc - base, np.stack(fried_slopes(t)), atol=1e-12)
+        out = np.full((2, n, n), np.nan)
+        tw.slopes_into(t, out)
+        np.testing.assert_allclose(out, np.stack(fried_slopes(t)), atol=1e-12)
     with pytest.raises(MirrorError, match="C-contiguous"):
         wo.slopes_into(c, np.zeros((2, n, 2 * n))[:, :, ::2])
 
@@ -111,8 +110,12 @@ def test_clip_counts_and_values_match_the_plain_rule(stroke):
             expected = int(np.count_nonzero(np.abs(ref) > stroke))
             totals[name] += expected
             assert mirror.clipped_last == expected and mirror.clipped_total == totals[name]
-            np.testing.assert_array_equal(out, np.clip(ref, -stroke, stroke))
+            clipped = np.clip(ref, -stroke, stroke)
+            np.testing.assert_array_equal(out, clipped)
             assert out.dtype == np.float64 and not np.shares_memory(out, c)
+            if k == 1:
+                c[...] = 1e9  # the mirror keeps its own copy
+                np.testing.assert_array_equal(out, clipped)
     assert stroke == np.inf or min(totals.values()) > 0
     for mirror, shape in ((tw, (8, 8)), (wo, (16,)), (tt, (2,))):
         for bad in (np.nan, np.inf, -np.inf):

@@ -107,15 +107,16 @@ def test_separable_factors_give_the_slopes_of_a_product_surface():
 
 
 def _pool_frames(pool, frames):
-    out = np.zeros((len(frames), 2, pool.n, pool.n))
+    out = np.full((len(frames), 2, pool.n, pool.n), np.nan)
     for i, f in enumerate(frames):
-        pool.add_to(f, out[i])
+        pool.write(f, out[i])
     return out
 
 
-def test_noise_pool_is_white_with_the_set_rms_and_zero_off_the_aperture():
+@pytest.mark.parametrize("diameter", [20, 24])
+def test_noise_pool_is_white_with_the_set_rms_and_zero_off_the_aperture(diameter):
     n = 24
-    ap = pupil_mask(n, 20, "circular")
+    ap = pupil_mask(n, diameter, "circular" if diameter < n else "square")
     pool = NoisePool(ap, 3.0, seed=5, pool_frames=64)   # small pool: most frames overlap others
     v = _pool_frames(pool, range(3000))
     assert np.all(v[..., ~ap] == 0)
@@ -133,8 +134,10 @@ def test_noise_pool_is_white_with_the_set_rms_and_zero_off_the_aperture():
     tilt /= tilt.std(axis=0)
     for lag in range(1, 6):
         assert abs(np.mean(tilt[lag:] * tilt[:-lag])) < 4 / np.sqrt(len(tilt))
-    assert abs(np.mean(z[:, 0] * z[:, 1])) < bound
-    assert abs(np.mean(v[:, 0, :, 1:] * v[:, 0, :, :-1])) / 9.0 < 4 / np.sqrt(v[:, 0, :, 1:].size)
+    # Within a frame the products repeat with the pool's values: the pool's size sets the bound.
+    within = 4 / np.sqrt(pool.pool.size)
+    assert abs(np.mean(z[:, 0] * z[:, 1])) < within
+    assert abs(np.mean(v[:, 0, :, 1:] * v[:, 0, :, :-1])) / 9.0 < within
 
 
 def test_noise_pool_is_a_function_of_seed_and_frame():
@@ -149,7 +152,7 @@ def test_noise_pool_is_a_function_of_seed_and_frame():
     assert not np.array_equal(forward[0], _pool_frames(other, [0])[0])
     np.testing.assert_array_equal(_pool_frames(NoisePool(ap, 0.0, seed=1), [3]), 0.0)
     with pytest.raises(WfsError, match="C-contiguous"):
-        a.add_to(0, np.zeros((2, 8, 16))[:, :, ::2])
+        a.write(0, np.zeros((2, 8, 16))[:, :, ::2])
 
 
 def test_bad_input():
