@@ -138,7 +138,6 @@ class Bench:
         self.woofer = Woofer(self.woofer_model, self.wfs, wc.stroke_nm)
         self.tweeter = Tweeter(n, os_, tc.stroke_nm)
         self.tip_tilt = TipTiltMirror(n, os_, bc.dm.tip_tilt.stroke_nm)
-        self._tip_tilt_slopes = np.zeros((2, 1, 1))  # (tx, ty), broadcast over the grid
         self._woofer_slopes = np.empty((2, n, n))
 
         cc = bc.camera
@@ -251,11 +250,8 @@ class Bench:
         p = self.tip_tilt.clip(tip_tilt_command)
         s = self._free_slopes.pop() if self._free_slopes else np.empty((2, self.n, self.n))
         self.tweeter.slopes_into(t, s)
-        self.woofer.slopes_into(w, self._woofer_slopes)
+        self.woofer.slopes_into(w, self._woofer_slopes, constant=p)  # the tip/tilt plane: constant slopes
         np.add(s, self._woofer_slopes, out=s)
-        tt = self._tip_tilt_slopes
-        tt[0, 0, 0], tt[1, 0, 0] = self.tip_tilt.slopes(p)
-        np.add(s, tt, out=s)
         if not self._aperture_full:
             np.multiply(s, self._aperture2, out=s)
         source = self.frame if frame is None else int(frame)

@@ -198,11 +198,13 @@ class Woofer:
             if np.allclose(infl, (f[:, None, :, None] * f[None, :, None, :]).reshape(infl.shape),
                            rtol=1e-12, atol=1e-12 * np.abs(infl).max()):
                 mean, diff = wfs.separable_factors(f)  # (a, N) each
-                self._separable = (
-                    np.ascontiguousarray(np.stack([mean.T, diff.T])),   # (2, N, a): left factors of sx, sy
-                    np.ascontiguousarray(np.stack([diff, mean])),       # (2, a, N): right factors
-                    np.empty((2, a, n)),                                 # W @ right
-                )
+                # One more term, a column of ones times a row of the constant, carries constant
+                # slopes (a plane) through the same two products.
+                ones = np.ones((n, 1))
+                left = np.stack([np.hstack([mean.T, ones]), np.hstack([diff.T, ones])])  # (2, N, a + 1)
+                right = np.ascontiguousarray(np.stack([diff, mean]))                     # (2, a, N)
+                mid = np.empty((2, a + 1, n))                                            # W @ right; constant
+                self._separable = (left, right, mid, mid[:, :a, :], mid[:, a, :])
                 self._a = a
         self.clipped_last = 0
         self.clipped_total = 0
@@ -219,15 +221,25 @@ class Woofer:
         s = (command @ self._resp).reshape(2, self._n, self._n)
         return s[0], s[1]
 
-    def slopes_into(self, command: np.ndarray, out: np.ndarray) -> None:
-        """Write :meth:`slopes` of ``command`` into ``out``, a C-contiguous float64 ``(2, N, N)`` array."""
+    def slopes_into(self, command: np.ndarray, out: np.ndarray, constant: np.ndarray | None = None) -> None:
+        """Write :meth:`slopes` of ``command`` into ``out``, a C-contiguous float64 ``(2, N, N)`` array.
+
+        ``constant`` ``(2,)``: slopes ``(sx, sy)`` added in every subaperture (a plane,
+        e.g. the tip/tilt mirror's), carried by the same products.
+        """
         if out.shape != (2, self._n, self._n) or not out.flags.c_contiguous:
             raise MirrorError(f"out must be a C-contiguous (2, {self._n}, {self._n}) array, got {out.shape}")
         if self._separable is None:
             np.matmul(command, self._resp, out=out.reshape(-1))
+            if constant is not None:
+                np.add(out, np.reshape(constant, (2, 1, 1)), out=out)
             return
-        left, right, mid = self._separable
-        np.matmul(command.reshape(self._a, self._a), right, out=mid)
+        left, right, mid, mid_w, mid_c = self._separable
+        np.matmul(command.reshape(self._a, self._a), right, out=mid_w)
+        if constant is None:
+            mid_c[...] = 0.0
+        else:
+            mid_c[...] = np.reshape(constant, (2, 1))
         np.matmul(left, mid, out=out)
 
     def surface(self, command: np.ndarray) -> np.ndarray:

@@ -85,6 +85,13 @@ def test_in_place_slopes_equal_the_reference_forms():
         wo.slopes_into(c, out)
         np.testing.assert_allclose(out, np.stack(wfs.slopes(wo.surface(c), masked=False)), atol=1e-9)
         np.testing.assert_allclose(out, np.stack(wo.slopes(c)), atol=1e-9)
+        plane = rng.standard_normal(2) * 30
+        wo.slopes_into(c, out, constant=plane)
+        np.testing.assert_allclose(out, np.stack(wo.slopes(c)) + plane[:, None, None], atol=1e-9)
+        dense = Woofer(WooferModel(n, 4, 14), wfs)
+        dense._separable = None   # the dense product, for models that are not separable
+        dense.slopes_into(c, out, constant=plane)
+        np.testing.assert_allclose(out, np.stack(wo.slopes(c)) + plane[:, None, None], atol=1e-9)
         out = np.full((2, n, n), np.nan)
         tw.slopes_into(t, out)
         np.testing.assert_allclose(out, np.stack(fried_slopes(t)), atol=1e-12)
