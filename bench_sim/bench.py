@@ -184,7 +184,7 @@ class Bench:
         self._tweeter_cmd = np.zeros((self.n, self.n))
         self._tip_tilt_cmd = np.zeros(2)
         # Mirror slopes (2, N, N), masked to the aperture, of the commands in force; the pending
-        # commands' buffers come from (and go back to) a free list, so apply() allocates none.
+        # commands' slope buffers come from (and go back to) a free list instead of being allocated.
         self._dm = np.zeros((2, self.n, self.n))
         self._free_slopes: list[np.ndarray] = []
         self._cache_frame = -1
