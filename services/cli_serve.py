@@ -61,7 +61,12 @@ SERVE_TARGETS: dict[str, ServeTarget] = {
         (
             (("--output",), dict(metavar="FILE", default=None, help="start recording into FILE at once")),
             (("--frames",), dict(type=int, default=None, help="frames to record with --output (default: until stopped)")),
-            (("--streams",), dict(nargs="+", default=None, metavar="STREAM", help="streams (default: recorder.streams)")),
+            (("--streams",), dict(nargs="+", default=None, metavar="STREAM",
+                                  help="streams (default: recorder.streams; also wfs_slopes, dm_commands)")),
+            (("--precision",), dict(choices=["single", "double"], default=None,
+                                    help="float32/complex64 or float64/complex128 arrays (default: recorder.precision)")),
+            (("--compression",), dict(choices=["none", "lzf", "gzip"], default=None,
+                                      help="HDF5 chunk compression (default: recorder.compression)")),
         ),
     ),
 }

@@ -42,6 +42,8 @@ def _cmd_record(args: argparse.Namespace) -> int:
         frames=args.frames,
         streams=args.streams,
         timeout_s=args.timeout,
+        precision=args.precision,
+        compression=args.compression,
     )
 
 
@@ -88,4 +90,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default=None, help="scenario TOML giving the Zenoh endpoints and loop name")
     p.add_argument("--streams", nargs="+", default=None, metavar="STREAM", help="telemetry streams (default: config's recorder.streams)")
     p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds")
+    p.add_argument("--precision", choices=["single", "double"], default=None,
+                   help="float32/complex64 or float64/complex128 arrays (default: the recorder's)")
+    p.add_argument("--compression", choices=["none", "lzf", "gzip"], default=None,
+                   help="HDF5 chunk compression (default: the recorder's)")
     p.set_defaults(handler=_cmd_record)

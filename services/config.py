@@ -238,8 +238,30 @@ class TelemetryConfig(_Strict):
 
 
 class RecorderConfig(_Strict):
-    streams: list[str] = Field(default_factory=lambda: ["residual", "pol", "timing"])
-    chunk_frames: Annotated[int, Field(ge=1)] = 256
+    """What the recorder writes and how (sizes per option: docs/RECORDING.md)."""
+
+    streams: Annotated[
+        list[str],
+        Field(description="telemetry streams, plus 'wfs_slopes' / 'dm_commands' for the raw frame messages"),
+    ] = Field(default_factory=lambda: ["residual", "pol", "timing"])
+    chunk_frames: Annotated[int, Field(ge=1, le=65536, description="frames per HDF5 chunk and per batched write")] = 256
+    precision: Annotated[
+        Literal["single", "double"],
+        Field(description="single: float32/complex64 arrays; double: float64/complex128"),
+    ] = "single"
+    compression: Annotated[
+        Literal["none", "lzf", "gzip"], Field(description="HDF5 chunk compression filter")
+    ] = "none"
+    compression_level: Annotated[int, Field(ge=1, le=9, description="gzip level (ignored by lzf/none)")] = 1
+    flush_interval_s: Annotated[
+        float, Field(gt=0, le=60, description="buffered frames reach the file at least this often (kill -9 loses less)")
+    ] = 1.0
+    start_timeout_s: Annotated[
+        float, Field(gt=0, description="a recording with no telemetry after this long fails (and says so)")
+    ] = 120.0
+    max_frame_jump: Annotated[
+        int, Field(ge=1, description="a frame number further than this from its stream's last one is rejected")
+    ] = 1_000_000
 
 
 class PfcConfig(_Strict):

@@ -2,10 +2,33 @@
 
 The recorder is its own process and a plain subscriber: the fast loop
 publishes telemetry with ``CongestionControl.DROP`` and never waits for it.
-Samples land in a large ``RingChannel`` (about a second of telemetry at
-2 kHz) that the recorder drains in its main thread; if it falls behind, the
-ring overwrites the oldest samples and the gap shows up in the per-stream
-``dropped`` counters (missing frame numbers) — counted, never hidden.
+The process runs at the lowest CPU priority (``SCHED_IDLE``, one BLAS thread:
+:func:`idle_priority`). Samples land in large ``FifoChannel`` handlers (about
+ten seconds of telemetry at 1 kHz) that the main thread drains, decodes and
+buffers; full chunks go to the writer thread (:class:`services.recording.RecordingWriter`
+with ``threaded=True``), which does every HDF5 call, so neither the Zenoh
+callbacks nor the drain ever wait on the disk. A full FIFO holds back the
+recorder's own session (backpressure toward the recorder; the loop's
+publisher drops instead of waiting).
+
+Every frame a recorded stream misses is a *gap*: written to the file
+(``/telemetry/<stream>/gaps``), counted in the status and in the file's
+metadata. Frame numbers and versions from the wire are bounded before use: a
+frame further than ``recorder.max_frame_jump`` from its stream's last one, or a
+version outside ``[-1, 2**63 - 1]``, is rejected and counted
+(``rejected_frames``), so one bad message can neither end nor truncate a
+recording. Files are written in HDF5 SWMR mode: a recorder killed at any
+moment leaves a file readable up to its last flush (``recorder.flush_interval_s``).
+
+Raw frame messages can be recorded beside the telemetry: stream names
+``wfs_slopes`` (``wfs/slopes``, ``(2, N, N)``) and ``dm_commands``
+(``dm/commands``: ``dm_commands.woofer``, ``.tweeter``, ``.tip_tilt``).
+
+Status fields for ``pfc up``'s summary (``status/recorder``):
+``recording_frames_dropped``, ``recording_gaps``, ``recording_frames_rejected``
+(totals over every recording of this process), ``recording_failures`` and
+``recording_last_error``; ``recording`` / ``last_recording`` hold the per-stream
+``dropped``, ``gaps``, ``rejected`` of the current / last recording.
 
 Files are written through :mod:`services.recording` (the one format): each
 telemetry stream becomes one or more recording streams aligned by bench frame
@@ -36,6 +59,7 @@ import queue
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -46,6 +70,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services import transport, wire
 from services.config import PfcConfig, load_config
+from services.recording import RecordingWriter, single_precision, write_failed_recording
 from services.transport import Service
 
 __all__ = [
@@ -60,10 +85,47 @@ __all__ = [
 ]
 
 SERVICE = "recorder"
-#: telemetry samples buffered between the network and the writer (≈ 1.4 s of 3 streams at 2 kHz)
-RING_CAPACITY = 8192
-#: how long a new recording waits for a first sample of every requested stream
+#: telemetry samples buffered between the network and the drain (≈ 10 s of 3 streams at 1 kHz)
+FIFO_CAPACITY = 32768
+#: raw frame messages (one per frame) buffered per raw stream
+RAW_FIFO_CAPACITY = 16384
+#: samples kept while a recording waits for all its streams
+PENDING_MAX = 8192
+#: how long a new recording waits for the other streams once the first one arrived
 STREAM_WAIT_S = 3.0
+#: consecutive, mutually consistent out-of-window frames taken as a restarted frame counter
+RESYNC_SAMPLES = 256
+#: raw frame streams (not telemetry) the recorder can subscribe to
+RAW_STREAMS = ("wfs_slopes", "dm_commands")
+INT64_MAX = 2**63 - 1
+
+
+def idle_priority() -> str:
+    """Put this process at the lowest CPU priority and cap the numerical libraries at one thread.
+
+    Call at process start, before any thread or Zenoh session exists (threads
+    inherit the policy). ``SCHED_IDLE`` runs the recorder only on CPU time no
+    one else wants, so it can never delay the bench or the fast loop; falls
+    back to ``nice`` where the policy is missing. Returns what was done (logged).
+    """
+    done = []
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        done.append("SCHED_IDLE")
+    except (AttributeError, OSError, PermissionError) as exc:
+        transport.lower_priority()
+        done.append(f"nice (SCHED_IDLE unavailable: {exc})")
+    try:
+        from threadpoolctl import threadpool_limits
+
+        _THREADPOOL_LIMITS.append(threadpool_limits(limits=1))
+        done.append("1 BLAS/OpenMP thread")
+    except ImportError:
+        done.append("BLAS threads not capped (threadpoolctl missing)")
+    return ", ".join(done)
+
+
+_THREADPOOL_LIMITS: list = []  # keeps the limiter alive for the process
 
 
 # --------------------------------------------------------------------------- request message
@@ -71,7 +133,8 @@ class RecordRequest(BaseModel):
     """``control/record``: record ``frames`` bench frames of ``streams`` into ``path``.
 
     ``path`` is resolved by the recorder (relative to its working directory);
-    ``streams`` defaults to the configuration's ``recorder.streams``.
+    ``streams``, ``precision`` and ``compression`` default to the recorder's
+    configuration (``recorder.*``).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -79,6 +142,8 @@ class RecordRequest(BaseModel):
     path: str = Field(min_length=1)
     frames: int = Field(ge=1, le=10_000_000)
     streams: list[str] | None = None
+    precision: Literal["single", "double"] | None = None
+    compression: Literal["none", "lzf", "gzip"] | None = None
 
 
 def encode_record_request(req: RecordRequest) -> bytes:
@@ -110,12 +175,33 @@ class _StreamStats:
     #: expected frame increment (telemetry decimation); 0 for streams that are not sent at a
     #: fixed frame step (the bench's latency batches, the wind ID's results): no gap is a drop
     step: int
+    max_jump: int = 1_000_000
     received: int = 0
     dropped: int = 0
+    rejected: int = 0
+    resyncs: int = 0
     last_frame: int = -1
+    _run: int = 0  # consecutive out-of-window samples that follow each other
+    _run_last: int = -1
 
-    def see(self, frame: int) -> int:
-        """Account for one sample; returns the number of frames missing before it."""
+    def see(self, frame: int) -> int | None:
+        """Account for one sample; returns the frames missing before it, or None if it is rejected.
+
+        A frame further than ``max_jump`` from the last one is rejected (a
+        corrupt or hostile frame number must not move the window), unless
+        :data:`RESYNC_SAMPLES` such samples in a row follow each other: then the
+        frame counter really restarted and the stream is re-anchored there.
+        """
+        if self.last_frame >= 0 and abs(frame - self.last_frame) > self.max_jump:
+            follows = self._run_last >= 0 and 0 < frame - self._run_last <= 4 * max(1, self.step)
+            self._run = self._run + 1 if follows else 1
+            self._run_last = frame
+            if self._run < RESYNC_SAMPLES:
+                self.rejected += 1
+                return None
+            self.resyncs += 1
+            self.last_frame = -1
+        self._run, self._run_last = 0, -1
         missing = 0
         if self.step > 0 and self.last_frame >= 0 and frame > self.last_frame:
             missing = max(0, (frame - self.last_frame) // self.step - 1)
@@ -131,17 +217,26 @@ def _numeric_fields(fields: dict) -> list[str]:
     )
 
 
-def _layout(msg: wire.TelemetryMsg) -> dict[str, tuple[tuple[int, ...], np.dtype, dict]]:
-    """Recording streams (name -> (shape, dtype, attrs)) that one telemetry sample maps to."""
+def _layout(msg: wire.TelemetryMsg, precision: str = "double") -> dict[str, tuple[tuple[int, ...], np.dtype, dict]]:
+    """Recording streams (name -> (shape, dtype, attrs)) that one telemetry sample maps to.
+
+    ``precision="single"`` stores float/complex arrays in 32 bits; scalar
+    fields (timings, RMS values) always stay float64.
+    """
     out: dict[str, tuple[tuple[int, ...], np.dtype, dict]] = {}
     names = _numeric_fields(msg.fields)
     arrays = msg.arrays
+
+    def dtype_of(a: np.ndarray) -> np.dtype:
+        dt = a.dtype.newbyteorder("=")
+        return single_precision(dt) if precision == "single" else dt
+
     if len(arrays) == 1:
         (aname, a), = arrays.items()
-        out[msg.stream] = (a.shape, a.dtype.newbyteorder("="), {"layout": aname})
+        out[msg.stream] = (a.shape, dtype_of(a), {"layout": aname})
     else:
         for aname, a in arrays.items():
-            out[f"{msg.stream}.{aname}"] = (a.shape, a.dtype.newbyteorder("="), {"layout": aname})
+            out[f"{msg.stream}.{aname}"] = (a.shape, dtype_of(a), {"layout": aname})
     if names:
         key = msg.stream if not arrays else f"{msg.stream}.fields"
         out[key] = ((len(names),), np.dtype(np.float64), {"layout": ",".join(names)})
@@ -184,8 +279,12 @@ class _Job:
     last_frame: int = -1
     error: str = ""
     finished_unix: float = 0.0
-    pending: list[wire.TelemetryMsg] = field(default_factory=list)
+    pending: "deque[wire.TelemetryMsg]" = field(default_factory=lambda: deque(maxlen=PENDING_MAX))
     last_written: dict[str, int] = field(default_factory=dict)
+    precision: str = "single"
+    compression: str = "none"
+    gaps: dict[str, int] = field(default_factory=dict)  # gap intervals per telemetry stream
+    rejected: dict[str, int] = field(default_factory=dict)  # out-of-window frames / bad versions
 
     @property
     def end_frame(self) -> int | None:
@@ -204,6 +303,10 @@ class _Job:
             "last_frame": self.last_frame,
             "rows": dict(self.rows),
             "dropped": dict(self.dropped),
+            "gaps": dict(self.gaps),
+            "rejected": dict(self.rejected),
+            "precision": self.precision,
+            "compression": self.compression,
             "coefficient_versions": sorted(self.versions),
             "missing_coefficient_versions": sorted(self.missing_versions),
             "error": self.error,
@@ -224,7 +327,9 @@ class RecorderService(Service):
     frames : int, optional
         Frames for the start-up recording (default: until stopped).
     streams : list of str, optional
-        Telemetry streams (default ``cfg.recorder.streams``).
+        Streams (default ``cfg.recorder.streams``).
+    precision, compression : str, optional
+        Override ``cfg.recorder.precision`` / ``compression`` for every recording.
     """
 
     def __init__(
@@ -235,30 +340,53 @@ class RecorderService(Service):
         output: str | Path | None = None,
         frames: int | None = None,
         streams: list[str] | None = None,
+        precision: str | None = None,
+        compression: str | None = None,
     ):
         super().__init__(cfg, SERVICE)
         self.config_text = config_text
-        self.default_streams = list(streams or cfg.recorder.streams)
+        rc = cfg.recorder
+        self.default_streams = list(streams or rc.streams)
+        self.precision = precision or rc.precision
+        self.compression = compression or rc.compression
         self._jobs: "queue.SimpleQueue[_Job]" = queue.SimpleQueue()
         self._job: _Job | None = None
         self._last_job: dict = {}
         self._completed = 0
+        self._totals = {"dropped": 0, "gaps": 0, "rejected": 0, "failures": 0}
+        self._last_error = ""
         self._stats: dict[str, _StreamStats] = {}
-        self._specs: dict[str, dict] = {}  # telemetry stream -> recording layout from its last sample
+        self._specs: dict[str, wire.TelemetryMsg] = {}  # stream -> a recent sample (its layout)
         self._coefficients: dict[int, Any] = {}  # version -> CoefficientSet seen on control/coefficients
-        self._applied_versions: list[int] = []
+        self._applied_versions: deque[int] = deque(maxlen=1024)
         self._lock = threading.Lock()
+        self._subs: list[tuple[str, Any]] = []  # (raw stream name or "" for telemetry, subscriber)
+        self._n_woofer = int(cfg.bench.dm.woofer.actuators_across) ** 2
         if output is not None:
-            self._jobs.put(_Job(Path(output).resolve(), frames, list(self.default_streams)))
+            self._jobs.put(self._new_job(Path(output).resolve(), frames, None))
+
+    def _new_job(self, path: Path, frames: int | None, streams: list[str] | None,
+                 precision: str | None = None, compression: str | None = None) -> _Job:
+        return _Job(path, frames, list(streams or self.default_streams),
+                    precision=precision or self.precision, compression=compression or self.compression)
 
     # ---------------------------------------------------------------- setup
     def setup(self) -> None:
-        self._ring = self.session.declare_subscriber(
-            self.keys.telemetry_all, zenoh.handlers.RingChannel(RING_CAPACITY)
-        )
+        self._subs.append(("", self.session.declare_subscriber(
+            self.keys.telemetry_all, zenoh.handlers.FifoChannel(FIFO_CAPACITY))))
+        for raw in RAW_STREAMS:
+            if raw in self.default_streams:
+                self._subscribe_raw(raw)
         self.add_subscription(self.keys.coefficients, self._on_coefficients, capacity=16)
         self.add_subscription(self.keys.coefficients_ack, self._on_ack, capacity=16)
         self.add_queryable(self.keys.control("record"), self._on_record)
+
+    def _subscribe_raw(self, raw: str) -> None:
+        if any(name == raw for name, _ in self._subs):
+            return
+        key = self.keys.slopes if raw == "wfs_slopes" else self.keys.commands
+        self._subs.append((raw, self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(RAW_FIFO_CAPACITY))))
+        self.log.info("subscribed to %s for stream %s", key, raw)
 
     def _on_coefficients(self, sample) -> None:
         cs = wire.decode_coefficients(
@@ -287,12 +415,13 @@ class RecorderService(Service):
             reason = f"busy: already recording into {self._job.path}"
         if reason:
             return wire.encode_reply(wire.ControlReply(request="record", applied=False, reason=reason))
-        job = _Job(path, req.frames, list(req.streams or self.default_streams))
+        job = self._new_job(path, req.frames, req.streams, req.precision, req.compression)
         self._jobs.put(job)
         return wire.encode_reply(
             wire.ControlReply(
                 request="record", applied=True,
-                reason=f"recording {req.frames} frames of {','.join(job.streams)} into {path}",
+                reason=f"recording {req.frames} frames of {','.join(job.streams)} into {path} "
+                       f"({job.precision} precision, compression {job.compression})",
             )
         )
 
@@ -300,15 +429,25 @@ class RecorderService(Service):
     def status(self) -> dict:
         s = super().status()
         job = self._job
+        cur = job.summary() if job is not None else {}
+        live = {"dropped": 0, "gaps": 0, "rejected": 0}
+        if job is not None:
+            live = {k: sum(getattr(job, k).values()) for k in live}
         s.update(
             {
                 "streams": {
-                    k: {"received": v.received, "dropped": v.dropped, "last_frame": v.last_frame}
+                    k: {"received": v.received, "dropped": v.dropped, "last_frame": v.last_frame,
+                        "rejected": v.rejected, "resyncs": v.resyncs}
                     for k, v in self._stats.items()
                 },
-                "recording": job.summary() if job is not None else {},
+                "recording": cur,
                 "last_recording": dict(self._last_job),
                 "recordings_completed": self._completed,
+                "recording_frames_dropped": self._totals["dropped"] + live["dropped"],
+                "recording_gaps": self._totals["gaps"] + live["gaps"],
+                "recording_frames_rejected": self._totals["rejected"] + live["rejected"],
+                "recording_failures": self._totals["failures"],
+                "recording_last_error": self._last_error,
             }
         )
         return s
@@ -319,13 +458,22 @@ class RecorderService(Service):
         while not self.stop.is_set():
             self._maybe_start_job()
             n = 0
-            while n < 4096:
-                sample = self._ring.try_recv()
-                if sample is None:
-                    break
-                n += 1
-                self._handle(sample)
+            for raw, sub in list(self._subs):
+                k = 0
+                while k < 2048:
+                    sample = sub.try_recv()
+                    if sample is None:
+                        break
+                    k += 1
+                    self._handle(raw, sample)
+                n += k
             self._maybe_finish_job()
+            job = self._job
+            if job is not None and job.writer is not None:
+                try:
+                    job.writer.tick()
+                except Exception as exc:  # noqa: BLE001
+                    self._finish_job("failed", f"write error: {type(exc).__name__}: {exc}")
             if n == 0:
                 self.stop.wait(idle_s)
         if self._job is not None:
@@ -334,38 +482,70 @@ class RecorderService(Service):
 
     def _stream_step(self, stream: str) -> int:
         t = self.cfg.telemetry
+        if stream in RAW_STREAMS:
+            return 1
         if stream not in wire.TELEMETRY_STREAMS:
             return 0  # not a per-frame stream of the fast loop
         return t.pol_decimation if stream == "pol" else t.decimation
 
-    def _handle(self, sample) -> None:
+    def _decode(self, raw: str, payload) -> list[wire.TelemetryMsg]:
+        """Wire message -> per-frame samples (raw frame messages become samples of their stream)."""
+        if raw == "wfs_slopes":
+            m = wire.decode_slopes(payload, self.cfg.system.grid_size)
+            return [wire.TelemetryMsg("wfs_slopes", m.frame, m.t_ns, "", -1,
+                                      {"slopes": np.stack([m.sx, m.sy])}, {})]
+        if raw == "dm_commands":
+            m = wire.decode_commands(payload, self.cfg.system.grid_size, self._n_woofer)
+            return [wire.TelemetryMsg("dm_commands", m.frame, m.t_ns, m.controller, m.version,
+                                      {"woofer": m.woofer, "tweeter": m.tweeter, "tip_tilt": m.tip_tilt},
+                                      {"t_slopes_ns": m.t_slopes_ns})]
+        # blocks (the fast loop's POL) are recorded frame by frame like any stream
+        return wire.split_telemetry_block(wire.decode_telemetry(payload))
+
+    def _handle(self, raw: str, sample) -> None:
         try:
-            # blocks (the fast loop's POL) are recorded frame by frame like any stream
-            msgs = wire.split_telemetry_block(wire.decode_telemetry(sample.payload))
+            msgs = self._decode(raw, sample.payload)
         except wire.WireError as exc:
-            self.reject("telemetry", exc)
+            self.reject(raw or "telemetry", exc)
             return
         for msg in msgs:
             self._handle_one(msg)
 
+    def _reject_sample(self, msg: wire.TelemetryMsg, reason: str, text: str) -> None:
+        self.reject(msg.stream, wire.WireError(reason, text))
+        job = self._job
+        if job is not None and job.state == "recording" and msg.stream in job.rejected:
+            job.rejected[msg.stream] += 1
+
     def _handle_one(self, msg: wire.TelemetryMsg) -> None:
+        if not -1 <= msg.version <= INT64_MAX:
+            self._reject_sample(msg, "version", f"{msg.stream} frame {msg.frame}: version {msg.version} "
+                                                f"outside [-1, 2**63-1]")
+            return
         st = self._stats.get(msg.stream)
         if st is None:
-            st = self._stats[msg.stream] = _StreamStats(self._stream_step(msg.stream))
-        missing = st.see(msg.frame)
-        self.log.frame = max(self.log.frame, msg.frame)
-        self._specs[msg.stream] = _layout(msg)
+            st = self._stats[msg.stream] = _StreamStats(self._stream_step(msg.stream), self.cfg.recorder.max_frame_jump)
+        resyncs = st.resyncs
+        if st.see(msg.frame) is None:
+            self._reject_sample(msg, "frame", f"{msg.stream} frame {msg.frame} is more than "
+                                              f"{st.max_jump} frames from frame {st.last_frame}")
+            return
         job = self._job
+        if st.resyncs != resyncs:
+            self.log.warning("%s: frame counter restarted at %d", msg.stream, msg.frame)
+            if job is not None and job.state == "recording" and msg.stream in job.streams \
+                    and msg.frame <= job.last_written.get(msg.stream + "#", -1):
+                self._finish_job("failed", f"{msg.stream}: bench frame counter went back to {msg.frame}")
+                return
+        if msg.stream not in RAW_STREAMS:
+            self.log.frame = max(self.log.frame, msg.frame)
         if job is None or job.state not in ("waiting", "recording") or msg.stream not in job.streams:
             return
         if job.state == "recording" and msg.frame >= job.start_frame:
-            if missing and msg.stream in job.dropped:
-                job.dropped[msg.stream] += missing
             self._write(job, msg)
         elif job.state == "waiting":
+            self._specs[msg.stream] = msg  # the layout comes from the stream's latest sample
             job.pending.append(msg)
-            if len(job.pending) > 4 * len(job.streams) + RING_CAPACITY // 4:
-                job.pending.pop(0)
 
     # ---------------------------------------------------------------- jobs
     def _maybe_start_job(self) -> None:
@@ -376,42 +556,47 @@ class RecorderService(Service):
             except queue.Empty:
                 return
             self._job = job
+            for raw in RAW_STREAMS:
+                if raw in job.streams:
+                    self._subscribe_raw(raw)
         if job.state != "waiting":
             return
-        have = [s for s in job.streams if s in self._specs or any(m.stream == s for m in job.pending)]
+        have = [s for s in job.streams if s in self._specs and any(m.stream == s for m in job.pending)]
         now = time.time()
         waited = now - job.requested_unix
         if not have:
-            if waited >= STREAM_WAIT_S * 5:
+            if waited >= self.cfg.recorder.start_timeout_s:
                 self._finish_job("failed", f"no telemetry on {job.streams} within {waited:.1f} s")
             return
         if job.first_seen_unix is None:
             job.first_seen_unix = now
         # The other streams get STREAM_WAIT_S from the first one's arrival, not from the
-        # request: a system still starting up (or a recorder behind on its ring) must not
-        # make a recording without streams that were merely a little later.
+        # request: a system still starting up must not make a recording without streams
+        # that were merely a little later.
         if len(have) < len(job.streams) and now - job.first_seen_unix < STREAM_WAIT_S:
             return
         self._open_writer(job, have)
 
     def _open_writer(self, job: _Job, streams: list[str]) -> None:
-        from services.recording import RecordingWriter
-
-        for m in job.pending:
-            self._specs[m.stream] = _layout(m)
+        rc = self.cfg.recorder
         decl: dict[str, tuple] = {}
         for s in streams:
-            job.layout[s] = self._specs[s]
-            for rname, spec in job.layout[s].items():
-                decl[rname] = spec
-        decl["coefficient_version"] = ((), np.dtype(np.int32), {"layout": "coefficient version in force"})
-        job.lead = streams[0]
+            job.layout[s] = _layout(self._specs[s], job.precision)
+            decl.update(job.layout[s])
+        decl["coefficient_version"] = ((), np.dtype(np.int64), {"layout": "coefficient version in force"})
+        # the coefficient version in force comes from a stream of the fast loop, not the raw slopes
+        job.lead = next((s for s in streams if s not in RAW_STREAMS), None) or \
+            ("dm_commands" if "dm_commands" in streams else streams[0])
         try:
             job.writer = RecordingWriter(
                 job.path, self.config_text, _software_version(), decl,
-                chunk_frames=self.cfg.recorder.chunk_frames,
+                chunk_frames=rc.chunk_frames,
                 metadata={"service": SERVICE, "requested_streams": job.streams,
-                          "missing_streams": [s for s in job.streams if s not in streams]},
+                          "missing_streams": [s for s in job.streams if s not in streams],
+                          "precision": job.precision, "compression": job.compression,
+                          "frame_rate_hz": self.cfg.system.frame_rate_hz},
+                compression=job.compression, compression_level=rc.compression_level,
+                swmr=True, threaded=True, flush_interval_s=rc.flush_interval_s,
             )
         except Exception as exc:  # noqa: BLE001 - an unwritable file fails the job, not the service
             self._finish_job("failed", f"cannot create {job.path}: {type(exc).__name__}: {exc}")
@@ -419,33 +604,51 @@ class RecorderService(Service):
         job.streams = streams
         job.rows = {r: 0 for r in decl}
         job.dropped = {s: 0 for s in streams}
+        job.gaps = {s: 0 for s in streams}
+        job.rejected = {s: 0 for s in streams}
         # Start at the newest frame every stream can still provide, so all
         # streams begin on the same bench frame.
-        pend = [m for m in job.pending if m.stream in streams]
-        job.start_frame = (pend[-1].frame if pend else max(self._stats[s].last_frame for s in streams) + 1)
+        firsts = {}
+        for m in job.pending:
+            firsts.setdefault(m.stream, m.frame)
+        job.start_frame = max(firsts.get(s, self._stats[s].last_frame) for s in streams)
         job.state = "recording"
-        self.log.info("recording %s frames into %s from frame %d",
-                      "all" if job.frames is None else job.frames, job.path, job.start_frame)
-        pending, job.pending = job.pending, []
+        self.log.info("recording %s frames of %s into %s from frame %d (%s, compression %s)",
+                      "all" if job.frames is None else job.frames, ",".join(streams), job.path, job.start_frame,
+                      job.precision, job.compression)
+        pending, job.pending = list(job.pending), deque(maxlen=PENDING_MAX)
         for m in pending:
             if m.stream in streams and m.frame >= job.start_frame:
                 self._write(job, m)
+
+    def _note_gap(self, job: _Job, stream: str, first_missing: int, n_missing: int) -> None:
+        job.dropped[stream] += n_missing
+        job.gaps[stream] += 1
+        for rname in job.layout[stream]:
+            job.writer.add_gap(rname, first_missing, n_missing)
+        if stream == job.lead:
+            job.writer.add_gap("coefficient_version", first_missing, n_missing)
 
     def _write(self, job: _Job, msg: wire.TelemetryMsg) -> None:
         end = job.end_frame
         if end is not None and msg.frame > end:
             return
+        key = msg.stream + "#"  # last frame written of this telemetry stream
+        last = job.last_written.get(key, -1)
+        if msg.frame <= last:
+            return  # a late duplicate must not break frame order (it was counted in its gap)
         layout = job.layout[msg.stream]
         try:
+            step = self._stats[msg.stream].step
+            prev = last if last >= 0 else job.start_frame - max(step, 1)
+            if step > 0 and msg.frame - prev > step:
+                self._note_gap(job, msg.stream, prev + step, (msg.frame - prev) // step - 1)
+            job.last_written[key] = msg.frame
             for rname, row in _rows(msg, layout).items():
-                if msg.frame <= job.last_written.get(rname, -1):
-                    continue  # a late duplicate (ring replay) must not break frame order
                 job.writer.append(rname, msg.frame, row)
                 job.rows[rname] += 1
-                job.last_written[rname] = msg.frame
-            if msg.stream == job.lead and msg.frame > job.last_written.get("coefficient_version", -1):
-                job.last_written["coefficient_version"] = msg.frame
-                job.writer.append("coefficient_version", msg.frame, np.int32(msg.version))
+            if msg.stream == job.lead:
+                job.writer.append("coefficient_version", msg.frame, np.int64(msg.version))
                 job.rows["coefficient_version"] += 1
                 if not job.controllers or job.controllers[-1][1] != msg.controller:
                     job.controllers.append((msg.frame, msg.controller))
@@ -492,8 +695,8 @@ class RecorderService(Service):
                     self._add_version(job, v)
                 job.writer.update_metadata(
                     start_frame=job.start_frame, end_frame=job.last_frame, frames_requested=job.frames,
-                    rows=job.rows, dropped=job.dropped, controllers=job.controllers,
-                    coefficient_versions=sorted(job.versions),
+                    rows=job.rows, dropped=job.dropped, gaps=job.gaps, rejected=job.rejected,
+                    controllers=job.controllers, coefficient_versions=sorted(job.versions),
                     missing_coefficient_versions=sorted(job.missing_versions),
                     applied_versions=list(self._applied_versions), state=state, error=error,
                 )
@@ -501,10 +704,23 @@ class RecorderService(Service):
             except Exception as exc:  # noqa: BLE001
                 job.state, job.error = "failed", f"close error: {type(exc).__name__}: {exc}"
             job.writer = None
+        elif state == "failed":
+            # a recording that never started still leaves a file that says why
+            try:
+                write_failed_recording(job.path, self.config_text, _software_version(), error,
+                                       metadata={"service": SERVICE, "requested_streams": job.streams})
+            except Exception as exc:  # noqa: BLE001
+                job.error += f" (and no file: {type(exc).__name__}: {exc})"
+        for k in ("dropped", "gaps", "rejected"):
+            self._totals[k] += sum(getattr(job, k).values())
+        if job.state == "failed":
+            self._totals["failures"] += 1
+            self._last_error = f"{job.path}: {job.error}"
         self._last_job = job.summary()
         self._completed += 1
         log = self.log.info if job.state == "done" else self.log.error
-        log("recording %s %s: %s", job.path, job.state, job.error or f"rows {job.rows}")
+        log("recording %s %s: %s", job.path, job.state, job.error or
+            f"rows {job.rows}, dropped {job.dropped}, gaps {job.gaps}, rejected {job.rejected}")
         self._job = None
 
 
@@ -518,40 +734,57 @@ def _software_version() -> str:
 
 
 # --------------------------------------------------------------------------- process entry points
+#: ``pfc serve recorder`` / ``pfc record`` options that override the ``recorder`` config section
+PRECISION_CHOICES = ("single", "double")
+COMPRESSION_CHOICES = ("none", "lzf", "gzip")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``pfc serve recorder`` (besides ``--config``)."""
     p.add_argument("--output", metavar="FILE", default=None, help="start recording into FILE at once")
     p.add_argument("--frames", type=int, default=None, metavar="N", help="frames to record with --output (default: until stopped)")
-    p.add_argument("--streams", nargs="+", default=None, metavar="STREAM", help="telemetry streams (default: config's recorder.streams)")
+    p.add_argument("--streams", nargs="+", default=None, metavar="STREAM",
+                   help="streams (default: config's recorder.streams; also wfs_slopes, dm_commands)")
+    add_format_arguments(p)
+
+
+def add_format_arguments(p: argparse.ArgumentParser) -> None:
+    """``--precision`` and ``--compression`` (shared by ``pfc serve recorder`` and ``pfc record``)."""
+    p.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
+                   help="single: float32/complex64 arrays, double: float64/complex128 (default: recorder.precision)")
+    p.add_argument("--compression", choices=COMPRESSION_CHOICES, default=None,
+                   help="HDF5 chunk compression (default: recorder.compression)")
+
+
+def _service(cfg: PfcConfig, args: argparse.Namespace) -> RecorderService:
+    path = getattr(args, "config", None)
+    text = Path(path).read_text() if path else ""
+    return RecorderService(
+        cfg, text, output=getattr(args, "output", None), frames=getattr(args, "frames", None),
+        streams=getattr(args, "streams", None), precision=getattr(args, "precision", None),
+        compression=getattr(args, "compression", None),
+    )
 
 
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
     """`pfc serve recorder` entry point (services/cli_serve.py table)."""
-    transport.lower_priority()
-    path = getattr(args, "config", None)
-    text = Path(path).read_text() if path else ""
-    svc = RecorderService(
-        cfg, text, output=getattr(args, "output", None), frames=getattr(args, "frames", None),
-        streams=getattr(args, "streams", None),
-    )
+    how = idle_priority()  # first: before the session and the writer thread exist
+    svc = _service(cfg, args)
+    svc.log.info("lowest CPU priority: %s", how)
     return svc.main()
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run the recorder service (``args.config``, ``args.output``, ``args.frames``, ``args.streams``)."""
-    path = getattr(args, "config", None)
-    cfg = load_config(path)
-    text = Path(path).read_text() if path else ""
-    svc = RecorderService(
-        cfg, text, output=getattr(args, "output", None), frames=getattr(args, "frames", None),
-        streams=getattr(args, "streams", None),
-    )
+    """Run the recorder service (``args.config``, ``args.output``, ``args.frames``, ``args.streams``, ...)."""
+    how = idle_priority()
+    svc = _service(load_config(getattr(args, "config", None)), args)
+    svc.log.info("lowest CPU priority: %s", how)
     return svc.main()
 
 
 def request_recording(
     *, config_path: str | None, path: str, frames: int, streams: list[str] | None = None,
-    timeout_s: float = 120.0, out=None,
+    timeout_s: float = 120.0, out=None, precision: str | None = None, compression: str | None = None,
 ) -> int:
     """`pfc record`: ask the running recorder for a recording and wait until the file is closed.
 
@@ -561,7 +794,8 @@ def request_recording(
     out = sys.stdout if out is None else out
     cfg = load_config(config_path)
     keys = wire.Keys(cfg.zenoh.loop)
-    req = RecordRequest(path=str(path), frames=int(frames), streams=streams)
+    req = RecordRequest(path=str(path), frames=int(frames), streams=streams, precision=precision,
+                        compression=compression)
     target = str(Path(path).expanduser().resolve()) if not os.path.isabs(path) else path
     with transport.open_session(cfg.zenoh, "record", hub=False) as session:
         replies = []
@@ -592,8 +826,8 @@ def request_recording(
                     return 1
                 print(
                     f"recorded frames {last['start_frame']}..{last['end_frame']} into {last['path']}: "
-                    f"rows {last['rows']}, dropped {last['dropped']}, "
-                    f"coefficient sets {last['coefficient_versions']}",
+                    f"rows {last['rows']}, dropped {last['dropped']} in gaps {last.get('gaps', {})}, "
+                    f"rejected {last.get('rejected', {})}, coefficient sets {last['coefficient_versions']}",
                     file=out,
                 )
                 return 0

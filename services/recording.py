@@ -45,7 +45,7 @@ import time
 from functools import lru_cache
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -56,6 +56,12 @@ __all__ = [
     "RecordingWriter",
     "Recording",
     "open_recording",
+    "iter_stream",
+    "stream_info",
+    "StreamInfo",
+    "write_failed_recording",
+    "single_precision",
+    "COMPRESSIONS",
     "software_version",
 ]
 
@@ -125,29 +131,55 @@ def _join_arrays(value: Any, group) -> Any:
 
 
 # --------------------------------------------------------------------------- writer
-class _StreamBuffer:
-    """Frames of one stream held in memory until a chunk is full (h5py resizes are costly)."""
+#: ``compression`` values of :class:`RecordingWriter` (HDF5 filters shipped with h5py)
+COMPRESSIONS = ("none", "lzf", "gzip")
 
-    def __init__(self, dataset, frames_ds, shape: tuple[int, ...], dtype: np.dtype, chunk: int):
+
+def single_precision(dtype) -> np.dtype:
+    """The 32-bit counterpart of a float/complex dtype (other dtypes unchanged)."""
+    dt = np.dtype(dtype)
+    if dt.kind == "c":
+        return np.dtype(np.complex64)
+    if dt.kind == "f":
+        return np.dtype(np.float32)
+    return dt
+
+
+class _StreamBuffer:
+    """Frames of one stream held in memory until a chunk is full (h5py calls are per chunk, never per frame)."""
+
+    def __init__(self, name: str, dataset, frames_ds, gaps_ds, shape: tuple[int, ...], dtype: np.dtype, chunk: int):
+        self.name = name
         self.dataset = dataset
         self.frames_ds = frames_ds
+        self.gaps_ds = gaps_ds
         self.shape = shape
         self.dtype = dtype
+        self.chunk = chunk
         self.buf = np.empty((chunk, *shape), dtype=dtype)
         self.fbuf = np.empty(chunk, dtype=np.int64)
         self.used = 0
         self.last_frame: int | None = None
+        self.rows = 0  # rows handed to the file (written or queued)
 
-    def flush(self) -> None:
+    def take(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The buffered rows (copies), emptying the buffer."""
         if not self.used:
-            return
-        n0 = self.dataset.shape[0]
-        n1 = n0 + self.used
-        self.dataset.resize(n1, axis=0)
-        self.frames_ds.resize(n1, axis=0)
-        self.dataset[n0:n1] = self.buf[: self.used]
-        self.frames_ds[n0:n1] = self.fbuf[: self.used]
+            return None
+        out = self.buf[: self.used].copy(), self.fbuf[: self.used].copy()
+        self.rows += self.used
         self.used = 0
+        return out
+
+
+def _write_rows(s: _StreamBuffer, data: np.ndarray, frames: np.ndarray) -> None:
+    # frames after data: a reader of a killed file trusts a row only once its frame number is there
+    n0 = s.dataset.shape[0]
+    n1 = n0 + data.shape[0]
+    s.dataset.resize(n1, axis=0)
+    s.dataset[n0:n1] = data
+    s.frames_ds.resize(n1, axis=0)
+    s.frames_ds[n0:n1] = frames
 
 
 class RecordingWriter:
@@ -169,6 +201,22 @@ class RecordingWriter:
         Frames per HDF5 chunk (and per in-memory buffer flush).
     metadata : dict, optional
         JSON-able values stored in the root attribute ``metadata_json``.
+    compression : {"none", "lzf", "gzip"}
+        HDF5 filter of every telemetry dataset.
+    compression_level : int
+        gzip level 1..9.
+    swmr : bool
+        Write in HDF5 single-writer/multiple-reader mode: the file on disk is
+        consistent after every :meth:`flush`, so a writer killed at any moment
+        leaves a file readable up to its last flush (see docs/RECORDING.md).
+        Coefficient sets and the final metadata are then written at
+        :meth:`close` (SWMR forbids new objects while writing).
+    threaded : bool
+        Do all HDF5 calls in a writer thread (full chunks are queued to it), so
+        the caller never waits on the disk or the compressor.
+    flush_interval_s : float
+        With ``swmr`` or ``threaded``, partial chunks are also written and
+        flushed at least this often.
 
     Notes
     -----
@@ -184,6 +232,12 @@ class RecordingWriter:
         streams: Mapping[str, tuple],
         chunk_frames: int = 256,
         metadata: Mapping[str, Any] | None = None,
+        *,
+        compression: str = "none",
+        compression_level: int = 1,
+        swmr: bool = False,
+        threaded: bool = False,
+        flush_interval_s: float = 1.0,
     ) -> None:
         import h5py
 
@@ -191,15 +245,29 @@ class RecordingWriter:
             raise RecordingError(f"chunk_frames must be >= 1, got {chunk_frames}")
         if not streams:
             raise RecordingError("a recording needs at least one stream")
+        if compression not in COMPRESSIONS:
+            raise RecordingError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
         self.path = Path(path)
         self._chunk = int(chunk_frames)
         self._metadata: dict[str, Any] = dict(metadata or {})
-        self._file = h5py.File(self.path, "w")
+        self._swmr = bool(swmr)
+        self._flush_interval_s = float(flush_interval_s)
+        self._last_flush = time.monotonic()
+        filt: dict[str, Any] = {}
+        if compression == "gzip":
+            filt = {"compression": "gzip", "compression_opts": int(compression_level)}
+        elif compression == "lzf":
+            filt = {"compression": "lzf"}
+        self._file = h5py.File(self.path, "w", libver="latest") if self._swmr else h5py.File(self.path, "w")
         f = self._file
         f.attrs["format"] = FORMAT_NAME
         f.attrs["format_version"] = FORMAT_VERSION
         f.attrs["software_version"] = str(software_version)
         f.attrs["created_unix"] = time.time()
+        f.attrs["compression"] = compression
+        # a file whose writer never reached close() keeps this state: readers report it as interrupted
+        f.attrs["writer_state"] = "writing"
+        f.attrs["metadata_json"] = json.dumps(self._metadata, default=_json_default)
         f.create_dataset("config", data=str(config_toml), dtype=h5py.string_dtype("utf-8"))
         tele = f.create_group("telemetry")
         f.create_group("coefficients")
@@ -216,11 +284,62 @@ class RecordingWriter:
                 for k, v in dict(spec[2]).items():
                     g.attrs[k] = v
             data = g.create_dataset(
-                "data", shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, chunks=(self._chunk, *shape)
+                "data", shape=(0, *shape), maxshape=(None, *shape), dtype=dtype, chunks=(self._chunk, *shape), **filt
             )
-            frames = g.create_dataset("frame", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(self._chunk,))
-            self._streams[name] = _StreamBuffer(data, frames, shape, dtype, self._chunk)
+            frames = g.create_dataset("frame", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(self._chunk,),
+                                      fillvalue=-1, **filt)
+            gaps = g.create_dataset("gaps", shape=(0, 2), maxshape=(None, 2), dtype=np.int64, chunks=(64, 2))
+            gaps.attrs["layout"] = "first_missing_frame,n_missing"
+            self._streams[name] = _StreamBuffer(name, data, frames, gaps, shape, dtype, self._chunk)
         self._versions: set[int] = set()
+        self._pending_coefficients: list[dict] = []
+        if self._swmr:
+            f.swmr_mode = True
+        self._error: BaseException | None = None
+        self._queue = None
+        self._thread = None
+        if threaded:
+            import queue
+            import threading
+
+            # bounded: a disk slower than the telemetry blocks the caller (counted upstream), never grows memory
+            self._queue = queue.Queue(maxsize=64)
+            self._thread = threading.Thread(target=self._writer_loop, name="recording-writer", daemon=True)
+            self._thread.start()
+
+    # ------------------------------------------------------------------ file operations (writer thread or inline)
+    def _submit(self, op: str, *args) -> None:
+        if self._error is not None:
+            raise RecordingError(f"recording {self.path}: writer failed: {self._error}") from self._error
+        if self._queue is None:
+            self._do(op, *args)
+        else:
+            self._queue.put((op, args))
+
+    def _do(self, op: str, *args) -> None:
+        if op == "rows":
+            _write_rows(*args)
+        elif op == "gap":
+            s, first, count = args
+            n0 = s.gaps_ds.shape[0]
+            s.gaps_ds.resize(n0 + 1, axis=0)
+            s.gaps_ds[n0] = (first, count)
+        elif op == "flush":
+            self._file.flush()
+        elif op == "coefficients":
+            self._write_coefficients(*args)
+
+    def _writer_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            if self._error is not None:
+                continue  # drain after a failure so producers never block on a dead writer
+            try:
+                self._do(item[0], *item[1])
+            except BaseException as exc:  # noqa: BLE001 - reported to the producer on its next call
+                self._error = exc
 
     # ------------------------------------------------------------------ writing
     def append(self, stream: str, frame: int, array) -> None:
@@ -237,7 +356,8 @@ class RecordingWriter:
         s.used += 1
         s.last_frame = frame
         if s.used == self._chunk:
-            s.flush()
+            self._submit("rows", s, *s.take())
+            self._maybe_flush()
 
     def append_block(self, stream: str, frames: Iterable[int], arrays) -> None:
         """Append many frames at once (``arrays`` of shape ``(T, *shape)``)."""
@@ -247,6 +367,29 @@ class RecordingWriter:
             raise RecordingError(f"stream {stream!r}: {frames.size} frame numbers for {arrays.shape[0]} frames")
         for fr, a in zip(frames, arrays):
             self.append(stream, int(fr), a)
+
+    def add_gap(self, stream: str, first_missing_frame: int, n_missing: int) -> None:
+        """Record that ``n_missing`` frames of ``stream`` from ``first_missing_frame`` on never arrived."""
+        s = self._get(stream)
+        self._submit("gap", s, int(first_missing_frame), int(n_missing))
+
+    def flush(self) -> None:
+        """Write every buffered row and make the file on disk consistent up to here."""
+        for s in self._streams.values():
+            rows = s.take()
+            if rows is not None:
+                self._submit("rows", s, *rows)
+        self._submit("flush")
+        self._last_flush = time.monotonic()
+
+    def _maybe_flush(self) -> None:
+        if (self._swmr or self._queue is not None) and time.monotonic() - self._last_flush >= self._flush_interval_s:
+            self.flush()
+
+    def tick(self) -> None:
+        """Call now and then while idle: flushes partial chunks every ``flush_interval_s``."""
+        if self._file is not None:
+            self._maybe_flush()
 
     def add_coefficients(self, cs) -> int:
         """Store a coefficient set (a ``CoefficientSet`` or its ``to_dict()``) under its version.
@@ -259,30 +402,61 @@ class RecordingWriter:
         version = int(d["version"])
         if version in self._versions:
             return version
+        self._versions.add(version)
+        if self._swmr:
+            self._pending_coefficients.append(d)
+        else:
+            self._submit("coefficients", d)
+        return version
+
+    def _write_coefficients(self, d: dict) -> None:
         arrays: dict[str, np.ndarray] = {}
         fields = _split_arrays(d, arrays, "")
-        g = self._file["coefficients"].create_group(str(version))
+        g = self._file["coefficients"].create_group(str(int(d["version"])))
         for name, a in arrays.items():
             g.create_dataset(name, data=a)
         g.attrs["fields_json"] = json.dumps(fields)
-        self._versions.add(version)
-        return version
 
     def update_metadata(self, **values: Any) -> None:
         """Merge JSON-able values into the root ``metadata_json`` (written at close)."""
         self._metadata.update(values)
 
+    @property
+    def rows(self) -> dict[str, int]:
+        """Rows per stream handed to the file so far (buffered ones included)."""
+        return {k: s.rows + s.used for k, s in self._streams.items()}
+
     def close(self) -> None:
-        """Flush buffered frames and close the file (idempotent)."""
+        """Flush buffered frames, write coefficient sets and metadata, close the file (idempotent)."""
+        import h5py
+
         if self._file is None:
             return
+        err: BaseException | None = None
         try:
-            for s in self._streams.values():
-                s.flush()
+            self.flush()
+        except RecordingError as exc:
+            err = exc
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+        err = err or self._error
+        try:
+            if self._swmr:
+                # SWMR forbids new objects: close, then reopen plainly to add the sets and the metadata
+                self._file.close()
+                self._file = h5py.File(self.path, "a")
+                for d in self._pending_coefficients:
+                    self._write_coefficients(d)
+                self._pending_coefficients = []
             self._file.attrs["metadata_json"] = json.dumps(self._metadata, default=_json_default)
+            self._file.attrs["writer_state"] = "closed"
         finally:
             self._file.close()
             self._file = None
+        if err is not None:
+            raise RecordingError(f"recording {self.path}: write failed: {err}") from err
 
     def __enter__(self) -> "RecordingWriter":
         return self
@@ -297,6 +471,26 @@ class RecordingWriter:
             return self._streams[stream]
         except KeyError:
             raise RecordingError(f"unknown stream {stream!r}; declared: {sorted(self._streams)}") from None
+
+
+def write_failed_recording(path: str | Path, config_toml: str, software_version: str, error: str,
+                           metadata: Mapping[str, Any] | None = None) -> Path:
+    """A recording file with no telemetry that says why none was recorded (``state = "failed"``)."""
+    import h5py
+
+    p = Path(path)
+    with h5py.File(p, "w") as f:
+        f.attrs["format"] = FORMAT_NAME
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["software_version"] = str(software_version)
+        f.attrs["created_unix"] = time.time()
+        f.attrs["writer_state"] = "closed"
+        f.attrs["metadata_json"] = json.dumps(dict(metadata or {}, state="failed", error=str(error)),
+                                              default=_json_default)
+        f.create_dataset("config", data=str(config_toml), dtype=h5py.string_dtype("utf-8"))
+        f.create_group("telemetry")
+        f.create_group("coefficients")
+    return p
 
 
 def _json_default(o: Any) -> Any:
@@ -325,6 +519,9 @@ class Recording:
     frames : dict[str, np.ndarray]
         Stream name -> ``(T,)`` int64 bench frame numbers.
     stream_attrs : dict[str, dict]
+    gaps : dict[str, np.ndarray]
+        Stream name -> ``(K, 2)`` int64 ``(first_missing_frame, n_missing)``:
+        frames the recorder never received.
     coefficients : dict[int, object]
         Version -> ``CoefficientSet`` (or the plain dict if ``pfc_core`` cannot
         rebuild it).
@@ -339,6 +536,10 @@ class Recording:
     frames: dict[str, np.ndarray] = field(default_factory=dict)
     stream_attrs: dict[str, dict] = field(default_factory=dict)
     coefficients: dict[int, Any] = field(default_factory=dict)
+    gaps: dict[str, np.ndarray] = field(default_factory=dict)
+
+    #: False when the writer never closed the file (killed): the data end at its last flush
+    closed: bool = True
 
     @property
     def streams(self) -> list[str]:
@@ -357,6 +558,41 @@ class Recording:
         return load_config_text(self.config_toml, f"{self.path}:/config")
 
 
+def _open_h5(p: Path):
+    """Open for reading; a file left by a killed SWMR writer is opened in SWMR-read mode."""
+    import h5py
+
+    try:
+        return h5py.File(p, "r")
+    except OSError as exc:
+        try:
+            return h5py.File(p, "r", swmr=True)
+        except OSError:
+            raise RecordingError(f"{p}: not readable as HDF5: {exc}") from None
+
+
+def _check_format(f, p: Path) -> None:
+    if f.attrs.get("format") != FORMAT_NAME:
+        raise RecordingError(f"{p} is not a {FORMAT_NAME} file (format={f.attrs.get('format')!r})")
+    version = int(f.attrs.get("format_version", 0))
+    if version > FORMAT_VERSION:
+        raise RecordingError(f"{p} has format version {version}; this software reads up to {FORMAT_VERSION}")
+
+
+def _valid_rows(g) -> int:
+    """Rows of a stream that are completely on disk (a killed writer may leave a partly written tail)."""
+    n = min(g["data"].shape[0], g["frame"].shape[0])
+    if n == 0:
+        return 0
+    fr = g["frame"][max(0, n - 4 * g["frame"].chunks[0]) : n] if g["frame"].chunks else g["frame"][:n]
+    bad = np.flatnonzero(fr < 0)
+    return n if bad.size == 0 else n - fr.size + int(bad[0])
+
+
+def _attrs(g) -> dict:
+    return {k: (v.decode() if isinstance(v, bytes) else v) for k, v in g.attrs.items()}
+
+
 def open_recording(path: str | Path, streams: Iterable[str] | None = None) -> Recording:
     """Read a recording written by :class:`RecordingWriter`.
 
@@ -366,23 +602,22 @@ def open_recording(path: str | Path, streams: Iterable[str] | None = None) -> Re
     streams : iterable of str, optional
         Load only these streams (default: all).
 
+    Notes
+    -----
+    A file whose writer was killed is read up to its last flush; it then has
+    ``closed = False`` and no coefficient sets or final metadata.
+
     Raises
     ------
     RecordingError
         If the file is not a pfc recording, has a newer format, or lacks a
         requested stream.
     """
-    import h5py
-
     p = Path(path)
     if not p.is_file():
         raise RecordingError(f"recording not found: {p}")
-    with h5py.File(p, "r") as f:
-        if f.attrs.get("format") != FORMAT_NAME:
-            raise RecordingError(f"{p} is not a {FORMAT_NAME} file (format={f.attrs.get('format')!r})")
-        version = int(f.attrs.get("format_version", 0))
-        if version > FORMAT_VERSION:
-            raise RecordingError(f"{p} has format version {version}; this software reads up to {FORMAT_VERSION}")
+    with _open_h5(p) as f:
+        _check_format(f, p)
         cfg = f["config"][()]
         rec = Recording(
             path=p,
@@ -390,6 +625,7 @@ def open_recording(path: str | Path, streams: Iterable[str] | None = None) -> Re
             software_version=str(f.attrs.get("software_version", "")),
             created_unix=float(f.attrs.get("created_unix", 0.0)),
             metadata=json.loads(f.attrs.get("metadata_json", "{}")),
+            closed=f.attrs.get("writer_state", "closed") == "closed",
         )
         tele = f["telemetry"]
         wanted = list(tele) if streams is None else list(streams)
@@ -397,13 +633,68 @@ def open_recording(path: str | Path, streams: Iterable[str] | None = None) -> Re
             if name not in tele:
                 raise RecordingError(f"{p}: no stream {name!r}; present: {sorted(tele)}")
             g = tele[name]
-            rec.data[name] = g["data"][()]
-            rec.frames[name] = g["frame"][()]
-            rec.stream_attrs[name] = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in g.attrs.items()}
+            n = _valid_rows(g)
+            rec.data[name] = g["data"][:n]
+            rec.frames[name] = g["frame"][:n]
+            rec.stream_attrs[name] = _attrs(g)
+            rec.gaps[name] = g["gaps"][()] if "gaps" in g else np.zeros((0, 2), dtype=np.int64)
         for vname, g in f["coefficients"].items():
             d = _join_arrays(json.loads(g.attrs["fields_json"]), g)
             rec.coefficients[int(vname)] = _coefficient_set(d)
     return rec
+
+
+@dataclass(frozen=True)
+class StreamInfo:
+    """Shape, dtype and row count of one stream, read without loading its data."""
+
+    name: str
+    n_frames: int
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    attrs: dict
+
+
+def stream_info(path: str | Path, name: str) -> StreamInfo:
+    """:class:`StreamInfo` of stream ``name`` of a recording."""
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"recording not found: {p}")
+    with _open_h5(p) as f:
+        _check_format(f, p)
+        tele = f["telemetry"]
+        if name not in tele:
+            raise RecordingError(f"{p}: no stream {name!r}; present: {sorted(tele)}")
+        g = tele[name]
+        return StreamInfo(name, _valid_rows(g), tuple(g["data"].shape[1:]), g["data"].dtype, _attrs(g))
+
+
+def iter_stream(
+    path: str | Path, name: str, *, block_frames: int = 4096, start: int = 0, stop: int | None = None, dtype=None,
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Yield ``(frames, data)`` blocks of at most ``block_frames`` rows of one stream.
+
+    Only one block is in memory at a time, so a recording of any length can be
+    processed (e.g. ``pfc windid``); ``start``/``stop`` select rows like a
+    slice, ``dtype`` converts each block on reading.
+    """
+    if int(block_frames) < 1:
+        raise RecordingError(f"block_frames must be >= 1, got {block_frames}")
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"recording not found: {p}")
+    with _open_h5(p) as f:
+        _check_format(f, p)
+        tele = f["telemetry"]
+        if name not in tele:
+            raise RecordingError(f"{p}: no stream {name!r}; present: {sorted(tele)}")
+        g = tele[name]
+        n = _valid_rows(g)
+        lo, hi, _ = slice(start, stop).indices(n)
+        for i in range(lo, hi, int(block_frames)):
+            j = min(hi, i + int(block_frames))
+            block = g["data"][i:j]
+            yield g["frame"][i:j], (block if dtype is None else block.astype(dtype, copy=False))
 
 
 def _coefficient_set(d: dict):
