@@ -154,3 +154,116 @@ def test_drops_are_frame_gaps_of_the_per_frame_streams_only():
     for frame in (63, 127, 4000):
         batched.see(frame)
     assert batched.dropped == 0 and batched.received == 3 and batched.last_frame == 4000
+
+
+# --------------------------------------------------------------------------- robustness
+def _put_frame(pubs, wire, f, *, version=-1, skip=()):
+    modes = np.full((N, N // 2 + 1), f, dtype=np.complex128) + 1j
+    if "residual" not in skip:
+        pubs["residual"].put(wire.encode_telemetry("residual", f, controller="integrator", version=version,
+                                                   arrays={"modes": modes}, rms_nm=float(f)))
+    if "pol" not in skip:
+        pubs["pol"].put(wire.encode_telemetry("pol", f, controller="integrator", version=version,
+                                              arrays={"modes": 2 * modes}))
+    if "timing" not in skip:
+        pubs["timing"].put(wire.encode_telemetry("timing", f, controller="integrator", version=version, step_us=1.0 * f))
+
+
+def _publishers(session, keys):
+    from services import transport
+
+    return {s: transport.declare_publisher(session, keys.telemetry(s), "telemetry") for s in ("residual", "pol", "timing")}
+
+
+def test_bad_frame_numbers_and_versions_are_rejected_and_gaps_reported(hub, procs, tmp_path):
+    """Real puts from this session: a frame 10**15, a version beyond int64 and a 5-frame hole in pol."""
+    from services import transport, wire
+    from services.recording import open_recording
+
+    path, cfg, session, keys = hub
+    out = tmp_path / "bad.h5"
+    frames = 400
+    procs.start("serve", "recorder", "--config", str(path), "--output", str(out), "--frames", str(frames),
+                "--precision", "double", name="recorder")
+    assert transport.wait_for_alive(session, keys, ["recorder"], timeout_s=20)
+    pubs = _publishers(session, keys)
+    big = 2**31  # did not fit the old int32 version dataset: a legal version, recorded as is
+    f = 0
+    st = {}
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        _put_frame(pubs, wire, f, version=big if f == 150 else -1, skip=("pol",) if 200 <= f < 205 else ())
+        if f == 120:  # far outside the window: must neither end nor truncate the recording
+            pubs["pol"].put(wire.encode_telemetry("pol", 10**15, arrays={"modes": np.zeros((N, N // 2 + 1), np.complex64)}))
+            pubs["residual"].put(wire.encode_telemetry("residual", 10**15, arrays={"modes": np.zeros((N, N // 2 + 1), np.complex64)}))
+        if f == 130:  # a version outside int64 (msgpack carries it as uint64)
+            pubs["timing"].put(wire.encode_telemetry("timing", f, version=2**63 + 5, step_us=0.0))
+        f += 1
+        time.sleep(0.001)
+        if f % 50 == 0:
+            st = transport.get_status(session, keys, "recorder").get("recorder", {})
+            if st.get("last_recording", {}).get("state") in ("done", "failed"):
+                break
+    assert st["last_recording"]["state"] == "done", st
+    rec = open_recording(out)
+    assert rec.closed
+    f_res, res = rec.stream("residual")
+    f_pol, pol = rec.stream("pol")
+    assert len(f_res) == frames and np.all(np.diff(f_res) == 1)
+    assert f_res[-1] < 10**6 and f_pol[-1] < 10**6
+    assert res.dtype == np.complex128  # --precision double
+    np.testing.assert_allclose(pol.real[:, 0, 0], 2 * f_pol)
+    hole = np.arange(200, 205)
+    assert not np.isin(hole, f_pol).any()
+    assert len(f_pol) == frames - hole.size
+    np.testing.assert_array_equal(rec.gaps["pol"], [[200, 5]])
+    assert rec.gaps["residual"].shape == (0, 2)
+    v = rec.data["coefficient_version"]
+    np.testing.assert_array_equal(v, np.where(f_res == 150, big, -1))
+    assert rec.metadata["dropped"] == {"residual": 0, "pol": 5, "timing": 0}
+    assert rec.metadata["gaps"]["pol"] == 1
+    assert rec.metadata["rejected"]["pol"] == 1 and rec.metadata["rejected"]["residual"] == 1
+    assert rec.metadata["rejected"]["timing"] == 1
+    assert st["recording_frames_dropped"] == 5 and st["recording_gaps"] == 1
+    assert st["recording_frames_rejected"] == 3 and st["recording_failures"] == 0
+    assert st["streams"]["pol"]["rejected"] == 1
+
+
+def test_kill_9_leaves_a_file_readable_up_to_the_last_flush(hub, procs, tmp_path):
+    """A real recorder process, SIGKILLed mid-recording: the file opens and holds every flushed frame."""
+    from services import transport, wire
+    from services.recording import open_recording
+
+    path, cfg, session, keys = hub
+    text = path.read_text() + "\n[recorder]\nflush_interval_s = 0.2\nchunk_frames = 64\ncompression = \"gzip\"\n"
+    path.write_text(text)
+    out = tmp_path / "killed.h5"
+    p = procs.start("serve", "recorder", "--config", str(path), "--output", str(out), name="recorder")
+    assert transport.wait_for_alive(session, keys, ["recorder"], timeout_s=20)
+    pubs = _publishers(session, keys)
+    f, rows_seen = 0, 0
+    while rows_seen < 1500 and f < 60000:
+        _put_frame(pubs, wire, f)
+        f += 1
+        time.sleep(0.001)
+        if f % 100 == 0:
+            st = transport.get_status(session, keys, "recorder").get("recorder", {})
+            rows_seen = st.get("recording", {}).get("rows", {}).get("pol", 0)
+    assert rows_seen >= 1500
+    for _ in range(300):  # keep the stream going past several flush intervals, then kill mid-stream
+        _put_frame(pubs, wire, f)
+        f += 1
+        time.sleep(0.003)
+    p.kill()  # SIGKILL: no handler, no close
+    p.wait(10)
+    rec = open_recording(out)
+    assert not rec.closed
+    for name in ("residual", "pol", "timing", "coefficient_version"):
+        fr = rec.frames[name]
+        assert len(fr) >= rows_seen, (name, len(fr), rows_seen)
+        np.testing.assert_array_equal(np.diff(fr), 1)
+    f_pol, pol = rec.stream("pol")
+    np.testing.assert_allclose(pol.real[:, 1, 1], 2 * f_pol)
+    f_res, res = rec.stream("residual")
+    np.testing.assert_allclose(res.real[:, 0, 0], f_res)
+    assert res.dtype == np.complex64  # the default single precision
