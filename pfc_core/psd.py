@@ -17,7 +17,8 @@ Frequencies are in cycles/frame. By default the bins are in ``np.fft.fftfreq``
 order (``0, 1/S, ..., -1/S``); ``shifted=True`` returns them ascending
 (``np.fft.fftshift`` order, ``-1/2 .. 1/2 - 1/S``).
 
-All modes are transformed by one FFT call over an ``(M, n_seg, S)`` stack.
+Modes are transformed in blocks (one FFT call over a ``(B, n_seg, S)`` stack
+each), so the working memory stays bounded however long the series is.
 """
 
 from __future__ import annotations
@@ -28,6 +29,10 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 __all__ = ["PsdError", "n_segments", "fit_segment_length", "blackman_window", "welch_psd", "window_line_kernel"]
+
+
+#: complex samples of series per block of modes in :func:`welch_psd` (bounds its working memory)
+_WORK_ELEMENTS = 1 << 22
 
 
 class PsdError(ValueError):
@@ -122,19 +127,27 @@ def welch_psd(
         raise PsdError(f"series contains NaN or inf values (first bad frame {int(bad[0])}, {bad.size} frames)")
 
     trailing = x.shape[1:]
-    x2 = x.reshape(n_frames, -1).astype(dtype, copy=False)
-    if remove_mean:
-        x2 = x2 - x2.mean(axis=0)
+    x2 = x.reshape(n_frames, -1)
+    n_modes = x2.shape[1]
     nseg = n_segments(n_frames, s)
     hop = s // 2
-    # (M, n_seg, S) stack with time last (contiguous FFT axis: ~3x faster than FFT along a
-    # strided axis), windowed into a fresh array: one FFT call for all modes and segments
-    xt = np.ascontiguousarray(x2.T)
-    w = blackman_window(s).astype(xt.real.dtype)
-    segs = sliding_window_view(xt, s, axis=1)[:, ::hop][:, :nseg] * w
-    spec = np.fft.fft(segs, axis=-1)
-    power = np.einsum("mij,mij->jm", spec.real, spec.real) + np.einsum("mij,mij->jm", spec.imag, spec.imag)
-    power = power.astype(np.float64) / (nseg * s * float(np.sum(w.astype(np.float64) ** 2)))
+    w = blackman_window(s).astype(np.zeros(1, dtype=dtype).real.dtype)
+    norm = nseg * s * float(np.sum(w.astype(np.float64) ** 2))
+    # Modes are independent: transform them a block at a time so the working set (the
+    # half-overlapped segments are twice the series) stays a few tens of MB for any T.
+    block = max(1, _WORK_ELEMENTS // max(1, 2 * n_frames))
+    power = np.empty((s, n_modes), dtype=np.float64)
+    for m0 in range(0, n_modes, block):
+        xb = x2[:, m0 : m0 + block].astype(dtype, copy=False)
+        if remove_mean:
+            xb = xb - xb.mean(axis=0)
+        # (B, n_seg, S) stack with time last (contiguous FFT axis: ~3x faster than FFT along a
+        # strided axis), windowed into a fresh array: one FFT call per block of modes
+        xt = np.ascontiguousarray(xb.T)
+        segs = sliding_window_view(xt, s, axis=1)[:, ::hop][:, :nseg] * w
+        spec = np.fft.fft(segs, axis=-1)
+        pb = np.einsum("mij,mij->jm", spec.real, spec.real) + np.einsum("mij,mij->jm", spec.imag, spec.imag)
+        power[:, m0 : m0 + block] = pb.astype(np.float64) / norm
     freqs = np.fft.fftfreq(s)
     if shifted:
         freqs = np.fft.fftshift(freqs)

@@ -26,7 +26,7 @@ import json
 import sys
 from pathlib import Path
 
-__all__ = ["register"]
+__all__ = ["register", "load_pol"]
 
 #: Exit status when the command worked but found no wind (so scripts can tell).
 EXIT_NOTHING_FOUND = 1
@@ -61,12 +61,10 @@ def _windid(args) -> int:
     from services.config import load_config
     from services.recording import open_recording
 
-    rec = open_recording(args.recording, streams=["pol"])
-    _, pol = rec.stream("pol")
-    if args.frames is not None:
-        if args.frames < 1:
-            raise ValueError(f"--frames must be >= 1, got {args.frames}")
-        pol = pol[-args.frames :]
+    if args.frames is not None and args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    rec = open_recording(args.recording, streams=[])  # configuration only: the modes are streamed
+    pol = load_pol(args.recording, args.frames)
     cfg = load_config(args.config) if args.config else rec.config()
     result, outcome, _ = identify_and_design(
         cfg, np.asarray(pol), version=args.version, source=f"pfc windid {Path(args.recording).name}",
@@ -93,6 +91,28 @@ def _windid(args) -> int:
     else:
         _print_human(summary)
     return 0 if outcome.coefficients is not None else EXIT_NOTHING_FOUND
+
+
+def load_pol(path, frames: int | None = None, block_frames: int = 4096):
+    """The ``pol`` stream (its last ``frames`` rows) read block by block into one single-precision array.
+
+    The file is never loaded whole: only the result (complex64 modes or
+    float32 phase, the precision the identification works in) and one block
+    of the file are in memory, whatever precision the recording was written in.
+    """
+    import numpy as np
+
+    from services.recording import iter_stream, stream_info
+
+    info = stream_info(path, "pol")
+    start = 0 if frames is None else max(0, info.n_frames - int(frames))
+    dtype = np.complex64 if info.dtype.kind == "c" else np.float32
+    out = np.empty((info.n_frames - start, *info.shape), dtype=dtype)
+    i = 0
+    for _, block in iter_stream(path, "pol", block_frames=block_frames, start=start, dtype=dtype):
+        out[i : i + block.shape[0]] = block
+        i += block.shape[0]
+    return out
 
 
 def _summary(path, result, outcome, seg) -> dict:

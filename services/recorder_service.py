@@ -85,10 +85,10 @@ __all__ = [
 ]
 
 SERVICE = "recorder"
-#: telemetry samples buffered between the network and the drain (≈ 10 s of 3 streams at 1 kHz)
-FIFO_CAPACITY = 32768
-#: raw frame messages (one per frame) buffered per raw stream
-RAW_FIFO_CAPACITY = 16384
+#: telemetry samples buffered between the network and the drain (≈ 5 s of 3 streams at 1 kHz)
+FIFO_CAPACITY = 16384
+#: raw frame messages (one per frame, ~10 kB each at N = 36) buffered per raw stream (≈ 8 s at 1 kHz)
+RAW_FIFO_CAPACITY = 8192
 #: samples kept while a recording waits for all its streams
 PENDING_MAX = 8192
 #: how long a new recording waits for the other streams once the first one arrived
@@ -361,6 +361,7 @@ class RecorderService(Service):
         self._applied_versions: deque[int] = deque(maxlen=1024)
         self._lock = threading.Lock()
         self._subs: list[tuple[str, Any]] = []  # (raw stream name or "" for telemetry, subscriber)
+        self._subscribed: set[str] = set()
         self._n_woofer = int(cfg.bench.dm.woofer.actuators_across) ** 2
         if output is not None:
             self._jobs.put(self._new_job(Path(output).resolve(), frames, None))
@@ -372,21 +373,25 @@ class RecorderService(Service):
 
     # ---------------------------------------------------------------- setup
     def setup(self) -> None:
-        self._subs.append(("", self.session.declare_subscriber(
-            self.keys.telemetry_all, zenoh.handlers.FifoChannel(FIFO_CAPACITY))))
-        for raw in RAW_STREAMS:
-            if raw in self.default_streams:
-                self._subscribe_raw(raw)
+        for stream in self.default_streams:
+            self._subscribe(stream)
         self.add_subscription(self.keys.coefficients, self._on_coefficients, capacity=16)
         self.add_subscription(self.keys.coefficients_ack, self._on_ack, capacity=16)
         self.add_queryable(self.keys.control("record"), self._on_record)
 
-    def _subscribe_raw(self, raw: str) -> None:
-        if any(name == raw for name, _ in self._subs):
+    def _subscribe(self, stream: str) -> None:
+        """Subscribe to one stream's key (only recorded streams are received and decoded)."""
+        if stream in self._subscribed:
             return
-        key = self.keys.slopes if raw == "wfs_slopes" else self.keys.commands
-        self._subs.append((raw, self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(RAW_FIFO_CAPACITY))))
-        self.log.info("subscribed to %s for stream %s", key, raw)
+        if stream in RAW_STREAMS:
+            key = self.keys.slopes if stream == "wfs_slopes" else self.keys.commands
+            handler = zenoh.handlers.FifoChannel(RAW_FIFO_CAPACITY)
+        else:
+            key = self.keys.telemetry(stream)
+            handler = zenoh.handlers.FifoChannel(FIFO_CAPACITY)
+        self._subs.append((stream if stream in RAW_STREAMS else "", self.session.declare_subscriber(key, handler)))
+        self._subscribed.add(stream)
+        self.log.info("subscribed to %s for stream %s", key, stream)
 
     def _on_coefficients(self, sample) -> None:
         cs = wire.decode_coefficients(
@@ -556,9 +561,8 @@ class RecorderService(Service):
             except queue.Empty:
                 return
             self._job = job
-            for raw in RAW_STREAMS:
-                if raw in job.streams:
-                    self._subscribe_raw(raw)
+            for stream in job.streams:
+                self._subscribe(stream)
         if job.state != "waiting":
             return
         have = [s for s in job.streams if s in self._specs and any(m.stream == s for m in job.pending)]

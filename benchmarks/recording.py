@@ -1,0 +1,215 @@
+"""Recorder measurements at a real frame rate: completeness, memory, and file size per option.
+
+``python benchmarks/recording.py run --seconds 60 --out DIR`` starts the fast loop, the recorder
+(``--output``, every stream incl. ``wfs_slopes`` and ``dm_commands``) and a free-running bench
+at ``--rate`` Hz on configs/paper.toml, samples the recorder's RSS once a second, and prints the
+rows, gaps and rejects per stream (from the file and from the recorder's status) and RSS start/end.
+
+``python benchmarks/recording.py sizes FILE`` re-encodes every stream of a recording with each
+precision/compression option and prints MB per second of telemetry per stream and in total.
+
+Results go into docs/RECORDING.md; nothing here is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+STREAMS = ["residual", "pol", "timing", "wfs_slopes", "dm_commands"]
+OPTIONS = [("double", "none"), ("single", "none"), ("single", "lzf"), ("single", "gzip"), ("double", "gzip")]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rss_mb(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except OSError:
+        return None
+
+
+def run(rate: float, seconds: float, out: Path, precision: str, compression: str, streams: list[str]) -> dict:
+    from services import transport, wire
+    from services.config import dump_config_toml, load_config
+    from services.recording import open_recording
+
+    out.mkdir(parents=True, exist_ok=True)
+    d = tomllib.loads((REPO / "configs" / "paper.toml").read_text())
+    d.setdefault("system", {})["frame_rate_hz"] = float(rate)
+    d.setdefault("bench", {})["clock"] = "free"
+    port = _free_port()
+    d["zenoh"] = {"loop": f"recbench{os.getpid()}", "mode": "peer", "hub": "fastloop",
+                  "hub_listen": [f"tcp/127.0.0.1:{port}"], "connect": [f"tcp/127.0.0.1:{port}"],
+                  "multicast_scouting": False}
+    d["recorder"] = {"streams": streams, "precision": precision, "compression": compression}
+    cfg_path = out / "recording_bench.toml"
+    cfg_path.write_text(dump_config_toml(d))
+    cfg = load_config(cfg_path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    h5 = out / f"rec_{precision}_{compression}.h5"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = []
+
+    def start(*args, name):
+        log = open(out / f"{name}.log", "wb")
+        p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                             env=env, cwd=REPO, start_new_session=True)
+        log.close()
+        procs.append((name, p))
+        return p
+
+    start("serve", "fastloop", "--config", str(cfg_path), name="fastloop")
+    rec = start("serve", "recorder", "--config", str(cfg_path), "--output", str(h5), name="recorder")
+    session = None
+    rss: list[tuple[float, float]] = []
+    try:
+        session = transport.open_session(cfg.zenoh, "recbench", hub=False)
+        if not transport.wait_for_alive(session, keys, ["fastloop", "recorder"], timeout_s=60):
+            raise RuntimeError(f"services did not come up; logs in {out}")
+        frames = int(rate * seconds)
+        bench = start("serve", "bench", "--config", str(cfg_path), "--frames", str(frames), "--wait-for",
+                      "fastloop,recorder", name="bench")
+        t0 = time.monotonic()
+        while bench.poll() is None and time.monotonic() - t0 < seconds + 120:
+            r = _rss_mb(rec.pid)
+            if r is not None:
+                rss.append((time.monotonic() - t0, r))
+            time.sleep(1.0)
+        # let the recorder drain its FIFOs: wait until its stream counters stop moving
+        prev = None
+        for _ in range(120):
+            st = transport.get_status(session, keys, "recorder", 3.0).get("recorder", {})
+            cur = {k: v.get("received") for k, v in st.get("streams", {}).items()}
+            if cur == prev:
+                break
+            prev = cur
+            time.sleep(1.0)
+        all_status = transport.get_status(session, keys, "*", 3.0)
+        status = all_status.get("recorder", {})
+        loop = {k: all_status.get("fastloop", {}).get(k) for k in
+                ("frames", "frames_lost", "frames_skipped", "telemetry_dropped")}
+        cpu_s = _cpu_s(rec.pid)
+    finally:
+        if session is not None:
+            session.close()
+        for _, p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+    r = open_recording(h5)
+    per = {}
+    for name in r.streams:
+        fr = r.frames[name]
+        per[name] = {"rows": int(fr.size), "first": int(fr[0]) if fr.size else None,
+                     "last": int(fr[-1]) if fr.size else None,
+                     "missing_in_span": int(fr[-1] - fr[0] + 1 - fr.size) if fr.size else None,
+                     "gaps_in_file": int(r.gaps[name].shape[0]),
+                     "frames_in_gaps": int(r.gaps[name][:, 1].sum()) if r.gaps[name].size else 0}
+    keep = ("recording_frames_dropped", "recording_gaps", "recording_frames_rejected", "recording_failures",
+            "recording_last_error", "streams", "last_recording")
+    return {"file": str(h5), "fastloop": loop, "recorder_cpu_s": cpu_s, "bench_log_tail": (out / "bench.log").read_text().splitlines()[-2:], "file_mb": round(h5.stat().st_size / 1e6, 1), "state": r.metadata.get("state"),
+            "streams": per, "status": {k: status.get(k) for k in keep},
+            "rss_mb_start": rss[min(2, len(rss) - 1)][1] if rss else None,
+            "rss_mb_end": rss[-1][1] if rss else None, "rss_mb_max": max(v for _, v in rss) if rss else None,
+            "rss_samples": [(round(t), round(v, 1)) for t, v in rss[:: max(1, len(rss) // 12)]]}
+
+
+def sizes(path: Path, chunk_frames: int = 256) -> dict:
+    """MB/s per stream for each option, by re-encoding the recording's own data."""
+    import h5py
+
+    from services.recording import RecordingWriter, open_recording, single_precision
+
+    rec = open_recording(path)
+    rate = float(rec.config().system.frame_rate_hz)
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for precision, compression in OPTIONS:
+            decl = {}
+            for name in rec.streams:
+                dt = rec.data[name].dtype
+                is_fields = name.endswith(".fields") or name in ("timing", "coefficient_version")
+                if not is_fields:
+                    dt = single_precision(dt) if precision == "single" else (
+                        np.dtype(np.complex128) if dt.kind == "c" else np.dtype(np.float64) if dt.kind == "f" else dt)
+                decl[name] = (rec.data[name].shape[1:], dt)
+            f = Path(tmp) / f"{precision}_{compression}.h5"
+            t0 = time.perf_counter()
+            w = RecordingWriter(f, rec.config_toml, "sizes", decl, chunk_frames=chunk_frames,
+                                compression=compression, swmr=True)
+            for name in rec.streams:
+                w.append_block(name, rec.frames[name], rec.data[name])
+            w.close()
+            write_s = time.perf_counter() - t0
+            per = {}
+            with h5py.File(f, "r") as h:
+                for name in rec.streams:
+                    g = h["telemetry"][name]
+                    nbytes = g["data"].id.get_storage_size() + g["frame"].id.get_storage_size()
+                    n = max(1, g["data"].shape[0])
+                    per[name] = round(nbytes / n * rate / 1e6, 3)
+            out[f"{precision}/{compression}"] = {"mb_per_s": per, "total_mb_per_s": round(sum(per.values()), 2),
+                                                 "file_mb_per_s": round(f.stat().st_size / max(
+                                                     1, rec.frames[rec.streams[0]].size) * rate / 1e6, 2),
+                                                 "write_cpu_s_per_s": round(write_s / (
+                                                     rec.frames[rec.streams[0]].size / rate), 3)}
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--rate", type=float, default=1000.0)
+    r.add_argument("--seconds", type=float, default=60.0)
+    r.add_argument("--out", type=Path, default=Path("/tmp/pfc_recording_bench"))
+    r.add_argument("--precision", default="single")
+    r.add_argument("--compression", default="none")
+    r.add_argument("--streams", nargs="+", default=STREAMS)
+    s = sub.add_parser("sizes")
+    s.add_argument("file", type=Path)
+    a = p.parse_args()
+    if a.cmd == "run":
+        res = run(a.rate, a.seconds, a.out, a.precision, a.compression, a.streams)
+    else:
+        res = sizes(a.file)
+    print(json.dumps(res, indent=1, default=str).replace("\n   ", " "))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
