@@ -80,3 +80,84 @@ def test_bad_usage_is_reported(tmp_path):
         open_recording(tmp_path / "b.h5", streams=["pol"])
     with pytest.raises(RecordingError, match="not found"):
         open_recording(tmp_path / "missing.h5")
+
+
+# --------------------------------------------------------------------------- options, gaps, streaming
+@pytest.mark.parametrize("compression", ["none", "lzf", "gzip"])
+def test_single_precision_and_compression_round_trip(tmp_path, compression):
+    from services.recording import RecordingWriter, iter_stream, open_recording, single_precision, stream_info
+
+    from services.assembly import known_wind_coefficients
+    from services.config import load_config_text
+
+    cs = known_wind_coefficients(load_config_text(TOML), [((0.25, 0.0), 1.0)], version=5)
+    rng = np.random.default_rng(4)
+    modes = (rng.standard_normal((300, 8, 5)) + 1j * rng.standard_normal((300, 8, 5)))  # complex128
+    path = tmp_path / f"opt_{compression}.h5"
+    frames = np.arange(300) * 2 + 7
+    with RecordingWriter(path, TOML, "t", {"pol": ((8, 5), single_precision(modes.dtype))}, chunk_frames=64,
+                         compression=compression, swmr=True, threaded=True) as w:
+        w.append_block("pol", frames, modes)
+        w.add_gap("pol", 1000, 3)
+        w.add_coefficients(cs)  # SWMR: written at close
+    rec = open_recording(path)
+    assert rec.closed
+    f, d = rec.stream("pol")
+    assert d.dtype == np.complex64
+    np.testing.assert_array_equal(f, frames)
+    np.testing.assert_array_equal(d, modes.astype(np.complex64))  # lossless filters: exactly the cast values
+    np.testing.assert_array_equal(rec.gaps["pol"], [[1000, 3]])
+    assert set(rec.coefficients) == {5}
+    np.testing.assert_array_equal(rec.coefficients[5].gains, cs.gains)
+    info = stream_info(path, "pol")
+    assert (info.n_frames, info.shape, info.dtype) == (300, (8, 5), np.complex64)
+    blocks = list(iter_stream(path, "pol", block_frames=70, start=10, dtype=np.complex128))
+    assert [b[1].shape[0] for b in blocks] == [70, 70, 70, 70, 10]
+    np.testing.assert_array_equal(np.concatenate([b[0] for b in blocks]), frames[10:])
+    np.testing.assert_array_equal(np.concatenate([b[1] for b in blocks]), d[10:])
+
+
+def test_failed_recording_file_says_why(tmp_path):
+    from services.recording import open_recording, write_failed_recording
+
+    p = write_failed_recording(tmp_path / "f.h5", TOML, "t", "no telemetry within 120 s")
+    rec = open_recording(p)
+    assert rec.streams == [] and rec.metadata["state"] == "failed"
+    assert "no telemetry" in rec.metadata["error"]
+
+
+def test_windid_streamed_input_gives_the_same_layers_as_the_whole_file(tmp_path):
+    """`pfc windid`'s block reader vs loading the whole recording: identical layers."""
+    from services.assembly import identify_and_design
+    from services.cli_windid import load_pol
+    from services.config import dump_config_toml, load_config_text
+    from services.recording import RecordingWriter, open_recording
+
+    n, t = 16, 1024
+    rng = np.random.default_rng(11)
+    fx, fy = np.fft.rfftfreq(n), np.fft.fftfreq(n)
+    amp = (fx[None, :] ** 2 + fy[:, None] ** 2 + 1e-3) ** (-11 / 12)
+    amp[0, 0] = 0
+    spec = amp * (rng.standard_normal(amp.shape) + 1j * rng.standard_normal(amp.shape))
+    spec *= 150.0 * n * n / np.sqrt(np.sum(np.abs(spec) ** 2))
+    v = (0.3, -0.15)
+    tt = np.arange(t)[:, None, None]
+    pol = spec[None] * np.exp(-2j * np.pi * (fx[None, None, :] * v[0] + fy[None, :, None] * v[1]) * tt)
+    pol = pol + 5.0 * n * (rng.standard_normal(pol.shape) + 1j * rng.standard_normal(pol.shape))
+    text = dump_config_toml({"system": {"grid_size": n, "pupil_diameter_subap": float(n)},
+                             "windid": {"segment_length": 128}})
+    path = tmp_path / "wind.h5"
+    with RecordingWriter(path, text, "t", {"pol": ((n, n // 2 + 1), np.complex64)}, swmr=True) as w:
+        w.append_block("pol", np.arange(t), pol)
+    cfg = load_config_text(text)
+    whole = open_recording(path).data["pol"]
+    streamed = load_pol(path, block_frames=100)
+    np.testing.assert_array_equal(streamed, whole)
+    r_whole, _, _ = identify_and_design(cfg, whole)
+    r_stream, _, _ = identify_and_design(cfg, streamed)
+    assert r_whole.found and len(r_whole.layers) >= 1
+    assert np.linalg.norm(np.subtract(r_whole.layers[0].velocity_subap_per_frame, v)) < 0.05
+    assert [L.velocity_subap_per_frame for L in r_stream.layers] == [L.velocity_subap_per_frame for L in r_whole.layers]
+    assert [L.n_matched for L in r_stream.layers] == [L.n_matched for L in r_whole.layers]
+    # the last-T selection streams only the tail
+    np.testing.assert_array_equal(load_pol(path, frames=300, block_frames=64), whole[-300:])
