@@ -32,7 +32,7 @@ __all__ = ["PsdError", "n_segments", "fit_segment_length", "blackman_window", "w
 
 
 #: complex samples of series per block of modes in :func:`welch_psd` (bounds its working memory)
-_WORK_ELEMENTS = 1 << 22
+_WORK_ELEMENTS = 1 << 20
 
 
 class PsdError(ValueError):

@@ -93,7 +93,7 @@ def _windid(args) -> int:
     return 0 if outcome.coefficients is not None else EXIT_NOTHING_FOUND
 
 
-def load_pol(path, frames: int | None = None, block_frames: int = 4096):
+def load_pol(path, frames: int | None = None, block_frames: int = 1024):
     """The ``pol`` stream (its last ``frames`` rows) read block by block into one single-precision array.
 
     The file is never loaded whole: only the result (complex64 modes or
