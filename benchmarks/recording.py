@@ -163,9 +163,8 @@ def sizes(path: Path, chunk_frames: int = 256) -> dict:
             for name in rec.streams:
                 dt = rec.data[name].dtype
                 is_fields = name.endswith(".fields") or name in ("timing", "coefficient_version")
-                if not is_fields:
-                    dt = single_precision(dt) if precision == "single" else (
-                        np.dtype(np.complex128) if dt.kind == "c" else np.dtype(np.float64) if dt.kind == "f" else dt)
+                if not is_fields and precision == "single":
+                    dt = single_precision(dt)  # "double" keeps the wire's dtype, as the recorder does
                 decl[name] = (rec.data[name].shape[1:], dt)
             f = Path(tmp) / f"{precision}_{compression}.h5"
             t0 = time.perf_counter()
@@ -183,8 +182,6 @@ def sizes(path: Path, chunk_frames: int = 256) -> dict:
                     n = max(1, g["data"].shape[0])
                     per[name] = round(nbytes / n * rate / 1e6, 3)
             out[f"{precision}/{compression}"] = {"mb_per_s": per, "total_mb_per_s": round(sum(per.values()), 2),
-                                                 "file_mb_per_s": round(f.stat().st_size / max(
-                                                     1, rec.frames[rec.streams[0]].size) * rate / 1e6, 2),
                                                  "write_cpu_s_per_s": round(write_s / (
                                                      rec.frames[rec.streams[0]].size / rate), 3)}
     return out
