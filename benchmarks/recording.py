@@ -167,13 +167,13 @@ def sizes(path: Path, chunk_frames: int = 256) -> dict:
                     dt = single_precision(dt)  # "double" keeps the wire's dtype, as the recorder does
                 decl[name] = (rec.data[name].shape[1:], dt)
             f = Path(tmp) / f"{precision}_{compression}.h5"
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             w = RecordingWriter(f, rec.config_toml, "sizes", decl, chunk_frames=chunk_frames,
                                 compression=compression, swmr=True)
             for name in rec.streams:
                 w.append_block(name, rec.frames[name], rec.data[name])
             w.close()
-            write_s = time.perf_counter() - t0
+            write_s = time.process_time() - t0  # CPU, not wall: the machine is shared
             per = {}
             with h5py.File(f, "r") as h:
                 for name in rec.streams:

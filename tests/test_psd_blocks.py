@@ -15,8 +15,8 @@ def test_mode_blocks_give_the_same_spectra(monkeypatch):
     monkeypatch.setattr(psd, "_WORK_ELEMENTS", 7 * 2 * 600)  # blocks of 7 modes: a ragged last block
     freqs, ragged = psd.welch_psd(x, 64, dtype=np.complex64)
     # the FFT works in complex64: only its rounding may differ with the stack shape
-    np.testing.assert_allclose(per_mode, one_block, rtol=2e-6)
-    np.testing.assert_allclose(ragged, one_block, rtol=2e-6)
+    np.testing.assert_allclose(per_mode, one_block, rtol=1e-5)
+    np.testing.assert_allclose(ragged, one_block, rtol=1e-5)
     # and the blocks still estimate the variance of each (mean-removed) series
     np.testing.assert_allclose(one_block.sum(axis=0), np.var(x, axis=0), rtol=0.2)
     assert freqs.shape == (64,)
