@@ -7,8 +7,13 @@ Layout (format ``pfc-recording``, version 1)
 --------------------------------------------
 ``/`` attributes
     ``format`` = ``"pfc-recording"``, ``format_version`` = 1,
-    ``software_version``, ``created_unix`` (s), ``metadata_json`` (free JSON
+    ``software_version``, ``created_unix`` (s), ``compression``,
+    ``writer_state`` (``"writing"`` until :meth:`RecordingWriter.close`, then
+    ``"closed"``: a killed writer's file says so), ``metadata_json`` (free JSON
     object: scenario name, controller, summary, ...).
+
+Written in HDF5 SWMR mode on request (the recorder does), a file is readable
+up to its last flush even if the writer is killed; see docs/RECORDING.md.
 ``/config``
     Scalar UTF-8 string dataset: the full TOML text of the configuration in
     force (so a recording can be re-run and re-analysed without its source file).
@@ -19,6 +24,9 @@ Layout (format ``pfc-recording``, version 1)
     ``(T,)`` int64 bench frame numbers, strictly increasing, aligned row by row
     with ``data``. Streams may be decimated differently; align them by frame
     number, never by row.
+``/telemetry/<stream>/gaps``
+    ``(K, 2)`` int64 ``(first_missing_frame, n_missing)``: frames the writer
+    was told never arrived (:meth:`RecordingWriter.add_gap`).
 ``/telemetry/<stream>`` attributes
     ``units`` and ``layout`` (free text) when the writer gave them.
 ``/coefficients/<version>``
@@ -35,7 +43,9 @@ shape ``(T, N, N//2+1)``, in nm (times the unnormalised-FFT factor). Use
 project writes: ``slopes`` (float32, ``(T, 2, N, N)`` nm/subap), ``woofer``
 (``(T, n_act)`` nm), ``tweeter`` (``(T, N, N)`` nm), ``rms`` (float32, ``(T, k)``
 per-frame RMS values in nm, columns named in the ``layout`` attribute),
-``coefficient_version`` (int32, ``(T,)``), ``timing`` (float64, ``(T, k)`` s).
+``coefficient_version`` (int32 or int64, ``(T,)``), ``timing`` (float64, ``(T, k)`` s),
+``wfs_slopes`` (``(T, 2, N, N)``) and ``dm_commands.<woofer|tweeter|tip_tilt>``
+(the recorder's raw frame streams).
 """
 
 from __future__ import annotations
