@@ -5,6 +5,10 @@
 at ``--rate`` Hz on configs/paper.toml, samples the recorder's RSS once a second, and prints the
 rows, gaps and rejects per stream (from the file and from the recorder's status) and RSS start/end.
 
+``python benchmarks/recording.py feed --seconds 90`` runs the recorder alone against a 1 kHz
+publisher in this process that never drops (``CongestionControl.BLOCK``): every gap is then the
+recorder's, and a recorder that cannot keep up shows as a publisher slower than ``--rate``.
+
 ``python benchmarks/recording.py sizes FILE`` re-encodes every stream of a recording with each
 precision/compression option and prints MB per second of telemetry per stream and in total.
 
@@ -148,6 +152,101 @@ def run(rate: float, seconds: float, out: Path, precision: str, compression: str
             "rss_samples": [(round(t), round(v, 1)) for t, v in rss[:: max(1, len(rss) // 12)]]}
 
 
+def feed(rate: float, seconds: float, out: Path, precision: str, compression: str) -> dict:
+    """The recorder alone against a 1 kHz publisher that never drops (``CongestionControl.BLOCK``).
+
+    Telemetry shaped like the fast loop's (residual and timing per frame, POL in blocks of 8) is
+    published from this process; a recorder that cannot keep up slows the publisher (reported
+    as its achieved rate) instead of losing frames, so every gap in the file is the recorder's.
+    """
+    import zenoh
+
+    from services import transport, wire
+    from services.config import dump_config_toml, load_config
+    from services.recording import open_recording
+
+    out.mkdir(parents=True, exist_ok=True)
+    port = _free_port()
+    n = 36
+    d = {"system": {"grid_size": n, "pupil_diameter_subap": float(n), "frame_rate_hz": float(rate)},
+         "zenoh": {"loop": f"recfeed{os.getpid()}", "mode": "peer", "hub": "feeder",
+                   "hub_listen": [f"tcp/127.0.0.1:{port}"], "connect": [f"tcp/127.0.0.1:{port}"],
+                   "multicast_scouting": False},
+         "recorder": {"precision": precision, "compression": compression}}
+    cfg_path = out / "feed.toml"
+    cfg_path.write_text(dump_config_toml(d))
+    cfg = load_config(cfg_path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    frames = int(rate * seconds)
+    h5 = out / f"feed_{precision}_{compression}.h5"
+    session = transport.open_session(cfg.zenoh, "feeder", hub=True)
+    log = open(out / "recorder.log", "wb")
+    rec = subprocess.Popen([sys.executable, "-m", "services.cli", "serve", "recorder", "--config", str(cfg_path),
+                            "--output", str(h5), "--frames", str(frames)], stdout=log, stderr=subprocess.STDOUT,
+                           cwd=REPO, start_new_session=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    log.close()
+    samples = []
+    try:
+        if not transport.wait_for_alive(session, keys, ["recorder"], timeout_s=60):
+            raise RuntimeError(f"recorder did not come up; log in {out}")
+        pubs = {s: session.declare_publisher(keys.telemetry(s), congestion_control=zenoh.CongestionControl.BLOCK,
+                                             reliability=zenoh.Reliability.RELIABLE) for s in ("residual", "pol", "timing")}
+        rng = np.random.default_rng(0)
+        base = (rng.standard_normal((64, n, n // 2 + 1)) + 1j * rng.standard_normal((64, n, n // 2 + 1))).astype(np.complex64)
+        period = 1.0 / rate
+        t0 = time.perf_counter()
+        blk_f, blk_m = [], []
+        next_sample = t0
+        for f in range(frames):
+            m = base[f % 64]
+            pubs["residual"].put(wire.encode_telemetry("residual", f, controller="integrator", arrays={"modes": m},
+                                                       rms_nm=1.0))
+            pubs["timing"].put(wire.encode_telemetry("timing", f, controller="integrator", step_us=100.0,
+                                                     recv_to_publish_us=200.0))
+            blk_f.append(f)
+            blk_m.append(m)
+            if len(blk_f) == 8:
+                pubs["pol"].put(wire.encode_telemetry_block("pol", np.array(blk_f), controller="integrator",
+                                                            arrays={"modes": np.stack(blk_m)},
+                                                            per_frame_fields={"rms_nm": np.ones(8)}))
+                blk_f, blk_m = [], []
+            now = time.perf_counter()
+            if now >= next_sample:
+                st = transport.get_status(session, keys, "recorder", 1.0).get("recorder", {}) if f else {}
+                lag = {k: v.get("lag_s") for k, v in st.get("streams", {}).items()}
+                samples.append((round(now - t0, 1), f, _rss_mb(rec.pid), lag))
+                next_sample += 10.0
+            sleep = t0 + (f + 1) * period - time.perf_counter()
+            if sleep > 0:
+                time.sleep(sleep)
+        t_pub = time.perf_counter() - t0
+        deadline = time.monotonic() + 120
+        while rec.poll() is None and time.monotonic() < deadline:
+            st = transport.get_status(session, keys, "recorder", 1.0).get("recorder", {})
+            if st.get("last_recording", {}).get("state") in ("done", "failed"):
+                break
+            time.sleep(0.5)
+        samples.append(("end", frames, _rss_mb(rec.pid), None))
+        status = {k: st.get(k) for k in ("recording_frames_dropped", "recording_gaps", "recording_frames_rejected",
+                                         "recording_failures")}
+        cpu = _cpu_s(rec.pid)
+    finally:
+        if rec.poll() is None:
+            rec.terminate()
+            try:
+                rec.wait(15)
+            except subprocess.TimeoutExpired:
+                rec.kill()
+                rec.wait(5)
+        session.close()
+    r = open_recording(h5)
+    return {"published_frames": frames, "publish_rate_hz": round(frames / t_pub, 1),
+            "recorder_cpu_s": cpu, "state": r.metadata.get("state"),
+            "rows": {k: int(v.size) for k, v in r.frames.items()},
+            "gaps_in_file": {k: int(v.shape[0]) for k, v in r.gaps.items()},
+            "status": status, "samples_t_frame_rss_mb_lag_s": samples}
+
+
 def sizes(path: Path, chunk_frames: int = 256) -> dict:
     """MB/s per stream for each option, by re-encoding the recording's own data."""
     import h5py
@@ -197,11 +296,19 @@ def main() -> int:
     r.add_argument("--precision", default="single")
     r.add_argument("--compression", default="none")
     r.add_argument("--streams", nargs="+", default=STREAMS)
+    fd = sub.add_parser("feed")
+    fd.add_argument("--rate", type=float, default=1000.0)
+    fd.add_argument("--seconds", type=float, default=90.0)
+    fd.add_argument("--out", type=Path, default=Path("/tmp/pfc_recording_feed"))
+    fd.add_argument("--precision", default="single")
+    fd.add_argument("--compression", default="none")
     s = sub.add_parser("sizes")
     s.add_argument("file", type=Path)
     a = p.parse_args()
     if a.cmd == "run":
         res = run(a.rate, a.seconds, a.out, a.precision, a.compression, a.streams)
+    elif a.cmd == "feed":
+        res = feed(a.rate, a.seconds, a.out, a.precision, a.compression)
     else:
         res = sizes(a.file)
     print(json.dumps(res, indent=1, default=str).replace("\n   ", " "))

@@ -181,6 +181,7 @@ class _StreamStats:
     rejected: int = 0
     resyncs: int = 0
     last_frame: int = -1
+    lag_s: float = 0.0  # wall time from publication to the recorder, of the last sample
     _run: int = 0  # consecutive out-of-window samples that follow each other
     _run_last: int = -1
 
@@ -442,7 +443,7 @@ class RecorderService(Service):
             {
                 "streams": {
                     k: {"received": v.received, "dropped": v.dropped, "last_frame": v.last_frame,
-                        "rejected": v.rejected, "resyncs": v.resyncs}
+                        "rejected": v.rejected, "resyncs": v.resyncs, "lag_s": round(v.lag_s, 3)}
                     for k, v in self._stats.items()
                 },
                 "recording": cur,
@@ -531,6 +532,7 @@ class RecorderService(Service):
         if st is None:
             st = self._stats[msg.stream] = _StreamStats(self._stream_step(msg.stream), self.cfg.recorder.max_frame_jump)
         resyncs = st.resyncs
+        st.lag_s = time.time_ns() / 1e9 - msg.t_ns / 1e9
         if st.see(msg.frame) is None:
             self._reject_sample(msg, "frame", f"{msg.stream} frame {msg.frame} is more than "
                                               f"{st.max_jump} frames from frame {st.last_frame}")
