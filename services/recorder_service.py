@@ -286,6 +286,7 @@ class _Job:
     compression: str = "none"
     gaps: dict[str, int] = field(default_factory=dict)  # gap intervals per telemetry stream
     rejected: dict[str, int] = field(default_factory=dict)  # out-of-window frames / bad versions
+    seen: set[str] = field(default_factory=set)  # streams with a sample while waiting
 
     @property
     def end_frame(self) -> int | None:
@@ -553,6 +554,7 @@ class RecorderService(Service):
         elif job.state == "waiting":
             self._specs[msg.stream] = msg  # the layout comes from the stream's latest sample
             job.pending.append(msg)
+            job.seen.add(msg.stream)
 
     # ---------------------------------------------------------------- jobs
     def _maybe_start_job(self) -> None:
@@ -567,7 +569,7 @@ class RecorderService(Service):
                 self._subscribe(stream)
         if job.state != "waiting":
             return
-        have = [s for s in job.streams if s in self._specs and any(m.stream == s for m in job.pending)]
+        have = [s for s in job.streams if s in job.seen]
         now = time.time()
         waited = now - job.requested_unix
         if not have:

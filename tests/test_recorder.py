@@ -267,3 +267,21 @@ def test_kill_9_leaves_a_file_readable_up_to_the_last_flush(hub, procs, tmp_path
     f_res, res = rec.stream("residual")
     np.testing.assert_allclose(res.real[:, 0, 0], f_res)
     assert res.dtype == np.complex64  # the default single precision
+
+
+def test_a_recording_that_never_starts_is_reported_in_file_and_status(hub, procs, tmp_path):
+    from services import transport
+    from services.recording import open_recording
+
+    path, cfg, session, keys = hub
+    path.write_text(path.read_text() + "\n[recorder]\nstart_timeout_s = 1.0\n")
+    out = tmp_path / "never.h5"
+    procs.start("serve", "recorder", "--config", str(path), "--output", str(out), "--frames", "100", name="recorder")
+    assert transport.wait_for_alive(session, keys, ["recorder"], timeout_s=20)
+    st = wait_until(lambda: (s := transport.get_status(session, keys, "recorder").get("recorder", {}))
+                    .get("recording_failures") and s, timeout_s=20, what="the failure in the status")
+    assert st["recording_failures"] == 1 and "no telemetry" in st["recording_last_error"]
+    assert st["last_recording"]["state"] == "failed"
+    rec = open_recording(out)
+    assert rec.metadata["state"] == "failed" and "no telemetry" in rec.metadata["error"]
+    assert rec.streams == []
