@@ -3,9 +3,9 @@
 The recorder is its own process and a plain subscriber: the fast loop
 publishes telemetry with ``CongestionControl.DROP`` and never waits for it.
 The process runs at the lowest CPU priority (``SCHED_IDLE``, one BLAS thread:
-:func:`idle_priority`). Samples land in large ``FifoChannel`` handlers (about
-ten seconds of telemetry at 1 kHz) that the main thread drains, decodes and
-buffers; full chunks go to the writer thread (:class:`services.recording.RecordingWriter`
+:func:`idle_priority`). Samples land in large ``FifoChannel`` handlers, one per
+recorded stream (about eight seconds at 1 kHz each), that the main thread
+drains, decodes and buffers; full chunks go to the writer thread (:class:`services.recording.RecordingWriter`
 with ``threaded=True``), which does every HDF5 call, so neither the Zenoh
 callbacks nor the drain ever wait on the disk. A full FIFO holds back the
 recorder's own session (backpressure toward the recorder; the loop's
@@ -85,8 +85,10 @@ __all__ = [
 ]
 
 SERVICE = "recorder"
-#: telemetry samples buffered between the network and the drain (≈ 5 s of 3 streams at 1 kHz)
-FIFO_CAPACITY = 16384
+#: messages buffered per stream between the network and the drain (≈ 8 s at 1 kHz, ~45 MB of modes at N = 36)
+FIFO_CAPACITY = 8192
+#: the fast loop sends POL in blocks of 8 frames: the same seconds of buffer in fewer messages
+FIFO_CAPACITY_BY_STREAM = {"pol": FIFO_CAPACITY // 8}
 #: raw frame messages (one per frame, ~10 kB each at N = 36) buffered per raw stream (≈ 8 s at 1 kHz)
 RAW_FIFO_CAPACITY = 8192
 #: samples kept while a recording waits for all its streams
@@ -390,7 +392,7 @@ class RecorderService(Service):
             handler = zenoh.handlers.FifoChannel(RAW_FIFO_CAPACITY)
         else:
             key = self.keys.telemetry(stream)
-            handler = zenoh.handlers.FifoChannel(FIFO_CAPACITY)
+            handler = zenoh.handlers.FifoChannel(FIFO_CAPACITY_BY_STREAM.get(stream, FIFO_CAPACITY))
         self._subs.append((stream if stream in RAW_STREAMS else "", self.session.declare_subscriber(key, handler)))
         self._subscribed.add(stream)
         self.log.info("subscribed to %s for stream %s", key, stream)
@@ -649,8 +651,9 @@ class RecorderService(Service):
         try:
             step = self._stats[msg.stream].step
             prev = last if last >= 0 else job.start_frame - max(step, 1)
-            if step > 0 and msg.frame - prev > step:
-                self._note_gap(job, msg.stream, prev + step, (msg.frame - prev) // step - 1)
+            n_missing = (msg.frame - prev) // step - 1 if step > 0 else 0
+            if n_missing > 0:
+                self._note_gap(job, msg.stream, prev + step, n_missing)
             job.last_written[key] = msg.frame
             for rname, row in _rows(msg, layout).items():
                 job.writer.append(rname, msg.frame, row)
