@@ -49,7 +49,7 @@ def _coefficients(version: int):
 def _pump(session, keys, stop: threading.Event, cs):
     from services import transport, wire
 
-    pubs = {s: transport.declare_publisher(session, keys.telemetry(s), "telemetry") for s in ("residual", "pol", "timing")}
+    pubs = _publishers(session, keys)
     pub_cs = transport.declare_publisher(session, keys.coefficients, "control")
     f = 0
     while not stop.is_set():
@@ -170,9 +170,13 @@ def _put_frame(pubs, wire, f, *, version=-1, skip=()):
 
 
 def _publishers(session, keys):
-    from services import transport
+    """Publishers that block instead of dropping: every frame put reaches the recorder, so each
+    gap the recorder reports is one the test made (a loaded machine cannot add any)."""
+    import zenoh
 
-    return {s: transport.declare_publisher(session, keys.telemetry(s), "telemetry") for s in ("residual", "pol", "timing")}
+    return {s: session.declare_publisher(keys.telemetry(s), congestion_control=zenoh.CongestionControl.BLOCK,
+                                         reliability=zenoh.Reliability.RELIABLE)
+            for s in ("residual", "pol", "timing")}
 
 
 def test_bad_frame_numbers_and_versions_are_rejected_and_gaps_reported(hub, procs, tmp_path):
