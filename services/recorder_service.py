@@ -306,6 +306,7 @@ class _Job:
             "end_frame": -1 if self.end_frame is None else self.end_frame,
             "last_frame": self.last_frame,
             "rows": dict(self.rows),
+            "rows_on_disk": dict(self.writer.rows_on_disk) if self.writer is not None else {},
             "dropped": dict(self.dropped),
             "gaps": dict(self.gaps),
             "rejected": dict(self.rejected),

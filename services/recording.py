@@ -303,6 +303,8 @@ class RecordingWriter:
             self._streams[name] = _StreamBuffer(name, data, frames, gaps, shape, dtype, self._chunk)
         self._versions: set[int] = set()
         self._pending_coefficients: list[dict] = []
+        #: rows per stream on disk as of the last completed flush
+        self.rows_on_disk: dict[str, int] = {k: 0 for k in self._streams}
         if self._swmr:
             f.swmr_mode = True
         self._error: BaseException | None = None
@@ -336,6 +338,8 @@ class RecordingWriter:
             s.gaps_ds[n0] = (first, count)
         elif op == "flush":
             self._file.flush()
+            # rows a reader of the file is now guaranteed to see, even if this process dies
+            self.rows_on_disk = {k: int(s.frames_ds.shape[0]) for k, s in self._streams.items()}
         elif op == "coefficients":
             self._write_coefficients(*args)
 

@@ -245,26 +245,27 @@ def test_kill_9_leaves_a_file_readable_up_to_the_last_flush(hub, procs, tmp_path
     p = procs.start("serve", "recorder", "--config", str(path), "--output", str(out), name="recorder")
     assert transport.wait_for_alive(session, keys, ["recorder"], timeout_s=20)
     pubs = _publishers(session, keys)
-    f, rows_seen = 0, 0
-    while rows_seen < 1500 and f < 60000:
+    f, on_disk = 0, {}
+    while min(on_disk.values(), default=0) < 1500 and f < 120000:
         _put_frame(pubs, wire, f)
         f += 1
         time.sleep(0.001)
         if f % 100 == 0:
             st = transport.get_status(session, keys, "recorder").get("recorder", {})
-            rows_seen = st.get("recording", {}).get("rows", {}).get("pol", 0)
-    assert rows_seen >= 1500
-    for _ in range(300):  # keep the stream going past several flush intervals, then kill mid-stream
+            on_disk = st.get("recording", {}).get("rows_on_disk", {})
+    assert min(on_disk.values()) >= 1500, on_disk
+    for _ in range(100):  # the recorder is mid-stream (buffering, writing) when it dies
         _put_frame(pubs, wire, f)
         f += 1
-        time.sleep(0.003)
+        time.sleep(0.001)
     p.kill()  # SIGKILL: no handler, no close
     p.wait(10)
     rec = open_recording(out)
     assert not rec.closed
     for name in ("residual", "pol", "timing", "coefficient_version"):
         fr = rec.frames[name]
-        assert len(fr) >= rows_seen, (name, len(fr), rows_seen)
+        assert len(fr) >= on_disk[name], (name, len(fr), on_disk)  # everything reported flushed is there
+        assert fr[0] <= 50 and len(fr) <= f  # from the start of the stream, nothing invented
         np.testing.assert_array_equal(np.diff(fr), 1)
     f_pol, pol = rec.stream("pol")
     np.testing.assert_allclose(pol.real[:, 1, 1], 2 * f_pol)
