@@ -95,6 +95,8 @@ RAW_FIFO_CAPACITY = 8192
 PENDING_MAX = 8192
 #: how long a new recording waits for the other streams once the first one arrived
 STREAM_WAIT_S = 3.0
+#: at a stop, samples already received are still recorded for at most this long
+DRAIN_ON_STOP_S = 2.0
 #: consecutive, mutually consistent out-of-window frames taken as a restarted frame counter
 RESYNC_SAMPLES = 256
 #: raw frame streams (not telemetry) the recorder can subscribe to
@@ -463,20 +465,24 @@ class RecorderService(Service):
         return s
 
     # ---------------------------------------------------------------- main loop
+    def _drain(self, limit: int = 2048) -> int:
+        n = 0
+        for raw, sub in list(self._subs):
+            k = 0
+            while k < limit:
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                k += 1
+                self._handle(raw, sample)
+            n += k
+        return n
+
     def run(self) -> None:
         idle_s = 0.002  # sleeping between drains keeps the recorder off the fast loop's CPU
         while not self.stop.is_set():
             self._maybe_start_job()
-            n = 0
-            for raw, sub in list(self._subs):
-                k = 0
-                while k < 2048:
-                    sample = sub.try_recv()
-                    if sample is None:
-                        break
-                    k += 1
-                    self._handle(raw, sample)
-                n += k
+            n = self._drain()
             self._maybe_finish_job()
             job = self._job
             if job is not None and job.writer is not None:
@@ -486,6 +492,13 @@ class RecorderService(Service):
                     self._finish_job("failed", f"write error: {type(exc).__name__}: {exc}")
             if n == 0:
                 self.stop.wait(idle_s)
+        # what already arrived before the stop belongs in the file: drain it, within part of
+        # the shutdown budget
+        deadline = time.monotonic() + DRAIN_ON_STOP_S
+        while self._job is not None and self._job.state == "recording" and time.monotonic() < deadline:
+            if not self._drain():
+                break
+            self._maybe_finish_job()
         if self._job is not None:
             self._finish_job("done" if self._job.frames is None else "failed",
                              "" if self._job.frames is None else "stopped before the last frame")
