@@ -299,6 +299,7 @@ class _Job:
         return self.start_frame + self.frames - 1
 
     def summary(self) -> dict:
+        writer = self.writer  # read once: the main thread may close it while the status is built
         return {
             "path": str(self.path),
             "state": self.state,
@@ -308,7 +309,7 @@ class _Job:
             "end_frame": -1 if self.end_frame is None else self.end_frame,
             "last_frame": self.last_frame,
             "rows": dict(self.rows),
-            "rows_on_disk": dict(self.writer.rows_on_disk) if self.writer is not None else {},
+            "rows_on_disk": dict(writer.rows_on_disk) if writer is not None else {},
             "dropped": dict(self.dropped),
             "gaps": dict(self.gaps),
             "rejected": dict(self.rejected),
@@ -443,14 +444,14 @@ class RecorderService(Service):
         job = self._job
         cur = job.summary() if job is not None else {}
         live = {"dropped": 0, "gaps": 0, "rejected": 0}
-        if job is not None:
-            live = {k: sum(getattr(job, k).values()) for k in live}
+        if job is not None and job.state in ("waiting", "recording"):  # a finished job is in the totals
+            live = {k: sum(dict(getattr(job, k)).values()) for k in live}
         s.update(
             {
                 "streams": {
                     k: {"received": v.received, "dropped": v.dropped, "last_frame": v.last_frame,
                         "rejected": v.rejected, "resyncs": v.resyncs, "lag_s": round(v.lag_s, 3)}
-                    for k, v in self._stats.items()
+                    for k, v in list(self._stats.items())  # copied at C level: the main thread adds streams
                 },
                 "recording": cur,
                 "last_recording": dict(self._last_job),
