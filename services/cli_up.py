@@ -61,6 +61,8 @@ def _cmd_record(args: argparse.Namespace) -> int:
             frames=args.frames,
             streams=args.streams,
             timeout_s=args.timeout,
+            precision=args.precision,
+            compression=args.compression,
         )
 
 
@@ -119,4 +121,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_endpoint_options(p)
     p.add_argument("--streams", nargs="+", default=None, metavar="STREAM", help="telemetry streams (default: config's recorder.streams)")
     p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds")
+    p.add_argument("--precision", choices=["single", "double"], default=None,
+                   help="float32/complex64 or float64/complex128 arrays (default: the recorder's)")
+    p.add_argument("--compression", choices=["none", "lzf", "gzip"], default=None,
+                   help="HDF5 chunk compression (default: the recorder's)")
     p.set_defaults(handler=_cmd_record)
