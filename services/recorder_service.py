@@ -104,32 +104,17 @@ RAW_STREAMS = ("wfs_slopes", "dm_commands")
 INT64_MAX = 2**63 - 1
 
 
-def idle_priority() -> str:
-    """Put this process at the lowest CPU priority and cap the numerical libraries at one thread.
+def idle_priority(cfg: PfcConfig) -> str:
+    """Put this process below the loop (``cfg.scheduling``) with one BLAS thread; returns what was done.
 
     Call at process start, before any thread or Zenoh session exists (threads
-    inherit the policy). ``SCHED_IDLE`` runs the recorder only on CPU time no
-    one else wants, so it can never delay the bench or the fast loop; falls
-    back to ``nice`` where the policy is missing. Returns what was done (logged).
+    inherit the policy): with a free-running bench ``SCHED_IDLE``, so the
+    recorder runs only on CPU time no one else wants and never delays the bench
+    or the fast loop.
     """
-    done = []
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        done.append("SCHED_IDLE")
-    except (AttributeError, OSError, PermissionError) as exc:
-        transport.lower_priority()
-        done.append(f"nice (SCHED_IDLE unavailable: {exc})")
-    try:
-        from threadpoolctl import threadpool_limits
-
-        _THREADPOOL_LIMITS.append(threadpool_limits(limits=1))
-        done.append("1 BLAS/OpenMP thread")
-    except ImportError:
-        done.append("BLAS threads not capped (threadpoolctl missing)")
-    return ", ".join(done)
-
-
-_THREADPOOL_LIMITS: list = []  # keeps the limiter alive for the process
+    mode = cfg.scheduling.resolved(cfg.bench.clock)
+    ok = transport.background_priority(mode)
+    return ("SCHED_IDLE" if mode == "idle" else "nice 10") + ("" if ok else " (not available here)")
 
 
 # --------------------------------------------------------------------------- request message
@@ -794,7 +779,7 @@ def _service(cfg: PfcConfig, args: argparse.Namespace) -> RecorderService:
 
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
     """`pfc serve recorder` entry point (services/cli_serve.py table)."""
-    how = idle_priority()  # first: before the session and the writer thread exist
+    how = idle_priority(cfg)  # first: before the session and the writer thread exist
     svc = _service(cfg, args)
     svc.log.info("lowest CPU priority: %s", how)
     return svc.main()
@@ -802,8 +787,9 @@ def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
 
 def main(args: argparse.Namespace) -> int:
     """Run the recorder service (``args.config``, ``args.output``, ``args.frames``, ``args.streams``, ...)."""
-    how = idle_priority()
-    svc = _service(load_config(getattr(args, "config", None)), args)
+    cfg = load_config(getattr(args, "config", None))
+    how = idle_priority(cfg)
+    svc = _service(cfg, args)
     svc.log.info("lowest CPU priority: %s", how)
     return svc.main()
 
