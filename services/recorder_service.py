@@ -101,7 +101,7 @@ DRAIN_ON_STOP_S = 2.0
 RESYNC_SAMPLES = 256
 #: raw frame streams (not telemetry) the recorder can subscribe to
 RAW_STREAMS = ("wfs_slopes", "dm_commands")
-INT64_MAX = 2**63 - 1
+INT64_MAX = wire.MAX_WIRE_INT
 
 
 def idle_priority(cfg: PfcConfig) -> str:
@@ -515,7 +515,11 @@ class RecorderService(Service):
         try:
             msgs = self._decode(raw, sample.payload)
         except wire.WireError as exc:
-            self.reject(raw or "telemetry", exc)
+            stream = raw or wire.Keys.last_segment(str(sample.key_expr))
+            self.reject(stream, exc)
+            job = self._job
+            if job is not None and job.state == "recording" and stream in job.rejected:
+                job.rejected[stream] += 1  # refused at the wire (e.g. a version beyond int64): in the file too
             return
         for msg in msgs:
             self._handle_one(msg)
