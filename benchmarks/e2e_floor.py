@@ -23,12 +23,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import time
 
 import numpy as np
+
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
+from _procinfo import free_port as _free_port  # noqa: E402
 
 N = 36
 LAYERS = 3
@@ -123,12 +125,6 @@ def fast(port: int, duration_s: float) -> None:
             stamp = time.perf_counter_ns().to_bytes(8, "little")
             pub.put(b[:16] + stamp + phase.tobytes())
             tel.put(b[:16] + phase.tobytes())
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def measure(rate_hz: float, duration_s: float) -> dict:

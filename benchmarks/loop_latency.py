@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -44,32 +43,8 @@ sys.path.insert(0, str(REPO))
 
 from services.config import dump_config_toml  # noqa: E402
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _cpu_s(pid: int) -> float | None:
-    """CPU seconds (user + system, all threads, waited-for children) of a live process, from /proc."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    ticks = sum(int(x) for x in fields[11:15])
-    return round(ticks / os.sysconf("SC_CLK_TCK"), 2)
-
-
-def _rss_mb(pid: int) -> float | None:
-    """Resident memory (MB) of a live process, from /proc."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return round(int(line.split()[1]) / 1024, 1)
-    except OSError:
-        return None
-    return None
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _procinfo import cpu_s as _cpu_s, free_port as _free_port, rss_mb as _rss_mb  # noqa: E402
 
 
 def _growth(samples: dict[str, list[tuple[float, float]]], after_s: float) -> dict[str, float]:

@@ -31,35 +31,11 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _procinfo import cpu_s as _cpu_s, free_port as _free_port, rss_mb as _rss_mb  # noqa: E402
 
 STREAMS = ["residual", "pol", "timing", "wfs_slopes", "dm_commands"]
 OPTIONS = [("double", "none"), ("single", "none"), ("single", "lzf"), ("single", "gzip"), ("double", "gzip")]
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _rss_mb(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        return None
-    return None
-
-
-def _cpu_s(pid: int) -> float | None:
-    try:
-        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
-    except OSError:
-        return None
 
 
 def run(rate: float, seconds: float, out: Path, precision: str, compression: str, streams: list[str]) -> dict:
