@@ -59,6 +59,11 @@ CORE_SERVICES = ("bench", "fastloop", "windid")
 GRACE_S = 8.0
 #: frames skipped after the start and after a swap before averaging the RMS (loop settling)
 SETTLE_FRAMES = 200
+#: slow services `pfc up` restarts when they die (the bench or the fast loop dying ends the run)
+RESTARTABLE = ("windid", "recorder")
+#: restarts per slow service before it is given up, and the first wait (doubled each time)
+MAX_RESTARTS = 5
+RESTART_BACKOFF_S = 1.0
 
 
 @dataclass
@@ -71,6 +76,8 @@ class Child:
     proc: subprocess.Popen | None = None
     exit_code: int | None = None
     crashed: bool = False
+    restarts: int = 0
+    restart_at: float | None = None  # monotonic time of the next restart, while one is due
 
     @property
     def pid(self) -> int:
@@ -95,24 +102,42 @@ def _service_argv(name: str, config_path: str, record_path: str | None) -> list[
     return argv
 
 
-def launch_children(names, config_path: str, log_dir: Path, record_path: str | None = None) -> list[Child]:
-    """Start each service as its own process group; stdout+stderr go to ``log_dir/<name>.log``."""
-    children = []
+def _spawn(c: Child, mode: str = "wb") -> None:
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     env.setdefault("MPLBACKEND", "Agg")
+    log = open(c.log_path, mode)
+    try:
+        c.proc = subprocess.Popen(
+            c.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            start_new_session=True, env=env,
+        )
+    finally:
+        log.close()  # the child holds its own descriptor
+
+
+def launch_children(names, config_path: str, log_dir: Path, record_path: str | None = None) -> list[Child]:
+    """Start each service as its own process group; stdout+stderr go to ``log_dir/<name>.log``."""
+    children = []
     for name in names:
         c = Child(name, _service_argv(name, config_path, record_path), log_dir / f"{name}.log")
-        log = open(c.log_path, "wb")
-        try:
-            c.proc = subprocess.Popen(
-                c.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                start_new_session=True, env=env,
-            )
-        finally:
-            log.close()  # the child holds its own descriptor
+        _spawn(c)
         children.append(c)
     return children
+
+
+def restart_child(c: Child) -> None:
+    """Start a dead slow service again (its log continues; a recorder writes a new file beside the first)."""
+    c.restarts += 1
+    c.restart_at = None
+    c.exit_code = None
+    if c.name == "recorder" and "--output" in c.argv:
+        i = c.argv.index("--output") + 1
+        first = Path(c.argv[i].split(".restart")[0]) if ".restart" in c.argv[i] else Path(c.argv[i])
+        c.argv[i] = str(first.with_name(f"{first.stem}.restart{c.restarts}{first.suffix}"))
+    with open(c.log_path, "ab") as log:
+        log.write(f"\n--- pfc up: restart {c.restarts} of {c.name} ---\n".encode())
+    _spawn(c, "ab")
 
 
 def _signal_group(pid: int, sig: int) -> None:
@@ -252,6 +277,8 @@ class UpSummary:
     controller: str = ""
     version: int = -1
     crashed: list[str] = field(default_factory=list)
+    #: slow services restarted after they died: "name (exit N), restart k"
+    restarted: list[str] = field(default_factory=list)
     record_path: str | None = None
     #: what came from another system on this loop's keys and was not counted
     foreign: list[str] = field(default_factory=list)
@@ -291,6 +318,8 @@ class UpSummary:
             out.append(f"  recording: {self.record_path}")
         if self.foreign:
             out.append(f"  FOREIGN (another system on this loop, not counted): {'; '.join(self.foreign)}")
+        if self.restarted:
+            out.append(f"  RESTARTED: {'; '.join(self.restarted)}")
         if self.crashed:
             out.append(f"  CRASHED: {', '.join(self.crashed)}")
         if self.log_dir:
@@ -531,12 +560,24 @@ def run_up(
             obs.drain()
             now = time.monotonic()
             for c in children:
-                if c.exit_code is None and c.proc.poll() is not None:
+                if c.restart_at is not None and now >= c.restart_at:
+                    restart_child(c)
+                    obs.own_pids[c.name] = c.pid
+                    print(f"\npfc up: {c.name} restarted [pid {c.pid}] (restart {c.restarts} of {MAX_RESTARTS})",
+                          file=out, flush=True)
+                if c.exit_code is None and c.restart_at is None and c.proc.poll() is not None:
                     c.exit_code = c.proc.returncode
-                    c.crashed = True
-                    summary.crashed.append(f"{c.name} (exit {c.exit_code})")
                     print(f"\npfc up: {c.name} [pid {c.pid}] exited with status {c.exit_code}; last log lines:\n"
                           + c.log_tail(), file=out, flush=True)
+                    if c.name in RESTARTABLE and c.restarts < MAX_RESTARTS:
+                        wait_s = RESTART_BACKOFF_S * 2 ** c.restarts
+                        c.restart_at = now + wait_s
+                        summary.restarted.append(f"{c.name} (exit {c.exit_code}), restart {c.restarts + 1}")
+                        print(f"pfc up: restarting {c.name} in {wait_s:g} s", file=out, flush=True)
+                    else:
+                        c.crashed = True
+                        summary.crashed.append(f"{c.name} (exit {c.exit_code})"
+                                               + (f" after {c.restarts} restarts" if c.restarts else ""))
             if any(c.crashed and c.name in ("bench", "fastloop") for c in children):
                 break
             first = t_run is None and obs.last_frame >= 0

@@ -116,3 +116,39 @@ def test_a_crashed_fast_loop_ends_the_run_and_its_logs_stay(tmp_path):
     logs = Path(re.search(r"service logs: (\S+)", out).group(1))
     assert logs == (tmp_path / "logs").resolve()
     assert (logs / "fastloop.log").is_file() and (logs / "bench.log").is_file() and (logs / "config.toml").is_file()
+
+
+@pytest.mark.timeout(180)
+def test_a_dead_wind_id_is_restarted_with_backoff_and_the_run_goes_on(tmp_path):
+    """Slow services are supervised: kill -9 of the wind ID mid-run, pfc up starts it again (after
+    RESTART_BACKOFF_S), says so in the summary, and the run still exits 0 with no frame lost."""
+    p = _up(_config(tmp_path, "r", auto_swap=False), "--duration", "20", "--logs", str(tmp_path / "logs"))
+    lines: list[str] = []
+    try:
+        killed = pid = None
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and killed is None:
+            line = p.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            m = re.search(r"windid\[(\d+)\]", line)
+            if m:
+                pid = int(m.group(1))
+            if pid and re.search(r"\| frame \d+", line):
+                os.kill(pid, signal.SIGKILL)
+                killed = pid
+        assert killed, "".join(lines)
+        rest, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    out = "".join(lines) + rest
+    assert p.returncode == 0, out
+    m = re.search(r"windid restarted \[pid (\d+)\] \(restart 1 of", out)
+    assert m and int(m.group(1)) != killed, out
+    assert "RESTARTED: windid (exit -9), restart 1" in out and "CRASHED" not in out, out
+    log = (tmp_path / "logs" / "windid.log").read_text()
+    after = log.split("--- pfc up: restart 1 of windid ---", 1)
+    assert len(after) == 2 and "alive on" in after[1], log[-2000:]
+    assert "frames lost: 0" in out, out
