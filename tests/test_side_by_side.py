@@ -122,7 +122,8 @@ def test_a_crashed_fast_loop_ends_the_run_and_its_logs_stay(tmp_path):
 def test_a_dead_wind_id_is_restarted_with_backoff_and_the_run_goes_on(tmp_path):
     """Slow services are supervised: kill -9 of the wind ID mid-run, pfc up starts it again (after
     RESTART_BACKOFF_S), says so in the summary, and the run still exits 0 with no frame lost."""
-    p = _up(_config(tmp_path, "r", auto_swap=False), "--duration", "20", "--logs", str(tmp_path / "logs"))
+    # 30 s: the restarted wind ID must come up (imports, session) well before the run ends
+    p = _up(_config(tmp_path, "r", auto_swap=False), "--duration", "30", "--logs", str(tmp_path / "logs"))
     lines: list[str] = []
     try:
         killed = pid = None
