@@ -132,6 +132,10 @@ def closed_loop_poly(num: np.ndarray, den: np.ndarray, delay_frames: int, measur
     return poly_add(den, poly_mul(dp, g * num))
 
 
+#: modes per eigenvalue call in :func:`closed_loop_poles` (~0.1 ms each for a third-order loop)
+_EIG_BLOCK = 32
+
+
 def closed_loop_poles(num: np.ndarray, den: np.ndarray, delay_frames: int, measurement_gain=1.0,
                       delay_fraction: float = 0.0) -> np.ndarray:
     """Closed-loop poles in ``z`` per mode: ``(*modes, order)`` (batched companion eigenvalues).
@@ -160,7 +164,11 @@ def closed_loop_poles(num: np.ndarray, den: np.ndarray, delay_frames: int, measu
     if n > 1:
         idx = np.arange(n - 1)
         comp[:, idx + 1, idx] = 1.0
-    poles = np.linalg.eigvals(comp)
+    # In blocks of modes: one eigvals call over every mode holds the interpreter for milliseconds,
+    # and a real-time thread sharing it (the fast loop validating a new set) would wait that long.
+    poles = np.empty(comp.shape[:2], dtype=complex)
+    for i in range(0, comp.shape[0], _EIG_BLOCK):
+        poles[i : i + _EIG_BLOCK] = np.linalg.eigvals(comp[i : i + _EIG_BLOCK])
     return poles.reshape(*mode_shape, n)
 
 
