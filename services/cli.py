@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-_COMMAND_MODULES = ("services.cli_bench", "services.cli_windid", "services.cli_serve", "services.cli_up")
+_COMMAND_MODULES = ("services.cli_bench", "services.cli_windid", "services.cli_serve", "services.cli_up", "services.cli_view")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,240 @@
+"""`pfc view` in a real headless browser against a real small system (bench + fast loop over Zenoh).
+
+The browser test needs Debian's chromium and chromium-driver (``.ci/run``
+installs them); it skips, saying so, only when they are missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import tempfile
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+
+from conftest import free_port, small_config, wait_until, write_config
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+_HAVE_BROWSER = os.path.exists(CHROMIUM) and os.path.exists(CHROMEDRIVER)
+
+#: find an element by CSS selector through Bokeh's shadow roots, matching its text or an option value
+_DEEP_QUERY = """
+const selector = arguments[0], text = arguments[1];
+function walk(root) {
+  for (const el of root.querySelectorAll('*')) {
+    if (el.matches(selector) && (el.textContent.trim() === text || [...(el.options || [])].some(o => o.value === text)))
+      return el;
+    if (el.shadowRoot) { const r = walk(el.shadowRoot); if (r) return r; }
+  }
+  return null;
+}
+return walk(document);
+"""
+
+
+# --------------------------------------------------------------------------- no browser
+def test_viewer_config_overrides_endpoints_and_loop(tmp_path):
+    from services.cli_view import viewer_config
+
+    path = write_config(tmp_path / "s.toml", small_config(7000, loop="bench1"))
+    args = argparse.Namespace(config=str(path), connect=["tcp/10.1.2.3:7447"], loop="other", mode=None,
+                              listen=["tcp/0.0.0.0:0"])
+    cfg = viewer_config(args)
+    assert cfg.zenoh.connect == ["tcp/10.1.2.3:7447"]
+    assert cfg.zenoh.loop == "other"
+    assert cfg.zenoh.peer_listen == ["tcp/0.0.0.0:0"]
+    assert cfg.system.grid_size == 16  # the rest of the file is kept
+    args = argparse.Namespace(config=None, connect=None, loop="bad/name", mode=None, listen=None)
+    with pytest.raises(ValueError, match="loop"):
+        viewer_config(args)
+
+
+def test_square_actuator_map_keeps_order_and_pads_with_nan():
+    from services.view.page import _square
+
+    a = np.arange(16.0)
+    assert np.array_equal(_square(a), a.reshape(4, 4))
+    m = _square(np.arange(5.0))
+    assert m.shape == (3, 3) and np.array_equal(m.ravel()[:5], np.arange(5.0)) and np.isnan(m.ravel()[5:]).all()
+
+
+def test_view_help_documents_the_headless_flags():
+    from services.cli import build_parser
+
+    text = build_parser()._subparsers._group_actions[0].choices["view"].format_help()
+    for flag in ("--config", "--connect", "--loop", "--port", "--no-browser", "--address"):
+        assert flag in text
+
+
+# --------------------------------------------------------------------------- browser
+def _browser(tmp_path):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    profile = tempfile.mkdtemp(prefix="chromium-", dir=tmp_path)
+    for a in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+              "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
+              "--window-size=1600,1500"):
+        opts.add_argument(a)
+    opts.binary_location = CHROMIUM
+    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+
+
+def _model_text(driver, name: str) -> str:
+    return driver.execute_script("return Bokeh.documents[0].get_model_by_name(arguments[0]).text", name)
+
+
+def _shown_frame(driver) -> int:
+    m = re.search(r"frame <b>(-?\d+)</b>", _model_text(driver, "status_frame"))
+    return int(m.group(1)) if m else -1
+
+
+def _fastloop_controller(cfg) -> str | None:
+    from services import transport, wire
+
+    session = transport.open_session(cfg.zenoh, "pytest", hub=False)
+    try:
+        st = transport.get_status(session, wire.Keys(cfg.zenoh.loop), "fastloop", 2.0).get("fastloop", {})
+    finally:
+        session.close()
+    return st.get("controller")
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not _HAVE_BROWSER, reason=f"needs chromium and chromedriver ({CHROMIUM}, {CHROMEDRIVER}); "
+                                               "apt-get install chromium chromium-driver")
+def test_page_updates_live_and_a_swap_clicked_on_the_page_reaches_the_loop(tmp_path, procs):
+    from selenium.webdriver.support.ui import Select
+
+    from services.config import load_config
+
+    # free-running at a modest rate: the viewer runs at SCHED_IDLE and gets the CPU the loop leaves
+    path = write_config(tmp_path / "view.toml", small_config(
+        free_port(), loop=f"view{os.getpid()}", system={"frame_rate_hz": 200.0}, bench={"clock": "free"}))
+    cfg = load_config(path)
+    procs.start("serve", "fastloop", "--config", str(path))
+    procs.start("serve", "bench", "--config", str(path))
+    port = free_port()
+    viewer = procs.start("view", "--config", str(path), "--port", str(port), "--no-browser", name="view")
+    url = f"http://127.0.0.1:{port}/"
+
+    def _serving() -> bool:
+        assert viewer.poll() is None, f"viewer exited: {procs.log_tail('view')}"
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    wait_until(_serving, 60, 0.2, "the viewer's HTTP server")
+    assert "SCHED_IDLE on" in procs.log("view")
+
+    driver = _browser(tmp_path)
+    try:
+        driver.get(url)
+        wait_until(lambda: driver.execute_script("return window.Bokeh !== undefined && Bokeh.documents.length > 0"),
+                   30, 0.2, "the Bokeh document")
+        # plots update: the displayed frame and the timeline's length move between two reads
+        first = wait_until(lambda: _shown_frame(driver) > 0 and _shown_frame(driver), 40, 0.2, "a first frame")
+        n_first = driver.execute_script("return Bokeh.documents[0].get_model_by_name('timeline_source').get_length()")
+        wait_until(lambda: _shown_frame(driver) > first, 20, 0.2, "the frame number to advance")
+        wait_until(lambda: driver.execute_script(
+            "return Bokeh.documents[0].get_model_by_name('timeline_source').get_length()") > n_first,
+            20, 0.2, "the RMS timeline to grow")
+        wait_until(lambda: driver.execute_script(
+            "return Bokeh.documents[0].get_model_by_name('psd_source').get_length()") > 0,
+            40, 0.5, "the PSD of the selected mode")
+        assert "integrator" in _model_text(driver, "status_frame")
+
+        # a swap clicked on the page reaches the fast loop, and its reply is shown
+        Select(driver.execute_script(_DEEP_QUERY, "select", "dc-lqg")).select_by_value("dc-lqg")
+        wait_until(lambda: driver.execute_script(
+            "return Bokeh.documents[0].get_model_by_name('controller_select').value") == "dc-lqg",
+            10, 0.1, "the select to change")
+        driver.execute_script(_DEEP_QUERY, "button", "Swap controller").click()
+        wait_until(lambda: "applied: swap dc-lqg from frame" in _model_text(driver, "actions"), 30, 0.2,
+                   lambda: f"the reply on the page (actions: {_model_text(driver, 'actions')!r})")
+        assert _fastloop_controller(cfg) == "dc-lqg"
+        wait_until(lambda: "controller <b>dc-lqg</b>" in _model_text(driver, "status_frame"), 20, 0.2,
+                   "the telemetry to show the new controller")
+        time.sleep(1.5)  # one slow refresh more, so the screenshot shows the swap marker and the status tables
+        shot = tmp_path / "pfc_view.png"
+        driver.save_screenshot(str(shot))
+        assert shot.stat().st_size > 10_000
+    finally:
+        driver.quit()
+
+
+# --------------------------------------------------------------------------- the feed, over real Zenoh
+def test_feed_psd_peaks_at_the_frozen_flow_frequency_and_maps_round_trip(system_config):
+    """Synthetic telemetry with closed forms: a mode rotating at the frozen-flow frequency, a known phase map."""
+    from pfc_core import fourier
+    from services import transport, wire
+    from services.view.feed import Feed
+
+    _, cfg = system_config
+    n = cfg.system.grid_size
+    hub = transport.open_session(cfg.zenoh, cfg.zenoh.hub)  # the test plays the fast loop (the hub)
+    feed = Feed(cfg, request_timeout_s=0.5)
+    try:
+        keys = wire.Keys(cfg.zenoh.loop)
+        pubs = {s: transport.declare_publisher(hub, keys.telemetry(s), "reliable") for s in ("pol", "residual", "windid")}
+        wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), 10, 0.05, "the feed's subscribers")
+
+        k, l, v = 3, -2, (0.3, 0.1)
+        f0 = float(fourier.frozen_flow_frequency(k, l, v, n))
+        grid = fourier.FourierGrid(n)
+        row, col, _ = grid.index(k, l)
+        rng = np.random.default_rng(0)
+        frames = np.r_[np.arange(0, 600), np.arange(602, 1100)]  # a 2-frame hole, bridged by holding
+        blocks = [frames[i:i + 8] for i in range(0, frames.size, 8)]
+        for b in blocks:
+            modes = 0.1 * (rng.standard_normal((b.size, n, n // 2 + 1)) + 1j * rng.standard_normal((b.size, n, n // 2 + 1)))
+            modes[:, row, col] = 100.0 * np.exp(2j * np.pi * f0 * b)
+            pubs["pol"].put(wire.encode_telemetry_block("pol", b, controller="pfc", version=3,
+                                                        arrays={"modes": modes},
+                                                        per_frame_fields={"rms_nm": np.ones(b.size)}))
+            time.sleep(0.005)
+        pubs["windid"].put(wire.encode_telemetry("windid", 1099, controller="pfc", version=3, layers=[
+            {"vx": v[0], "vy": v[1], "metric": 0.9, "power_fraction": 1.0}], metric=0.9))
+        phase = rng.standard_normal((n, n))
+        for frame, (ctrl, ver) in enumerate([("integrator", -1)] * 3 + [("pfc", 3)] * 3):
+            modes = fourier.to_modes(phase + frame)  # piston changes, the map's shape does not
+            pubs["residual"].put(wire.encode_telemetry("residual", frame, controller=ctrl, version=ver,
+                                                       arrays={"modes": modes}, rms_nm=float(frame)))
+            time.sleep(0.02)
+
+        wait_until(lambda: feed.latest()["received"].get("pol", 0) == len(blocks)
+                   and feed.latest()["residual_frame"] == 5 and feed.latest()["windid"], 20, 0.05,
+                   lambda: f"the feed to receive everything (got {feed.latest()['received']})")
+        st = feed.latest()
+        assert st["n"] == n
+        assert st["pol_held"] == 2 and st["pol_frames"] == 1024
+        freqs, p, used = feed.mode_psd(k, l)
+        assert used == 1024
+        assert abs(freqs[np.argmax(p)] - f0) <= 1.0 / 256
+        freqs_c, p_c, _ = feed.mode_psd(-k, -l)  # the conjugate partner rotates the other way
+        assert abs(freqs_c[np.argmax(p_c)] + f0) <= 1.0 / 256
+        (f_peak, vx, vy), = feed.frozen_flow_peaks(k, l)
+        assert (f_peak, vx, vy) == (f0, v[0], v[1])
+        with pytest.raises(ValueError, match="outside"):
+            feed.mode_psd(n, 0)
+        # the phase map is the inverse transform of the last residual modes
+        assert np.allclose(st["phase_map_nm"], phase + 5)
+        assert [s[1:] for s in st["swaps"]] == [("integrator", -1), ("pfc", 3)]
+        assert st["swaps"][1][0] == 3
+        assert [pt.rms_nm for pt in feed.timeline_since(-1)] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+        # a request with no fast loop to answer is logged as not applied, with the reason
+        rec = feed.submit(wire.LoopRequest(state="open")).result(timeout=10)
+        assert not rec.applied and "no reply" in rec.text
+        assert feed.actions_since(-1)[-1] == rec
+    finally:
+        feed.close()
+        hub.close()
