@@ -30,6 +30,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         record_path=args.record,
         quiet=args.quiet,
         status_interval_s=args.status_interval,
+        view_args=(["--port", str(args.view_port)] + (["--no-browser"] if args.no_browser else [])) if args.view else None,
     )
 
 
@@ -76,6 +77,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--record", metavar="FILE", default=None, help="also run the recorder and write telemetry to FILE (HDF5)")
     p.add_argument("--quiet", action="store_true", help="no live status line, summary only")
     p.add_argument("--status-interval", type=float, default=0.5, metavar="S", help="status line refresh period")
+    p.add_argument("--view", action="store_true", help="also start the live dashboard (pfc view) and open it")
+    p.add_argument("--view-port", type=int, default=5006, metavar="P", help="with --view: HTTP port (default 5006)")
+    p.add_argument("--no-browser", action="store_true", help="with --view: serve the dashboard, open no browser")
     p.set_defaults(handler=_cmd_up)
 
     p = sub.add_parser(

@@ -72,7 +72,9 @@ class Child:
         return "\n".join(text[-lines:])
 
 
-def _service_argv(name: str, config_path: str, record_path: str | None) -> list[str]:
+def _service_argv(name: str, config_path: str, record_path: str | None, view_args: list[str] | None = None) -> list[str]:
+    if name == "view":  # the dashboard: a client at idle priority (services/cli_view.py), not a service
+        return [sys.executable, "-m", "services.cli", "view", "--config", config_path, *(view_args or [])]
     argv = [sys.executable, "-m", "services.cli", "serve", name, "--config", config_path]
     if name == "recorder" and record_path:
         argv += ["--output", str(Path(record_path).resolve())]
@@ -83,14 +85,16 @@ def _service_argv(name: str, config_path: str, record_path: str | None) -> list[
     return argv
 
 
-def launch_children(names, config_path: str, log_dir: Path, record_path: str | None = None) -> list[Child]:
+def launch_children(
+    names, config_path: str, log_dir: Path, record_path: str | None = None, view_args: list[str] | None = None
+) -> list[Child]:
     """Start each service as its own process group; stdout+stderr go to ``log_dir/<name>.log``."""
     children = []
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
     env.setdefault("MPLBACKEND", "Agg")
     for name in names:
-        c = Child(name, _service_argv(name, config_path, record_path), log_dir / f"{name}.log")
+        c = Child(name, _service_argv(name, config_path, record_path, view_args), log_dir / f"{name}.log")
         log = open(c.log_path, "wb")
         try:
             c.proc = subprocess.Popen(
@@ -311,8 +315,11 @@ def run_up(
     status_interval_s: float = 0.5,
     log_dir: str | Path | None = None,
     out=None,
+    view_args: list[str] | None = None,
 ) -> int:
     """Launch the system, watch it, stop it, print the summary.
+
+    ``view_args`` (a list, possibly empty) also starts the dashboard, ``pfc view`` with those options.
 
     Returns 0 on a clean run, 1 if a child crashed or the loop never ran.
     """
@@ -321,7 +328,7 @@ def run_up(
     out = sys.stdout if out is None else out
     cfg = load_config(config_path)  # fails here, with the field named, before anything starts
     config_path = str(Path(config_path).resolve())
-    names = list(CORE_SERVICES) + (["recorder"] if record_path else [])
+    names = list(CORE_SERVICES) + (["recorder"] if record_path else []) + (["view"] if view_args is not None else [])
     if record_path:
         parent = Path(record_path).resolve().parent
         if not parent.is_dir():
@@ -353,7 +360,7 @@ def run_up(
     try:
         if cfg.zenoh.mode == "peer" and cfg.zenoh.hub == "up":
             obs = _Observer(cfg)  # the hub first, so the services find it at once
-        children = launch_children(names, config_path, log_dir, record_path)
+        children = launch_children(names, config_path, log_dir, record_path, view_args)
         if obs is None:
             obs = _Observer(cfg)
         print(

@@ -20,6 +20,7 @@ through the ``*_since`` / ``latest`` accessors under its lock.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import os
 import threading
 import time
 from collections import deque
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from pfc_core import fourier, psd
 from services import transport, wire
@@ -140,6 +142,10 @@ class Feed:
             for name, cap in _RINGS.items()
         }
         self._subs["ack"] = transport.ring_subscriber(self.session, self.keys.coefficients_ack, 8)
+        # seen by `pfc status` and `pfc up` like a service (answered on the drain thread)
+        self._status_q = self.session.declare_queryable(self.keys.status("view"), zenoh.handlers.FifoChannel(8))
+        self._token = transport.declare_alive(self.session, self.keys, "view")
+        self.started_unix = time.time()
         self._pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="view-request")
         self._threads = [
             threading.Thread(target=self._drain_loop, name="view-drain", daemon=True),
@@ -156,6 +162,10 @@ class Feed:
             t.join(timeout=3.0)
         self._pool.shutdown(wait=False, cancel_futures=True)
         if self.session is not None:
+            try:
+                self._token.undeclare()
+            except zenoh.ZError:
+                pass
             try:
                 self.session.close()
             except Exception:  # noqa: BLE001 - closing is best effort at exit
@@ -279,6 +289,7 @@ class Feed:
         period = 1.0 / DRAIN_HZ
         while not self.stop.is_set():
             t0 = time.monotonic()
+            self._answer_status()
             for name, sub in self._subs.items():
                 try:
                     self._drain(name, sub)
@@ -286,6 +297,20 @@ class Feed:
                     with self.lock:
                         self._s.rejected[name] = self._s.rejected.get(name, 0) + 1
             self.stop.wait(max(0.0, period - (time.monotonic() - t0)))
+
+    def _answer_status(self) -> None:
+        while (q := self._status_q.try_recv()) is not None:
+            with self.lock:
+                received, rejected = dict(self._s.received), dict(self._s.rejected)
+            st = {"state": "running", "pid": os.getpid(), "uptime_s": round(time.time() - self.started_unix, 3),
+                  "frame": self._s.residual_frame, "rejected_total": sum(rejected.values()), "rejected": rejected,
+                  "received": received}
+            try:
+                q.reply(self.keys.status("view"), wire.encode_status("view", st))
+            except zenoh.ZError:
+                pass
+            finally:
+                q.drop()
 
     def _drain(self, name: str, sub) -> None:
         samples = []
