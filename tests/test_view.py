@@ -193,7 +193,7 @@ def test_feed_psd_peaks_at_the_frozen_flow_frequency_and_maps_round_trip(system_
         grid = fourier.FourierGrid(n)
         row, col, _ = grid.index(k, l)
         rng = np.random.default_rng(0)
-        frames = np.r_[np.arange(0, 600), np.arange(602, 1100)]  # a 2-frame hole, bridged by holding
+        frames = np.r_[np.arange(0, 600), np.arange(602, 1024)]  # a 2-frame hole, bridged by holding
         blocks = [frames[i:i + 8] for i in range(0, frames.size, 8)]
         for b in blocks:
             modes = 0.1 * (rng.standard_normal((b.size, n, n // 2 + 1)) + 1j * rng.standard_normal((b.size, n, n // 2 + 1)))
@@ -202,7 +202,7 @@ def test_feed_psd_peaks_at_the_frozen_flow_frequency_and_maps_round_trip(system_
                                                         arrays={"modes": modes},
                                                         per_frame_fields={"rms_nm": np.ones(b.size)}))
             time.sleep(0.005)
-        pubs["windid"].put(wire.encode_telemetry("windid", 1099, controller="pfc", version=3, layers=[
+        pubs["windid"].put(wire.encode_telemetry("windid", 1023, controller="pfc", version=3, layers=[
             {"vx": v[0], "vy": v[1], "metric": 0.9, "power_fraction": 1.0}], metric=0.9))
         phase = rng.standard_normal((n, n))
         for frame, (ctrl, ver) in enumerate([("integrator", -1)] * 3 + [("pfc", 3)] * 3):
@@ -214,6 +214,8 @@ def test_feed_psd_peaks_at_the_frozen_flow_frequency_and_maps_round_trip(system_
         wait_until(lambda: feed.latest()["received"].get("pol", 0) == len(blocks)
                    and feed.latest()["residual_frame"] == 5 and feed.latest()["windid"], 20, 0.05,
                    lambda: f"the feed to receive everything (got {feed.latest()['received']})")
+        # a complete run: the viewer stops listening to POL until the next run (no cost to the loop meanwhile)
+        wait_until(lambda: not pubs["pol"].matching_status.matching, 10, 0.05, "the POL subscription to end")
         st = feed.latest()
         assert st["n"] == n
         assert st["pol_held"] == 2 and st["pol_frames"] == 1024

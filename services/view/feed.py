@@ -38,17 +38,21 @@ __all__ = ["Feed", "TimelinePoint", "ActionRecord", "DRAIN_HZ", "POL_FRAMES"]
 
 #: how often the drain thread empties the subscribers (the page refreshes at 5 Hz)
 DRAIN_HZ = 20.0
-#: frames of POL modes kept for the PSD (1 s at 1 kHz; resolution 1/256 cycles/frame with S = 256)
+#: frames of POL modes per PSD run (1 s at 1 kHz; resolution 1/256 cycles/frame with S = 256)
 POL_FRAMES = 1024
+#: seconds between two POL runs: the viewer subscribes to ``telemetry/pol`` only while it collects a
+#: run, so the fast loop sends its largest stream to the viewer a third of the time at 1 kHz
+POL_PAUSE_S = 2.0
 #: longest hole (in POL steps) bridged by holding the last modes; a longer one restarts the buffer
 MAX_HELD = 8
 #: requested Welch segment length (shortened by :func:`pfc_core.psd.fit_segment_length` when few frames)
 PSD_SEGMENT = 256
 #: frames of RMS timeline kept
-TIMELINE_POINTS = 4000
-#: ring capacities: the freshest samples per stream survive a drain period
+TIMELINE_POINTS = 2000
+#: ring capacities: the freshest samples of a drain period survive; the timeline and timing plots
+#: are sampled (up to capacity x DRAIN_HZ per second), POL runs must be contiguous
 _RINGS = {
-    "residual": 64, "pol": 64, "commands": 2, "timing": 64, "state": 2, "bench": 8, "windid": 4,
+    "residual": 8, "pol": 64, "commands": 1, "timing": 8, "state": 1, "bench": 4, "windid": 4,
 }
 #: period of the status/liveliness queries (s)
 STATUS_PERIOD_S = 1.0
@@ -133,13 +137,17 @@ class Feed:
         self._pol_head = 0
         self._pol_last = -1
         self._pol_step = 1
+        self._pol_done: tuple[int, np.ndarray, int] | None = None  # (run id, (T, N, N//2+1) modes, step)
+        self._pol_run_complete = False
+        self._pol_next = 0.0  # monotonic time of the next POL subscription
+        self._psd_cache: dict = {}
         #: POL frames filled in by holding the previous modes (lost frames, dropped samples)
         self.pol_held = 0
         self._rate_ref: tuple[float, int] | None = None
         self.session = transport.open_session(cfg.zenoh, "view", hub=False)
         self._subs = {
             name: transport.ring_subscriber(self.session, self.keys.telemetry(name), cap)
-            for name, cap in _RINGS.items()
+            for name, cap in _RINGS.items() if name != "pol"  # POL: by runs, in the drain thread
         }
         self._subs["ack"] = transport.ring_subscriber(self.session, self.keys.coefficients_ack, 8)
         # seen by `pfc status` and `pfc up` like a service (answered on the drain thread)
@@ -220,27 +228,43 @@ class Feed:
                 rate_hz=s.rate_hz,
                 received=dict(s.received),
                 rejected=dict(s.rejected),
-                pol_frames=self._pol_count,
+                pol_frames=self._pol_done[1].shape[0] if self._pol_done is not None else self._pol_count,
                 pol_held=self.pol_held,
             )
 
     def mode_psd(self, k: int, l: int) -> tuple[np.ndarray, np.ndarray, int] | None:
-        """Welch PSD of POL mode ``(k, l)`` over the latest contiguous run of POL frames.
+        """Welch PSD of POL mode ``(k, l)`` over the last complete run of POL frames.
 
+        Before the first run is complete, over the frames collected so far.
         Returns ``(freqs_cycles_per_frame ascending, psd_nm2_per_bin, frames_used)``,
         or None while fewer than 64 contiguous frames are buffered. Raises
         ``ValueError`` for a mode outside the grid.
         """
         with self.lock:
-            if self.grid is None or self._pol_modes is None or self._pol_count < 64:
+            if self.grid is None:
                 return None
-            count, head = self._pol_count, self._pol_head
-            idx = (head - count + np.arange(count)) % POL_FRAMES
-            series = self.grid.mode(self._pol_modes[idx], k, l)  # fancy indexing copies
-            step = self._pol_step
-        seg = psd.fit_segment_length(PSD_SEGMENT, count)
+            if self._pol_done is not None:
+                run, modes, step = self._pol_done
+                key = (k, l, run)
+                if key in self._psd_cache:
+                    return self._psd_cache[key]
+                series = self.grid.mode(modes, k, l).copy()
+            elif self._pol_modes is not None and self._pol_count >= 64:
+                key = None
+                count, head = self._pol_count, self._pol_head
+                idx = (head - count + np.arange(count)) % POL_FRAMES
+                series = self.grid.mode(self._pol_modes[idx], k, l)  # fancy indexing copies
+                step = self._pol_step
+            else:
+                return None
+        seg = psd.fit_segment_length(PSD_SEGMENT, series.shape[0])
         freqs, p = psd.welch_psd(series, seg, shifted=True)
-        return freqs / step, p, count
+        out = (freqs / step, p, int(series.shape[0]))
+        if key is not None:
+            with self.lock:
+                self._psd_cache = {kk: v for kk, v in self._psd_cache.items() if kk[2] == key[2]}
+                self._psd_cache[key] = out
+        return out
 
     def frozen_flow_peaks(self, k: int, l: int) -> list[tuple[float, float, float]]:
         """``(f cycles/frame, vx, vy)`` of mode ``(k, l)`` for each layer the wind ID reported."""
@@ -290,12 +314,21 @@ class Feed:
         while not self.stop.is_set():
             t0 = time.monotonic()
             self._answer_status()
+            if "pol" not in self._subs and t0 >= self._pol_next:
+                self._subs["pol"] = transport.ring_subscriber(self.session, self.keys.telemetry("pol"), _RINGS["pol"])
             for name, sub in self._subs.items():
                 try:
                     self._drain(name, sub)
                 except Exception:  # noqa: BLE001 - the viewer never dies of one bad sample
                     with self.lock:
                         self._s.rejected[name] = self._s.rejected.get(name, 0) + 1
+            if self._pol_run_complete:
+                self._pol_run_complete = False
+                self._pol_next = time.monotonic() + POL_PAUSE_S
+                try:
+                    self._subs.pop("pol").undeclare()
+                except zenoh.ZError:
+                    pass
             self.stop.wait(max(0.0, period - (time.monotonic() - t0)))
 
     def _answer_status(self) -> None:
@@ -347,8 +380,9 @@ class Feed:
         if modes.shape[-1] != n // 2 + 1 or n < 4 or n % 2:
             return False
         if self.n != n:
-            self.n, self.grid = n, fourier.FourierGrid(n)
-            self._pol_modes = None
+            with self.lock:
+                self.n, self.grid = n, fourier.FourierGrid(n)
+                self._pol_modes, self._pol_done, self._psd_cache = None, None, {}
         return True
 
     def _on_residual(self, msgs: list[wire.TelemetryMsg]) -> None:
@@ -417,6 +451,13 @@ class Feed:
         self._pol_head = (self._pol_head + 1) % POL_FRAMES
         self._pol_count = min(self._pol_count + 1, POL_FRAMES)
         self._pol_last = frame
+        if self._pol_count == POL_FRAMES:
+            # a complete run: the PSDs use it until the next one; collecting starts afresh
+            idx = (self._pol_head - POL_FRAMES + np.arange(POL_FRAMES)) % POL_FRAMES
+            run = 0 if self._pol_done is None else self._pol_done[0] + 1
+            self._pol_done = (run, self._pol_modes[idx], self._pol_step)
+            self._pol_count = 0
+            self._pol_run_complete = True
 
     def _on_commands(self, msgs: list[wire.TelemetryMsg]) -> None:
         last = msgs[-1]

@@ -99,9 +99,12 @@ class Dashboard:
 
     # ------------------------------------------------------------ layout
     def _build(self) -> None:
+        # every Div has a fixed size: a Div whose text changes and whose size depends on it
+        # makes BokehJS lay the whole page out again, at every refresh
         loop = html.escape(self.feed.keys.loop)
-        self.header = Div(text=f"<h2 style='margin:4px 0'>pfc view: loop {loop}</h2>", width=1400, name="header")
-        self.frame_div = Div(text="frame –", width=1400, name="status_frame",
+        self.header = Div(text=f"<h2 style='margin:4px 0'>pfc view: loop {loop}</h2>", width=1400, height=40,
+                          name="header")
+        self.frame_div = Div(text="frame –", width=1400, height=24, name="status_frame",
                              styles={"font-size": "14px", "font-family": "monospace"})
 
         # RMS timeline with the swaps marked
@@ -172,7 +175,7 @@ class Dashboard:
         ps.text(x="x", y="top", text="label", source=self.peak_src, text_font_size="11px", text_color="red",
                 text_baseline="top", x_offset=4)
         self.psd_fig = ps
-        self.psd_note = Div(text="", width=600, styles={"font-size": "12px"})
+        self.psd_note = Div(text="", width=600, height=40, styles={"font-size": "12px"})
         self.k_spin.on_change("value", self._on_mode)
         self.l_spin.on_change("value", self._on_mode)
 
@@ -185,7 +188,8 @@ class Dashboard:
         w.text("vx", "vy", text="label", source=self.wind_src, text_font_size="11px", text_align="center",
                text_baseline="top", y_offset=14)
         self.wind_fig = w
-        self.wind_div = Div(text="<b>Wind ID</b><br><i>no result yet</i>", width=320, styles={"font-size": "12px"})
+        self.wind_div = Div(text="<b>Wind ID</b><br><i>no result yet</i>", width=320, height=240,
+                            styles={"font-size": "12px"})
 
         # timing
         self.timing_src = ColumnDataSource(dict(frame=[], step_us=[], r2p_us=[]))
@@ -199,7 +203,7 @@ class Dashboard:
         tm.legend.label_text_font_size = "10px"
         tm.y_range.start = 0
         self.timing_fig = tm
-        self.status_div = Div(text="<i>waiting for status…</i>", width=780, styles={"font-size": "12px"},
+        self.status_div = Div(text="<i>waiting for status…</i>", width=780, height=260, styles={"font-size": "12px"},
                               name="status_tables")
 
         self.doc.add_root(column(
@@ -231,6 +235,21 @@ class Dashboard:
 
     # ------------------------------------------------------------ refresh
     def fast_update(self) -> None:
+        # all changes of one refresh go to the browser as one message (one redraw per plot)
+        self.doc.hold("combine")
+        try:
+            self._fast_update()
+        finally:
+            self.doc.unhold()
+
+    def slow_update(self) -> None:
+        self.doc.hold("combine")
+        try:
+            self._slow_update()
+        finally:
+            self.doc.unhold()
+
+    def _fast_update(self) -> None:
         f = self.feed
         now = time.monotonic()
         self._refresh_times = [t for t in self._refresh_times if now - t < 2.0] + [now]
@@ -253,13 +272,6 @@ class Dashboard:
                 x=[s[0] for s in swaps], top=[top] * len(swaps),
                 label=[f"{c} v{v}" if v >= 0 else c for _, c, v in swaps],
             )
-
-        tim = f.timing_since(self._seq_timing)
-        if tim:
-            self._seq_timing = tim[-1][0]
-            a = np.asarray(tim, dtype=np.float64)
-            self.timing_src.stream(dict(frame=a[:, 1].astype(np.int64), step_us=a[:, 2], r2p_us=a[:, 3]),
-                                   rollover=TIMELINE_POINTS)
 
         n = st["n"]
         if st["phase_map_nm"] is not None and st["residual_frame"] != self._last_residual:
@@ -297,23 +309,35 @@ class Dashboard:
             self.actions_div.text = self._actions_html()
 
     def _set_image(self, fig, src, mapper, a: np.ndarray, symmetric: bool = False) -> None:
-        a = np.asarray(a, dtype=np.float64)
+        a = np.asarray(a, dtype=np.float32)  # half the bytes to the browser; a display needs no more
         finite = a[np.isfinite(a)]
         if finite.size:
             if symmetric:
                 m = float(np.max(np.abs(finite))) or 1.0
-                mapper.low, mapper.high = -m, m
+                lo, hi = -m, m
             else:
                 lo, hi = float(finite.min()), float(finite.max())
-                mapper.low, mapper.high = (lo, hi) if hi > lo else (lo - 1.0, lo + 1.0)
+                lo, hi = (lo, hi) if hi > lo else (lo - 1.0, lo + 1.0)
+            # colour scale with hysteresis: it follows a range that grew, or shrank below half,
+            # so a steady map keeps a steady scale (and the page does not redraw the colour bar)
+            span, old = hi - lo, mapper.high - mapper.low
+            if lo < mapper.low or hi > mapper.high or span < 0.5 * old:
+                pad = 0.1 * span
+                mapper.low, mapper.high = lo - pad, hi + pad
         ny, nx = a.shape
         if fig.x_range.end != nx or fig.y_range.end != ny:
             fig.x_range.end, fig.y_range.end = nx, ny
         src.data = dict(image=[a], x=[0], y=[0], dw=[nx], dh=[ny])
 
-    def slow_update(self) -> None:
+    def _slow_update(self) -> None:
         f = self.feed
         st = f.latest()
+        tim = f.timing_since(self._seq_timing)
+        if tim:
+            self._seq_timing = tim[-1][0]
+            a = np.asarray(tim, dtype=np.float64)
+            self.timing_src.stream(dict(frame=a[:, 1].astype(np.int64), step_us=a[:, 2], r2p_us=a[:, 3]),
+                                   rollover=TIMELINE_POINTS)
         k, l = int(self.k_spin.value or 0), int(self.l_spin.value or 0)
         try:
             res = f.mode_psd(k, l)
