@@ -40,6 +40,9 @@ def register(subparsers) -> None:
                    help="extra browser origin allowed to connect (when reached by another host name)")
     p.add_argument("--no-browser", action="store_true", help="do not open a browser (headless, for scripts)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a control reply (default 5)")
+    p.add_argument("--normal-priority", action="store_true",
+                   help="stay at normal CPU priority instead of SCHED_IDLE (a host that runs no loop, or a "
+                        "test on a saturated machine, where an idle-priority viewer would barely run)")
     p.set_defaults(handler=_cmd_view)
 
 
@@ -66,7 +69,7 @@ def viewer_config(args: argparse.Namespace):
 def _cmd_view(args: argparse.Namespace) -> int:
     from services.view.app import idle_priority
 
-    idle_priority()  # first: before numpy, Bokeh's threads and the Zenoh session exist
+    idle_priority(sched_idle=not args.normal_priority)  # first: before numpy, threads and the Zenoh session
     from services.view.app import run_view
 
     cfg = viewer_config(args)

@@ -72,6 +72,51 @@ def test_view_help_documents_the_headless_flags():
         assert flag in text
 
 
+def _policies(pid: int) -> dict[int, int]:
+    """Scheduling policy (``/proc/PID/task/TID/stat`` field 41) of every thread of ``pid``."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                out[int(tid)] = int(f.read().rsplit(")", 1)[1].split()[38])
+        except (OSError, IndexError):
+            continue
+    return out
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux only")
+def test_viewer_and_all_its_threads_run_at_idle_priority(tmp_path, procs, system_config):
+    from services import transport
+
+    path, cfg = system_config
+    hub = transport.open_session(cfg.zenoh, cfg.zenoh.hub)  # the test is the hub the viewer connects to
+    try:
+        _check_idle_viewer(procs, path, cfg, hub)
+    finally:
+        hub.close()
+
+
+def _check_idle_viewer(procs, path, cfg, hub) -> None:
+    from services import transport, wire
+
+    port = free_port()
+    viewer = procs.start("view", "--config", str(path), "--port", str(port), "--no-browser", name="view")
+    # the policy is set before anything heavy is imported: it holds even while the process is starved
+    wait_until(lambda: _policies(viewer.pid) and set(_policies(viewer.pid).values()) == {os.SCHED_IDLE}, 30, 0.1,
+               lambda: f"SCHED_IDLE (policies {_policies(viewer.pid)})")
+    # once the Zenoh session and the server run, every thread (Zenoh's included) inherited it
+    wait_until(lambda: "pfc view: http://" in procs.log("view"), 120, 0.2,
+               lambda: f"the viewer to start: {procs.log_tail('view')}")
+    pols = _policies(viewer.pid)
+    assert len(pols) > 3 and set(pols.values()) == {os.SCHED_IDLE}, pols
+    # the viewer reports its priority and thread caps in its status, like a service
+    st = wait_until(lambda: transport.get_status(hub, wire.Keys(cfg.zenoh.loop), "view", 2.0).get("view"),
+                    60, 0.2, "the viewer's status reply")
+    assert st["sched_idle"] is True
+    assert st["threads_env"] == {name: "1" for name in
+                                 ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
+
+
 # --------------------------------------------------------------------------- browser
 def _browser(tmp_path):
     from selenium import webdriver
@@ -81,14 +126,24 @@ def _browser(tmp_path):
     profile = tempfile.mkdtemp(prefix="chromium-", dir=tmp_path)
     for a in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
               "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
-              "--window-size=1600,1500"):
+              "--window-size=1600,1700"):
         opts.add_argument(a)
     opts.binary_location = CHROMIUM
     return webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
 
 
+def _js(driver, script: str, *args):
+    """``execute_script``, or None while the page's main thread is too busy to answer (a loaded machine)."""
+    from selenium.common.exceptions import TimeoutException
+
+    try:
+        return driver.execute_script(script, *args)
+    except TimeoutException:
+        return None
+
+
 def _model_text(driver, name: str) -> str:
-    return driver.execute_script("return Bokeh.documents[0].get_model_by_name(arguments[0]).text", name)
+    return _js(driver, "return Bokeh.documents[0].get_model_by_name(arguments[0]).text", name) or ""
 
 
 def _shown_frame(driver) -> int:
@@ -107,7 +162,7 @@ def _fastloop_controller(cfg) -> str | None:
     return st.get("controller")
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(400)
 @pytest.mark.skipif(not _HAVE_BROWSER, reason=f"needs chromium and chromedriver ({CHROMIUM}, {CHROMEDRIVER}); "
                                                "apt-get install chromium chromium-driver")
 def test_page_updates_live_and_a_swap_clicked_on_the_page_reaches_the_loop(tmp_path, procs):
@@ -122,7 +177,10 @@ def test_page_updates_live_and_a_swap_clicked_on_the_page_reaches_the_loop(tmp_p
     procs.start("serve", "fastloop", "--config", str(path))
     procs.start("serve", "bench", "--config", str(path))
     port = free_port()
-    viewer = procs.start("view", "--config", str(path), "--port", str(port), "--no-browser", name="view")
+    # normal priority here: in a saturated test run an idle-priority process barely runs (the idle
+    # priority itself is tested by test_viewer_and_all_its_threads_run_at_idle_priority)
+    viewer = procs.start("view", "--config", str(path), "--port", str(port), "--no-browser", "--normal-priority",
+                         name="view")
     url = f"http://127.0.0.1:{port}/"
 
     def _serving() -> bool:
@@ -134,35 +192,33 @@ def test_page_updates_live_and_a_swap_clicked_on_the_page_reaches_the_loop(tmp_p
             return False
 
     wait_until(_serving, 60, 0.2, "the viewer's HTTP server")
-    assert "SCHED_IDLE on" in procs.log("view")
 
     driver = _browser(tmp_path)
+    driver.set_script_timeout(10)
+    length = "return Bokeh.documents[0].get_model_by_name(arguments[0]).get_length()"
     try:
+        driver.set_page_load_timeout(120)
         driver.get(url)
-        wait_until(lambda: driver.execute_script("return window.Bokeh !== undefined && Bokeh.documents.length > 0"),
-                   30, 0.2, "the Bokeh document")
+        wait_until(lambda: _js(driver, "return window.Bokeh !== undefined && Bokeh.documents.length > 0"),
+                   90, 0.2, "the Bokeh document")
         # plots update: the displayed frame and the timeline's length move between two reads
-        first = wait_until(lambda: _shown_frame(driver) > 0 and _shown_frame(driver), 40, 0.2, "a first frame")
-        n_first = driver.execute_script("return Bokeh.documents[0].get_model_by_name('timeline_source').get_length()")
-        wait_until(lambda: _shown_frame(driver) > first, 20, 0.2, "the frame number to advance")
-        wait_until(lambda: driver.execute_script(
-            "return Bokeh.documents[0].get_model_by_name('timeline_source').get_length()") > n_first,
-            20, 0.2, "the RMS timeline to grow")
-        wait_until(lambda: driver.execute_script(
-            "return Bokeh.documents[0].get_model_by_name('psd_source').get_length()") > 0,
-            40, 0.5, "the PSD of the selected mode")
+        first = wait_until(lambda: _shown_frame(driver) > 0 and _shown_frame(driver), 60, 0.2, "a first frame")
+        n_first = wait_until(lambda: (_js(driver, length, "timeline_source"),), 30, 0.2, "the timeline")[0] or 0
+        wait_until(lambda: _shown_frame(driver) > first, 30, 0.2, "the frame number to advance")
+        wait_until(lambda: (_js(driver, length, "timeline_source") or 0) > n_first, 30, 0.2, "the RMS timeline to grow")
+        wait_until(lambda: _js(driver, length, "psd_source"), 60, 0.5, "the PSD of the selected mode")
         assert "integrator" in _model_text(driver, "status_frame")
 
         # a swap clicked on the page reaches the fast loop, and its reply is shown
-        Select(driver.execute_script(_DEEP_QUERY, "select", "dc-lqg")).select_by_value("dc-lqg")
-        wait_until(lambda: driver.execute_script(
-            "return Bokeh.documents[0].get_model_by_name('controller_select').value") == "dc-lqg",
-            10, 0.1, "the select to change")
-        driver.execute_script(_DEEP_QUERY, "button", "Swap controller").click()
-        wait_until(lambda: "applied: swap dc-lqg from frame" in _model_text(driver, "actions"), 30, 0.2,
+        Select(wait_until(lambda: _js(driver, _DEEP_QUERY, "select", "dc-lqg"), 30, 0.2, "the select")
+               ).select_by_value("dc-lqg")
+        wait_until(lambda: _js(driver, "return Bokeh.documents[0].get_model_by_name('controller_select').value")
+                   == "dc-lqg", 30, 0.1, "the select to change")
+        wait_until(lambda: _js(driver, _DEEP_QUERY, "button", "Swap controller"), 30, 0.2, "the button").click()
+        wait_until(lambda: "applied: swap dc-lqg from frame" in _model_text(driver, "actions"), 60, 0.2,
                    lambda: f"the reply on the page (actions: {_model_text(driver, 'actions')!r})")
         assert _fastloop_controller(cfg) == "dc-lqg"
-        wait_until(lambda: "controller <b>dc-lqg</b>" in _model_text(driver, "status_frame"), 20, 0.2,
+        wait_until(lambda: "controller <b>dc-lqg</b>" in _model_text(driver, "status_frame"), 60, 0.2,
                    "the telemetry to show the new controller")
         time.sleep(1.5)  # one slow refresh more, so the screenshot shows the swap marker and the status tables
         shot = tmp_path / "pfc_view.png"

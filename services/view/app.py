@@ -20,10 +20,15 @@ __all__ = ["idle_priority", "run_view", "SINGLE_THREAD_ENV"]
 SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
-def idle_priority() -> bool:
-    """``SCHED_IDLE`` for this process and one-thread numerics; False if the policy could not be set."""
+def idle_priority(sched_idle: bool = True) -> bool:
+    """``SCHED_IDLE`` for this process (unless ``sched_idle`` is False) and one-thread numerics.
+
+    Returns True if the process is now in ``SCHED_IDLE``.
+    """
     for name in SINGLE_THREAD_ENV:
         os.environ.setdefault(name, "1")
+    if not sched_idle:
+        return False
     try:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
         return True

@@ -54,6 +54,8 @@ TIMELINE_POINTS = 2000
 _RINGS = {
     "residual": 8, "pol": 64, "commands": 1, "timing": 8, "state": 1, "bench": 4, "windid": 4,
 }
+#: thread-pool sizes of the numerical libraries, reported in the viewer's status
+_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 #: period of the status/liveliness queries (s)
 STATUS_PERIOD_S = 1.0
 
@@ -337,7 +339,8 @@ class Feed:
                 received, rejected = dict(self._s.received), dict(self._s.rejected)
             st = {"state": "running", "pid": os.getpid(), "uptime_s": round(time.time() - self.started_unix, 3),
                   "frame": self._s.residual_frame, "rejected_total": sum(rejected.values()), "rejected": rejected,
-                  "received": received}
+                  "received": received, "sched_idle": os.sched_getscheduler(0) == getattr(os, "SCHED_IDLE", -1),
+                  "threads_env": {k: os.environ.get(k) for k in _THREAD_ENV}}
             try:
                 q.reply(self.keys.status("view"), wire.encode_status("view", st))
             except zenoh.ZError:

@@ -188,8 +188,8 @@ class Dashboard:
         w.text("vx", "vy", text="label", source=self.wind_src, text_font_size="11px", text_align="center",
                text_baseline="top", y_offset=14)
         self.wind_fig = w
-        self.wind_div = Div(text="<b>Wind ID</b><br><i>no result yet</i>", width=320, height=240,
-                            styles={"font-size": "12px"})
+        self.wind_div = Div(text="<b>Wind ID</b><br><i>no result yet</i>", width=320, height=200,
+                            styles={"font-size": "12px", "overflow-y": "auto"})
 
         # timing
         self.timing_src = ColumnDataSource(dict(frame=[], step_us=[], r2p_us=[]))
@@ -346,7 +346,9 @@ class Dashboard:
             res = None
         else:
             if res is None:
-                self.psd_note.text = f"waiting for POL frames ({st['pol_frames']} contiguous so far, need 64)"
+                shown = "the PSD above is from an earlier run; " if len(self.psd_src.data["f"]) else ""
+                self.psd_note.text = (f"{shown}collecting POL frames: {st['pol_frames']} contiguous so far, "
+                                      "64 needed")
         if res is not None:
             freqs, p, used = res
             p = np.maximum(p, 1e-12)
