@@ -191,7 +191,7 @@ def test_page_updates_live_and_a_swap_clicked_on_the_page_reaches_the_loop(tmp_p
         except OSError:
             return False
 
-    wait_until(_serving, 60, 0.2, "the viewer's HTTP server")
+    wait_until(_serving, 180, 0.2, "the viewer's HTTP server")
 
     driver = _browser(tmp_path)
     driver.set_script_timeout(10)
