@@ -24,10 +24,10 @@ def register(subparsers) -> None:
             "endpoint points at. Runs at the lowest CPU priority (SCHED_IDLE)."
         ),
     )
+    from services.cli_serve import add_endpoint_options
+
     p.add_argument("--config", "-c", default=None, help="TOML configuration giving the endpoints and loop name")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", default=None,
-                   help="Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.5:7447; replaces zenoh.connect")
-    p.add_argument("--loop", default=None, metavar="NAME", help="loop name (replaces zenoh.loop)")
+    add_endpoint_options(p)  # --connect / --loop (or PFC_CONNECT / PFC_LOOP), like every client command
     p.add_argument("--mode", choices=["peer", "client"], default=None,
                    help="Zenoh mode (replaces zenoh.mode; client for a router topology)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", default=None,
@@ -47,15 +47,12 @@ def register(subparsers) -> None:
 
 
 def viewer_config(args: argparse.Namespace):
-    """The configuration the viewer attaches with: ``--config`` (or defaults) with the command-line overrides."""
-    from services.config import load_config
+    """The configuration the viewer attaches with: the client commands' (``--config``, ``--connect``,
+    ``--loop``, ``PFC_CONNECT``, ``PFC_LOOP``) with ``--mode`` and ``--listen`` applied."""
+    from services.cli_serve import client_config
 
-    cfg = load_config(args.config)
+    cfg = client_config(args)
     z = {}
-    if args.connect:
-        z["connect"] = list(args.connect)
-    if args.loop:
-        z["loop"] = args.loop
     if args.mode:
         z["mode"] = args.mode
     if args.listen:

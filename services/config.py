@@ -15,7 +15,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 __all__ = ["PfcConfig", "ConfigError", "load_config", "load_config_text", "dump_config_toml"]
 
@@ -232,9 +232,90 @@ class ZenohConfig(_Strict):
     ] = 1.0
 
 
+def _power_of_two(v: int) -> int:
+    if v & (v - 1):
+        raise ValueError(f"must be a power of two, got {v}")
+    return v
+
+
 class TelemetryConfig(_Strict):
+    """What the fast loop publishes (``telemetry/*``, docs/PROTOCOL.md) and how it leaves the loop.
+
+    Every frame goes into a shared-memory ring of ``ring_frames`` frames that a
+    separate publisher process empties; ``decimation`` thins the residual,
+    commands, timing and state streams, ``pol_decimation`` the POL stream (the
+    wind ID needs every POL frame: keep it at 1 where the wind ID runs).
+    """
+
     decimation: Annotated[int, Field(ge=1)] = 1
     pol_decimation: Annotated[int, Field(ge=1)] = 1
+    ring_frames: Annotated[
+        int, Field(ge=64, le=65536, description="frames the telemetry ring holds (a power of two)"),
+        AfterValidator(_power_of_two),
+    ] = 2048
+
+
+class SchedulingConfig(_Strict):
+    """CPU priority of the slow services (wind ID, recorder, telemetry publisher, viewer).
+
+    ``idle``: ``SCHED_IDLE``, preempted at once whenever the bench or the loop
+    wakes up; the free-running loop keeps its deadlines beside them, but on a
+    machine kept busy by other work they may not run at all. ``nice``: niceness
+    10, a fair share below normal tasks. ``auto``: ``idle`` with a free-running
+    bench (a real bench always is), ``nice`` in lockstep, where nothing has a
+    deadline and the bench waits for the loop anyway.
+    """
+
+    slow_services: Literal["auto", "idle", "nice"] = "auto"
+
+    def resolved(self, clock: str) -> str:
+        """``idle`` or ``nice`` for a bench clock."""
+        if self.slow_services != "auto":
+            return self.slow_services
+        return "idle" if clock == "free" else "nice"
+
+
+class FastLoopConfig(_Strict):
+    """How the fast-loop process waits for the next slopes.
+
+    ``spin``: stay awake polling, so a frame is taken within microseconds of
+    its arrival with warm caches; the loop keeps one core busy. ``nap``: sleep until shortly before
+    the next slopes are due (free clock) or in ~100 us naps (lockstep), for a
+    shared machine where a core cannot be given to the loop. ``auto``: spin
+    with a free-running bench, nap in lockstep (where the bench waits for the
+    loop anyway and test systems may run side by side).
+
+    Divergence watchdog: for ``divergence_watch_frames`` after a swap, a
+    residual RMS above ``divergence_factor`` times its level before the swap
+    for ``divergence_frames`` frames puts the previous controller back.
+
+    Frame trust: a slopes frame older than the last one is stale; one more than
+    ``frame_window`` ahead is rejected (so a single bad frame number can neither
+    stall nor halt the loop) unless ``resync_frames`` consecutive frames make
+    the same jump, which is a real gap (the loop fell behind).
+    """
+
+    wait: Literal["auto", "spin", "nap"] = "auto"
+    max_abs_slope_nm: Annotated[
+        float, Field(gt=0, allow_inf_nan=False,
+                     description="slopes beyond this magnitude (nm/subap) are rejected before the loop sees them"),
+    ] = 1.0e4
+    frame_window: Annotated[
+        int, Field(ge=1, le=1_000_000, description="a frame more than this far ahead of the last one is not trusted"),
+    ] = 256
+    resync_frames: Annotated[
+        int, Field(ge=2, le=1000, description="consecutive frames beyond the window that make a real jump"),
+    ] = 3
+    divergence_factor: Annotated[
+        float, Field(gt=1, le=1000, allow_inf_nan=False,
+                     description="after a swap, a residual RMS this many times its pre-swap level is a divergence"),
+    ] = 3.0
+    divergence_frames: Annotated[int, Field(ge=1, le=10_000, description="consecutive frames that make a divergence")] = 10
+    divergence_watch_frames: Annotated[int, Field(ge=1, le=10_000_000, description="frames a swap is watched for")] = 4096
+    gain_margin: Annotated[
+        float, Field(ge=1, le=10, allow_inf_nan=False,
+                     description="an integrator gain/leak is taken only if the loop is still stable at this times the gain"),
+    ] = 1.5
 
 
 class RecorderConfig(_Strict):
@@ -251,6 +332,8 @@ class PfcConfig(_Strict):
     windid: WindIdConfig = WindIdConfig()
     zenoh: ZenohConfig = ZenohConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
+    fastloop: FastLoopConfig = FastLoopConfig()
+    scheduling: SchedulingConfig = SchedulingConfig()
     recorder: RecorderConfig = RecorderConfig()
 
 

@@ -122,7 +122,8 @@ def test_telemetry_arrives_with_increasing_frames(running):
     # the CLI sees the same
     out = _pfc(path, "status")
     assert out.returncode == 0, out.stderr
-    assert "fastloop: state=running" in out.stdout and "bench: state=running" in out.stdout
+    rows = {line.split()[0]: line.split()[1] for line in out.stdout.splitlines()[2:] if line.strip()}
+    assert rows.get("fastloop") == "running" and rows.get("bench") == "running", out.stdout
     out = _pfc(path, "tail", "timing", "-n", "3")
     assert out.returncode == 0 and out.stdout.count("timing frame=") == 3, out.stdout + out.stderr
 
@@ -135,7 +136,8 @@ def test_swaps_take_effect_on_the_next_frame_and_bad_ones_are_refused(running):
     res = transport.ring_subscriber(zclient, keys.telemetry("residual"), 4096)
     before = _collect(res, 3)  # the subscription is live before the swap is requested
 
-    reply = transport.request(zclient, keys, wire.ControllerRequest(controller="pfc"))
+    # (the default PFC set is designed in a worker at start-up: the first swap may wait for it)
+    reply = transport.request(zclient, keys, wire.ControllerRequest(controller="pfc"), 60.0)
     assert reply.applied and reply.controller == "pfc" and reply.frame > 0, reply
     swap = reply.frame
     msgs = before + _collect(res, 0, until=lambda m: m.frame >= swap + 5)
@@ -165,15 +167,22 @@ def test_swaps_take_effect_on_the_next_frame_and_bad_ones_are_refused(running):
     assert st["frames_lost"] == 0
     assert transport.request(zclient, keys, wire.ValueRequest(type="leak", value=cfg.controller.integrator.leak)).applied
 
-    # a coefficient set put on control/coefficients is validated, installed and acknowledged
+    # the operator's swaps pinned the controller: a coefficient set put on control/coefficients (as the
+    # wind ID does) is validated and kept, not installed, and the reply says why
+    assert transport.get_status(zclient, keys, "fastloop")["fastloop"]["auto"] is False
     acks = transport.ring_subscriber(zclient, keys.coefficients_ack, 16)
     pub = transport.declare_publisher(zclient, keys.coefficients, "control")
     cs = assembly.known_wind_coefficients(cfg).with_version(7)
     pub.put(wire.encode_coefficients(cs))
-    ack = wait_until(acks.try_recv, 30, what="coefficient ack")
-    ack = wire.decode_reply(ack.payload)
-    assert ack.applied and ack.version == 7 and ack.controller == cs.kind and ack.frame > 0, ack
-    later = _collect(res, 0, until=lambda m: m.frame >= ack.frame)
+    ack = wire.decode_reply(wait_until(acks.try_recv, 30, what="coefficient ack").payload)
+    assert not ack.applied and "pinned" in ack.reason and ack.controller == "integrator", ack
+    # `pfc auto on` hands the loop back: the kept set is installed and acknowledged with its first frame
+    out = _pfc(path, "auto", "on")
+    assert out.returncode == 0 and out.stdout.startswith("applied: auto from frame"), out.stdout + out.stderr
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert st["auto"] is True and st["version"] == 7 and st["controller"] == cs.kind, st
+    first = st["swaps"][-1]["frame"]
+    later = _collect(res, 0, until=lambda m: m.frame >= first)
     assert later[-1].version == 7 and later[-1].controller == cs.kind
 
     # unstable (gains x 50), for another grid, or not newer: refused, version 7 stays in force
@@ -368,3 +377,134 @@ def test_free_bench_never_counts_a_frame_both_missing_and_in_time(tmp_path):
     assert svc.counts["in_time"] == 0 and svc.counts["late"] == 1 and svc.counts["missing"] == 1
     assert not svc._in_time[0 % _LATENCY_RING]
     svc.close()
+
+
+def _policies(pid: int) -> set[int]:
+    """Scheduling policies of every thread of a live process."""
+    import os
+
+    return {os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+
+
+def test_telemetry_leaves_through_a_background_publisher_process_and_the_loop_stays_normal(running):
+    """The loop process runs at normal priority; its telemetry publisher (a child) below it: in lockstep
+    niced (cfg.scheduling "auto"), with a free-running bench at SCHED_IDLE (the next test)."""
+    import os
+
+    path, cfg, zclient, keys, procs = running
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert st["telemetry_publisher"] == "running"
+    pub_pid = st["telemetry_publisher_pid"]
+    assert os.getpriority(os.PRIO_PROCESS, pub_pid) >= 10
+    assert os.SCHED_IDLE not in _policies(st["pid"]) and os.getpriority(os.PRIO_PROCESS, st["pid"]) < 10
+    # the lockstep test system naps between frames; a free-running one would spin
+    assert st["wait"] == "nap"
+
+
+@pytest.mark.parametrize("clock, idle", [("free", True), ("lockstep", False)])
+def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_path, clock, idle):
+    """cfg.scheduling "auto": SCHED_IDLE on every thread with a free-running bench, niced in lockstep."""
+    import os
+
+    from services.config import load_config
+
+    d = small_config(free_port(), loop=f"prio{clock}{os.getpid()}")
+    d["bench"]["clock"] = clock
+    path = write_config(tmp_path / "pfc.toml", d)
+    cfg = load_config(path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    fl = procs.start("serve", "fastloop", "--config", str(path), name="fastloop")
+    wid = procs.start("serve", "windid", "--config", str(path), name="windid")
+    with transport.open_session(cfg.zenoh, "pytest", hub=False) as s:
+        assert transport.wait_for_alive(s, keys, ["fastloop", "windid"], timeout_s=60), procs.log("windid")
+        st = transport.get_status(s, keys, "fastloop")["fastloop"]
+    pub = st["telemetry_publisher_pid"]
+    for pid in (wid.pid, pub):
+        if idle:
+            assert _policies(pid) == {os.SCHED_IDLE}
+        else:
+            assert os.SCHED_IDLE not in _policies(pid) and os.getpriority(os.PRIO_PROCESS, pid) >= 10
+    assert os.SCHED_IDLE not in _policies(fl.pid)
+    assert st["wait"] == ("spin" if clock == "free" else "nap")
+
+
+def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_the_loop(running):
+    """Frame trust and physical range: a frame 1000 ahead, a frame near 2**63 and finite 1.8e308
+    slopes are each rejected and counted; the lockstep loop keeps every frame of the real bench."""
+    path, cfg, zclient, keys, _ = running
+    n = cfg.system.grid_size
+    st0 = transport.get_status(zclient, keys)
+    frame = st0["fastloop"]["frame"]
+    z = np.zeros((n, n))
+    huge = np.full((n, n), 1.797e308)
+    for payload in (wire.encode_slopes(frame + 1000, z, z), wire.encode_slopes(2**63 - 1, z, z),
+                    wire.encode_slopes(frame + 3, huge, huge)):
+        zclient.put(keys.slopes, payload)
+        time.sleep(0.05)
+
+    def counted():
+        st = transport.get_status(zclient, keys)
+        r = st["fastloop"]["rejected"]
+        return r.get("slopes:window", 0) >= 2 and r.get("slopes:range", 0) >= 1 and st
+
+    st1 = wait_until(counted, 30, what="the window and range rejections in the status")
+    after = wait_until(
+        lambda: (s := transport.get_status(zclient, keys)) and s["fastloop"]["frames"] > st1["fastloop"]["frames"] + 50 and s,
+        60, what="frames after the bad ones",
+    )
+    assert after["fastloop"]["frames_lost"] == st0["fastloop"]["frames_lost"] == 0
+    assert after["bench"]["counts"]["missing"] == 0
+    assert after["fastloop"]["frame"] < 10**6  # the loop follows the real bench, not the bad numbers
+
+
+def test_an_integrator_gain_that_would_leave_no_stability_margin_is_refused(running):
+    """The exact closed loop decides (delay, the FTR's per-mode gains, fastloop.gain_margin), for the
+    running integrator and for one stored while another controller runs."""
+    path, cfg, zclient, keys, _ = running
+    before = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    for gain in (1.0, 1.2, 1.99, 0.7):  # unstable at D = 2 (or within the 1.5x margin: 0.7 -> 1.05)
+        r = transport.request(zclient, keys, wire.ValueRequest(type="gain", value=gain), 10.0)
+        assert not r.applied and "unstable" in r.reason, (gain, r)
+    r = transport.request(zclient, keys, wire.ValueRequest(type="gain", value=0.5), 10.0)
+    assert r.applied, r
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert st["gain"] == 0.5
+    assert transport.request(zclient, keys, wire.ControllerRequest(controller="dc-lqg"), 60.0).applied
+    r = transport.request(zclient, keys, wire.ValueRequest(type="gain", value=1.5), 10.0)
+    assert not r.applied and "unstable" in r.reason, r
+    # leave the shared system as found
+    assert transport.request(zclient, keys, wire.ValueRequest(type="gain", value=before["gain"]), 10.0).applied
+    assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator"), 10.0).applied
+
+
+def test_a_set_that_diverges_on_the_real_plant_is_replaced_by_the_last_good_controller(running):
+    """A set stable on its own model (it claims a plant gain 20x too small, with gains 20x too large)
+    passes validation but runs away on the bench: the watchdog puts the previous controller back
+    within a bounded number of frames and reports it on telemetry/watchdog and in the status."""
+    import dataclasses
+
+    from services import assembly
+
+    path, cfg, zclient, keys, _ = running
+    events = transport.ring_subscriber(zclient, keys.telemetry("watchdog"), 16)
+    assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator"), 10.0).applied
+    assert transport.request(zclient, keys, wire.AutoRequest(state="on"), 10.0).applied
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    good_kind, good_version = st["controller"], st["version"]
+    base = assembly.known_wind_coefficients(cfg)
+    bad = dataclasses.replace(base, version=max(st["coefficient_versions"].values(), default=0) + 100,
+                              gains=np.asarray(base.gains) * 20, measurement_gain=np.asarray(base.measurement_gain) / 20)
+    bad.validate(n=cfg.system.grid_size, delay_frames=cfg.system.delay_frames)  # stable on paper
+    acks = transport.ring_subscriber(zclient, keys.coefficients_ack, 16)
+    transport.declare_publisher(zclient, keys.coefficients, "control").put(wire.encode_coefficients(bad))
+    ack = wire.decode_reply(wait_until(acks.try_recv, 30, what="the bad set's ack").payload)
+    assert ack.applied and ack.version == bad.version, ack
+    ev = wire.decode_telemetry(wait_until(events.try_recv, 60, what="a watchdog event").payload, "watchdog")
+    assert ev.fields["reverted_from_version"] == bad.version
+    assert (ev.controller, ev.version) == (good_kind, good_version)
+    assert ev.frame - ack.frame <= cfg.fastloop.divergence_frames + 50  # bounded: it runs away within frames
+    st = transport.get_status(zclient, keys, "fastloop")["fastloop"]
+    assert (st["controller"], st["version"]) == (good_kind, good_version)
+    assert st["reverts"][-1]["reverted_from"]["version"] == bad.version
+    # leave the shared system as found
+    assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator"), 10.0).applied

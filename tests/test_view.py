@@ -201,11 +201,14 @@ def test_page_updates_live_and_a_swap_clicked_on_the_page_reaches_the_loop(tmp_p
         driver.get(url)
         wait_until(lambda: _js(driver, "return window.Bokeh !== undefined && Bokeh.documents.length > 0"),
                    90, 0.2, "the Bokeh document")
-        # plots update: the displayed frame and the timeline's length move between two reads
+        # plots update: the displayed frame and the timeline's newest frame move between two reads
+        # (the timeline's length stops growing once it rolls over)
         first = wait_until(lambda: _shown_frame(driver) > 0 and _shown_frame(driver), 60, 0.2, "a first frame")
-        n_first = wait_until(lambda: (_js(driver, length, "timeline_source"),), 30, 0.2, "the timeline")[0] or 0
+        newest = ("const c = Bokeh.documents[0].get_model_by_name('timeline_source').get_column('frame');"
+                  "return c.length ? Number(c[c.length - 1]) : -1;")
+        t_first = wait_until(lambda: (_js(driver, newest) or -1) >= 0 and _js(driver, newest), 30, 0.2, "the timeline")
         wait_until(lambda: _shown_frame(driver) > first, 30, 0.2, "the frame number to advance")
-        wait_until(lambda: (_js(driver, length, "timeline_source") or 0) > n_first, 30, 0.2, "the RMS timeline to grow")
+        wait_until(lambda: (_js(driver, newest) or -1) > t_first, 30, 0.2, "the RMS timeline to move on")
         wait_until(lambda: _js(driver, length, "psd_source"), 60, 0.5, "the PSD of the selected mode")
         assert "integrator" in _model_text(driver, "status_frame")
 
