@@ -184,14 +184,14 @@ def test_page_updates_live_and_a_swap_clicked_on_the_page_reaches_the_loop(tmp_p
     url = f"http://127.0.0.1:{port}/"
 
     def _serving() -> bool:
+        # the log line, not a GET of the page: every GET builds a whole document on the server, and
+        # GETs abandoned on a timeout would pile up on a loaded machine
         assert viewer.poll() is None, f"viewer exited: {procs.log_tail('view')}"
-        try:
-            with urllib.request.urlopen(url, timeout=2) as r:
-                return r.status == 200
-        except OSError:
-            return False
+        return "pfc view: http://" in procs.log("view")
 
     wait_until(_serving, 180, 0.2, "the viewer's HTTP server")
+    with urllib.request.urlopen(url + "static/js/bokeh.min.js", timeout=60) as r:  # static: no session
+        assert r.status == 200
 
     driver = _browser(tmp_path)
     driver.set_script_timeout(10)
