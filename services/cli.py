@@ -10,7 +10,11 @@ import argparse
 import importlib
 import sys
 
+<<<<<<< HEAD
 _COMMAND_MODULES = ("services.cli_bench", "services.cli_windid", "services.cli_serve", "services.cli_up", "services.cli_export")
+=======
+_COMMAND_MODULES = ("services.cli_bench", "services.cli_windid", "services.cli_serve", "services.cli_up", "services.cli_view")
+>>>>>>> view
 
 
 def build_parser() -> argparse.ArgumentParser:

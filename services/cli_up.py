@@ -36,10 +36,18 @@ def _cmd_up(args: argparse.Namespace) -> int:
             port=args.port,
             loop=args.loop,
             log_dir=args.logs,
+            view_args=_view_args(args),
         )
     except PortInUse as exc:
         print(f"pfc up: error: {exc}", file=sys.stderr)
         return 2
+
+
+def _view_args(args: argparse.Namespace) -> list[str] | None:
+    """``pfc view`` options of the dashboard child for ``pfc up --view``; None without ``--view``."""
+    if not args.view:
+        return None
+    return ["--port", str(args.view_port)] + (["--no-browser"] if args.no_browser else [])
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
@@ -108,6 +116,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--logs", default=None, metavar="DIR",
                    help="directory for the services' logs and the config they ran with (default: a new "
                         "pfc-up-* directory in the temporary directory; always kept)")
+    p.add_argument("--view", action="store_true", help="also start the live dashboard (pfc view) and open it")
+    p.add_argument("--view-port", type=int, default=5006, metavar="P", help="with --view: HTTP port (default 5006)")
+    p.add_argument("--no-browser", action="store_true", help="with --view: serve the dashboard, open no browser")
     p.set_defaults(handler=_cmd_up)
 
     p = sub.add_parser(

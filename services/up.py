@@ -91,7 +91,9 @@ class Child:
         return "\n".join(text[-lines:])
 
 
-def _service_argv(name: str, config_path: str, record_path: str | None) -> list[str]:
+def _service_argv(name: str, config_path: str, record_path: str | None, view_args: list[str] | None = None) -> list[str]:
+    if name == "view":  # the dashboard: a client at idle priority (services/cli_view.py), not a service
+        return [sys.executable, "-m", "services.cli", "view", "--config", config_path, *(view_args or [])]
     argv = [sys.executable, "-m", "services.cli", "serve", name, "--config", config_path]
     if name == "recorder" and record_path:
         argv += ["--output", str(Path(record_path).resolve())]
@@ -116,11 +118,13 @@ def _spawn(c: Child, mode: str = "wb") -> None:
         log.close()  # the child holds its own descriptor
 
 
-def launch_children(names, config_path: str, log_dir: Path, record_path: str | None = None) -> list[Child]:
+def launch_children(
+    names, config_path: str, log_dir: Path, record_path: str | None = None, view_args: list[str] | None = None
+) -> list[Child]:
     """Start each service as its own process group; stdout+stderr go to ``log_dir/<name>.log``."""
     children = []
     for name in names:
-        c = Child(name, _service_argv(name, config_path, record_path), log_dir / f"{name}.log")
+        c = Child(name, _service_argv(name, config_path, record_path, view_args), log_dir / f"{name}.log")
         _spawn(c)
         children.append(c)
     return children
@@ -480,6 +484,7 @@ def run_up(
     port: int | None = None,
     loop: str | None = None,
     out=None,
+    view_args: list[str] | None = None,
 ) -> int:
     """Launch the system, watch it, stop it, print the summary.
 
@@ -487,6 +492,8 @@ def run_up(
     free port and ``up-<pid>``, see :func:`own_network`). ``log_dir``: where
     the services' logs and the configuration they ran with go (default: a new
     directory under the temporary directory); it is kept after every exit.
+
+    ``view_args`` (a list, possibly empty) also starts the dashboard, ``pfc view`` with those options.
 
     Returns 0 on a clean run, 1 if a child crashed or the loop never ran.
     """
@@ -497,7 +504,7 @@ def run_up(
     cfg = load_config(config_path)  # fails here, with the field named, before anything starts
     cfg, endpoint = own_network(cfg, port=port, loop=loop)  # a taken port fails here too
     loop_name = cfg.zenoh.loop
-    names = list(CORE_SERVICES) + (["recorder"] if record_path else [])
+    names = list(CORE_SERVICES) + (["recorder"] if record_path else []) + (["view"] if view_args is not None else [])
     if record_path:
         parent = Path(record_path).resolve().parent
         if not parent.is_dir():
@@ -535,7 +542,7 @@ def run_up(
         precompile(layer_counts(cfg), out=out, prefix="pfc up")
         if cfg.zenoh.mode == "peer" and cfg.zenoh.hub == "up":
             obs = _Observer(cfg)  # the hub first, so the services find it at once
-        children = launch_children(names, str(run_config), log_dir, record_path)
+        children = launch_children(names, str(run_config), log_dir, record_path, view_args)
         if obs is None:
             obs = _Observer(cfg)
         obs.own_pids = {c.name: c.pid for c in children}
