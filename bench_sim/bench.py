@@ -37,6 +37,7 @@ import numpy as np
 from bench_sim.atmosphere import Atmosphere, fft_screen
 from bench_sim.camera import FarFieldCamera
 from bench_sim.mirrors import TipTiltMirror, Tweeter, Woofer
+from bench_sim.vibrations import VibrationLines
 from bench_sim.wfs import ShackHartmann
 from pfc_core.aperture import masked_rms, pupil_mask
 from pfc_core.dm import WooferModel
@@ -116,6 +117,7 @@ class Bench:
 
         self.atmosphere = Atmosphere(bc.atmosphere, n, os_, self.wfs.slope_field, self.wfs_measured_rms)
         self.wfs.set_noise(self._calibrate_noise(bc.wfs.noise_rms_nm, bc.wfs.seed))
+        self.vibrations = VibrationLines(bc.vibrations, n, os_, self.wfs.slopes, self.wfs_measured_rms)
         self.slope_noise_rms = self.wfs.slope_noise_rms
 
         wc, tc = bc.dm.woofer, bc.dm.tweeter
@@ -200,7 +202,7 @@ class Bench:
     def open_loop_slopes(self, frame: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free atmosphere slopes (nm/subap) at ``frame`` (default: current), no mirrors."""
         f = self.frame if frame is None else int(frame)
-        sx, sy = self.atmosphere.slopes(f)
+        sx, sy = self._disturbance_slopes(f)
         return sx * self.aperture, sy * self.aperture
 
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
@@ -209,7 +211,7 @@ class Bench:
         Repeated calls within a frame return the same measurement (fresh arrays).
         """
         if self._cache_frame != self.frame:
-            ax, ay = self.atmosphere.slopes(self.frame)
+            ax, ay = self._disturbance_slopes(self.frame)
             nx, ny = self.wfs.noise(self._rng)
             sx = (ax - self._dm_sx) * self.aperture + nx
             sy = (ay - self._dm_sy) * self.aperture + ny
@@ -258,7 +260,7 @@ class Bench:
         frame, in increasing frame order, and do not mix it with
         :meth:`measure` on the same bench (both consume the noise generator).
         """
-        ax, ay = self.atmosphere.slopes(int(frame))
+        ax, ay = self._disturbance_slopes(int(frame))
         sx = ax * self.aperture
         sy = ay * self.aperture
         if self.wfs.slope_noise_rms != 0.0:
@@ -268,6 +270,14 @@ class Bench:
             sx += v[0]
             sy += v[1]
         return sx, sy
+
+    def _disturbance_slopes(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Atmosphere plus vibration lines (bench_sim.vibrations), noise-free slopes at ``frame``."""
+        ax, ay = self.atmosphere.slopes(frame)
+        if self.vibrations.active:
+            vx, vy = self.vibrations.slopes(frame)
+            ax, ay = ax + vx, ay + vy
+        return ax, ay
 
     def mirror_slopes(self) -> tuple[np.ndarray, np.ndarray]:
         """WFS slopes (nm/subap, (N, N)) of the mirrors shaping the current frame, zero off the aperture."""
@@ -285,8 +295,8 @@ class Bench:
 
     # ------------------------------------------------------------------ truth
     def atmosphere_phase(self) -> np.ndarray:
-        """Open-loop phase (nm) on the fine pupil grid at the current frame."""
-        return self.atmosphere.phase(self.frame)
+        """Open-loop phase (nm) on the fine pupil grid at the current frame (vibration lines included)."""
+        return self.atmosphere.phase(self.frame) + self.vibrations.phase(self.frame)
 
     def dm_surface(self) -> np.ndarray:
         """Woofer + tweeter + tip/tilt surface (nm) on the fine pupil grid at the current frame."""
@@ -302,7 +312,7 @@ class Bench:
         It contains what the WFS cannot see (fitting, aliasing). Zero outside
         :attr:`fine_pupil`; piston not removed.
         """
-        return (self.atmosphere.phase(self.frame) - self.dm_surface()) * self.fine_pupil
+        return (self.atmosphere_phase() - self.dm_surface()) * self.fine_pupil
 
     def true_residual_rms(self) -> float:
         """RMS (nm) of :meth:`true_residual_phase` over the fine pupil, piston removed."""

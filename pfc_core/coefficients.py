@@ -19,7 +19,7 @@ import numpy as np
 from pfc_core.fourier import FourierGrid
 from pfc_core import transfer
 
-__all__ = ["WindLayer", "CoefficientSet", "CoefficientError", "hermitian_mismatch", "enforce_hermitian"]
+__all__ = ["WindLayer", "CoefficientSet", "TipTiltCoefficients", "CoefficientError", "hermitian_mismatch", "enforce_hermitian"]
 
 KINDS = ("pfc", "dc-lqg")
 
@@ -101,6 +101,72 @@ def _as_bool_half(x, shape, name) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
+class TipTiltCoefficients:
+    """Kalman predictor of the two tilt axes (tip = x, tilt = y): static layer plus oscillator layers.
+
+    The same residual-driven predictor as the Fourier modes' (:func:`pfc_core.transfer.pfc_poly`),
+    on the mean slopes (nm/subap) the reconstructor removes; the measurement gain is 1 (the WFS
+    measures the tip/tilt mirror's plane exactly).
+
+    Attributes
+    ----------
+    delay_frames : int
+        Loop delay ``D`` (1..3).
+    alphas, gains : (L, 2) complex
+        Layer alphas and Kalman gains per axis; layer 0 real (static). Oscillator layers come in
+        conjugate pairs, so the command of a real input is real.
+    lines : tuple
+        Metadata: the modelled vibration lines (``pfc_core.kalman.VibrationLine``).
+    """
+
+    delay_frames: int
+    alphas: np.ndarray
+    gains: np.ndarray
+    lines: tuple = ()
+
+    def polynomials(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(num, den)`` of ``C(z)`` per axis, shape ``(P, 2)``."""
+        return transfer.pfc_poly(self.alphas, self.gains, self.delay_frames, 1.0)
+
+    def validate(self, delay_frames: int | None = None) -> None:
+        """Shapes, ``|alpha| < 1``, real responses (conjugate pairs) and closed-loop stability per axis."""
+        a = np.asarray(self.alphas)
+        k = np.asarray(self.gains)
+        if a.ndim != 2 or a.shape[1] != 2 or a.shape != k.shape:
+            raise CoefficientError(f"tip/tilt alphas {a.shape} and gains {k.shape} must both be (L, 2)")
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(k))):
+            raise CoefficientError("tip/tilt alphas and gains must be finite")
+        if np.any(np.abs(a) >= 1.0):
+            raise CoefficientError(f"tip/tilt |alpha| must be < 1, max {np.abs(a).max():.6g}")
+        if delay_frames is not None and int(delay_frames) != int(self.delay_frames):
+            raise CoefficientError(f"tip/tilt set designed for delay {self.delay_frames}, loop has {delay_frames}")
+        num, den = self.polynomials()
+        scale = np.abs(num).max() + np.abs(den).max()
+        if np.abs(num.imag).max() > 1e-9 * scale or np.abs(den.imag).max() > 1e-9 * scale:
+            raise CoefficientError("tip/tilt controller is not real: oscillator layers must be conjugate pairs")
+        poles = transfer.closed_loop_poles(num, den, int(self.delay_frames), 1.0)
+        radius = np.abs(poles).max(axis=-1)
+        if np.any(radius >= 1.0 - 1e-9):
+            axis = ("tip", "tilt")[int(np.argmax(radius))]
+            raise CoefficientError(f"tip/tilt closed loop unstable on {axis}: pole at |z| = {radius.max():.6g}")
+
+    def to_dict(self) -> dict:
+        return {
+            "delay_frames": int(self.delay_frames),
+            "alphas": np.ascontiguousarray(self.alphas, dtype=np.complex128),
+            "gains": np.ascontiguousarray(self.gains, dtype=np.complex128),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TipTiltCoefficients":
+        try:
+            return cls(int(d["delay_frames"]), np.asarray(d["alphas"], dtype=np.complex128),
+                       np.asarray(d["gains"], dtype=np.complex128))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CoefficientError(f"invalid tip_tilt entry: {exc}") from None
+
+
+@dataclass(frozen=True, eq=False)
 class CoefficientSet:
     """Per-mode coefficients of a Kalman-predictor controller (PFC or DC-only LQG).
 
@@ -131,6 +197,9 @@ class CoefficientSet:
         Free text: who built it and from what.
     created_unix : float
         Creation time, seconds since the epoch.
+    tip_tilt : TipTiltCoefficients, optional
+        Kalman predictor of the tilt loop (vibration lines on tip/tilt); None: the loop keeps its
+        leaky integrator on tip/tilt.
     """
 
     version: int
@@ -145,6 +214,7 @@ class CoefficientSet:
     source: str = ""
     created_unix: float = field(default_factory=time.time)
     delay_fraction: float = 0.0
+    tip_tilt: TipTiltCoefficients | None = None
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -255,6 +325,10 @@ class CoefficientSet:
             if not np.all(np.isfinite(gp)):
                 raise CoefficientError("plant_gain contains non-finite values")
         self._check_stability(grid, controlled, gp)
+        if self.tip_tilt is not None:
+            if not isinstance(self.tip_tilt, TipTiltCoefficients):
+                raise CoefficientError(f"tip_tilt must be TipTiltCoefficients, got {type(self.tip_tilt).__name__}")
+            self.tip_tilt.validate(delay_frames=self.delay_frames)
 
     def _check_stability(self, grid: FourierGrid, controlled: np.ndarray, plant_gain: np.ndarray) -> None:
         if not np.any(controlled):
@@ -291,6 +365,7 @@ class CoefficientSet:
             "wind_layers": [w.to_dict() for w in self.wind_layers],
             "source": str(self.source),
             "created_unix": float(self.created_unix),
+            **({} if self.tip_tilt is None else {"tip_tilt": self.tip_tilt.to_dict()}),
         }
 
     @classmethod
@@ -317,4 +392,5 @@ class CoefficientSet:
             source=str(d.get("source", "")),
             created_unix=float(d.get("created_unix", time.time())),
             delay_fraction=float(d.get("delay_fraction", 0.0)),
+            tip_tilt=None if d.get("tip_tilt") is None else TipTiltCoefficients.from_dict(d["tip_tilt"]),
         )

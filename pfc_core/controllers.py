@@ -16,10 +16,10 @@ from __future__ import annotations
 import numpy as np
 
 from pfc_core import _kernels, transfer
-from pfc_core.coefficients import CoefficientError, CoefficientSet
+from pfc_core.coefficients import CoefficientError, CoefficientSet, TipTiltCoefficients
 from pfc_core.fourier import FourierGrid
 
-__all__ = ["Controller", "ControllerError", "LeakyIntegrator", "PredictiveController"]
+__all__ = ["Controller", "ControllerError", "LeakyIntegrator", "PredictiveController", "TipTiltLqg"]
 
 
 class ControllerError(ValueError):
@@ -366,3 +366,73 @@ class PredictiveController(Controller):
 
     def polynomials(self):
         return self.coefficients.polynomials()
+
+
+class TipTiltLqg:
+    """The tilt loop's Kalman predictor (static layer plus vibration oscillators), two axes.
+
+    The recursion of :class:`PredictiveController` (integer delay, ``m = D - 1``) on the mean
+    slopes ``(tx, ty)`` nm/subap, measurement gain 1::
+
+        e[t]   = r[t] - sum_{i<m} c_i e[t-1-i],   c_i = sum_j K_j alpha_j^i
+        t_j[t] = alpha_j t_j[t-1] + alpha_j^m K_j e[t],   d[t] = Re sum_j t_j[t]
+
+    The oscillator layers come in conjugate pairs, so ``d`` is real (the imaginary part is
+    rounding). A few dozen flops per frame.
+
+    Parameters
+    ----------
+    coefficients : TipTiltCoefficients
+        Validated on construction.
+    """
+
+    kind = "tip-tilt-lqg"
+
+    def __init__(self, coefficients: TipTiltCoefficients):
+        if not isinstance(coefficients, TipTiltCoefficients):
+            raise ControllerError(f"expected TipTiltCoefficients, got {type(coefficients).__name__}")
+        coefficients.validate()
+        self.coefficients = coefficients
+        self.delay_frames = int(coefficients.delay_frames)
+        a = np.asarray(coefficients.alphas, dtype=complex)
+        k = np.asarray(coefficients.gains, dtype=complex)
+        m = self.delay_frames - 1
+        self._m = m
+        self._alphas = a
+        self._b = transfer.pfc_betas(a, self.delay_frames) * k
+        self._c = [np.sum(k * a**i, axis=0) for i in range(m)]
+        self._t = np.zeros_like(a)
+        self._hist = np.zeros((max(m, 1), 2), dtype=complex)  # e[t-1], e[t-2], ...
+        self._out = np.zeros(2)
+
+    def step(self, tx: float, ty: float) -> np.ndarray:
+        """Command ``(tx, ty)`` nm/subap from this frame's removed mean slopes (a reused buffer)."""
+        e = np.array([tx, ty], dtype=complex)
+        for i in range(self._m):
+            e -= self._c[i] * self._hist[i]
+        if self._m:
+            self._hist[1:] = self._hist[:-1]
+            self._hist[0] = e
+        self._t *= self._alphas
+        self._t += self._b * e
+        self._out[:] = self._t.sum(axis=0).real
+        return self._out
+
+    def reset(self) -> None:
+        self._t[...] = 0.0
+        self._hist[...] = 0.0
+        self._out[:] = 0.0
+
+    def start_from(self, command) -> None:
+        """Bumpless start: the static layer holds ``command`` (2,), the rest is cleared."""
+        self.reset()
+        self._t[0] = np.asarray(command, dtype=float)
+
+    def polynomials(self):
+        """``(num, den)`` of ``C(z)`` per axis, shape ``(P, 2)``."""
+        return self.coefficients.polynomials()
+
+    def etf(self, freqs_cycles_per_frame) -> np.ndarray:
+        """Model error transfer function ``1 / (1 + D C)`` per axis: ``(F, 2)``."""
+        num, den = self.polynomials()
+        return transfer.etf(num, den, self.delay_frames, freqs_cycles_per_frame, 1.0)

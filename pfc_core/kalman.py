@@ -38,6 +38,11 @@ __all__ = [
     "frozen_flow_model",
     "static_model",
     "solve_mode_dare",
+    "solve_layer_dare",
+    "oscillator_alphas",
+    "VibrationLine",
+    "add_vibration_layers",
+    "design_tip_tilt",
     "design_pfc",
     "design_dc_lqg",
     "MAX_ALPHA_MAGNITUDE",
@@ -332,28 +337,34 @@ def _scalar_dare(alpha, w, g2_over_r):
     return np.where(b > 0, p_pos, p_neg)
 
 
-def solve_mode_dare(model: ModalModel, *, tol: float = 1e-8) -> DareSolution:
-    """Steady-state Kalman gains of every controlled mode of ``model``.
+def solve_layer_dare(alpha: np.ndarray, wvar: np.ndarray, r: np.ndarray, gm: np.ndarray, tol: float = 1e-8):
+    """Steady-state Kalman filter of ``M`` independent sums of ``L`` AR(1) layers (the DARE core).
 
-    Raises
-    ------
-    DareError
-        If some mode's solution does not satisfy the DARE to ``tol``
-        (relative), even after the per-mode scipy fallback.
+    Parameters
+    ----------
+    alpha, wvar : (M, L)
+        Layer alphas (``|alpha| < 1``) and driving variances per series.
+    r, gm : (M,)
+        Measurement noise variance and measurement gain per series.
+    tol : float
+        Residual above which the scipy fallback is tried.
+
+    Returns
+    -------
+    gains : (M, L) complex
+        ``K_j = g p_{j,phi} / Q``.
+    q : (M,) float
+        Innovation variance ``Q``.
+    P : (M, L+1, L+1) complex
+        Prediction-error covariance.
+    residual : (M,) float
+        Relative DARE residual per series (the caller checks it).
     """
-    L = model.n_layers
-    half = FourierGrid(model.n).half_shape
-    g = model.measurement_gain
-    sel = model.controlled & (g != 0) & (np.sum(model.driving_variance, axis=0) > 0)
-    gains = np.zeros((L, *half), dtype=complex)
-    q_out = np.array(model.noise_variance, dtype=float)
-    cov = np.zeros((*half, L + 1, L + 1), dtype=complex)
-    if not np.any(sel):
-        return DareSolution(gains, q_out, cov, 0.0)
-    alpha = model.alphas[:, sel].T  # (M, L)
-    wvar = model.driving_variance[:, sel].T
-    r = model.noise_variance[sel]
-    gm = g[sel]
+    alpha = np.asarray(alpha, dtype=complex)
+    wvar = np.asarray(wvar, dtype=float)
+    r = np.asarray(r, dtype=float)
+    gm = np.asarray(gm, dtype=float)
+    L = alpha.shape[1]
     # Only sigma^2 / sigma_v^2 matters: normalise R to 1 for conditioning. R = 0 is
     # floored far below any physical noise (the multi-layer filter needs R > 0).
     total = np.sum(wvar, axis=1)
@@ -405,6 +416,32 @@ def solve_mode_dare(model: ModalModel, *, tol: float = 1e-8) -> DareSolution:
         gains_sel = gm[:, None] * P[:, :L, L] / q[:, None]
         P_abs = P * r_eff[:, None, None]
         q_abs = q * r_eff
+    return gains_sel, q_abs, P_abs, res
+
+
+def solve_mode_dare(model: ModalModel, *, tol: float = 1e-8) -> DareSolution:
+    """Steady-state Kalman gains of every controlled mode of ``model``.
+
+    Raises
+    ------
+    DareError
+        If some mode's solution does not satisfy the DARE to ``tol``
+        (relative), even after the per-mode scipy fallback.
+    """
+    L = model.n_layers
+    half = FourierGrid(model.n).half_shape
+    g = model.measurement_gain
+    sel = model.controlled & (g != 0) & (np.sum(model.driving_variance, axis=0) > 0)
+    gains = np.zeros((L, *half), dtype=complex)
+    q_out = np.array(model.noise_variance, dtype=float)
+    cov = np.zeros((*half, L + 1, L + 1), dtype=complex)
+    if not np.any(sel):
+        return DareSolution(gains, q_out, cov, 0.0)
+    alpha = model.alphas[:, sel].T  # (M, L)
+    wvar = model.driving_variance[:, sel].T
+    r = model.noise_variance[sel]
+    gm = g[sel]
+    gains_sel, q_abs, P_abs, res = solve_layer_dare(alpha, wvar, r, gm, tol)
     worst = float(np.max(res, initial=0.0))
     if not worst < tol or not np.all(np.isfinite(gains_sel)):
         i = int(np.argmax(res))
@@ -493,3 +530,195 @@ def design_dc_lqg(
         controlled=controlled, measurement_gain=measurement_gain,
     )
     return design_pfc(model, delay_frames, delay_fraction=delay_fraction, version=version, source=source)
+
+
+# --------------------------------------------------------------------------- vibration lines
+@dataclass(frozen=True)
+class VibrationLine:
+    """A vibration line on one target, as modelled by the Kalman filter.
+
+    Attributes
+    ----------
+    frequency_cycles_per_frame : float
+        Line frequency ``f0`` in (0, 1/2).
+    pole_radius : float
+        Oscillator pole radius ``r`` in (0, 1): ``exp(-pi FWHM)`` for a Lorentzian line.
+    target : "tip", "tilt" or (k, l)
+        Tilt axis or Fourier mode.
+    variance : float
+        Line variance: in the units of the modes (``|mode|^2``, true phase) for a Fourier
+        mode, (nm/subap)^2 of mean slope for tip/tilt.
+    """
+
+    frequency_cycles_per_frame: float
+    pole_radius: float
+    target: object
+    variance: float
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.frequency_cycles_per_frame < 0.5:
+            raise ModelError(f"vibration frequency must be in (0, 1/2) cycles/frame, got {self.frequency_cycles_per_frame}")
+        if not 0.0 < self.pole_radius < 1.0:
+            raise ModelError(f"oscillator pole radius must be in (0, 1), got {self.pole_radius}")
+        if not (np.isfinite(self.variance) and self.variance >= 0):
+            raise ModelError(f"vibration variance must be finite and >= 0, got {self.variance}")
+        t = self.target
+        if not (t in ("tip", "tilt") or (isinstance(t, tuple) and len(t) == 2)):
+            raise ModelError(f"vibration target must be 'tip', 'tilt' or (k, l), got {t!r}")
+
+
+def oscillator_alphas(frequency_cycles_per_frame: float, pole_radius: float) -> np.ndarray:
+    """The damped oscillator as two AR(1) layers: ``alpha = r exp(+-2 i pi f0)``.
+
+    Their product ``(1 - alpha_+ x)(1 - alpha_- x) = 1 - 2 r cos(2 pi f0) x + r^2 x^2`` is the
+    characteristic polynomial of the real second-order AR ``a[t+1] = 2 r cos(2 pi f0) a[t] -
+    r^2 a[t-1] + w[t]``: the same poles, so the same spectral line (Lorentzian of full width
+    ``-ln(r) / pi`` at ``+-f0``).
+    """
+    w = 2.0 * np.pi * float(frequency_cycles_per_frame)
+    return float(pole_radius) * np.exp(np.array([1j * w, -1j * w]))
+
+
+def _line_layer_pair(line: VibrationLine) -> tuple[np.ndarray, np.ndarray]:
+    """Alphas and driving variances of the oscillator's two layers (half the variance each)."""
+    a = oscillator_alphas(line.frequency_cycles_per_frame, line.pole_radius)
+    return a, (1.0 - line.pole_radius**2) * 0.5 * line.variance * np.ones(2)
+
+
+def add_vibration_layers(model: ModalModel, lines: Sequence[VibrationLine]) -> ModalModel:
+    """``model`` plus an oscillator (two conjugate AR(1) layers) per vibration line on a Fourier mode.
+
+    Lines on different modes share layer slots, so a few lines cost two layers each at most
+    (in practice two in all). Elsewhere the new layers have zero variance (and alpha 0), so
+    the other modes' gains are those of ``model``. The static layer is left as it is: the
+    caller accounts for the lines' variance in it.
+
+    Raises
+    ------
+    ModelError
+        For a target off the grid, on a Nyquist mode (coefficients there must be real) or on
+        a mode that is not controlled.
+    """
+    grid = FourierGrid(model.n)
+    n = model.n
+    alphas = list(model.alphas)
+    drive = list(model.driving_variance)
+    used: list[set] = []  # per extra slot pair: the (row, col) entries it holds
+    for line in lines:
+        if not isinstance(line.target, tuple):
+            raise ModelError(f"line target {line.target!r} is not a Fourier mode (tip/tilt have their own loop)")
+        k, l = (int(x) for x in line.target)
+        try:
+            row, col, _ = grid.index(k, l)
+        except ValueError as exc:
+            raise ModelError(str(exc)) from None
+        if col in (0, n // 2) and row > n // 2:
+            row = n - row  # the stored partner of a k = 0 or N/2 mode (enforce_hermitian mirrors it)
+        if grid.nyquist_mask[row, col]:
+            raise ModelError(f"vibration on Nyquist mode ({k}, {l}): its coefficients must be real, not modelled")
+        if not model.controlled[row, col]:
+            raise ModelError(f"vibration on mode ({k}, {l}), which is not controlled")
+        slot = next((i for i, u in enumerate(used) if (row, col) not in u), None)
+        if slot is None:
+            used.append(set())
+            slot = len(used) - 1
+            for _ in range(2):
+                alphas.append(np.zeros(grid.half_shape, dtype=complex))
+                drive.append(np.zeros(grid.half_shape))
+        used[slot].add((row, col))
+        a, w = _line_layer_pair(line)
+        j = model.n_layers + 2 * slot
+        for i in range(2):
+            alphas[j + i][row, col] = a[i]
+            drive[j + i][row, col] = w[i]
+    if not used:
+        return model
+    return ModalModel(
+        n=n,
+        alphas=enforce_hermitian(np.stack(alphas), grid),
+        driving_variance=enforce_hermitian(np.stack(drive), grid).real,
+        noise_variance=model.noise_variance,
+        measurement_gain=model.measurement_gain,
+        controlled=model.controlled,
+        wind_layers=model.wind_layers,
+    )
+
+
+def design_tip_tilt(
+    total_variance,
+    noise_variance,
+    lines: Sequence[VibrationLine],
+    delay_frames: int,
+    *,
+    static_alpha: float = 0.995,
+    min_static_snr: float = 1.0,
+):
+    """Kalman predictor of the two tilt axes: a static layer and an oscillator per line.
+
+    Parameters
+    ----------
+    total_variance, noise_variance : (2,) float
+        Open-loop variance of the mean slopes (tip, tilt) and of their measurement noise,
+        (nm/subap)^2.
+    lines : sequence of VibrationLine
+        Lines with target ``"tip"`` or ``"tilt"`` (variance in (nm/subap)^2).
+    delay_frames : int
+        Loop delay ``D``.
+    static_alpha : float
+        Real alpha of the static layer.
+    min_static_snr : float
+        The static layer keeps at least this many noise variances (integral action).
+
+    Returns
+    -------
+    pfc_core.coefficients.TipTiltCoefficients
+        Validated (stable closed loop per axis).
+    """
+    from pfc_core.coefficients import CoefficientError, TipTiltCoefficients
+
+    tv = np.broadcast_to(np.asarray(total_variance, dtype=float), (2,))
+    nv = np.broadcast_to(np.asarray(noise_variance, dtype=float), (2,))
+    if not (np.all(np.isfinite(tv)) and np.all(tv >= 0) and np.all(np.isfinite(nv)) and np.all(nv >= 0)):
+        raise ModelError("tip/tilt variances must be finite and >= 0")
+    if not 0.0 < static_alpha < 1.0:
+        raise ModelError(f"static_alpha must be in (0, 1), got {static_alpha}")
+    axis = {"tip": 0, "tilt": 1}
+    n_per = [0, 0]
+    for ln in lines:
+        if ln.target not in axis:
+            raise ModelError(f"line target {ln.target!r} is not tip or tilt")
+        n_per[axis[ln.target]] += 1
+    n_pairs = max(n_per)
+    L = 1 + 2 * n_pairs
+    alpha = np.zeros((2, L), dtype=complex)
+    wvar = np.zeros((2, L))
+    alpha[:, 0] = static_alpha
+    line_var = np.zeros(2)
+    slot = [0, 0]
+    for ln in lines:
+        ax = axis[ln.target]
+        a, w = _line_layer_pair(ln)
+        j = 1 + 2 * slot[ax]
+        alpha[ax, j : j + 2] = a
+        wvar[ax, j : j + 2] = w
+        line_var[ax] += ln.variance
+        slot[ax] += 1
+    static_var = np.maximum(tv - line_var, min_static_snr * nv)
+    wvar[:, 0] = (1.0 - static_alpha**2) * static_var
+    r = np.maximum(nv, 1e-14 * np.maximum(static_var, 1e-300))
+    gains, _, _, res = solve_layer_dare(alpha, wvar, r, np.ones(2))
+    if not np.all(res < 1e-8) or not np.all(np.isfinite(gains)):
+        raise DareError(f"tip/tilt DARE did not converge: relative residual {np.nanmax(res):.3g}")
+    # the conjugate layers' gains are conjugates up to rounding; make the command exactly real
+    for ax in range(2):
+        for p in range(n_per[ax]):
+            j = 1 + 2 * p
+            g = 0.5 * (gains[ax, j] + np.conj(gains[ax, j + 1]))
+            gains[ax, j], gains[ax, j + 1] = g, np.conj(g)
+    gains[:, 0] = gains[:, 0].real
+    cs = TipTiltCoefficients(int(delay_frames), alpha.T.copy(), gains.T.copy(), tuple(lines))
+    try:
+        cs.validate()
+    except CoefficientError as exc:
+        raise ModelError(str(exc)) from None
+    return cs

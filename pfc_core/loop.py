@@ -47,7 +47,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from pfc_core import _kernels
-from pfc_core.controllers import PredictiveController
+from pfc_core.controllers import PredictiveController, TipTiltLqg
 from pfc_core.dm_chain import DmChain
 from pfc_core.fourier import FourierGrid
 from pfc_core.ftr import FourierReconstructor
@@ -256,6 +256,7 @@ class FastLoop:
         self.tip_tilt_mirror = bool(tip_tilt_mirror) and self.tip_tilt
         self._tt_mirror_cmd = self._tt_buf[4:6]  # what a tip/tilt mirror gets (zeros in woofer mode)
         self._tt_mode = 0 if not self.tip_tilt else (2 if self.tip_tilt_mirror else 1)
+        self.tip_tilt_controller = self._tip_tilt_lqg_of(controller)
 
         self._ring = np.zeros((self.delay_frames, *half), dtype=complex)  # d[n-D] .. d[n-1]
         self._head = 0  # slot of d[n-D], overwritten by d[n]
@@ -334,14 +335,21 @@ class FastLoop:
         self._counters = {"frames": 0, "closed_frames": 0, "open_frames": 0, "controller_swaps": 0}
 
     # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _tip_tilt_lqg_of(controller) -> TipTiltLqg | None:
+        """The tilt loop's LQG carried by a coefficient set (``CoefficientSet.tip_tilt``), if any."""
+        tt = getattr(getattr(controller, "coefficients", None), "tip_tilt", None)
+        return None if tt is None else TipTiltLqg(tt)
+
     def _update_fused(self) -> None:
         """Whether the fused frame applies, and its kernel's arguments that stay the same from frame to frame.
 
         Call it after anything those arguments hold changes (the controller: :meth:`set_controller` does).
         """
         c = self.controller
+        # a tilt LQG (vibration lines on tip/tilt) runs on the general path; the fused one is the integrator's
         self._fused = (self._k_front is not None and isinstance(c, PredictiveController) and c._kernel is not None
-                       and c._k_front is not None)
+                       and c._k_front is not None and self.tip_tilt_controller is None)
         if self._fused:
             ftr = self.reconstructor
             self._k_front_call = c._k_front
@@ -580,8 +588,11 @@ class FastLoop:
     def _update_tip_tilt(self, tx: float, ty: float) -> np.ndarray:
         """One step of the tip/tilt leaky integrator on the removed mean slopes (nm/subap); returns the command."""
         tt = self._tt_cmd
-        tt[0] = self.tip_tilt_leak * tt[0] + self.tip_tilt_gain * tx
-        tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
+        if self.tip_tilt_controller is not None:
+            tt[:] = self.tip_tilt_controller.step(tx, ty)
+        else:
+            tt[0] = self.tip_tilt_leak * tt[0] + self.tip_tilt_gain * tx
+            tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
         self._tt_res[0] = tx
         self._tt_res[1] = ty
         return tt
@@ -647,6 +658,9 @@ class FastLoop:
         else:
             controller.reset()
         self.controller = controller
+        self.tip_tilt_controller = self._tip_tilt_lqg_of(controller)
+        if self.tip_tilt_controller is not None and bumpless and self.loop_closed:
+            self.tip_tilt_controller.start_from(self._tt_cmd)
         self._update_fused()
         self._counters["controller_swaps"] += 1
 
@@ -662,6 +676,8 @@ class FastLoop:
         """Close the loop from flat mirrors with a reset controller."""
         if not self.loop_closed:
             self.controller.reset()
+            if self.tip_tilt_controller is not None:
+                self.tip_tilt_controller.reset()
             self.dm_chain.reset()
             self._tt_cmd.fill(0.0)
             self._tt_mirror_cmd.fill(0.0)
@@ -670,6 +686,8 @@ class FastLoop:
     def reset(self) -> None:
         """Back to the state after construction (flat mirrors, empty buffers, loop closed)."""
         self.controller.reset()
+        if self.tip_tilt_controller is not None:
+            self.tip_tilt_controller.reset()
         self.dm_chain.reset()
         self._ring.fill(0.0)
         self._act_ring.fill(0.0)

@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import numpy as np
 
-from pfc_core.fourier import FourierGrid
+from pfc_core.fourier import FourierGrid, frozen_flow_frequency
 from pfc_core.psd import PsdError, blackman_window, welch_psd
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -47,7 +47,11 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 __all__ = [
     "WindIdError",
     "IdentifiedLayer",
+    "IdentifiedVibration",
     "WindIdResult",
+    "mirrored_peaks",
+    "alias_frequencies",
+    "tilt_nm_per_slope",
     "identify_wind",
     "model_from_identification",
     "coefficients_from_identification",
@@ -92,6 +96,40 @@ class IdentifiedLayer:
 
 
 @dataclass(frozen=True)
+class IdentifiedVibration:
+    """A vibration line found in the telemetry, on one target.
+
+    Attributes
+    ----------
+    frequency_cycles_per_frame : float
+        Line frequency ``|f0|`` in (0, 1/2).
+    target : "tip", "tilt" or (k, l)
+        The tilt axis or the Fourier mode (``k >= 0`` representative) that carries it.
+    rms_nm : float
+        RMS of the line (nm): over the grid for a Fourier mode, over the pupil for tip/tilt.
+    variance : float
+        The line's variance in the analysed series' units (``|mode|^2`` or (nm/subap)^2).
+    alpha_magnitude : float
+        Fitted pole radius of the line (median of its peaks).
+    line : int
+        Entries with the same ``line`` share one frequency (one line seen on several targets).
+    """
+
+    frequency_cycles_per_frame: float
+    target: object
+    rms_nm: float
+    variance: float
+    alpha_magnitude: float
+    line: int
+
+    def to_dict(self) -> dict:
+        t = self.target if isinstance(self.target, str) else [int(self.target[0]), int(self.target[1])]
+        return {"frequency_cycles_per_frame": float(self.frequency_cycles_per_frame), "target": t,
+                "rms_nm": float(self.rms_nm), "alpha_magnitude": float(self.alpha_magnitude),
+                "line": int(self.line)}
+
+
+@dataclass(frozen=True)
 class WindIdResult:
     """Layers found and the per-mode diagnostics behind them.
 
@@ -132,6 +170,13 @@ class WindIdResult:
     tolerance_cycles: float
     low_frequency_cut: float
     static_cut: float
+    vibrations: tuple[IdentifiedVibration, ...] = ()
+    vibration_peak: np.ndarray | None = None  # (N, N//2+1, P) bool: peaks taken as vibration lines
+    alias_peak: np.ndarray | None = None  # (N, N//2+1, P) bool: peaks recognised as aliases of a layer
+    alias_counts: tuple[int, ...] = ()  # per layer: modes with an alias peak of it
+    tip_tilt_psd: np.ndarray | None = None  # (S, 2) PSD of the tilt POL (tip, tilt), when given
+    tip_tilt_variance: np.ndarray | None = None  # (2,) open-loop variance of the mean slopes
+    tip_tilt_noise_variance: np.ndarray | None = None  # (2,) S x floor
 
     @property
     def found(self) -> bool:
@@ -512,6 +557,96 @@ def _power_shares(powers: list[float], per_mode_power: np.ndarray, counted: np.n
     return np.asarray(powers) / total if total > 0 else np.full(n_l, 1.0 / n_l)
 
 
+
+# --------------------------------------------------------------------------- vibrations and aliases
+#: Spatial aliases checked: mode (k, l) also sees the layer's (k + a N, l + b N), a, b in -1..1.
+_ALIAS_SHIFTS = tuple((a, b) for a in (-1, 0, 1) for b in (-1, 0, 1) if (a, b) != (0, 0))
+
+
+def mirrored_peaks(peak_freq: np.ndarray, tol: float, low_cut: float) -> np.ndarray:
+    """(M, P) bool: peaks with a partner at ``-f`` (within ``tol``) in the same mode.
+
+    Frozen flow rotates a mode one way (a single peak at ``-(k vx + l vy)/N``); a vibration
+    multiplies a fixed real pattern by a real time series, whose spectrum is even: a pair of
+    peaks at ``+-f0`` in the same mode. Peaks closer than ``low_cut`` to 0 are not lines.
+    """
+    f = peak_freq
+    d = np.abs(f[:, :, None] + f[:, None, :])
+    d = np.where(np.isfinite(d), d, np.inf)
+    p = f.shape[1]
+    d[:, np.arange(p), np.arange(p)] = np.inf
+    return (d <= tol).any(axis=2) & (np.abs(np.nan_to_num(f)) > low_cut)
+
+
+def alias_frequencies(k, l, velocity_subap_per_frame, n: int) -> np.ndarray:
+    """Frequencies (cycles/frame, wrapped) at which mode ``(k, l)`` sees a layer's spatial aliases.
+
+    A Shack-Hartmann WFS samples the phase once per subaperture, so phase at the spatial
+    frequency ``(k + a N, l + b N)`` (beyond its Nyquist limit) lands in mode ``(k, l)``,
+    rotating at that frequency's frozen-flow rate. Shape ``(8, *k.shape)``, one row per
+    ``(a, b)`` of :data:`_ALIAS_SHIFTS`.
+    """
+    k = np.asarray(k)
+    l = np.asarray(l)
+    return np.stack([_wrap(frozen_flow_frequency(k + a * n, l + b * n, velocity_subap_per_frame, n))
+                     for a, b in _ALIAS_SHIFTS])
+
+
+def _alias_mask(peak_freq, k, l, n, velocity, tol) -> np.ndarray:
+    """(M, P) bool: peaks within ``tol`` of one of the layer's alias frequencies in their mode."""
+    fa = alias_frequencies(k, l, velocity, n)  # (8, M)
+    d = np.abs(_wrap(peak_freq[None, :, :] - fa[:, :, None]))
+    return (np.where(np.isfinite(d), d, np.inf) <= tol).any(axis=0)
+
+
+def tilt_nm_per_slope(aperture: np.ndarray | None, n: int) -> float:
+    """RMS (nm) over the aperture, piston removed, of a plane of unit slope (nm/subap) in x."""
+    ap = np.ones((n, n), dtype=bool) if aperture is None else np.asarray(aperture, dtype=bool)
+    x = np.broadcast_to(np.arange(n)[None, :], (n, n))[ap]
+    return float(np.std(x))
+
+
+def _group_lines(entries: list[tuple], tol: float) -> list[IdentifiedVibration]:
+    """Entries ``(target, |f|, variance, alpha, rms_nm)`` grouped into lines by frequency."""
+    entries = sorted(entries, key=lambda e: e[1])
+    out: list[IdentifiedVibration] = []
+    line = -1
+    last = -np.inf
+    for target, f, var, alpha, rms in entries:
+        if f - last > tol:
+            line += 1
+        last = f
+        out.append(IdentifiedVibration(float(f), target, float(rms), float(var), float(alpha), line))
+    return out
+
+
+def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol: float, low_cut: float,
+                    max_peaks: int, nm_per_slope: float):
+    """Lines in the tilt POL (T, 2) nm/subap: mirrored peak pairs of its (even) spectrum."""
+    a = np.asarray(tt, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 2 or not np.all(np.isfinite(a)):
+        raise WindIdError(f"tip_tilt_pol must be finite (T, 2) mean slopes, got shape {a.shape}")
+    freqs, psd = welch_psd(a, s, remove_mean=True)
+    hf = np.abs(freqs) >= 3.0 / 8.0
+    floor = np.median(psd[hf], axis=0)
+    resid = psd - floor[None, :]
+    pk = _find_peaks(resid.copy(), s, max_peaks, n_sigma, halfwidth, hf)
+    pair = mirrored_peaks(pk.freq, tol, low_cut)
+    entries = []
+    for ax, name in enumerate(("tip", "tilt")):
+        sel = pair[ax] & (pk.freq[ax] > 0)
+        for i in np.flatnonzero(sel):
+            f = pk.freq[ax, i]
+            j = np.nanargmin(np.where(pair[ax], np.abs(pk.freq[ax] + f), np.inf))
+            # the line's power summed over the main lobes at +-f (a fitted kernel narrower than the
+            # line would miss its wings)
+            lobe = (np.abs(_wrap(freqs - f)) <= 3.0 / s) | (np.abs(_wrap(freqs + f)) <= 3.0 / s)
+            var = float(np.clip(resid[lobe, ax], 0.0, None).sum())
+            alpha = float(np.clip(np.nanmedian([pk.alpha[ax, i], pk.alpha[ax, j]]), ALPHA_MIN, ALPHA_MAX))
+            entries.append((name, float(f), var, alpha, np.sqrt(var) * nm_per_slope))
+    variance = np.var(a - a.mean(axis=0), axis=0)
+    return entries, psd, variance, floor * s
+
 # --------------------------------------------------------------------------- main entry
 def identify_wind(
     pol: np.ndarray,
@@ -532,6 +667,11 @@ def identify_wind(
     min_possible_fraction: float = 0.4,
     min_modes: int = 16,
     controlled: np.ndarray | None = None,
+    tip_tilt_pol: np.ndarray | None = None,
+    detect_vibrations: bool = True,
+    max_line_mode_fraction: float = 0.1,
+    line_min_frequency: float = 0.015,
+    min_line_snr: float = 4.0,
 ) -> WindIdResult:
     """Identify frozen-flow layers in pseudo-open-loop telemetry.
 
@@ -574,6 +714,24 @@ def identify_wind(
         detectable modes (and at least ``min_modes``) are possible.
     controlled : (N, N//2+1) bool array, optional
         Modes to consider (default: all but piston).
+    tip_tilt_pol : (T, 2) float array, optional
+        Pseudo-open-loop mean slopes (tip = x, tilt = y, nm/subap) of the same frames, which
+        the Fourier modes do not contain under tip/tilt management: searched for vibration
+        lines too.
+    detect_vibrations : bool
+        Run the vibration and aliasing analysis (docs/VIBRATIONS.md): mirrored peak pairs
+        ``+-f0`` in a mode are vibration lines, masked from the wind fit; after each layer,
+        peaks at its spatial aliases' frequencies are attributed to it; an unexplained peak
+        whose mirror is hidden under a layer's peak is a line too.
+    max_line_mode_fraction : float
+        Mirrored pairs in more than this fraction of the detectable modes are not taken as
+        lines (that many modes cannot carry one vibration; two opposite winds do it).
+    line_min_frequency : float
+        Lines are searched above this frequency (cycles/frame): below it the atmosphere's
+        low orders (static layer, slow plate modulation) make chance pairs.
+    min_line_snr : float
+        A line on a Fourier mode is reported when its variance is at least this many times
+        the mode's noise variance.
 
     Returns
     -------
@@ -645,12 +803,33 @@ def identify_wind(
     pr = np.where(keep, peaks.residual, np.nan)
 
     counted = (ctrl & ~grid.duplicate_mask & ~grid.nyquist_mask & ~grid.piston_mask).ravel()
-    detect = counted & keep.any(axis=1)
     kk = grid.k.ravel()
     ll = grid.l.ravel()
 
     tol = tolerance_bins / s
     low_cut = low_frequency_cut_bins / s
+    vib_peak = np.zeros_like(keep)
+    line_cut = max(low_cut, float(line_min_frequency))
+    if detect_vibrations:
+        paired = mirrored_peaks(pf, tol, line_cut) & counted[:, None]
+        # a vibration's two images have the same power; a chance pair from the continuum rarely does
+        fmir = np.where(paired, pf, np.nan)
+        pmir = np.where(paired, pp, 0.0)
+        dd = np.abs(fmir[:, :, None] + fmir[:, None, :])
+        ratio = pmir[:, :, None] / np.maximum(pmir[:, None, :], 1e-300)
+        paired &= ((np.where(np.isfinite(dd), dd, np.inf) <= tol) & (ratio < 4.0) & (ratio > 0.25)).any(axis=2)
+        n_pair = int((paired.any(axis=1) & counted).sum())
+        if 0 < n_pair <= max(2, max_line_mode_fraction * int((counted & keep.any(axis=1)).sum())):
+            vib_peak = paired
+            keep = keep & ~paired
+            pf = np.where(keep, pf, np.nan)
+            pa = np.where(keep, pa, np.nan)
+            pr = np.where(keep, pr, np.nan)
+    vib_freq = np.where(vib_peak, peaks.freq, np.nan)
+    vib_power = np.where(vib_peak, peaks.power, 0.0)
+    vib_alpha = np.where(vib_peak, peaks.alpha, np.nan)
+    pp = np.where(keep, pp, 0.0)
+    detect = counted & keep.any(axis=1)
     vgrid = _velocity_grid(float(velocity_max), float(velocity_step))
 
     n_detect0 = int(detect.sum())
@@ -699,6 +878,8 @@ def identify_wind(
         # the peaks this layer explains are no longer available to the next search
         expl = within
         available[rows[expl], ip[expl]] = False
+        if detect_vibrations:
+            available &= ~_alias_mask(pf, kk, ll, n, tuple(v), tol)
 
     # final per-layer masks against all kept peaks (each peak explains one layer, best layer first)
     n_l = len(layers_raw)
@@ -731,6 +912,65 @@ def identify_wind(
                 n_possible=n_poss,
             )
         )
+    alias = np.zeros_like(keep)
+    alias_counts: list[int] = []
+    entries: list[tuple] = []
+    if detect_vibrations:
+        free = keep & ~taken
+        for v, *_ in layers_raw:
+            am = _alias_mask(np.where(free, pf, np.nan), kk, ll, n, tuple(v), tol) & free
+            alias |= am
+            alias_counts.append(int((am.any(axis=1) & counted).sum()))
+            # a mirrored pair one of whose images a layer or its alias explains is not a line
+            fv = np.where(vib_peak, vib_freq, np.nan)
+            explained = _alias_mask(fv, kk, ll, n, tuple(v), tol)
+            fpred = _wrap(frozen_flow_frequency(kk, ll, tuple(v), n))
+            explained |= np.abs(_wrap(fv - fpred[:, None])) <= tol
+            vib_peak &= ~explained.any(axis=1)[:, None]
+        # a line within a few bins of a layer's peak: its mirror survived, its own image was hidden
+        rest = free & ~alias & (np.abs(np.nan_to_num(pf)) > line_cut)
+        hide = (3 + tolerance_bins) / s
+        lay_f = np.where(taken, pf, np.nan)
+        dmir = np.abs(_wrap(pf[:, :, None] + lay_f[:, None, :]))
+        under = np.where(np.isfinite(dmir), dmir, np.inf) <= hide  # (M, P, P): peak i's mirror near layer peak j
+        # ... and as strong as a quarter of that layer peak (its mirror image then shows in the fit)
+        strong = pp[:, :, None] >= 0.25 * np.where(taken, pp, np.inf)[:, None, :]
+        hidden = rest & (under & strong).any(axis=2) & counted[:, None]
+        vib_peak = vib_peak | hidden
+        vib_freq = np.where(hidden, pf, vib_freq)
+        vib_power = np.where(hidden, 2.0 * pp, vib_power)  # the hidden mirror carries as much
+        vib_alpha = np.where(hidden, pa, vib_alpha)
+        noise_m = floor * s
+        for m in np.flatnonzero(vib_peak.any(axis=1) & ctrl.ravel() & ~grid.duplicate_mask.ravel()):
+            sel = np.flatnonzero(vib_peak[m])
+            done = np.zeros(sel.size, dtype=bool)
+            for a, i in enumerate(sel):  # one entry per line: an image and its mirror (if seen)
+                if done[a]:
+                    continue
+                near = np.abs(np.abs(vib_freq[m, sel]) - abs(vib_freq[m, i])) <= tol
+                near &= ~done
+                done |= near
+                idx = sel[near]
+                var = float(vib_power[m, idx].sum())
+                if var < min_line_snr * noise_m[m]:
+                    vib_peak[m, idx] = False
+                    continue
+                k0, l0 = int(kk[m]), int(ll[m])
+                if k0 == 0 and l0 < 0:
+                    l0 = -l0
+                rms = float(np.sqrt(grid.mode_weight.ravel()[m] * var)) / n**2
+                alpha = float(np.clip(np.nanmedian(vib_alpha[m, idx]), ALPHA_MIN, ALPHA_MAX))
+                entries.append(((k0, l0), float(np.abs(vib_freq[m, idx]).mean()), var, alpha, rms))
+    tt_psd = tt_var = tt_noise = None
+    if tip_tilt_pol is not None:
+        tt = np.asarray(tip_tilt_pol)
+        if tt.shape[0] != t:
+            raise WindIdError(f"tip_tilt_pol has {tt.shape[0]} frames, pol has {t}")
+        tt_entries, tt_psd, tt_var, tt_noise = _tip_tilt_lines(
+            tt, s, n_sigma, 3, tol, low_cut, max_peaks, tilt_nm_per_slope(aperture, n))
+        if detect_vibrations:
+            entries += tt_entries
+    vibrations = tuple(_group_lines(entries, tol))
     shares = _power_shares(powers, per_mode_power, counted)
     layers = [dataclasses.replace(L, power_fraction=float(c)) for L, c in zip(layers, shares)]
     order = np.argsort([-L.power_fraction for L in layers], kind="stable")
@@ -746,6 +986,12 @@ def identify_wind(
         message = "no frozen flow found"
     if n_detect0 == 0:
         message = "no frozen flow found: no mode has a significant peak above the noise floor"
+    if vibrations:
+        message += "; vibration line(s): " + ", ".join(
+            f"{vb.frequency_cycles_per_frame:.4f} cycles/frame on {vb.target if isinstance(vb.target, str) else list(vb.target)}"
+            f" ({vb.rms_nm:.2f} nm)" for vb in vibrations)
+    if any(alias_counts):
+        message += "; alias peaks of the layers in " + "/".join(str(c) for c in alias_counts) + " mode(s)"
 
     def half(a, extra=()):
         return a.reshape(hshape + tuple(extra))
@@ -782,6 +1028,13 @@ def identify_wind(
         tolerance_cycles=tol,
         low_frequency_cut=low_cut,
         static_cut=static_cut,
+        vibrations=vibrations,
+        vibration_peak=half(vib_peak, (mpk,)),
+        alias_peak=half(alias, (mpk,)),
+        alias_counts=tuple(alias_counts[i] for i in order) if alias_counts else (),
+        tip_tilt_psd=tt_psd,
+        tip_tilt_variance=tt_var,
+        tip_tilt_noise_variance=tt_noise,
     )
 
 

@@ -169,11 +169,39 @@ class CameraConfig(_Strict):
     seed: Annotated[int, Field(description="random seed of the non-common-path map")] = 3
 
 
+class VibrationConfig(_Strict):
+    """One vibration line of the bench (bench_sim/vibrations.py, docs/VIBRATIONS.md).
+
+    ``target`` is ``"tip"`` (x tilt), ``"tilt"`` (y tilt) or a Fourier mode
+    ``[k, l]`` of the scenario's grid (a real cosine pattern of that mode).
+    """
+
+    target: Literal["tip", "tilt"] | tuple[int, int]
+    frequency_cycles_per_frame: Annotated[
+        float, Field(gt=0, lt=0.5, description="line frequency, cycles/frame (0 < f < 1/2)")
+    ]
+    rms_nm: Annotated[float, Field(ge=0, description="WFS-measured RMS of the vibration over the pupil, nm")]
+    linewidth_cycles_per_frame: Annotated[
+        float, Field(ge=0, lt=0.1, description="Lorentzian FWHM of the line (0: a pure line), cycles/frame")
+    ] = 0.0
+    seed: Annotated[int, Field(description="random seed of the line's phase")] = 5
+
+    @model_validator(mode="after")
+    def _finite(self) -> "VibrationConfig":
+        for name in ("frequency_cycles_per_frame", "rms_nm", "linewidth_cycles_per_frame"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be finite")
+        if isinstance(self.target, tuple) and self.target == (0, 0):
+            raise ValueError("target [0, 0] is piston, which the WFS cannot see")
+        return self
+
+
 class BenchConfig(_Strict):
     atmosphere: AtmosphereConfig = AtmosphereConfig()
     wfs: WfsConfig = WfsConfig()
     dm: DmConfig = DmConfig()
     camera: CameraConfig = CameraConfig()
+    vibrations: list[VibrationConfig] = Field(default_factory=list)
     clock: Annotated[
         Literal["lockstep", "free"],
         Field(description="lockstep: wait for the commands of frame n; free: run at system.frame_rate_hz"),
@@ -207,6 +235,9 @@ class WindIdConfig(_Strict):
     metric_threshold: Annotated[float, Field(gt=0, le=1)] = 0.7
     velocity_max_subap_per_frame: Annotated[float, Field(gt=0)] = 1.0
     auto_swap: bool = True
+    model_vibrations: Annotated[
+        bool, Field(description="model identified vibration lines (damped oscillators) in the designed set")
+    ] = True
 
 
 # --------------------------------------------------------------------------- transport
@@ -252,6 +283,17 @@ class PfcConfig(_Strict):
     zenoh: ZenohConfig = ZenohConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     recorder: RecorderConfig = RecorderConfig()
+
+    @model_validator(mode="after")
+    def _vibrations_on_grid(self) -> "PfcConfig":
+        h = self.system.grid_size // 2
+        for i, v in enumerate(self.bench.vibrations):
+            if isinstance(v.target, tuple) and not all(-h <= x <= h for x in v.target):
+                raise ValueError(
+                    f"bench.vibrations.{i}.target: mode {list(v.target)} is outside the "
+                    f"{self.system.grid_size}x{self.system.grid_size} grid (|k|, |l| <= {h})"
+                )
+        return self
 
 
 class ConfigError(ValueError):
