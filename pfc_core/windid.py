@@ -620,6 +620,24 @@ def _group_lines(entries: list[tuple], tol: float) -> list[IdentifiedVibration]:
     return out
 
 
+def _refine_line_frequency(x: np.ndarray, f0: float, half_width: float) -> float:
+    """Power centroid of the whole series' periodogram within ``half_width`` of ``f0`` (cycles/frame).
+
+    The Welch fit locates a line to a tenth of a segment bin; the oscillator's notch is about
+    a bin wide, so the model wants better. One (Hann-windowed, 4x zero-padded) FFT of the
+    whole series resolves ``1/T``.
+    """
+    t = x.size
+    w = np.hanning(t)
+    m = 1 << int(np.ceil(np.log2(4 * t)))
+    spec = np.abs(np.fft.rfft((x - x.mean()) * w, m)) ** 2
+    f = np.fft.rfftfreq(m)
+    sel = np.abs(f - f0) <= half_width
+    if not sel.any() or spec[sel].sum() <= 0:
+        return f0
+    return float(np.sum(f[sel] * spec[sel]) / spec[sel].sum())
+
+
 def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol: float, low_cut: float,
                     max_peaks: int, nm_per_slope: float):
     """Lines in the tilt POL (T, 2) nm/subap: mirrored peak pairs of its (even) spectrum."""
@@ -643,6 +661,7 @@ def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol:
             lobe = (np.abs(_wrap(freqs - f)) <= 3.0 / s) | (np.abs(_wrap(freqs + f)) <= 3.0 / s)
             var = float(np.clip(resid[lobe, ax], 0.0, None).sum())
             alpha = float(np.clip(np.nanmedian([pk.alpha[ax, i], pk.alpha[ax, j]]), ALPHA_MIN, ALPHA_MAX))
+            f = _refine_line_frequency(a[:, ax], float(f), 3.0 / s)
             entries.append((name, float(f), var, alpha, np.sqrt(var) * nm_per_slope))
     variance = np.var(a - a.mean(axis=0), axis=0)
     return entries, psd, variance, floor * s
@@ -1078,6 +1097,18 @@ def _to_wind_layer(lay: IdentifiedLayer, default_alpha_magnitude: float):
     )
 
 
+#: The modelled line is at least this wide (FWHM, in Welch PSD bins): its frequency is known to a
+#: small fraction of a bin (refined on the whole series), and a notch narrower than that error
+#: would miss the line.
+LINE_MIN_WIDTH_BINS = 0.25
+
+
+def _line_radius(vb: IdentifiedVibration, result: WindIdResult) -> float:
+    """Oscillator pole radius of an identified line: its fit, widened to the frequency's uncertainty."""
+    widest = float(np.exp(-np.pi * LINE_MIN_WIDTH_BINS / result.segment_length))
+    return float(min(vb.alpha_magnitude, widest))
+
+
 def model_from_identification(
     result: WindIdResult,
     *,
@@ -1088,6 +1119,7 @@ def model_from_identification(
     default_alpha_magnitude: float = 0.999,
     max_fit_residual: float = 0.5,
     min_static_snr: float = 1.0,
+    vibrations: bool = True,
 ) -> "ModalModel":
     """Per-mode Kalman model (static layer + one layer per wind) from the fits.
 
@@ -1123,6 +1155,11 @@ def model_from_identification(
         unexplained are not trusted.
     min_static_snr : float
         Floor of the static layer's variance, in units of the noise variance.
+    vibrations : bool
+        Model the identified vibration lines on Fourier modes (``result.vibrations``): a
+        damped oscillator (two conjugate AR(1) layers, :func:`pfc_core.kalman.add_vibration_layers`)
+        with the line's frequency, fitted pole radius and variance; the static layer then
+        carries the rest. Lines on Nyquist or uncontrolled modes are left out.
 
     Returns
     -------
@@ -1185,6 +1222,20 @@ def model_from_identification(
         alphas.append(mag * rot)
         drive.append((1.0 - mag**2) * var)
 
+    from pfc_core.kalman import VibrationLine
+
+    vib_lines = []
+    if vibrations:
+        for vb in result.vibrations:
+            if isinstance(vb.target, str):
+                continue
+            k0, l0 = vb.target
+            row, col, _ = grid.index(k0, l0)
+            if grid.nyquist_mask[row, col] or not ctrl[row, col]:
+                continue
+            var = vb.variance / g2[row, col]
+            vib_lines.append(VibrationLine(vb.frequency_cycles_per_frame, _line_radius(vb, result), (k0, l0), var))
+            line_total[row * half[1] + col] += var
     noise = result.noise_variance.ravel()
     measured = (result.signal_variance + result.mean_power).ravel() / g2.ravel()
     static_var = np.maximum(measured - line_total, 0.0)
@@ -1201,7 +1252,7 @@ def model_from_identification(
     noise_h = enforce_hermitian(result.noise_variance, grid).real
     g = enforce_hermitian(g, grid).real
     drive_a = np.where(ctrl[None], drive_a, 0.0)
-    return ModalModel(
+    model = ModalModel(
         n=n,
         alphas=alphas_a,
         driving_variance=drive_a,
@@ -1210,6 +1261,11 @@ def model_from_identification(
         controlled=ctrl,
         wind_layers=wind,
     )
+    if vib_lines:
+        from pfc_core.kalman import add_vibration_layers
+
+        model = add_vibration_layers(model, vib_lines)
+    return model
 
 
 def coefficients_from_identification(
@@ -1219,6 +1275,8 @@ def coefficients_from_identification(
     layers: Sequence["WindLayer | IdentifiedLayer"] | None = None,
     version: int = 0,
     source: str = "windid",
+    model_vibrations: bool = True,
+    tip_tilt_static_alpha: float = 0.999,
     **model_options,
 ) -> DesignOutcome:
     """Design and validate the PFC coefficient set for the identified (or given) winds.
@@ -1234,6 +1292,15 @@ def coefficients_from_identification(
         :func:`model_from_identification`).
     version, source :
         Stamped on the set.
+    model_vibrations : bool
+        Model the identified vibration lines: oscillators in the Fourier modes' model and,
+        for lines on tip/tilt (when the identification had the tilt POL), a Kalman predictor
+        of the tilt loop carried by the set (``CoefficientSet.tip_tilt``,
+        :func:`pfc_core.kalman.design_tip_tilt`).
+    tip_tilt_static_alpha : float
+        Static layer alpha of that tilt predictor: the tilt's open-loop power is far more
+        concentrated at low frequencies than a Fourier mode's (the tilt loop's own leak, 0.999
+        on the paper's bench, is the natural value).
     **model_options :
         Passed to :func:`model_from_identification` (``controlled``,
         ``measurement_gain``, ``static_alpha``, ...).
@@ -1253,15 +1320,33 @@ def coefficients_from_identification(
     if layers is None and not result.found:
         return DesignOutcome(None, f"no coefficient set: {result.message}", None)
     try:
-        model = model_from_identification(result, layers=layers, **model_options)
+        model = model_from_identification(result, layers=layers, vibrations=model_vibrations, **model_options)
     except (WindIdError, ModelError) as exc:
         return DesignOutcome(None, f"no coefficient set: model not built: {exc}", None)
     try:
         cs = design_pfc(model, int(delay_frames), version=version, source=source)
+        tt_lines = [vb for vb in result.vibrations if isinstance(vb.target, str)] if model_vibrations else []
+        if tt_lines and result.tip_tilt_variance is not None:
+            from pfc_core.kalman import VibrationLine, design_tip_tilt
+
+            tt = design_tip_tilt(
+                result.tip_tilt_variance, result.tip_tilt_noise_variance,
+                [VibrationLine(vb.frequency_cycles_per_frame, _line_radius(vb, result), vb.target, vb.variance)
+                 for vb in tt_lines],
+                int(delay_frames), static_alpha=float(tip_tilt_static_alpha),
+            )
+            cs = dataclasses.replace(cs, tip_tilt=tt)
         cs.validate(n=result.n, delay_frames=int(delay_frames))
     except (CoefficientError, DareError, ModelError) as exc:
         return DesignOutcome(None, f"no coefficient set: design rejected: {exc}", model)
     names = ", ".join(
         f"({w.velocity_subap_per_frame[0]:+.4f}, {w.velocity_subap_per_frame[1]:+.4f})" for w in model.wind_layers
     )
-    return DesignOutcome(cs, f"designed PFC for {len(model.wind_layers)} layer(s) {names} subap/frame, delay {delay_frames}", model)
+    n_vib = model.n_layers - 1 - len(model.wind_layers)
+    extra = ""
+    if n_vib > 0:
+        extra += f", {n_vib // 2} oscillator slot(s) for vibration lines"
+    if cs.tip_tilt is not None:
+        extra += f", tip/tilt LQG with {len(cs.tip_tilt.lines)} line(s)"
+    return DesignOutcome(
+        cs, f"designed PFC for {len(model.wind_layers)} layer(s) {names} subap/frame, delay {delay_frames}{extra}", model)

@@ -299,7 +299,7 @@ def wind_model_options(cfg: PfcConfig) -> dict:
 
 
 def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, source: str = "windid",
-                        segment_length: int | None = None):
+                        segment_length: int | None = None, tip_tilt_pol: np.ndarray | None = None):
     """Fourier Wind Identification on POL telemetry, then the validated coefficient set, per ``cfg.windid``.
 
     The one path used by ``pfc windid`` and the wind-ID service.
@@ -312,6 +312,10 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
     segment_length : int, optional
         Welch segment length (default ``windid.segment_length``), reduced to
         fit the recording (:func:`pfc_core.psd.fit_segment_length`).
+    tip_tilt_pol : (T, 2) float, optional
+        Pseudo-open-loop mean slopes (nm/subap) of the same frames: vibration lines on tip/tilt
+        are searched there and, with ``windid.model_vibrations``, controlled by a tilt LQG
+        carried by the set.
 
     Returns
     -------
@@ -338,8 +342,12 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
         velocity_max=w.velocity_max_subap_per_frame,
         metric_threshold=w.metric_threshold,
         controlled=opts["controlled"],
+        aperture=build_aperture(cfg),
+        tip_tilt_pol=tip_tilt_pol,
     )
     t1 = time.perf_counter()
-    outcome = coefficients_from_identification(result, cfg.system.delay_frames, version=version, source=source, **opts)
+    outcome = coefficients_from_identification(result, cfg.system.delay_frames, version=version, source=source,
+                                               model_vibrations=w.model_vibrations,
+                                               tip_tilt_static_alpha=min(cfg.bench.dm.tip_tilt.leak, 0.9999), **opts)
     t2 = time.perf_counter()
     return result, outcome, {"identify": t1 - t0, "design": t2 - t1}
