@@ -14,6 +14,7 @@ Experiments (issue 3, items 1-6; Rudy et al. 2015, sections 2-4):
 4. PFC filters built for a wrong wind (magnitude; direction errors 15-180 deg).
 5. Delays of 1, 2, 3 frames for integrator and PFC.
 6. The error budget (the paper's table 2).
+7. Vibration and aliasing analysis, lines controlled (bench_sim/reproduce_vibration.py).
 
 Independent runs go to a process pool (both cores). Every output names the
 scenario, the grid the mode numbers refer to and the software version.
@@ -217,6 +218,9 @@ def reproduce(config: str | Path, out_dir: str | Path, *, frames: int | None = N
     results["experiment5"] = _experiment5(ctx)
     results["experiment6"] = _experiment6(ctx)
     results["profile_figure"] = _psf_profiles(ctx)
+    from bench_sim.reproduce_vibration import vibration_experiment, vibration_report_md  # docs/VIBRATIONS.md
+
+    results["experiment_vibration"] = vibration_experiment(ctx)
     fps = [r["summary"]["frames_per_s"] for r in runs.values()]
     results["speed"] = {
         "runs": len(runs),
@@ -231,7 +235,7 @@ def reproduce(config: str | Path, out_dir: str | Path, *, frames: int | None = N
     results["runs"] = {k: r["summary"] for k, r in runs.items()}
     (out / "results.json").write_text(json.dumps(_jsonable(results), indent=2) + "\n")
     report = out / "REPORT.md"
-    report.write_text(_report_md(ctx, results))
+    report.write_text(_report_md(ctx, results) + "\n" + vibration_report_md(results["experiment_vibration"]))
     return report
 
 

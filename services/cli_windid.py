@@ -115,6 +115,8 @@ def _summary(path, result, outcome, seg) -> dict:
             }
             for L in result.layers
         ],
+        "vibrations": [v.to_dict() for v in result.vibrations],
+        "alias_counts": [int(c) for c in result.alias_counts],
         "coefficients": None if cs is None else {
             "version": int(cs.version), "kind": cs.kind, "delay_frames": int(cs.delay_frames), "layers": int(cs.n_layers),
         },
@@ -132,6 +134,9 @@ def _print_human(summary: dict) -> None:
         print(f"  layer {i}: v = ({vx:+.4f}, {vy:+.4f}) subap/frame  metric {L['metric']:.3f} "
               f"({L['n_matched']}/{L['n_possible']} modes)  |alpha| {L['alpha_magnitude']:.4f}  "
               f"power {L['power_fraction']:.2f}")
+    for v in summary.get("vibrations", []):
+        print(f"  vibration line: {v['frequency_cycles_per_frame']:.4f} cycles/frame on {v['target']}  "
+              f"{v['rms_nm']:.2f} nm rms")
     print(summary["design"])
     for name, f in summary.get("files", {}).items():
         print(f"  wrote {f}")

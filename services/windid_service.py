@@ -177,9 +177,10 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
     Returns
     -------
     dict
-        Plain values: ``layers`` (list of dicts), ``message``, ``metric``,
-        ``identify_s``, ``design_s``, ``coefficients`` (``to_dict()`` or None),
-        ``reason``.
+        Plain values: ``layers`` (list of dicts), ``vibrations`` (lines found on Fourier
+        modes: ``frequency_cycles_per_frame``, ``target``, ``rms_nm``; modelled in the set
+        when ``windid.model_vibrations``), ``alias_counts``, ``message``, ``metric``,
+        ``identify_s``, ``design_s``, ``coefficients`` (``to_dict()`` or None), ``reason``.
     """
     from services.assembly import identify_and_design
     from services.config import PfcConfig
@@ -208,6 +209,8 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         "last_frame": int(last_frame),
         "identify_s": timings["identify"],
         "design_s": timings["design"],
+        "vibrations": [v.to_dict() for v in result.vibrations],
+        "alias_counts": [int(c) for c in result.alias_counts],
         "coefficients": cs.to_dict() if cs is not None else None,
         "reason": reason,
     }
@@ -456,6 +459,8 @@ class WindIdService(Service):
         fields = {
             "layers": res.get("layers", []),
             "n_layers": len(res.get("layers", [])),
+            "vibrations": res.get("vibrations", []),
+            "alias_counts": res.get("alias_counts", []),
             "metric": float(res.get("metric", 0.0)),
             "message": str(res.get("message", "")),
             "decision": str(res.get("decision", "")),
