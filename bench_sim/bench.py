@@ -296,7 +296,8 @@ class Bench:
     # ------------------------------------------------------------------ truth
     def atmosphere_phase(self) -> np.ndarray:
         """Open-loop phase (nm) on the fine pupil grid at the current frame (vibration lines included)."""
-        return self.atmosphere.phase(self.frame) + self.vibrations.phase(self.frame)
+        phase = self.atmosphere.phase(self.frame)
+        return phase + self.vibrations.phase(self.frame) if self.vibrations.active else phase
 
     def dm_surface(self) -> np.ndarray:
         """Woofer + tweeter + tip/tilt surface (nm) on the fine pupil grid at the current frame."""

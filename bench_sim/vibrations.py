@@ -82,9 +82,10 @@ class VibrationLines:
                 raise ValueError(f"bench.vibrations.{i}.target {v.target!r}: the WFS does not see this pattern")
             patterns.append(np.asarray(p) / unit)
             slopes.append(np.stack([sx, sy]) / unit)
-        self._patterns = np.array(patterns).reshape(len(patterns), m, m)
-        self._slopes = np.array(slopes).reshape(len(slopes), 2, self.n, self.n)
-        self._flat = self._slopes.reshape(len(slopes), -1)
+        v = len(self.configs)
+        self._patterns = np.array(patterns).reshape(v, m, m) if v else np.zeros((0, m, m))
+        self._slopes = np.array(slopes).reshape(v, 2, self.n, self.n) if v else np.zeros((0, 2, self.n, self.n))
+        self._flat = self._slopes.reshape(v, 2 * self.n * self.n)
         self._rngs = [np.random.default_rng(np.random.SeedSequence([int(v.seed), i, 0x71B])) for i, v in
                       enumerate(self.configs)]
         # the random start phase, then the table of theta(t) grown on demand
@@ -97,7 +98,7 @@ class VibrationLines:
         return len(self.configs) > 0
 
     def _extend(self, frames: int) -> None:
-        while self._amp.shape[1] < frames:
+        while self.active and self._amp.shape[1] < frames:
             rows = []
             for i, v in enumerate(self.configs):
                 step = np.full(_BLOCK_FRAMES, 2.0 * np.pi * v.frequency_cycles_per_frame)
@@ -107,13 +108,15 @@ class VibrationLines:
                 theta = self._theta_end[i] + np.concatenate([[0.0], np.cumsum(step[:-1])])
                 self._theta_end[i] = theta[-1] + step[-1]
                 rows.append(np.sqrt(2.0) * v.rms_nm * np.cos(theta))
-            self._amp = np.concatenate([self._amp, np.array(rows).reshape(len(rows), -1)], axis=1)
+            self._amp = np.concatenate([self._amp, np.array(rows).reshape(len(rows), _BLOCK_FRAMES)], axis=1)
 
     def amplitudes(self, frame: int) -> np.ndarray:
         """``a_v(frame)`` of every line (nm of WFS-measured RMS units), shape ``(V,)``."""
         f = int(frame)
         if f < 0:
             raise ValueError(f"frame must be >= 0, got {frame}")
+        if not self.active:
+            return np.zeros(0)
         if f >= self._amp.shape[1]:
             self._extend(f + 1)
         return self._amp[:, f]
@@ -121,6 +124,8 @@ class VibrationLines:
     def amplitude_series(self, frames: int) -> np.ndarray:
         """``a_v(t)`` for ``t = 0 .. frames-1``, shape ``(V, frames)``."""
         self._extend(int(frames))
+        if not self.active:
+            return np.zeros((0, int(frames)))
         return self._amp[:, : int(frames)].copy()
 
     def slopes(self, frame: int) -> tuple[np.ndarray, np.ndarray]:

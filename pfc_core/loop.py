@@ -31,7 +31,10 @@ closed and is flattened with the DMs. The woofer's tilt surface is not a pure
 plane (pinned edges); what the FTR sees of it per unit command is precomputed
 (Fried slopes of the woofer surface on the corners, through the loop's own FTR)
 and added to the POL with the delayed tilt commands, so the POL stays the
-measured open-loop phase.
+measured open-loop phase. A coefficient set that carries a tilt predictor
+(``CoefficientSet.tip_tilt``: vibration lines on tip/tilt, docs/VIBRATIONS.md)
+replaces the tilt integrator while it is in force; such a loop runs the general
+path (the fused kernel has the integrator built in).
 
 Buffers: every array in a :class:`LoopOutput` is a buffer owned by the loop
 (or its reconstructor, chain or controller), valid until the next step; the
