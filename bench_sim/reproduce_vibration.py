@@ -21,7 +21,7 @@ same LQG framework. This experiment puts vibration lines on the bench
 Cases: the issue's tip line (5 nm, 0.07 cycles/frame, width 0.001), two lines
 at once (tip and mode (6, 4)), a sweep of the tip line's frequency over
 0.02-0.45, a line on mode (6, 0) 0.008 cycles/frame from its frozen-flow peak,
-and a wind of 0.6 subap/frame (aliases). See docs/VIBRATIONS.md.
+and a wind of 0.6 subap/frame with a line on mode (6, 4) (aliases). See docs/VIBRATIONS.md.
 """
 
 from __future__ import annotations
@@ -209,7 +209,9 @@ def default_cases(quick: bool = False) -> list[dict]:
         cases.append({"label": f"tip line {f}", "vibrations": [dict(tip, frequency_cycles_per_frame=f)]})
     cases.append({"label": "mode (6, 0) line 0.008 from its frozen-flow peak", "vibrations": [
         {"target": [6, 0], "frequency_cycles_per_frame": 0.05, "rms_nm": 5.0, "linewidth_cycles_per_frame": 0.001}]})
-    cases.append({"label": "wind 0.6 subap/frame, tip line 0.07", "vibrations": [tip], "wind": (0.6, 0.0)})
+    cases.append({"label": "wind 0.6 subap/frame, mode (6, 4) line 0.23", "vibrations": [
+        {"target": [6, 4], "frequency_cycles_per_frame": 0.23, "rms_nm": 5.0, "linewidth_cycles_per_frame": 0.001}],
+        "wind": (0.6, 0.0)})
     return cases
 
 

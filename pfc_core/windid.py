@@ -638,15 +638,14 @@ def _refine_line_frequency(x: np.ndarray, f0: float, half_width: float) -> float
     return float(np.sum(f[sel] * spec[sel]) / spec[sel].sum())
 
 
-def _tip_tilt_lines(tt: np.ndarray, s: int, line_snr: float, tol: float, line_cut: float, nm_per_slope: float):
-    """Lines in the tilt POL (T, 2) nm/subap: narrow peaks standing above the local continuum.
+def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol: float, low_cut: float,
+                    max_peaks: int, nm_per_slope: float):
+    """Lines in the tilt POL (T, 2) nm/subap: mirrored peak pairs of its (even) spectrum.
 
-    The tilt's open-loop spectrum is a steep continuum (most of its power below 0.01
-    cycles/frame), so a line there is found against a running median of the PSD rather
-    than the white floor: a longer segment (up to ``4 S``) resolves the line, the baseline is
-    the median over +-8 bins, and a local maximum ``line_snr`` times above it is a line. Its
-    variance is the power above the baseline in its main lobe (both signs: the series is
-    real), its frequency the centroid on the whole series.
+    The same peak search as the modes' (the series is real, so a line is a pair at ``+-f``);
+    its variance is the power above the floor in the two main lobes (a fitted kernel narrower
+    than the line would miss its wings), its frequency the centroid on the whole series.
+    Peaks below ``line_cut`` (the tilt's steep low-frequency continuum) are not lines.
     """
     a = np.asarray(tt, dtype=float)
     if a.ndim != 2 or a.shape[1] != 2 or not np.all(np.isfinite(a)):
@@ -654,29 +653,24 @@ def _tip_tilt_lines(tt: np.ndarray, s: int, line_snr: float, tol: float, line_cu
     freqs, psd = welch_psd(a, s, remove_mean=True)
     hf = np.abs(freqs) >= 3.0 / 8.0
     floor = np.median(psd[hf], axis=0)
-    variance = np.var(a, axis=0)
-    seg = int(s)
-    while 2 * seg <= min(4 * s, a.shape[0] // 4):
-        seg *= 2
-    fl, pl = welch_psd(a, seg, remove_mean=True, shifted=True)
-    half_lobe = 3
-    base = np.stack([np.median(np.lib.stride_tricks.sliding_window_view(
-        np.pad(pl[:, ax], 8, mode="edge"), 17), axis=1) for ax in range(2)], axis=1)
+    resid = psd - floor[None, :]
+    pk = _find_peaks(resid.copy(), s, max_peaks, n_sigma, halfwidth, hf)
+    pair = mirrored_peaks(pk.freq, tol, low_cut)
     entries = []
     for ax, name in enumerate(("tip", "tilt")):
-        p, b = pl[:, ax], base[:, ax]
-        peak = (p > line_snr * b) & (fl >= line_cut) & (fl < 0.5 - 1.0 / seg)
-        peak &= (p >= np.roll(p, 1)) & (p >= np.roll(p, -1))
-        for i in np.flatnonzero(peak):
-            lobe = (np.abs(fl - fl[i]) <= half_lobe / seg) | (np.abs(fl + fl[i]) <= half_lobe / seg)
-            var = float(np.clip(p[lobe] - b[lobe], 0.0, None).sum())
-            if entries and entries[-1][0] == name and abs(entries[-1][1] - fl[i]) <= tol:
-                continue  # one line, two local maxima
-            f = _refine_line_frequency(a[:, ax], float(fl[i]), half_lobe / seg)
-            # |alpha| from the lobe's width is not resolved here; the design widens it anyway
-            entries.append((name, f, var, ALPHA_MAX, np.sqrt(var) * nm_per_slope))
+        sel = pair[ax] & (pk.freq[ax] > 0)
+        for i in np.flatnonzero(sel):
+            f = pk.freq[ax, i]
+            j = np.nanargmin(np.where(pair[ax], np.abs(pk.freq[ax] + f), np.inf))
+            # the line's power summed over the main lobes at +-f (a fitted kernel narrower than the
+            # line would miss its wings)
+            lobe = (np.abs(_wrap(freqs - f)) <= 3.0 / s) | (np.abs(_wrap(freqs + f)) <= 3.0 / s)
+            var = float(np.clip(resid[lobe, ax], 0.0, None).sum())
+            alpha = float(np.clip(np.nanmedian([pk.alpha[ax, i], pk.alpha[ax, j]]), ALPHA_MIN, ALPHA_MAX))
+            f = _refine_line_frequency(a[:, ax], float(f), 3.0 / s)
+            entries.append((name, float(f), var, alpha, np.sqrt(var) * nm_per_slope))
+    variance = np.var(a - a.mean(axis=0), axis=0)
     return entries, psd, variance, floor * s
-
 
 # --------------------------------------------------------------------------- main entry
 def identify_wind(
@@ -703,7 +697,6 @@ def identify_wind(
     max_line_mode_fraction: float = 0.1,
     line_min_frequency: float = 0.015,
     min_line_snr: float = 4.0,
-    tip_tilt_line_snr: float = 10.0,
 ) -> WindIdResult:
     """Identify frozen-flow layers in pseudo-open-loop telemetry.
 
@@ -764,8 +757,6 @@ def identify_wind(
     min_line_snr : float
         A line on a Fourier mode is reported when its variance is at least this many times
         the mode's noise variance.
-    tip_tilt_line_snr : float
-        A line on tip/tilt is a PSD peak this many times above the local continuum.
 
     Returns
     -------
@@ -1001,7 +992,7 @@ def identify_wind(
         if tt.shape[0] != t:
             raise WindIdError(f"tip_tilt_pol has {tt.shape[0]} frames, pol has {t}")
         tt_entries, tt_psd, tt_var, tt_noise = _tip_tilt_lines(
-            tt, s, tip_tilt_line_snr, tol, line_cut, tilt_nm_per_slope(aperture, n))
+            tt, s, n_sigma, 3, tol, line_cut, max_peaks, tilt_nm_per_slope(aperture, n))
         if detect_vibrations:
             entries += tt_entries
     vibrations = tuple(_group_lines(entries, tol))
