@@ -89,12 +89,17 @@ def _series(tele: dict, target, n: int) -> tuple[np.ndarray, np.ndarray]:
     return (np.conj(r), np.conj(p)) if conj else (r, p)
 
 
-def _line_power(x: np.ndarray, f0: float, seg: int, half_width_bins: float = 2.0) -> float:
-    """Power of series ``x`` within ``half_width_bins`` of ``+-f0`` (two-sided Welch, Hann)."""
+#: The residual's power "at the line" is summed within this distance of +-f0 (cycles/frame): the
+#: lines of the experiment are 0.001 wide (FWHM), resolved by a 1024-frame Welch segment.
+LINE_POWER_HALF_WIDTH = 0.001
+
+
+def _line_power(x: np.ndarray, f0: float, seg: int = 1024) -> float:
+    """Power of series ``x`` within :data:`LINE_POWER_HALF_WIDTH` of ``+-f0`` (two-sided Welch, Hann)."""
     from scipy.signal import welch
 
-    f, p = welch(x, nperseg=seg, return_onesided=False, detrend="constant")
-    sel = (np.abs(np.abs(f) - f0) <= half_width_bins / seg)
+    f, p = welch(x, nperseg=min(seg, x.size // 2), return_onesided=False, detrend="constant")
+    sel = np.abs(np.abs(f) - f0) <= LINE_POWER_HALF_WIDTH + 1e-12
     return float(p[sel].sum())
 
 
@@ -188,7 +193,7 @@ def run_case(cfg, vibrations: Sequence[dict], *, frames: int = 4096, wind=None, 
         pw = {}
         for name, r in runs.items():
             res, ol = _series(r.telemetry, tgt, n)
-            pw[name] = _line_power(res[skip:], f0, seg)
+            pw[name] = _line_power(res[skip:], f0)
             ln[f"measured_etf_{name}"] = _measured_etf(res[skip:], ol[skip:], f0, seg)
         ln["line_power_ratio"] = pw["pfc"] / max(pw["pfc_vib"], 1e-300)
         ln["model_etf_pfc_vib"] = _model_etf(outcome.coefficients, tgt, f0, n)

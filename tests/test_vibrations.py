@@ -405,3 +405,21 @@ def test_paper_wind_faster_than_nyquist_aliases_recognised(paper):
     modes = [v for v in r["reported"] if not isinstance(v["target"], str)]
     assert [v["target"] for v in modes] == [[6, 4]], r["reported"]
     assert r["lines"][0]["reported_frequency_error"] < 0.002
+
+
+def test_cli_windid_json_lists_the_lines_beside_the_layers(tmp_path, synthetic, capsys):
+    import json
+
+    from services.cli import main
+    from tests.test_windid import _write_recording
+
+    rec = tmp_path / "rec.h5"
+    _write_recording(rec, np.fft.rfft2(synthetic).astype(np.complex64))
+    assert main(["windid", str(rec), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert len(summary["layers"]) == 1
+    (line,) = summary["vibrations"]
+    assert line["target"] == [5, 3]
+    assert line["frequency_cycles_per_frame"] == pytest.approx(0.2, abs=0.002)
+    assert line["rms_nm"] == pytest.approx(5.0, rel=0.15)
+    assert summary["alias_counts"] and summary["alias_counts"][0] >= 0
