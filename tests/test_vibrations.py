@@ -335,6 +335,7 @@ def _check_controlled(r, etf_max=0.1, ratio_min=10.0):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_paper_tip_line_is_found_and_controlled(paper):
     from bench_sim.reproduce_vibration import run_case
 
@@ -344,6 +345,7 @@ def test_paper_tip_line_is_found_and_controlled(paper):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_paper_two_lines_tip_and_a_mode(paper):
     from bench_sim.reproduce_vibration import run_case
 
@@ -354,6 +356,7 @@ def test_paper_two_lines_tip_and_a_mode(paper):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 @pytest.mark.parametrize("f0", [0.15, 0.3, 0.45])
 def test_paper_tip_line_anywhere_in_band(paper, f0):
     from bench_sim.reproduce_vibration import run_case
@@ -362,6 +365,7 @@ def test_paper_tip_line_anywhere_in_band(paper, f0):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_paper_tip_line_in_the_tilt_continuum_is_not_misreported(paper):
     """At 0.02 cycles/frame a 5 nm tip line is lost in the atmosphere's tilt (docs/VIBRATIONS.md, Limits):
     whatever is found there, the wind is right, no layer is false and the tilt loop stays stable."""
@@ -375,6 +379,7 @@ def test_paper_tip_line_in_the_tilt_continuum_is_not_misreported(paper):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_paper_line_near_a_frozen_flow_peak(paper):
     """Mode (6, 0) turns at -0.0417 cycles/frame; a line at +-0.05 has its -0.05 image 2 bins from that peak.
 
@@ -390,6 +395,7 @@ def test_paper_line_near_a_frozen_flow_peak(paper):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_paper_wind_faster_than_nyquist_aliases_recognised(paper):
     """0.6 subap/frame: aliases are attributed to the layer, the wind is found, the mode line too.
 
