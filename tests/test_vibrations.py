@@ -323,7 +323,16 @@ def paper():
 TIP = {"target": "tip", "frequency_cycles_per_frame": 0.07, "rms_nm": 5.0, "linewidth_cycles_per_frame": 0.001}
 
 
+def _report(r):
+    """Print the case's numbers (shown by ``pytest -rA``; docs/REPRODUCE.md quotes them)."""
+    keep = ("label", "wind_error", "false_layers", "alias_counts", "rms_residual_wfs_nm_pfc", "rms_residual_wfs_nm_pfc_vib")
+    print({k: r.get(k) for k in keep}, r["message"])
+    for ln in r["lines"]:
+        print(ln)
+
+
 def _check_controlled(r, etf_max=0.1, ratio_min=10.0):
+    _report(r)
     assert r["false_layers"] == 0 and r["wind_error"] < 0.005, r["message"]
     for ln in r["lines"]:
         assert ln["reported_frequency_error"] is not None and ln["reported_frequency_error"] < 0.002, r["message"]
@@ -372,6 +381,7 @@ def test_paper_tip_line_in_the_tilt_continuum_is_not_misreported(paper):
     from bench_sim.reproduce_vibration import run_case
 
     r = run_case(paper, [dict(TIP, frequency_cycles_per_frame=0.02)])
+    _report(r)
     assert r["false_layers"] == 0 and r["wind_error"] < 0.005, r["message"]
     err = r["lines"][0]["reported_frequency_error"]
     assert err is None or err < 0.002
@@ -390,6 +400,7 @@ def test_paper_line_near_a_frozen_flow_peak(paper):
 
     line = {"target": [6, 0], "frequency_cycles_per_frame": 0.05, "rms_nm": 5.0, "linewidth_cycles_per_frame": 0.001}
     r = run_case(paper, [line])
+    _report(r)
     assert r["false_layers"] == 0 and r["wind_error"] < 0.005, r["message"]
     assert r["lines"][0]["reported_frequency_error"] is not None and r["lines"][0]["reported_frequency_error"] < 0.002
 
@@ -406,6 +417,7 @@ def test_paper_wind_faster_than_nyquist_aliases_recognised(paper):
 
     line = {"target": [6, 4], "frequency_cycles_per_frame": 0.23, "rms_nm": 5.0, "linewidth_cycles_per_frame": 0.001}
     r = run_case(paper, [line], wind=(0.6, 0.0))
+    _report(r)
     assert "refused" in r or (r["false_layers"] == 0 and r["wind_error"] < 0.005), r["message"]
     assert sum(r["alias_counts"]) > 0
     modes = [v for v in r["reported"] if not isinstance(v["target"], str)]
