@@ -45,6 +45,7 @@ import numpy as np
 from bench_sim.atmosphere import TABLE_MAX_BYTES, Atmosphere, fft_screen
 from bench_sim.camera import FarFieldCamera
 from bench_sim.mirrors import TipTiltMirror, Tweeter, Woofer
+from bench_sim.vibrations import VibrationLines
 from bench_sim.wfs import NoisePool, ShackHartmann
 from pfc_core.aperture import masked_rms, pupil_mask
 from pfc_core.dm import WooferModel
@@ -127,6 +128,7 @@ class Bench:
         self.atmosphere = Atmosphere(bc.atmosphere, n, os_, self.wfs.slope_field, self.wfs_measured_rms,
                                      table_max_bytes=open_loop_table_max_bytes)
         self.wfs.set_noise(self._calibrate_noise(bc.wfs.noise_rms_nm, bc.wfs.seed))
+        self.vibrations = VibrationLines(bc.vibrations, n, os_, self.wfs.slopes, self.wfs_measured_rms)
         self.slope_noise_rms = self.wfs.slope_noise_rms
         self.noise = NoisePool(self.aperture, self.slope_noise_rms, [bc.wfs.seed, 0x5EED])
         self._aperture2 = np.broadcast_to(self.aperture, (2, n, n)).astype(float)
@@ -215,7 +217,7 @@ class Bench:
     def open_loop_slopes(self, frame: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free atmosphere slopes (nm/subap) at ``frame`` (default: current), no mirrors."""
         f = self.frame if frame is None else int(frame)
-        sx, sy = self.atmosphere.slopes(f)
+        sx, sy = self._disturbance_slopes(f)
         return sx * self.aperture, sy * self.aperture
 
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
@@ -280,9 +282,21 @@ class Bench:
         m = np.empty((2, self.n, self.n)) if out is None else out
         self.noise.write(f, m)                  # zero off the aperture already
         self.atmosphere.add_slopes(f, m)
+        if self.vibrations.active:
+            vx, vy = self.vibrations.slopes(f)
+            m[0] += vx
+            m[1] += vy
         if not self._aperture_full:
             np.multiply(m, self._aperture2, out=m)
         return m[0], m[1]
+
+    def _disturbance_slopes(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Atmosphere plus vibration lines (bench_sim.vibrations), noise-free slopes at ``frame``."""
+        ax, ay = self.atmosphere.slopes(frame)
+        if self.vibrations.active:
+            vx, vy = self.vibrations.slopes(frame)
+            ax, ay = ax + vx, ay + vy
+        return ax, ay
 
     def mirror_slopes(self, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """WFS slopes (nm/subap, (N, N)) of the mirrors shaping the current frame, zero off the aperture.
@@ -306,8 +320,9 @@ class Bench:
 
     # ------------------------------------------------------------------ truth
     def atmosphere_phase(self) -> np.ndarray:
-        """Open-loop phase (nm) on the fine pupil grid at the current frame."""
-        return self.atmosphere.phase(self.frame)
+        """Open-loop phase (nm) on the fine pupil grid at the current frame (vibration lines included)."""
+        phase = self.atmosphere.phase(self.frame)
+        return phase + self.vibrations.phase(self.frame) if self.vibrations.active else phase
 
     def dm_surface(self) -> np.ndarray:
         """Woofer + tweeter + tip/tilt surface (nm) on the fine pupil grid at the current frame."""
@@ -323,7 +338,7 @@ class Bench:
         It contains what the WFS cannot see (fitting, aliasing). Zero outside
         :attr:`fine_pupil`; piston not removed.
         """
-        return (self.atmosphere.phase(self.frame) - self.dm_surface()) * self.fine_pupil
+        return (self.atmosphere_phase() - self.dm_surface()) * self.fine_pupil
 
     def true_residual_rms(self) -> float:
         """RMS (nm) of :meth:`true_residual_phase` over the fine pupil, piston removed."""

@@ -31,7 +31,10 @@ closed and is flattened with the DMs. The woofer's tilt surface is not a pure
 plane (pinned edges); what the FTR sees of it per unit command is precomputed
 (Fried slopes of the woofer surface on the corners, through the loop's own FTR)
 and added to the POL with the delayed tilt commands, so the POL stays the
-measured open-loop phase.
+measured open-loop phase. A coefficient set that carries a tilt predictor
+(``CoefficientSet.tip_tilt``: vibration lines on tip/tilt, docs/VIBRATIONS.md)
+replaces the tilt integrator while it is in force; such a loop runs the general
+path (the fused kernel has the integrator built in).
 
 Buffers: every array in a :class:`LoopOutput` is a buffer owned by the loop
 (or its reconstructor, chain or controller), valid until the next step; the
@@ -47,7 +50,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from pfc_core import _kernels
-from pfc_core.controllers import PredictiveController
+from pfc_core.controllers import PredictiveController, TipTiltLqg
 from pfc_core.dm_chain import DmChain
 from pfc_core.fourier import FourierGrid
 from pfc_core.ftr import FourierReconstructor
@@ -256,6 +259,7 @@ class FastLoop:
         self.tip_tilt_mirror = bool(tip_tilt_mirror) and self.tip_tilt
         self._tt_mirror_cmd = self._tt_buf[4:6]  # what a tip/tilt mirror gets (zeros in woofer mode)
         self._tt_mode = 0 if not self.tip_tilt else (2 if self.tip_tilt_mirror else 1)
+        self.tip_tilt_controller = self._tip_tilt_lqg_of(controller)
 
         self._ring = np.zeros((self.delay_frames, *half), dtype=complex)  # d[n-D] .. d[n-1]
         self._head = 0  # slot of d[n-D], overwritten by d[n]
@@ -330,6 +334,12 @@ class FastLoop:
         self._counters = {"frames": 0, "closed_frames": 0, "open_frames": 0, "controller_swaps": 0}
 
     # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _tip_tilt_lqg_of(controller) -> TipTiltLqg | None:
+        """The tilt loop's LQG carried by a coefficient set (``CoefficientSet.tip_tilt``), if any."""
+        tt = getattr(getattr(controller, "coefficients", None), "tip_tilt", None)
+        return None if tt is None else TipTiltLqg(tt)
+
     def _update_fused(self) -> None:
         """Whether the fused frame applies, and its kernel's arguments that stay the same from frame to frame.
 
@@ -338,6 +348,9 @@ class FastLoop:
         c = self.controller
         plan_of = getattr(c, "fused_plan", None)
         p = plan_of() if (self._ftr_plan is not None and self._chain_plan is not None and plan_of is not None) else None
+        # a tilt LQG (vibration lines on tip/tilt) runs on the general path; the fused one is the integrator's
+        if self.tip_tilt_controller is not None:
+            p = None
         self._ctrl_plan = p
         self._fused = p is not None
         if self._fused:
@@ -577,8 +590,11 @@ class FastLoop:
     def _update_tip_tilt(self, tx: float, ty: float) -> np.ndarray:
         """One step of the tip/tilt leaky integrator on the removed mean slopes (nm/subap); returns the command."""
         tt = self._tt_cmd
-        tt[0] = self.tip_tilt_leak * tt[0] + self.tip_tilt_gain * tx
-        tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
+        if self.tip_tilt_controller is not None:
+            tt[:] = self.tip_tilt_controller.step(tx, ty)
+        else:
+            tt[0] = self.tip_tilt_leak * tt[0] + self.tip_tilt_gain * tx
+            tt[1] = self.tip_tilt_leak * tt[1] + self.tip_tilt_gain * ty
         self._tt_res[0] = tx
         self._tt_res[1] = ty
         return tt
@@ -644,6 +660,9 @@ class FastLoop:
         else:
             controller.reset()
         self.controller = controller
+        self.tip_tilt_controller = self._tip_tilt_lqg_of(controller)
+        if self.tip_tilt_controller is not None and bumpless and self.loop_closed:
+            self.tip_tilt_controller.start_from(self._tt_cmd)
         self._update_fused()
         self._counters["controller_swaps"] += 1
 
@@ -659,6 +678,8 @@ class FastLoop:
         """Close the loop from flat mirrors with a reset controller."""
         if not self.loop_closed:
             self.controller.reset()
+            if self.tip_tilt_controller is not None:
+                self.tip_tilt_controller.reset()
             self.dm_chain.reset()
             self._tt_cmd.fill(0.0)
             self._tt_mirror_cmd.fill(0.0)
@@ -667,6 +688,8 @@ class FastLoop:
     def reset(self) -> None:
         """Back to the state after construction (flat mirrors, empty buffers, loop closed)."""
         self.controller.reset()
+        if self.tip_tilt_controller is not None:
+            self.tip_tilt_controller.reset()
         self.dm_chain.reset()
         self._ring.fill(0.0)
         self._act_ring.fill(0.0)
