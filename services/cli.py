@@ -10,11 +10,10 @@ import argparse
 import importlib
 import sys
 
-<<<<<<< HEAD
-_COMMAND_MODULES = ("services.cli_bench", "services.cli_windid", "services.cli_serve", "services.cli_up", "services.cli_export")
-=======
-_COMMAND_MODULES = ("services.cli_bench", "services.cli_windid", "services.cli_serve", "services.cli_up", "services.cli_view")
->>>>>>> view
+_COMMAND_MODULES = (
+    "services.cli_bench", "services.cli_windid", "services.cli_serve", "services.cli_up", "services.cli_export",
+    "services.cli_view",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
