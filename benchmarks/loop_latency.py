@@ -79,11 +79,12 @@ def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | Non
 
 def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: bool = True,
             windid: bool = True, recorder: bool = True, telemetry: dict | None = None,
-            overrides: list[str] = ()) -> dict:
+            overrides: list[str] = (), view: bool = False) -> dict:
     from services import transport, wire
     from services.config import load_config
 
     port = _free_port()
+    workdir.mkdir(parents=True, exist_ok=True)
     cfg_path = workdir / f"latency_{int(rate)}.toml"
     cfg_path.write_text(_config(base, rate, port, f"lat{int(rate)}-{os.getpid()}", telemetry, overrides))
     cfg = load_config(cfg_path)
@@ -110,6 +111,10 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         start("serve", "recorder", "--config", str(cfg_path), "--output", str(workdir / f"rec_{int(rate)}.h5"),
               name="recorder")
         others.append("recorder")
+    if view:
+        # the dashboard's server side, as `pfc up --view` runs it (no browser attached)
+        start("view", "--config", str(cfg_path), "--port", str(_free_port()), "--no-browser", name="view")
+        others.append("view")
     session = None
     fl_status: dict = {}
     cpu: dict = {}
@@ -310,16 +315,23 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="diagnosis: override a configuration value for every service, value in TOML syntax, "
                          "e.g. --set 'fastloop.wait=\"nap\"' or --set 'scheduling.slow_services=\"nice\"' (repeatable)")
+    ap.add_argument("--view", action="store_true",
+                    help="also run the dashboard (pfc view, no browser) beside the loop; --view-compare runs "
+                         "each rate with and without it")
+    ap.add_argument("--view-compare", action="store_true", help="each rate twice: without and with pfc view")
     a = ap.parse_args(argv)
     tel = {k: v for k, v in (("decimation", a.decimation), ("pol_decimation", a.pol_decimation)) if v} or None
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="pfc-latency-"))
     out.mkdir(parents=True, exist_ok=True)
     results, floors = [], []
     for rate in a.rates:
-        results.append(measure(Path(a.config), rate, a.duration, out, swap=not a.no_swap, windid=not a.no_windid,
-                               recorder=not a.no_recorder, telemetry=tel, overrides=a.set))
-        if a.floor:
-            floors.append(floor(rate, min(a.duration, 60.0)))
+        for view in ((False, True) if a.view_compare else (a.view,)):
+            r = measure(Path(a.config), rate, a.duration, out / ("view" if view else "."), swap=not a.no_swap,
+                        windid=not a.no_windid, recorder=not a.no_recorder, telemetry=tel, overrides=a.set, view=view)
+            r["view"] = view
+            results.append(r)
+            if a.floor:
+                floors.append(floor(rate, min(a.duration, 60.0)))
     histogram(results, out / "latency_hist.png", floors)
     clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in results]
     floors = [{k: v for k, v in f.items() if not k.startswith("_")} for f in floors]
@@ -329,7 +341,7 @@ def main(argv=None) -> int:
     (out / "latency.json").write_text(json.dumps({"runs": clean, "floor": floors}, indent=1))
     for r in clean:
         f = r["floor"]
-        print(f"{r['rate_hz']:.0f} Hz, {r['frames']} frames: in time {100 * r['in_time_fraction']:.2f} %, "
+        print(f"{r['rate_hz']:.0f} Hz{' with pfc view' if r.get('view') else ''}, {r['frames']} frames: in time {100 * r['in_time_fraction']:.2f} %, "
               f"p50 {r['latency_us_p50']:.0f} us, p99 {r['latency_us_p99']:.0f} us, p99.9 {r['latency_us_p999']:.0f} us; "
               f"counts {r['counts']}")
         if f:
