@@ -252,7 +252,7 @@ class CoefficientSet:
         plant_gain : float or (N, N//2+1), optional
             The real loop's measurement gain per mode, if it differs from the
             ``measurement_gain`` the set was designed for: stability is then
-            checked against that plant (trap 11: low-noise gains designed for
+            checked against that plant (docs/METHOD.md P11: low-noise gains designed for
             g = 1 can be unstable on a plant with g < 1).
         """
         if self.kind not in KINDS:

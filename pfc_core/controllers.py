@@ -199,7 +199,7 @@ class LeakyIntegrator(Controller):
 class PredictiveController(Controller):
     """The residual-driven per-mode Kalman predictor (PFC or DC-only LQG).
 
-    Implements ALGORITHMS.md §4 with ``m = D - 1`` and ``delta = 0``::
+    Implements docs/METHOD.md §2 with ``m = D - 1`` and ``delta = 0``::
 
         e[t]   = r[t] - g sum_j K_j u_j[t]
         u_j[t] = sum_{i<m} alpha_j^i e[t-1-i]          (the telescoped u recursion)

@@ -1,4 +1,4 @@
-"""Differentiator, woofer/tweeter split and per-DM leaky integrators (ALGORITHMS.md §5).
+"""Differentiator, woofer/tweeter split and per-DM leaky integrators (docs/METHOD.md §3).
 
 Per frame the controller's position estimate ``d`` (N, N) nm is split into a
 woofer share ``w = R d`` (R: :attr:`pfc_core.dm.WooferModel.reconstructor`) and a
@@ -24,7 +24,7 @@ removes it faster through the controller, which sees it in the residual).
 
 ``plain_difference=True`` uses ``delta[n] = x[n] - x[n-1]``; then
 ``c = (1 - z^-1) / (1 - lambda z^-1) x``, which bleeds the DC and low temporal
-frequencies when ``lambda < 1`` (ALGORITHMS.md trap 9). It exists to show that
+frequencies when ``lambda < 1`` (docs/METHOD.md P9). It exists to show that
 effect in tests; do not use it in a loop.
 
 Tip/tilt: a periodic tweeter (and a periodic FTR on a pupil that fills the
@@ -165,7 +165,7 @@ class DmChain:
         Per-actuator command limits, +/- nm (``inf`` for none).
     plain_difference : bool
         Use ``x[n] - x[n-1]`` instead of the leak-matched differentiator
-        (for demonstrating trap 9 only).
+        (for demonstrating docs/METHOD.md P9 only).
 
     Attributes
     ----------
@@ -312,7 +312,7 @@ class DmChain:
         at corner 0), so on a pupil that fills the grid the wavefront sensor
         sees each actuator differently from ``IF_a``; left alone, that changes
         the loop's plant in the high spatial frequencies along the axes
-        (ALGORITHMS.md trap 11). With patterns ``P`` (n_act + 2, N, N) — one per
+        (docs/METHOD.md P11). With patterns ``P`` (n_act + 2, N, N) — one per
         woofer actuator, then per unit x / y tilt command — the tweeter share
         becomes ``d - IF w_d - P [w_d; t]``, which cancels that difference in
         every mode the patterns cover. :class:`pfc_core.loop.FastLoop` computes

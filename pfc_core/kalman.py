@@ -1,12 +1,12 @@
 """Per-mode frozen-flow layer model, vectorised DARE and the PFC design.
 
 Every Fourier mode (half plane ``(N, N//2+1)``) is modelled as a sum of ``L``
-independent AR(1) layers (ALGORITHMS.md §4), layer 0 the static one::
+independent AR(1) layers (docs/METHOD.md §2), layer 0 the static one::
 
     a_j[t+1] = alpha_j a_j[t] + w_j[t],   phi[t] = sum_j a_j[t],   w_j ~ CN(0, sigma_j^2)
 
 measured as ``y[t] = g phi[t-1] + v[t]`` (``g`` the loop's measurement gain
-per mode, trap 11; ``v ~ CN(0, sigma_v^2)``). The minimal state
+per mode, docs/METHOD.md P11; ``v ~ CN(0, sigma_v^2)``). The minimal state
 ``x = [a_1 .. a_L, phi[t-1]]`` gives an ``(L+1)``-state Kalman filter per mode.
 Its steady-state prediction covariance ``P`` solves the DARE, solved here for
 all modes at once (closed form for ``L = 1``, a batched structured doubling
@@ -48,7 +48,7 @@ __all__ = [
     "MAX_ALPHA_MAGNITUDE",
 ]
 
-#: Identified ``|alpha|`` are clamped to this (ALGORITHMS.md §4, trap 7).
+#: Identified ``|alpha|`` are clamped to this (docs/METHOD.md §2, P7).
 MAX_ALPHA_MAGNITUDE = 0.9998
 
 

@@ -180,7 +180,7 @@ class FastLoop:
         non-periodic woofer look to this FTR like its periodic model (see
         :meth:`pfc_core.dm_chain.DmChain.set_wfs_compensation`), in every
         mode where the measurement gain is >= 0.2. The plant is then ``g d``
-        as the controllers' designs assume (trap 11).
+        as the controllers' designs assume (docs/METHOD.md P11).
 
     tip_tilt_mirror : bool
         Send the tip/tilt loop's command to a separate tip/tilt mirror

@@ -1,7 +1,7 @@
 """Per-mode temporal power spectral densities (Welch) of Fourier-mode telemetry.
 
 Welch's estimate, the way Fourier Wind Identification needs it
-(ALGORITHMS.md section 6):
+(docs/METHOD.md §4):
 
 * segments of ``S`` frames, half overlapped, ``n_seg = floor(T / (S/2)) - 1``
   (the tail that does not fill a segment is ignored);
@@ -93,7 +93,7 @@ def welch_psd(
         frequency resolution is ``1/S`` cycles/frame.
     remove_mean : bool
         Subtract each series' mean over all ``T`` frames first. This removes
-        a truly constant component from the spectrum (trap 8): callers that
+        a truly constant component from the spectrum (docs/METHOD.md P8): callers that
         model a static layer should add ``|mean|^2`` back themselves.
     shifted : bool
         Return ascending frequencies (fftshift order) instead of fftfreq order.
@@ -177,7 +177,7 @@ def window_line_kernel(
     offset ``f - f0``. It sums to 1 over the ``S`` bins, so a fitted
     amplitude is directly the line's variance. This includes the Blackman
     leakage exactly, which removes the ~10 % low bias of fitting the bare
-    Lorentzian ``p / (1 - 2|alpha| cos + |alpha|^2)`` (trap 8).
+    Lorentzian ``p / (1 - 2|alpha| cos + |alpha|^2)`` (docs/METHOD.md P8).
 
     Parameters
     ----------

@@ -13,9 +13,9 @@ Conventions
   operator). ``modes`` is usually the half plane ``(N, N//2+1)``.
 * The plant seen by the wavefront sensor is
   ``r = g (phi - D(z) d) + v`` with ``D(z) = (1 - delta) z^-D + delta z^-(D+1)``
-  (``D = delay_frames``, the project's timing; ALGORITHMS.md's latency is
+  (``D = delay_frames``, the project's timing; the paper's latency is
   ``m = D - 1``; ``delta = delay_fraction`` in [0, 1), 0 by default), ``g`` the
-  measurement gain per mode (trap 11) and ``d = C(z) r`` the command.
+  measurement gain per mode (docs/METHOD.md P11) and ``d = C(z) r`` the command.
 * ``ETF = 1 / (1 + g D C)``: residual (WFS-seen and true) over phase.
   ``NTF = -D C / (1 + g D C)``: true residual phase over measurement noise.
 * Frequencies in cycles/frame, ``z = exp(2 i pi f)``.
@@ -239,7 +239,7 @@ def pfc_betas(alphas: np.ndarray, delay_frames: int, delay_fraction: float = 0.0
 
 def pfc_poly(alphas: np.ndarray, gains: np.ndarray, delay_frames: int, measurement_gain=1.0,
              delay_fraction: float = 0.0):
-    """``(num, den)`` of the residual-driven Kalman predictor of ALGORITHMS.md §4.
+    """``(num, den)`` of the residual-driven Kalman predictor of docs/METHOD.md §2.
 
     With ``beta_j`` from :func:`pfc_betas` and the delay polynomial ``D(x)``::
 

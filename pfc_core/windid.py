@@ -1,6 +1,6 @@
 """Fourier Wind Identification (FWI): pseudo-open-loop telemetry -> frozen-flow layers.
 
-The slow loop's numerics (ALGORITHMS.md section 6, the paper's section 3.1):
+The slow loop's numerics (docs/METHOD.md §4, the paper's section 3.1):
 
 1. per-mode two-sided Welch PSDs of the POL Fourier modes (:mod:`pfc_core.psd`);
 2. a noise floor per mode (median over ``|f| >= 3/8`` cycles/frame), hence the
@@ -59,7 +59,7 @@ __all__ = [
 ]
 
 ALPHA_MIN = 0.95
-ALPHA_MAX = 0.9998  # identified |alpha| are clamped here (trap 7)
+ALPHA_MAX = 0.9998  # identified |alpha| are clamped here (docs/METHOD.md P7)
 
 
 class WindIdError(ValueError):
@@ -150,7 +150,7 @@ class WindIdResult:
     psd: np.ndarray  # (S, N, N//2+1) power per bin
     noise_floor: np.ndarray  # (N, N//2+1) power per bin
     noise_variance: np.ndarray  # (N, N//2+1) = S * floor
-    mean_power: np.ndarray  # (N, N//2+1) |mean|^2 removed before the PSD (trap 8)
+    mean_power: np.ndarray  # (N, N//2+1) |mean|^2 removed before the PSD (docs/METHOD.md P8)
     signal_variance: np.ndarray  # (N, N//2+1) sum of PSD above the floor
     peak_freq: np.ndarray  # (N, N//2+1, P) cycles/frame (non-static peaks)
     peak_alpha: np.ndarray  # (N, N//2+1, P)
@@ -1136,12 +1136,12 @@ def model_from_identification(
     first. Where no peak matches, the fit is poor (unexplained local power
     above ``max_fit_residual``), or the mode is a Nyquist mode, the wind layer
     gets zero power there and the mode falls back to the static layer only
-    (trap 12). The static layer (real ``static_alpha``) carries the rest of
+    (docs/METHOD.md P12). The static layer (real ``static_alpha``) carries the rest of
     the measured signal variance plus the mean power removed before the PSD
-    (trap 8), and at least ``min_static_snr`` times the noise variance, so
+    (docs/METHOD.md P8), and at least ``min_static_snr`` times the noise variance, so
     every controlled mode keeps integral action. The noise variance per mode
     is ``S x floor``. Measured variances are divided by ``g^2`` when a
-    measurement gain is given (the model's states are true phase, trap 11).
+    measurement gain is given (the model's states are true phase, docs/METHOD.md P11).
 
     Parameters
     ----------

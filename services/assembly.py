@@ -11,7 +11,7 @@ so that the offline experiment and the real-time service run the same loop:
 * :func:`known_wind_coefficients` — the paper's PFC for an a-priori wind.
 * :func:`build_fast_loop` — all of the above in a :class:`pfc_core.loop.FastLoop`.
 
-Model used for the Kalman designs (the plant the loop really has, trap 11):
+Model used for the Kalman designs (the plant the loop really has, docs/METHOD.md P11):
 open-loop variance per mode from the von Kármán prior scaled to
 ``bench.atmosphere.total_rms_nm``; noise per mode from the FTR noise model
 ``N^2 s^2 / |G|^2`` with the slope noise ``s`` that gives
@@ -299,7 +299,7 @@ def build_fast_loop(
 
 
 def wind_model_options(cfg: PfcConfig) -> dict:
-    """What the wind-ID Kalman model must know of the real loop (trap 11).
+    """What the wind-ID Kalman model must know of the real loop (docs/METHOD.md P11).
 
     Its controlled modes and measurement gain (from the loop's own FTR) and the
     static layer's alpha of ``controller.lqg``.

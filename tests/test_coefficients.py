@@ -109,7 +109,7 @@ def test_rejects_unstable_sets(paper_set):
 
 
 def test_trap_row_instead_of_column_is_unstable(paper_set):
-    """K taken from the ROW of the phi state (its conjugate) destabilises the loop (trap 2)."""
+    """K taken from the ROW of the phi state (its conjugate) destabilises the loop (docs/METHOD.md P2)."""
     with pytest.raises(CoefficientError, match="unstable"):
         _replace(paper_set, gains=np.conj(paper_set.gains)).validate()
 
@@ -160,7 +160,7 @@ def test_with_version(paper_set):
 
 
 def test_trap_measurement_gain_mismatch_checked_against_real_plant():
-    """Trap 11: low-noise gains designed for g = 1 go unstable on a plant with g = 0.2; designing with g fixes it."""
+    """docs/METHOD.md P11: low-noise gains designed for g = 1 go unstable on a plant with g = 0.2; designing with g fixes it."""
     V = von_karman_mode_variance(N, 60.0, 180.0)
     nv = white_noise_mode_variance(N, 0.1)
     layers = [WindLayer((0.25, 0.0), 1.0)]

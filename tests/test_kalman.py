@@ -1,4 +1,4 @@
-"""Per-mode layer model, DARE and PFC design (ALGORITHMS.md §4 anchors)."""
+"""Per-mode layer model, DARE and PFC design (docs/METHOD.md §2 checks)."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Two independent forward models: a screen periodic on the grid rotated by the
 exact Fourier shift, and a 36-wide window on a larger periodic screen
-translating behind it (trap 10: not a per-mode rotation), both with white
+translating behind it (docs/METHOD.md P10: not a per-mode rotation), both with white
 WFS-like noise. A third, with integer shifts by slicing, pins the sign of the
 velocity without using any Fourier shift at all.
 """
