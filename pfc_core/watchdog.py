@@ -42,6 +42,10 @@ class DivergenceWatchdog:
         self._watching = self.watch_frames if math.isfinite(self.baseline) else 0
         self._over = 0
 
+    def interrupt(self) -> None:
+        """Frames were lost before this one: the run of high frames so far proves nothing, start again."""
+        self._over = 0
+
     def disarm(self) -> None:
         """Stop watching (an operator's change of the loop itself, e.g. opening it, is not a divergence)."""
         self._watching = 0

@@ -341,7 +341,9 @@ class FastLoopConfig(_Strict):
         float, Field(gt=1, le=1000, allow_inf_nan=False,
                      description="after a swap, a residual RMS this many times its pre-swap level is a divergence"),
     ] = 3.0
-    divergence_frames: Annotated[int, Field(ge=1, le=10_000, description="consecutive frames that make a divergence")] = 10
+    divergence_frames: Annotated[
+        int, Field(ge=1, le=10_000, description="consecutive frames (none lost between) that make a divergence"),
+    ] = 20
     divergence_watch_frames: Annotated[int, Field(ge=1, le=10_000_000, description="frames a swap is watched for")] = 4096
     gain_margin: Annotated[
         float, Field(ge=1, le=10, allow_inf_nan=False,

@@ -367,6 +367,8 @@ class FastLoopService(Service):
         frame = msg.frame
         if self.last_frame >= 0 and frame > self.last_frame + 1:
             self.frames_lost += frame - self.last_frame - 1
+            # a predictor that missed frames mispredicts for a while: that is not the controller diverging
+            self._watchdog.interrupt()
         if self._pending:
             self._install(frame)
         self.log.frame = frame

@@ -56,3 +56,13 @@ def test_bad_parameters():
         DivergenceWatchdog(factor=1.0)
     with pytest.raises(ValueError):
         DivergenceWatchdog(frames=10, watch_frames=5)
+
+
+def test_lost_frames_restart_the_count():
+    w = DivergenceWatchdog(factor=2.0, frames=5, baseline_frames=8, watch_frames=100)
+    _feed(w, [1.0] * 50)
+    w.arm()
+    assert _feed(w, [10.0] * 4) == []
+    w.interrupt()  # frames were lost: the four high frames so far count for nothing
+    assert _feed(w, [10.0] * 4) == []
+    assert _feed(w, [10.0]) == [0]
