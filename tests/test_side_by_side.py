@@ -38,6 +38,33 @@ def _summary_int(text: str, pattern: str) -> int:
     return int(m.group(1))
 
 
+def _kill_once_frames_flow(p: subprocess.Popen, service: str) -> tuple[int | None, str]:
+    """Read `pfc up`'s output until frames flow, then SIGKILL ``service`` (its pid from the launch line).
+
+    Returns the killed pid (None if frames never came) and everything `pfc up` printed, to its end.
+    """
+    lines: list[str] = []
+    pid = None
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline:
+            line = p.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            m = re.search(rf"{service}\[(\d+)\]", line)
+            if m:
+                pid = int(m.group(1))
+            if pid and re.search(r"\| frame \d+", line):
+                os.kill(pid, signal.SIGKILL)
+                rest, _ = p.communicate(timeout=120)
+                return pid, "".join(lines) + rest
+        return None, "".join(lines)
+    finally:
+        if p.poll() is None:
+            p.kill()
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_two_pfc_up_side_by_side_count_only_their_own_frames_and_swaps(tmp_path):
@@ -90,27 +117,8 @@ def test_a_fixed_port_in_use_stops_pfc_up_before_anything_starts(tmp_path):
 @pytest.mark.timeout(180)
 def test_a_crashed_fast_loop_ends_the_run_and_its_logs_stay(tmp_path):
     p = _up(_config(tmp_path, "d", auto_swap=False), "--duration", "60", "--logs", str(tmp_path / "logs"))
-    lines: list[str] = []
-    try:
-        pid = None
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            line = p.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            m = re.search(r"fastloop\[(\d+)\]", line)
-            if m:
-                pid = int(m.group(1))
-            if pid and re.search(r"\| frame \d+", line):
-                os.kill(pid, signal.SIGKILL)  # the crash
-                break
-        assert pid, "".join(lines)
-        rest, _ = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    out = "".join(lines) + rest
+    pid, out = _kill_once_frames_flow(p, "fastloop")  # the crash
+    assert pid, out
     assert p.returncode == 1, out
     assert "CRASHED: fastloop" in out, out
     logs = Path(re.search(r"service logs: (\S+)", out).group(1))
@@ -124,27 +132,8 @@ def test_a_dead_wind_id_is_restarted_with_backoff_and_the_run_goes_on(tmp_path):
     RESTART_BACKOFF_S), says so in the summary, and the run still exits 0 with no frame lost."""
     # 30 s: the restarted wind ID must come up (imports, session) well before the run ends
     p = _up(_config(tmp_path, "r", auto_swap=False), "--duration", "30", "--logs", str(tmp_path / "logs"))
-    lines: list[str] = []
-    try:
-        killed = pid = None
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and killed is None:
-            line = p.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            m = re.search(r"windid\[(\d+)\]", line)
-            if m:
-                pid = int(m.group(1))
-            if pid and re.search(r"\| frame \d+", line):
-                os.kill(pid, signal.SIGKILL)
-                killed = pid
-        assert killed, "".join(lines)
-        rest, _ = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    out = "".join(lines) + rest
+    killed, out = _kill_once_frames_flow(p, "windid")
+    assert killed, out
     assert p.returncode == 0, out
     m = re.search(r"windid restarted \[pid (\d+)\] \(restart 1 of", out)
     assert m and int(m.group(1)) != killed, out
