@@ -53,7 +53,6 @@ __all__ = [
     "EXIT_SHUTDOWN_TIMEOUT",
     "FrameLogger",
     "tight_timers",
-    "lower_priority",
     "background_priority",
     "BACKGROUND_THREAD_CAPS",
     "get_logger",
@@ -525,6 +524,8 @@ def background_priority(mode: str = "idle") -> bool:
     are capped to one thread where they can still be (``threadpoolctl``; the
     environment caps in :data:`BACKGROUND_THREAD_CAPS` for pools not yet made).
     """
+    if mode not in ("idle", "nice"):
+        raise ValueError(f"background priority mode must be 'idle' or 'nice', got {mode!r}")
     for k, v in BACKGROUND_THREAD_CAPS.items():
         os.environ.setdefault(k, v)
     try:
@@ -533,8 +534,6 @@ def background_priority(mode: str = "idle") -> bool:
         threadpool_limits(1)
     except Exception:  # noqa: BLE001 - optional: without it the environment caps apply to new pools
         pass
-    if mode not in ("idle", "nice"):
-        raise ValueError(f"background priority mode must be 'idle' or 'nice', got {mode!r}")
     ok = True
     policy = getattr(os, "SCHED_IDLE", None)
     if mode == "nice" or policy is None:
@@ -553,16 +552,3 @@ def background_priority(mode: str = "idle") -> bool:
         except OSError:
             ok = False
     return ok
-
-
-def lower_priority(niceness: int = 5) -> None:
-    """Nice this process (and its Zenoh threads, started after this call).
-
-    On a shared 2-core machine the scheduler must give the bench, the fast
-    loop and their I/O threads the CPU first; a slow-loop service (wind ID,
-    recorder) only loses counted samples if it falls behind.
-    """
-    try:
-        os.nice(niceness)
-    except OSError:
-        pass
