@@ -231,9 +231,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             pub.run()
         finally:
-            arm = getattr(transport, "arm_shutdown_watchdog", None)
-            if arm is not None:
-                arm()
+            transport.arm_shutdown_watchdog()  # a session that will not close must not keep us alive
     log.info("stopped (%d records dropped)", int(ring.header[_H["dropped"]]))
     return 0
 
