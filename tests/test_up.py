@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -55,7 +56,10 @@ def test_pfc_up_runs_the_story_prints_a_summary_exits_0_and_leaves_nothing(tmp_p
     # the summary
     assert "RMS residual" in text and "before swap" in text
     assert "identified wind: v = (+0.2" in text, text
-    assert "swaps applied: 1" in text or "swaps applied: 2" in text, text
+    # the wind ID swaps PFC in, and again at each later identification it publishes: how many
+    # fit in the run depends on the machine's speed, that at least one did and PFC runs does not
+    m = re.search(r"swaps applied: (\d+) \(first at frame \d+\); now pfc v\d+", text)
+    assert m and int(m.group(1)) >= 1, text
     assert "frames lost: 0" in text, text
     assert "CRASHED" not in text
     # the recording closed cleanly at shutdown
