@@ -669,17 +669,27 @@ class StreamInfo:
     attrs: dict
 
 
-def stream_info(path: str | Path, name: str) -> StreamInfo:
-    """:class:`StreamInfo` of stream ``name`` of a recording."""
+def _existing(path: str | Path) -> Path:
     p = Path(path)
     if not p.is_file():
         raise RecordingError(f"recording not found: {p}")
+    return p
+
+
+def _stream_group(f, p: Path, name: str):
+    """The HDF5 group of stream ``name`` in an open recording (format checked)."""
+    _check_format(f, p)
+    tele = f["telemetry"]
+    if name not in tele:
+        raise RecordingError(f"{p}: no stream {name!r}; present: {sorted(tele)}")
+    return tele[name]
+
+
+def stream_info(path: str | Path, name: str) -> StreamInfo:
+    """:class:`StreamInfo` of stream ``name`` of a recording."""
+    p = _existing(path)
     with _open_h5(p) as f:
-        _check_format(f, p)
-        tele = f["telemetry"]
-        if name not in tele:
-            raise RecordingError(f"{p}: no stream {name!r}; present: {sorted(tele)}")
-        g = tele[name]
+        g = _stream_group(f, p, name)
         return StreamInfo(name, _valid_rows(g), tuple(g["data"].shape[1:]), g["data"].dtype, _attrs(g))
 
 
@@ -694,15 +704,9 @@ def iter_stream(
     """
     if int(block_frames) < 1:
         raise RecordingError(f"block_frames must be >= 1, got {block_frames}")
-    p = Path(path)
-    if not p.is_file():
-        raise RecordingError(f"recording not found: {p}")
+    p = _existing(path)
     with _open_h5(p) as f:
-        _check_format(f, p)
-        tele = f["telemetry"]
-        if name not in tele:
-            raise RecordingError(f"{p}: no stream {name!r}; present: {sorted(tele)}")
-        g = tele[name]
+        g = _stream_group(f, p, name)
         n = _valid_rows(g)
         lo, hi, _ = slice(start, stop).indices(n)
         for i in range(lo, hi, int(block_frames)):
