@@ -62,6 +62,11 @@ services:
   fastloop:
     <<: *pfc-service
     command: ["serve", "fastloop", "--config", "configs/docker.toml"]
+    # the frame path runs under SCHED_FIFO ([scheduling] realtime, docs/ARCHITECTURE.md): the image's
+    # user (uid 1000) may do so up to this rtprio limit; without it the service says so and runs normal
+    ulimits:
+      rtprio: 99
+    cap_add: [SYS_NICE]
     depends_on:
       router:
         condition: service_started
@@ -72,6 +77,11 @@ services:
   bench:
     <<: *pfc-service
     command: ["serve", "bench", "--config", "configs/docker.toml"]
+    # the frame path runs under SCHED_FIFO ([scheduling] realtime, docs/ARCHITECTURE.md): the image's
+    # user (uid 1000) may do so up to this rtprio limit; without it the service says so and runs normal
+    ulimits:
+      rtprio: 99
+    cap_add: [SYS_NICE]
     depends_on:
       router:
         condition: service_started

@@ -43,9 +43,9 @@ def main() -> int:
         return _child(int(sys.argv[2]))
     import zenoh
 
-    from services import transport, wire
+    from services import scheduling, transport, wire
 
-    transport.tight_timers()
+    scheduling.tight_timers()
     with socket.socket() as so:
         so.bind(("127.0.0.1", 0))
         port = so.getsockname()[1]

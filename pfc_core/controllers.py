@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from pfc_core import _kernels, transfer
-from pfc_core.coefficients import CoefficientError, CoefficientSet, TipTiltCoefficients
+from pfc_core.coefficients import CoefficientSet, TipTiltCoefficients
 from pfc_core.fourier import FourierGrid
 from pfc_core.fused import FusedPredictor
 

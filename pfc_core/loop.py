@@ -50,7 +50,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from pfc_core import _kernels
-from pfc_core.controllers import PredictiveController, TipTiltLqg
+from pfc_core.controllers import TipTiltLqg
 from pfc_core.dm_chain import DmChain
 from pfc_core.fourier import FourierGrid
 from pfc_core.ftr import FourierReconstructor

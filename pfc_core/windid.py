@@ -31,7 +31,7 @@ validates the PFC coefficient set, or returns ``None`` with a reason.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING, NamedTuple, Sequence
 

@@ -43,7 +43,8 @@ import zenoh
 
 from services import wire
 from services.config import PfcConfig
-from services.transport import Service, declare_publisher, tight_timers
+from services.scheduling import tight_timers
+from services.transport import Service, declare_publisher
 
 __all__ = ["BenchService", "LATENCY_BATCH", "serve"]
 
@@ -68,6 +69,8 @@ class BenchService(Service):
         Services whose liveliness token must be present before frame 0 (the
         fast loop by default), so that a start-up race loses no frame.
     """
+
+    frame_path = True
 
     def __init__(self, cfg: PfcConfig, *, frames: int = 0, wait_for: tuple[str, ...] = ("fastloop",)):
         super().__init__(cfg, "bench")
@@ -98,6 +101,10 @@ class BenchService(Service):
         self._rate_t0 = time.perf_counter()
         self._rate_f0 = 0
         self.rate_hz = 0.0
+
+    def realtime_main_priority(self) -> int:
+        # the bench is the frame clock: above the loop's thread, below Zenoh's I/O threads
+        return self.cfg.scheduling.io_rt_priority - 1
 
     # ------------------------------------------------------------------ zenoh
     def setup(self) -> None:
@@ -149,7 +156,9 @@ class BenchService(Service):
         # what exists now lives as long as the process, so keep it out of the collector
         gc.collect()
         gc.freeze()
-        self.log.info("running, %s clock", self.clock)
+        sys.setswitchinterval(2e-4)  # the commands' callback thread gets the GIL within 0.2 ms
+        self.enter_realtime()
+        self.log.info("running, %s clock, scheduling %s", self.clock, self.realtime)
         self.state = "running"
         if self.clock == "lockstep":
             self._run_lockstep()

@@ -287,17 +287,38 @@ class TelemetryConfig(_Strict):
 
 
 class SchedulingConfig(_Strict):
-    """CPU priority of the slow services (wind ID, recorder, telemetry publisher, viewer).
+    """CPU scheduling: the frame path first, the slow services last (:mod:`services.scheduling`).
 
-    ``idle``: ``SCHED_IDLE``, preempted at once whenever the bench or the loop
-    wakes up; the free-running loop keeps its deadlines beside them, but on a
-    machine kept busy by other work they may not run at all. ``nice``: niceness
-    10, a fair share below normal tasks. ``auto``: ``idle`` with a free-running
-    bench (a real bench always is), ``nice`` in lockstep, where nothing has a
-    deadline and the bench waits for the loop anyway.
+    ``realtime``: the fast loop's thread, Zenoh's I/O threads in the fast loop
+    and the bench, and the simulated bench run under ``SCHED_FIFO``, the I/O
+    threads at ``io_rt_priority`` and the loop's thread below them at
+    ``loop_rt_priority`` (so a frame's arrival and its commands' departure are
+    never queued behind the loop's own polling). ``on`` fails at start-up
+    where it is not permitted, ``off`` never uses it, ``auto`` uses it with a
+    free-running bench when permitted and says so in the log and in
+    ``status`` otherwise (lockstep has no deadline to keep).
+
+    ``slow_services``: ``idle`` runs the wind ID, recorder, telemetry
+    publisher and viewer at ``SCHED_IDLE``, preempted at once whenever the
+    bench or the loop wakes up (on a machine kept busy by other work they may
+    not run at all); ``nice``: niceness 10, a fair share below normal tasks.
+    ``auto``: ``idle`` with a free-running bench (a real bench always is),
+    ``nice`` in lockstep, where nothing has a deadline and the bench waits for
+    the loop anyway.
     """
 
+    realtime: Literal["auto", "on", "off"] = "auto"
+    io_rt_priority: Annotated[int, Field(ge=2, le=99, description="SCHED_FIFO priority of the frame path's I/O threads and the bench")] = 20
+    loop_rt_priority: Annotated[int, Field(ge=1, le=98, description="SCHED_FIFO priority of the fast loop's thread (below io_rt_priority)")] = 10
     slow_services: Literal["auto", "idle", "nice"] = "auto"
+
+    @model_validator(mode="after")
+    def _loop_below_io(self) -> "SchedulingConfig":
+        if self.loop_rt_priority >= self.io_rt_priority:
+            raise ValueError(
+                f"loop_rt_priority ({self.loop_rt_priority}) must be below io_rt_priority ({self.io_rt_priority}): "
+                "the loop's thread would otherwise keep Zenoh's threads from delivering its own frames")
+        return self
 
     def resolved(self, clock: str) -> str:
         """``idle`` or ``nice`` for a bench clock."""
@@ -305,16 +326,22 @@ class SchedulingConfig(_Strict):
             return self.slow_services
         return "idle" if clock == "free" else "nice"
 
+    def wants_realtime(self, clock: str) -> bool:
+        """Whether the frame path should try ``SCHED_FIFO`` with this bench clock."""
+        return self.realtime == "on" or (self.realtime == "auto" and clock == "free")
+
 
 class FastLoopConfig(_Strict):
     """How the fast-loop process waits for the next slopes.
 
-    ``spin``: stay awake polling, so a frame is taken within microseconds of
-    its arrival with warm caches; the loop keeps one core busy. ``nap``: sleep until shortly before
-    the next slopes are due (free clock) or in ~100 us naps (lockstep), for a
-    shared machine where a core cannot be given to the loop. ``auto``: spin
-    with a free-running bench, nap in lockstep (where the bench waits for the
-    loop anyway and test systems may run side by side).
+    ``paced``: sleep until ``spin_margin_us`` before the next slopes are due
+    (one frame period after the last, :class:`services.scheduling.ArrivalPacer`),
+    then poll across the arrival: a frame is taken within microseconds, with
+    the core free the rest of the period. ``spin``: poll all the time (one
+    core kept busy). ``nap``: poll with ~100 us naps between polls, for
+    lockstep, where frames come when the bench has the commands rather than
+    on a clock. ``auto``: ``paced`` with a free-running bench, ``nap`` in
+    lockstep.
 
     Divergence watchdog: for ``divergence_watch_frames`` after a swap, a
     residual RMS above ``divergence_factor`` times its level before the swap
@@ -326,7 +353,11 @@ class FastLoopConfig(_Strict):
     the same jump, which is a real gap (the loop fell behind).
     """
 
-    wait: Literal["auto", "spin", "nap"] = "auto"
+    wait: Literal["auto", "paced", "spin", "nap"] = "auto"
+    spin_margin_us: Annotated[
+        float, Field(ge=0, le=100_000, allow_inf_nan=False,
+                     description="paced wait: start polling this long before the next slopes are due"),
+    ] = 300.0
     max_abs_slope_nm: Annotated[
         float, Field(gt=0, allow_inf_nan=False,
                      description="slopes beyond this magnitude (nm/subap) are rejected before the loop sees them"),

@@ -56,7 +56,8 @@ from services.config import IntegratorConfig, PfcConfig, dump_config_toml, load_
 from pfc_core.watchdog import DivergenceWatchdog
 from services.frame_trust import FrameGate
 from services.telemetry_ring import HEADER_FIELDS, RingLayout, TelemetryRing
-from services.transport import Service, declare_publisher, ring_subscriber, tight_timers
+from services.scheduling import ArrivalPacer, tight_timers
+from services.transport import Service, declare_publisher, ring_subscriber
 
 __all__ = ["FastLoopService", "serve"]
 
@@ -112,15 +113,22 @@ class _Change:
 class FastLoopService(Service):
     """Fast-loop process: ``FastLoopService(cfg).main()``."""
 
+    frame_path = True
+
     def __init__(self, cfg: PfcConfig):
         super().__init__(cfg, "fastloop")
         free = cfg.bench.clock == "free"
-        if free:
-            # before the session opens: Zenoh's threads inherit it. Not in lockstep, whose
-            # naps would then stop being ~100 us and become a spin.
-            tight_timers()
         wait = cfg.fastloop.wait
-        self.spin = wait == "spin" or (wait == "auto" and free)
+        if wait == "auto":
+            wait = "paced" if free else "nap"
+        self.wait_mode = wait
+        self.spin = wait == "spin"
+        self._pacer = (ArrivalPacer(int(round(1e9 / cfg.system.frame_rate_hz)), int(cfg.fastloop.spin_margin_us * 1e3))
+                       if wait == "paced" else None)
+        if free or wait == "paced":
+            # before the session opens: Zenoh's threads inherit it. Not for lockstep naps,
+            # which would then stop being ~100 us and become a spin.
+            tight_timers()
         from services import assembly
         from pfc_core.fourier import FourierGrid
 
@@ -258,7 +266,7 @@ class FastLoopService(Service):
             frames_skipped=self.frames_skipped,
             frame_rate_hz=round(self.rate_hz, 2),
             kernel_warm_up_s=round(self.warm_up_s, 3),
-            wait="spin" if self.spin else "nap",
+            wait=self.wait_mode,
             controller=self.controller_kind,
             version=self.version,
             auto=self.auto,
@@ -302,8 +310,9 @@ class FastLoopService(Service):
         # as long as the process: freeze it out of the collector.
         gc.collect()
         gc.freeze()
-        self.log.info("fast loop ready: N=%d, D=%d, controller %s, %s between frames",
-                      self.n, self.delay, self.controller_kind, "spinning" if self.spin else "napping")
+        self.enter_realtime()
+        self.log.info("fast loop ready: N=%d, D=%d, controller %s, %s between frames, scheduling %s",
+                      self.n, self.delay, self.controller_kind, self.wait_mode, self.realtime)
         stop = self.stop
         while not stop.is_set():
             sample, t_recv = self._wait_for_slopes()
@@ -313,24 +322,34 @@ class FastLoopService(Service):
     def _wait_for_slopes(self):
         """The next slopes sample and its arrival time (perf ns), or ``(None, 0)`` once stopping.
 
-        Spinning is a bare poll: a ``sched_yield`` between polls would hand the core to any
-        runnable task for a whole time slice, the slow services at ``SCHED_IDLE`` included.
-        The control thread still gets the GIL within the switch interval.
+        Paced (free clock): sleep until shortly before the next slopes are due,
+        then poll. Spinning is a bare poll: a ``sched_yield`` between polls
+        would hand the core to any runnable task for a whole time slice. The
+        control thread still gets the GIL within the switch interval.
         """
         try_recv = self.sub_slopes.try_recv
         pending = self._pending
         stop = self.stop
-        nap = None if self.spin else time.sleep
+        pacer = self._pacer
+        nap = None if self.spin or pacer is not None else time.sleep
+        sleep = time.sleep
         perf = time.perf_counter_ns
         while True:
             sample = try_recv()
             if sample is not None:
-                return sample, perf()
+                t_recv = perf()
+                if pacer is not None:
+                    pacer.arrived(t_recv)
+                return sample, t_recv
             if pending:
                 self._install(self.last_frame + 1)
             if stop.is_set():
                 return None, 0
-            if nap is not None:
+            if pacer is not None:
+                rest_ns = pacer.sleep_ns(perf())
+                if rest_ns:
+                    sleep(rest_ns / 1e9)
+            elif nap is not None:
                 nap(0)  # ~100 us with the default timer slack
 
     def _decode(self, sample) -> "wire.SlopesMsg | None":

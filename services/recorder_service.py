@@ -68,7 +68,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from services import transport, wire
+from services import scheduling, transport, wire
 from services.config import PfcConfig, load_config
 from services.recording import RecordingWriter, single_precision, write_failed_recording
 from services.transport import Service
@@ -113,7 +113,7 @@ def idle_priority(cfg: PfcConfig) -> str:
     or the fast loop.
     """
     mode = cfg.scheduling.resolved(cfg.bench.clock)
-    ok = transport.background_priority(mode)
+    ok = scheduling.background_priority(mode)
     return ("SCHED_IDLE" if mode == "idle" else "nice 10") + ("" if ok else " (not available here)")
 
 

@@ -3,7 +3,7 @@
 The fast loop (:mod:`services.fastloop_service`) writes every frame into a
 :class:`~services.telemetry_ring.TelemetryRing` and spawns this process at
 start-up with the ring's descriptor. Here, at the lowest CPU priority
-(``SCHED_IDLE``, :func:`services.transport.background_priority`), the ring is
+(``SCHED_IDLE``, :func:`services.scheduling.background_priority`), the ring is
 polled every few milliseconds and the records are turned into the
 ``telemetry/*`` messages of docs/PROTOCOL.md:
 
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services import transport, wire
+from services import scheduling, transport, wire
 from services.config import PfcConfig, dump_config_toml, load_config_text
 from services.telemetry_ring import FLOAT_FIELDS, HEADER_FIELDS, INT_FIELDS, RingLayout, TelemetryRing
 
@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parent", type=int, default=None, help="exit when this process is no longer our parent")
     a = ap.parse_args(argv)
     cfg = load_config_text(sys.stdin.read(), "<fast loop's configuration>")
-    transport.background_priority(cfg.scheduling.resolved(cfg.bench.clock))
+    scheduling.background_priority(cfg.scheduling.resolved(cfg.bench.clock))
     log = transport.get_logger("fastloop-telemetry")
     ring = TelemetryRing.attach(RingLayout(a.capacity, cfg.system.grid_size, a.n_woofer), a.fd)
     stop = threading.Event()

@@ -34,7 +34,7 @@ from typing import Any
 
 import zenoh
 
-from services import wire
+from services import scheduling, wire
 from services.config import PfcConfig, ZenohConfig
 
 __all__ = [
@@ -52,9 +52,6 @@ __all__ = [
     "SHUTDOWN_BUDGET_S",
     "EXIT_SHUTDOWN_TIMEOUT",
     "FrameLogger",
-    "tight_timers",
-    "background_priority",
-    "BACKGROUND_THREAD_CAPS",
     "get_logger",
     "query",
     "request",
@@ -341,6 +338,11 @@ class Service:
     #: control-thread poll period when nothing is pending (s); every wake-up takes the
     #: GIL from the service's main loop, so not faster than control traffic needs
     control_poll_s = 0.005
+    #: how often the control thread looks for new Zenoh threads to move to real time (s)
+    realtime_sweep_s = 1.0
+    #: whether the service is on the frame path (the bench, the fast loop): it may then
+    #: run under SCHED_FIFO, per ``cfg.scheduling`` (:meth:`enter_realtime`)
+    frame_path = False
 
     def __init__(self, cfg: PfcConfig, name: str, *, hub: bool | None = None):
         self.cfg = cfg
@@ -357,13 +359,23 @@ class Service:
         self._control_thread: threading.Thread | None = None
         self._token = None
         self.session: zenoh.Session | None = None
+        # "fifo" once the frame path runs under SCHED_FIFO, "off", or why it could not
+        self.realtime = "off"
+        self._rt_io: int | None = None
+        self._rt_main: int | None = None
+        self._rt_done: dict[int, int | None] = {}
 
     # ------------------------------------------------------------ lifecycle
     def open(self) -> None:
         """Open the session, declare the status queryable and liveliness token, start the control thread."""
-        self.session = open_session(self.cfg.zenoh, self.name, hub=self._hub)
+        self._check_realtime()
+        # Zenoh's threads started while the session opens inherit the real-time policy;
+        # those it starts later are moved by the control thread (scheduling.promote_realtime)
+        with scheduling.realtime_section(self._rt_io):
+            self.session = open_session(self.cfg.zenoh, self.name, hub=self._hub)
         self.add_queryable(self.keys.status(self.name), lambda q: wire.encode_status(self.name, self.status()))
         self.setup()
+        self._promote_io_threads()
         self._control_thread = threading.Thread(target=self._control_loop, name=f"{self.name}-control", daemon=True)
         self._control_thread.start()
         self._token = declare_alive(self.session, self.keys, self.name)
@@ -371,6 +383,47 @@ class Service:
 
     def setup(self) -> None:
         """Declare publishers/subscribers/queryables (called by :meth:`open`, before the token)."""
+
+    # ------------------------------------------------------------ real time
+    def _check_realtime(self) -> None:
+        sc = self.cfg.scheduling
+        if not (self.frame_path and sc.wants_realtime(self.cfg.bench.clock)):
+            return
+        why = scheduling.realtime_available()
+        if why:
+            if sc.realtime == "on":
+                raise TransportError(f"scheduling.realtime = \"on\" but SCHED_FIFO is {why}")
+            self.realtime = f"unavailable: {why}"
+            self.log.warning("running without real-time priority: SCHED_FIFO is %s; frames will be late "
+                             "whenever other work takes the cores (scheduling.realtime = \"off\" silences this)",
+                             why)
+            return
+        self._rt_io = sc.io_rt_priority
+        self._rt_main = self.realtime_main_priority()
+        self.realtime = "fifo"
+
+    def realtime_main_priority(self) -> int:
+        """``SCHED_FIFO`` priority of the main loop and the other Python threads (below Zenoh's)."""
+        return self.cfg.scheduling.loop_rt_priority
+
+    def _promote_io_threads(self) -> None:
+        if self._rt_io is None:
+            return
+        try:
+            scheduling.promote_realtime(self._rt_io, self._rt_main, done=self._rt_done)
+        except OSError as exc:  # permission withdrawn: keep running, say so
+            self.log.warning("could not move the service's threads to real time: %s", exc)
+            self._rt_io = None
+            self.realtime = f"lost: {exc}"
+
+    def enter_realtime(self) -> None:
+        """Run the calling thread (the service's main loop) under ``SCHED_FIFO``, if in use."""
+        if self._rt_io is None:
+            return
+        try:
+            scheduling.set_realtime(self._rt_main)
+        except OSError as exc:
+            self.log.warning("could not run the main loop at real-time priority: %s", exc)
 
     def run(self) -> None:  # pragma: no cover - abstract
         """The service's main loop; must return soon after ``self.stop`` is set."""
@@ -419,6 +472,7 @@ class Service:
             "pid": os.getpid(),
             "uptime_s": round(time.time() - self.started_unix, 3),
             "frame": self.log.frame,
+            "realtime": self.realtime,
             "rejected_total": sum(self.rejects.values()),
             "rejected": dict(self.rejects),
         }
@@ -444,7 +498,12 @@ class Service:
         self._subscriptions.append((key, s, handler))
 
     def _control_loop(self) -> None:
+        self._promote_io_threads()  # this thread included
+        next_sweep = time.monotonic() + self.realtime_sweep_s
         while not self.stop.is_set():
+            if self._rt_io is not None and time.monotonic() >= next_sweep:
+                self._promote_io_threads()
+                next_sweep = time.monotonic() + self.realtime_sweep_s
             busy = False
             for key, q, handler in self._queryables:
                 query_ = q.try_recv()
@@ -480,75 +539,3 @@ class Service:
             self.log.warning("could not reply on %s: %s", key, exc)
         finally:
             query_.drop()
-
-
-def tight_timers(slack_ns: int = 1) -> None:
-    """Make this thread's sleeps wake on time (Linux timer slack; threads started later inherit it).
-
-    Linux lets a sleep end up to the timer slack (default 50 us) late, and a
-    ``time.sleep`` of a few hundred us then wakes 50-100 us late: call this in
-    the bench and the fast loop before the session opens, so their schedule
-    sleeps and Zenoh's threads use exact timers. No effect (and no error) where
-    ``prctl`` is missing.
-    """
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(29, int(slack_ns), 0, 0, 0)  # PR_SET_TIMERSLACK
-    except (OSError, AttributeError):
-        pass
-
-
-#: environment that keeps a background process's numerical libraries on one thread each
-BACKGROUND_THREAD_CAPS = {
-    "OPENBLAS_NUM_THREADS": "1",
-    "OMP_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "NUMBA_NUM_THREADS": "1",
-}
-
-
-def background_priority(mode: str = "idle") -> bool:
-    """Run this whole process at ``SCHED_IDLE`` (``mode="idle"``), or niced by 10 (``"nice"``); True if it took.
-
-    ``mode`` is ``cfg.scheduling.resolved(cfg.bench.clock)`` in the services.
-
-    For the slow services (wind ID, recorder, telemetry publisher, viewer). On
-    two cores the fast loop keeps one core spinning and the bench and Zenoh's
-    threads need the other at the moment a frame arrives. A ``nice 19``
-    neighbour still takes its time slice first and costs the loop ~20 % of its
-    frames; a ``SCHED_IDLE`` one is preempted at once (docs/BENCHMARKS.md,
-    "Real-time loop"). Linux applies the policy per thread, so every thread
-    that exists now is moved and those created later inherit it: call it
-    first thing, before the Zenoh session opens. BLAS and numba thread pools
-    are capped to one thread where they can still be (``threadpoolctl``; the
-    environment caps in :data:`BACKGROUND_THREAD_CAPS` for pools not yet made).
-    """
-    if mode not in ("idle", "nice"):
-        raise ValueError(f"background priority mode must be 'idle' or 'nice', got {mode!r}")
-    for k, v in BACKGROUND_THREAD_CAPS.items():
-        os.environ.setdefault(k, v)
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1)
-    except Exception:  # noqa: BLE001 - optional: without it the environment caps apply to new pools
-        pass
-    ok = True
-    policy = getattr(os, "SCHED_IDLE", None)
-    if mode == "nice" or policy is None:
-        try:
-            os.nice(10)  # this thread; the threads created after it inherit it
-        except OSError:
-            return False
-        return mode == "nice"
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
-    for tid in tids:
-        try:
-            os.sched_setscheduler(tid, policy, os.sched_param(0))
-        except OSError:
-            ok = False
-    return ok

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from services import transport, wire
+from services import scheduling, wire
 from services.config import PfcConfig, load_config
 from services.transport import Service, declare_publisher, get_status
 
@@ -481,7 +481,7 @@ class WindIdService(Service):
 # --------------------------------------------------------------------------- entry points
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
     """`pfc serve windid` entry point (services/cli_serve.py table)."""
-    transport.background_priority(cfg.scheduling.resolved(cfg.bench.clock))
+    scheduling.background_priority(cfg.scheduling.resolved(cfg.bench.clock))
     return WindIdService(cfg, interval_s=getattr(args, "interval", None)).main()
 
 

@@ -18,7 +18,7 @@ from conftest import REPO, Procs, check_stopped, free_port, small_config, wait_u
 
 pytest.importorskip("services.assembly")
 
-from services import transport, wire  # noqa: E402
+from services import scheduling, transport, wire  # noqa: E402
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -336,7 +336,7 @@ def test_free_running_bench_counts_every_frame(tmp_path, procs):
 
 
 def test_tight_timers_sets_this_threads_timer_slack():
-    """transport.tight_timers sets the calling thread's Linux timer slack (what its sleeps may overshoot by)."""
+    """scheduling.tight_timers sets the calling thread's Linux timer slack (what its sleeps may overshoot by)."""
     import ctypes
     import threading
 
@@ -347,7 +347,7 @@ def test_tight_timers_sets_this_threads_timer_slack():
 
     def worker():  # in a thread of its own: the test process's main thread keeps its slack
         out["before"] = prctl(30, 0, 0, 0, 0)  # PR_GET_TIMERSLACK
-        transport.tight_timers(7)
+        scheduling.tight_timers(7)
         out["after"] = prctl(30, 0, 0, 0, 0)
 
     t = threading.Thread(target=worker)
@@ -403,10 +403,13 @@ def test_telemetry_leaves_through_a_background_publisher_process_and_the_loop_st
 
 @pytest.mark.parametrize("clock, idle", [("free", True), ("lockstep", False)])
 def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_path, clock, idle):
-    """cfg.scheduling "auto": SCHED_IDLE on every thread with a free-running bench, niced in lockstep."""
+    """cfg.scheduling "auto": SCHED_IDLE on every thread of the slow services with a free-running bench,
+    niced in lockstep; the fast loop's threads under SCHED_FIFO (Zenoh's above the loop's) with a free
+    clock where the system allows it, the normal class in lockstep."""
     import os
 
     from services.config import load_config
+    from services.scheduling import realtime_available
 
     d = small_config(free_port(), loop=f"prio{clock}{os.getpid()}")
     d["bench"]["clock"] = clock
@@ -417,7 +420,9 @@ def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_p
     wid = procs.start("serve", "windid", "--config", str(path), name="windid")
     with transport.open_session(cfg.zenoh, "pytest", hub=False) as s:
         assert transport.wait_for_alive(s, keys, ["fastloop", "windid"], timeout_s=60), procs.log("windid")
+        time.sleep(1.5)  # one sweep of the control thread over threads Zenoh started late
         st = transport.get_status(s, keys, "fastloop")["fastloop"]
+        wst = transport.get_status(s, keys, "windid")["windid"]
     pub = st["telemetry_publisher_pid"]
     for pid in (wid.pid, pub):
         if idle:
@@ -425,7 +430,23 @@ def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_p
         else:
             assert os.SCHED_IDLE not in _policies(pid) and os.getpriority(os.PRIO_PROCESS, pid) >= 10
     assert os.SCHED_IDLE not in _policies(fl.pid)
-    assert st["wait"] == ("spin" if clock == "free" else "nap")
+    assert wst["realtime"] == "off"  # not on the frame path
+    assert st["wait"] == ("paced" if clock == "free" else "nap")
+    if clock == "lockstep":
+        assert st["realtime"] == "off" and _policies(fl.pid) == {os.SCHED_OTHER}
+    elif realtime_available():
+        assert st["realtime"].startswith("unavailable")
+    else:
+        assert st["realtime"] == "fifo"
+        prio = {}
+        for t in os.listdir(f"/proc/{fl.pid}/task"):
+            name = open(f"/proc/{fl.pid}/task/{t}/comm").read().strip()
+            if os.sched_getscheduler(int(t)) == os.SCHED_FIFO:
+                prio.setdefault(name.split("-")[0], set()).add(os.sched_getparam(int(t)).sched_priority)
+        io = cfg.scheduling.io_rt_priority
+        assert prio.get("rx") == {io} and prio.get("tx") == {io}, prio
+        # the control thread (and any other Python thread) below Zenoh's, with the loop's priority
+        assert cfg.scheduling.loop_rt_priority in prio.get("python", set()), prio
 
 
 def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_the_loop(running):

@@ -10,7 +10,7 @@ from scipy.signal import lfilter
 
 from bench_sim.vibrations import VibrationLines, oscillator_pole_radius
 from pfc_core import transfer
-from pfc_core.coefficients import CoefficientSet, TipTiltCoefficients
+from pfc_core.coefficients import TipTiltCoefficients
 from pfc_core.controllers import PredictiveController, TipTiltLqg
 from pfc_core.fourier import FourierGrid, frozen_flow_frequency
 from pfc_core.kalman import (

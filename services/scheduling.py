@@ -1,0 +1,263 @@
+"""CPU scheduling of the services: who runs first when the two cores are busy.
+
+Three classes of work share a small machine, and Linux is told which is which:
+
+* the **frame path** (the fast loop's thread, Zenoh's I/O threads in the fast
+  loop and the bench, the simulated bench itself) runs under ``SCHED_FIFO``
+  when the system allows it (:func:`promote_realtime`), as the real-time
+  controllers of large telescopes do: a waking frame-path thread takes a core
+  at once from anything else, and nothing of the normal class can hold it;
+* ordinary work (control threads, the CLI) stays in the normal class;
+* the **slow services** (wind ID, recorder, telemetry publisher, viewer) run
+  at ``SCHED_IDLE`` or niced (:func:`background_priority`).
+
+Why ``SCHED_FIFO`` and not only ``SCHED_IDLE`` below: an idle-class task is
+still picked by the fair scheduler at a tick when it has slept long enough,
+and it then keeps the core until the next tick or wake-up; a spinning loop
+(never "waking") and Zenoh's threads waiting behind it lost milliseconds that
+way (docs/BENCHMARKS.md, "Real-time loop"). A real-time thread is never
+queued behind a fair-class one.
+
+:class:`ArrivalPacer` is the fast loop's half of the bargain: with a
+free-running bench the next slopes are due one frame period after the last,
+so the loop sleeps until shortly before then and polls only across the
+arrival, instead of holding a core at real-time priority all the time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+
+#: Zenoh's runtime threads (tokio pools) are named after their pool: these take the frame path
+ZENOH_THREAD_PREFIXES = ("rx-", "tx-", "acc-", "net-", "app-")
+
+
+def tight_timers(slack_ns: int = 1) -> None:
+    """Make this thread's sleeps wake on time (Linux timer slack; threads started later inherit it).
+
+    Linux lets a sleep end up to the timer slack (default 50 us) late, and a
+    ``time.sleep`` of a few hundred us then wakes 50-100 us late: call this in
+    the bench and the fast loop before the session opens, so their schedule
+    sleeps and Zenoh's threads use exact timers. No effect (and no error) where
+    ``prctl`` is missing.
+    """
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, int(slack_ns), 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+#: environment that keeps a background process's numerical libraries on one thread each
+BACKGROUND_THREAD_CAPS = {
+    "OPENBLAS_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
+
+
+def background_priority(mode: str = "idle") -> bool:
+    """Run this whole process at ``SCHED_IDLE`` (``mode="idle"``), or niced by 10 (``"nice"``); True if it took.
+
+    ``mode`` is ``cfg.scheduling.resolved(cfg.bench.clock)`` in the services.
+
+    For the slow services (wind ID, recorder, telemetry publisher, viewer). On
+    two cores the fast loop keeps one core spinning and the bench and Zenoh's
+    threads need the other at the moment a frame arrives. A ``nice 19``
+    neighbour still takes its time slice first and costs the loop ~20 % of its
+    frames; a ``SCHED_IDLE`` one is preempted at once (docs/BENCHMARKS.md,
+    "Real-time loop"). Linux applies the policy per thread, so every thread
+    that exists now is moved and those created later inherit it: call it
+    first thing, before the Zenoh session opens. BLAS and numba thread pools
+    are capped to one thread where they can still be (``threadpoolctl``; the
+    environment caps in :data:`BACKGROUND_THREAD_CAPS` for pools not yet made).
+    """
+    if mode not in ("idle", "nice"):
+        raise ValueError(f"background priority mode must be 'idle' or 'nice', got {mode!r}")
+    for k, v in BACKGROUND_THREAD_CAPS.items():
+        os.environ.setdefault(k, v)
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except Exception:  # noqa: BLE001 - optional: without it the environment caps apply to new pools
+        pass
+    ok = True
+    policy = getattr(os, "SCHED_IDLE", None)
+    if mode == "nice" or policy is None:
+        try:
+            os.nice(10)  # this thread; the threads created after it inherit it
+        except OSError:
+            return False
+        return mode == "nice"
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, policy, os.sched_param(0))
+        except OSError:
+            ok = False
+    return ok
+
+
+def realtime_available() -> str:
+    """``""`` if this process may use ``SCHED_FIFO``, else the reason it may not."""
+    if not hasattr(os, "SCHED_FIFO"):
+        return "no SCHED_FIFO on this platform"
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, before[0], before[1])
+    except PermissionError:
+        return "not permitted (needs CAP_SYS_NICE or an RLIMIT_RTPRIO above 0; in Compose: cap_add SYS_NICE)"
+    except OSError as exc:
+        return f"refused: {exc}"
+    return ""
+
+
+def set_realtime(priority: int, tid: int = 0) -> None:
+    """Put thread ``tid`` (0: the calling thread) under ``SCHED_FIFO`` at ``priority`` (1-99)."""
+    if not 1 <= int(priority) <= 99:
+        raise ValueError(f"real-time priority must be 1-99, got {priority}")
+    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(priority)))
+
+
+def set_normal(tid: int = 0) -> None:
+    """Put thread ``tid`` (0: the calling thread) back in the normal (fair) class."""
+    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+
+
+def promote_realtime(io_priority: int, other_priority: int | None = None, *,
+                     prefixes: tuple[str, ...] = ZENOH_THREAD_PREFIXES, done: dict[int, int | None] | None = None) -> int:
+    """Move this process's threads to ``SCHED_FIFO``; how many were changed.
+
+    Threads whose names start with ``prefixes`` (Zenoh's) go to
+    ``io_priority``; with ``other_priority``, every other thread but the main
+    one goes there (the control thread and the thread that runs Zenoh's
+    Python callbacks: they share the GIL with the main loop, and a
+    normal-class thread holding the GIL while real-time threads keep both
+    cores would stall the loop behind it). Zenoh starts its threads lazily (a
+    pool starts at its first use, for instance when the first link comes up)
+    from whichever thread uses it first, and a new thread takes its name only
+    once running, so neither inheritance nor one pass can be relied on: call
+    this after the session is up and again from time to time. ``done`` maps
+    each thread id to the priority it was given, between calls.
+    Raises ``PermissionError`` when not allowed.
+    """
+    done = {} if done is None else done
+    main = os.getpid()
+    moved = 0
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return 0
+    for tid in tids:
+        if tid == main:
+            continue
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+        except OSError:
+            continue  # the thread ended
+        priority = io_priority if name.startswith(prefixes) else other_priority
+        if priority is None or done.get(tid) == priority:
+            continue
+        try:
+            set_realtime(priority, tid)
+        except ProcessLookupError:
+            continue
+        done[tid] = priority
+        moved += 1
+    return moved
+
+
+def thread_policy(tid: int = 0) -> str:
+    """``"fifo:P"``, ``"idle"``, ``"normal"`` (or ``"other:N"``) for thread ``tid``."""
+    policy = os.sched_getscheduler(tid)
+    if policy == os.SCHED_FIFO:
+        return f"fifo:{os.sched_getparam(tid).sched_priority}"
+    if policy == getattr(os, "SCHED_IDLE", -1):
+        return "idle"
+    if policy == os.SCHED_OTHER:
+        return "normal"
+    return f"other:{policy}"
+
+
+@contextlib.contextmanager
+def realtime_section(priority: int | None) -> Iterator[None]:
+    """Run the block with the calling thread at ``SCHED_FIFO`` ``priority`` (``None``: unchanged).
+
+    Threads created inside the block inherit the policy; the thread's previous
+    policy is restored on exit.
+    """
+    if priority is None:
+        yield
+        return
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    set_realtime(priority)
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])
+
+
+class ArrivalPacer:
+    """When the fast loop must be awake: from ``margin_ns`` before the next frame is due.
+
+    The frames of a free-running bench come one ``period_ns`` apart. The pacer
+    keeps the earliest arrival phase it has seen: an arrival before the
+    expected time moves the schedule earlier at once, a later one moves it
+    later by only 1/16 of the difference (late arrivals are jitter, not a new
+    phase). After ``idle_periods`` periods with nothing the stream is taken as
+    stopped and the loop naps ``idle_nap_ns`` at a time until frames come back,
+    so a loop without a bench never holds a core.
+
+    Parameters
+    ----------
+    period_ns : int
+        Frame period of the bench (ns).
+    margin_ns : int
+        How long before the expected arrival the loop starts polling (ns):
+        more than the wake-up latency of the machine plus the arrival jitter.
+    idle_periods : float
+        Periods past the expected arrival after which the stream counts as stopped.
+    idle_nap_ns : int
+        Nap length while no frame is expected (ns).
+    """
+
+    def __init__(self, period_ns: int, margin_ns: int, *, idle_periods: float = 4.0, idle_nap_ns: int = 200_000):
+        if period_ns <= 0 or margin_ns < 0:
+            raise ValueError(f"period_ns must be > 0 and margin_ns >= 0, got {period_ns}, {margin_ns}")
+        self.period_ns = int(period_ns)
+        self.margin_ns = int(margin_ns)
+        self.idle_ns = int(idle_periods * period_ns)
+        self.idle_nap_ns = int(idle_nap_ns)
+        self.due_ns: int | None = None  # perf_counter_ns at which the next frame is expected
+
+    def arrived(self, t_ns: int) -> None:
+        """A frame was taken at ``t_ns`` (perf_counter_ns)."""
+        due = self.due_ns
+        if due is None or t_ns <= due or t_ns > due + self.period_ns:
+            # first frame, an early one (a new, earlier phase), or a gap/restart: re-anchor
+            anchor = t_ns
+        else:
+            anchor = due + (t_ns - due) // 16
+        self.due_ns = anchor + self.period_ns
+
+    def sleep_ns(self, now_ns: int) -> int:
+        """How long to sleep before polling again (0: poll now)."""
+        due = self.due_ns
+        if due is None:
+            return self.idle_nap_ns
+        early = due - self.margin_ns - now_ns
+        if early > 0:
+            return early
+        if now_ns - due > self.idle_ns:
+            return self.idle_nap_ns
+        return 0

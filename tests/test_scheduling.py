@@ -1,0 +1,172 @@
+"""CPU scheduling of the frame path: the arrival pacer, real-time threads, and what happens without permission."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO, free_port, small_config, write_config
+from services import scheduling
+from services.config import SchedulingConfig
+from services.scheduling import ArrivalPacer
+
+PERIOD = 1_000_000  # 1 kHz, ns
+MARGIN = 300_000
+
+
+def test_pacer_naps_until_the_first_frame_then_sleeps_to_the_margin_before_the_next():
+    p = ArrivalPacer(PERIOD, MARGIN, idle_nap_ns=200_000)
+    assert p.sleep_ns(0) == 200_000  # nothing seen yet: short naps, never a spin
+    p.arrived(10_000_000)
+    assert p.due_ns == 11_000_000
+    # right after the frame: asleep until 300 us before the next one is due
+    assert p.sleep_ns(10_250_000) == 11_000_000 - MARGIN - 10_250_000
+    # inside the window, and past the due time: poll
+    assert p.sleep_ns(10_700_001) == 0
+    assert p.sleep_ns(11_000_000 + 3 * PERIOD) == 0
+    # four periods late: the stream stopped, back to naps
+    assert p.sleep_ns(11_000_000 + 4 * PERIOD + 1) == 200_000
+
+
+def test_pacer_follows_an_earlier_phase_at_once_and_a_later_one_slowly():
+    p = ArrivalPacer(PERIOD, MARGIN)
+    p.arrived(0)
+    p.arrived(PERIOD - 50_000)  # 50 us early: the schedule moves with it
+    assert p.due_ns == 2 * PERIOD - 50_000
+    p.arrived(2 * PERIOD - 50_000 + 160_000)  # 160 us late: jitter, 1/16 of it is kept
+    assert p.due_ns == 3 * PERIOD - 50_000 + 10_000
+    # a gap of more than a period (lost frames, a restarted bench): re-anchored on the arrival
+    p.arrived(10 * PERIOD)
+    assert p.due_ns == 11 * PERIOD
+
+
+def test_pacer_keeps_the_phase_of_a_jittery_stream_to_within_its_earliest_arrivals():
+    """Arrivals on a 1 ms grid with 0-200 us of delay: the loop is always awake before each arrival."""
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    p = ArrivalPacer(PERIOD, MARGIN)
+    late_wakes = 0
+    for n in range(5000):
+        arrival = n * PERIOD + int(rng.uniform(0, 200_000))
+        if p.due_ns is not None and p.due_ns - MARGIN > arrival:
+            late_wakes += 1  # the pacer would still be asleep when the frame arrives
+            arrival = p.due_ns - MARGIN
+        p.arrived(arrival)
+    assert late_wakes == 0
+
+
+def test_pacer_refuses_a_meaningless_period():
+    with pytest.raises(ValueError, match="period_ns"):
+        ArrivalPacer(0, MARGIN)
+
+
+def test_the_loop_thread_must_run_below_zenohs_threads():
+    with pytest.raises(ValueError, match="loop_rt_priority .* must be below io_rt_priority"):
+        SchedulingConfig(io_rt_priority=10, loop_rt_priority=10)
+    sc = SchedulingConfig()
+    assert sc.loop_rt_priority < sc.io_rt_priority
+    assert sc.wants_realtime("free") and not sc.wants_realtime("lockstep")
+    assert SchedulingConfig(realtime="on").wants_realtime("lockstep")
+    assert not SchedulingConfig(realtime="off").wants_realtime("free")
+
+
+needs_fifo = pytest.mark.skipif(scheduling.realtime_available() != "", reason="SCHED_FIFO not permitted here")
+
+
+@needs_fifo
+def test_promote_realtime_moves_zenoh_threads_above_the_other_threads_and_leaves_the_main_one():
+    """Run in a child: Zenoh's threads (named rx-/tx-/...) to the I/O priority, other threads to the
+    second priority, the main thread untouched; a second call changes nothing."""
+    code = (
+        "import os, threading, json\n"
+        "from services import scheduling\n"
+        "ev = threading.Event()\n"
+        "t = threading.Thread(target=ev.wait, daemon=True); t.start()\n"
+        "import zenoh\n"
+        "c = zenoh.Config(); c.insert_json5('scouting/multicast/enabled', 'false')\n"
+        "c.insert_json5('listen/endpoints', '[\"tcp/127.0.0.1:0\"]')\n"
+        "s = zenoh.open(c)\n"
+        "import time; time.sleep(0.5)\n"  # Zenoh's threads name themselves once running
+        "done = {}\n"
+        "n = scheduling.promote_realtime(20, 10, done=done)\n"
+        "again = scheduling.promote_realtime(20, 10, done=done)\n"
+        "pol = {}\n"
+        "for tid in os.listdir('/proc/self/task'):\n"
+        "    name = open(f'/proc/self/task/{tid}/comm').read().strip()\n"
+        "    pol[tid] = (name, scheduling.thread_policy(int(tid)))\n"
+        "print(json.dumps({'n': n, 'again': again, 'main': pol.pop(str(os.getpid())), 'native': t.native_id,"
+        " 'threads': pol}))\n"
+        "s.close()\n"
+    )
+    import json
+
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["main"][1] == "normal" and r["again"] == 0 and r["n"] == len(r["threads"])
+    zenoh_threads = {tid: pol for tid, (name, pol) in r["threads"].items() if name.startswith(("rx-", "tx-", "acc-", "net-", "app-"))}
+    assert zenoh_threads and set(zenoh_threads.values()) == {"fifo:20"}
+    assert r["threads"][str(r["native"])][1] == "fifo:10"
+
+
+@needs_fifo
+def test_realtime_section_restores_the_previous_policy_and_threads_started_inside_inherit():
+    code = (
+        "import threading, json\n"
+        "from services import scheduling\n"
+        "seen = {}\n"
+        "with scheduling.realtime_section(7):\n"
+        "    inside = scheduling.thread_policy()\n"
+        "    t = threading.Thread(target=lambda: seen.update(p=scheduling.thread_policy())); t.start(); t.join()\n"
+        "print(json.dumps({'inside': inside, 'child': seen['p'], 'after': scheduling.thread_policy()}))\n"
+    )
+    import json
+
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == {"inside": "fifo:7", "child": "fifo:7", "after": "normal"}
+
+
+setpriv = shutil.which("setpriv")
+
+
+@pytest.mark.skipif(setpriv is None, reason="needs util-linux setpriv to drop CAP_SYS_NICE")
+@pytest.mark.parametrize("realtime", ["auto", "on"])
+def test_without_permission_auto_runs_normal_and_says_why_while_on_refuses_to_start(tmp_path, realtime):
+    """A free-running fast loop without CAP_SYS_NICE: "auto" reports why in its log (and status) and
+    runs; "on" stops at start-up with the reason, before it serves anything."""
+    d = small_config(free_port(), loop=f"nortp{os.getpid()}{realtime}")
+    d["bench"]["clock"] = "free"
+    d.setdefault("scheduling", {})["realtime"] = realtime
+    path = write_config(tmp_path / "pfc.toml", d)
+    cmd = [setpriv, "--inh-caps", "-sys_nice", "--bounding-set", "-sys_nice",
+           sys.executable, "-m", "services.cli", "serve", "fastloop", "--config", str(path)]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        if realtime == "on":
+            out, _ = proc.communicate(timeout=120)
+            assert proc.returncode == 1, out
+            assert 'scheduling.realtime = "on" but SCHED_FIFO is not permitted' in out
+            assert "CAP_SYS_NICE" in out
+        else:
+            lines = []
+            for line in proc.stdout:
+                lines.append(line)
+                if "fast loop ready" in line:
+                    break
+            text = "".join(lines)
+            assert "running without real-time priority: SCHED_FIFO is not permitted" in text, text
+            assert "scheduling unavailable: not permitted" in text, text
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
