@@ -334,6 +334,12 @@ class CoefficientSet:
         if plant_gain is None:
             self._freeze()
 
+    def __setstate__(self, state: dict) -> None:
+        # an accepted set sent to another process (pickled) arrives accepted and frozen again
+        self.__dict__.update(state)
+        if state.get("_accepted"):
+            self._freeze()
+
     @property
     def _validated(self) -> bool:
         return self.__dict__.get("_accepted", False)

@@ -73,15 +73,23 @@ _KIND_CODE = {k: i for i, k in enumerate(wire.CONTROLLER_KINDS)}
 
 #: how long a swap waits for a default coefficient set still being designed at start-up
 _DEFAULT_DESIGN_WAIT_S = 60.0
+#: how long the control thread waits for the coefficient worker to check one set
+_CHECK_WAIT_S = 10.0
 
 
-def _design_default_sets(config_toml: str, out) -> None:
-    """Worker process: send the encoded sets a swap to ``pfc`` / ``dc-lqg`` runs before the wind ID sent one.
+def _coefficient_worker(config_toml: str, conn) -> None:
+    """Worker process of the fast loop: designs the default sets, then checks every set that arrives.
 
-    Designing one takes seconds of CPU; done on the loop's control thread it would
-    hold the loop's GIL for all that time, so it is done here, niced (not ``SCHED_IDLE``:
-    it runs once, at start-up, and must finish even on a machine kept busy by others).
-    Sends ``{kind: bytes}``, or ``{"error": message}``.
+    Decoding and validating a set (closed-loop poles of every mode) costs ~2 ms of
+    Python and LAPACK at N = 36; on the loop's control thread that time would be
+    shared with the loop through the GIL and stretch the frames around every swap.
+    Here it costs the loop nothing: the control thread passes the bytes and waits in
+    a ``select()``, and receives back a checked, frozen :class:`CoefficientSet`.
+
+    Protocol on ``conn`` (a duplex pipe): first ``("defaults", {kind: set})`` or
+    ``("defaults", {"error": message})``; then, for each payload received as bytes,
+    ``("ok", set)`` or ``("rejected", reason, message)``. Niced, not ``SCHED_IDLE``:
+    the design runs once, at start-up, and must finish even on a busy machine.
     """
     from services import assembly
 
@@ -89,13 +97,29 @@ def _design_default_sets(config_toml: str, out) -> None:
         os.nice(10)
     except OSError:
         pass
+    cfg = None
     try:
         cfg = load_config_text(config_toml, "<fast loop's configuration>")
-        out.send({kind: wire.encode_coefficients(assembly.default_coefficients(cfg, kind))
-                  for kind in ("pfc", "dc-lqg")})
+        defaults = {kind: assembly.default_coefficients(cfg, kind) for kind in ("pfc", "dc-lqg")}
+        for cs in defaults.values():
+            cs.validate(cfg.system.grid_size, cfg.system.delay_frames)
     except Exception as exc:  # noqa: BLE001 - reported to the request that needs the set
-        out.send({"error": f"{type(exc).__name__}: {exc}"})
-    out.close()
+        defaults = {"error": f"{type(exc).__name__}: {exc}"}
+    conn.send(("defaults", defaults))
+    if cfg is None:
+        return
+    n, delay = cfg.system.grid_size, cfg.system.delay_frames
+    while True:
+        try:
+            payload = conn.recv_bytes()
+        except (EOFError, OSError):
+            return  # the fast loop is gone
+        try:
+            conn.send(("ok", wire.decode_coefficients(payload, n=n, delay_frames=delay)))
+        except wire.WireError as exc:
+            conn.send(("rejected", exc.reason, str(exc)))
+        except Exception as exc:  # noqa: BLE001 - whatever the set does to the decoder is a rejection
+            conn.send(("rejected", "invalid", f"{type(exc).__name__}: {exc}"))
 
 
 @dataclass
@@ -151,14 +175,15 @@ class FastLoopService(Service):
         # operator intent: a manual controller selection pins the controller until `pfc auto on`
         self.auto = True
         self._pending: collections.deque[_Change] = collections.deque()
-        # the default pfc / dc-lqg sets, designed in a worker process while the loop runs
+        # the default pfc / dc-lqg sets are designed, and every set that arrives is checked,
+        # in a worker process (the loop's interpreter only unpickles checked arrays)
         ctx = mp.get_context("spawn")
-        self._design_rx, tx = ctx.Pipe(duplex=False)
-        self._design_proc = ctx.Process(target=_design_default_sets, args=(dump_config_toml(cfg), tx),
-                                        name="fastloop-design", daemon=True)
-        self._design_proc.start()
-        tx.close()
-        self._default_sets: dict[str, Any] = {}
+        self._worker_conn, theirs = ctx.Pipe(duplex=True)
+        self._worker = ctx.Process(target=_coefficient_worker, args=(dump_config_toml(cfg), theirs),
+                                   name="fastloop-coefficients", daemon=True)
+        self._worker.start()
+        theirs.close()
+        self._default_sets: dict[str, Any] | None = None
         self.ring: TelemetryRing | None = None
         self._publisher: subprocess.Popen | None = None
         self._ring_index = 0
@@ -215,27 +240,64 @@ class FastLoopService(Service):
         self.log.info("telemetry publisher up (pid %d, ring of %d frames, %.0f MB)",
                       self._publisher.pid, layout.capacity, layout.nbytes / 2**20)
 
+    def _worker_reply(self, timeout_s: float, *, defaults: bool = False):
+        """The coefficient worker's next reply to a check, or None after ``timeout_s``.
+
+        The defaults message, whenever it comes, is kept aside; with ``defaults``
+        the wait ends as soon as they are in (and returns None).
+        """
+        conn = self._worker_conn
+        deadline = time.monotonic() + timeout_s
+        while not (defaults and self._default_sets is not None):
+            if not conn.poll(max(deadline - time.monotonic(), 0.0)):  # a select(): the GIL is free meanwhile
+                return None
+            reply = conn.recv()
+            if reply[0] != "defaults":
+                return reply
+            self._default_sets = reply[1]
+        return None
+
     def _default_set(self, kind: str):
         """The default coefficient set of ``kind`` (waits, off the loop's GIL, while it is still being made)."""
-        if not self._default_sets:
+        if self._default_sets is None:
             try:
-                ready = self._design_rx.poll(_DEFAULT_DESIGN_WAIT_S)  # a select(): the GIL is free meanwhile
-                encoded = self._design_rx.recv() if ready else None
+                if self._worker_reply(_DEFAULT_DESIGN_WAIT_S, defaults=True) is not None:
+                    raise ValueError("the coefficient worker answered out of turn")
             except (EOFError, OSError):
-                encoded = {"error": "the design worker died"}
-            if encoded is None:
+                self._default_sets = {"error": "the coefficient worker died"}
+            if self._default_sets is None:
                 raise ValueError(f"the default {kind} coefficient set is still being designed; try again")
-            if "error" in encoded:
-                raise ValueError(f"the default {kind} coefficient set could not be designed: {encoded['error']}")
-            for k, payload in encoded.items():
-                self._default_sets[k] = wire.decode_coefficients(payload, n=self.n, delay_frames=self.delay)
-        return self._default_sets[kind]
+        if "error" in self._default_sets:
+            raise ValueError(f"the default {kind} coefficient set could not be designed: {self._default_sets['error']}")
+        cs = self._default_sets[kind]
+        cs.validate(self.n, self.delay)  # accepted in the worker: only the grid and delay are compared here
+        return cs
+
+    def _checked_coefficients(self, payload: bytes):
+        """Decode and validate a coefficient set in the worker process (here if the worker is gone)."""
+        if self._worker.is_alive():
+            try:
+                self._worker_conn.send_bytes(payload)
+                reply = self._worker_reply(_CHECK_WAIT_S)
+            except (EOFError, OSError, BrokenPipeError):
+                reply = ("gone",)
+            if reply is None:
+                raise wire.WireError("timeout", f"the coefficient check took more than {_CHECK_WAIT_S:g} s")
+            if reply[0] == "ok":
+                cs = reply[1]
+                cs.validate(self.n, self.delay)  # accepted in the worker: only the grid and delay are compared here
+                return cs
+            if reply[0] == "rejected":
+                raise wire.WireError(reply[1], reply[2])
+        self.log.warning("coefficient worker not running (exit %s): checking the set on the control thread",
+                         self._worker.exitcode)
+        return wire.decode_coefficients(payload, n=self.n, delay_frames=self.delay)
 
     def close(self) -> None:
         self.stop.set()
-        if self._design_proc.is_alive():
-            self._design_proc.terminate()
-            self._design_proc.join(2.0)
+        if self._worker.is_alive():
+            self._worker.terminate()
+            self._worker.join(2.0)
         p = self._publisher
         if p is not None and p.poll() is None:
             p.terminate()  # it drains what is left in the ring, then exits
@@ -278,6 +340,8 @@ class FastLoopService(Service):
             telemetry_publisher=("running" if p is not None and p.poll() is None
                                  else f"exited ({p.poll()})" if p is not None else "none"),
             telemetry_publisher_pid=p.pid if p is not None else None,
+            coefficient_worker="running" if self._worker.is_alive() else f"exited ({self._worker.exitcode})",
+            coefficient_worker_pid=self._worker.pid,
             step_us_p50=float(np.percentile(st, 50)) if st.size else None,
             step_us_p99=float(np.percentile(st, 99)) if st.size else None,
             recv_to_publish_us_p50=float(np.percentile(lt, 50)) if lt.size else None,
@@ -626,7 +690,7 @@ class FastLoopService(Service):
 
     def _on_coefficients(self, sample) -> None:
         try:
-            cs = wire.decode_coefficients(sample.payload, n=self.n, delay_frames=self.delay)
+            cs = self._checked_coefficients(sample.payload.to_bytes())
             if cs.version <= self.wire_version:
                 raise wire.WireError("stale", f"version {cs.version} is not newer than {self.wire_version}")
             ctrl = self.assembly.build_controller(self.cfg, cs.kind, coefficients=cs)

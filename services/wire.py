@@ -357,7 +357,8 @@ def decode_slopes(payload: Any, n: int, *, max_abs: float | None = None) -> Slop
     m = unpack(payload, "slopes")
     pair = decode_array(m.get("slopes"), "slopes", shape=(2, n, n), dtypes=_FLOAT_DTYPES, finite=max_abs is None)
     if max_abs is not None:
-        peak = float(np.max(np.abs(pair))) if pair.size else 0.0  # one pass: NaN and inf give a non-finite peak
+        # max and min: two passes without a temporary (NaN propagates into both, inf shows in one)
+        peak = max(float(pair.max()), -float(pair.min())) if pair.size else 0.0
         if not math.isfinite(peak):
             raise WireError("nonfinite", "slopes contains NaN or infinite values")
         if peak > max_abs:

@@ -198,3 +198,17 @@ def test_an_accepted_set_is_frozen_and_accepted_again_without_a_new_check(paper_
     # and a new object (another version) is checked anew too
     cs.with_version(12).validate()
     assert calls == [1, 1]
+
+
+def test_an_accepted_set_sent_to_another_process_arrives_accepted_and_frozen(paper_set):
+    """The fast loop's worker process checks sets and pickles them back: no second check, no mutation."""
+    import pickle
+
+    paper_set.validate()
+    back = pickle.loads(pickle.dumps(paper_set))
+    assert back._validated
+    for name in ("alphas", "gains", "measurement_gain"):
+        arr = getattr(back, name)
+        assert not arr.flags.writeable and np.array_equal(arr, getattr(paper_set, name))
+    fresh = pickle.loads(pickle.dumps(dataclasses.replace(paper_set, version=paper_set.version + 1)))
+    assert not fresh._validated  # a set never accepted is not trusted because it was pickled

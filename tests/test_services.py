@@ -201,6 +201,48 @@ def test_swaps_take_effect_on_the_next_frame_and_bad_ones_are_refused(running):
     assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator")).applied
 
 
+def test_coefficient_sets_are_checked_in_a_worker_process_and_still_checked_when_it_dies(procs, tmp_path):
+    """Every arriving set is decoded and validated in the fast loop's coefficient worker (a child
+    process), so the loop's interpreter never spends the ~2 ms; killed, the control thread takes over:
+    good sets are still installed, bad ones still refused."""
+    import os
+    import signal
+
+    from services import assembly
+    from services.config import load_config
+
+    path = write_config(tmp_path / "pfc.toml", small_config(free_port(), loop=f"cw{os.getpid()}"))
+    cfg = load_config(path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    _start(procs, path)
+    with transport.open_session(cfg.zenoh, "pytest", hub=False) as s:
+        _wait_running(s, keys, procs)
+        st = transport.get_status(s, keys, "fastloop")["fastloop"]
+        worker = st["coefficient_worker_pid"]
+        assert st["coefficient_worker"] == "running" and worker != st["pid"]
+        assert int(open(f"/proc/{worker}/stat").read().rsplit(")", 1)[1].split()[1]) == st["pid"]  # its child
+        acks = transport.ring_subscriber(s, keys.coefficients_ack, 16)
+        pub = transport.declare_publisher(s, keys.coefficients, "control")
+        cs = assembly.known_wind_coefficients(cfg)
+
+        def put(c):
+            pub.put(wire.encode_coefficients(c))
+            return wire.decode_reply(wait_until(acks.try_recv, 30, what="coefficient ack").payload)
+
+        assert put(cs.with_version(3)).applied
+        os.kill(worker, signal.SIGKILL)
+        wait_until(lambda: transport.get_status(s, keys, "fastloop")["fastloop"]["coefficient_worker"] != "running",
+                   10, what="the worker's death in status")
+        ack = put(cs.with_version(4))
+        assert ack.applied and ack.version == 4, ack
+        unstable = cs.__class__.from_dict({**cs.to_dict(), "gains": cs.gains * 50, "version": 5})
+        ack = put(unstable)
+        assert not ack.applied and "unstable" in ack.reason, ack
+        st = transport.get_status(s, keys, "fastloop")["fastloop"]
+        assert st["coefficient_worker"].startswith("exited") and st["version"] == 4
+        assert st["frames_lost"] == 0
+
+
 def test_garbage_on_every_input_is_rejected_and_counted(running):
     path, cfg, zclient, keys, _ = running
     before = transport.get_status(zclient, keys, "fastloop")["fastloop"]["frames"]
