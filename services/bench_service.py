@@ -387,6 +387,10 @@ class BenchService(Service):
                 if not self._in_time[(frame - 1) % _LATENCY_RING]:
                     self.counts["missing"] += 1
                     self._counted_missing[(frame - 1) % _LATENCY_RING] = True
+            if len(self._batch_frames) >= LATENCY_BATCH:
+                # now, while the loop computes this frame: after the commands, the flush
+                # could push the next put past its tick
+                self._flush_batch()
             self._collect(frame, t_tick + period_ns - budget_ns)
             bench.advance()
             payload = self._prepare()
@@ -396,8 +400,6 @@ class BenchService(Service):
                 # fell behind by more than a frame: restart the schedule rather than burst
                 self.counts["overrun"] += 1
                 t_tick = now
-            if len(self._batch_frames) >= LATENCY_BATCH:
-                self._flush_batch()
             if now - rate_t0 >= 1_000_000_000:
                 self.rate_hz = (self.counts["published"] - rate_f0) * 1e9 / (now - rate_t0)
                 rate_t0, rate_f0 = now, self.counts["published"]
