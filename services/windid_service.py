@@ -296,6 +296,14 @@ class WindIdService(Service):
             self._refresh_versions()
 
     def _on_identify(self, query) -> bytes:
+        payload = query.payload
+        if payload is not None and len(payload.to_bytes()):
+            try:
+                wire.decode_request(payload, "identify")  # an empty query, or an `identify` request: nothing else
+            except wire.WireError as exc:
+                self.reject("identify", exc)
+                return wire.encode_reply(wire.ControlReply(request="identify", applied=False, reason=str(exc),
+                                                           version=self._our_version))
         self._identify_requests += 1
         busy = self._pending is not None
         return wire.encode_reply(

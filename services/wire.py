@@ -28,7 +28,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import msgpack
 import numpy as np
@@ -467,6 +467,70 @@ def encode_telemetry(
     return pack(m)
 
 
+#: versions and frame numbers on the wire fit a signed 64-bit integer (every store and array the
+#: receivers keep them in); anything larger is refused at the door
+MAX_WIRE_INT = 2**63 - 1
+
+
+class _Fields(BaseModel):
+    # a stream's own fields: strict types, nothing unknown, every number finite
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+_FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+_Count = Annotated[int, Field(ge=0, le=MAX_WIRE_INT)]
+
+
+class WindLayerFields(_Fields):
+    """One layer of ``telemetry/windid``."""
+
+    vx: Annotated[float, Field(allow_inf_nan=False, ge=-1e3, le=1e3)]
+    vy: Annotated[float, Field(allow_inf_nan=False, ge=-1e3, le=1e3)]
+    metric: _FiniteFloat = 0.0
+    alpha_magnitude: _FiniteFloat = 0.0
+    power_fraction: _FiniteFloat = 0.0
+    n_matched: _Count = 0
+    n_possible: _Count = 0
+
+
+class VibrationFields(_Fields):
+    """One vibration line of ``telemetry/windid``: ``target`` is ``tip``, ``tilt`` or ``[k, l]``."""
+
+    frequency_cycles_per_frame: Annotated[float, Field(allow_inf_nan=False, ge=-0.5, le=0.5)]
+    target: Literal["tip", "tilt"] | Annotated[list[int], Field(min_length=2, max_length=2)]
+    rms_nm: _FiniteFloat
+    alpha_magnitude: _FiniteFloat = 0.0
+    line: _Count = 0
+
+
+class WindIdFields(_Fields):
+    """The fields of ``telemetry/windid`` (docs/PROTOCOL.md)."""
+
+    layers: Annotated[list[WindLayerFields], Field(max_length=16)] = []
+    n_layers: _Count = 0
+    vibrations: Annotated[list[VibrationFields], Field(max_length=64)] = []
+    alias_counts: Annotated[list[_Count], Field(max_length=16)] = []
+    metric: _FiniteFloat = 0.0
+    message: str = ""
+    decision: str = ""
+    published: bool = False
+    identify_s: _FiniteFloat = 0.0
+    design_s: _FiniteFloat = 0.0
+    wall_s: _FiniteFloat = 0.0
+    frames_used: _Count = 0
+
+
+class WatchdogFields(_Fields):
+    """The fields of ``telemetry/watchdog``."""
+
+    reverted_from_controller: str
+    reverted_from_version: Annotated[int, Field(ge=-1, le=MAX_WIRE_INT)]
+
+
+#: streams whose fields have a structure every receiver relies on: checked in :func:`decode_telemetry`
+STREAM_FIELDS: dict[str, type[_Fields]] = {"windid": WindIdFields, "watchdog": WatchdogFields}
+
+
 def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
     """Decode a telemetry message (optionally requiring a given stream)."""
     m = unpack(payload, "telemetry")
@@ -483,6 +547,15 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
     controller = m.get("controller")
     if not isinstance(controller, str):
         raise WireError("field", f"controller must be a string, got {controller!r}")
+    fields = {k: v for k, v in m.items() if k not in _TELEMETRY_RESERVED}
+    model = STREAM_FIELDS.get(st)
+    if model is not None:
+        try:
+            fields = model.model_validate(fields).model_dump()
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"]) or "(root)"
+            raise WireError("field", f"telemetry/{st} {loc}: {first['msg']}") from None
     return TelemetryMsg(
         stream=st,
         frame=_int_field(m, "frame"),
@@ -490,7 +563,7 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
         controller=controller,
         version=version,
         arrays=arrays,
-        fields={k: v for k, v in m.items() if k not in _TELEMETRY_RESERVED},
+        fields=fields,
     )
 
 
@@ -564,11 +637,6 @@ def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
 
 
 # --------------------------------------------------------------------------- control messages
-#: versions and frame numbers on the wire fit a signed 64-bit integer (every store and array the
-#: receivers keep them in); anything larger is refused at the door
-MAX_WIRE_INT = 2**63 - 1
-
-
 class _Msg(BaseModel):
     # strict: a number is a number ("0.3" and true are not gains), fields are never coerced
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
@@ -606,12 +674,19 @@ class AutoRequest(_Msg):
     state: Literal["on", "off"]
 
 
+class IdentifyRequest(_Msg):
+    """``control/identify``: identify the wind now (the query may also carry no payload at all)."""
+
+    type: Literal["identify"] = "identify"
+
+
 _REQUESTS: dict[str, type[_Msg]] = {
     "controller": ControllerRequest,
     "gain": ValueRequest,
     "leak": ValueRequest,
     "loop": LoopRequest,
     "auto": AutoRequest,
+    "identify": IdentifyRequest,
 }
 
 

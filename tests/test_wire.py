@@ -395,3 +395,28 @@ def test_slopes_beyond_the_physical_range_are_refused_with_their_own_reason():
     ok = wire.decode_slopes(wire.encode_slopes(1, z + 9999.0, z), 4, max_abs=1e4)
     assert ok.sx[0, 0] == 9999.0
     assert wire.decode_slopes(wire.encode_slopes(1, big, z), 4).sx[0, 0] == 1.797e308  # no bound asked
+
+
+def test_windid_and_watchdog_fields_are_checked_for_every_receiver():
+    """telemetry/windid's layers and lines are what pfc up's summary and the dashboard index: a layer
+    that is not a map, a missing or non-finite velocity, an unknown target, a string for a number are
+    all refused at decode (``layers=[1, 2]`` once crashed `pfc up`)."""
+    good = dict(layers=[{"vx": 0.25, "vy": -0.1, "metric": 0.9}],
+                vibrations=[{"frequency_cycles_per_frame": 0.07, "target": "tip", "rms_nm": 5.0},
+                            {"frequency_cycles_per_frame": -0.2, "target": [3, 2], "rms_nm": 1.0}],
+                n_layers=1, message="one layer")
+    m = wire.decode_telemetry(wire.encode_telemetry("windid", 5, **good), "windid")
+    assert m.fields["layers"][0]["vy"] == -0.1 and m.fields["vibrations"][1]["target"] == [3, 2]
+    assert m.fields["published"] is False  # absent fields take their documented defaults
+    bad = [dict(layers=[1, 2]), dict(layers=[{"vx": 0.1}]), dict(layers=[{"vx": float("nan"), "vy": 0.0}]),
+           dict(layers=[{"vx": 0.1, "vy": 0.0}] * 17), dict(metric="0.9"), dict(published=1),
+           dict(vibrations=[{"frequency_cycles_per_frame": 0.07, "target": "focus", "rms_nm": 1.0}]),
+           dict(vibrations=[{"frequency_cycles_per_frame": 0.7, "target": "tip", "rms_nm": 1.0}]),
+           dict(unknown_field=3)]
+    for fields in bad:
+        with pytest.raises(wire.WireError) as e:
+            wire.decode_telemetry(wire.encode_telemetry("windid", 5, **fields), "windid")
+        assert e.value.reason == "field" and "telemetry/windid" in str(e.value), fields
+    with pytest.raises(wire.WireError, match="reverted_from_version"):
+        wire.decode_telemetry(wire.encode_telemetry("watchdog", 5, reverted_from_controller="pfc",
+                                                    reverted_from_version="3"), "watchdog")
