@@ -237,6 +237,8 @@ class WindIdService(Service):
         self.identifications = 0
         self.published: list[dict] = []
         self.acks: list[dict] = []
+        # our sets the fast loop's divergence watchdog took out, with the wind they were for
+        self.reverted: list[dict] = []
         self.last_result: dict = {}
         self.last_error = ""
         self._our_wind: list[tuple[float, float]] = []
@@ -260,6 +262,7 @@ class WindIdService(Service):
         self.pub_coefficients = declare_publisher(self.session, self.keys.coefficients, "control")
         self.pub_result = declare_publisher(self.session, self.keys.telemetry(SERVICE), "control")
         self.add_subscription(self.keys.coefficients_ack, self._on_ack)
+        self.add_subscription(self.keys.telemetry("watchdog"), self._on_watchdog)
         self.add_queryable(self.keys.control("identify"), self._on_identify)
         self._pool = cf.ProcessPoolExecutor(
             max_workers=1, mp_context=mp.get_context("spawn"), initializer=_worker_init
@@ -294,6 +297,28 @@ class WindIdService(Service):
         if not reply.applied and "not newer" in reply.reason:
             # another publisher got ahead; the next identification will be numbered past it
             self._refresh_versions()
+
+    def _on_watchdog(self, sample) -> None:
+        self.note_revert(wire.decode_telemetry(sample.payload, "watchdog"))
+
+    def note_revert(self, msg: wire.TelemetryMsg) -> None:
+        """The fast loop reverted a set after it made the residual run away: if it was ours, do not propose it again.
+
+        The same wind would give the same set: it is held back until the wind changes
+        (an operator can still install it with ``pfc swap``).
+        """
+        version = int(msg.fields["reverted_from_version"])
+        mine = next((p for p in reversed(self.published) if p["version"] == version), None)
+        if mine is None:
+            return  # somebody else's set, or one from before this process
+        wind = [(L["vx"], L["vy"]) for L in mine["layers"]]
+        self.reverted.append({"version": version, "frame": msg.frame, "layers": mine["layers"],
+                              "back_to": {"controller": msg.controller, "version": msg.version}})
+        del self.reverted[:-20]
+        if self._our_version == version:
+            self._our_version = -1  # not in force any more
+        self.log.warning("the fast loop's watchdog reverted our set %d (wind %s) at frame %d: it is not proposed "
+                         "again until the wind changes", version, wind, msg.frame)
 
     def _on_identify(self, query) -> bytes:
         payload = query.payload
@@ -335,6 +360,7 @@ class WindIdService(Service):
             last=self.last_result,
             last_error=self.last_error,
             acks=self.acks[-5:],
+            reverted=self.reverted[-5:],
         )
         return s
 
@@ -447,6 +473,10 @@ class WindIdService(Service):
             return False, -1, "auto_swap is off: set designed, not published"
         if ours_in_force and not wind_changed(self._our_wind, wind):
             return False, self._our_version, f"wind unchanged; version {self._our_version} stays in force"
+        for r in reversed(self.reverted):
+            if not wind_changed([(L["vx"], L["vy"]) for L in r["layers"]], wind):
+                return False, -1, (f"wind unchanged since the fast loop's watchdog reverted version {r['version']}: "
+                                   "not proposed again")
         version = max(version, self.version_seen + 1)
         if cs.version != version:
             cs = cs.with_version(version)

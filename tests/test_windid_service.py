@@ -134,3 +134,38 @@ def test_wind_id_hot_swaps_pfc_in_by_itself_and_the_residual_falls(windy_system,
 
     # A strong single wind with a two-frame delay: prediction must remove delay error.
     assert rms_after < 0.9 * rms_before, f"RMS did not fall after the hot swap: {rms_before:.1f} -> {rms_after:.1f} nm"
+
+
+def test_a_set_the_watchdog_reverted_is_not_proposed_again_until_the_wind_changes(windy_system, wclient):
+    """telemetry/watchdog naming one of the wind ID's versions: that wind's set is held back (and shown
+    in status) until the wind changes; a revert of somebody else's set changes nothing."""
+    from services import assembly, transport, wire
+    from services.windid_service import WindIdService
+
+    _, cfg = windy_system
+    keys = wire.Keys(cfg.zenoh.loop)
+    svc = WindIdService(cfg)
+    svc.pub_coefficients = transport.declare_publisher(wclient, keys.coefficients, "control")
+    published = transport.ring_subscriber(wclient, keys.coefficients, 8)
+    cs = assembly.known_wind_coefficients(cfg).to_dict()
+
+    def result(vx):
+        return {"layers": [{"vx": vx, "vy": 0.0, "metric": 0.9}], "last_frame": 100, "message": f"wind {vx}"}
+
+    def revert(version, frame):
+        svc.note_revert(wire.decode_telemetry(wire.encode_telemetry(
+            "watchdog", frame, controller="integrator", version=-1,
+            reverted_from_controller="pfc", reverted_from_version=version), "watchdog"))
+
+    ok, v, _ = svc._maybe_publish(cs, result(0.25), 0)
+    assert ok and wire.decode_coefficients(wait_until(published.try_recv, 10).payload).version == v
+    revert(v + 1000, 150)  # not ours: ignored
+    assert svc.reverted == []
+    revert(v, 200)
+    assert svc.reverted[-1]["version"] == v and svc.reverted[-1]["back_to"] == {"controller": "integrator", "version": -1}
+    ok, _, why = svc._maybe_publish(cs, result(0.25 + 0.001), 0)  # the same wind, within the tolerance
+    assert not ok and f"watchdog reverted version {v}" in why
+    assert published.try_recv() is None
+    ok, v2, _ = svc._maybe_publish(cs, result(0.5), 0)  # the wind changed: a new proposal
+    assert ok and v2 > v
+    assert svc.status()["reverted"][-1]["version"] == v
