@@ -188,7 +188,6 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         if "bench done:" in line:
             counts = eval(line.split("bench done:", 1)[1].strip(), {"__builtins__": {}})  # noqa: S307 - our own log
     arr = np.array([lat[f] for f in sorted(lat)])
-    fr = np.array(sorted(lat))
     finite = arr[np.isfinite(arr)]
     period_us = 1e6 / rate
     in_time = counts.get("in_time", int(np.sum(finite < period_us)))

@@ -84,6 +84,8 @@ class BenchService(Service):
         self.clock = cfg.bench.clock
         self.frames = int(frames)
         self.wait_for = tuple(wait_for)
+        # this run's epoch: frame numbers count from 0 within it (services/frame_trust.py)
+        self.epoch = time.time_ns()
         self.counts = collections.Counter(published=0, in_time=0, late=0, missing=0, stale=0, overrun=0)
         self._inbox: collections.deque = collections.deque(maxlen=64)
         self._arrived = threading.Event()
@@ -128,6 +130,7 @@ class BenchService(Service):
         lat = recent[~np.isnan(recent)]
         s.update(
             clock=self.clock,
+            epoch=self.epoch,
             frame=int(self.bench.frame),
             frame_rate_hz=round(self.rate_hz, 2),
             target_rate_hz=self.cfg.system.frame_rate_hz if self.clock == "free" else None,
@@ -173,7 +176,7 @@ class BenchService(Service):
     def _publish(self) -> int:
         frame = self.bench.frame
         sx, sy = self.bench.measure()
-        payload = wire.encode_slopes(frame, sx, sy)
+        payload = wire.encode_slopes(frame, sx, sy, epoch=self.epoch)
         self._t_pub[frame % _LATENCY_RING] = time.perf_counter_ns()
         self.pub_slopes.put(payload)
         self.counts["published"] += 1
@@ -185,9 +188,16 @@ class BenchService(Service):
         while self._inbox:
             t_arr, payload = self._inbox.popleft()
             try:
-                yield t_arr, wire.decode_commands(payload, self.n, self.n_woofer)
+                msg = wire.decode_commands(payload, self.n, self.n_woofer)
             except wire.WireError as exc:
                 self.reject("commands", exc)
+                continue
+            if msg.epoch != self.epoch:
+                # computed from another run's slopes (this bench restarted, or a stray sender)
+                self.reject("commands", wire.WireError("epoch", f"commands of epoch {msg.epoch}, this bench "
+                                                                f"runs epoch {self.epoch}"))
+                continue
+            yield t_arr, msg
 
     def _drain(self, frame: int):
         """Decode queued commands; returns the commands of ``frame`` if they are among them.
@@ -289,7 +299,7 @@ class BenchService(Service):
         bench.mirror_slopes(out=self._mirrors)
         pair = self._pair
         np.subtract(self._open_loop, self._mirrors, out=pair, casting="same_kind")
-        return bytearray(wire.encode_slopes(bench.frame, pair[0], pair[1], t_ns=time.time_ns()))
+        return bytearray(wire.encode_slopes(bench.frame, pair[0], pair[1], t_ns=time.time_ns(), epoch=self.epoch))
 
     def _collect(self, frame: int, deadline_ns: int) -> None:
         """Take arriving commands until those of ``frame`` are in or ``deadline_ns`` (perf clock) passes.

@@ -326,6 +326,8 @@ class FastLoopService(Service):
             frames=self.frames_done,
             frames_lost=self.frames_lost,
             frames_skipped=self.frames_skipped,
+            epoch=self._gate.epoch,
+            epochs=self._gate.epochs,
             frame_rate_hz=round(self.rate_hz, 2),
             kernel_warm_up_s=round(self.warm_up_s, 3),
             wait=self.wait_mode,
@@ -435,7 +437,7 @@ class FastLoopService(Service):
             except wire.WireError as exc:
                 self.reject("slopes", exc)
                 continue
-            if not self._trusted(m.frame):
+            if not self._trusted(m.frame, m.epoch):
                 continue
             if msg is not None:
                 self.frames_skipped += 1
@@ -473,7 +475,7 @@ class FastLoopService(Service):
         t1 = perf()
         payload = wire.encode_commands(
             frame, out.woofer_command, out.tweeter_command, out.tip_tilt_command,
-            t_slopes_ns=msg.t_ns, controller=self.controller_kind, version=self.version,
+            t_slopes_ns=msg.t_ns, controller=self.controller_kind, version=self.version, epoch=msg.epoch,
         )
         t_enc = perf()
         self.pub_commands.put(payload)
@@ -486,7 +488,7 @@ class FastLoopService(Service):
         self._stage_us[i, 0] = (t0 - t_recv) / 1e3
         self._stage_us[i, 1] = (t_enc - t1) / 1e3
         self._stage_us[i, 2] = (t2 - t_enc) / 1e3
-        self._hand_off(frame, out, msg.t_ns, (t1 - t0) / 1e3, (t2 - t_recv) / 1e3)
+        self._hand_off(frame, msg.epoch, out, msg.t_ns, (t1 - t0) / 1e3, (t2 - t_recv) / 1e3)
         r = out.residual_modes
         if self._watchdog.observe(float(np.vdot(r, r).real)):
             self._revert(frame)
@@ -496,17 +498,23 @@ class FastLoopService(Service):
                 self.rate_hz = (self.frames_done - self._rate_f0) / (now - self._rate_t0)
                 self._rate_t0, self._rate_f0 = now, self.frames_done
 
-    def _trusted(self, frame: int) -> bool:
-        """Frame-number rules (:mod:`services.frame_trust`); a rejected frame is counted."""
-        refused = self._gate.check(frame, self.last_frame)
+    def _trusted(self, frame: int, epoch: int) -> bool:
+        """Frame-number and epoch rules (:mod:`services.frame_trust`); a rejected frame is counted."""
+        refused = self._gate.check(frame, self.last_frame, epoch)
         if refused is None:
+            if self._gate.restarted:
+                if self._gate.epochs > 1:
+                    self.log.warning("the bench restarted (epoch %d): frames count again from %d", epoch, frame)
+                    self._watchdog.interrupt()
+                self.last_frame = -1  # a new stream: no gap to count
+                return True
             if self.last_frame >= 0 and frame > self.last_frame + self._gate.window:
                 self.log.warning("frames jumped from %d to %d: taken as a gap", self.last_frame, frame)
             return True
         self.reject("slopes", wire.WireError(*refused))
         return False
 
-    def _hand_off(self, frame: int, out, t_slopes_ns: int, step_us: float, loop_us: float) -> None:
+    def _hand_off(self, frame: int, epoch: int, out, t_slopes_ns: int, step_us: float, loop_us: float) -> None:
         """Copy the frame's telemetry into the ring (the publisher process takes it from there)."""
         ring = self.ring
         if ring is None:
@@ -519,7 +527,7 @@ class FastLoopService(Service):
         np.copyto(tweeter, out.tweeter_command)
         np.copyto(tip_tilt, out.tip_tilt_command)
         ints[:] = (frame, _KIND_CODE.get(self.controller_kind, -1), self.version, t_slopes_ns, time.time_ns(),
-                   out.loop_closed, self.frames_lost, sum(self.rejects.values()) if self.rejects else 0)
+                   out.loop_closed, self.frames_lost, sum(self.rejects.values()) if self.rejects else 0, epoch)
         floats[:] = (step_us, loop_us, self.integrator.gain, self.integrator.leak)
         ring.commit(index)
         self._ring_index = index + 1

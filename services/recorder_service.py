@@ -171,27 +171,35 @@ class _StreamStats:
     resyncs: int = 0
     last_frame: int = -1
     lag_s: float = 0.0  # wall time from publication to the recorder, of the last sample
-    _run: int = 0  # consecutive out-of-window samples that follow each other
+    epoch: int | None = None  # the stream's epoch (services/frame_trust.py), once seen
+    _run: int = 0  # consecutive out-of-window (or other-epoch) samples that follow each other
     _run_last: int = -1
+    _run_epoch: int | None = None
 
-    def see(self, frame: int) -> int | None:
+    def see(self, frame: int, epoch: int = 0) -> int | None:
         """Account for one sample; returns the frames missing before it, or None if it is rejected.
 
-        A frame further than ``max_jump`` from the last one is rejected (a
-        corrupt or hostile frame number must not move the window), unless
-        :data:`RESYNC_SAMPLES` such samples in a row follow each other: then the
-        frame counter really restarted and the stream is re-anchored there.
+        A frame further than ``max_jump`` from the last one, or of another
+        epoch than the stream's, is rejected (a corrupt or hostile frame number
+        must not move the window), unless :data:`RESYNC_SAMPLES` such samples
+        in a row follow each other (in the same epoch): then the sender really
+        restarted and the stream is re-anchored there.
         """
-        if self.last_frame >= 0 and abs(frame - self.last_frame) > self.max_jump:
-            follows = self._run_last >= 0 and 0 < frame - self._run_last <= 4 * max(1, self.step)
+        if self.epoch is None:
+            self.epoch = epoch
+        other = epoch != self.epoch
+        if other or (self.last_frame >= 0 and abs(frame - self.last_frame) > self.max_jump):
+            follows = (self._run_last >= 0 and self._run_epoch == epoch
+                       and 0 < frame - self._run_last <= 4 * max(1, self.step))
             self._run = self._run + 1 if follows else 1
-            self._run_last = frame
+            self._run_last, self._run_epoch = frame, epoch
             if self._run < RESYNC_SAMPLES:
                 self.rejected += 1
                 return None
             self.resyncs += 1
             self.last_frame = -1
-        self._run, self._run_last = 0, -1
+            self.epoch = epoch
+        self._run, self._run_last, self._run_epoch = 0, -1, None
         missing = 0
         if self.step > 0 and self.last_frame >= 0 and frame > self.last_frame:
             missing = max(0, (frame - self.last_frame) // self.step - 1)
@@ -502,12 +510,12 @@ class RecorderService(Service):
         if raw == "wfs_slopes":
             m = wire.decode_slopes(payload, self.cfg.system.grid_size)
             return [wire.TelemetryMsg("wfs_slopes", m.frame, m.t_ns, "", -1,
-                                      {"slopes": np.stack([m.sx, m.sy])}, {})]
+                                      {"slopes": np.stack([m.sx, m.sy])}, {}, m.epoch)]
         if raw == "dm_commands":
             m = wire.decode_commands(payload, self.cfg.system.grid_size, self._n_woofer)
             return [wire.TelemetryMsg("dm_commands", m.frame, m.t_ns, m.controller, m.version,
                                       {"woofer": m.woofer, "tweeter": m.tweeter, "tip_tilt": m.tip_tilt},
-                                      {"t_slopes_ns": m.t_slopes_ns})]
+                                      {"t_slopes_ns": m.t_slopes_ns}, m.epoch)]
         # blocks (the fast loop's POL) are recorded frame by frame like any stream
         return wire.split_telemetry_block(wire.decode_telemetry(payload))
 
@@ -540,13 +548,17 @@ class RecorderService(Service):
             st = self._stats[msg.stream] = _StreamStats(self._stream_step(msg.stream), self.cfg.recorder.max_frame_jump)
         resyncs = st.resyncs
         st.lag_s = time.time_ns() / 1e9 - msg.t_ns / 1e9
-        if st.see(msg.frame) is None:
-            self._reject_sample(msg, "frame", f"{msg.stream} frame {msg.frame} is more than "
-                                              f"{st.max_jump} frames from frame {st.last_frame}")
+        if st.see(msg.frame, msg.epoch) is None:
+            if msg.epoch != st.epoch:
+                self._reject_sample(msg, "epoch", f"{msg.stream} frame {msg.frame} of epoch {msg.epoch}, "
+                                                  f"the stream is in epoch {st.epoch}")
+            else:
+                self._reject_sample(msg, "frame", f"{msg.stream} frame {msg.frame} is more than "
+                                                  f"{st.max_jump} frames from frame {st.last_frame}")
             return
         job = self._job
         if st.resyncs != resyncs:
-            self.log.warning("%s: frame counter restarted at %d", msg.stream, msg.frame)
+            self.log.warning("%s: frame counter restarted at %d (epoch %d)", msg.stream, msg.frame, msg.epoch)
             if job is not None and job.state == "recording" and msg.stream in job.streams \
                     and msg.frame <= job.last_written.get(msg.stream + "#", -1):
                 self._finish_job("failed", f"{msg.stream}: bench frame counter went back to {msg.frame}")

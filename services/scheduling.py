@@ -60,6 +60,26 @@ BACKGROUND_THREAD_CAPS = {
 }
 
 
+def return_freed_memory() -> bool:
+    """Make glibc give freed large blocks back to the system; True if it took (Linux/glibc only).
+
+    glibc raises its mmap threshold each time a large block is freed, after which
+    blocks of that size come from the heap, where fragmentation keeps them
+    resident: the wind ID (an 11 MB POL snapshot every identification) and the
+    recorder (chunk and compression buffers) grew by tens of MB over a 10 minute
+    run. A fixed threshold keeps every block above 128 kB mapped on its own and
+    unmapped when freed. Call it first thing in a long-running process.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        return bool(libc.mallopt(m_mmap_threshold, 128 * 1024)) and bool(libc.mallopt(m_trim_threshold, 256 * 1024))
+    except (OSError, AttributeError):
+        return False
+
+
 def background_priority(mode: str = "idle") -> bool:
     """Run this whole process at ``SCHED_IDLE`` (``mode="idle"``), or niced by 10 (``"nice"``); True if it took.
 

@@ -60,13 +60,13 @@ class _PolBlock:
         self.modes = np.empty((capacity, *half_shape), dtype=np.complex128)
         self.frames = np.empty(capacity, dtype=np.int64)
         self.count = 0
-        self.header = ("", -1)
+        self.header = ("", -1, 0)  # (controller, version, epoch) of the frames in the block
 
-    def add(self, frame: int, kind: str, version: int, modes: np.ndarray) -> None:
+    def add(self, frame: int, kind: str, version: int, epoch: int, modes: np.ndarray) -> None:
         i = self.count
         self.modes[i] = modes
         self.frames[i] = frame
-        self.header = (kind, version)
+        self.header = (kind, version, epoch)
         self.count = i + 1
 
 
@@ -135,13 +135,14 @@ class TelemetryPublisher:
         code = int(iv[_I["controller"]])
         kind = self.kinds[code] if 0 <= code < len(self.kinds) else ""
         version = int(iv[_I["version"]])
+        epoch = int(iv[_I["epoch"]])
         fv = floats.copy()
         res = residual.copy() if want else None
         if want_pol:
             blk = self.block
-            if blk.count and blk.header != (kind, version):
-                self._flush_pol()
-            blk.add(frame, kind, version, pol)
+            if blk.count and blk.header != (kind, version, epoch):
+                self._flush_pol()  # a block never spans a swap or a new epoch
+            blk.add(frame, kind, version, epoch, pol)
         cmds = (woofer.copy(), tweeter.copy(), tip_tilt.copy()) if want else None
         if self.ring.overwritten(index):
             # the loop lapped us while we copied: this record may be torn
@@ -155,17 +156,17 @@ class TelemetryPublisher:
             return
         put = self._put
         put("residual", wire.encode_telemetry(
-            "residual", frame, controller=kind, version=version, arrays={"modes": res},
+            "residual", frame, controller=kind, version=version, epoch=epoch, arrays={"modes": res},
             rms_nm=float(self.grid.rms_from_modes(res))))
         put("commands", wire.encode_telemetry(
-            "commands", frame, controller=kind, version=version,
+            "commands", frame, controller=kind, version=version, epoch=epoch,
             arrays={"woofer": cmds[0], "tweeter": cmds[1], "tip_tilt": cmds[2]}))
         put("timing", wire.encode_telemetry(
-            "timing", frame, controller=kind, version=version,
+            "timing", frame, controller=kind, version=version, epoch=epoch,
             step_us=float(fv[_F["step_us"]]), recv_to_publish_us=float(fv[_F["recv_to_publish_us"]]),
             t_slopes_ns=int(iv[_I["t_slopes_ns"]]), t_commands_ns=int(iv[_I["t_commands_ns"]])))
         put("state", wire.encode_telemetry(
-            "state", frame, controller=kind, version=version,
+            "state", frame, controller=kind, version=version, epoch=epoch,
             loop_closed=bool(iv[_I["loop_closed"]]), gain=float(fv[_F["gain"]]), leak=float(fv[_F["leak"]]),
             telemetry_dropped=int(self.ring.header[_H["dropped"]]), frames_lost=int(iv[_I["frames_lost"]]),
             rejected_total=int(iv[_I["rejected_total"]])))
@@ -176,7 +177,7 @@ class TelemetryPublisher:
             return
         k = blk.count
         self._put("pol", wire.encode_telemetry_block(
-            "pol", blk.frames[:k], controller=blk.header[0], version=blk.header[1],
+            "pol", blk.frames[:k], controller=blk.header[0], version=blk.header[1], epoch=blk.header[2],
             arrays={"modes": blk.modes[:k]},
             per_frame_fields={"rms_nm": self.grid.rms_from_modes(blk.modes[:k])}))
         blk.count = 0
@@ -220,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     cfg = load_config_text(sys.stdin.read(), "<fast loop's configuration>")
     scheduling.background_priority(cfg.scheduling.resolved(cfg.bench.clock))
+    scheduling.return_freed_memory()
     log = transport.get_logger("fastloop-telemetry")
     ring = TelemetryRing.attach(RingLayout(a.capacity, cfg.system.grid_size, a.n_woofer), a.fd)
     stop = threading.Event()

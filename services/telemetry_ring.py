@@ -41,6 +41,7 @@ INT_FIELDS = (
     "loop_closed",
     "frames_lost",
     "rejected_total",
+    "epoch",  # of the slopes the frame came with (services.frame_trust)
 )
 #: per-frame floats, in slot order
 FLOAT_FIELDS = ("step_us", "recv_to_publish_us", "gain", "leak")

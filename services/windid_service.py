@@ -43,6 +43,7 @@ import zenoh
 
 from services import scheduling, wire
 from services.config import PfcConfig, load_config
+from services.frame_trust import FrameGate
 from services.transport import Service, declare_publisher, get_status
 
 __all__ = ["WindIdService", "PolBuffer", "identify_job", "serve", "wind_changed"]
@@ -74,9 +75,12 @@ class PolBuffer:
     over when it is long.
     """
 
-    def __init__(self, capacity: int, shape: tuple[int, int]):
+    def __init__(self, capacity: int, shape: tuple[int, int], gate: FrameGate | None = None):
         self.capacity = int(capacity)
         self.shape = tuple(shape)
+        # frame-number and epoch rules (services/frame_trust.py): a hostile frame number
+        # must neither blind the buffer nor restart it
+        self.gate = gate if gate is not None else FrameGate(256, 3)
         self.data = np.zeros((self.capacity, *self.shape), dtype=np.complex64)
         self.count = 0  # valid frames (<= capacity)
         self.head = 0  # next write index
@@ -84,10 +88,16 @@ class PolBuffer:
         self.bridged = 0
         self.restarts = 0
 
-    def push(self, frame: int, modes: np.ndarray) -> None:
-        """Add the POL modes of ``frame`` (older or repeated frames are ignored)."""
-        if frame <= self.last_frame:
-            return
+    def push(self, frame: int, modes: np.ndarray, epoch: int = 0) -> tuple[str, str] | None:
+        """Add the POL modes of ``frame`` of ``epoch``; returns None, or why the frame was refused."""
+        refused = self.gate.check(frame, self.last_frame, epoch)
+        if refused is not None:
+            return refused
+        if self.gate.restarted and self.last_frame >= 0:
+            # the bench restarted: the frames before are another series
+            self.count = 0
+            self.restarts += 1
+            self.last_frame = -1
         if self.last_frame >= 0:
             gap = frame - self.last_frame - 1
             if gap > MAX_BRIDGED_GAP:
@@ -100,6 +110,7 @@ class PolBuffer:
                 self.bridged += gap
         self._put(modes)
         self.last_frame = frame
+        return None
 
     def _put(self, modes: np.ndarray) -> None:
         self.data[self.head] = modes
@@ -143,6 +154,7 @@ def _worker_init() -> None:
     # the worker inherits the service's CPU priority (SCHED_IDLE or niced, cfg.scheduling)
     global _WATCHDOG
     if _WATCHDOG is None:
+        scheduling.return_freed_memory()
         # A pool worker whose service was killed (SIGKILL, a crash) would wait on
         # its call queue forever: leave when the parent is gone.
         parent = os.getppid()
@@ -229,7 +241,8 @@ class WindIdService(Service):
         super().__init__(cfg, SERVICE)
         self.n = cfg.system.grid_size
         self.interval_s = float(interval_s if interval_s is not None else cfg.windid.interval_s)
-        self.buffer = PolBuffer(cfg.windid.frames, (self.n, self.n // 2 + 1))
+        self.buffer = PolBuffer(cfg.windid.frames, (self.n, self.n // 2 + 1),
+                                FrameGate(cfg.fastloop.frame_window, cfg.fastloop.resync_frames))
         self.version_seen = -1  # newest coefficient version seen anywhere (telemetry, acks, status)
         self.next_version = 0
         self.controller_in_force = ""
@@ -409,13 +422,21 @@ class WindIdService(Service):
             except wire.WireError as exc:
                 self.reject("pol", exc)
                 continue
+            taken = None
             for msg in msgs:
-                self.buffer.push(msg.frame, msg.arrays.get("modes", next(iter(msg.arrays.values()))))
-            self.log.frame = msg.frame
-            self.controller_in_force = msg.controller
-            self.version_in_force = msg.version
-            if msg.version > self.version_seen:
-                self.version_seen = msg.version
+                refused = self.buffer.push(msg.frame, msg.arrays.get("modes", next(iter(msg.arrays.values()))),
+                                           msg.epoch)
+                if refused is not None:
+                    self.reject("pol", wire.WireError(*refused))
+                else:
+                    taken = msg
+            if taken is None:
+                continue  # what a refused frame says about the loop is not believed either
+            self.log.frame = taken.frame
+            self.controller_in_force = taken.controller
+            self.version_in_force = taken.version
+            if taken.version > self.version_seen:
+                self.version_seen = taken.version
         return n
 
     def _refresh_versions(self) -> None:

@@ -279,6 +279,7 @@ class SlopesMsg:
     t_ns: int
     sx: np.ndarray
     sy: np.ndarray
+    epoch: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,7 +290,8 @@ class CommandsMsg:
     ``(tx, ty)`` nm/subap for the tip/tilt mirror (zeros when the loop puts the
     tilt on the woofer); ``t_slopes_ns`` echoes the slopes message's
     timestamp; ``controller`` and ``version`` are what produced them
-    (``version`` = -1 when no coefficient set is in force).
+    (``version`` = -1 when no coefficient set is in force); ``epoch`` echoes
+    the slopes' epoch.
     """
 
     frame: int
@@ -300,18 +302,23 @@ class CommandsMsg:
     tip_tilt: np.ndarray
     controller: str
     version: int
+    epoch: int = 0
 
 
-def encode_slopes(frame: int, sx: np.ndarray, sy: np.ndarray, t_ns: int | None = None) -> bytes:
+def encode_slopes(frame: int, sx: np.ndarray, sy: np.ndarray, t_ns: int | None = None, *, epoch: int = 0) -> bytes:
     """Slopes message of WFS frame ``frame`` (``t_ns``: wall clock, ns since epoch).
 
-    ``t_ns`` is the map's last entry, so a message prepared ahead of time can
-    be re-stamped at publication with :func:`restamp_slopes`.
+    ``epoch``: the sender's run (the bench's start time, ns): frame numbers count
+    within one epoch, and a restarted sender announces a new one
+    (:mod:`services.frame_trust`). ``t_ns`` is the map's last entry, so a
+    message prepared ahead of time can be re-stamped at publication with
+    :func:`restamp_slopes`.
     """
     return pack(
         {
             "schema": SCHEMA_VERSION,
             "type": "slopes",
+            "epoch": int(epoch),
             "frame": int(frame),
             "slopes": _encode_pair(sx, sy),
             "t_ns": time.time_ns() if t_ns is None else int(t_ns),
@@ -363,7 +370,7 @@ def decode_slopes(payload: Any, n: int, *, max_abs: float | None = None) -> Slop
             raise WireError("nonfinite", "slopes contains NaN or infinite values")
         if peak > max_abs:
             raise WireError("range", f"slopes reach {peak:.3g} nm/subap, beyond the physical range {max_abs:g}")
-    return SlopesMsg(_int_field(m, "frame"), _int_field(m, "t_ns"), pair[0], pair[1])
+    return SlopesMsg(_int_field(m, "frame"), _int_field(m, "t_ns"), pair[0], pair[1], _int_field(m, "epoch"))
 
 
 def encode_commands(
@@ -376,8 +383,9 @@ def encode_commands(
     controller: str = "",
     version: int = -1,
     t_ns: int | None = None,
+    epoch: int = 0,
 ) -> bytes:
-    """Commands message for the DMs, computed from WFS frame ``frame``.
+    """Commands message for the DMs, computed from WFS frame ``frame`` of ``epoch``.
 
     ``woofer`` (n_act,) nm, ``tweeter`` (N, N) nm, ``tip_tilt`` (2,) nm/subap.
     """
@@ -385,6 +393,7 @@ def encode_commands(
         {
             "schema": SCHEMA_VERSION,
             "type": "commands",
+            "epoch": int(epoch),
             "frame": int(frame),
             "t_ns": time.time_ns() if t_ns is None else int(t_ns),
             "t_slopes_ns": int(t_slopes_ns),
@@ -415,6 +424,7 @@ def decode_commands(payload: Any, n: int, n_woofer: int) -> CommandsMsg:
         tip_tilt=decode_array(m.get("tip_tilt"), "tip_tilt", shape=(2,), dtypes=_FLOAT_DTYPES, finite=True),
         controller=controller,
         version=version,
+        epoch=_int_field(m, "epoch"),
     )
 
 
@@ -424,7 +434,8 @@ class TelemetryMsg:
     """One telemetry sample of ``stream`` for WFS frame ``frame``.
 
     ``arrays`` holds the stream's arrays (e.g. ``modes`` for residual/POL),
-    ``fields`` its scalar fields (e.g. ``rms_nm``, ``step_us``).
+    ``fields`` its scalar fields (e.g. ``rms_nm``, ``step_us``); ``epoch`` is
+    the epoch of the slopes the frame numbers count in (0: not a per-frame stream).
     """
 
     stream: str
@@ -434,9 +445,11 @@ class TelemetryMsg:
     version: int
     arrays: dict[str, np.ndarray]
     fields: dict[str, Any]
+    epoch: int = 0
 
 
-_TELEMETRY_RESERVED = frozenset({"schema", "type", "stream", "frame", "t_ns", "controller", "version", "arrays"})
+_TELEMETRY_RESERVED = frozenset({"schema", "type", "stream", "frame", "t_ns", "controller", "version", "arrays",
+                                 "epoch"})
 
 
 def encode_telemetry(
@@ -447,6 +460,7 @@ def encode_telemetry(
     version: int = -1,
     arrays: dict[str, np.ndarray] | None = None,
     t_ns: int | None = None,
+    epoch: int = 0,
     **fields: Any,
 ) -> bytes:
     """Telemetry message: common header, named arrays, and plain scalar ``fields``."""
@@ -461,6 +475,7 @@ def encode_telemetry(
         "t_ns": time.time_ns() if t_ns is None else int(t_ns),
         "controller": controller,
         "version": int(version),
+        "epoch": int(epoch),
         "arrays": {k: encode_array(v) for k, v in (arrays or {}).items()},
     }
     m.update(fields)
@@ -564,6 +579,7 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
         version=version,
         arrays=arrays,
         fields=fields,
+        epoch=_int_field(m, "epoch") if "epoch" in m else 0,
     )
 
 
@@ -576,6 +592,7 @@ def encode_telemetry_block(
     arrays: dict[str, np.ndarray] | None = None,
     per_frame_fields: dict[str, np.ndarray] | None = None,
     t_ns: int | None = None,
+    epoch: int = 0,
     **fields: Any,
 ) -> bytes:
     """Several frames of one stream in one telemetry message (fewer messages for full-rate streams).
@@ -601,7 +618,7 @@ def encode_telemetry_block(
         all_arrays[name] = a
     return encode_telemetry(
         stream, int(frames[0]), controller=controller, version=version, arrays=all_arrays, t_ns=t_ns,
-        per_frame=sorted(per), **fields,
+        epoch=epoch, per_frame=sorted(per), **fields,
     )
 
 
@@ -631,7 +648,8 @@ def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
         fi = dict(fields)
         fi.update({name: msg.arrays[name][i].item() for name in per})
         out.append(
-            TelemetryMsg(msg.stream, f, msg.t_ns, msg.controller, msg.version, {n: msg.arrays[n][i] for n in body}, fi)
+            TelemetryMsg(msg.stream, f, msg.t_ns, msg.controller, msg.version, {n: msg.arrays[n][i] for n in body}, fi,
+                         msg.epoch)
         )
     return out
 

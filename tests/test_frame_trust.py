@@ -8,11 +8,15 @@ from services.frame_trust import FrameGate
 
 
 def _replay(frames, window=256, resync=3):
+    """Frames are ``f`` (epoch 1) or ``(f, epoch)``; a receiver's ``last`` restarts with a new epoch."""
     gate, last, taken, reasons = FrameGate(window, resync), -1, [], []
-    for f in frames:
-        r = gate.check(f, last)
+    for item in frames:
+        f, epoch = item if isinstance(item, tuple) else (item, 1)
+        r = gate.check(f, last, epoch)
         if r is None:
-            taken.append(f)
+            if gate.restarted:
+                last = -1
+            taken.append(item)
             last = f
         else:
             reasons.append(r[0])
@@ -43,8 +47,33 @@ def test_scattered_far_frames_never_add_up_to_a_jump():
     assert taken == [10, 11, 12, 13] and reasons == ["window"] * 3
 
 
-def test_frame_zero_is_a_restart():
-    assert _replay([10, 11, 0, 1]) == ([10, 11, 0, 1], [])
+def test_frame_zero_of_the_same_epoch_is_stale_not_a_restart():
+    assert _replay([10, 11, 0, 1, 12]) == ([10, 11, 12], ["stale", "stale"])
+
+
+def test_a_restarted_sender_is_taken_from_its_new_epoch_after_resync_frames():
+    """A bench restarted announces a new epoch: its frames count from 0 again and the stream restarts
+    there, the first ``resync - 1`` frames of it refused; an older epoch's straggler is refused too."""
+    seq = [10, 11, (0, 2), (1, 2), (2, 2), (3, 2), (12, 1), (4, 2)]
+    taken, reasons = _replay(seq)
+    assert taken == [10, 11, (2, 2), (3, 2), (4, 2)] and reasons == ["epoch", "epoch", "epoch"]
+
+
+def test_one_forged_epoch_neither_restarts_nor_stalls_the_stream():
+    for forged in ((0, 99), (2**62, 2**62), (10**15, 7)):
+        taken, reasons = _replay([10, 11, forged, 12, 13])
+        assert taken == [10, 11, 12, 13] and reasons == ["epoch"]
+
+
+def test_scattered_other_epochs_never_add_up_to_a_restart():
+    taken, reasons = _replay([10, (0, 2), 11, (1, 3), 12, (2, 2), 13])
+    assert taken == [10, 11, 12, 13] and reasons == ["epoch"] * 3
+
+
+def test_the_first_epoch_is_taken_at_once():
+    gate = FrameGate(256, 3)
+    assert gate.check(500, -1, 42) is None and gate.restarted and gate.epoch == 42 and gate.epochs == 1
+    assert gate.check(501, 500, 42) is None and not gate.restarted
 
 
 def test_bad_parameters():

@@ -74,7 +74,6 @@ def test_von_karman_prior_normalisation_and_shape():
 def test_von_karman_prior_matches_random_screens():
     """Real screens coloured by the prior (white real noise filtered by sqrt(var)) have the requested RMS."""
     n = 16
-    grid = FourierGrid(n)
     var = von_karman_mode_variance(n, 30.0, 50.0)
     rng = np.random.default_rng(0)
     white = rng.standard_normal((2000, n, n))

@@ -156,6 +156,22 @@ def test_drops_are_frame_gaps_of_the_per_frame_streams_only():
     assert batched.dropped == 0 and batched.received == 3 and batched.last_frame == 4000
 
 
+def test_a_stream_restarts_only_on_consecutive_frames_of_a_new_epoch():
+    """One sample of another epoch (a forged or stray one) is refused and moves nothing; consecutive
+    samples of a new epoch (a restarted bench) re-anchor the stream there, counted as a resync."""
+    from services.recorder_service import RESYNC_SAMPLES, _StreamStats
+
+    st = _StreamStats(step=10)
+    for frame in (100, 110, 120):
+        assert st.see(frame, 7) == 0
+    assert st.see(0, 99) is None and st.rejected == 1 and st.last_frame == 120 and st.epoch == 7
+    assert st.see(130, 7) == 0  # the real stream goes on
+    got = [st.see(frame, 8) for frame in range(0, 10 * RESYNC_SAMPLES + 10, 10)]
+    assert got[: RESYNC_SAMPLES - 1] == [None] * (RESYNC_SAMPLES - 1) and got[RESYNC_SAMPLES - 1:] == [0, 0]
+    assert st.epoch == 8 and st.resyncs == 1 and st.dropped == 0
+    assert st.see(140, 7) is None  # the old run's stragglers are refused now
+
+
 # --------------------------------------------------------------------------- robustness
 def _put_frame(pubs, wire, f, *, version=-1, skip=()):
     modes = np.full((N, N // 2 + 1), f, dtype=np.complex128) + 1j

@@ -413,7 +413,7 @@ def test_free_bench_never_counts_a_frame_both_missing_and_in_time(tmp_path):
     svc.bench.advance()  # the bench is at frame 1; frame 0's commands are not in
     svc.counts["missing"] += 1  # what the free clock does at the put of frame 1 ...
     svc._counted_missing[0] = True  # ... and marks
-    late_queued = wire.encode_commands(0, np.zeros(n_w), np.zeros((n, n)), np.zeros(2))
+    late_queued = wire.encode_commands(0, np.zeros(n_w), np.zeros((n, n)), np.zeros(2), epoch=svc.epoch)
     svc._inbox.append((1_500, late_queued))  # stamped before frame 1's put, queued after the check
     svc._take_arrivals()
     assert svc.counts["in_time"] == 0 and svc.counts["late"] == 1 and svc.counts["missing"] == 1
@@ -493,22 +493,25 @@ def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_p
 
 def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_the_loop(running):
     """Frame trust and physical range: a frame 1000 ahead, a frame near 2**63 and finite 1.8e308
-    slopes are each rejected and counted; the lockstep loop keeps every frame of the real bench."""
+    slopes (all in the bench's epoch), and frame 0 of a forged epoch, are each rejected and counted;
+    the lockstep loop keeps every frame of the real bench and stays in its epoch."""
     path, cfg, zclient, keys, _ = running
     n = cfg.system.grid_size
     st0 = transport.get_status(zclient, keys)
-    frame = st0["fastloop"]["frame"]
+    frame, epoch = st0["fastloop"]["frame"], st0["bench"]["epoch"]
+    assert st0["fastloop"]["epoch"] == epoch
     z = np.zeros((n, n))
     huge = np.full((n, n), 1.797e308)
-    for payload in (wire.encode_slopes(frame + 1000, z, z), wire.encode_slopes(2**63 - 1, z, z),
-                    wire.encode_slopes(frame + 3, huge, huge)):
+    for payload in (wire.encode_slopes(frame + 1000, z, z, epoch=epoch), wire.encode_slopes(2**63 - 1, z, z, epoch=epoch),
+                    wire.encode_slopes(frame + 3, huge, huge, epoch=epoch), wire.encode_slopes(0, z, z, epoch=epoch + 1)):
         zclient.put(keys.slopes, payload)
         time.sleep(0.05)
 
     def counted():
         st = transport.get_status(zclient, keys)
         r = st["fastloop"]["rejected"]
-        return r.get("slopes:window", 0) >= 2 and r.get("slopes:range", 0) >= 1 and st
+        return (r.get("slopes:window", 0) >= 2 and r.get("slopes:range", 0) >= 1 and r.get("slopes:epoch", 0) >= 1
+                and st)
 
     st1 = wait_until(counted, 30, what="the window and range rejections in the status")
     after = wait_until(
@@ -518,6 +521,7 @@ def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_th
     assert after["fastloop"]["frames_lost"] == st0["fastloop"]["frames_lost"] == 0
     assert after["bench"]["counts"]["missing"] == 0
     assert after["fastloop"]["frame"] < 10**6  # the loop follows the real bench, not the bad numbers
+    assert after["fastloop"]["epoch"] == epoch and after["fastloop"]["epochs"] == st0["fastloop"]["epochs"]
 
 
 def test_an_integrator_gain_that_would_leave_no_stability_margin_is_refused(running):
@@ -571,3 +575,41 @@ def test_a_set_that_diverges_on_the_real_plant_is_replaced_by_the_last_good_cont
     assert st["reverts"][-1]["reverted_from"]["version"] == bad.version
     # leave the shared system as found
     assert transport.request(zclient, keys, wire.ControllerRequest(controller="integrator"), 10.0).applied
+
+
+def test_a_restarted_bench_is_a_new_epoch_that_the_loop_and_the_wind_id_follow(procs, tmp_path):
+    """Kill the bench and start a new one: its frames count from 0 in a new epoch. The fast loop takes
+    the new epoch (no frame counted lost across the restart) and so does the wind ID, whose buffer
+    starts again instead of waiting for frames beyond the old run's last one."""
+    import os
+
+    from services.config import load_config
+
+    d = small_config(free_port(), loop=f"epoch{os.getpid()}", windid={"frames": 512, "segment_length": 128})
+    path = write_config(tmp_path / "pfc.toml", d)
+    cfg = load_config(path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    procs.start("serve", "fastloop", "--config", str(path), name="fastloop")
+    procs.start("serve", "windid", "--config", str(path), name="windid")
+    bench = procs.start("serve", "bench", "--config", str(path), name="bench")
+    with transport.open_session(cfg.zenoh, "pytest", hub=False) as s:
+        assert transport.wait_for_alive(s, keys, ["fastloop", "windid", "bench"], timeout_s=60)
+        st = wait_until(lambda: (x := transport.get_status(s, keys)) and x["windid"]["frame"] > 600 and x, 120,
+                        what="600 frames through the wind ID")
+        old_epoch, old_frame = st["bench"]["epoch"], st["windid"]["frame"]
+        assert st["fastloop"]["epoch"] == old_epoch and st["fastloop"]["epochs"] == 1
+        assert procs.terminate(bench) == 0
+        procs.start("serve", "bench", "--config", str(path), name="bench2")
+
+        def followed():
+            x = transport.get_status(s, keys)
+            if "bench" not in x or x["bench"]["epoch"] == old_epoch:
+                return None
+            ok = (x["fastloop"]["epoch"] == x["bench"]["epoch"] and 100 < x["windid"]["frame"] < old_frame
+                  and x["windid"]["buffer_restarts"] >= 1)
+            return ok and x
+
+        st2 = wait_until(followed, 120, what="the loop and the wind ID in the new bench's epoch")
+    fl = st2["fastloop"]
+    assert fl["epochs"] == 2 and fl["frames_lost"] == 0, fl
+    assert fl["rejected"].get("slopes:epoch", 0) == cfg.fastloop.resync_frames - 1  # the price of a restart

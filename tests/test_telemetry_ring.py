@@ -24,6 +24,7 @@ from services.telemetry_ring import FLOAT_FIELDS, HEADER_FIELDS, INT_FIELDS, Rin
 
 H = {name: i for i, name in enumerate(HEADER_FIELDS)}
 N, N_WOOFER = 16, 5
+EPOCH = 1_790_000_000_000_000_000
 
 
 def _fill(ring: TelemetryRing, index: int, frame: int, kind: str = "pfc", version: int = 3) -> None:
@@ -34,7 +35,9 @@ def _fill(ring: TelemetryRing, index: int, frame: int, kind: str = "pfc", versio
     woofer[...] = frame + np.arange(woofer.size)
     tweeter[...] = 2.0 * frame
     tip_tilt[...] = (frame, -frame)
-    ints[:] = (frame, wire.CONTROLLER_KINDS.index(kind), version, 1000 + frame, 2000 + frame, 1, 7, 9)
+    # the epoch changes at frame 150: a POL block never spans two
+    ints[:] = (frame, wire.CONTROLLER_KINDS.index(kind), version, 1000 + frame, 2000 + frame, 1, 7, 9,
+               EPOCH if frame < 150 else EPOCH + 1)
     floats[:] = (10.0 + frame, 20.0 + frame, 0.5, 0.99)
     ring.commit(index)
 
@@ -148,6 +151,7 @@ def test_publisher_sends_every_pol_frame_once_in_order_and_decimates_the_rest(sy
         np.testing.assert_array_equal(m.arrays["modes"], np.full((N, N // 2 + 1), -m.frame + 0.5j))
         assert m.fields["rms_nm"] == pytest.approx(float(grid_rms(m.arrays["modes"])))
         assert m.controller == "pfc" and m.version == (3 if m.frame < 120 else 4)
+        assert m.epoch == (EPOCH if m.frame < 150 else EPOCH + 1)
     res = system.received["residual"]
     assert [m.frame for m in res] == list(range(0, frames, 10))
     for m in res:
@@ -160,6 +164,9 @@ def test_publisher_sends_every_pol_frame_once_in_order_and_decimates_the_rest(sy
     timing = system.received["timing"][3]
     assert (timing.fields["step_us"], timing.fields["t_slopes_ns"]) == (10.0 + timing.frame, 1000 + timing.frame)
     state = system.received["state"][3]
+    every = [*res, *cmds, *system.received["timing"], *system.received["state"]]
+    assert {m.epoch for m in every} == {EPOCH, EPOCH + 1}
+    assert all(m.epoch == (EPOCH if m.frame < 150 else EPOCH + 1) for m in every)
     assert state.fields["frames_lost"] == 7 and state.fields["rejected_total"] == 9 and state.fields["loop_closed"]
     assert system.ring.header[H["dropped"]] == 0
 
