@@ -75,6 +75,15 @@ def test_the_loop_thread_must_run_below_zenohs_threads():
     assert not SchedulingConfig(realtime="off").wants_realtime("free")
 
 
+def _child_json(code: str) -> dict:
+    """Run ``code`` in a fresh interpreter (its scheduling is its own) and parse the JSON it prints last."""
+    import json
+
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 needs_fifo = pytest.mark.skipif(scheduling.realtime_available() != "", reason="SCHED_FIFO not permitted here")
 
 
@@ -103,11 +112,7 @@ def test_promote_realtime_moves_zenoh_threads_above_the_other_threads_and_leaves
         " 'threads': pol}))\n"
         "s.close()\n"
     )
-    import json
-
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    r = json.loads(out.stdout.strip().splitlines()[-1])
+    r = _child_json(code)
     assert r["main"][1] == "normal" and r["again"] == 0 and r["n"] == len(r["threads"])
     zenoh_threads = {tid: pol for tid, (name, pol) in r["threads"].items() if name.startswith(("rx-", "tx-", "acc-", "net-", "app-"))}
     assert zenoh_threads and set(zenoh_threads.values()) == {"fifo:20"}
@@ -125,11 +130,7 @@ def test_realtime_section_restores_the_previous_policy_and_threads_started_insid
         "    t = threading.Thread(target=lambda: seen.update(p=scheduling.thread_policy())); t.start(); t.join()\n"
         "print(json.dumps({'inside': inside, 'child': seen['p'], 'after': scheduling.thread_policy()}))\n"
     )
-    import json
-
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout) == {"inside": "fifo:7", "child": "fifo:7", "after": "normal"}
+    assert _child_json(code) == {"inside": "fifo:7", "child": "fifo:7", "after": "normal"}
 
 
 setpriv = shutil.which("setpriv")
