@@ -171,3 +171,14 @@ def test_without_permission_auto_runs_normal_and_says_why_while_on_refuses_to_st
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(5)
+
+
+def test_pfc_status_says_whether_the_frame_path_is_real_time():
+    from services.cli_serve import format_status_table
+
+    def row(realtime):
+        return format_status_table({"fastloop"}, {"fastloop": {"state": "running", "realtime": realtime}})[1]
+
+    assert "SCHED_FIFO" in row("fifo")
+    assert "NOT real-time (unavailable: not permitted" in row("unavailable: not permitted (needs CAP_SYS_NICE)")
+    assert "SCHED_FIFO" not in row("off") and "real-time" not in row("off")
