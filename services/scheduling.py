@@ -80,6 +80,23 @@ def return_freed_memory() -> bool:
         return False
 
 
+def single_threaded_math() -> None:
+    """Cap BLAS and numba thread pools to one thread (:data:`BACKGROUND_THREAD_CAPS`, ``threadpoolctl``).
+
+    A slow service must not spread over both cores; on the frame path a pool's
+    worker would be a real-time thread that busy-waits between calls, and the
+    loop's matrices are too small to gain from a second thread anyway.
+    """
+    for k, v in BACKGROUND_THREAD_CAPS.items():
+        os.environ.setdefault(k, v)
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except Exception:  # noqa: BLE001 - optional: without it the environment caps apply to new pools
+        pass
+
+
 def background_priority(mode: str = "idle") -> bool:
     """Run this whole process at ``SCHED_IDLE`` (``mode="idle"``), or niced by 10 (``"nice"``); True if it took.
 
@@ -98,14 +115,7 @@ def background_priority(mode: str = "idle") -> bool:
     """
     if mode not in ("idle", "nice"):
         raise ValueError(f"background priority mode must be 'idle' or 'nice', got {mode!r}")
-    for k, v in BACKGROUND_THREAD_CAPS.items():
-        os.environ.setdefault(k, v)
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1)
-    except Exception:  # noqa: BLE001 - optional: without it the environment caps apply to new pools
-        pass
+    single_threaded_math()
     ok = True
     policy = getattr(os, "SCHED_IDLE", None)
     if mode == "nice" or policy is None:

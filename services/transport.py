@@ -398,6 +398,7 @@ class Service:
                              "whenever other work takes the cores (scheduling.realtime = \"off\" silences this)",
                              why)
             return
+        scheduling.single_threaded_math()  # no pool worker busy-waiting at real-time priority
         self._rt_io = sc.io_rt_priority
         self._rt_main = self.realtime_main_priority()
         self.realtime = "fifo"
