@@ -27,6 +27,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 __all__ = ["register", "SERVE_TARGETS", "ServeTarget"]
 
@@ -136,6 +137,9 @@ def add_endpoint_options(p: argparse.ArgumentParser) -> None:
                         "default: $PFC_CONNECT, comma-separated, else the config's zenoh.connect)")
     p.add_argument("--loop", default=None, metavar="NAME",
                    help="loop name (default: $PFC_LOOP, else the config's zenoh.loop)")
+    p.add_argument("--credentials", default=None, metavar="FILE",
+                   help="this client's identity file, e.g. operator.json or observer.json of the set `pfc up` "
+                        "writes (default: $PFC_CREDENTIALS, else the config's zenoh.credentials)")
 
 
 def _add_client_options(p: argparse.ArgumentParser) -> None:
@@ -155,7 +159,10 @@ def client_config(args):
     if not connect and os.environ.get("PFC_CONNECT", "").strip():
         connect = [e.strip() for e in os.environ["PFC_CONNECT"].split(",") if e.strip()]
     loop = getattr(args, "loop", None) or os.environ.get("PFC_LOOP", "").strip() or None
+    credentials = getattr(args, "credentials", None) or os.environ.get("PFC_CREDENTIALS", "").strip() or None
     update: dict = {}
+    if credentials:
+        update["credentials"] = str(Path(credentials).expanduser().resolve())
     if connect:
         update["connect"] = list(connect)
     if loop:
@@ -168,7 +175,7 @@ def client_config(args):
         return PfcConfig.model_validate(data)
     except ValidationError as exc:
         bad = "; ".join(f"zenoh.{e['loc'][-1]}: {e['msg']}" for e in exc.errors())
-        raise ConfigError(f"--connect/--loop (or PFC_CONNECT/PFC_LOOP): {bad}") from None
+        raise ConfigError(f"--connect/--loop/--credentials (or PFC_CONNECT/PFC_LOOP/PFC_CREDENTIALS): {bad}") from None
 
 
 # --------------------------------------------------------------------------- serve
@@ -217,6 +224,14 @@ class _Client:
         self.timeout = float(args.timeout)
         self.transport = transport
         self.session = transport.open_session(self.cfg.zenoh, "cli", hub=False)
+        if self.cfg.zenoh.auth == "on":
+            # a refused link is silent in Zenoh: say so here rather than "nobody alive"
+            try:
+                transport.require_link(self.session, self.cfg.zenoh, self.timeout)
+            except transport.TransportError as exc:
+                self.session.close()
+                print(f"pfc: {exc}", file=sys.stderr)
+                raise SystemExit(1) from None
 
     def __enter__(self):
         return self

@@ -249,6 +249,11 @@ class ZenohConfig(_Strict):
     reach each other directly after gossip) and connects to ``connect``.
     Client mode (router topology): nobody listens, everybody connects to
     ``connect`` (a router: ``pfc router`` or the eclipse/zenoh container).
+
+    ``auth = "on"`` (the default) secures every session (docs/SECURITY.md):
+    services take their identity from ``credentials_dir``, clients from
+    ``credentials``; with auth on a client never listens, and ``tcp/``
+    endpoints are used as ``tls/`` on the same address.
     """
 
     loop: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")] = "bench"
@@ -261,6 +266,22 @@ class ZenohConfig(_Strict):
     command_timeout_s: Annotated[
         float, Field(gt=0, description="lockstep bench: wait for a frame's commands this long, then count and go on")
     ] = 1.0
+    auth: Annotated[
+        Literal["on", "off"],
+        Field(description="on: mutually authenticated TLS links, user/password authentication and the access "
+                          "control list of services/security.py on every session; off: open, unauthenticated "
+                          "tcp (benches and tests on a trusted machine only)"),
+    ] = "on"
+    credentials_dir: Annotated[
+        str | None,
+        Field(description="a credentials set (pfc up / pfc credentials): services run as <dir>/<name>.json "
+                          "and listen with <dir>/users.txt"),
+    ] = None
+    credentials: Annotated[
+        str | None,
+        Field(description="a client's own identity file (<identity>.json); --credentials and $PFC_CREDENTIALS "
+                          "override it"),
+    ] = None
 
 
 def _power_of_two(v: int) -> int:

@@ -42,6 +42,7 @@ __all__ = [
     "TransportError",
     "zenoh_config",
     "open_session",
+    "require_link",
     "declare_publisher",
     "ring_subscriber",
     "declare_alive",
@@ -124,6 +125,18 @@ def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) ->
         # must be able to reach each other directly (learnt through gossip).
         listen = list(zcfg.peer_listen)
         connect = list(zcfg.connect)
+    if zcfg.auth == "on":
+        from services import security  # the credentials are read here, where a bad file is named
+
+        if security.identity_for(service) is None or zcfg.credentials_dir is None:
+            # a client (or a process without the system's dictionary) could admit nobody: it dials only
+            listen = []
+        entries, _ident = security.session_security(
+            service, zcfg.credentials_dir, zcfg.credentials, listens=bool(listen))
+        listen = [security.secure_endpoint(e) for e in listen]
+        connect = [security.secure_endpoint(e) for e in connect]
+        for path, value in entries.items():
+            conf.insert_json5(path, json.dumps(value))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(zcfg.multicast_scouting)))
@@ -152,6 +165,31 @@ def open_session(
                     f"{service}: cannot open a Zenoh session ({zcfg.mode}, connect={zcfg.connect}): {exc}"
                 ) from None
             time.sleep(0.2)
+
+
+def require_link(session: zenoh.Session, zcfg: ZenohConfig, timeout_s: float = 5.0) -> None:
+    """Wait until ``session`` has a link to at least one peer or router; raise a clear error if not.
+
+    A Zenoh session opens without error when every link it tries is refused (wrong
+    credentials, a certificate from another system): it just never links. Client
+    commands call this so such a refusal is reported instead of silence.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        info = session.info
+        if list(info.peers_zid()) or list(info.routers_zid()):
+            return
+        time.sleep(0.05)
+    why = "nothing answers there"
+    if zcfg.auth == "on":
+        from services import security
+
+        who = zcfg.credentials or os.environ.get(security.ENV_CREDENTIALS) or zcfg.credentials_dir
+        why += (f", or the credentials were refused (zenoh.auth is on; credentials {who}: are they this "
+                f"system's? `pfc up` prints the file to use)")
+    else:
+        why += ", or the system runs with zenoh.auth = \"on\" and this session has no credentials (--credentials FILE)"
+    raise TransportError(f"no Zenoh link to {', '.join(zcfg.connect) or '(no endpoint)'} within {timeout_s:g} s: {why}")
 
 
 def declare_publisher(session: zenoh.Session, key: str, qos: str = "loop") -> zenoh.Publisher:

@@ -513,7 +513,18 @@ def run_up(
         log_dir = tempfile.mkdtemp(prefix=f"pfc-up-{loop_name}-")
     log_dir = Path(log_dir).resolve()
     log_dir.mkdir(parents=True, exist_ok=True)
-    # the services run with exactly this file: this system's port and loop name
+    creds_dir = None
+    if cfg.zenoh.auth == "on":
+        # a fresh credentials set per system: only processes given these files can join it
+        from services.config import PfcConfig
+        from services.security import secure_endpoint, write_credentials
+
+        creds_dir = write_credentials(log_dir / "credentials", overwrite=True)
+        endpoint = secure_endpoint(endpoint)  # every link of the system is TLS
+        data = cfg.model_dump()
+        data["zenoh"]["credentials_dir"] = str(creds_dir)
+        cfg = PfcConfig.model_validate(data)
+    # the services run with exactly this file: this system's port, loop name and credentials
     run_config = log_dir / "config.toml"
     run_config.write_text(
         f"# pfc up: {Path(config_path).resolve()} with this system's own Zenoh endpoint and loop name\n"
@@ -553,11 +564,21 @@ def run_up(
             + ("until interrupted" if duration_s <= 0 else f"{duration_s:g} s"),
             file=out, flush=True,
         )
-        print(
-            f"pfc up: clients: --connect {endpoint} --loop {loop_name}   "
-            f"(or: export PFC_CONNECT={endpoint} PFC_LOOP={loop_name}); logs in {log_dir}",
-            file=out, flush=True,
-        )
+        if creds_dir is not None:
+            print(
+                f"pfc up: clients: --connect {endpoint} --loop {loop_name} --credentials {creds_dir}/operator.json   "
+                f"(or: export PFC_CONNECT={endpoint} PFC_LOOP={loop_name} "
+                f"PFC_CREDENTIALS={creds_dir}/operator.json); read-only: {creds_dir}/observer.json; "
+                f"logs in {log_dir}",
+                file=out, flush=True,
+            )
+        else:
+            print(
+                f"pfc up: clients: --connect {endpoint} --loop {loop_name}   "
+                f"(or: export PFC_CONNECT={endpoint} PFC_LOOP={loop_name}); logs in {log_dir}; "
+                "UNAUTHENTICATED (zenoh.auth = \"off\")",
+                file=out, flush=True,
+            )
         t_run = None  # set when frames start to flow
         next_status = 0.0
         bench_st: dict = {}
