@@ -81,12 +81,19 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
             windid: bool = True, recorder: bool = True, telemetry: dict | None = None,
             overrides: list[str] = (), view: bool = False) -> dict:
     from services import transport, wire
-    from services.config import load_config
+    from services.config import load_config, load_config_text
 
     port = _free_port()
     workdir.mkdir(parents=True, exist_ok=True)
     cfg_path = workdir / f"latency_{int(rate)}.toml"
-    cfg_path.write_text(_config(base, rate, port, f"lat{int(rate)}-{os.getpid()}", telemetry, overrides))
+    text = _config(base, rate, port, f"lat{int(rate)}-{os.getpid()}", telemetry, overrides)
+    if load_config_text(text).zenoh.auth == "on":
+        # measured as `pfc up` runs: authenticated TLS links and the ACL (the default)
+        from services.security import write_credentials
+
+        creds = write_credentials(workdir / f"credentials_{int(rate)}", overwrite=True)
+        text = text.replace("[zenoh]\n", f"[zenoh]\ncredentials_dir = {json.dumps(str(creds))}\n", 1)
+    cfg_path.write_text(text)
     cfg = load_config(cfg_path)
     keys = wire.Keys(cfg.zenoh.loop)
     frames = int(rate * duration_s)

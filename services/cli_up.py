@@ -10,15 +10,35 @@ points are :func:`services.windid_service.main` and
 from __future__ import annotations
 
 import argparse
+import sys
 
 __all__ = ["register"]
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
-    from services.router import DEFAULT_LISTEN, run_router
+    from services.router import DEFAULT_LISTEN, DEFAULT_LISTEN_OPEN, run_router
 
+    if args.no_auth:
+        listen = args.listen or [DEFAULT_LISTEN_OPEN]
+        return run_router(listen, args.connect or (), duration_s=args.duration)
+    if not args.credentials_dir:
+        print("pfc router: authentication is on by default: give --credentials-dir DIR (a set made by "
+              "`pfc credentials DIR --host NAME`), or --no-auth for an open router", file=sys.stderr)
+        return 2
     listen = args.listen or [DEFAULT_LISTEN]
-    return run_router(listen, args.connect or (), duration_s=args.duration)
+    return run_router(listen, args.connect or (), duration_s=args.duration, credentials_dir=args.credentials_dir)
+
+
+def _cmd_credentials(args: argparse.Namespace) -> int:
+    from services.security import write_credentials
+
+    d = write_credentials(args.directory, args.host or (), overwrite=args.force)
+    print(f"pfc credentials: wrote a CA, one identity per role and users.txt to {d} (mode 0600, directory 0700)")
+    print(f"  router:   pfc router --listen tls/0.0.0.0:7447 --credentials-dir {d}   (or zenohd with "
+          "configs/zenoh-router.json5 and this directory mounted at /run/secrets/pfc)")
+    print(f"  services: [zenoh] credentials_dir = \"{d}\" (each runs as <dir>/<name>.json)")
+    print(f"  clients:  --credentials {d}/operator.json (or observer.json), or PFC_CREDENTIALS=FILE")
+    return 0
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
@@ -87,11 +107,30 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)",
+        help="endpoint to listen on (repeatable; default tls/127.0.0.1:7447, with --no-auth "
+             "tcp/127.0.0.1:7447: loopback only unless you say otherwise)",
     )
+    p.add_argument("--credentials-dir", metavar="DIR", default=None,
+                   help="credentials set (pfc credentials DIR): TLS with client certificates, user/password "
+                        "and the system's access control")
+    p.add_argument("--no-auth", action="store_true", help="an open, unauthenticated router (trusted networks only)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to connect to")
     p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds (0: run until interrupted)")
     p.set_defaults(handler=_cmd_router)
+
+    p = sub.add_parser(
+        "credentials",
+        help="generate a credentials set (CA, one identity per role, users.txt) for a router topology",
+        description="Generate a CA, a certificate, key and password per identity (bench, fastloop, telemetry, "
+                    "windid, recorder, operator, observer, router) and the user/password dictionary. "
+                    "`pfc up` makes its own set per run; this is for routers and hosts you deploy yourself.",
+    )
+    p.add_argument("directory", metavar="DIR", help="new directory (created mode 0700)")
+    p.add_argument("--host", action="append", metavar="NAME",
+                   help="host name or IP address the router is reached at (repeatable; e.g. router, rtc1.lab); "
+                        "localhost and 127.0.0.1 are always included")
+    p.add_argument("--force", action="store_true", help="overwrite the files of an existing set")
+    p.set_defaults(handler=_cmd_credentials)
 
     p = sub.add_parser(
         "up",

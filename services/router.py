@@ -19,9 +19,12 @@ import threading
 import time
 from collections.abc import Sequence
 
-__all__ = ["router_config", "run_router", "RouterError", "DEFAULT_LISTEN"]
+__all__ = ["router_config", "run_router", "RouterError", "DEFAULT_LISTEN", "DEFAULT_LISTEN_OPEN"]
 
-DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+#: loopback only: listening on other hosts' networks is a decision (``--listen tls/0.0.0.0:7447``)
+DEFAULT_LISTEN = "tls/127.0.0.1:7447"
+#: the default of an unauthenticated router (``--no-auth``), loopback only too
+DEFAULT_LISTEN_OPEN = "tcp/127.0.0.1:7447"
 
 
 class RouterError(ValueError):
@@ -39,7 +42,7 @@ def _check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
-def router_config(listen: Sequence[str], connect: Sequence[str] = ()):
+def router_config(listen: Sequence[str], connect: Sequence[str] = (), credentials_dir: str | None = None):
     """A ``zenoh.Config`` for a router listening on ``listen``.
 
     Parameters
@@ -48,6 +51,11 @@ def router_config(listen: Sequence[str], connect: Sequence[str] = ()):
         Zenoh endpoints to listen on (``tcp/HOST:PORT``).
     connect : sequence of str
         Other routers to connect to (router meshes across sites); usually empty.
+    credentials_dir : str, optional
+        A credentials set (``pfc credentials DIR``): the router then admits only mutually
+        authenticated TLS links (``tls/`` endpoints) of users of the set's dictionary and
+        applies the system's access-control list (:mod:`services.security`). None: an
+        open, unauthenticated router.
 
     Notes
     -----
@@ -67,6 +75,14 @@ def router_config(listen: Sequence[str], connect: Sequence[str] = ()):
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if credentials_dir is not None:
+        from services import security
+
+        plain = [e for e in list(listen) + list(connect) if not e.startswith(("tls/", "quic/"))]
+        if plain:
+            raise RouterError(f"an authenticated router links over TLS only; use tls/ endpoints, not {plain}")
+        for path, value in security.router_security(credentials_dir).items():
+            conf.insert_json5(path, json.dumps(value))
     # A router for a real-time loop must not buffer: the services set
     # express/priorities per publisher; nothing here overrides them.
     return conf
@@ -78,6 +94,7 @@ def run_router(
     *,
     duration_s: float = 0.0,
     ready_stream=None,
+    credentials_dir: str | None = None,
 ) -> int:
     """Run a router session until SIGINT/SIGTERM (or ``duration_s`` > 0 elapses).
 
@@ -92,7 +109,7 @@ def run_router(
     """
     import zenoh
 
-    conf = router_config(listen, connect)
+    conf = router_config(listen, connect, credentials_dir)
     stream = sys.stdout if ready_stream is None else ready_stream
     stop = threading.Event()
 

@@ -50,6 +50,9 @@ def small_config(port: int, loop: str = "test", **overrides) -> dict:
             # loop on a loaded 2-core machine (CI runs two test workers) can be descheduled for
             # longer than half a second; "missing == 0" must mean the loop kept up, not luck.
             "command_timeout_s": 5.0,
+            # the loop's behaviour is tested unsecured on loopback; tests/test_security.py runs the real
+            # `pfc up` with the default (auth on) and checks what the credentials and the ACL allow
+            "auth": "off",
         },
     }
     for section, values in overrides.items():

@@ -1,0 +1,416 @@
+"""Authenticated sessions and access control (services/security.py, docs/SECURITY.md).
+
+The system tests run the real ``pfc up`` (authentication on, its default) as a
+subprocess on loopback and attack it with real Zenoh sessions: no credentials,
+another system's credentials, an observer, and a service identity that is not
+the one a key belongs to. A fake is proven not to arrive by a legitimate
+subscriber that does receive the genuine messages on the same key.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO, free_port, small_config, wait_until, write_config
+
+MARK = b"FAKE-from-the-test"
+SERVICES = ("bench", "fastloop", "windid", "recorder")
+
+
+# --------------------------------------------------------------------------- credentials and rules
+def test_acl_covers_every_identity_and_zenoh_accepts_it():
+    import zenoh
+
+    from services import security
+
+    acl = security.acl_config()
+    assert acl["default_permission"] == "deny" and acl["enabled"]
+    assert {s["id"] for s in acl["subjects"]} == set(security.IDENTITIES)
+    ids = {r["id"] for r in acl["rules"]}
+    assert all(set(p["rules"]) <= ids for p in acl["policies"])
+    conf = zenoh.Config()
+    conf.insert_json5("access_control", json.dumps(acl))  # Zenoh's own schema check
+    # only the fast loop may put DM commands, only the bench slopes, the wind ID / operator coefficients
+    def putters(key, message="put"):
+        """Identities whose ``message`` on ``key`` a session admits (ingress)."""
+        allowed = set()
+        for p in acl["policies"]:
+            for rid in p["rules"]:
+                r = next(x for x in acl["rules"] if x["id"] == rid)
+                if message in r["messages"] and "ingress" in r["flows"] and key in r["key_exprs"]:
+                    allowed.update(p["subjects"])
+        return allowed - {"router"}  # a router relays; its clients are checked on its ingress
+
+    assert putters("pfc/*/dm/commands") == {"fastloop"}
+    assert putters("pfc/*/wfs/slopes") == {"bench"}
+    assert putters("pfc/*/control/coefficients") == {"windid", "operator"}
+    # alive/<service> and status/<service> come only from that service
+    for svc in ("bench", "fastloop", "windid", "recorder"):
+        assert putters(f"pfc/*/alive/{svc}", "liveliness_token") == {svc}
+        assert putters(f"pfc/*/status/{svc}", "declare_queryable") == {svc}
+        assert putters(f"pfc/*/status/{svc}", "reply") == {svc}
+    # control queries only from operators; observers only subscribe to telemetry (and acks)
+    assert putters("pfc/*/control/**", "query") == {"operator"}
+    observer = next(p for p in acl["policies"] if p["subjects"] == ["observer"])
+    subscribes = {k for rid in observer["rules"] for r in acl["rules"] if r["id"] == rid
+                  and "declare_subscriber" in r["messages"] and "ingress" in r["flows"] for k in r["key_exprs"]}
+    assert subscribes == {"pfc/*/telemetry/**", "pfc/*/control/coefficients/ack"}
+
+
+def test_credentials_are_private_and_bad_ones_are_named(tmp_path):
+    from services import security, transport
+    from services.config import ZenohConfig
+
+    d = security.write_credentials(tmp_path / "creds", ["router"])
+    assert (d.stat().st_mode & 0o777) == 0o700
+    for ident in security.IDENTITIES:
+        assert ((d / f"{ident}.json").stat().st_mode & 0o777) == 0o600
+    assert ((d / "users.txt").stat().st_mode & 0o777) == 0o600
+    users = dict(line.split(":", 1) for line in (d / "users.txt").read_text().split())
+    assert set(users) == set(security.IDENTITIES) and len(set(users.values())) == len(users)
+    assert security.load_identity(d / "bench.json", expect="bench").user == "bench"
+
+    with pytest.raises(security.SecurityError, match="not empty"):
+        security.write_credentials(d)
+    with pytest.raises(security.SecurityError, match="does not exist"):
+        security.load_identity(d / "nobody.json")
+    with pytest.raises(security.SecurityError, match="is for 'observer', this process is 'fastloop'"):
+        security.load_identity(d / "observer.json", expect="fastloop")
+    os.chmod(d / "operator.json", 0o644)
+    with pytest.raises(security.SecurityError, match="readable by other users.*chmod 600"):
+        security.load_identity(d / "operator.json")
+    odd = tmp_path / "admin.json"
+    odd.write_text(json.dumps({**json.loads((d / "bench.json").read_text()), "user": "admin"}))
+    os.chmod(odd, 0o600)
+    with pytest.raises(security.SecurityError, match="unknown identity 'admin'"):
+        security.load_identity(odd)
+
+    # auth is on by default: a session without credentials is an error naming the remedy
+    with pytest.raises(security.SecurityError, match="--credentials FILE"):
+        transport.zenoh_config(ZenohConfig(), "cli")
+    # a service takes its own identity from the set and listens with the dictionary; a client never listens
+    zc = transport.zenoh_config(ZenohConfig(credentials_dir=str(d)), "fastloop")
+    assert json.loads(zc.get_json("listen/endpoints")) == ["tls/127.0.0.1:7447"]
+    assert json.loads(zc.get_json("transport/auth/usrpwd/user")) == "fastloop"
+    cli = transport.zenoh_config(ZenohConfig(credentials=str(d / "bench.json")), "cli")
+    assert json.loads(cli.get_json("listen/endpoints")) == []
+    assert json.loads(cli.get_json("connect/endpoints")) == ["tls/127.0.0.1:7447"]
+
+
+def test_router_config_file_carries_the_systems_acl():
+    """configs/zenoh-router.json5 (zenohd in docker-compose) applies exactly the rules of the services."""
+    import zenoh
+
+    from services import security
+
+    conf = zenoh.Config.from_file(str(REPO / "configs" / "zenoh-router.json5"))
+    ours = zenoh.Config()
+    ours.insert_json5("access_control", json.dumps(security.acl_config()))  # normalised by Zenoh, like the file
+    assert json.loads(conf.get_json("access_control")) == json.loads(ours.get_json("access_control"))
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
+    assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) == "/run/secrets/pfc/users.txt"
+
+
+# --------------------------------------------------------------------------- a real system
+class _System:
+    """A `pfc up` subprocess (auth on) and what it printed for clients."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        cfg = small_config(free_port(), loop=f"sec{os.getpid()}")
+        del cfg["zenoh"]["auth"]  # the default: on
+        cfg["windid"] = {"interval_s": 2.0, "frames": 512}
+        self.config = write_config(tmp / "sec.toml", cfg)
+        self.out = tmp / "up.out"
+        with open(self.out, "wb") as f:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", "up", "--config", str(self.config), "--duration", "0",
+                 "--quiet", "--logs", str(tmp / "logs"), "--record", str(tmp / "run.h5")],
+                cwd=REPO, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
+                env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            )
+        line = wait_until(self._clients_line, timeout_s=120, what=lambda: f"pfc up's client line:\n{self.text()}")
+        m = re.search(r"--connect (\S+) --loop (\S+) --credentials (\S+)", line)
+        self.endpoint, self.loop, self.operator = m[1], m[2], m[3]
+        self.creds = Path(self.operator).parent
+        self.observer = str(self.creds / "observer.json")
+
+    def text(self) -> str:
+        return self.out.read_text(errors="replace")
+
+    def _clients_line(self):
+        if self.proc.poll() is not None:
+            pytest.fail(f"pfc up exited with {self.proc.returncode}:\n{self.text()}")
+        return next((ln for ln in self.text().splitlines() if "clients: --connect" in ln), None)
+
+    def zcfg(self, credentials: str | None, **kw):
+        from services.config import ZenohConfig
+
+        return ZenohConfig(loop=self.loop, connect=[self.endpoint], credentials=credentials, **kw)
+
+    def pfc(self, *args: str, credentials: str | None = None, timeout: float = 60) -> subprocess.CompletedProcess:
+        env = {k: v for k, v in os.environ.items() if k not in ("PFC_CONNECT", "PFC_LOOP", "PFC_CREDENTIALS")}
+        env.update(PFC_CONNECT=self.endpoint, PFC_LOOP=self.loop)
+        if credentials:
+            env["PFC_CREDENTIALS"] = credentials
+        return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO, env=env,
+                              capture_output=True, text=True, timeout=timeout)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGINT)  # pfc up stops its children by pid, then exits
+            try:
+                self.proc.wait(40)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(10)
+                pytest.fail(f"pfc up did not stop on SIGINT:\n{self.text()}")
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    s = _System(tmp_path_factory.mktemp("secure"))
+    try:
+        from services import transport, wire
+
+        # frames flowing, seen by an operator: the secured system works
+        with transport.open_session(s.zcfg(s.operator), "pytest") as session:
+            transport.require_link(session, s.zcfg(s.operator), 30)
+            assert transport.wait_for_alive(session, wire.Keys(s.loop), SERVICES, 60), s.text()
+        yield s
+    finally:
+        s.stop()
+    assert s.proc.returncode == 0, s.text()
+
+
+def _status(session, loop, service):
+    from services import transport, wire
+
+    return transport.get_status(session, wire.Keys(loop), service, 3.0).get(service, {})
+
+
+def test_a_session_without_the_systems_credentials_is_refused(system, tmp_path):
+    from services import transport, wire
+
+    keys = wire.Keys(system.loop)
+    # no credentials at all: plain tcp to the TLS port (Zenoh opens the session, it never links)
+    plain = system.zcfg(None, auth="off").model_copy(update={"connect": [system.endpoint.replace("tls/", "tcp/")]})
+    with transport.open_session(plain, "pytest") as s:
+        with pytest.raises(transport.TransportError, match="no Zenoh link"):
+            transport.require_link(s, plain, 3.0)
+        assert transport.alive_services(s, keys, 1.0) == set()
+    # valid-looking credentials of another system (its own CA and passwords)
+    from services.security import write_credentials
+
+    other = write_credentials(tmp_path / "other")
+    with transport.open_session(system.zcfg(str(other / "operator.json")), "pytest") as s:
+        with pytest.raises(transport.TransportError, match="credentials were refused"):
+            transport.require_link(s, system.zcfg(str(other / "operator.json")), 3.0)
+        assert transport.alive_services(s, keys, 1.0) == set()
+    # the CLI says why instead of reporting an empty system
+    r = system.pfc("status", "--timeout", "3", credentials=str(other / "operator.json"))
+    assert r.returncode == 1 and "credentials were refused" in r.stderr, r.stdout + r.stderr
+    r = system.pfc("status", "--timeout", "3")
+    assert r.returncode == 2 and "no credentials were given" in r.stderr, r.stdout + r.stderr
+    # the operator's file works
+    r = system.pfc("status", credentials=system.operator)
+    assert r.returncode == 0 and "alive bench, fastloop, recorder, windid" in r.stdout, r.stdout + r.stderr
+
+
+def test_an_observer_reads_telemetry_and_status_but_cannot_command(system):
+    from services import transport, wire
+
+    keys = wire.Keys(system.loop)
+    with transport.open_session(system.zcfg(system.observer), "pytest") as s:
+        transport.require_link(s, system.zcfg(system.observer), 10)
+        sub = transport.ring_subscriber(s, keys.telemetry("residual"), capacity=64)
+        got = wait_until(lambda: sub.try_recv(), timeout_s=30, what="residual telemetry for the observer")
+        assert wire.decode_telemetry(got.payload, "residual").frame >= 0
+        assert set(SERVICES) <= transport.alive_services(s, keys, 1.0)
+        before = _status(s, system.loop, "fastloop")
+        assert before.get("state") == "running"
+
+    for argv in (("swap", "dc-lqg"), ("set", "gain", "0.1"), ("loop", "open"), ("auto", "off"),
+                 ("record", "--frames", "10", "--timeout", "4", str(system.tmp / "obs.h5"))):
+        r = system.pfc(*argv, "--timeout", "4", credentials=system.observer) if argv[0] != "record" else \
+            system.pfc(*argv, credentials=system.observer)
+        assert r.returncode != 0 and "applied" not in r.stdout, (argv, r.stdout, r.stderr)
+        assert "no reply" in r.stderr or "no recorder answered" in r.stderr, (argv, r.stdout, r.stderr)
+
+    with transport.open_session(system.zcfg(system.operator), "pytest") as s:
+        transport.require_link(s, system.zcfg(system.operator), 10)
+        after = _status(s, system.loop, "fastloop")
+        # nothing the observer asked for happened: same controller pin, loop closed, no swap logged
+        assert after["loop_closed"] is True
+        assert after.get("auto") == before.get("auto")
+        assert [w for w in after.get("swaps", []) if w.get("what") != "coefficients"] == \
+               [w for w in before.get("swaps", []) if w.get("what") != "coefficients"]
+        assert not (system.tmp / "obs.h5").exists()
+        # the operator may: the same requests with rights are answered and taken
+        r = system.pfc("set", "leak", "0.99", credentials=system.operator)
+        assert r.returncode == 0 and "applied: leak" in r.stdout, r.stdout + r.stderr
+        r = system.pfc("record", "--frames", "10", "--timeout", "60", str(system.tmp / "op.h5"),
+                       credentials=system.operator)
+        # pfc up --record keeps the recorder busy: its refusal is an answer, which the observer never got
+        assert "refused: busy" in r.stderr or (r.returncode == 0 and (system.tmp / "op.h5").is_file()), \
+            r.stdout + r.stderr
+
+
+def test_fake_commands_status_and_liveliness_from_a_non_role_identity_reach_nobody(system):
+    """An observer and the wind ID's identity put on the frame-path keys and fake the services'
+    liveliness tokens and status. Two listening sessions of the system (as a service and `pfc up`
+    are) that the attackers are directly linked to — checked, so the ACL is what stops the fakes —
+    receive the genuine messages and none of the fakes; the services count no rejected input."""
+    import zenoh
+
+    from services import transport, wire
+
+    keys = wire.Keys(system.loop)
+    trusted = system.zcfg(None, credentials_dir=str(system.creds), peer_listen=["tcp/127.0.0.1:0"])
+    # the recorder's identity may subscribe to the raw keys; "up" is pfc up's own (observer) session
+    with transport.open_session(trusted, "recorder", hub=False) as watcher, \
+            transport.open_session(trusted, "up", hub=False) as checker:
+        subs = {k: transport.ring_subscriber(watcher, k, capacity=4096)
+                for k in (keys.commands, keys.slopes, keys.coefficients)}
+        wait_until(lambda: subs[keys.commands].try_recv() and subs[keys.slopes].try_recv(), timeout_s=30,
+                   what="genuine slopes and commands at the listening watcher")
+
+        last: dict = {}
+
+        def counters():
+            last.update({n: _status(checker, system.loop, n).get("rejected_total") for n in SERVICES})
+            return dict(last) if None not in last.values() else None
+
+        base = wait_until(counters, timeout_s=30, what=lambda: f"every service's status, got {last}")
+        attackers = []
+        try:
+            for ident in ("observer", "windid"):
+                cfg = system.zcfg(str(system.creds / f"{ident}.json"))
+                s = transport.open_session(cfg, "pytest")
+                attackers.append(s)
+                transport.require_link(s, cfg, 10)
+            obs, wind = attackers
+            zids = {str(s.info.zid()) for s in attackers}
+
+            def linked():
+                return all(zids <= {str(z) for z in t.info.peers_zid()} for t in (watcher, checker))
+
+            wait_until(linked, timeout_s=30, what="the attackers linked directly to the watcher and the checker")
+            # tokens of services that do not run here: a duplicate of a live service's token is merged
+            # with it by Zenoh and would only show once the service died (the rules forbid both)
+            fakes = [obs.liveliness().declare_token(keys.alive("telemetry")),
+                     wind.liveliness().declare_token(keys.alive("view"))]
+            for who, n in ((obs, "fastloop"), (obs, "recorder"), (obs, "telemetry"), (wind, "view")):
+                fakes.append(who.declare_queryable(keys.status(n), lambda q, n=n: q.reply(
+                    keys.status(n), wire.encode_status(n, {"state": "FAKE", "pid": 1}))))
+            time.sleep(1.0)
+            for _ in range(50):
+                for k in (keys.commands, keys.slopes, keys.coefficients):
+                    obs.put(k, MARK)
+                for k in (keys.commands, keys.slopes):  # the wind ID's identity may put coefficients, not these
+                    wind.put(k, MARK)
+                time.sleep(0.02)
+            time.sleep(1.0)
+
+            seen: dict[str, list[bytes]] = {}
+            for k, sub in subs.items():
+                seen[k] = []
+                while (smp := sub.try_recv()) is not None:
+                    seen[k].append(smp.payload.to_bytes())
+            assert not any(MARK in p for ps in seen.values() for p in ps), {k: len(v) for k, v in seen.items()}
+            assert seen[keys.commands] and seen[keys.slopes]  # the genuine streams went on meanwhile
+
+            tokens = [str(r.ok.key_expr) for r in checker.liveliness().get(keys.alive_all, timeout=1.0) if r.ok]
+            # one token per genuine service, none of the fakes
+            assert sorted(tokens) == sorted(keys.alive(n) for n in SERVICES), tokens
+            # every reply, not one per key: a fake beside a genuine status must not hide behind it
+            replies = [r.ok for r in checker.get(keys.status_all, timeout=3.0,
+                                                  consolidation=zenoh.ConsolidationMode.NONE) if r.ok]
+            states = [wire.decode_status(r.payload) for r in replies]
+            assert not any(st.get("state") == "FAKE" for st in states), states
+            assert sorted(wire.Keys.last_segment(r.key_expr) for r in replies) == sorted(SERVICES)
+            # had one fake reached the bench, the fast loop or the recorder, its wire checks would count it
+            assert counters() == base
+            for f in fakes:
+                f.undeclare()
+        finally:
+            for s in attackers:
+                try:
+                    s.close()
+                except zenoh.ZError:
+                    pass
+
+
+# --------------------------------------------------------------------------- TLS through a router
+def test_tls_router_admits_the_systems_clients_and_refuses_one_without_the_ca(tmp_path, procs):
+    import zenoh
+
+    from services import security, transport, wire
+    from services.config import ZenohConfig
+
+    creds = tmp_path / "creds"
+    r = subprocess.run([sys.executable, "-m", "services.cli", "credentials", str(creds), "--host", "127.0.0.1"],
+                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    router = procs.start("router", "--listen", ep, "--credentials-dir", str(creds), name="router")
+    wait_until(lambda: "router ready" in procs.log("router") or router.poll() is not None, timeout_s=30,
+               what="router ready")
+    assert router.poll() is None, procs.log("router")
+    keys = wire.Keys("tlsrouter")
+
+    def client(ident: str):
+        zc = ZenohConfig(loop="tlsrouter", mode="client", hub_listen=[], connect=[ep],
+                         credentials=str(creds / f"{ident}.json"))
+        return transport.open_session(zc, "pytest", timeout_s=20)
+
+    with client("telemetry") as pub, client("observer") as obs, client("bench") as bench:
+        # the observer reads telemetry through the router; the bench hears no fake command from it
+        sub = transport.ring_subscriber(obs, keys.telemetry("residual"), capacity=64)
+        cmds = transport.ring_subscriber(bench, keys.commands, capacity=64)
+        time.sleep(1.0)
+        for i in range(20):
+            pub.put(keys.telemetry("residual"), b"genuine %d" % i)
+            obs.put(keys.commands, MARK)
+            time.sleep(0.02)
+        wait_until(lambda: sub.try_recv(), timeout_s=10, what="telemetry through the TLS router")
+        time.sleep(0.5)
+        assert cmds.try_recv() is None
+
+    # a client without the system's CA (and certificate) cannot link: client mode fails to open
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    op = security.load_identity(creds / "operator.json")
+    conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": op.user, "password": op.password}))
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf).close()
+    # nor one with the CA but no client certificate (mutual TLS)
+    import base64
+
+    conf.insert_json5("transport/link/tls/root_ca_certificate_base64",
+                      json.dumps(base64.b64encode(op.ca_pem.encode()).decode()))
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf).close()
+
+
+def test_pfc_router_listens_on_loopback_and_asks_for_credentials():
+    from services.router import DEFAULT_LISTEN, DEFAULT_LISTEN_OPEN
+
+    assert DEFAULT_LISTEN == "tls/127.0.0.1:7447" and DEFAULT_LISTEN_OPEN == "tcp/127.0.0.1:7447"
+    r = subprocess.run([sys.executable, "-m", "services.cli", "router", "--duration", "1"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--credentials-dir" in r.stderr, r.stdout + r.stderr
