@@ -1,9 +1,20 @@
 # Deployment across hosts: one Zenoh router + one container per PFC process.
 #
 # Every PFC service runs in client mode and connects to the router
-# (configs/docker.toml: zenoh.connect = ["tcp/router:7447"]); the services never
+# (configs/docker.toml: zenoh.connect = ["tls/router:7447"]); the services never
 # connect to each other, so they may run on different hosts as long as they can
-# reach the router.  The router image is pinned to the same release line as the
+# reach the router.
+#
+# Security (docs/SECURITY.md): every link is mutually authenticated TLS plus
+# Zenoh's user/password check, and the router applies the system's access-control
+# list (configs/zenoh-router.json5). Make the credentials first, readable by the
+# image's user (uid 1000):
+#
+#   pfc credentials secrets --host router [--host rtc1.example.org]
+#   sudo chown -R 1000 secrets        # only if your uid is not 1000
+#
+# Each container gets only its own identity (plus observer.json for its health
+# check); the tools container gets operator.json.  The router image is pinned to the same release line as the
 # Python binding (eclipse-zenoh 1.10.x in pyproject.toml).
 #
 # Compose v2 (`docker compose`, the Compose Specification); the file has no
@@ -27,9 +38,9 @@
 # or bind a host directory instead: `mkdir -p recordings && sudo chown 1000 recordings`
 # and replace `recordings:/data` by `./recordings:/data`.
 #
-# The same topology runs without Docker: `pfc router` then the `pfc serve ...`
-# commands below with --config configs/docker.toml edited to tcp/127.0.0.1:7447
-# (tests/test_deploy.py does exactly that).
+# The same topology runs without Docker: `pfc router --credentials-dir secrets` then
+# the `pfc serve ...` commands below with --config configs/docker.toml edited to
+# tls/127.0.0.1:7447 and credentials_dir = "secrets" (tests/test_deploy.py does that).
 
 x-pfc-service: &pfc-service
   build:
@@ -51,17 +62,27 @@ x-health: &health
 services:
   router:
     image: eclipse/zenoh:1.10.2
-    # Explicit listen endpoint, no scouting: containers get no multicast. No REST
-    # plugin: nothing here needs it (add "--rest-http-port", "8000" and the port
-    # mapping "8000:8000" to browse the router's admin space while debugging).
-    command: ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    # TLS with client certificates, user/password and the ACL on tls/0.0.0.0:7447, no
+    # scouting (containers get no multicast), no REST plugin (an unauthenticated HTTP
+    # door to the admin space: not here).
+    command: ["-c", "/etc/pfc/zenoh-router.json5"]
+    volumes:
+      - ./configs/zenoh-router.json5:/etc/pfc/zenoh-router.json5:ro
+    secrets:
+      - {source: pfc_users, target: /run/secrets/pfc/users.txt}
+      - {source: pfc_ca, target: /run/secrets/pfc/ca.pem}
+      - {source: pfc_router_cert, target: /run/secrets/pfc/router.pem}
+      - {source: pfc_router_key, target: /run/secrets/pfc/router.key}
     ports:
-      - "7447:7447"     # Zenoh: the one port clients on other hosts need
+      - "7447:7447"     # Zenoh over TLS: the one port clients on other hosts need
     restart: unless-stopped
 
   fastloop:
     <<: *pfc-service
     command: ["serve", "fastloop", "--config", "configs/docker.toml"]
+    secrets:
+      - {source: pfc_fastloop, target: /run/secrets/pfc/fastloop.json}
+      - {source: pfc_observer, target: /run/secrets/pfc/observer.json}
     # the frame path runs under SCHED_FIFO ([scheduling] realtime, docs/ARCHITECTURE.md): the image's
     # user (uid 1000) may do so up to this rtprio limit; without it the service says so and runs normal
     ulimits:
@@ -72,11 +93,15 @@ services:
         condition: service_started
     healthcheck:
       <<: *health
-      test: ["CMD", "pfc", "status", "--config", "configs/docker.toml", "--service", "fastloop", "--timeout", "5"]
+      test: ["CMD", "pfc", "status", "--config", "configs/docker.toml", "--service", "fastloop", "--timeout", "5",
+             "--credentials", "/run/secrets/pfc/observer.json"]
 
   bench:
     <<: *pfc-service
     command: ["serve", "bench", "--config", "configs/docker.toml"]
+    secrets:
+      - {source: pfc_bench, target: /run/secrets/pfc/bench.json}
+      - {source: pfc_observer, target: /run/secrets/pfc/observer.json}
     # the frame path runs under SCHED_FIFO ([scheduling] realtime, docs/ARCHITECTURE.md): the image's
     # user (uid 1000) may do so up to this rtprio limit; without it the service says so and runs normal
     ulimits:
@@ -89,11 +114,15 @@ services:
         condition: service_healthy
     healthcheck:
       <<: *health
-      test: ["CMD", "pfc", "status", "--config", "configs/docker.toml", "--service", "bench", "--timeout", "5"]
+      test: ["CMD", "pfc", "status", "--config", "configs/docker.toml", "--service", "bench", "--timeout", "5",
+             "--credentials", "/run/secrets/pfc/observer.json"]
 
   windid:
     <<: *pfc-service
     command: ["serve", "windid", "--config", "configs/docker.toml"]
+    secrets:
+      - {source: pfc_windid, target: /run/secrets/pfc/windid.json}
+      - {source: pfc_observer, target: /run/secrets/pfc/observer.json}
     depends_on:
       router:
         condition: service_started
@@ -101,11 +130,15 @@ services:
         condition: service_healthy
     healthcheck:
       <<: *health
-      test: ["CMD", "pfc", "status", "--config", "configs/docker.toml", "--service", "windid", "--timeout", "5"]
+      test: ["CMD", "pfc", "status", "--config", "configs/docker.toml", "--service", "windid", "--timeout", "5",
+             "--credentials", "/run/secrets/pfc/observer.json"]
 
   recorder:
     <<: *pfc-service
     command: ["serve", "recorder", "--config", "configs/docker.toml"]
+    secrets:
+      - {source: pfc_recorder, target: /run/secrets/pfc/recorder.json}
+      - {source: pfc_observer, target: /run/secrets/pfc/observer.json}
     depends_on:
       router:
         condition: service_started
@@ -113,7 +146,8 @@ services:
       - recordings:/data
     healthcheck:
       <<: *health
-      test: ["CMD", "pfc", "status", "--config", "configs/docker.toml", "--service", "recorder", "--timeout", "5"]
+      test: ["CMD", "pfc", "status", "--config", "configs/docker.toml", "--service", "recorder", "--timeout", "5",
+             "--credentials", "/run/secrets/pfc/observer.json"]
 
   # One-shot client for `pfc status`, `pfc swap pfc`, `pfc record ...`:
   #   docker compose run --rm tools status
@@ -122,6 +156,11 @@ services:
     restart: "no"
     profiles: ["tools"]
     command: ["status", "--config", "configs/docker.toml"]
+    environment:
+      PYTHONUNBUFFERED: "1"
+      PFC_CREDENTIALS: /run/secrets/pfc/operator.json
+    secrets:
+      - {source: pfc_operator, target: /run/secrets/pfc/operator.json}
     depends_on:
       router:
         condition: service_started
@@ -132,3 +171,16 @@ services:
 
 volumes:
   recordings:
+
+# made by `pfc credentials secrets --host router` (mode 0600; see the top of this file)
+secrets:
+  pfc_users: {file: ./secrets/users.txt}
+  pfc_ca: {file: ./secrets/ca.pem}
+  pfc_router_cert: {file: ./secrets/router.pem}
+  pfc_router_key: {file: ./secrets/router.key}
+  pfc_fastloop: {file: ./secrets/fastloop.json}
+  pfc_bench: {file: ./secrets/bench.json}
+  pfc_windid: {file: ./secrets/windid.json}
+  pfc_recorder: {file: ./secrets/recorder.json}
+  pfc_operator: {file: ./secrets/operator.json}
+  pfc_observer: {file: ./secrets/observer.json}

@@ -134,17 +134,38 @@ def test_every_service_runs_an_existing_pfc_subcommand_with_an_existing_config()
 def test_docker_config_makes_every_process_a_client_of_the_router_service():
     from services.config import load_config
 
+    import json
+
+    import zenoh
+
     compose = _compose()
     router = compose["services"]["router"]
     router_cmd = _command(router)
-    listen = router_cmd[router_cmd.index("-l") + 1]
+    # zenohd runs the repository's router configuration, mounted read-only
+    conf_path = router_cmd[router_cmd.index("-c") + 1]
+    mount = next(v for v in router["volumes"] if v.split(":")[1] == conf_path)
+    assert mount.endswith(":ro")
+    rconf = zenoh.Config.from_file(str(REPO / mount.split(":")[0]))
+    (listen,) = json.loads(rconf.get_json("listen/endpoints"))
+    assert listen.startswith("tls/"), listen
     port = listen.rsplit(":", 1)[1]
+    # the router's configuration names the files its secrets are mounted at
+    targets = {s["target"] for s in router["secrets"]}
+    tls = json.loads(rconf.get_json("transport/link/tls"))
+    assert {tls["root_ca_certificate"], tls["listen_certificate"], tls["listen_private_key"],
+            json.loads(rconf.get_json("transport/auth/usrpwd/dictionary_file"))} == targets
     for name, service in _pfc_services(compose).items():
         assert "router" in service.get("depends_on", []), f"{name} must start after the router"
         cfg = load_config(_host_path(_config_arg(_command(service))))
-        assert cfg.zenoh.connect == [f"tcp/router:{port}"], f"{name} must connect to the router only"
+        assert cfg.zenoh.connect == [f"tls/router:{port}"], f"{name} must connect to the router only"
         assert cfg.zenoh.hub_listen == [], f"{name} must not listen: containers talk through the router"
         assert not cfg.zenoh.multicast_scouting  # containers get no multicast
+        assert cfg.zenoh.auth == "on"
+        # each container holds its own identity only (plus the observer's, for its health check)
+        mine = {s["target"] for s in service["secrets"]}
+        own = "operator" if name == "tools" else name
+        assert f"{cfg.zenoh.credentials_dir}/{own}.json" in mine, (name, mine)
+        assert mine <= {f"{cfg.zenoh.credentials_dir}/{own}.json", f"{cfg.zenoh.credentials_dir}/observer.json"}
 
 
 def test_the_compose_topology_runs_locally_through_pfc_router(tmp_path, procs):
@@ -156,16 +177,21 @@ def test_the_compose_topology_runs_locally_through_pfc_router(tmp_path, procs):
     from services import transport, wire
     from services.config import load_config
 
+    from services.security import write_credentials
+
     port = free_port()
     cfg = small_config(port, loop=f"dep{time.monotonic_ns() % 10**8}")
-    # the docker.toml zenoh section, with the router's host name replaced by loopback
+    # the docker.toml zenoh section, with the router's host name replaced by loopback and the
+    # credentials from `pfc credentials` in a local directory instead of the containers' secrets
     docker = load_config(REPO / "configs" / "docker.toml").zenoh
+    creds = write_credentials(tmp_path / "secrets")
     cfg["zenoh"].update(mode=docker.mode, hub_listen=list(docker.hub_listen),
-                        connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False)
+                        connect=[f"tls/127.0.0.1:{port}"], multicast_scouting=False, auth=docker.auth,
+                        credentials_dir=str(creds))
     path = write_config(tmp_path / "deploy.toml", cfg)
     c = load_config(path)
-    assert c.zenoh.mode == "client" and c.zenoh.hub_listen == []
-    procs.start("router", "--listen", f"tcp/127.0.0.1:{port}", name="router")
+    assert c.zenoh.mode == "client" and c.zenoh.hub_listen == [] and c.zenoh.auth == "on"
+    procs.start("router", "--listen", f"tls/127.0.0.1:{port}", "--credentials-dir", str(creds), name="router")
     for name in ("bench", "fastloop", "windid", "recorder"):
         procs.start("serve", name, "--config", str(path), name=name)
     session = transport.open_session(c.zenoh, "pytest", timeout_s=20)  # a client too: retries until the router is up
@@ -187,7 +213,7 @@ def test_the_compose_topology_runs_locally_through_pfc_router(tmp_path, procs):
             zc = transport.zenoh_config(c.zenoh, name)
             assert json.loads(zc.get_json("mode")) == "client"
             assert json.loads(zc.get_json("listen/endpoints")) == []
-            assert json.loads(zc.get_json("connect/endpoints")) == [f"tcp/127.0.0.1:{port}"]
+            assert json.loads(zc.get_json("connect/endpoints")) == [f"tls/127.0.0.1:{port}"]
         st = transport.get_status(session, keys, "*")
         assert {"bench", "fastloop", "windid", "recorder"} <= set(st)
     finally:
