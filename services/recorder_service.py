@@ -814,12 +814,19 @@ def request_recording(
                         compression=compression)
     target = str(Path(path).expanduser().resolve()) if not os.path.isabs(path) else path
     with transport.open_session(cfg.zenoh, "record", hub=False) as session:
+        if cfg.zenoh.auth == "on":
+            try:  # a refused link is silent in Zenoh: name it instead of "no recorder answered"
+                transport.require_link(session, cfg.zenoh, min(timeout_s, 10.0))
+            except transport.TransportError as exc:
+                print(f"pfc record: {exc}", file=sys.stderr)
+                return 3
         replies = []
         deadline = time.monotonic() + min(timeout_s, 10.0)
         while not replies and time.monotonic() < deadline:
             replies = transport.query(session, keys.control("record"), encode_record_request(req), timeout_s=2.0)
         if not replies:
-            print(f"pfc record: no recorder answered on {keys.control('record')}", file=sys.stderr)
+            print(f"pfc record: no recorder answered on {keys.control('record')} (is one running? with "
+                  "authentication on, only an operator's requests reach it)", file=sys.stderr)
             return 3
         _, payload, ok = replies[0]
         reply = wire.decode_reply(payload) if ok else None

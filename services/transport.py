@@ -332,7 +332,8 @@ def request(
     """Send a control request to ``control/<req.type>`` and return the fast loop's reply."""
     replies = query(session, keys.control(req.type), wire.encode_request(req), timeout_s)
     if not replies:
-        raise TransportError(f"no reply from {keys.control(req.type)} within {timeout_s} s (is the fast loop running?)")
+        raise TransportError(f"no reply from {keys.control(req.type)} within {timeout_s} s (is the fast loop running? "
+                             "with authentication on, only an operator's requests reach it)")
     _, payload, ok = replies[0]
     if not ok:
         return wire.ControlReply(request=req.type, applied=False, reason=payload.decode(errors="replace"))
