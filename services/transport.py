@@ -152,6 +152,9 @@ def open_session(
     zcfg: ZenohConfig, service: str, *, hub: bool | None = None, timeout_s: float = 10.0
 ) -> zenoh.Session:
     """Open a session for ``service``; a client retries until a router answers or ``timeout_s``."""
+    if os.environ.get("RUST_LOG"):
+        # Zenoh's own log (e.g. the access-control decisions, docs/SECURITY.md) only on request
+        zenoh.try_init_log_from_env()
     conf_args = (zcfg, service)
     deadline = time.monotonic() + timeout_s
     while True:
