@@ -178,9 +178,9 @@ class _System:
                 pytest.fail(f"pfc up did not stop on SIGINT:\n{self.text()}")
 
 
-@pytest.fixture(scope="module")
-def system(tmp_path_factory):
-    s = _System(tmp_path_factory.mktemp("secure"))
+@pytest.fixture
+def system(tmp_path):
+    s = _System(tmp_path)
     try:
         from services import transport, wire
 
@@ -200,7 +200,7 @@ def _status(session, loop, service):
     return transport.get_status(session, wire.Keys(loop), service, 3.0).get(service, {})
 
 
-def test_a_session_without_the_systems_credentials_is_refused(system, tmp_path):
+def _a_session_without_the_systems_credentials_is_refused(system, tmp_path):
     from services import transport, wire
 
     keys = wire.Keys(system.loop)
@@ -228,7 +228,7 @@ def test_a_session_without_the_systems_credentials_is_refused(system, tmp_path):
     assert r.returncode == 0 and "alive bench, fastloop, recorder, windid" in r.stdout, r.stdout + r.stderr
 
 
-def test_an_observer_reads_telemetry_and_status_but_cannot_command(system):
+def _an_observer_reads_telemetry_and_status_but_cannot_command(system):
     from services import transport, wire
 
     keys = wire.Keys(system.loop)
@@ -242,8 +242,8 @@ def test_an_observer_reads_telemetry_and_status_but_cannot_command(system):
         assert before.get("state") == "running"
 
     for argv in (("swap", "dc-lqg"), ("set", "gain", "0.1"), ("loop", "open"), ("auto", "off"),
-                 ("record", "--frames", "10", "--timeout", "4", str(system.tmp / "obs.h5"))):
-        r = system.pfc(*argv, "--timeout", "4", credentials=system.observer) if argv[0] != "record" else \
+                 ("record", "--frames", "10", "--timeout", "3", str(system.tmp / "obs.h5"))):
+        r = system.pfc(*argv, "--timeout", "3", credentials=system.observer) if argv[0] != "record" else \
             system.pfc(*argv, credentials=system.observer)
         assert r.returncode != 0 and "applied" not in r.stdout, (argv, r.stdout, r.stderr)
         assert "no reply" in r.stderr or "no recorder answered" in r.stderr, (argv, r.stdout, r.stderr)
@@ -267,7 +267,7 @@ def test_an_observer_reads_telemetry_and_status_but_cannot_command(system):
             r.stdout + r.stderr
 
 
-def test_fake_commands_status_and_liveliness_from_a_non_role_identity_reach_nobody(system):
+def _fake_commands_status_and_liveliness_from_a_non_role_identity_reach_nobody(system):
     """An observer and the wind ID's identity put on the frame-path keys and fake the services'
     liveliness tokens and status. Two listening sessions of the system (as a service and `pfc up`
     are) that the attackers are directly linked to — checked, so the ACL is what stops the fakes —
@@ -350,6 +350,19 @@ def test_fake_commands_status_and_liveliness_from_a_non_role_identity_reach_nobo
                     s.close()
                 except zenoh.ZError:
                     pass
+
+
+def test_secured_pfc_up_refuses_strangers_limits_observers_and_drops_fakes(system, tmp_path):
+    """One real `pfc up` (a system costs half a minute on a loaded 2-core machine), three properties:
+
+    * a session without the system's credentials is refused, and the CLI says so;
+    * an observer reads telemetry and status and cannot swap, set, loop, auto or record;
+    * fake commands, slopes, coefficients, liveliness tokens and status replies from identities
+      without the role reach nobody, not even sessions they are directly linked to.
+    """
+    _a_session_without_the_systems_credentials_is_refused(system, tmp_path)
+    _an_observer_reads_telemetry_and_status_but_cannot_command(system)
+    _fake_commands_status_and_liveliness_from_a_non_role_identity_reach_nobody(system)
 
 
 # --------------------------------------------------------------------------- TLS through a router
