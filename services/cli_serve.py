@@ -202,6 +202,11 @@ def _cmd_serve(args) -> int:
 
     cfg = load_config(args.config)
     target = SERVE_TARGETS[args.serve_target]
+    if cfg.zenoh.auth == "on":
+        # the service's credentials are checked before it builds anything it would have to tear down
+        from services import transport
+
+        transport.zenoh_config(cfg.zenoh, args.serve_target)
     try:
         module = importlib.import_module(target.module)
     except ModuleNotFoundError as exc:

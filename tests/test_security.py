@@ -101,6 +101,13 @@ def test_credentials_are_private_and_bad_ones_are_named(tmp_path):
     zc = transport.zenoh_config(ZenohConfig(credentials_dir=str(d)), "fastloop")
     assert json.loads(zc.get_json("listen/endpoints")) == ["tls/127.0.0.1:7447"]
     assert json.loads(zc.get_json("transport/auth/usrpwd/user")) == "fastloop"
+    # a service with a bad file stops at once with the file named, before it builds anything
+    os.chmod(d / "bench.json", 0o640)
+    cfg = write_config(tmp_path / "svc.toml", {"zenoh": {"credentials_dir": str(d)}})
+    r = subprocess.run([sys.executable, "-m", "services.cli", "serve", "bench", "--config", str(cfg)], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and f"{d / 'bench.json'} is readable by other users" in r.stderr, r.stderr
+    os.chmod(d / "bench.json", 0o600)
     cli = transport.zenoh_config(ZenohConfig(credentials=str(d / "bench.json")), "cli")
     assert json.loads(cli.get_json("listen/endpoints")) == []
     assert json.loads(cli.get_json("connect/endpoints")) == ["tls/127.0.0.1:7447"]
