@@ -50,7 +50,8 @@ def run(rate: float, seconds: float, out: Path, precision: str, compression: str
     port = _free_port()
     d["zenoh"] = {"loop": f"recbench{os.getpid()}", "mode": "peer", "hub": "fastloop",
                   "hub_listen": [f"tcp/127.0.0.1:{port}"], "connect": [f"tcp/127.0.0.1:{port}"],
-                  "multicast_scouting": False}
+                  # the recorder's write path is measured here; loop_latency.py measures with auth on
+                  "multicast_scouting": False, "auth": "off"}
     d["recorder"] = {"streams": streams, "precision": precision, "compression": compression}
     cfg_path = out / "recording_bench.toml"
     cfg_path.write_text(dump_config_toml(d))
@@ -147,7 +148,8 @@ def feed(rate: float, seconds: float, out: Path, precision: str, compression: st
     d = {"system": {"grid_size": n, "pupil_diameter_subap": float(n), "frame_rate_hz": float(rate)},
          "zenoh": {"loop": f"recfeed{os.getpid()}", "mode": "peer", "hub": "feeder",
                    "hub_listen": [f"tcp/127.0.0.1:{port}"], "connect": [f"tcp/127.0.0.1:{port}"],
-                   "multicast_scouting": False},
+                   # a feeder stands in for the telemetry publisher: no identity of its own, so unsecured
+                   "multicast_scouting": False, "auth": "off"},
          "recorder": {"precision": precision, "compression": compression}}
     cfg_path = out / "feed.toml"
     cfg_path.write_text(dump_config_toml(d))
