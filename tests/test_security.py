@@ -22,6 +22,9 @@ import pytest
 
 from conftest import REPO, free_port, small_config, wait_until, write_config
 
+# one real system and a dozen CLI processes: minutes on a loaded 2-core machine, not the default 120 s
+pytestmark = pytest.mark.timeout(400)
+
 MARK = b"FAKE-from-the-test"
 SERVICES = ("bench", "fastloop", "windid", "recorder")
 

@@ -79,9 +79,11 @@ def test_pfc_up_reports_a_bad_config_without_starting_anything(tmp_path):
     assert "grid_size" in r.stderr
 
 
-def test_bench_wait_for_names_an_unknown_service_and_starts_nothing():
+def test_bench_wait_for_names_an_unknown_service_and_starts_nothing(tmp_path):
+    # unsecured, so that the only error is the one under test (with auth on, missing credentials come first)
+    path = write_config(tmp_path / "open.toml", {"zenoh": {"auth": "off"}})
     r = subprocess.run(
-        [sys.executable, "-m", "services.cli", "serve", "bench", "--wait-for", "fastloop,recordr"],
+        [sys.executable, "-m", "services.cli", "serve", "bench", "--config", str(path), "--wait-for", "fastloop,recordr"],
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )
     assert r.returncode == 2
