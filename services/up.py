@@ -13,7 +13,10 @@ loop name ``up-<pid>`` unless the user fixes them (``--port``/``--loop`` or
 the config's ``[zenoh]``; a fixed port in use stops the run before anything
 starts). The services run with that configuration, written with their logs
 into the log directory, which is kept after every exit and named in the
-summary. Counters come only from the status replies of the processes this run
+summary. With ``zenoh.auth = "on"`` (the default) the run also gets its own
+credentials set in ``<logs>/credentials/`` (services/security.py): the
+services run as their own identities from it, and the client line names the
+operator's and the observer's files. Counters come only from the status replies of the processes this run
 launched (by pid), and residual frames out of sequence are set aside; either
 is reported as FOREIGN. Kernels missing from numba's cache are compiled once
 here, with progress, before the services start (:mod:`services.kernel_cache`).
