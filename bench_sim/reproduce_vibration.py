@@ -126,6 +126,16 @@ def _model_etf(coefficients, target, f0: float, n: int) -> float:
     return float(np.abs(e[0, row, col]))
 
 
+def _without_comb(x: np.ndarray, periods: Sequence[float]) -> np.ndarray:
+    """``x`` with its periodic parts of the given periods (frames) removed (the plate-reset comb)."""
+    from pfc_core.windid import periodic_component
+
+    y = np.asarray(x, dtype=float) - np.mean(x)
+    for p in periods:
+        y = y - periodic_component(y, p)[0]
+    return y
+
+
 def run_case(cfg, vibrations: Sequence[dict], *, frames: int = 4096, wind=None, label: str = "") -> dict[str, Any]:
     """One case: telemetry with the integrator, identification, PFC without and with the lines' model.
 
@@ -135,7 +145,8 @@ def run_case(cfg, vibrations: Sequence[dict], *, frames: int = 4096, wind=None, 
     from bench_sim.runner import run_closed_loop
     from pfc_core.psd import fit_segment_length
     from pfc_core.windid import coefficients_from_identification
-    from services.assembly import identify_and_design, wind_model_options
+    from pfc_core.windid import tilt_nm_per_slope
+    from services.assembly import build_aperture, identify_and_design, wind_model_options
 
     c = _with(cfg, vibrations, wind)
     n = c.system.grid_size
@@ -156,6 +167,7 @@ def run_case(cfg, vibrations: Sequence[dict], *, frames: int = 4096, wind=None, 
         "layers": [list(L.velocity_subap_per_frame) for L in result.layers],
         "alias_counts": list(result.alias_counts),
         "reported": [v.to_dict() for v in result.vibrations],
+        "reset_comb_periods_frames": [float(p) for p, _ in result.reset_combs],
     }
     if result.layers:
         errs = [float(np.max(np.abs(np.array(L.velocity_subap_per_frame) - true_v))) for L in result.layers]
@@ -185,17 +197,29 @@ def run_case(cfg, vibrations: Sequence[dict], *, frames: int = 4096, wind=None, 
             "pfc_vib": run_closed_loop(c, "pfc", coefficients=outcome.coefficients, frames=frames, progress=False)}
     seg = fit_segment_length(256, frames // 2)
     skip = 200
+    nm_per_slope = tilt_nm_per_slope(build_aperture(c), n)
     for name, r in runs.items():
         out[f"rms_residual_wfs_nm_{name}"] = r.summary["rms_residual_wfs_nm"]
+        tr = r.telemetry["tilt_residual"][skip:]
+        out[f"rms_tilt_residual_nm_{name}"] = float(np.sqrt(np.mean(np.sum(tr**2, axis=1)))) * nm_per_slope
+    combs = out["reset_comb_periods_frames"]
     for ln, v in zip(lines, vibrations):
         tgt = v["target"] if isinstance(v["target"], str) else tuple(v["target"])
         f0 = float(v["frequency_cycles_per_frame"])
-        pw = {}
+        pw, pw_raw = {}, {}
         for name, r in runs.items():
             res, ol = _series(r.telemetry, tgt, n)
-            pw[name] = _line_power(res[skip:], f0)
-            ln[f"measured_etf_{name}"] = _measured_etf(res[skip:], ol[skip:], f0, seg)
+            res, ol = res[skip:], ol[skip:]
+            pw_raw[name] = _line_power(res, f0)
+            if isinstance(tgt, str):
+                # the plate-reset comb (periodic, a bench artefact the analysis masks) has a harmonic
+                # every |v|/L: at 0.25 subap/frame one lies 0.0003 from a 0.02 line, inside the band
+                # measured "at the line"; measure the line, not the comb's residual, for both runs alike
+                res, ol = _without_comb(res, combs), _without_comb(ol, combs)
+            pw[name] = _line_power(res, f0)
+            ln[f"measured_etf_{name}"] = _measured_etf(res, ol, f0, seg)
         ln["line_power_ratio"] = pw["pfc"] / max(pw["pfc_vib"], 1e-300)
+        ln["line_power_ratio_with_comb"] = pw_raw["pfc"] / max(pw_raw["pfc_vib"], 1e-300)
         ln["model_etf_pfc_vib"] = _model_etf(outcome.coefficients, tgt, f0, n)
         ln["model_etf_pfc"] = _model_etf(plain, tgt, f0, n) if not isinstance(tgt, str) else None
     return out

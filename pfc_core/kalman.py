@@ -650,8 +650,9 @@ def design_tip_tilt(
     lines: Sequence[VibrationLine],
     delay_frames: int,
     *,
-    static_alpha: float = 0.995,
+    static_alpha: float | Sequence[float] = 0.995,
     min_static_snr: float = 1.0,
+    line_weight: float | Sequence[float] = 1.0,
 ):
     """Kalman predictor of the two tilt axes: a static layer and an oscillator per line.
 
@@ -664,10 +665,16 @@ def design_tip_tilt(
         Lines with target ``"tip"`` or ``"tilt"`` (variance in (nm/subap)^2).
     delay_frames : int
         Loop delay ``D``.
-    static_alpha : float
-        Real alpha of the static layer.
+    static_alpha : float or (2,) float
+        Real alpha of the static layer (one per axis when two are given).
     min_static_snr : float
         The static layer keeps at least this many noise variances (integral action).
+    line_weight : float or (2,) float
+        The oscillators' driving variance is their line's variance times this (per axis): a
+        weight above 1 deepens the notch at the lines beyond the minimum-variance design, at a
+        small cost elsewhere (:func:`pfc_core.windid.coefficients_from_identification` uses it
+        when the minimum-variance notch is too shallow). The static layer still carries the
+        measured variance minus the lines' own.
 
     Returns
     -------
@@ -680,8 +687,12 @@ def design_tip_tilt(
     nv = np.broadcast_to(np.asarray(noise_variance, dtype=float), (2,))
     if not (np.all(np.isfinite(tv)) and np.all(tv >= 0) and np.all(np.isfinite(nv)) and np.all(nv >= 0)):
         raise ModelError("tip/tilt variances must be finite and >= 0")
-    if not 0.0 < static_alpha < 1.0:
+    sa = np.broadcast_to(np.asarray(static_alpha, dtype=float), (2,))
+    if not np.all((sa > 0.0) & (sa < 1.0)):
         raise ModelError(f"static_alpha must be in (0, 1), got {static_alpha}")
+    lw = np.broadcast_to(np.asarray(line_weight, dtype=float), (2,))
+    if not np.all(np.isfinite(lw) & (lw > 0)):
+        raise ModelError(f"line_weight must be finite and > 0, got {line_weight}")
     axis = {"tip": 0, "tilt": 1}
     n_per = [0, 0]
     for ln in lines:
@@ -692,7 +703,7 @@ def design_tip_tilt(
     L = 1 + 2 * n_pairs
     alpha = np.zeros((2, L), dtype=complex)
     wvar = np.zeros((2, L))
-    alpha[:, 0] = static_alpha
+    alpha[:, 0] = sa
     line_var = np.zeros(2)
     slot = [0, 0]
     for ln in lines:
@@ -700,11 +711,11 @@ def design_tip_tilt(
         a, w = _line_layer_pair(ln)
         j = 1 + 2 * slot[ax]
         alpha[ax, j : j + 2] = a
-        wvar[ax, j : j + 2] = w
+        wvar[ax, j : j + 2] = w * lw[ax]
         line_var[ax] += ln.variance
         slot[ax] += 1
     static_var = np.maximum(tv - line_var, min_static_snr * nv)
-    wvar[:, 0] = (1.0 - static_alpha**2) * static_var
+    wvar[:, 0] = (1.0 - sa**2) * static_var
     r = np.maximum(nv, 1e-14 * np.maximum(static_var, 1e-300))
     gains, _, _, res = solve_layer_dare(alpha, wvar, r, np.ones(2))
     if not np.all(res < 1e-8) or not np.all(np.isfinite(gains)):

@@ -52,10 +52,13 @@ __all__ = [
     "mirrored_peaks",
     "alias_frequencies",
     "tilt_nm_per_slope",
+    "periodic_component",
+    "reset_comb_period",
     "identify_wind",
     "model_from_identification",
     "coefficients_from_identification",
     "DesignOutcome",
+    "design_tilt_lqg",
 ]
 
 ALPHA_MIN = 0.95
@@ -177,6 +180,7 @@ class WindIdResult:
     tip_tilt_psd: np.ndarray | None = None  # (S, 2) PSD of the tilt POL (tip, tilt), when given
     tip_tilt_variance: np.ndarray | None = None  # (2,) open-loop variance of the mean slopes
     tip_tilt_noise_variance: np.ndarray | None = None  # (2,) S x floor
+    reset_combs: tuple[tuple[float, float], ...] = ()  # (period frames, tilt power share) masked on tip/tilt
 
     @property
     def found(self) -> bool:
@@ -638,22 +642,131 @@ def _refine_line_frequency(x: np.ndarray, f0: float, half_width: float) -> float
     return float(np.sum(f[sel] * spec[sel]) / spec[sel].sum())
 
 
+def periodic_component(x: np.ndarray, period_frames: float) -> tuple[np.ndarray, float]:
+    """The part of ``x`` (T, ...) that repeats every ``period_frames`` frames, and its share of the power.
+
+    Estimated on the longest stretch of whole periods, ``T' = round(K P)`` frames with
+    ``K = floor(T / P)``: the DFT of that stretch has the harmonics ``h / P`` on its bins
+    ``h K``, and keeping only those bins is the average over the K periods (a synchronous
+    average that also works for a fractional period). The estimate is continued with period
+    ``T'`` over the whole series. A line that is not on a harmonic loses about ``1/K`` of its
+    power at most; a line within ``1/T'`` of one is indistinguishable from the comb.
+
+    Parameters
+    ----------
+    x : (T, ...) float array
+        Series along axis 0 (its mean is removed first).
+    period_frames : float
+        Period ``P`` (frames), ``2 <= P <= T / 2``.
+
+    Returns
+    -------
+    component : (T, ...) float array
+        The periodic part (zero mean); zero when fewer than two periods fit.
+    fraction : float
+        Its share of the mean-removed power over the ``T'`` frames it was estimated on.
+    """
+    a = np.asarray(x, dtype=float)
+    t = a.shape[0]
+    k = int(np.floor(t / period_frames + 1e-9))
+    if k < 2 or period_frames < 2:
+        return np.zeros_like(a), 0.0
+    tp = min(int(round(k * period_frames)), t)
+    xm = a - a.mean(axis=0)
+    spec = np.fft.rfft(xm[:tp], axis=0)
+    keep = np.zeros(spec.shape[0], dtype=bool)
+    keep[k::k] = True
+    comb = np.fft.irfft(np.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), spec, 0.0), tp, axis=0)
+    total = float(np.sum(xm[:tp] ** 2))
+    fraction = float(np.sum(comb**2) / total) if total > 0 else 0.0
+    reps = -(-t // tp)
+    return np.concatenate([comb] * reps, axis=0)[:t], fraction
+
+
+def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range: float = 0.03,
+                      min_fraction: float = 0.5) -> tuple[float | None, float]:
+    """Period of a periodic component of ``x`` near a guess: the plate-reset comb of a bench.
+
+    A phase plate that jumps back after travelling ``L`` subapertures at speed ``|v|`` makes
+    the open-loop telemetry repeat every ``L / |v|`` frames: its spectrum is a comb of lines at
+    the harmonics of ``|v| / L``, strongest at low frequency. The guess comes from the
+    identified wind; the period is refined on the data (the one whose periodic component holds
+    the most power, searched over ``+-relative_range`` in steps of ``1/K`` frame), and accepted
+    only when that component holds at least ``min_fraction`` of the power (a telemetry without
+    such a plate has about ``1/K`` there by chance).
+
+    Parameters
+    ----------
+    x : (T, ...) float array
+        Series (e.g. the tilt POL, (T, 2)).
+    period_guess_frames : float
+        ``plate_length / |v|``.
+    relative_range, min_fraction : float
+        Search range around the guess; acceptance threshold.
+
+    Returns
+    -------
+    period_frames : float or None
+        The refined period, or None when fewer than three periods fit or the comb is not there.
+    fraction : float
+        The periodic component's share of the power at the best period.
+    """
+    t = np.shape(x)[0]
+    p0 = float(period_guess_frames)
+    if not np.isfinite(p0) or p0 < 2 or t / p0 < 3:
+        return None, 0.0
+    k = int(np.floor(t / p0))
+    # candidate stretches of K periods: every whole frame count within the range
+    lo = int(np.floor(k * p0 * (1 - relative_range)))
+    hi = min(int(np.ceil(k * p0 * (1 + relative_range))), t)
+    cache: dict[int, float] = {}
+
+    def share(tp: int) -> float:
+        if tp not in cache:
+            ok = lo <= tp <= hi and int(np.floor(t / (tp / k) + 1e-9)) == k
+            cache[tp] = periodic_component(x, tp / k)[1] if ok else -1.0
+        return cache[tp]
+
+    # the share falls off smoothly over ~1 % of the period: a coarse pass, then every frame
+    # count around its best (a few dozen FFTs instead of one per candidate)
+    step = max(1, (hi - lo) // 24)
+    best = max(range(lo, hi + 1, step), key=share)
+    best = max(range(best - step, best + step + 1), key=share)
+    best_p, best_f = best / k, share(best)
+    if best_f < min_fraction:
+        return None, max(best_f, 0.0)
+    return best_p, best_f
+
+
 def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol: float, low_cut: float,
-                    max_peaks: int, nm_per_slope: float):
+                    max_peaks: int, nm_per_slope: float, comb_guesses: Sequence[float] = ()):
     """Lines in the tilt POL (T, 2) nm/subap: mirrored peak pairs of its (even) spectrum.
 
     The same peak search as the modes' (the series is real, so a line is a pair at ``+-f``);
     its variance is the power above the floor in the two main lobes (a fitted kernel narrower
     than the line would miss its wings), its frequency the centroid on the whole series.
     Peaks below ``line_cut`` (the tilt's steep low-frequency continuum) are not lines.
+
+    ``comb_guesses``: plate-reset periods (frames) expected from the identified winds; each
+    one the data confirm (:func:`reset_comb_period`) has its periodic component removed
+    before the search, so the comb's harmonics are not taken for lines and no longer bury a
+    real line between them. Returns the confirmed ``(period, share)`` pairs too.
     """
     a = np.asarray(tt, dtype=float)
     if a.ndim != 2 or a.shape[1] != 2 or not np.all(np.isfinite(a)):
         raise WindIdError(f"tip_tilt_pol must be finite (T, 2) mean slopes, got shape {a.shape}")
     freqs, psd = welch_psd(a, s, remove_mean=True)
+    clean = a - a.mean(axis=0)
+    combs = []
+    for guess in comb_guesses:
+        period, share = reset_comb_period(clean, guess)
+        if period is not None and all(abs(period - p) > 0.01 * p for p, _ in combs):
+            clean = clean - periodic_component(clean, period)[0]
+            combs.append((period, share))
+    spsd = welch_psd(clean, s, remove_mean=True)[1] if combs else psd
     hf = np.abs(freqs) >= 3.0 / 8.0
-    floor = np.median(psd[hf], axis=0)
-    resid = psd - floor[None, :]
+    floor = np.median(spsd[hf], axis=0)
+    resid = spsd - floor[None, :]
     pk = _find_peaks(resid.copy(), s, max_peaks, n_sigma, halfwidth, hf)
     pair = mirrored_peaks(pk.freq, tol, low_cut)
     entries = []
@@ -667,10 +780,11 @@ def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol:
             lobe = (np.abs(_wrap(freqs - f)) <= 3.0 / s) | (np.abs(_wrap(freqs + f)) <= 3.0 / s)
             var = float(np.clip(resid[lobe, ax], 0.0, None).sum())
             alpha = float(np.clip(np.nanmedian([pk.alpha[ax, i], pk.alpha[ax, j]]), ALPHA_MIN, ALPHA_MAX))
-            f = _refine_line_frequency(a[:, ax], float(f), 3.0 / s)
+            f = _refine_line_frequency(clean[:, ax], float(f), 3.0 / s)
             entries.append((name, float(f), var, alpha, np.sqrt(var) * nm_per_slope))
+    # the tilt loop's model keeps the whole variance: the comb is tilt it must follow
     variance = np.var(a - a.mean(axis=0), axis=0)
-    return entries, psd, variance, floor * s
+    return entries, psd, variance, floor * s, combs
 
 # --------------------------------------------------------------------------- main entry
 def identify_wind(
@@ -697,6 +811,7 @@ def identify_wind(
     max_line_mode_fraction: float = 0.1,
     line_min_frequency: float = 0.015,
     min_line_snr: float = 4.0,
+    plate_length_subap: float | None = None,
 ) -> WindIdResult:
     """Identify frozen-flow layers in pseudo-open-loop telemetry.
 
@@ -757,6 +872,16 @@ def identify_wind(
     min_line_snr : float
         A line on a Fourier mode is reported when its variance is at least this many times
         the mode's noise variance.
+    plate_length_subap : float, optional
+        Travel (subapertures) after which the bench's phase plate jumps back to its start
+        (``bench.atmosphere.plate_length_subap`` of a ``"reset"`` plate). The open-loop
+        telemetry then repeats every ``plate_length / |v|`` frames: a comb of real tilt lines
+        at the harmonics of ``|v| / plate_length``. With it, the period expected from each
+        identified layer is refined on the tilt POL and, where the data confirm it (the
+        periodic part holds at least half the tilt's power, :func:`reset_comb_period`),
+        that periodic part is removed before the tip/tilt line search: the comb is masked,
+        not reported, and a line between its harmonics stands out
+        (``WindIdResult.reset_combs``). Without a periodic plate nothing is removed.
 
     Returns
     -------
@@ -987,12 +1112,17 @@ def identify_wind(
                 alpha = float(np.clip(np.nanmedian(vib_alpha[m, idx]), ALPHA_MIN, ALPHA_MAX))
                 entries.append(((k0, l0), float(np.abs(vib_freq[m, idx]).mean()), var, alpha, rms))
     tt_psd = tt_var = tt_noise = None
+    combs: list[tuple[float, float]] = []
     if tip_tilt_pol is not None:
         tt = np.asarray(tip_tilt_pol)
         if tt.shape[0] != t:
             raise WindIdError(f"tip_tilt_pol has {tt.shape[0]} frames, pol has {t}")
-        tt_entries, tt_psd, tt_var, tt_noise = _tip_tilt_lines(
-            tt, s, n_sigma, 3, tol, line_cut, max_peaks, tilt_nm_per_slope(aperture, n))
+        guesses = []
+        if plate_length_subap is not None and detect_vibrations:
+            speeds = [float(np.hypot(*v)) for v, *_ in layers_raw]
+            guesses = [float(plate_length_subap) / sp for sp in speeds if sp > 1e-3]
+        tt_entries, tt_psd, tt_var, tt_noise, combs = _tip_tilt_lines(
+            tt, s, n_sigma, 3, tol, line_cut, max_peaks, tilt_nm_per_slope(aperture, n), guesses)
         if detect_vibrations:
             entries += tt_entries
     vibrations = tuple(_group_lines(entries, tol))
@@ -1015,6 +1145,9 @@ def identify_wind(
         message += "; vibration line(s): " + ", ".join(
             f"{vb.frequency_cycles_per_frame:.4f} cycles/frame on {vb.target if isinstance(vb.target, str) else list(vb.target)}"
             f" ({vb.rms_nm:.2f} nm)" for vb in vibrations)
+    if combs:
+        message += "; plate-reset comb masked on tip/tilt: " + ", ".join(
+            f"period {p:.1f} frames ({100 * sh:.0f} % of the tilt power)" for p, sh in combs)
     if any(alias_counts):
         message += "; alias peaks of the layers in " + "/".join(str(c) for c in alias_counts) + " mode(s)"
 
@@ -1060,6 +1193,7 @@ def identify_wind(
         tip_tilt_psd=tt_psd,
         tip_tilt_variance=tt_var,
         tip_tilt_noise_variance=tt_noise,
+        reset_combs=tuple((float(p), float(sh)) for p, sh in combs),
     )
 
 
@@ -1274,6 +1408,64 @@ def model_from_identification(
     return model
 
 
+#: Static-layer alphas tried for the tilt predictor (the tilt's spectrum is not an AR(1); the
+#: one that predicts the least residual on the measured tilt PSD is kept, per axis).
+TIP_TILT_STATIC_ALPHAS = (0.99, 0.995, 0.998, 0.999)
+#: The tilt predictor's notch at a line must be at least this deep (model ETF); the
+#: oscillators' weight is doubled (up to ``TIP_TILT_MAX_LINE_WEIGHT``) until it is.
+TIP_TILT_LINE_ETF = 0.05
+TIP_TILT_MAX_LINE_WEIGHT = 16.0
+
+
+def design_tilt_lqg(result: WindIdResult, lines: Sequence[IdentifiedVibration], delay_frames: int,
+                    static_alphas: float | Sequence[float] = TIP_TILT_STATIC_ALPHAS):
+    """The tilt loop's Kalman predictor for the identified tip/tilt lines, tuned on the measured tilt.
+
+    The tilt's open-loop spectrum is steep (and, on the bench, a comb of plate-reset lines), so
+    no single AR(1) static layer fits it: per axis, among ``static_alphas``, the design kept is
+    the one whose ETF gives the least residual ``sum_f |ETF(f)|^2 S_pol(f)`` on the measured
+    tilt POL PSD (``result.tip_tilt_psd``; the measured POL contains the noise, so this is the
+    WFS-measured residual). Where the minimum-variance notch at a line is shallower than
+    :data:`TIP_TILT_LINE_ETF` (a line the static layer already half rejects, low in the band,
+    or a weak one), the line's oscillators are weighted up, doubling to
+    :data:`TIP_TILT_MAX_LINE_WEIGHT`, until it is: the issue wants the line removed, not only
+    the variance minimised, and the narrow notch costs little elsewhere.
+
+    Returns
+    -------
+    pfc_core.coefficients.TipTiltCoefficients
+    """
+    from pfc_core.controllers import TipTiltLqg
+    from pfc_core.kalman import VibrationLine, design_tip_tilt
+
+    vl = [VibrationLine(vb.frequency_cycles_per_frame, _line_radius(vb, result), vb.target, vb.variance)
+          for vb in lines]
+    alphas = tuple(np.atleast_1d(np.asarray(static_alphas, dtype=float)))
+    psd = result.tip_tilt_psd
+    on_axis = [[ln.frequency_cycles_per_frame for ln in vl if ln.target == name] for name in ("tip", "tilt")]
+    best: list[tuple[float, float, float]] = [(np.inf, alphas[0], 1.0), (np.inf, alphas[0], 1.0)]
+    for a in alphas:
+        done = [False, False]
+        w = 1.0
+        while not all(done):
+            tt = design_tip_tilt(result.tip_tilt_variance, result.tip_tilt_noise_variance, vl, delay_frames,
+                                 static_alpha=a, line_weight=w)
+            ctrl = TipTiltLqg(tt)
+            pred = (np.sum(np.abs(ctrl.etf(result.freqs)) ** 2 * psd, axis=0) if psd is not None
+                    else np.zeros(2))
+            for ax in range(2):
+                if done[ax]:
+                    continue
+                deep = not on_axis[ax] or np.abs(ctrl.etf(on_axis[ax])[:, ax]).max() <= TIP_TILT_LINE_ETF
+                if deep or w >= TIP_TILT_MAX_LINE_WEIGHT:
+                    done[ax] = True
+                    if pred[ax] < best[ax][0]:
+                        best[ax] = (float(pred[ax]), float(a), w)
+            w *= 2.0
+    return design_tip_tilt(result.tip_tilt_variance, result.tip_tilt_noise_variance, vl, delay_frames,
+                           static_alpha=(best[0][1], best[1][1]), line_weight=(best[0][2], best[1][2]))
+
+
 def coefficients_from_identification(
     result: WindIdResult,
     delay_frames: int,
@@ -1282,7 +1474,7 @@ def coefficients_from_identification(
     version: int = 0,
     source: str = "windid",
     model_vibrations: bool = True,
-    tip_tilt_static_alpha: float = 0.999,
+    tip_tilt_static_alpha: float | Sequence[float] = TIP_TILT_STATIC_ALPHAS,
     **model_options,
 ) -> DesignOutcome:
     """Design and validate the PFC coefficient set for the identified (or given) winds.
@@ -1303,10 +1495,10 @@ def coefficients_from_identification(
         for lines on tip/tilt (when the identification had the tilt POL), a Kalman predictor
         of the tilt loop carried by the set (``CoefficientSet.tip_tilt``,
         :func:`pfc_core.kalman.design_tip_tilt`).
-    tip_tilt_static_alpha : float
-        Static layer alpha of that tilt predictor: the tilt's open-loop power is far more
-        concentrated at low frequencies than a Fourier mode's (the tilt loop's own leak, 0.999
-        on the paper's bench, is the natural value).
+    tip_tilt_static_alpha : float or sequence of float
+        Static layer alpha(s) tried for that tilt predictor, the best kept per axis on the
+        measured tilt PSD (:func:`design_tilt_lqg`): the tilt's open-loop power is far more
+        concentrated at low frequencies than a Fourier mode's.
     **model_options :
         Passed to :func:`model_from_identification` (``controlled``,
         ``measurement_gain``, ``static_alpha``, ...).
@@ -1333,15 +1525,8 @@ def coefficients_from_identification(
         cs = design_pfc(model, int(delay_frames), version=version, source=source)
         tt_lines = [vb for vb in result.vibrations if isinstance(vb.target, str)] if model_vibrations else []
         if tt_lines and result.tip_tilt_variance is not None:
-            from pfc_core.kalman import VibrationLine, design_tip_tilt
-
-            tt = design_tip_tilt(
-                result.tip_tilt_variance, result.tip_tilt_noise_variance,
-                [VibrationLine(vb.frequency_cycles_per_frame, _line_radius(vb, result), vb.target, vb.variance)
-                 for vb in tt_lines],
-                int(delay_frames), static_alpha=float(tip_tilt_static_alpha),
-            )
-            cs = dataclasses.replace(cs, tip_tilt=tt)
+            cs = dataclasses.replace(cs, tip_tilt=design_tilt_lqg(result, tt_lines, int(delay_frames),
+                                                                  tip_tilt_static_alpha))
         cs.validate(n=result.n, delay_frames=int(delay_frames))
     except (CoefficientError, DareError, ModelError) as exc:
         return DesignOutcome(None, f"no coefficient set: design rejected: {exc}", model)
@@ -1353,6 +1538,7 @@ def coefficients_from_identification(
     if n_vib > 0:
         extra += f", {n_vib // 2} oscillator slot(s) for vibration lines"
     if cs.tip_tilt is not None:
-        extra += f", tip/tilt LQG with {len(cs.tip_tilt.lines)} line(s)"
+        sa = cs.tip_tilt.alphas[0].real
+        extra += f", tip/tilt LQG with {len(cs.tip_tilt.lines)} line(s) (static alpha {sa[0]:g}/{sa[1]:g})"
     return DesignOutcome(
         cs, f"designed PFC for {len(model.wind_layers)} layer(s) {names} subap/frame, delay {delay_frames}{extra}", model)

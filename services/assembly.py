@@ -312,6 +312,25 @@ def wind_model_options(cfg: PfcConfig) -> dict:
     }
 
 
+def tip_tilt_static_alphas(cfg: PfcConfig) -> tuple[float, ...]:
+    """Static alphas the tilt predictor's design may pick: none closer to 1 than the tilt loop's own leak."""
+    from pfc_core.windid import TIP_TILT_STATIC_ALPHAS
+
+    top = min(cfg.bench.dm.tip_tilt.leak, 0.9999)
+    return tuple(a for a in TIP_TILT_STATIC_ALPHAS if a <= top) or (top,)
+
+
+def reset_plate_length(cfg: PfcConfig) -> float | None:
+    """The bench plate's travel before it jumps back (subapertures), or None when it wraps.
+
+    The slow loop masks the comb of tilt lines this reset makes (docs/VIBRATIONS.md); it is
+    confirmed on the telemetry before anything is removed, so telemetry from anything but
+    such a plate is left as it is.
+    """
+    atm = cfg.bench.atmosphere
+    return float(atm.plate_length_subap) if atm.boundary == "reset" else None
+
+
 def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, source: str = "windid",
                         segment_length: int | None = None, tip_tilt_pol: np.ndarray | None = None):
     """Fourier Wind Identification on POL telemetry, then the validated coefficient set, per ``cfg.windid``.
@@ -358,10 +377,11 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
         controlled=opts["controlled"],
         aperture=build_aperture(cfg),
         tip_tilt_pol=tip_tilt_pol,
+        plate_length_subap=reset_plate_length(cfg),
     )
     t1 = time.perf_counter()
     outcome = coefficients_from_identification(result, cfg.system.delay_frames, version=version, source=source,
                                                model_vibrations=w.model_vibrations,
-                                               tip_tilt_static_alpha=min(cfg.bench.dm.tip_tilt.leak, 0.9999), **opts)
+                                               tip_tilt_static_alpha=tip_tilt_static_alphas(cfg), **opts)
     t2 = time.perf_counter()
     return result, outcome, {"identify": t1 - t0, "design": t2 - t1}

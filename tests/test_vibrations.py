@@ -312,6 +312,75 @@ def test_tilt_series_line_is_reported_on_its_axis(synthetic):
     assert e[0, 1] < 0.1 and e[0, 0] > 0.5
 
 
+# --------------------------------------------------------------------------- plate-reset comb
+def _comb(period: float, rms: float, rng, t: np.ndarray) -> np.ndarray:
+    """(T, 2) real series of period ``period`` frames: random harmonics falling as h^-1.5 (a reset plate's tilt)."""
+    h = np.arange(1, int(period // 2))
+    c = (rng.standard_normal((h.size, 2)) + 1j * rng.standard_normal((h.size, 2))) / h[:, None] ** 1.5
+    x = np.real(np.exp(2j * np.pi * np.outer(t, h) / period) @ c)
+    return rms * x / x.std(axis=0)
+
+
+def test_periodic_component_finds_a_fractional_period_and_spares_a_line():
+    t = np.arange(4096)
+    rng = np.random.default_rng(0)
+    comb = _comb(800 / 3, 4.0, rng, t)  # 160 subap / 0.6 subap/frame: not a whole number of frames
+    line = 0.5 * np.sqrt(2) * np.cos(2 * np.pi * 0.0213 * t)
+    x = comb + line[:, None] + 0.3 * rng.standard_normal((t.size, 2))
+    from pfc_core.windid import periodic_component, reset_comb_period
+
+    period, share = reset_comb_period(x, 160 / 0.606)  # the guess from a wind 1 % off
+    assert period == pytest.approx(800 / 3, abs=1.0 / 15) and share > 0.95
+    left = x - periodic_component(x, period)[0]
+    assert np.std(left - line[:, None] - (x - comb - line[:, None])) < 0.1 * np.std(comb)  # the comb is gone
+    assert np.dot(left[:, 0], line) / np.dot(line, line) == pytest.approx(1.0, abs=0.1)  # the line is not
+
+
+def test_reset_comb_period_refuses_a_series_without_one():
+    from pfc_core.windid import reset_comb_period
+
+    walk = np.cumsum(np.random.default_rng(1).standard_normal((4096, 2)), axis=0)
+    period, share = reset_comb_period(walk, 640.0)
+    assert period is None and share < 0.5
+    assert reset_comb_period(walk, 2000.0) == (None, 0.0)  # fewer than three periods: not tried
+
+
+def test_plate_reset_comb_is_masked_not_reported(synthetic):
+    """A reset plate's tilt comb (period 40 / 0.25 = 160 frames) makes 'lines' at its harmonics; with the
+    plate length the slow loop confirms the comb on the data, removes it and reports no line."""
+    t = np.arange(synthetic.shape[0])
+    rng = np.random.default_rng(1)
+    tt = _comb(160.0, 4.0, rng, t) + 0.3 * rng.standard_normal((t.size, 2))
+    bare = identify_wind(synthetic, segment_length=256, tip_tilt_pol=tt)
+    harmonics = [v for v in bare.vibrations if isinstance(v.target, str)]
+    assert harmonics and bare.reset_combs == ()
+    for v in harmonics:  # every one of them is a harmonic of 1/160, to the Welch resolution
+        assert abs(v.frequency_cycles_per_frame * 160 - round(v.frequency_cycles_per_frame * 160)) * 256 / 160 < 1
+    masked = identify_wind(synthetic, segment_length=256, tip_tilt_pol=tt, plate_length_subap=40)
+    assert [v for v in masked.vibrations if isinstance(v.target, str)] == []
+    ((period, share),) = masked.reset_combs
+    assert period == pytest.approx(160.0, abs=0.1) and share > 0.95
+    assert "plate-reset comb masked" in masked.message
+
+
+def test_line_between_comb_harmonics_is_found_and_notched(synthetic):
+    """A tip line 0.0013 cycles/frame from a harmonic of a strong comb (period 400 frames) is buried in it
+    unless the comb is masked; then it is found, and the tilt predictor's notch is at least 0.05 deep."""
+    t = np.arange(synthetic.shape[0])
+    rng = np.random.default_rng(3)
+    tt = _comb(400.0, 4.0, rng, t) + 0.3 * rng.standard_normal((t.size, 2))
+    tt[:, 0] += 0.5 * np.sqrt(2) * np.cos(2 * np.pi * 0.0213 * t)
+    bare = identify_wind(synthetic, segment_length=256, tip_tilt_pol=tt)
+    assert not [v for v in bare.vibrations if isinstance(v.target, str)]
+    res = identify_wind(synthetic, segment_length=256, tip_tilt_pol=tt, plate_length_subap=100)
+    (line,) = [v for v in res.vibrations if isinstance(v.target, str)]
+    assert line.target == "tip" and line.frequency_cycles_per_frame == pytest.approx(0.0213, abs=0.002)
+    assert line.rms_nm == pytest.approx(0.5 * np.sqrt(np.mean((np.arange(N) - (N - 1) / 2) ** 2)), rel=0.2)
+    tilt = coefficients_from_identification(res, 2).coefficients.tip_tilt
+    e = np.abs(TipTiltLqg(tilt).etf([line.frequency_cycles_per_frame]))
+    assert e[0, 0] <= 0.05 and e[0, 1] > 0.2  # the notch on tip only (the tilt's static layer gives ~0.3 here)
+
+
 # --------------------------------------------------------------------------- closed loop on the paper's bench
 @pytest.fixture(scope="module")
 def paper():
@@ -375,17 +444,17 @@ def test_paper_tip_line_anywhere_in_band(paper, f0):
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-def test_paper_tip_line_in_the_tilt_continuum_is_not_misreported(paper):
-    """At 0.02 cycles/frame a 5 nm tip line is lost in the atmosphere's tilt (docs/VIBRATIONS.md, Limits):
-    whatever is found there, the wind is right, no layer is false and the tilt loop stays stable."""
+def test_paper_tip_line_among_the_plate_reset_harmonics(paper):
+    """At 0.02 cycles/frame a 5 nm tip line sits among the plate's reset harmonics (every 0.25 / 160 =
+    1/640 cycles/frame, one 0.0003 away) and the tilt's continuum: the slow loop masks the comb it
+    expects from the identified wind (confirmed on the data), finds the line on tip and no harmonic,
+    and the tilt predictor controls it (docs/VIBRATIONS.md)."""
     from bench_sim.reproduce_vibration import run_case
 
     r = run_case(paper, [dict(TIP, frequency_cycles_per_frame=0.02)])
-    _report(r)
-    assert r["false_layers"] == 0 and r["wind_error"] < 0.005, r["message"]
-    err = r["lines"][0]["reported_frequency_error"]
-    assert err is None or err < 0.002
-    assert r["rms_residual_wfs_nm_pfc_vib"] <= 1.02 * r["rms_residual_wfs_nm_pfc"]
+    assert [v["target"] for v in r["reported"]] == ["tip"], r["reported"]
+    assert r["reset_comb_periods_frames"] == [pytest.approx(640.0, abs=1.0)]
+    _check_controlled(r)
 
 
 @pytest.mark.slow
@@ -408,11 +477,9 @@ def test_paper_line_near_a_frozen_flow_peak(paper):
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_paper_wind_faster_than_nyquist_aliases_recognised(paper):
-    """0.6 subap/frame: aliases are attributed to the layer, the wind is found, the mode line too.
-
-    (Tip/tilt lines may be reported as well: the plate resets every 160 / 0.6 = 267 frames, and its
-    tilt then has real lines at harmonics of 1/267 cycles/frame; docs/VIBRATIONS.md, Limits.)
-    """
+    """0.6 subap/frame: aliases are attributed to the layer, the wind is found, the mode line too, and
+    nothing else: the plate's reset comb (period 160 / 0.6 = 266.7 frames, harmonics every 0.00375
+    cycles/frame in the tilt) is masked, so none of its harmonics is reported as a tip/tilt line."""
     from bench_sim.reproduce_vibration import run_case
 
     line = {"target": [6, 4], "frequency_cycles_per_frame": 0.23, "rms_nm": 5.0, "linewidth_cycles_per_frame": 0.001}
@@ -420,8 +487,8 @@ def test_paper_wind_faster_than_nyquist_aliases_recognised(paper):
     _report(r)
     assert "refused" in r or (r["false_layers"] == 0 and r["wind_error"] < 0.005), r["message"]
     assert sum(r["alias_counts"]) > 0
-    modes = [v for v in r["reported"] if not isinstance(v["target"], str)]
-    assert [v["target"] for v in modes] == [[6, 4]], r["reported"]
+    assert [v["target"] for v in r["reported"]] == [[6, 4]], r["reported"]  # no false line, on a mode or tip/tilt
+    assert r["reset_comb_periods_frames"] == [pytest.approx(800 / 3, abs=0.5)]
     assert r["lines"][0]["reported_frequency_error"] < 0.002
 
 
