@@ -11,7 +11,9 @@ writes
   temporal frequency of each mode's strongest peak (white where none); right,
   the modes matching the best layer, red where a possible mode was not
   detected, white where the predicted peak is too close to 0 Hz;
-* ``DIR/metric_map.png`` — the metric over velocity space with the layers;
+* ``DIR/metric_map.png`` — the metric over velocity space with the layers and a box
+  listing the vibration lines and alias counts; beside it, per mode, whether its peaks
+  follow a layer, are spatial aliases of one, or both, with the lines' target modes starred;
 * ``DIR/coefficients.msgpack`` — the coefficient set (:func:`services.wire.save_coefficients`),
   accepted by ``pfc bench run --coefficients FILE`` and the fast loop;
 * ``DIR/windid.json`` — the layers and the design outcome.
@@ -240,14 +242,25 @@ def _plot_matching(result, path: Path) -> Path:
 
 
 def _plot_metric_map(result, path: Path) -> Path:
+    """The metric over trial velocities with the layers; beside it, what each mode's peaks were.
+
+    Left: the metric map with the layers marked, and a box listing the vibration lines (target,
+    frequency, RMS), the plate-reset combs masked and the alias counts. Right: per mode
+    (k, l), whether its peaks follow a layer, are spatial aliases of one (docs/VIBRATIONS.md),
+    or both; the lines' target modes are starred with their frequency.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.patheffects as pe
     import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.colors import ListedColormap
 
-    fig, ax = plt.subplots(figsize=(7.2, 5.6), constrained_layout=True)
+    from pfc_core.fourier import FourierGrid
+
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13.5, 5.8), constrained_layout=True,
+                                  gridspec_kw={"width_ratios": [1.15, 1.0]})
     vx, vy = result.vx_grid, result.vy_grid
     dx = (vx[1] - vx[0]) / 2 if vx.size > 1 else 0.5
     im = ax.imshow(np.ma.masked_invalid(result.metric_map), origin="lower", vmin=0, vmax=1, cmap="viridis",
@@ -264,13 +277,55 @@ def _plot_metric_map(result, path: Path) -> Path:
                     fontweight="bold", path_effects=outline,
                     bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="tab:red", alpha=0.85),
                     arrowprops=dict(arrowstyle="-", color="tab:red", lw=1))
+    notes = [f"{vb.frequency_cycles_per_frame:.4f} c/f on {_target(vb.target)}, {vb.rms_nm:.2f} nm"
+             for vb in result.vibrations]
+    text = "vibration lines:\n  " + ("\n  ".join(notes) if notes else "none")
+    if result.alias_counts:
+        text += "\nalias peaks: " + " / ".join(str(c) for c in result.alias_counts) + " mode(s) per layer"
+    for period, share in result.reset_combs:
+        text += f"\nplate-reset comb masked on tip/tilt:\n  period {period:.1f} frames ({100 * share:.0f} % of tilt)"
+    ax.text(0.02, 0.02, text, transform=ax.transAxes, fontsize=9, va="bottom", family="monospace",
+            bbox=dict(boxstyle="round,pad=0.3", fc="white", ec="0.5", alpha=0.85))
     ax.set_xlabel("vx [subap/frame]", fontsize=12)
     ax.set_ylabel("vy [subap/frame]", fontsize=12)
     ax.tick_params(labelsize=10)
     ax.set_title("wind identification metric over trial velocities", fontsize=12)
+
+    # right: per mode, 0 no peak / not counted, 1 a layer's peak, 2 a layer's and an alias, 3 an alias only
+    n = result.n
+    g = FourierGrid(n)
+    layer = result.matched.any(axis=0) if result.matched.size else np.zeros(g.half_shape, bool)
+    alias = result.alias_peak.any(axis=-1) if result.alias_peak is not None else np.zeros(g.half_shape, bool)
+    cat = np.where(layer & alias, 2, np.where(layer, 1, np.where(alias, 3, 0)))
+    cat = np.where(g.piston_mask | g.nyquist_mask, 0, cat)
+    ks, full = _full_plane(cat, n)
+    ext = (ks[0] - 0.5, ks[-1] + 0.5, ks[0] - 0.5, ks[-1] + 0.5)
+    colours = ListedColormap(["0.88", "tab:blue", "tab:purple", "tab:orange"])
+    ax2.imshow(full, origin="lower", extent=ext, cmap=colours, vmin=-0.5, vmax=3.5)
+    for vb in result.vibrations:
+        if isinstance(vb.target, str):
+            continue
+        k0, l0 = vb.target
+        for kk, ll in ((k0, l0), (-k0, -l0)):
+            if -n // 2 <= kk < n // 2 and -n // 2 <= ll < n // 2:
+                ax2.plot(kk, ll, "*", color="tab:red", ms=15, mec="k")
+        ax2.annotate(f"line {vb.frequency_cycles_per_frame:.3f} c/f", (k0, l0), xytext=(8, 8),
+                     textcoords="offset points", color="tab:red", fontsize=10, fontweight="bold",
+                     path_effects=outline)
+    handles = [plt.Rectangle((0, 0), 1, 1, fc=c, ec="k") for c in ("tab:blue", "tab:purple", "tab:orange", "0.88")]
+    handles.append(plt.Line2D([], [], marker="*", color="tab:red", mec="k", ms=12, ls=""))
+    ax2.legend(handles, ["a layer's peak", "a layer's peak and an alias", "an alias peak only", "neither",
+                         "vibration line (target)"], loc="upper right", fontsize=8, framealpha=0.9)
+    ax2.set_xlabel("k (x frequency, cycles/aperture)")
+    ax2.set_ylabel("l (y frequency)")
+    ax2.set_title("per mode: layer peaks, spatial aliases, vibration lines", fontsize=11)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _target(t) -> str:
+    return t if isinstance(t, str) else f"({int(t[0])}, {int(t[1])})"
 
 
 if __name__ == "__main__":  # pragma: no cover
