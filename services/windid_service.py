@@ -35,6 +35,7 @@ import concurrent.futures as cf
 import multiprocessing as mp
 import os
 import threading
+import warnings
 import time
 from dataclasses import dataclass
 
@@ -159,6 +160,35 @@ def _exit_with_parent(parent: int) -> None:
     os._exit(0)
 
 
+def downsample_metric_map(metric_map: np.ndarray, vx: np.ndarray, vy: np.ndarray,
+                          max_side: int = wire.WINDID_MAP_MAX_SIDE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The metric map for ``telemetry/windid``: float32, at most ``max_side`` velocities a side.
+
+    A finer map is reduced by the maximum over blocks of ``ceil(n / max_side)`` velocities (a
+    layer's peak survives; NaN where the whole block is NaN); each axis becomes the mean of
+    its blocks' velocities.
+    """
+    m = np.asarray(metric_map, dtype=np.float64)
+    axes = [np.asarray(vy, dtype=np.float64), np.asarray(vx, dtype=np.float64)]
+    for ax in (0, 1):
+        n = m.shape[ax]
+        b = -(-n // max_side)
+        if b > 1:
+            pad = (-n) % b
+            widths = [(0, 0), (0, 0)]
+            widths[ax] = (0, pad)
+            mm = np.pad(m, widths, constant_values=np.nan)
+            shape = (mm.shape[0] // b, b, mm.shape[1]) if ax == 0 else (mm.shape[0], mm.shape[1] // b, b)
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks stay NaN
+                m = np.nanmax(mm.reshape(shape), axis=1 if ax == 0 else 2)
+            a = np.pad(axes[ax], (0, pad), mode="edge").reshape(-1, b)
+            # the padded tail repeats the last velocity; average the real ones only
+            counts = np.minimum(b, n - b * np.arange(a.shape[0]))
+            axes[ax] = np.array([row[:c].mean() for row, c in zip(a, counts)])
+    return m.astype(np.float32), axes[1], axes[0]
+
+
 def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int) -> dict:
     """Identify the wind in ``modes`` and design the coefficient set (worker-process entry point).
 
@@ -176,7 +206,8 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
     dict
         Plain values: ``layers`` (list of dicts), ``vibrations`` (lines found on Fourier
         modes: ``frequency_cycles_per_frame``, ``target``, ``rms_nm``; modelled in the set
-        when ``windid.model_vibrations``), ``alias_counts``, ``message``, ``metric``,
+        when ``windid.model_vibrations``), ``alias_counts``, ``metric_map`` (the map, its vx and
+        vy axes: :func:`downsample_metric_map`), ``message``, ``metric``,
         ``identify_s``, ``design_s``, ``coefficients`` (``to_dict()`` or None), ``reason``.
     """
     from services.assembly import identify_and_design
@@ -208,6 +239,7 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         "design_s": timings["design"],
         "vibrations": [v.to_dict() for v in result.vibrations],
         "alias_counts": [int(c) for c in result.alias_counts],
+        "metric_map": downsample_metric_map(result.metric_map, result.vx_grid, result.vy_grid),
         "coefficients": cs.to_dict() if cs is not None else None,
         "reason": reason,
     }
@@ -421,7 +453,8 @@ class WindIdService(Service):
         if cs_dict is not None:
             published, version, why = self._maybe_publish(cs_dict, res, p.version)
         res["decision"] = why
-        self.last_result = {k: v for k, v in res.items()}
+        # the map travels on telemetry/windid; the status stays a few hundred bytes
+        self.last_result = {k: v for k, v in res.items() if k != "metric_map"}
         self._publish_result(res, published=published, version=version)
 
     def _maybe_publish(self, cs_dict: dict, res: dict, version: int) -> tuple[bool, int, str]:
@@ -467,11 +500,13 @@ class WindIdService(Service):
             "wall_s": float(res.get("wall_s", 0.0)),
             "frames_used": int(res.get("frames", 0)),
         }
+        metric_map = res.get("metric_map")
+        arrays = dict(zip(wire.WINDID_MAP_ARRAYS, metric_map)) if metric_map is not None else {}
         try:
             self.pub_result.put(
                 wire.encode_telemetry(
                     SERVICE, max(0, int(res.get("last_frame", self.buffer.last_frame))),
-                    controller=self.controller_in_force, version=version, **fields,
+                    controller=self.controller_in_force, version=version, arrays=arrays, **fields,
                 )
             )
         except Exception as exc:  # noqa: BLE001

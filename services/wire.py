@@ -57,6 +57,8 @@ __all__ = [
     "decode_telemetry",
     "encode_telemetry_block",
     "split_telemetry_block",
+    "WINDID_MAP_MAX_SIDE",
+    "WINDID_MAP_ARRAYS",
     "ControllerRequest",
     "ValueRequest",
     "LoopRequest",
@@ -482,6 +484,10 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
     controller = m.get("controller")
     if not isinstance(controller, str):
         raise WireError("field", f"controller must be a string, got {controller!r}")
+    fields = {k: v for k, v in m.items() if k not in _TELEMETRY_RESERVED}
+    check = _STREAM_CHECKS.get(st)
+    if check is not None:
+        check(fields, arrays)
     return TelemetryMsg(
         stream=st,
         frame=_int_field(m, "frame"),
@@ -489,8 +495,127 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
         controller=controller,
         version=version,
         arrays=arrays,
-        fields={k: v for k, v in m.items() if k not in _TELEMETRY_RESERVED},
+        fields=fields,
     )
+
+
+# --------------------------------------------------------------------------- telemetry/windid
+#: The metric map on ``telemetry/windid`` is at most this many velocities on a side (the service
+#: block-maximum-downsamples a finer one): a display needs no more, and a receiver never has to
+#: accept a big array from this stream.
+WINDID_MAP_MAX_SIDE = 64
+#: Velocity axes of the map: ``metric_vx_subap_per_frame`` (columns), ``metric_vy_subap_per_frame`` (rows).
+WINDID_MAP_ARRAYS = ("metric_map", "metric_vx_subap_per_frame", "metric_vy_subap_per_frame")
+
+
+def _number(v: Any, name: str, lo: float = -math.inf, hi: float = math.inf, nan: bool = False) -> float:
+    """A real number (not a bool) in [lo, hi]; NaN only when ``nan`` (a quantity that may be unknown)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        raise WireError("field", f"{name} must be a number, got {v!r}")
+    x = float(v)
+    if math.isnan(x):
+        if nan:
+            return x
+        raise WireError("nonfinite", f"{name} is NaN")
+    if not lo <= x <= hi:
+        raise WireError("invalid", f"{name} = {x!r} is outside [{lo}, {hi}]")
+    return x
+
+
+def _count(v: Any, name: str) -> int:
+    if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= MAX_WIRE_INT:
+        raise WireError("field", f"{name} must be an integer >= 0, got {v!r}")
+    return v
+
+
+def _list(v: Any, name: str, max_len: int) -> list:
+    if not isinstance(v, list):
+        raise WireError("field", f"{name} must be a list, got {type(v).__name__}")
+    if len(v) > max_len:
+        raise WireError("invalid", f"{name} has {len(v)} entries, at most {max_len} accepted")
+    return v
+
+
+def _check_windid(fields: dict, arrays: dict[str, np.ndarray]) -> None:
+    """Every field of a ``telemetry/windid`` message (docs/PROTOCOL.md), or :class:`WireError`.
+
+    ``layers`` is required; the other documented fields are checked when present, and the
+    metric map's three arrays come together or not at all.
+    """
+    if "layers" not in fields:
+        raise WireError("field", "telemetry/windid has no layers")
+    for i, lay in enumerate(_list(fields["layers"], "layers", 16)):
+        if not isinstance(lay, dict):
+            raise WireError("field", f"layers[{i}] must be a map, got {type(lay).__name__}")
+        for key in ("vx", "vy"):
+            if key not in lay:
+                raise WireError("field", f"layers[{i}] has no {key}")
+            _number(lay[key], f"layers[{i}].{key}", -1e3, 1e3)
+        if "metric" in lay:
+            _number(lay["metric"], f"layers[{i}].metric", 0.0, 1.0 + 1e-9)
+        if "power_fraction" in lay:
+            _number(lay["power_fraction"], f"layers[{i}].power_fraction", 0.0, 1.0 + 1e-9)
+        if "alpha_magnitude" in lay:
+            _number(lay["alpha_magnitude"], f"layers[{i}].alpha_magnitude", 0.0, 1.0, nan=True)
+        for key in ("n_matched", "n_possible"):
+            if key in lay:
+                _count(lay[key], f"layers[{i}].{key}")
+    for i, vb in enumerate(_list(fields.get("vibrations", []), "vibrations", 1024)):
+        where = f"vibrations[{i}]"
+        if not isinstance(vb, dict):
+            raise WireError("field", f"{where} must be a map, got {type(vb).__name__}")
+        for key in ("frequency_cycles_per_frame", "target", "rms_nm"):
+            if key not in vb:
+                raise WireError("field", f"{where} has no {key}")
+        _number(vb["frequency_cycles_per_frame"], f"{where}.frequency_cycles_per_frame", 0.0, 0.5)
+        _number(vb["rms_nm"], f"{where}.rms_nm", 0.0, 1e9)
+        t = vb["target"]
+        ok = t in ("tip", "tilt") or (isinstance(t, list) and len(t) == 2 and all(
+            isinstance(x, int) and not isinstance(x, bool) and abs(x) <= 4096 for x in t))
+        if not ok:
+            raise WireError("field", f"{where}.target must be 'tip', 'tilt' or [k, l], got {t!r}")
+        if "alpha_magnitude" in vb:
+            _number(vb["alpha_magnitude"], f"{where}.alpha_magnitude", 0.0, 1.0)
+        if "line" in vb:
+            _count(vb["line"], f"{where}.line")
+    for i, c in enumerate(_list(fields.get("alias_counts", []), "alias_counts", 16)):
+        _count(c, f"alias_counts[{i}]")
+    if "metric" in fields:
+        _number(fields["metric"], "metric", 0.0, 1.0 + 1e-9)
+    for key in ("identify_s", "design_s", "wall_s"):
+        if key in fields:
+            _number(fields[key], key, 0.0)
+    for key in ("n_layers", "frames_used"):
+        if key in fields:
+            _count(fields[key], key)
+    for key in ("message", "decision"):
+        if key in fields and not isinstance(fields[key], str):
+            raise WireError("field", f"{key} must be a string, got {fields[key]!r}")
+    if "published" in fields and not isinstance(fields["published"], bool):
+        raise WireError("field", f"published must be a bool, got {fields['published']!r}")
+    have = [k for k in WINDID_MAP_ARRAYS if k in arrays]
+    if not have:
+        return
+    if len(have) != len(WINDID_MAP_ARRAYS):
+        raise WireError("field", f"the metric map needs all of {list(WINDID_MAP_ARRAYS)}, got {have}")
+    mp, vx, vy = (arrays[k] for k in WINDID_MAP_ARRAYS)
+    for name, a, nd in (("metric_map", mp, 2), (WINDID_MAP_ARRAYS[1], vx, 1), (WINDID_MAP_ARRAYS[2], vy, 1)):
+        if a.dtype.str not in _FLOAT_DTYPES or a.ndim != nd:
+            raise WireError("dtype" if a.dtype.str not in _FLOAT_DTYPES else "shape",
+                            f"{name} must be a {nd}-D float array, got {a.dtype.str} {a.shape}")
+    if not (1 <= mp.shape[0] <= WINDID_MAP_MAX_SIDE and 1 <= mp.shape[1] <= WINDID_MAP_MAX_SIDE):
+        raise WireError("shape", f"metric_map has shape {mp.shape}, at most {WINDID_MAP_MAX_SIDE} a side")
+    if vx.shape != (mp.shape[1],) or vy.shape != (mp.shape[0],):
+        raise WireError("shape", f"metric axes {vx.shape}, {vy.shape} do not match metric_map {mp.shape} (rows vy, columns vx)")
+    for name, a in ((WINDID_MAP_ARRAYS[1], vx), (WINDID_MAP_ARRAYS[2], vy)):
+        if not np.isfinite(a).all() or np.any(np.diff(a) <= 0):
+            raise WireError("invalid", f"{name} must be finite and increasing")
+    # NaN marks velocities where too few modes could tell; any other value is a fraction
+    if np.isinf(mp).any() or np.any((mp < 0) | (mp > 1)):
+        raise WireError("invalid", "metric_map values must be in [0, 1] (NaN where not evaluated)")
+
+
+_STREAM_CHECKS = {"windid": _check_windid}
 
 
 def encode_telemetry_block(

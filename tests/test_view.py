@@ -232,6 +232,28 @@ def test_page_updates_live_and_a_swap_clicked_on_the_page_reaches_the_loop(tmp_p
 
 
 # --------------------------------------------------------------------------- the feed, over real Zenoh
+def _check_wind_panel(feed, k: int, l: int, metric: np.ndarray, vgrid: np.ndarray, v) -> None:
+    """A document built on the feed shows the metric map under the layer, the lines in the table and on the PSD."""
+    from bokeh.document import Document
+
+    from services.view.page import Dashboard
+
+    dash = Dashboard(feed, Document())
+    dash.k_spin.value, dash.l_spin.value = k, l
+    dash.slow_update()
+    img = dash.doc.get_model_by_name("windid_map_source").data
+    assert np.array_equal(img["image"][0], metric)
+    step = vgrid[1] - vgrid[0]
+    assert img["x"][0] == pytest.approx(vgrid[0] - step / 2) and img["dw"][0] == pytest.approx(2.0 + step)
+    layers = dash.doc.get_model_by_name("windid_layers_source").data
+    assert (layers["vx"], layers["vy"]) == ([v[0]], [v[1]])
+    table = dash.doc.get_model_by_name("windid_table").text
+    assert "0.2000 cycles/frame on [" in table and "0.0700 cycles/frame on tip" in table and "12 mode(s)" in table
+    lines = dash.doc.get_model_by_name("psd_lines_source").data
+    assert lines["x"] == [0.2, -0.2] and "line 0.2000" in lines["label"][0]
+
+
+
 def test_feed_psd_peaks_at_the_frozen_flow_frequency_and_maps_round_trip(system_config):
     """Synthetic telemetry with closed forms: a mode rotating at the frozen-flow frequency, a known phase map."""
     from pfc_core import fourier
@@ -261,8 +283,14 @@ def test_feed_psd_peaks_at_the_frozen_flow_frequency_and_maps_round_trip(system_
                                                         arrays={"modes": modes},
                                                         per_frame_fields={"rms_nm": np.ones(b.size)}))
             time.sleep(0.005)
+        vgrid = np.linspace(-1.0, 1.0, 51)
+        metric = np.full((51, 51), 0.1, np.float32)
+        metric[np.argmin(np.abs(vgrid - v[1])), np.argmin(np.abs(vgrid - v[0]))] = 0.9
         pubs["windid"].put(wire.encode_telemetry("windid", 1023, controller="pfc", version=3, layers=[
-            {"vx": v[0], "vy": v[1], "metric": 0.9, "power_fraction": 1.0}], metric=0.9))
+            {"vx": v[0], "vy": v[1], "metric": 0.9, "power_fraction": 1.0}], metric=0.9, alias_counts=[12],
+            vibrations=[{"frequency_cycles_per_frame": 0.2, "target": [k, -l], "rms_nm": 5.0},
+                        {"frequency_cycles_per_frame": 0.07, "target": "tip", "rms_nm": 4.6}],
+            arrays=dict(zip(wire.WINDID_MAP_ARRAYS, (metric, vgrid, vgrid)))))
         phase = rng.standard_normal((n, n))
         for frame, (ctrl, ver) in enumerate([("integrator", -1)] * 3 + [("pfc", 3)] * 3):
             modes = fourier.to_modes(phase + frame)  # piston changes, the map's shape does not
@@ -285,6 +313,18 @@ def test_feed_psd_peaks_at_the_frozen_flow_frequency_and_maps_round_trip(system_
         assert abs(freqs_c[np.argmax(p_c)] + f0) <= 1.0 / 256
         (f_peak, vx, vy), = feed.frozen_flow_peaks(k, l)
         assert (f_peak, vx, vy) == (f0, v[0], v[1])
+        # the wind ID's metric map and lines: on the feed, then on the page's plots
+        got, gvx, gvy = st["windid_map"]
+        assert np.array_equal(got, metric) and np.array_equal(gvx, vgrid) and np.array_equal(gvy, vgrid)
+        assert [f for f, _ in feed.vibration_lines(-k, l)] == [0.2, -0.2]  # (k, -l)'s partner is (-k, l)
+        assert feed.vibration_lines(k, l) == []
+        _check_wind_panel(feed, -k, l, metric, vgrid, v)
+        # a malformed result is refused and counted; the page keeps the last good one
+        pubs["windid"].put(wire.encode_telemetry("windid", 1100, layers=[], arrays={
+            "metric_map": np.full((51, 51), 7.0, np.float32), "metric_vx_subap_per_frame": vgrid,
+            "metric_vy_subap_per_frame": vgrid}))
+        wait_until(lambda: feed.latest()["rejected"].get("windid", 0) == 1, 10, 0.05, "the bad result to be refused")
+        assert feed.latest()["windid_frame"] == 1023 and feed.latest()["windid_map"] is not None
         with pytest.raises(ValueError, match="outside"):
             feed.mode_psd(n, 0)
         # the phase map is the inverse transform of the last residual modes

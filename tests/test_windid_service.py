@@ -57,7 +57,7 @@ class _Watch:
         self.res = transport.ring_subscriber(session, keys.telemetry("residual"), capacity=8192)
         self.wind = transport.ring_subscriber(session, keys.telemetry("windid"), capacity=16)
         self.rows: list[tuple[int, float, str, int]] = []
-        self.wind_msgs: list[dict] = []
+        self.wind_msgs: list = []  # wire.TelemetryMsg
 
     def drain(self):
         from services import wire
@@ -66,7 +66,7 @@ class _Watch:
             m = wire.decode_telemetry(s.payload, "residual")
             self.rows.append((m.frame, float(m.fields["rms_nm"]), m.controller, m.version))
         while (s := self.wind.try_recv()) is not None:
-            self.wind_msgs.append(wire.decode_telemetry(s.payload, "windid").fields)
+            self.wind_msgs.append(wire.decode_telemetry(s.payload, "windid"))
         return self.rows
 
 
@@ -108,12 +108,20 @@ def test_wind_id_hot_swaps_pfc_in_by_itself_and_the_residual_falls(windy_system,
     assert all(b >= a for a, b in zip(vs, vs[1:]))
 
     # the wind ID says what it found, and found the bench's wind
-    wait_until(lambda: watch.drain() is not None and any(m.get("layers") for m in watch.wind_msgs),
+    wait_until(lambda: watch.drain() is not None and any(m.fields.get("layers") for m in watch.wind_msgs),
                timeout_s=10, what="telemetry/windid with layers")
-    found = next(m for m in watch.wind_msgs if m.get("layers"))
+    msg = next(m for m in watch.wind_msgs if m.fields.get("layers"))
+    found = msg.fields
     v0 = found["layers"][0]
     assert abs(v0["vx"] - WIND[0]) < 0.03 and abs(v0["vy"] - WIND[1]) < 0.03, v0
     assert v0["metric"] >= cfg.windid.metric_threshold
+    # the metric map travels with the result (checked by decode_telemetry) and peaks at the wind
+    metric, mvx, mvy = (msg.arrays[k] for k in wire.WINDID_MAP_ARRAYS)
+    assert metric.dtype == np.float32 and max(metric.shape) <= wire.WINDID_MAP_MAX_SIDE
+    iy, ix = np.unravel_index(np.nanargmax(metric), metric.shape)
+    step = float(mvx[1] - mvx[0])
+    assert abs(mvx[ix] - v0["vx"]) <= step and abs(mvy[iy] - v0["vy"]) <= step
+    assert isinstance(found["vibrations"], list) and len(found["alias_counts"]) == len(found["layers"])
     st = transport.get_status(zclient, keys, "windid")["windid"]
     # at least the set that went in force; on a slow host a later interval may have published again
     assert st["version_published"] >= version >= 0 and st["identifications"] >= 1, st
@@ -134,3 +142,27 @@ def test_wind_id_hot_swaps_pfc_in_by_itself_and_the_residual_falls(windy_system,
 
     # A strong single wind with a two-frame delay: prediction must remove delay error.
     assert rms_after < 0.9 * rms_before, f"RMS did not fall after the hot swap: {rms_before:.1f} -> {rms_after:.1f} nm"
+
+
+def test_metric_map_for_the_wire_is_small_and_keeps_the_peak():
+    from services import wire
+    from services.windid_service import downsample_metric_map
+
+    v = np.linspace(-2.0, 2.0, 101)  # a finer search than the wire carries
+    m = np.full((101, 101), 0.2)
+    m[:3, :] = np.nan  # too few possible modes there
+    m[60, 81] = 0.97  # the layer at (vx, vy) = (v[81], v[60])
+    small, vx, vy = downsample_metric_map(m, v, v)
+    assert small.dtype == np.float32 and max(small.shape) <= wire.WINDID_MAP_MAX_SIDE
+    assert small.shape == (vy.size, vx.size) == (51, 51)
+    iy, ix = np.unravel_index(np.nanargmax(small), small.shape)
+    assert small[iy, ix] == pytest.approx(0.97)  # block maximum: the peak survives
+    assert abs(vx[ix] - v[81]) <= 0.04 and abs(vy[iy] - v[60]) <= 0.04 and np.all(np.diff(vx) > 0)
+    assert np.isnan(small[0]).all() and not np.isnan(small[2]).any()  # all-NaN blocks stay NaN
+    assert vx[-1] == pytest.approx(2.0)  # the last, short block's centre is its own velocity
+    same, vx1, _ = downsample_metric_map(m[:51, :51], v[:51], v[:51])  # already small: unchanged
+    assert np.array_equal(same, m[:51, :51].astype(np.float32), equal_nan=True) and np.array_equal(vx1, v[:51])
+    # what the service sends decodes on the receiving side
+    msg = wire.decode_telemetry(wire.encode_telemetry("windid", 1, layers=[], arrays=dict(
+        zip(wire.WINDID_MAP_ARRAYS, (small, vx, vy)))), "windid")
+    assert msg.arrays["metric_map"].shape == (51, 51)

@@ -395,3 +395,75 @@ def test_slopes_beyond_the_physical_range_are_refused_with_their_own_reason():
     ok = wire.decode_slopes(wire.encode_slopes(1, z + 9999.0, z), 4, max_abs=1e4)
     assert ok.sx[0, 0] == 9999.0
     assert wire.decode_slopes(wire.encode_slopes(1, big, z), 4).sx[0, 0] == 1.797e308  # no bound asked
+
+
+# --------------------------------------------------------------------------- telemetry/windid
+def _windid(arrays=None, **over):
+    fields = dict(layers=[{"vx": 0.25, "vy": 0.0, "metric": 1.0, "alpha_magnitude": float("nan"),
+                           "power_fraction": 1.0, "n_matched": 560, "n_possible": 560}],
+                  n_layers=1, metric=1.0, message="found 1 layer", decision="published version 3", published=True,
+                  identify_s=0.3, design_s=0.05, wall_s=0.4, frames_used=4096, alias_counts=[448],
+                  vibrations=[{"frequency_cycles_per_frame": 0.23, "target": [6, 4], "rms_nm": 5.0,
+                               "alpha_magnitude": 0.997, "line": 0},
+                              {"frequency_cycles_per_frame": 0.07, "target": "tip", "rms_nm": 4.6}])
+    fields.update(over)
+    if arrays is None:
+        v = np.linspace(-1, 1, 51)
+        m = np.full((51, 51), 0.1, np.float32)
+        m[25, 31] = 1.0
+        m[0, 0] = np.nan  # not evaluated there
+        arrays = {"metric_map": m, "metric_vx_subap_per_frame": v, "metric_vy_subap_per_frame": v}
+    return wire.encode_telemetry("windid", 4095, controller="pfc", version=3, arrays=arrays, **fields)
+
+
+def test_windid_telemetry_with_its_metric_map_round_trips():
+    msg = wire.decode_telemetry(_windid(), "windid")
+    m = msg.arrays["metric_map"]
+    assert m.dtype == np.float32 and m.shape == (51, 51) and m[25, 31] == 1.0 and np.isnan(m[0, 0])
+    assert msg.arrays["metric_vx_subap_per_frame"][31] == pytest.approx(0.24)
+    assert msg.fields["vibrations"][0]["target"] == [6, 4] and msg.fields["alias_counts"] == [448]
+    plain = wire.decode_telemetry(_windid(arrays={}), "windid")  # a result without a map (a failed fit)
+    assert plain.arrays == {}
+
+
+_V = np.linspace(-1, 1, 51)
+
+
+@pytest.mark.parametrize("arrays, over, reason, text", [
+    ({"metric_map": np.zeros((51, 51), np.float32)}, {}, "field", "needs all of"),
+    ({"metric_map": np.zeros((65, 65), np.float32), "metric_vx_subap_per_frame": np.arange(65.0),
+      "metric_vy_subap_per_frame": np.arange(65.0)}, {}, "shape", "at most 64"),
+    ({"metric_map": np.zeros((51, 50), np.float32), "metric_vx_subap_per_frame": _V,
+      "metric_vy_subap_per_frame": _V}, {}, "shape", "do not match"),
+    ({"metric_map": np.full((51, 51), 1.5, np.float32), "metric_vx_subap_per_frame": _V,
+      "metric_vy_subap_per_frame": _V}, {}, "invalid", r"\[0, 1\]"),
+    ({"metric_map": np.full((51, 51), np.inf, np.float32), "metric_vx_subap_per_frame": _V,
+      "metric_vy_subap_per_frame": _V}, {}, "invalid", r"\[0, 1\]"),
+    ({"metric_map": np.zeros((51, 51), np.float32), "metric_vx_subap_per_frame": _V[::-1].copy(),
+      "metric_vy_subap_per_frame": _V}, {}, "invalid", "increasing"),
+    ({"metric_map": np.zeros((51, 51), np.int32), "metric_vx_subap_per_frame": _V,
+      "metric_vy_subap_per_frame": _V}, {}, "dtype", "float"),
+    ({}, {"layers": [{"vy": 0.0}]}, "field", "no vx"),
+    ({}, {"layers": [{"vx": "fast", "vy": 0.0}]}, "field", "number"),
+    ({}, {"layers": [{"vx": float("nan"), "vy": 0.0}]}, "nonfinite", "NaN"),
+    ({}, {"layers": "none"}, "field", "list"),
+    ({}, {"metric": 2.0}, "invalid", "metric"),
+    ({}, {"vibrations": [{"frequency_cycles_per_frame": 0.6, "target": "tip", "rms_nm": 1.0}]}, "invalid", "0.5"),
+    ({}, {"vibrations": [{"frequency_cycles_per_frame": 0.1, "target": "focus", "rms_nm": 1.0}]}, "field", "target"),
+    ({}, {"vibrations": [{"frequency_cycles_per_frame": 0.1, "target": [1, True], "rms_nm": 1.0}]}, "field",
+     "target"),
+    ({}, {"vibrations": [{"frequency_cycles_per_frame": 0.1, "target": "tip"}]}, "field", "rms_nm"),
+    ({}, {"alias_counts": [-1]}, "field", "alias_counts"),
+    ({}, {"published": 1}, "field", "bool"),
+    ({}, {"frames_used": 1.5}, "field", "frames_used"),
+])
+def test_bad_windid_telemetry_is_refused_naming_the_field(arrays, over, reason, text):
+    with pytest.raises(wire.WireError, match=text) as info:
+        wire.decode_telemetry(_windid(arrays=arrays, **over), "windid")
+    assert info.value.reason == reason
+
+
+def test_a_windid_message_without_layers_is_refused():
+    payload = wire.encode_telemetry("windid", 1, message="x")
+    with pytest.raises(wire.WireError, match="no layers"):
+        wire.decode_telemetry(payload)

@@ -101,6 +101,7 @@ class _State:
     bench_latency_us: np.ndarray | None = None
     windid: dict = field(default_factory=dict)
     windid_frame: int = -1
+    windid_map: tuple | None = None  # (metric (n_vy, n_vx), vx, vy) of the latest result that had one
     status: dict = field(default_factory=dict)
     alive: set = field(default_factory=set)
     status_t: float = 0.0
@@ -224,6 +225,7 @@ class Feed:
                 bench_latency_us=s.bench_latency_us,
                 windid=dict(s.windid),
                 windid_frame=s.windid_frame,
+                windid_map=s.windid_map,
                 status=dict(s.status),
                 alive=set(s.alive),
                 status_age_s=time.monotonic() - s.status_t if s.status_t else None,
@@ -282,6 +284,24 @@ class Feed:
             except (KeyError, TypeError, ValueError):
                 continue
             out.append((float(fourier.frozen_flow_frequency(k, l, v, n)), *v))
+        return out
+
+    def vibration_lines(self, k: int, l: int) -> list[tuple[float, str]]:
+        """``(f cycles/frame, label)`` at ``+-f0`` of each vibration line the wind ID reported on mode ``(k, l)``.
+
+        A line is a real pattern times a real series, so it shows at both ``+f0`` and ``-f0`` in
+        the mode and in its partner ``(-k, -l)``.
+        """
+        with self.lock:
+            lines = list(self._s.windid.get("vibrations") or [])
+        out = []
+        for vb in lines:
+            t = vb.get("target")
+            if not isinstance(t, list) or (k, l) not in ((t[0], t[1]), (-t[0], -t[1])):
+                continue
+            f0 = float(vb["frequency_cycles_per_frame"])
+            label = f"line {f0:.4f} ({float(vb['rms_nm']):.1f} nm)"
+            out += [(f0, label), (-f0, "")]
         return out
 
     # ------------------------------------------------------------ control requests
@@ -501,6 +521,11 @@ class Feed:
         with self.lock:
             self._s.windid = dict(last.fields, controller=last.controller, version=last.version)
             self._s.windid_frame = last.frame
+            # decode_telemetry has checked the map's shape, axes and values (wire.WINDID_MAP_ARRAYS)
+            if all(k in last.arrays for k in wire.WINDID_MAP_ARRAYS):
+                self._s.windid_map = tuple(last.arrays[k] for k in wire.WINDID_MAP_ARRAYS)
+            else:
+                self._s.windid_map = None
 
     def _status_loop(self) -> None:
         while not self.stop.is_set():

@@ -174,22 +174,32 @@ class Dashboard:
         ps.segment(x0="x", x1="x", y0="bottom", y1="top", source=self.peak_src, color="red", line_dash="dashed")
         ps.text(x="x", y="top", text="label", source=self.peak_src, text_font_size="11px", text_color="red",
                 text_baseline="top", x_offset=4)
+        # vibration lines the wind ID reported on this mode, at +-f0
+        self.line_src = ColumnDataSource(dict(x=[], top=[], bottom=[], label=[]), name="psd_lines_source")
+        ps.segment(x0="x", x1="x", y0="bottom", y1="top", source=self.line_src, color="darkorange",
+                   line_dash="dotted", line_width=2)
+        ps.text(x="x", y="bottom", text="label", source=self.line_src, text_font_size="11px",
+                text_color="darkorange", text_baseline="bottom", x_offset=4)
         self.psd_fig = ps
         self.psd_note = Div(text="", width=600, height=40, styles={"font-size": "12px"})
         self.k_spin.on_change("value", self._on_mode)
         self.l_spin.on_change("value", self._on_mode)
 
-        # wind ID
-        self.wind_src = ColumnDataSource(dict(vx=[], vy=[], metric=[], label=[], size=[]))
-        w = figure(title="Wind ID: layers found", width=320, height=300, toolbar_location=None,
+        # wind ID: the metric map of the latest identification under the layers found
+        self.metric_mapper = LinearColorMapper(palette=_PALETTE, low=0.0, high=1.0, nan_color=(0, 0, 0, 0))
+        self.metric_src = ColumnDataSource(dict(image=[], x=[], y=[], dw=[], dh=[]), name="windid_map_source")
+        self.wind_src = ColumnDataSource(dict(vx=[], vy=[], metric=[], label=[], size=[]), name="windid_layers_source")
+        w = figure(title="Wind ID: metric map and layers found", width=400, height=320, toolbar_location=None,
                    x_axis_label="vx [subap/frame]", y_axis_label="vy [subap/frame]",
-                   x_range=Range1d(-1, 1), y_range=Range1d(-1, 1))
-        w.scatter("vx", "vy", source=self.wind_src, size="size", color="purple", alpha=0.7)
+                   x_range=Range1d(-1, 1), y_range=Range1d(-1, 1), match_aspect=True)
+        w.image(image="image", x="x", y="y", dw="dw", dh="dh", color_mapper=self.metric_mapper, source=self.metric_src)
+        w.add_layout(ColorBar(color_mapper=self.metric_mapper, title="metric", width=10), "right")
+        w.scatter("vx", "vy", source=self.wind_src, size="size", marker="cross", line_width=3, color="red")
         w.text("vx", "vy", text="label", source=self.wind_src, text_font_size="11px", text_align="center",
-               text_baseline="top", y_offset=14)
+               text_baseline="top", y_offset=14, text_color="red")
         self.wind_fig = w
-        self.wind_div = Div(text="<b>Wind ID</b><br><i>no result yet</i>", width=320, height=200,
-                            styles={"font-size": "12px", "overflow-y": "auto"})
+        self.wind_div = Div(text="<b>Wind ID</b><br><i>no result yet</i>", width=400, height=220,
+                            styles={"font-size": "12px", "overflow-y": "auto"}, name="windid_table")
 
         # timing
         self.timing_src = ColumnDataSource(dict(frame=[], step_us=[], r2p_us=[]))
@@ -359,6 +369,9 @@ class Dashboard:
             xs = [((fp + 0.5) % 1.0) - 0.5 for fp, _, _ in peaks]  # aliased into [-1/2, 1/2)
             self.peak_src.data = dict(x=xs, top=[hi] * len(xs), bottom=[lo] * len(xs),
                                       label=[f"({vx:+.2f}, {vy:+.2f})" for _, vx, vy in peaks])
+            lines = f.vibration_lines(k, l)
+            self.line_src.data = dict(x=[x for x, _ in lines], top=[hi] * len(lines), bottom=[lo] * len(lines),
+                                      label=[t for _, t in lines])
             self.psd_note.text = (
                 f"{used} POL frames ({st['pol_held']} lost frames held since start), Welch segments of "
                 f"{len(freqs)} frames; red: frozen-flow "
@@ -373,12 +386,32 @@ class Dashboard:
                 label=[f"{i}: metric {float(L.get('metric', 0.0)):.2f}" for i, L in enumerate(layers)],
                 size=[8 + 20 * min(1.0, max(0.0, float(L.get("power_fraction", 0.5)))) for L in layers],
             )
-            if layers:
+            mmap = st["windid_map"]
+            if mmap is not None:
+                metric, vx, vy = mmap
+                dx = float(vx[1] - vx[0]) if vx.size > 1 else 0.1
+                dy = float(vy[1] - vy[0]) if vy.size > 1 else 0.1
+                self.metric_src.data = dict(image=[np.asarray(metric, dtype=np.float32)], x=[float(vx[0]) - dx / 2],
+                                            y=[float(vy[0]) - dy / 2], dw=[float(vx[-1] - vx[0]) + dx],
+                                            dh=[float(vy[-1] - vy[0]) + dy])
+                # the whole searched square: the map shows where else the metric is high (aliases, a second wind)
+                self.wind_fig.x_range.start, self.wind_fig.x_range.end = float(vx[0]) - dx / 2, float(vx[-1]) + dx / 2
+                self.wind_fig.y_range.start, self.wind_fig.y_range.end = float(vy[0]) - dy / 2, float(vy[-1]) + dy / 2
+            elif layers:
+                self.metric_src.data = dict(image=[], x=[], y=[], dw=[], dh=[])
                 m = max(0.3, 1.2 * max(max(abs(float(L.get("vx", 0))), abs(float(L.get("vy", 0)))) for L in layers))
                 self.wind_fig.x_range.start, self.wind_fig.x_range.end = -m, m
                 self.wind_fig.y_range.start, self.wind_fig.y_range.end = -m, m
+            vib = w.get("vibrations") or []
+            lines_html = "<br>".join(
+                f"{float(v['frequency_cycles_per_frame']):.4f} cycles/frame on "
+                f"{html.escape(str(v['target']))} ({float(v['rms_nm']):.2f} nm)" for v in vib) or "none"
+            aliases = w.get("alias_counts") or []
             self.wind_div.text = _table("Wind ID, latest result", [
                 ("frame", _fmt(st["windid_frame"])),
+                ("vibration lines", lines_html),
+                ("alias peaks", (" / ".join(str(int(c)) for c in aliases) + " mode(s), per layer") if aliases
+                 else "none"),
                 ("message", _fmt(w.get("message"))),
                 ("decision", _fmt(w.get("decision"))),
                 ("best metric", _fmt(w.get("metric"), ".3f")),
