@@ -276,4 +276,8 @@ def vibration_report_md(r: dict) -> str:
                      f"{_g(c.get('rms_residual_wfs_nm_pfc'), '.2f')} / {_g(c.get('rms_residual_wfs_nm_pfc_vib'), '.2f')} |")
         if "refused" in c:
             L.append(f"\n{c['label']}: {c['refused']}\n")
+    combs = [(c["label"], p) for c in r["cases"] for p in c.get("reset_comb_periods_frames", [])]
+    if combs:
+        L.append("\nPlate-reset comb masked on tip/tilt (confirmed on the tilt POL; tip/tilt line powers are "
+                 "measured with it removed): " + "; ".join(f"{lab}: period {p:.1f} frames" for lab, p in combs) + "\n")
     return "\n".join(L) + "\n"
