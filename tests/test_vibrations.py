@@ -167,6 +167,24 @@ def test_tip_tilt_lqg_step_is_its_transfer_function():
         assert np.allclose(out[:, ax], ref, atol=1e-10)
 
 
+def test_tip_tilt_line_weight_deepens_the_notch_and_alphas_are_per_axis():
+    line = [VibrationLine(0.02, 0.997, "tip", 0.2)]
+
+    def design(w):
+        return design_tip_tilt(np.array([40.0, 40.0]), np.array([0.1, 0.1]), line, 2, static_alpha=(0.99, 0.995),
+                               line_weight=(w, 1.0))
+
+    base, heavy = design(1.0), design(8.0)
+    assert heavy.alphas[0].real.tolist() == [0.99, 0.995]
+    e0 = np.abs(TipTiltLqg(base).etf([0.02]))[0, 0]
+    e1 = np.abs(TipTiltLqg(heavy).etf([0.02]))[0, 0]
+    assert e1 < 0.5 * e0, (e0, e1)
+    assert np.allclose(heavy.gains[:, 1], base.gains[:, 1])  # the tilt axis (weight 1) is unchanged
+    assert heavy.lines == tuple(line)  # the metadata keep the identified variance, not the weighted one
+    with pytest.raises(ModelError, match="line_weight"):
+        design_tip_tilt(np.array([1.0, 1.0]), np.array([0.1, 0.1]), line, 2, line_weight=0.0)
+
+
 def test_tip_tilt_design_refuses_a_mode_target():
     with pytest.raises(ModelError, match="not tip or tilt"):
         _tt([VibrationLine(0.1, 0.99, (3, 1), 1.0)])
