@@ -28,7 +28,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import msgpack
 import numpy as np
@@ -359,7 +359,8 @@ def decode_slopes(payload: Any, n: int, *, max_abs: float | None = None) -> Slop
     m = unpack(payload, "slopes")
     pair = decode_array(m.get("slopes"), "slopes", shape=(2, n, n), dtypes=_FLOAT_DTYPES, finite=max_abs is None)
     if max_abs is not None:
-        peak = float(np.max(np.abs(pair))) if pair.size else 0.0  # one pass: NaN and inf give a non-finite peak
+        # max and min: two passes without a temporary (NaN propagates into both, inf shows in one)
+        peak = max(float(pair.max()), -float(pair.min())) if pair.size else 0.0
         if not math.isfinite(peak):
             raise WireError("nonfinite", "slopes contains NaN or infinite values")
         if peak > max_abs:
@@ -468,6 +469,70 @@ def encode_telemetry(
     return pack(m)
 
 
+#: versions and frame numbers on the wire fit a signed 64-bit integer (every store and array the
+#: receivers keep them in); anything larger is refused at the door
+MAX_WIRE_INT = 2**63 - 1
+
+
+class _Fields(BaseModel):
+    # a stream's own fields: strict types, nothing unknown, every number finite
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+_FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+_Count = Annotated[int, Field(ge=0, le=MAX_WIRE_INT)]
+
+
+class WindLayerFields(_Fields):
+    """One layer of ``telemetry/windid``."""
+
+    vx: Annotated[float, Field(allow_inf_nan=False, ge=-1e3, le=1e3)]
+    vy: Annotated[float, Field(allow_inf_nan=False, ge=-1e3, le=1e3)]
+    metric: _FiniteFloat = 0.0
+    alpha_magnitude: _FiniteFloat = 0.0
+    power_fraction: _FiniteFloat = 0.0
+    n_matched: _Count = 0
+    n_possible: _Count = 0
+
+
+class VibrationFields(_Fields):
+    """One vibration line of ``telemetry/windid``: ``target`` is ``tip``, ``tilt`` or ``[k, l]``."""
+
+    frequency_cycles_per_frame: Annotated[float, Field(allow_inf_nan=False, ge=-0.5, le=0.5)]
+    target: Literal["tip", "tilt"] | Annotated[list[int], Field(min_length=2, max_length=2)]
+    rms_nm: _FiniteFloat
+    alpha_magnitude: _FiniteFloat = 0.0
+    line: _Count = 0
+
+
+class WindIdFields(_Fields):
+    """The fields of ``telemetry/windid`` (docs/PROTOCOL.md)."""
+
+    layers: Annotated[list[WindLayerFields], Field(max_length=16)] = []
+    n_layers: _Count = 0
+    vibrations: Annotated[list[VibrationFields], Field(max_length=64)] = []
+    alias_counts: Annotated[list[_Count], Field(max_length=16)] = []
+    metric: _FiniteFloat = 0.0
+    message: str = ""
+    decision: str = ""
+    published: bool = False
+    identify_s: _FiniteFloat = 0.0
+    design_s: _FiniteFloat = 0.0
+    wall_s: _FiniteFloat = 0.0
+    frames_used: _Count = 0
+
+
+class WatchdogFields(_Fields):
+    """The fields of ``telemetry/watchdog``."""
+
+    reverted_from_controller: str
+    reverted_from_version: Annotated[int, Field(ge=-1, le=MAX_WIRE_INT)]
+
+
+#: streams whose fields have a structure every receiver relies on: checked in :func:`decode_telemetry`
+STREAM_FIELDS: dict[str, type[_Fields]] = {"windid": WindIdFields, "watchdog": WatchdogFields}
+
+
 def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
     """Decode a telemetry message (optionally requiring a given stream)."""
     m = unpack(payload, "telemetry")
@@ -485,9 +550,17 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
     if not isinstance(controller, str):
         raise WireError("field", f"controller must be a string, got {controller!r}")
     fields = {k: v for k, v in m.items() if k not in _TELEMETRY_RESERVED}
-    check = _STREAM_CHECKS.get(st)
+    model = STREAM_FIELDS.get(st)
+    if model is not None:
+        try:
+            fields = model.model_validate(fields).model_dump()
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"]) or "(root)"
+            raise WireError("field", f"telemetry/{st} {loc}: {first['msg']}") from None
+    check = _STREAM_ARRAY_CHECKS.get(st)
     if check is not None:
-        check(fields, arrays)
+        check(arrays)
     return TelemetryMsg(
         stream=st,
         frame=_int_field(m, "frame"),
@@ -508,91 +581,12 @@ WINDID_MAP_MAX_SIDE = 64
 WINDID_MAP_ARRAYS = ("metric_map", "metric_vx_subap_per_frame", "metric_vy_subap_per_frame")
 
 
-def _number(v: Any, name: str, lo: float = -math.inf, hi: float = math.inf, nan: bool = False) -> float:
-    """A real number (not a bool) in [lo, hi]; NaN only when ``nan`` (a quantity that may be unknown)."""
-    if not isinstance(v, (int, float)) or isinstance(v, bool):
-        raise WireError("field", f"{name} must be a number, got {v!r}")
-    x = float(v)
-    if math.isnan(x):
-        if nan:
-            return x
-        raise WireError("nonfinite", f"{name} is NaN")
-    if not lo <= x <= hi:
-        raise WireError("invalid", f"{name} = {x!r} is outside [{lo}, {hi}]")
-    return x
+def _check_windid_arrays(arrays: dict[str, np.ndarray]) -> None:
+    """The metric map of a ``telemetry/windid`` message (docs/PROTOCOL.md), or :class:`WireError`.
 
-
-def _count(v: Any, name: str) -> int:
-    if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= MAX_WIRE_INT:
-        raise WireError("field", f"{name} must be an integer >= 0, got {v!r}")
-    return v
-
-
-def _list(v: Any, name: str, max_len: int) -> list:
-    if not isinstance(v, list):
-        raise WireError("field", f"{name} must be a list, got {type(v).__name__}")
-    if len(v) > max_len:
-        raise WireError("invalid", f"{name} has {len(v)} entries, at most {max_len} accepted")
-    return v
-
-
-def _check_windid(fields: dict, arrays: dict[str, np.ndarray]) -> None:
-    """Every field of a ``telemetry/windid`` message (docs/PROTOCOL.md), or :class:`WireError`.
-
-    ``layers`` is required; the other documented fields are checked when present, and the
-    metric map's three arrays come together or not at all.
+    Its fields are checked by :class:`WindIdFields`; the map's three arrays come together or
+    not at all (a failed identification sends none), and a receiver indexes the map by its axes.
     """
-    if "layers" not in fields:
-        raise WireError("field", "telemetry/windid has no layers")
-    for i, lay in enumerate(_list(fields["layers"], "layers", 16)):
-        if not isinstance(lay, dict):
-            raise WireError("field", f"layers[{i}] must be a map, got {type(lay).__name__}")
-        for key in ("vx", "vy"):
-            if key not in lay:
-                raise WireError("field", f"layers[{i}] has no {key}")
-            _number(lay[key], f"layers[{i}].{key}", -1e3, 1e3)
-        if "metric" in lay:
-            _number(lay["metric"], f"layers[{i}].metric", 0.0, 1.0 + 1e-9)
-        if "power_fraction" in lay:
-            _number(lay["power_fraction"], f"layers[{i}].power_fraction", 0.0, 1.0 + 1e-9)
-        if "alpha_magnitude" in lay:
-            _number(lay["alpha_magnitude"], f"layers[{i}].alpha_magnitude", 0.0, 1.0, nan=True)
-        for key in ("n_matched", "n_possible"):
-            if key in lay:
-                _count(lay[key], f"layers[{i}].{key}")
-    for i, vb in enumerate(_list(fields.get("vibrations", []), "vibrations", 1024)):
-        where = f"vibrations[{i}]"
-        if not isinstance(vb, dict):
-            raise WireError("field", f"{where} must be a map, got {type(vb).__name__}")
-        for key in ("frequency_cycles_per_frame", "target", "rms_nm"):
-            if key not in vb:
-                raise WireError("field", f"{where} has no {key}")
-        _number(vb["frequency_cycles_per_frame"], f"{where}.frequency_cycles_per_frame", 0.0, 0.5)
-        _number(vb["rms_nm"], f"{where}.rms_nm", 0.0, 1e9)
-        t = vb["target"]
-        ok = t in ("tip", "tilt") or (isinstance(t, list) and len(t) == 2 and all(
-            isinstance(x, int) and not isinstance(x, bool) and abs(x) <= 4096 for x in t))
-        if not ok:
-            raise WireError("field", f"{where}.target must be 'tip', 'tilt' or [k, l], got {t!r}")
-        if "alpha_magnitude" in vb:
-            _number(vb["alpha_magnitude"], f"{where}.alpha_magnitude", 0.0, 1.0)
-        if "line" in vb:
-            _count(vb["line"], f"{where}.line")
-    for i, c in enumerate(_list(fields.get("alias_counts", []), "alias_counts", 16)):
-        _count(c, f"alias_counts[{i}]")
-    if "metric" in fields:
-        _number(fields["metric"], "metric", 0.0, 1.0 + 1e-9)
-    for key in ("identify_s", "design_s", "wall_s"):
-        if key in fields:
-            _number(fields[key], key, 0.0)
-    for key in ("n_layers", "frames_used"):
-        if key in fields:
-            _count(fields[key], key)
-    for key in ("message", "decision"):
-        if key in fields and not isinstance(fields[key], str):
-            raise WireError("field", f"{key} must be a string, got {fields[key]!r}")
-    if "published" in fields and not isinstance(fields["published"], bool):
-        raise WireError("field", f"published must be a bool, got {fields['published']!r}")
     have = [k for k in WINDID_MAP_ARRAYS if k in arrays]
     if not have:
         return
@@ -615,7 +609,8 @@ def _check_windid(fields: dict, arrays: dict[str, np.ndarray]) -> None:
         raise WireError("invalid", "metric_map values must be in [0, 1] (NaN where not evaluated)")
 
 
-_STREAM_CHECKS = {"windid": _check_windid}
+#: streams whose arrays have a structure receivers rely on: checked in :func:`decode_telemetry`
+_STREAM_ARRAY_CHECKS = {"windid": _check_windid_arrays}
 
 
 def encode_telemetry_block(
@@ -688,11 +683,6 @@ def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
 
 
 # --------------------------------------------------------------------------- control messages
-#: versions and frame numbers on the wire fit a signed 64-bit integer (every store and array the
-#: receivers keep them in); anything larger is refused at the door
-MAX_WIRE_INT = 2**63 - 1
-
-
 class _Msg(BaseModel):
     # strict: a number is a number ("0.3" and true are not gains), fields are never coerced
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
@@ -730,12 +720,19 @@ class AutoRequest(_Msg):
     state: Literal["on", "off"]
 
 
+class IdentifyRequest(_Msg):
+    """``control/identify``: identify the wind now (the query may also carry no payload at all)."""
+
+    type: Literal["identify"] = "identify"
+
+
 _REQUESTS: dict[str, type[_Msg]] = {
     "controller": ControllerRequest,
     "gain": ValueRequest,
     "leak": ValueRequest,
     "loop": LoopRequest,
     "auto": AutoRequest,
+    "identify": IdentifyRequest,
 }
 
 

@@ -397,9 +397,34 @@ def test_slopes_beyond_the_physical_range_are_refused_with_their_own_reason():
     assert wire.decode_slopes(wire.encode_slopes(1, big, z), 4).sx[0, 0] == 1.797e308  # no bound asked
 
 
+def test_windid_and_watchdog_fields_are_checked_for_every_receiver():
+    """telemetry/windid's layers and lines are what pfc up's summary and the dashboard index: a layer
+    that is not a map, a missing or non-finite velocity, an unknown target, a string for a number are
+    all refused at decode (``layers=[1, 2]`` once crashed `pfc up`)."""
+    good = dict(layers=[{"vx": 0.25, "vy": -0.1, "metric": 0.9}],
+                vibrations=[{"frequency_cycles_per_frame": 0.07, "target": "tip", "rms_nm": 5.0},
+                            {"frequency_cycles_per_frame": -0.2, "target": [3, 2], "rms_nm": 1.0}],
+                n_layers=1, message="one layer")
+    m = wire.decode_telemetry(wire.encode_telemetry("windid", 5, **good), "windid")
+    assert m.fields["layers"][0]["vy"] == -0.1 and m.fields["vibrations"][1]["target"] == [3, 2]
+    assert m.fields["published"] is False  # absent fields take their documented defaults
+    bad = [dict(layers=[1, 2]), dict(layers=[{"vx": 0.1}]), dict(layers=[{"vx": float("nan"), "vy": 0.0}]),
+           dict(layers=[{"vx": 0.1, "vy": 0.0}] * 17), dict(metric="0.9"), dict(published=1),
+           dict(vibrations=[{"frequency_cycles_per_frame": 0.07, "target": "focus", "rms_nm": 1.0}]),
+           dict(vibrations=[{"frequency_cycles_per_frame": 0.7, "target": "tip", "rms_nm": 1.0}]),
+           dict(unknown_field=3)]
+    for fields in bad:
+        with pytest.raises(wire.WireError) as e:
+            wire.decode_telemetry(wire.encode_telemetry("windid", 5, **fields), "windid")
+        assert e.value.reason == "field" and "telemetry/windid" in str(e.value), fields
+    with pytest.raises(wire.WireError, match="reverted_from_version"):
+        wire.decode_telemetry(wire.encode_telemetry("watchdog", 5, reverted_from_controller="pfc",
+                                                    reverted_from_version="3"), "watchdog")
+
+
 # --------------------------------------------------------------------------- telemetry/windid
 def _windid(arrays=None, **over):
-    fields = dict(layers=[{"vx": 0.25, "vy": 0.0, "metric": 1.0, "alpha_magnitude": float("nan"),
+    fields = dict(layers=[{"vx": 0.25, "vy": 0.0, "metric": 1.0, "alpha_magnitude": 0.999,
                            "power_fraction": 1.0, "n_matched": 560, "n_possible": 560}],
                   n_layers=1, metric=1.0, message="found 1 layer", decision="published version 3", published=True,
                   identify_s=0.3, design_s=0.05, wall_s=0.4, frames_used=4096, alias_counts=[448],
@@ -443,27 +468,8 @@ _V = np.linspace(-1, 1, 51)
       "metric_vy_subap_per_frame": _V}, {}, "invalid", "increasing"),
     ({"metric_map": np.zeros((51, 51), np.int32), "metric_vx_subap_per_frame": _V,
       "metric_vy_subap_per_frame": _V}, {}, "dtype", "float"),
-    ({}, {"layers": [{"vy": 0.0}]}, "field", "no vx"),
-    ({}, {"layers": [{"vx": "fast", "vy": 0.0}]}, "field", "number"),
-    ({}, {"layers": [{"vx": float("nan"), "vy": 0.0}]}, "nonfinite", "NaN"),
-    ({}, {"layers": "none"}, "field", "list"),
-    ({}, {"metric": 2.0}, "invalid", "metric"),
-    ({}, {"vibrations": [{"frequency_cycles_per_frame": 0.6, "target": "tip", "rms_nm": 1.0}]}, "invalid", "0.5"),
-    ({}, {"vibrations": [{"frequency_cycles_per_frame": 0.1, "target": "focus", "rms_nm": 1.0}]}, "field", "target"),
-    ({}, {"vibrations": [{"frequency_cycles_per_frame": 0.1, "target": [1, True], "rms_nm": 1.0}]}, "field",
-     "target"),
-    ({}, {"vibrations": [{"frequency_cycles_per_frame": 0.1, "target": "tip"}]}, "field", "rms_nm"),
-    ({}, {"alias_counts": [-1]}, "field", "alias_counts"),
-    ({}, {"published": 1}, "field", "bool"),
-    ({}, {"frames_used": 1.5}, "field", "frames_used"),
 ])
-def test_bad_windid_telemetry_is_refused_naming_the_field(arrays, over, reason, text):
+def test_a_bad_windid_metric_map_is_refused_naming_the_array(arrays, over, reason, text):
     with pytest.raises(wire.WireError, match=text) as info:
         wire.decode_telemetry(_windid(arrays=arrays, **over), "windid")
     assert info.value.reason == reason
-
-
-def test_a_windid_message_without_layers_is_refused():
-    payload = wire.encode_telemetry("windid", 1, message="x")
-    with pytest.raises(wire.WireError, match="no layers"):
-        wire.decode_telemetry(payload)
