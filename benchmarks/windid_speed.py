@@ -9,7 +9,9 @@ Data: a 36-wide window on a 128x128 periodic screen translating at
 timed). Timed: ``identify_wind`` on the half-plane complex64 modes (what the
 wind-ID service and recordings hold) and on the (T, N, N) real phase;
 ``coefficients_from_identification`` (model + DARE + validation incl. the
-closed-loop stability check); ``solve_mode_dare`` alone on the same model.
+closed-loop stability check); ``solve_mode_dare`` alone on the same model; and the
+vibration path with the tilt POL (the window's mean slopes plus a tip line; the
+screen's 512-frame period masked as a reset comb) and the design with its tilt LQG.
 
 Run: ``python benchmarks/windid_speed.py [--frames 4096] [--repeat 5]``
 """
@@ -74,6 +76,16 @@ def main() -> None:
     assert out.coefficients is not None, out.reason
     tr = _time(lambda: solve_mode_dare(out.model), args.repeat)
 
+    # the vibration path of pfc reproduce and the runner: the tilt POL searched for lines, the plate's
+    # comb (this periodic 128-subap screen repeats every 512 frames) confirmed and masked, a tilt LQG
+    tilt = np.stack([np.diff(phase, axis=2).mean(axis=(1, 2)), np.diff(phase, axis=1).mean(axis=(1, 2))], axis=1)
+    tilt[:, 0] += 0.5 * np.sqrt(2) * np.cos(2 * np.pi * 0.0731 * np.arange(args.frames))  # between two harmonics
+    tt = _time(lambda: identify_wind(modes, segment_length=args.segment_length, tip_tilt_pol=tilt,
+                                     plate_length_subap=128), args.repeat)
+    res_t = tt[3]
+    tdt = _time(lambda: coefficients_from_identification(res_t, 2), args.repeat)
+    assert tdt[3].coefficients is not None and tdt[3].coefficients.tip_tilt is not None, tdt[3].reason
+
     lay = res.layers[0]
     print(f"data: {args.frames} frames, {args.n}x{args.n}, S = {args.segment_length}, windowed plate v = (0.25, 0)")
     print(f"found: v = ({lay.velocity_subap_per_frame[0]:+.4f}, {lay.velocity_subap_per_frame[1]:+.4f}) "
@@ -83,11 +95,17 @@ def main() -> None:
         ("identify_wind (real phase, incl. rfft2)", tp),
         ("coefficients (model+DARE+validate)", td),
         (f"DARE alone ({out.model.n_layers} layers, all modes)", tr),
+        ("identify_wind + tilt POL (lines, comb)", tt),
+        ("coefficients incl. tilt LQG", tdt),
     ]
     for name, (med, mn, cpu, _) in rows:
         print(f"{name:42s} wall median {1e3 * med:7.1f} ms  min {1e3 * mn:7.1f} ms  cpu {1e3 * cpu:7.1f} ms")
     print(f"{'identification + design (modes)':42s} wall median {1e3 * (tm[0] + td[0]):7.1f} ms  "
           f"min {1e3 * (tm[1] + td[1]):7.1f} ms  cpu {1e3 * (tm[2] + td[2]):7.1f} ms  (target <= 1000 ms)")
+    print(f"{'identification + design (modes + tilt POL)':42s} wall median {1e3 * (tt[0] + tdt[0]):7.1f} ms  "
+          f"min {1e3 * (tt[1] + tdt[1]):7.1f} ms  cpu {1e3 * (tt[2] + tdt[2]):7.1f} ms  (target <= 1000 ms)")
+    print(f"tilt POL: lines {[(v.target, round(v.frequency_cycles_per_frame, 4)) for v in res_t.vibrations]}, "
+          f"reset combs {[(round(p, 1), round(sh, 3)) for p, sh in res_t.reset_combs]}")
     print("targets: identification + design <= 1000 ms, DARE <= 100 ms")
 
 if __name__ == "__main__":

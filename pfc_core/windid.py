@@ -691,7 +691,7 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
     the open-loop telemetry repeat every ``L / |v|`` frames: its spectrum is a comb of lines at
     the harmonics of ``|v| / L``, strongest at low frequency. The guess comes from the
     identified wind; the period is refined on the data (the one whose periodic component holds
-    the most power, searched over ``+-relative_range`` in steps of ``1/K`` frame), and accepted
+    the most power, searched over ``+-relative_range`` down to steps of ``1/K`` frame), and accepted
     only when that component holds at least ``min_fraction`` of the power (a telemetry without
     such a plate has about ``1/K`` there by chance).
 
@@ -715,24 +715,33 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
     p0 = float(period_guess_frames)
     if not np.isfinite(p0) or p0 < 2 or t / p0 < 3:
         return None, 0.0
-    k = int(np.floor(t / p0))
-    # candidate stretches of K periods: every whole frame count within the range
-    lo = int(np.floor(k * p0 * (1 - relative_range)))
-    hi = min(int(np.ceil(k * p0 * (1 + relative_range))), t)
-    cache: dict[int, float] = {}
+    lo, hi = p0 * (1 - relative_range), p0 * (1 + relative_range)
+    cache: dict[tuple[int, int], float] = {}
 
-    def share(tp: int) -> float:
-        if tp not in cache:
-            ok = lo <= tp <= hi and int(np.floor(t / (tp / k) + 1e-9)) == k
-            cache[tp] = periodic_component(x, tp / k)[1] if ok else -1.0
-        return cache[tp]
+    def key(p: float) -> tuple[int, int]:
+        # what periodic_component uses for this period: K whole periods in T' frames
+        k = int(np.floor(t / p + 1e-9))
+        return k, min(int(round(k * p)), t)
 
-    # the share falls off smoothly over ~1 % of the period: a coarse pass, then every frame
-    # count around its best (a few dozen FFTs instead of one per candidate)
-    step = max(1, (hi - lo) // 24)
-    best = max(range(lo, hi + 1, step), key=share)
-    best = max(range(best - step, best + step + 1), key=share)
-    best_p, best_f = best / k, share(best)
+    def share(p: float) -> float:
+        kk = key(p)
+        if kk not in cache:
+            cache[kk] = periodic_component(x, kk[1] / kk[0])[1] if kk[0] >= 2 else -1.0
+        return cache[kk]
+
+    # the share falls off smoothly over ~1 % of the period: a coarse pass, then steps of 1/K frame
+    # around its best (a few dozen FFTs); each candidate keeps its own K (a shorter period may fit
+    # one more whole period in T than the guess does)
+    coarse = np.linspace(lo, hi, 25)
+    c = coarse[int(np.argmax([share(p) for p in coarse]))]
+    step = coarse[1] - coarse[0]
+    fine_step = 1.0 / max(1, int(np.floor(t / hi)))
+    fine = np.arange(max(lo, c - step), min(hi, c + step) + 0.5 * fine_step, fine_step)
+    best = max(fine, key=share) if fine.size else c
+    if share(c) > share(best):
+        best = c
+    k, tp = key(best)
+    best_p, best_f = tp / k, share(best)
     if best_f < min_fraction:
         return None, max(best_f, 0.0)
     return best_p, best_f
