@@ -692,8 +692,10 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
     the harmonics of ``|v| / L``, strongest at low frequency. The guess comes from the
     identified wind; the period is refined on the data (the one whose periodic component holds
     the most power, searched over ``+-relative_range`` down to steps of ``1/K`` frame), and accepted
-    only when that component holds at least ``min_fraction`` of the power (a telemetry without
-    such a plate has about ``1/K`` there by chance).
+    only when that component holds at least ``min_fraction`` of the power. The share is
+    corrected for chance: ``K`` periods' average also takes about ``1/K`` of the non-periodic
+    power, so the share reported is ``(K f - 1) / (K - 1)`` for a raw fraction ``f`` (about 0
+    for telemetry without such a plate).
 
     Parameters
     ----------
@@ -709,7 +711,7 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
     period_frames : float or None
         The refined period, or None when fewer than three periods fit or the comb is not there.
     fraction : float
-        The periodic component's share of the power at the best period.
+        The periodic component's share of the power at the best period, corrected for chance.
     """
     t = np.shape(x)[0]
     p0 = float(period_guess_frames)
@@ -724,9 +726,13 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
         return k, min(int(round(k * p)), t)
 
     def share(p: float) -> float:
+        # the periodic part of K periods also takes ~1/K of whatever is not periodic (noise, a
+        # line); corrected for it the share compares fairly across K (a shorter candidate may
+        # fit one more period) and is ~0 for a series with no comb
         kk = key(p)
         if kk not in cache:
-            cache[kk] = periodic_component(x, kk[1] / kk[0])[1] if kk[0] >= 2 else -1.0
+            f = periodic_component(x, kk[1] / kk[0])[1] if kk[0] >= 2 else -np.inf
+            cache[kk] = (f * kk[0] - 1.0) / (kk[0] - 1.0) if kk[0] >= 2 else -np.inf
         return cache[kk]
 
     # the share falls off smoothly over ~1 % of the period: a coarse pass, then steps of 1/K frame

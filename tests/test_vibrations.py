@@ -354,6 +354,17 @@ def test_periodic_component_finds_a_fractional_period_and_spares_a_line():
     assert np.dot(left[:, 0], line) / np.dot(line, line) == pytest.approx(1.0, abs=0.1)  # the line is not
 
 
+def test_reset_comb_period_is_found_when_the_guess_fits_one_period_fewer():
+    """T = 8 periods exactly; a guess 0.3 % long fits only 7: the search must still reach the true period."""
+    from pfc_core.windid import reset_comb_period
+
+    t = np.arange(4096)
+    rng = np.random.default_rng(2)
+    x = _comb(512.0, 4.0, rng, t) + 0.3 * rng.standard_normal((t.size, 2))
+    period, share = reset_comb_period(x, 512 * 1.003)
+    assert period == pytest.approx(512.0, abs=1.0 / 8) and share > 0.99
+
+
 def test_reset_comb_period_refuses_a_series_without_one():
     from pfc_core.windid import reset_comb_period
 
