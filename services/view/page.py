@@ -186,7 +186,7 @@ class Dashboard:
         self.l_spin.on_change("value", self._on_mode)
 
         # wind ID: the metric map of the latest identification under the layers found
-        self.metric_mapper = LinearColorMapper(palette=_PALETTE, low=0.0, high=1.0, nan_color=(0, 0, 0, 0))
+        self.metric_mapper = LinearColorMapper(palette=_PALETTE, low=0.0, high=1.0, nan_color="white")
         self.metric_src = ColumnDataSource(dict(image=[], x=[], y=[], dw=[], dh=[]), name="windid_map_source")
         self.wind_src = ColumnDataSource(dict(vx=[], vy=[], metric=[], label=[], size=[]), name="windid_layers_source")
         w = figure(title="Wind ID: metric map and layers found", width=400, height=320, toolbar_location=None,
