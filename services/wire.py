@@ -57,6 +57,8 @@ __all__ = [
     "decode_telemetry",
     "encode_telemetry_block",
     "split_telemetry_block",
+    "WINDID_MAP_MAX_SIDE",
+    "WINDID_MAP_ARRAYS",
     "ControllerRequest",
     "ValueRequest",
     "LoopRequest",
@@ -571,6 +573,9 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
             first = exc.errors()[0]
             loc = ".".join(str(p) for p in first["loc"]) or "(root)"
             raise WireError("field", f"telemetry/{st} {loc}: {first['msg']}") from None
+    check = _STREAM_ARRAY_CHECKS.get(st)
+    if check is not None:
+        check(arrays)
     return TelemetryMsg(
         stream=st,
         frame=_int_field(m, "frame"),
@@ -581,6 +586,47 @@ def decode_telemetry(payload: Any, stream: str | None = None) -> TelemetryMsg:
         fields=fields,
         epoch=_int_field(m, "epoch") if "epoch" in m else 0,
     )
+
+
+# --------------------------------------------------------------------------- telemetry/windid
+#: The metric map on ``telemetry/windid`` is at most this many velocities on a side (the service
+#: block-maximum-downsamples a finer one): a display needs no more, and a receiver never has to
+#: accept a big array from this stream.
+WINDID_MAP_MAX_SIDE = 64
+#: Velocity axes of the map: ``metric_vx_subap_per_frame`` (columns), ``metric_vy_subap_per_frame`` (rows).
+WINDID_MAP_ARRAYS = ("metric_map", "metric_vx_subap_per_frame", "metric_vy_subap_per_frame")
+
+
+def _check_windid_arrays(arrays: dict[str, np.ndarray]) -> None:
+    """The metric map of a ``telemetry/windid`` message (docs/PROTOCOL.md), or :class:`WireError`.
+
+    Its fields are checked by :class:`WindIdFields`; the map's three arrays come together or
+    not at all (a failed identification sends none), and a receiver indexes the map by its axes.
+    """
+    have = [k for k in WINDID_MAP_ARRAYS if k in arrays]
+    if not have:
+        return
+    if len(have) != len(WINDID_MAP_ARRAYS):
+        raise WireError("field", f"the metric map needs all of {list(WINDID_MAP_ARRAYS)}, got {have}")
+    mp, vx, vy = (arrays[k] for k in WINDID_MAP_ARRAYS)
+    for name, a, nd in (("metric_map", mp, 2), (WINDID_MAP_ARRAYS[1], vx, 1), (WINDID_MAP_ARRAYS[2], vy, 1)):
+        if a.dtype.str not in _FLOAT_DTYPES or a.ndim != nd:
+            raise WireError("dtype" if a.dtype.str not in _FLOAT_DTYPES else "shape",
+                            f"{name} must be a {nd}-D float array, got {a.dtype.str} {a.shape}")
+    if not (1 <= mp.shape[0] <= WINDID_MAP_MAX_SIDE and 1 <= mp.shape[1] <= WINDID_MAP_MAX_SIDE):
+        raise WireError("shape", f"metric_map has shape {mp.shape}, at most {WINDID_MAP_MAX_SIDE} a side")
+    if vx.shape != (mp.shape[1],) or vy.shape != (mp.shape[0],):
+        raise WireError("shape", f"metric axes {vx.shape}, {vy.shape} do not match metric_map {mp.shape} (rows vy, columns vx)")
+    for name, a in ((WINDID_MAP_ARRAYS[1], vx), (WINDID_MAP_ARRAYS[2], vy)):
+        if not np.isfinite(a).all() or np.any(np.diff(a) <= 0):
+            raise WireError("invalid", f"{name} must be finite and increasing")
+    # NaN marks velocities where too few modes could tell; any other value is a fraction
+    if np.isinf(mp).any() or np.any((mp < 0) | (mp > 1)):
+        raise WireError("invalid", "metric_map values must be in [0, 1] (NaN where not evaluated)")
+
+
+#: streams whose arrays have a structure receivers rely on: checked in :func:`decode_telemetry`
+_STREAM_ARRAY_CHECKS = {"windid": _check_windid_arrays}
 
 
 def encode_telemetry_block(
