@@ -233,7 +233,8 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
             "vx": float(L.velocity_subap_per_frame[0]),
             "vy": float(L.velocity_subap_per_frame[1]),
             "metric": float(L.metric),
-            "alpha_magnitude": float(L.alpha_magnitude),
+            # NaN when no matched mode was counted: 0 on the wire, where every number is finite
+            "alpha_magnitude": float(L.alpha_magnitude) if np.isfinite(L.alpha_magnitude) else 0.0,
             "power_fraction": float(L.power_fraction),
             "n_matched": int(L.n_matched),
             "n_possible": int(L.n_possible),
