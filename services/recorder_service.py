@@ -114,6 +114,7 @@ def idle_priority(cfg: PfcConfig) -> str:
     """
     mode = cfg.scheduling.resolved(cfg.bench.clock)
     ok = scheduling.background_priority(mode)
+    scheduling.return_freed_memory()
     return ("SCHED_IDLE" if mode == "idle" else "nice 10") + ("" if ok else " (not available here)")
 
 

@@ -221,7 +221,6 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     cfg = load_config_text(sys.stdin.read(), "<fast loop's configuration>")
     scheduling.background_priority(cfg.scheduling.resolved(cfg.bench.clock))
-    scheduling.return_freed_memory()
     log = transport.get_logger("fastloop-telemetry")
     ring = TelemetryRing.attach(RingLayout(a.capacity, cfg.system.grid_size, a.n_woofer), a.fd)
     stop = threading.Event()

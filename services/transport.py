@@ -493,7 +493,6 @@ class Service:
     def main(self) -> int:
         """Process entry point: signals, open, run, close; returns the exit status."""
         install_stop_signals(self.stop)
-        scheduling.return_freed_memory()
         try:
             self.open()
             self.state = "running"
