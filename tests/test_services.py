@@ -483,12 +483,14 @@ def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_p
         prio = {}
         for t in os.listdir(f"/proc/{fl.pid}/task"):
             name = open(f"/proc/{fl.pid}/task/{t}/comm").read().strip()
+            zenoh_thread = name.startswith(("rx-", "tx-", "acc-", "net-", "app-"))
             if os.sched_getscheduler(int(t)) == os.SCHED_FIFO:
-                prio.setdefault(name.split("-")[0], set()).add(os.sched_getparam(int(t)).sched_priority)
+                prio.setdefault(name.split("-")[0] if zenoh_thread else "other", set()).add(
+                    os.sched_getparam(int(t)).sched_priority)
         io = cfg.scheduling.io_rt_priority
         assert prio.get("rx") == {io} and prio.get("tx") == {io}, prio
-        # the control thread (and any other Python thread) below Zenoh's, with the loop's priority
-        assert cfg.scheduling.loop_rt_priority in prio.get("python", set()), prio
+        # the main and control threads (and any other Python thread) below Zenoh's, at the loop's priority
+        assert prio.get("other") == {cfg.scheduling.loop_rt_priority}, prio
 
 
 def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_the_loop(running):

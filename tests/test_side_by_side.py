@@ -45,7 +45,8 @@ def _kill_once_frames_flow(p: subprocess.Popen, service: str) -> tuple[int | Non
     """
     lines: list[str] = []
     pid = None
-    deadline = time.monotonic() + 120
+    # a fresh checkout compiles its kernels at the first start, in every service, beside the other tests
+    deadline = time.monotonic() + 240
     try:
         while time.monotonic() < deadline:
             line = p.stdout.readline()
@@ -62,7 +63,11 @@ def _kill_once_frames_flow(p: subprocess.Popen, service: str) -> tuple[int | Non
         return None, "".join(lines)
     finally:
         if p.poll() is None:
-            p.kill()
+            p.terminate()  # pfc up stops its services; a SIGKILL would leave them running
+            try:
+                p.wait(60)
+            except subprocess.TimeoutExpired:
+                p.kill()
 
 
 @pytest.mark.slow
@@ -114,7 +119,7 @@ def test_a_fixed_port_in_use_stops_pfc_up_before_anything_starts(tmp_path):
     assert "bench[" not in r.stdout
 
 
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(360)
 def test_a_crashed_fast_loop_ends_the_run_and_its_logs_stay(tmp_path):
     p = _up(_config(tmp_path, "d", auto_swap=False), "--duration", "60", "--logs", str(tmp_path / "logs"))
     pid, out = _kill_once_frames_flow(p, "fastloop")  # the crash
@@ -126,7 +131,7 @@ def test_a_crashed_fast_loop_ends_the_run_and_its_logs_stay(tmp_path):
     assert (logs / "fastloop.log").is_file() and (logs / "bench.log").is_file() and (logs / "config.toml").is_file()
 
 
-@pytest.mark.timeout(180)
+@pytest.mark.timeout(360)
 def test_a_dead_wind_id_is_restarted_with_backoff_and_the_run_goes_on(tmp_path):
     """Slow services are supervised: kill -9 of the wind ID mid-run, pfc up starts it again (after
     RESTART_BACKOFF_S), says so in the summary, and the run goes on and exits 0."""
