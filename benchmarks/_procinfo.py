@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import os
 import socket
+import subprocess
+import sys
 from pathlib import Path
 
-__all__ = ["free_port", "cpu_s", "rss_mb"]
+__all__ = ["free_port", "cpu_s", "rss_mb", "start_cli"]
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def free_port() -> int:
@@ -34,3 +38,15 @@ def rss_mb(pid: int) -> float | None:
     except OSError:
         return None
     return None
+
+
+def start_cli(procs: list, log_path: Path, *args: str, name: str) -> subprocess.Popen:
+    """Start ``python -m services.cli ARGS`` in a session of its own, output to ``log_path``.
+
+    ``(name, process)`` is appended to ``procs``, which the caller stops in reverse order.
+    """
+    with open(log_path, "wb") as log:
+        p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                             env=dict(os.environ, PYTHONUNBUFFERED="1"), cwd=REPO, start_new_session=True)
+    procs.append((name, p))
+    return p

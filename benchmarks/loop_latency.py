@@ -44,7 +44,7 @@ sys.path.insert(0, str(REPO))
 from services.config import dump_config_toml  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _procinfo import cpu_s as _cpu_s, free_port as _free_port, rss_mb as _rss_mb  # noqa: E402
+from _procinfo import cpu_s as _cpu_s, free_port as _free_port, rss_mb as _rss_mb, start_cli  # noqa: E402
 
 
 def _growth(samples: dict[str, list[tuple[float, float]]], after_s: float) -> dict[str, float]:
@@ -98,15 +98,9 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
     keys = wire.Keys(cfg.zenoh.loop)
     frames = int(rate * duration_s)
     procs = []
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
 
     def start(*args, name):
-        log = open(workdir / f"{name}_{int(rate)}.log", "wb")
-        p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], stdout=log, stderr=subprocess.STDOUT,
-                             env=env, cwd=REPO, start_new_session=True)
-        log.close()
-        procs.append((name, p))
-        return p
+        return start_cli(procs, workdir / f"{name}_{int(rate)}.log", *args, name=name)
 
     start("serve", "fastloop", "--config", str(cfg_path), name="fastloop")
     others = ["fastloop"]

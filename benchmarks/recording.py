@@ -32,7 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _procinfo import cpu_s as _cpu_s, free_port as _free_port, rss_mb as _rss_mb  # noqa: E402
+from _procinfo import cpu_s as _cpu_s, free_port as _free_port, rss_mb as _rss_mb, start_cli  # noqa: E402
 
 STREAMS = ["residual", "pol", "timing", "wfs_slopes", "dm_commands"]
 OPTIONS = [("double", "none"), ("single", "none"), ("single", "lzf"), ("single", "gzip"), ("double", "gzip")]
@@ -58,16 +58,10 @@ def run(rate: float, seconds: float, out: Path, precision: str, compression: str
     cfg = load_config(cfg_path)
     keys = wire.Keys(cfg.zenoh.loop)
     h5 = out / f"rec_{precision}_{compression}.h5"
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
     procs = []
 
     def start(*args, name):
-        log = open(out / f"{name}.log", "wb")
-        p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], stdout=log, stderr=subprocess.STDOUT,
-                             env=env, cwd=REPO, start_new_session=True)
-        log.close()
-        procs.append((name, p))
-        return p
+        return start_cli(procs, out / f"{name}.log", *args, name=name)
 
     start("serve", "fastloop", "--config", str(cfg_path), name="fastloop")
     rec = start("serve", "recorder", "--config", str(cfg_path), "--output", str(h5), name="recorder")
