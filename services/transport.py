@@ -1,7 +1,7 @@
 """Zenoh plumbing shared by every service and tool: sessions, QoS, channels, liveliness,
 signals, logging, and a small :class:`Service` base.
 
-Rules this module encodes (see RTC_AND_ZENOH.md section 2):
+Rules this module encodes (docs/ARCHITECTURE.md, "Processes and cores"; docs/PROTOCOL.md for QoS):
 
 * Zenoh is never called from inside a subscriber or queryable callback. The
   fast path pulls from a ``RingChannel`` with ``try_recv``; everything else
