@@ -69,8 +69,8 @@ def return_freed_memory() -> bool:
     recorder (chunk and compression buffers) grew by tens of MB over a 10 minute
     run. A fixed threshold keeps every block above 128 kB mapped on its own and
     unmapped when freed. For the slow services only: on the frame path the
-    trimming and re-mapping it brings cost page faults in every frame (the
-    commands' encoding took 48 us instead of 20 in the loop benchmark).
+    trimming and re-mapping it brings cost page faults in every frame
+    (docs/BENCHMARKS.md, "Real-time loop").
     """
     try:
         import ctypes
