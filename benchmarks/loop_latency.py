@@ -59,12 +59,6 @@ def _growth(samples: dict[str, list[tuple[float, float]]], after_s: float) -> di
 def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | None = None,
             overrides: list[str] = ()) -> str:
     d = tomllib.loads(base.read_text())
-    for item in overrides:  # "section.key=value", value as TOML (e.g. fastloop.wait="nap")
-        dotted, _, value = item.partition("=")
-        section, _, key = dotted.partition(".")
-        if not (section and key and value):
-            raise SystemExit(f"--set {item!r}: expected section.key=value")
-        d.setdefault(section, {})[key] = tomllib.loads(f"v = {value}")["v"]
     d.setdefault("system", {})["frame_rate_hz"] = float(rate)
     d.setdefault("bench", {})["clock"] = "free"
     d.setdefault("windid", {})["interval_s"] = 5.0  # an identification every 5 s, as the conditions say
@@ -74,6 +68,12 @@ def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | Non
                   "connect": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False}
     if telemetry:
         d.setdefault("telemetry", {}).update(telemetry)
+    for item in overrides:  # "section.key=value", value as TOML (e.g. fastloop.wait="nap"), applied last
+        dotted, _, value = item.partition("=")
+        section, _, key = dotted.partition(".")
+        if not (section and key and value):
+            raise SystemExit(f"--set {item!r}: expected section.key=value")
+        d.setdefault(section, {})[key] = tomllib.loads(f"v = {value}")["v"]
     return dump_config_toml(d)
 
 

@@ -113,9 +113,11 @@ class BenchService(Service):
         self.pub_slopes = declare_publisher(self.session, self.keys.slopes, "loop")
         self.pub_bench = declare_publisher(self.session, self.keys.telemetry("bench"), "telemetry")
         # The callback only timestamps and queues bytes (no Zenoh call in it),
-        # so arrival times are not delayed by the main loop's work.
+        # so arrival times are not delayed by the main loop's work. It runs on
+        # Zenoh's receiving thread itself (not indirect): one thread wake-up
+        # per frame fewer between the commands' arrival and the bench.
         self.sub_commands = self.session.declare_subscriber(
-            self.keys.commands, zenoh.handlers.Callback(self._on_commands)
+            self.keys.commands, zenoh.handlers.Callback(self._on_commands, indirect=False)
         )
 
     def _on_commands(self, sample: zenoh.Sample) -> None:
@@ -161,7 +163,8 @@ class BenchService(Service):
         gc.freeze()
         sys.setswitchinterval(2e-4)  # the commands' callback thread gets the GIL within 0.2 ms
         self.enter_realtime()
-        self.log.info("running, %s clock, scheduling %s", self.clock, self.realtime)
+        self.log.info("running, %s clock, scheduling %s%s", self.clock, self.realtime,
+                      "" if self.cpu is None else f" on CPU {self.cpu}")
         self.state = "running"
         if self.clock == "lockstep":
             self._run_lockstep()

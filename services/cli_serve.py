@@ -386,7 +386,10 @@ def _status_row(name: str, s: dict | None) -> list[str]:
         c.append(f"rejected {s['rejected_total']} msgs")
     rt = str(s.get("realtime", "off"))
     if rt != "off":  # the frame path's scheduling: "fifo", or why it is not
-        c.append("SCHED_FIFO" if rt == "fifo" else f"NOT real-time ({rt[:60]})")
+        if rt == "fifo":
+            c.append("SCHED_FIFO" + (f" on CPU {s['cpu']}" if s.get("cpu") is not None else ""))
+        else:
+            c.append(f"NOT real-time ({rt[:60]})")
     c.append(f"up {_num(s.get('uptime_s'), '.0f', ' s')}")
     return [name, str(s.get("state", "?")), str(s.get("frame", "-")),
             _num(s.get("frame_rate_hz"), ".0f", " Hz"), ctl, ", ".join(c)]

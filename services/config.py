@@ -326,12 +326,23 @@ class SchedulingConfig(_Strict):
     ``auto``: ``idle`` with a free-running bench (a real bench always is),
     ``nice`` in lockstep, where nothing has a deadline and the bench waits for
     the loop anyway.
+
+    ``cpus``: ``auto`` keeps each real-time frame-path process, all its
+    threads, on a core of its own where at least two are usable: the fast
+    loop on ``fastloop_cpu`` (default: the last usable CPU), the simulated
+    bench on ``bench_cpu`` (default: the first). Real-time threads left free
+    move between cores at nearly every wake-up and start each stage with cold
+    caches (:func:`services.scheduling.pin_threads`). The slow services are
+    never pinned. ``off``: the kernel places every thread.
     """
 
     realtime: Literal["auto", "on", "off"] = "auto"
     io_rt_priority: Annotated[int, Field(ge=2, le=99, description="SCHED_FIFO priority of the frame path's I/O threads and the bench")] = 20
     loop_rt_priority: Annotated[int, Field(ge=1, le=98, description="SCHED_FIFO priority of the fast loop's thread (below io_rt_priority)")] = 10
     slow_services: Literal["auto", "idle", "nice"] = "auto"
+    cpus: Literal["auto", "off"] = "auto"
+    fastloop_cpu: Annotated[int | None, Field(ge=0, description="CPU the fast loop keeps (default: the last usable one)")] = None
+    bench_cpu: Annotated[int | None, Field(ge=0, description="CPU the simulated bench keeps (default: the first usable one)")] = None
 
     @model_validator(mode="after")
     def _loop_below_io(self) -> "SchedulingConfig":
@@ -339,6 +350,9 @@ class SchedulingConfig(_Strict):
             raise ValueError(
                 f"loop_rt_priority ({self.loop_rt_priority}) must be below io_rt_priority ({self.io_rt_priority}): "
                 "the loop's thread would otherwise keep Zenoh's threads from delivering its own frames")
+        if self.fastloop_cpu is not None and self.fastloop_cpu == self.bench_cpu:
+            raise ValueError(f"fastloop_cpu and bench_cpu are both {self.fastloop_cpu}: the fast loop and the bench "
+                             "must not share a core (each one's frame path would wait behind the other's)")
         return self
 
     def resolved(self, clock: str) -> str:

@@ -377,8 +377,9 @@ class FastLoopService(Service):
         gc.collect()
         gc.freeze()
         self.enter_realtime()
-        self.log.info("fast loop ready: N=%d, D=%d, controller %s, %s between frames, scheduling %s",
-                      self.n, self.delay, self.controller_kind, self.wait_mode, self.realtime)
+        self.log.info("fast loop ready: N=%d, D=%d, controller %s, %s between frames, scheduling %s%s",
+                      self.n, self.delay, self.controller_kind, self.wait_mode, self.realtime,
+                      "" if self.cpu is None else f" on CPU {self.cpu}")
         stop = self.stop
         while not stop.is_set():
             sample, t_recv = self._wait_for_slopes()

@@ -209,6 +209,59 @@ def promote_realtime(io_priority: int, other_priority: int | None = None, *,
     return moved
 
 
+def usable_cpus() -> list[int]:
+    """The CPUs this process may run on, sorted (empty where the platform cannot say)."""
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return []
+
+
+def frame_path_cpu(role: str, usable: list[int], requested: int | None = None) -> int | None:
+    """The CPU a frame-path process (``role`` ``"fastloop"`` or ``"bench"``) keeps to itself, or None.
+
+    ``requested`` (from the configuration) wins and must be usable. Otherwise,
+    with at least two usable CPUs, the fast loop takes the last and the bench
+    the first, so the two never share one; with fewer there is nothing to gain.
+    """
+    if role not in ("fastloop", "bench"):
+        raise ValueError(f"only the fast loop and the bench are pinned, not {role!r}")
+    if requested is not None:
+        if requested not in usable:
+            raise ValueError(f"CPU {requested} is not usable by this process (usable: {usable or 'unknown'})")
+        return int(requested)
+    if len(usable) < 2:
+        return None
+    return usable[-1] if role == "fastloop" else usable[0]
+
+
+def pin_threads(cpu: int) -> int:
+    """Keep every thread of this process on ``cpu``; how many had to be moved.
+
+    Under ``SCHED_FIFO`` Linux moves a real-time thread to the other core
+    whenever a higher-priority one wakes where it runs; a frame then crosses
+    cores several times and every stage starts with cold caches (the loop's
+    per-frame work took about twice as long, docs/BENCHMARKS.md). A process
+    that keeps one core also keeps its caches. Threads started later by a
+    pinned thread inherit the mask; call this again, like
+    :func:`promote_realtime`, for those started elsewhere. Processes started
+    before the call keep the mask they had.
+    """
+    moved = 0
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return 0
+    for tid in tids:
+        try:
+            if os.sched_getaffinity(tid) != {cpu}:
+                os.sched_setaffinity(tid, {cpu})
+                moved += 1
+        except ProcessLookupError:
+            continue  # the thread ended
+    return moved
+
+
 def thread_policy(tid: int = 0) -> str:
     """``"fifo:P"``, ``"idle"``, ``"normal"`` (or ``"other:N"``) for thread ``tid``."""
     policy = os.sched_getscheduler(tid)

@@ -406,6 +406,7 @@ class Service:
         self._rt_io: int | None = None
         self._rt_main: int | None = None
         self._rt_done: dict[int, int | None] = {}
+        self.cpu: int | None = None  # the core a real-time frame-path process keeps (scheduling.cpus)
 
     # ------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -444,6 +445,12 @@ class Service:
         self._rt_io = sc.io_rt_priority
         self._rt_main = self.realtime_main_priority()
         self.realtime = "fifo"
+        if sc.cpus == "auto":
+            requested = sc.fastloop_cpu if self.name == "fastloop" else sc.bench_cpu
+            try:
+                self.cpu = scheduling.frame_path_cpu(self.name, scheduling.usable_cpus(), requested)
+            except ValueError as exc:
+                raise TransportError(f"scheduling.{self.name}_cpu: {exc}") from None
 
     def realtime_main_priority(self) -> int:
         """``SCHED_FIFO`` priority of the main loop and the other Python threads (below Zenoh's)."""
@@ -454,6 +461,8 @@ class Service:
             return
         try:
             scheduling.promote_realtime(self._rt_io, self._rt_main, done=self._rt_done)
+            if self.cpu is not None:
+                scheduling.pin_threads(self.cpu)
         except OSError as exc:  # permission withdrawn: keep running, say so
             self.log.warning("could not move the service's threads to real time: %s", exc)
             self._rt_io = None
@@ -516,6 +525,7 @@ class Service:
             "uptime_s": round(time.time() - self.started_unix, 3),
             "frame": self.log.frame,
             "realtime": self.realtime,
+            "cpu": self.cpu,
             "rejected_total": sum(self.rejects.values()),
             "rejected": dict(self.rejects),
         }

@@ -75,6 +75,47 @@ def test_the_loop_thread_must_run_below_zenohs_threads():
     assert not SchedulingConfig(realtime="off").wants_realtime("free")
 
 
+def test_the_fast_loop_and_the_bench_each_keep_a_core_of_their_own():
+    assert scheduling.frame_path_cpu("fastloop", [0, 1]) == 1
+    assert scheduling.frame_path_cpu("bench", [0, 1]) == 0
+    assert scheduling.frame_path_cpu("fastloop", [2, 5, 7]) == 7 and scheduling.frame_path_cpu("bench", [2, 5, 7]) == 2
+    # one core: nothing to keep apart
+    assert scheduling.frame_path_cpu("fastloop", [3]) is None and scheduling.frame_path_cpu("bench", []) is None
+    assert scheduling.frame_path_cpu("bench", [0, 1, 2], requested=2) == 2
+    with pytest.raises(ValueError, match="CPU 4 is not usable"):
+        scheduling.frame_path_cpu("fastloop", [0, 1], requested=4)
+    with pytest.raises(ValueError, match="only the fast loop and the bench"):
+        scheduling.frame_path_cpu("windid", [0, 1])
+
+
+def test_the_configuration_refuses_a_core_shared_by_loop_and_bench():
+    with pytest.raises(ValueError, match="must not share a core"):
+        SchedulingConfig(fastloop_cpu=1, bench_cpu=1)
+    with pytest.raises(ValueError):
+        SchedulingConfig(fastloop_cpu=-1)
+    assert SchedulingConfig(fastloop_cpu=1, bench_cpu=0).cpus == "auto"
+
+
+def test_pin_threads_keeps_every_thread_on_the_core_and_threads_started_later_inherit_it():
+    cpu = scheduling.usable_cpus()[0]
+    code = (
+        "import os, threading, json\n"
+        "from services import scheduling\n"
+        "ev = threading.Event()\n"
+        "t = threading.Thread(target=ev.wait, daemon=True); t.start()\n"
+        f"n = scheduling.pin_threads({cpu})\n"
+        f"again = scheduling.pin_threads({cpu})\n"
+        "seen = {}\n"
+        "u = threading.Thread(target=lambda: seen.update(m=sorted(os.sched_getaffinity(0)))); u.start(); u.join()\n"
+        "masks = [sorted(os.sched_getaffinity(int(tid))) for tid in os.listdir('/proc/self/task')]\n"
+        "print(json.dumps({'n': n, 'again': again, 'masks': masks, 'later': seen['m']}))\n"
+    )
+    r = _child_json(code)
+    many = len(scheduling.usable_cpus()) > 1
+    assert r["again"] == 0 and (r["n"] >= 2 if many else True)
+    assert r["masks"] and all(m == [cpu] for m in r["masks"]) and r["later"] == [cpu]
+
+
 def _child_json(code: str) -> dict:
     """Run ``code`` in a fresh interpreter (its scheduling is its own) and parse the JSON it prints last."""
     import json
@@ -180,5 +221,7 @@ def test_pfc_status_says_whether_the_frame_path_is_real_time():
         return format_status_table({"fastloop"}, {"fastloop": {"state": "running", "realtime": realtime}})[1]
 
     assert "SCHED_FIFO" in row("fifo")
+    pinned = format_status_table({"fastloop"}, {"fastloop": {"state": "running", "realtime": "fifo", "cpu": 1}})[1]
+    assert "SCHED_FIFO on CPU 1" in pinned
     assert "NOT real-time (unavailable: not permitted" in row("unavailable: not permitted (needs CAP_SYS_NICE)")
     assert "SCHED_FIFO" not in row("off") and "real-time" not in row("off")

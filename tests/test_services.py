@@ -491,6 +491,15 @@ def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_p
         assert prio.get("rx") == {io} and prio.get("tx") == {io}, prio
         # the main and control threads (and any other Python thread) below Zenoh's, at the loop's priority
         assert prio.get("other") == {cfg.scheduling.loop_rt_priority}, prio
+        # every thread of the loop on a core of its own (the last usable one); the slow services and the
+        # loop's own background processes (started before the pinning) free to run anywhere
+        usable = sorted(os.sched_getaffinity(0))
+        if len(usable) > 1:
+            assert st["cpu"] == usable[-1]
+            masks = {t: sorted(os.sched_getaffinity(int(t))) for t in os.listdir(f"/proc/{fl.pid}/task")}
+            assert set(map(tuple, masks.values())) == {(usable[-1],)}, masks
+            for pid in (wid.pid, pub, st["coefficient_worker_pid"]):
+                assert sorted(os.sched_getaffinity(pid)) == usable
 
 
 def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_the_loop(running):
