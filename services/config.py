@@ -392,7 +392,7 @@ class FastLoopConfig(_Strict):
     spin_margin_us: Annotated[
         float, Field(ge=0, le=100_000, allow_inf_nan=False,
                      description="paced wait: start polling this long before the next slopes are due"),
-    ] = 300.0
+    ] = 100.0
     max_abs_slope_nm: Annotated[
         float, Field(gt=0, allow_inf_nan=False,
                      description="slopes beyond this magnitude (nm/subap) are rejected before the loop sees them"),
