@@ -226,8 +226,11 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
     def around(frame: int, half_width: int = 50) -> dict:
         """Frames within +-half_width of a swap whose commands were not back within the period."""
         window = range(max(0, frame - half_width), min(published, frame + half_width))
-        return {"frame": frame, "frames": len(window),
-                "late_or_missing": sum(1 for f in window if f not in in_time_frames)}
+        late = [f - frame for f in window if f not in in_time_frames]
+        # offsets from the swap's first frame: a swap that costs frames shows them at 0..+2, while
+        # the run's background rate of late frames scatters them over the window
+        return {"frame": frame, "frames": len(window), "late_or_missing": len(late), "late_offsets": late,
+                "background_late_per_window": round((1 - in_time / max(1, published)) * len(window), 2)}
 
     if swap_reply is not None:
         res["swap"] = {"applied": swap_reply.applied, "reason": swap_reply.reason, **around(swap_reply.frame)}

@@ -161,7 +161,7 @@ class BenchService(Service):
         # what exists now lives as long as the process, so keep it out of the collector
         gc.collect()
         gc.freeze()
-        sys.setswitchinterval(2e-4)  # the commands' callback thread gets the GIL within 0.2 ms
+        sys.setswitchinterval(5e-5)  # the commands' callback (on a Zenoh thread) gets the GIL within 50 us
         self.enter_realtime()
         self.log.info("running, %s clock, scheduling %s%s", self.clock, self.realtime,
                       "" if self.cpu is None else f" on CPU {self.cpu}")

@@ -370,7 +370,7 @@ class FastLoopService(Service):
     def run(self) -> None:
         # A short switch interval bounds how long the control thread can keep the GIL from
         # the loop (the default 5 ms would be 5-10 frames).
-        sys.setswitchinterval(2e-4)
+        sys.setswitchinterval(5e-5)
         # A full garbage collection walks every object of the process (numpy, numba, Zenoh,
         # pydantic: ~130 000) in the middle of some frame. Everything allocated so far lives
         # as long as the process: freeze it out of the collector.
@@ -577,14 +577,33 @@ class FastLoopService(Service):
                 self._watchdog.disarm()  # the operator changed the loop itself (open / close)
             ch.frame = frame
             self.swaps.append({"what": ch.what, "frame": frame, "controller": ch.controller, "version": ch.version})
-            self.log.info("installed %s: controller %s, version %d, from frame %d", ch.what, ch.controller, ch.version, frame)
-            ch.done.set()
+            ch.done.set()  # the control thread logs it: a log line is a write the frame need not wait for
 
     # ------------------------------------------------------------------ control thread
+    def _control_turn(self) -> None:
+        """Start control work just after a frame's commands are out, when the loop is idle for most of a period.
+
+        The control thread shares the interpreter with the loop: a coefficient
+        set's unpickling and controller build (0.1-0.4 ms), or a status
+        reply, started just before slopes arrive would hold them up to the
+        switch interval. With a free-running bench the next frame is then
+        most of a period away; with none running the wait ends after two
+        periods.
+        """
+        if self._pacer is None:
+            return  # lockstep: frames come when the bench has the commands, no period to keep
+        done = self.frames_done
+        deadline = time.perf_counter() + 2 * self._pacer.period_ns / 1e9
+        while self.frames_done == done and time.perf_counter() < deadline and not self.stop.is_set():
+            time.sleep(50e-6)
+
     def _stage(self, ch: _Change) -> _Change:
         self._pending.append(ch)
         if not ch.done.wait(_INSTALL_TIMEOUT_S):
             ch.frame = -1
+        elif ch.frame >= 0:
+            self.log.info("installed %s: controller %s, version %d, from frame %d", ch.what, ch.controller,
+                          ch.version, ch.frame)
         return ch
 
     def _reply(self, request: str, ch: _Change | None = None, *, applied: bool = True, reason: str = "") -> bytes:
@@ -618,6 +637,14 @@ class FastLoopService(Service):
                 return self._rejected(name, wire.WireError("invalid", str(exc)))
 
         return handler
+
+    def _build_controller(self, kind: str, cs):
+        """A controller for a checked set, stepped once here (then reset): the loop's first frame with it
+        then finds its arrays paged in and warm instead of paying for that at the swap."""
+        ctrl = self.assembly.build_controller(self.cfg, kind, coefficients=cs)
+        ctrl.step(np.zeros(self.grid.half_shape, dtype=complex))
+        ctrl.reset()
+        return ctrl
 
     def _integrator_controller(self, icfg: IntegratorConfig):
         """The integrator of ``icfg``, if the loop keeps ``fastloop.gain_margin`` with it (else ValueError)."""
@@ -673,7 +700,7 @@ class FastLoopService(Service):
             ch = self._stage(self._integrator_change("controller", self.integrator))
         else:
             cs = self.latest.get(kind) or self._default_set(kind)
-            ctrl = self.assembly.build_controller(self.cfg, kind, coefficients=cs)
+            ctrl = self._build_controller(kind, cs)
             ch = self._stage(_Change("controller", lambda: self.loop.set_controller(ctrl, bumpless=True), kind,
                                      self._version_of(ctrl)))
         if ch.frame >= 0 and self.auto:
@@ -691,7 +718,7 @@ class FastLoopService(Service):
         newest = max(proposals, key=lambda cs: cs.version, default=None)
         if newest is None or (newest.kind == self.controller_kind and newest.version == self.version):
             return self._reply("auto", applied=True, reason="automatic: the wind ID's next set goes in")
-        ctrl = self.assembly.build_controller(self.cfg, newest.kind, coefficients=newest)
+        ctrl = self._build_controller(newest.kind, newest)
         ch = self._stage(_Change("coefficients", lambda: self.loop.set_controller(ctrl, bumpless=True), newest.kind,
                                  int(newest.version)))
         return self._reply("auto", ch, reason=f"automatic: the wind ID's set version {newest.version} installed"
@@ -702,7 +729,7 @@ class FastLoopService(Service):
             cs = self._checked_coefficients(sample.payload.to_bytes())
             if cs.version <= self.wire_version:
                 raise wire.WireError("stale", f"version {cs.version} is not newer than {self.wire_version}")
-            ctrl = self.assembly.build_controller(self.cfg, cs.kind, coefficients=cs)
+            ctrl = self._build_controller(cs.kind, cs)
         except Exception as exc:  # noqa: BLE001 - anything wrong with the set is a rejection
             if not isinstance(exc, wire.WireError):
                 exc = wire.WireError("invalid", f"{type(exc).__name__}: {exc}")

@@ -460,7 +460,10 @@ class Service:
         if self._rt_io is None:
             return
         try:
-            scheduling.promote_realtime(self._rt_io, self._rt_main, done=self._rt_done)
+            # the other Python threads (control, callbacks) one below the main loop: on a pinned core
+            # a real-time thread of equal priority is never preempted, and a control thread's
+            # work would then hold the loop off its core for as long as it lasts
+            scheduling.promote_realtime(self._rt_io, max(1, self._rt_main - 1), done=self._rt_done)
             if self.cpu is not None:
                 scheduling.pin_threads(self.cpu)
         except OSError as exc:  # permission withdrawn: keep running, say so
@@ -555,6 +558,7 @@ class Service:
         next_sweep = time.monotonic() + self.realtime_sweep_s
         while not self.stop.is_set():
             if self._rt_io is not None and time.monotonic() >= next_sweep:
+                self._control_turn()
                 self._promote_io_threads()
                 next_sweep = time.monotonic() + self.realtime_sweep_s
             busy = False
@@ -563,18 +567,24 @@ class Service:
                 if query_ is None:
                     continue
                 busy = True
+                self._control_turn()
                 self._answer(key, query_, handler)
             for key, s, handler in self._subscriptions:
                 sample = s.try_recv()
                 if sample is None:
                     continue
                 busy = True
+                self._control_turn()
                 try:
                     handler(sample)
                 except Exception as exc:  # noqa: BLE001 - a bad input must never kill the service
                     self.reject(wire.Keys.last_segment(key), exc)
             if not busy:
                 self.stop.wait(self.control_poll_s)
+
+    def _control_turn(self) -> None:
+        """Called on the control thread before each piece of its work; a frame-path service waits here
+        for the moment its main loop leaves the interpreter free (the base class: at once)."""
 
     def _answer(self, key: str, query_: zenoh.Query, handler: QueryHandler) -> None:
         try:

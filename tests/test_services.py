@@ -485,12 +485,13 @@ def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_p
             name = open(f"/proc/{fl.pid}/task/{t}/comm").read().strip()
             zenoh_thread = name.startswith(("rx-", "tx-", "acc-", "net-", "app-"))
             if os.sched_getscheduler(int(t)) == os.SCHED_FIFO:
-                prio.setdefault(name.split("-")[0] if zenoh_thread else "other", set()).add(
-                    os.sched_getparam(int(t)).sched_priority)
-        io = cfg.scheduling.io_rt_priority
+                group = name.split("-")[0] if zenoh_thread else ("main" if int(t) == fl.pid else "other")
+                prio.setdefault(group, set()).add(os.sched_getparam(int(t)).sched_priority)
+        io, loop_prio = cfg.scheduling.io_rt_priority, cfg.scheduling.loop_rt_priority
         assert prio.get("rx") == {io} and prio.get("tx") == {io}, prio
-        # the main and control threads (and any other Python thread) below Zenoh's, at the loop's priority
-        assert prio.get("other") == {cfg.scheduling.loop_rt_priority}, prio
+        # the loop's thread below Zenoh's; the control thread (and any other Python thread) one below the
+        # loop's, so that the loop takes their shared core from them the moment a frame arrives
+        assert prio.get("main") == {loop_prio} and prio.get("other") == {loop_prio - 1}, prio
         # every thread of the loop on a core of its own (the last usable one); the slow services and the
         # loop's own background processes (started before the pinning) free to run anywhere
         usable = sorted(os.sched_getaffinity(0))
