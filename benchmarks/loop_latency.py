@@ -139,6 +139,7 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         t0 = time.monotonic()
         t_rss = 0.0
         bench_cpu = None
+        bench_status = None
         while bench.poll() is None and time.monotonic() - t0 < duration_s + 60:
             bench_cpu = _cpu_s(bench.pid) or bench_cpu
             if time.monotonic() - t_rss >= 5.0:
@@ -151,6 +152,9 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
             if s is None:
                 if swap and swap_reply is None and lat and max(lat) > frames // 2:
                     swap_reply = transport.request(session, keys, wire.ControllerRequest(controller="pfc"), 5.0)
+                if bench_status is None and lat and max(lat) > 0.9 * frames:
+                    # the bench exits after its last frame: its own figures are asked for before
+                    bench_status = transport.get_status(session, keys, "bench", 3.0).get("bench")
                 time.sleep(0.005)
                 continue
             m = wire.decode_telemetry(s.payload, "bench")
@@ -159,6 +163,8 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         t_cpu1 = time.monotonic()
         cpu_end = {name: _cpu_s(pid) for name, pid in pids.items() if name != "bench"}
         fl_status = transport.get_status(session, keys, "*", 3.0)
+        if bench_status:
+            fl_status.setdefault("bench", bench_status)
         cpu = dict(cpu_end)
         cpu["bench"] = bench_cpu
         # cores used while the bench ran (start-up excluded; the bench's own includes its start-up)
@@ -217,7 +223,8 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
             for name, st in fl_status.items()
             for keys_ in [("frames", "frames_lost", "frames_skipped", "telemetry_dropped", "telemetry_backlog", "wait", "step_us_p50", "step_us_p99",
                            "recv_to_publish_us_p50", "recv_to_publish_us_p99", "decode_us_p50", "decode_us_p99",
-                           "encode_us_p50", "put_us_p50", "put_us_p99", "identifications", "last_error",
+                           "encode_us_p50", "put_us_p50", "put_us_p99", "slopes_transit_us_p50", "slopes_transit_us_p99",
+                           "latency_us_p50", "commands_transit_us_p50", "commands_transit_us_p99", "identifications", "last_error",
                            "version", "controller", "state", "streams", "dropped", "rejected")]
         },
     }

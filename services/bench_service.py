@@ -92,6 +92,8 @@ class BenchService(Service):
         self._t_pub = np.zeros(_LATENCY_RING, dtype=np.int64)  # perf_counter_ns by frame % ring
         self._lat_us = np.full(_LATENCY_RING, np.nan)  # latency of the frame, by frame % ring
         self._in_time = np.zeros(_LATENCY_RING, dtype=bool)  # free clock: commands of the frame in time
+        # free clock: the commands' transit, from the loop's encoding to their arrival here (wall clocks)
+        self._transit_us = np.full(_LATENCY_RING, np.nan)
         # free clock: the frame was already counted missing. Its commands can still carry an arrival
         # stamp from before the next put (the subscriber callback stamps, then the GIL moves on
         # before it queues them): they are then late for this bench, never in time as well.
@@ -139,6 +141,7 @@ class BenchService(Service):
             counts=dict(self.counts),
             latency_us_p50=float(np.percentile(lat, 50)) if lat.size else None,
             latency_us_p99=float(np.percentile(lat, 99)) if lat.size else None,
+            **_percentiles("commands_transit_us", self._transit_us[np.arange(f - _STATUS_WINDOW, f) % _LATENCY_RING]),
             clip_counts=self.bench.clip_counts,
         )
         return s
@@ -336,6 +339,7 @@ class BenchService(Service):
         """
         bench = self.bench
         current = bench.frame
+        wall_minus_perf = time.time_ns() - time.perf_counter_ns()
         for t_arr, msg in self._decoded_commands():
             f = msg.frame
             if f > current or f <= self._last_applied:
@@ -344,6 +348,7 @@ class BenchService(Service):
             i = f % _LATENCY_RING
             lat = (t_arr - self._t_pub[i]) / 1e3
             self._lat_us[i] = lat
+            self._transit_us[i] = (t_arr + wall_minus_perf - msg.t_ns) / 1e3
             self._batch_frames.append(f)
             self._batch_lat.append(lat)
             on_time = f == current or (self.bench.delay_frames > 1 and t_arr < self._t_pub[(f + 1) % _LATENCY_RING])
@@ -391,6 +396,7 @@ class BenchService(Service):
             self._in_time[i] = False
             self._counted_missing[i] = False
             self._lat_us[i] = np.nan
+            self._transit_us[i] = np.nan
             self._t_pub[i] = perf()
             put(payload)
             self.counts["published"] += 1
@@ -423,6 +429,12 @@ class BenchService(Service):
             if not self._in_time[last % _LATENCY_RING]:
                 self.counts["missing"] += 1
                 self._counted_missing[last % _LATENCY_RING] = True
+
+
+def _percentiles(name: str, values: np.ndarray) -> dict:
+    v = values[~np.isnan(values)]
+    return {f"{name}_p50": float(np.percentile(v, 50)) if v.size else None,
+            f"{name}_p99": float(np.percentile(v, 99)) if v.size else None}
 
 
 #: services the bench can wait for before frame 0 (``--wait-for``)

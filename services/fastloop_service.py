@@ -195,7 +195,8 @@ class FastLoopService(Service):
         self._step_us = np.full(_TIMING_RING, np.nan)
         self._loop_us = np.full(_TIMING_RING, np.nan)
         # received -> step (decode, install), encode, put: where the frame's time goes besides the step
-        self._stage_us = np.full((_TIMING_RING, 3), np.nan)
+        # and, before it, the slopes' transit from the bench's put (wall clocks: one host, or synchronised hosts)
+        self._stage_us = np.full((_TIMING_RING, 4), np.nan)
         fc = cfg.fastloop
         self._max_abs_slope = fc.max_abs_slope_nm
         self._gate = FrameGate(fc.frame_window, fc.resync_frames)
@@ -359,7 +360,7 @@ class FastLoopService(Service):
 
     def _stage_percentiles(self, recent: np.ndarray) -> dict:
         out = {}
-        for j, name in enumerate(("decode", "encode", "put")):
+        for j, name in enumerate(("decode", "encode", "put", "slopes_transit")):
             v = self._stage_us[recent, j]
             v = v[~np.isnan(v)]
             out[f"{name}_us_p50"] = float(np.percentile(v, 50)) if v.size else None
@@ -460,6 +461,7 @@ class FastLoopService(Service):
         self.log.frame = frame
         perf = time.perf_counter_ns
         t0 = perf()
+        transit_us = (time.time_ns() - msg.t_ns) / 1e3 - (t0 - t_recv) / 1e3
         try:
             if msg.sx.dtype == np.float64:
                 out = self.loop.step(msg.sx, msg.sy)
@@ -489,6 +491,7 @@ class FastLoopService(Service):
         self._stage_us[i, 0] = (t0 - t_recv) / 1e3
         self._stage_us[i, 1] = (t_enc - t1) / 1e3
         self._stage_us[i, 2] = (t2 - t_enc) / 1e3
+        self._stage_us[i, 3] = transit_us
         self._hand_off(frame, msg.epoch, out, msg.t_ns, (t1 - t0) / 1e3, (t2 - t_recv) / 1e3)
         r = out.residual_modes
         if self._watchdog.observe(float(np.vdot(r, r).real)):
