@@ -339,6 +339,7 @@ class FastLoopService(Service):
             gain=self.integrator.gain,
             leak=self.integrator.leak,
             telemetry_dropped=int(ring.header[_H["dropped"]]) if ring is not None else 0,
+            telemetry_thinned=int(ring.header[_H["thinned"]]) if ring is not None else 0,
             telemetry_backlog=int(ring.header[_H["written"]] - ring.header[_H["read"]]) if ring is not None else 0,
             telemetry_publisher=("running" if p is not None and p.poll() is None
                                  else f"exited ({p.poll()})" if p is not None else "none"),

@@ -14,10 +14,16 @@ polled every few milliseconds and the records are turned into the
   ``telemetry.decimation``-th frame.
 
 Publishing uses the ``reliable`` QoS (congestion control ``BLOCK``): a slow
-subscriber such as the recorder slows this process down, never the loop. If
-this process falls more than the ring's capacity behind, the oldest records
-are lost; they are counted (``dropped`` in the ring header, shown as the fast
-loop's ``telemetry_dropped``) and never published torn.
+subscriber such as the recorder slows this process down, never the loop.
+While this process is more than a quarter of the ring behind (its CPU share
+is what the frame path leaves, which at 2 kHz on two cores may not be
+enough), it publishes only the POL of the records it catches up on: the POL
+feeds the wind ID, which needs it unbroken, and is one message per
+:data:`POL_BLOCK_FRAMES` frames, while the per-frame streams cost four
+messages a frame. Those records are counted (``thinned`` in the ring header,
+the fast loop's ``telemetry_thinned``). If it falls more than the ring's
+capacity behind, the oldest records are lost; they are counted (``dropped``,
+the fast loop's ``telemetry_dropped``) and never published torn.
 
 Run by the fast loop only: ``python -m services.telemetry_publisher --fd FD
 --capacity C --n-woofer W --parent PID`` with the configuration TOML on
@@ -114,13 +120,14 @@ class TelemetryPublisher:
             lost = written - (ring.capacity - 1) - start
             header[_H["dropped"]] += lost
             start += lost
+        shed = self.ring.capacity // 4
         for index in range(start, written):
-            self._publish(index)
+            self._publish(index, pol_only=written - index > shed)
         self.next_index = written
         header[_H["read"]] = written
         return written - start
 
-    def _publish(self, index: int) -> None:
+    def _publish(self, index: int, pol_only: bool = False) -> None:
         ints, floats, residual, pol, woofer, tweeter, tip_tilt = (
             a[index & (self.ring.capacity - 1)] for a in (
                 self.ring.ints, self.ring.floats, self.ring.residual, self.ring.pol, self.ring.woofer,
@@ -130,6 +137,9 @@ class TelemetryPublisher:
         frame = int(iv[_I["frame"]])
         want = frame % self.dec == 0
         want_pol = frame % self.pol_dec == 0
+        if want and pol_only:
+            self.ring.header[_H["thinned"]] += 1
+            want = False
         if not (want or want_pol):
             return
         code = int(iv[_I["controller"]])

@@ -46,7 +46,7 @@ INT_FIELDS = (
 #: per-frame floats, in slot order
 FLOAT_FIELDS = ("step_us", "recv_to_publish_us", "gain", "leak")
 #: ring header (int64): written by the writer (count) and by the reader (the rest)
-HEADER_FIELDS = ("written", "read", "dropped", "published_messages", "reader_pid", "reader_ready")
+HEADER_FIELDS = ("written", "read", "dropped", "published_messages", "reader_pid", "reader_ready", "thinned")
 
 _PAGE = mmap.PAGESIZE
 

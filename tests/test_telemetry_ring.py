@@ -192,6 +192,29 @@ def test_records_the_publisher_could_not_keep_up_with_are_counted_not_published(
     assert len(set(frames)) == len(frames)
 
 
+@pytest.mark.parametrize("system", [(256, 1)], indirect=True)
+def test_a_publisher_far_behind_sends_every_pol_frame_and_thins_the_other_streams(system):
+    """More than a quarter of the ring behind, the publisher sends the POL of every record it catches up
+    on and counts the others' residual/commands/timing/state as thinned; near the head it sends all."""
+    _fill(system.ring, 0, frame=0)
+    wait_until(lambda: system.pol_frames(), 20, what="the first POL frame")
+    os.kill(system.proc.pid, signal.SIGSTOP)
+    try:
+        total = 201
+        for i in range(1, total):
+            _fill(system.ring, i, frame=i)
+    finally:
+        os.kill(system.proc.pid, signal.SIGCONT)
+    wait_until(lambda: system.ring.header[H["read"]] == total, 20, what="the publisher to catch up")
+    time.sleep(0.3)
+    assert system.pol_frames() == list(range(total))
+    near = list(range(total - 256 // 4, total))  # within a quarter of the ring of the newest record
+    for stream in ("residual", "commands", "timing", "state"):
+        assert [m.frame for m in system.received[stream]] == [0] + near, stream
+    assert system.ring.header[H["thinned"]] == total - 1 - len(near)
+    assert system.ring.header[H["dropped"]] == 0
+
+
 def test_background_priority_moves_every_thread_to_sched_idle(tmp_path):
     """The slow services' priority: SCHED_IDLE on every thread, those that existed before the call too."""
     import subprocess
