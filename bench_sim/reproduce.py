@@ -1,6 +1,6 @@
 """``pfc reproduce``: the paper's experiments on the simulated bench, beside the paper's numbers.
 
-Experiments (issue 3, items 1-6; Rudy et al. 2015, sections 2-4):
+Experiments (Rudy et al. 2015, sections 2-4; docs/REPRODUCE.md):
 
 0. Calibration, fixed before any controller is compared: plate still, loop
    open -> WFS-measured total (paper 180 nm); no atmosphere -> WFS noise
