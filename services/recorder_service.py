@@ -39,7 +39,7 @@ Two ways to record:
 
 * ``pfc serve recorder --output FILE [--frames N]`` records from start-up
   (``pfc up --record FILE`` uses this); without ``--frames`` until stopped.
-* ``pfc record --frames N FILE`` sends a :class:`RecordRequest` to the
+* ``pfc record --frames N FILE`` sends a :class:`services.wire.RecordRequest` to the
   queryable ``control/record`` of a running recorder, then follows the job on
   ``status/recorder`` until the file is closed and prints a summary.
 
@@ -62,11 +62,10 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from services import scheduling, transport, wire
 from services.config import PfcConfig, load_config
@@ -74,9 +73,6 @@ from services.recording import RecordingWriter, single_precision, write_failed_r
 from services.transport import Service
 
 __all__ = [
-    "RecordRequest",
-    "encode_record_request",
-    "decode_record_request",
     "RecorderService",
     "request_recording",
     "main",
@@ -116,47 +112,6 @@ def idle_priority(cfg: PfcConfig) -> str:
     ok = scheduling.background_priority(mode)
     scheduling.return_freed_memory()
     return ("SCHED_IDLE" if mode == "idle" else "nice 10") + ("" if ok else " (not available here)")
-
-
-# --------------------------------------------------------------------------- request message
-class RecordRequest(BaseModel):
-    """``control/record``: record ``frames`` bench frames of ``streams`` into ``path``.
-
-    ``path`` is resolved by the recorder (relative to its working directory);
-    ``streams``, ``precision`` and ``compression`` default to the recorder's
-    configuration (``recorder.*``).
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    type: Literal["record"] = "record"
-    path: str = Field(min_length=1)
-    frames: int = Field(ge=1, le=10_000_000)
-    streams: list[str] | None = None
-    precision: Literal["single", "double"] | None = None
-    compression: Literal["none", "lzf", "gzip"] | None = None
-
-
-def encode_record_request(req: RecordRequest) -> bytes:
-    """msgpack bytes of a record request (schema-versioned like every wire message)."""
-    d = req.model_dump()
-    d["schema"] = wire.SCHEMA_VERSION
-    return wire.pack(d)
-
-
-def decode_record_request(payload: Any) -> RecordRequest:
-    """Decode and validate a record request; raises :class:`services.wire.WireError`."""
-    m = wire.unpack(payload, "record")
-    m.pop("schema", None)
-    try:
-        req = RecordRequest.model_validate(m)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        loc = ".".join(str(p) for p in first["loc"]) or "(root)"
-        raise wire.WireError("field", f"record request {loc}: {first['msg']}") from None
-    for s in req.streams or ():
-        if not s or any(c in s for c in "/*$?#"):
-            raise wire.WireError("field", f"record request: invalid stream name {s!r}")
-    return req
 
 
 # --------------------------------------------------------------------------- per-stream bookkeeping
@@ -410,7 +365,7 @@ class RecorderService(Service):
 
     def _on_record(self, query) -> bytes:
         try:
-            req = decode_record_request(query.payload)
+            req = wire.decode_request(query.payload, "record")
         except wire.WireError as exc:
             self.reject("record", exc)
             return wire.encode_reply(wire.ControlReply(request="record", applied=False, reason=str(exc)))
@@ -823,7 +778,7 @@ def request_recording(
     out = sys.stdout if out is None else out
     cfg = load_config(config_path)
     keys = wire.Keys(cfg.zenoh.loop)
-    req = RecordRequest(path=str(path), frames=int(frames), streams=streams, precision=precision,
+    req = wire.RecordRequest(path=str(path), frames=int(frames), streams=streams, precision=precision,
                         compression=compression)
     target = str(Path(path).expanduser().resolve()) if not os.path.isabs(path) else path
     with transport.open_session(cfg.zenoh, "record", hub=False) as session:
@@ -836,7 +791,7 @@ def request_recording(
         replies = []
         deadline = time.monotonic() + min(timeout_s, 10.0)
         while not replies and time.monotonic() < deadline:
-            replies = transport.query(session, keys.control("record"), encode_record_request(req), timeout_s=2.0)
+            replies = transport.query(session, keys.control("record"), wire.encode_request(req), timeout_s=2.0)
         if not replies:
             print(f"pfc record: no recorder answered on {keys.control('record')} (is one running? with "
                   "authentication on, only an operator's requests reach it)", file=sys.stderr)

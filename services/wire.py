@@ -32,7 +32,7 @@ from typing import Annotated, Any, Literal
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -63,6 +63,8 @@ __all__ = [
     "ValueRequest",
     "LoopRequest",
     "AutoRequest",
+    "IdentifyRequest",
+    "RecordRequest",
     "ControlReply",
     "encode_request",
     "decode_request",
@@ -744,7 +746,32 @@ class IdentifyRequest(_Msg):
     type: Literal["identify"] = "identify"
 
 
+class RecordRequest(_Msg):
+    """``control/record``: record ``frames`` bench frames of ``streams`` into ``path``.
+
+    ``path`` is resolved by the recorder (relative to its working directory);
+    ``streams``, ``precision`` and ``compression`` default to the recorder's
+    configuration (``recorder.*``).
+    """
+
+    type: Literal["record"] = "record"
+    path: str = Field(min_length=1)
+    frames: int = Field(ge=1, le=10_000_000)
+    streams: list[str] | None = None
+    precision: Literal["single", "double"] | None = None
+    compression: Literal["none", "lzf", "gzip"] | None = None
+
+    @field_validator("streams")
+    @classmethod
+    def _stream_names(cls, v: list[str] | None) -> list[str] | None:
+        for s in v or ():
+            if not s or any(c in s for c in "/*$?#"):
+                raise ValueError(f"invalid stream name {s!r}")
+        return v
+
+
 _REQUESTS: dict[str, type[_Msg]] = {
+    "record": RecordRequest,
     "controller": ControllerRequest,
     "gain": ValueRequest,
     "leak": ValueRequest,

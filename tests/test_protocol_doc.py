@@ -67,7 +67,7 @@ def _undocumented(doc: dict[str, set[str]], ids: tuple[str, ...], fields) -> set
 def test_every_field_the_services_send_is_documented(tmp_path, procs):
     from services import transport, wire
     from services.config import load_config
-    from services.recorder_service import RecordRequest, encode_record_request
+    from services.wire import RecordRequest, encode_request as encode_record_request
 
     port = free_port()
     cfg_d = small_config(port, loop=f"doc{os.getpid()}",

@@ -120,7 +120,7 @@ def test_recording_requested_over_zenoh_is_aligned_by_frame_with_the_coefficient
 
 def test_bad_record_requests_are_refused_and_the_recorder_keeps_serving(hub, procs, tmp_path):
     from services import transport, wire
-    from services.recorder_service import RecordRequest, encode_record_request
+    from services.wire import RecordRequest, encode_request as encode_record_request
 
     path, cfg, session, keys = hub
     procs.start("serve", "recorder", "--config", str(path), name="recorder")
