@@ -502,6 +502,16 @@ class Service:
                 pass
             self.session = None
 
+    def __enter__(self) -> "Service":
+        """``with SomeService(cfg) as svc:`` opens the session (and the service's declarations)."""
+        self.open()
+        self.state = "running"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.state = "stopping"
+        self.close()
+
     def main(self) -> int:
         """Process entry point: signals, open, run, close; returns the exit status."""
         install_stop_signals(self.stop)

@@ -6,6 +6,7 @@ lockstep system) and talks to them as any client would.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -625,3 +626,19 @@ def test_a_restarted_bench_is_a_new_epoch_that_the_loop_and_the_wind_id_follow(p
     fl = st2["fastloop"]
     assert fl["epochs"] == 2 and fl["frames_lost"] == 0, fl
     assert fl["rejected"].get("slopes:epoch", 0) == cfg.fastloop.resync_frames - 1  # the price of a restart
+
+
+def test_a_service_is_a_context_manager_whose_exit_leaves_no_token(tmp_path):
+    """``with Service(cfg, name):`` serves its status and liveliness inside the block, nothing after it."""
+    from services.config import load_config
+
+    cfg = load_config(write_config(tmp_path / "ctx.toml", small_config(free_port(), loop=f"ctx{os.getpid()}")))
+    keys = wire.Keys(cfg.zenoh.loop)
+    with transport.Service(cfg, "windid", hub=True) as svc:
+        assert svc.state == "running" and svc.session is not None
+        with transport.open_session(cfg.zenoh, "pytest", hub=False) as client:
+            assert transport.wait_for_alive(client, keys, ["windid"], timeout_s=30)
+            assert transport.get_status(client, keys, "windid", 5.0)["windid"]["state"] == "running"
+    assert svc.session is None and svc.state == "stopping"
+    with transport.open_session(cfg.zenoh, "pytest", hub=True) as client:
+        assert "windid" not in transport.alive_services(client, keys, 1.0)
