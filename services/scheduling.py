@@ -34,6 +34,14 @@ from collections.abc import Iterator
 ZENOH_THREAD_PREFIXES = ("rx-", "tx-", "acc-", "net-", "app-")
 
 
+def _thread_ids() -> list[int]:
+    """Ids of this process's threads now (empty where ``/proc`` is missing)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return []
+
+
 def tight_timers(slack_ns: int = 1) -> None:
     """Make this thread's sleeps wake on time (Linux timer slack; threads started later inherit it).
 
@@ -126,11 +134,7 @@ def background_priority(mode: str = "idle") -> bool:
         except OSError:
             return False
         return mode == "nice"
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
-    for tid in tids:
+    for tid in _thread_ids() or [0]:
         try:
             os.sched_setscheduler(tid, policy, os.sched_param(0))
         except OSError:
@@ -185,11 +189,7 @@ def promote_realtime(io_priority: int, other_priority: int | None = None, *,
     done = {} if done is None else done
     main = os.getpid()
     moved = 0
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return 0
-    for tid in tids:
+    for tid in _thread_ids():
         if tid == main:
             continue
         try:
@@ -248,11 +248,7 @@ def pin_threads(cpu: int) -> int:
     before the call keep the mask they had.
     """
     moved = 0
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return 0
-    for tid in tids:
+    for tid in _thread_ids():
         try:
             if os.sched_getaffinity(tid) != {cpu}:
                 os.sched_setaffinity(tid, {cpu})

@@ -171,19 +171,24 @@ def test_publisher_sends_every_pol_frame_once_in_order_and_decimates_the_rest(sy
     assert system.ring.header[H["dropped"]] == 0
 
 
-@pytest.mark.parametrize("system", [(64, 1)], indirect=True)
-def test_records_the_publisher_could_not_keep_up_with_are_counted_not_published(system):
-    _fill(system.ring, 0, frame=0)
-    wait_until(lambda: system.pol_frames(), 20, what="the first POL frame")
-    os.kill(system.proc.pid, signal.SIGSTOP)  # a publisher that falls behind
+def _write_while_stopped(system, total: int) -> None:
+    """Records 1..total-1 written while the publisher is stopped (one that fell behind), then its catching up."""
+    os.kill(system.proc.pid, signal.SIGSTOP)
     try:
-        total = 1 + 64 + 40
         for i in range(1, total):
             _fill(system.ring, i, frame=i)
     finally:
         os.kill(system.proc.pid, signal.SIGCONT)
     wait_until(lambda: system.ring.header[H["read"]] == total, 20, what="the publisher to catch up")
     time.sleep(0.3)
+
+
+@pytest.mark.parametrize("system", [(64, 1)], indirect=True)
+def test_records_the_publisher_could_not_keep_up_with_are_counted_not_published(system):
+    _fill(system.ring, 0, frame=0)
+    wait_until(lambda: system.pol_frames(), 20, what="the first POL frame")
+    total = 1 + 64 + 40
+    _write_while_stopped(system, total)
     frames = system.pol_frames()
     # it keeps the newest capacity - 1 records (the slot being written is never read)
     kept = list(range(total - 63, total))
@@ -198,15 +203,8 @@ def test_a_publisher_far_behind_sends_every_pol_frame_and_thins_the_other_stream
     on and counts the others' residual/commands/timing/state as thinned; near the head it sends all."""
     _fill(system.ring, 0, frame=0)
     wait_until(lambda: system.pol_frames(), 20, what="the first POL frame")
-    os.kill(system.proc.pid, signal.SIGSTOP)
-    try:
-        total = 201
-        for i in range(1, total):
-            _fill(system.ring, i, frame=i)
-    finally:
-        os.kill(system.proc.pid, signal.SIGCONT)
-    wait_until(lambda: system.ring.header[H["read"]] == total, 20, what="the publisher to catch up")
-    time.sleep(0.3)
+    total = 201
+    _write_while_stopped(system, total)
     assert system.pol_frames() == list(range(total))
     near = list(range(total - 256 // 4, total))  # within a quarter of the ring of the newest record
     for stream in ("residual", "commands", "timing", "state"):
