@@ -57,8 +57,8 @@ from pfc_core.aperture import fried_phase_points, pupil_mask
 
 __all__ = ["DmGeometryError", "WooferModel", "TweeterModel"]
 
-# Up to this many reconstructor entries the dense mat-vec beats the separable route (three small
-# BLAS calls; measured with 16 actuators: 3.0 vs 3.3 us at N = 36, 5.0 vs 9.0 us at N = 64).
+# Up to this many reconstructor entries one dense mat-vec is cheaper than the separable route's
+# three small BLAS calls (docs/BENCHMARKS.md, "Measurements behind the code's choices").
 _DENSE_FIT_MAX = 16_000
 
 

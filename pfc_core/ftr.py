@@ -48,7 +48,7 @@ from pfc_core.aperture import ApertureError, fills_grid, touches_edge, validate_
 from pfc_core.fourier import FourierGrid
 from pfc_core.fused import FusedReconstruction
 
-try:  # scipy's pocketfft binding: takes an output buffer, skips the public wrapper (~3x at N=36)
+try:  # scipy's pocketfft binding: takes an output buffer and skips the public wrapper's checks
     from scipy.fft._pocketfft import pypocketfft as _pocketfft
 except Exception:  # pragma: no cover - depends on the scipy build
     _pocketfft = None
@@ -427,8 +427,7 @@ class FourierReconstructor:
         ``sx``, ``sy`` must already be C-contiguous float64 (N, N) (the caller
         checks; nothing else is validated here). Loads the frame as
         ``sx + i sy`` and runs one complex forward FFT into the internal (N, N)
-        buffer (measured 7.1 vs 8.5 us for the two real FFTs at N = 36, 22.8 vs
-        24.0 at N = 64), which is returned with ``pending``: True on the full
+        buffer (one transform instead of two real ones), which is returned with ``pending``: True on the full
         grid, where the mean slopes (into :attr:`last_tip_tilt` if tip/tilt is
         managed) and the finiteness check are left to the caller's combination
         from the (0, 0) bin (``_kernels._loop_front``, with the filters

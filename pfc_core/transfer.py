@@ -132,7 +132,7 @@ def closed_loop_poly(num: np.ndarray, den: np.ndarray, delay_frames: int, measur
     return poly_add(den, poly_mul(dp, g * num))
 
 
-#: modes per eigenvalue call in :func:`closed_loop_poles` (~0.1 ms each for a third-order loop)
+#: modes per eigenvalue call in :func:`closed_loop_poles`: no single call holds the interpreter long
 _EIG_BLOCK = 32
 
 
