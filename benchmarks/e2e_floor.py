@@ -89,7 +89,7 @@ def bench(rate_hz: float, duration_s: float, port: int) -> dict:
         time.sleep(max(period, 0.005))
         take(frames - 1)
     lat = latency_us[answered]
-    return {"rate_hz": rate_hz, "frames": frames, "answered": int(answered.sum()),
+    return {"rate_hz": rate_hz, "duration_s": duration_s, "frames": frames, "answered": int(answered.sum()),
             "in_time_fraction": float(answered.mean()), "latency_us_p50": float(np.percentile(lat, 50)),
             "latency_us_p99": float(np.percentile(lat, 99)), "latency_us_max": float(lat.max()),
             "_latencies": lat}

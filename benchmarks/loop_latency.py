@@ -225,7 +225,7 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
                            "recv_to_publish_us_p50", "recv_to_publish_us_p99", "decode_us_p50", "decode_us_p99",
                            "encode_us_p50", "put_us_p50", "put_us_p99", "slopes_transit_us_p50", "slopes_transit_us_p99",
                            "latency_us_p50", "commands_transit_us_p50", "commands_transit_us_p99", "identifications", "last_error",
-                           "version", "controller", "state", "streams", "dropped", "rejected")]
+                           "version", "controller", "state", "streams", "dropped", "rejected", "cpu")]
         },
     }
     in_time_frames = {f for f, v in lat.items() if v < period_us}
@@ -254,18 +254,34 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
 
 # --------------------------------------------------------------------------- transport floor
 def floor(rate: float, duration_s: float) -> dict:
-    """The bare end-to-end loop (benchmarks/e2e_floor.py) at ``rate`` for ``duration_s``."""
+    """The bare end-to-end loop (benchmarks/e2e_floor.py) at ``rate`` for ``duration_s``, with the
+    machine's own stalls (benchmarks/cpu_stalls.py, one real-time probe per CPU) measured meanwhile."""
+    import threading
+
     sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import cpu_stalls
     import e2e_floor
 
-    return e2e_floor.measure(rate, duration_s)
+    probes: dict = {}
+    t = threading.Thread(target=lambda: probes.update(r=cpu_stalls.measure(duration_s)), daemon=True)
+    t.start()
+    res = e2e_floor.measure(rate, duration_s)
+    t.join(duration_s + 60)
+    if "r" in probes:
+        res["cpu_stalls"] = cpu_stalls.summary(probes["r"], [rate])
+    return res
+
+
+def rate_key(run: dict) -> str:
+    return f"{run['rate_hz']:.0f}"
 
 
 VERDICT_POINTS = {1000.0: 0.5, 2000.0: 1.0}  # allowed in-time shortfall against the floor, points
 
 
 def verdict(run: dict, fl: dict | None) -> dict:
-    """Each criterion of docs/BENCHMARKS.md against the floor measured in the same invocation."""
+    """Each criterion of docs/BENCHMARKS.md against the floor measured in the same invocation (``all``), and
+    the frames the loop's core's own stalls would cost any loop (``frames_lost_by_machine_stalls_expected``)."""
     out: dict = {"frames_lost": run["services"].get("fastloop", {}).get("frames_lost") == 0,
                  "recorder_dropped": all(v == 0 for v in run.get("recorder_dropped", {}).values()),
                  "swap_hitless": all(w["late_or_missing"] == 0 for w in run.get("swaps_installed", []))}
@@ -276,6 +292,13 @@ def verdict(run: dict, fl: dict | None) -> dict:
             out["p50"] = run["latency_us_p50"] <= 1.3 * fl["latency_us_p50"]
             out["p99"] = run["latency_us_p99"] <= 2.0 * fl["latency_us_p99"]
     out["all"] = all(out.values())
+    # not a criterion: whether the loop lost more frames than its core's stalls (measured beside the
+    # floor, scaled to the run) leave waiting for any loop on this machine
+    stalls = (fl or {}).get("cpu_stalls") or {}
+    cpu = run["services"].get("fastloop", {}).get("cpu")
+    if stalls and cpu is not None and str(cpu) in stalls:
+        cost = stalls[str(cpu)]["frames_cost"][rate_key(run)] * run["duration_s"] / max(fl["duration_s"], 1e-9)
+        out["frames_lost_by_machine_stalls_expected"] = round(cost)
     return out
 
 
@@ -357,6 +380,11 @@ def main(argv=None) -> int:
         if f:
             print(f"    bare floor, same invocation: in time {100 * f['in_time_fraction']:.2f} %, "
                   f"p50 {f['latency_us_p50']:.0f} us, p99 {f['latency_us_p99']:.0f} us")
+            for cpu, st in (f.get("cpu_stalls") or {}).items():
+                print(f"    CPU {cpu} meanwhile (a real-time probe): {st['stalls_per_s']} stalls/s over 1 ms, longest "
+                      f"{st['longest_us'] / 1e3:.1f} ms, {st['stalled_ms']} ms in all: frames a loop at this rate "
+                      f"would find waiting {st['frames_cost'][f'{rate_key(r)}']} (scaled to the run: "
+                      f"{round(st['frames_cost'][f'{rate_key(r)}'] * r['duration_s'] / f['duration_s'])})")
         print(f"    verdict: {r['verdict']}")
         print(f"    operator swap: {r['swap']}; swaps installed: {r['swaps_installed']}")
         print(f"    recorder dropped: {r['recorder_dropped']}")
