@@ -444,11 +444,6 @@ class FastLoopService(Service):
                 continue
             if msg is not None:
                 self.frames_skipped += 1
-                import os as _os
-                if _os.environ.get("PFC_DEBUG_SKIP"):
-                    self.log.warning("SKIP frame %d over %d: since last end %.0f us, arrivals %d apart by t_ns %.0f us, prev loop %.0f us",
-                                     msg.frame, m.frame, (time.perf_counter_ns() - getattr(self, "_dbg_end", 0)) / 1e3, len(samples),
-                                     (m.t_ns - msg.t_ns) / 1e3, self._loop_us[self.frames_done % _TIMING_RING])
             msg = m
         return msg
 
@@ -490,7 +485,6 @@ class FastLoopService(Service):
         self.pub_commands.put(payload)
         t2 = perf()
         self.last_frame = frame
-        self._dbg_end = t2
         self.frames_done += 1
         i = self.frames_done % _TIMING_RING
         self._step_us[i] = (t1 - t0) / 1e3
