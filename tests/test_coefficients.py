@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+import helpers
 from pfc_core import transfer
 from pfc_core.coefficients import CoefficientError, CoefficientSet, WindLayer
 from pfc_core.controllers import PredictiveController
@@ -19,10 +20,9 @@ N = 36
 
 @pytest.fixture(scope="module")
 def paper_set() -> CoefficientSet:
-    V = von_karman_mode_variance(N, 60.0, 180.0)
-    nv = white_noise_mode_variance(N, 10.0)
     layers = [WindLayer((0.25, 0.0), 1.0), WindLayer((0.05, 0.0), 0.5), WindLayer((0.125, 0.0), 0.5)]
-    return design_pfc(frozen_flow_model(N, V, nv, layers), 2, version=3, source="paper bench")
+    return helpers.pfc_set(N, 2, layers, mode_variance=von_karman_mode_variance(N, 60.0, 180.0),
+                           noise_variance=white_noise_mode_variance(N, 10.0), version=3, source="paper bench")
 
 
 def _replace(cs, **kw):

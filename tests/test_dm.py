@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 
+import helpers
 from pfc_core.dm import DmGeometryError, TweeterModel, WooferModel
 
 
 @pytest.fixture(scope="module")
 def woofer():
-    return WooferModel(36)
+    return helpers.woofer(36)
 
 
 def test_geometry_of_default_woofer(woofer):

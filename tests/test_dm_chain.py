@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pfc_core.dm import WooferModel
+import helpers
 from pfc_core.dm_chain import DmChain, DmChainError
 
 N = 16
@@ -11,7 +11,7 @@ N = 16
 
 @pytest.fixture(scope="module")
 def woofer():
-    return WooferModel(N)
+    return helpers.woofer(N)
 
 
 def _random_positions(rng, frames, scale=50.0):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import helpers
 from pfc_core.aperture import ApertureError, fried_phase_points, masked_rms, pupil_mask, touches_edge
 from pfc_core.fourier import FourierGrid, to_modes
 from pfc_core.ftr import FourierReconstructor, FTRInputError, forward_slopes, slope_filters
@@ -35,13 +36,7 @@ def _smooth_phase(n, seed, kmax=4):
 
 def _kolmogorov_screen(m, rng):
     """Periodic Kolmogorov phase on an m x m grid (PSD ~ f^-11/3, no piston), arbitrary units."""
-    f = np.fft.fftfreq(m)
-    f2 = f[None, :] ** 2 + f[:, None] ** 2
-    f2[0, 0] = 1.0
-    amp = f2 ** (-11.0 / 12.0)
-    amp[0, 0] = 0.0
-    c = (rng.standard_normal((m, m)) + 1j * rng.standard_normal((m, m))) * amp
-    return np.fft.ifft2(c).real
+    return helpers.von_karman_screen(m, rng)
 
 
 # --------------------------------------------------------------------------- apertures

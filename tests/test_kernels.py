@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import helpers
 from pfc_core import _kernels
 from pfc_core.controllers import LeakyIntegrator, PredictiveController
 from pfc_core.dm import WooferModel
@@ -115,10 +116,9 @@ def test_ftr_bad_slopes_raise_on_both_paths(monkeypatch):
 
 
 def _pfc_set(delay, n=N):
-    V = von_karman_mode_variance(n, 40.0, 120.0)
-    nv = white_noise_mode_variance(n, 5.0)
     layers = [WindLayer((0.25, 0.0), 0.5, 0.999), WindLayer((0.0, 0.125), 0.3, 0.998), WindLayer((-0.05, 0.05), 0.2)]
-    return design_pfc(frozen_flow_model(n, V, nv, layers, static_fraction=0.1), delay)
+    return helpers.pfc_set(n, delay, layers, mode_variance=von_karman_mode_variance(n, 40.0, 120.0),
+                           noise_variance=white_noise_mode_variance(n, 5.0), static_fraction=0.1)
 
 
 @pytest.mark.parametrize("delay", [1, 2, 3])

@@ -39,11 +39,9 @@ def hub(tmp_path):
 
 
 def _coefficients(version: int):
-    from pfc_core import kalman
-    from pfc_core.coefficients import WindLayer
+    from helpers import pfc_set
 
-    model = kalman.frozen_flow_model(N, np.full((N, N // 2 + 1), 100.0), 1.0, [WindLayer((0.25, 0.0), 1.0)])
-    return kalman.design_pfc(model, 2, version=version, source="test")
+    return pfc_set(N, version=version)
 
 
 def _pump(session, keys, stop: threading.Event, cs):

@@ -10,6 +10,7 @@ velocity without using any Fourier shift at all.
 import numpy as np
 import pytest
 
+import helpers
 from pfc_core.fourier import FourierGrid
 from pfc_core.windid import (
     WindIdError,
@@ -26,12 +27,7 @@ RMS_NM = 180.0
 
 def kolmogorov_screen(m: int, rng, outer: float = 60.0) -> np.ndarray:
     """Periodic von Karman-like screen, unit *expected* rms (so layer powers are exact shares)."""
-    f = np.fft.fftfreq(m)
-    f2 = f[None, :] ** 2 + f[:, None] ** 2 + 1.0 / outer**2
-    amp = f2 ** (-11.0 / 12.0)
-    amp[0, 0] = 0.0
-    phi = np.fft.ifft2(amp * (rng.standard_normal((m, m)) + 1j * rng.standard_normal((m, m)))).real
-    return phi / (np.sqrt(np.sum(amp**2)) / m**2)
+    return helpers.von_karman_screen(m, rng, outer_scale_px=outer, unit_rms=True)
 
 
 def periodic_flow(velocities, powers, rng, frames=T, noise=NOISE_NM) -> np.ndarray:

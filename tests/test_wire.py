@@ -244,22 +244,9 @@ def test_status_round_trip_with_numpy_values():
 
 # ----------------------------------------------------------------------------- coefficients
 def _coefficient_set(gain: float = 0.3, n: int = 8, version: int = 1):
-    coefficients = pytest.importorskip("pfc_core.coefficients")
-    from pfc_core.fourier import FourierGrid
+    from helpers import dc_lqg_by_hand
 
-    g = FourierGrid(n)
-    ctrl = ~g.piston_mask
-    return coefficients.CoefficientSet(
-        version=version,
-        kind="dc-lqg",
-        n=n,
-        delay_frames=2,
-        alphas=np.full((1,) + g.half_shape, 0.99 + 0j),
-        gains=np.where(ctrl, gain, 0)[None].astype(complex),
-        controlled=ctrl,
-        measurement_gain=np.ones(g.half_shape),
-        source="test",
-    )
+    return dc_lqg_by_hand(n, gain, version)
 
 
 def test_coefficients_round_trip_and_file(tmp_path):
