@@ -28,6 +28,8 @@ __all__ = [
     "etf_disagreement",
     "rms_timeline",
     "time_rms",
+    "residual_statistics",
+    "RESET_GUARD_FRAMES",
 ]
 
 
@@ -147,3 +149,37 @@ def time_rms(timeline: np.ndarray, skip: int = 0) -> float:
     if t.size == 0:
         raise ValueError(f"nothing left after skipping {skip} frames")
     return float(np.sqrt(np.mean(t**2)))
+
+
+#: Frames on each side of a plate reset that the no-reset statistic leaves out.
+RESET_GUARD_FRAMES = 40
+
+
+def residual_statistics(timeline: np.ndarray, skip: int, reset_frames=(),
+                        guard_frames: int = RESET_GUARD_FRAMES) -> dict[str, float | None]:
+    """The three summary statistics of a per-frame RMS timeline (nm), after ``skip`` frames.
+
+    Returns
+    -------
+    dict
+        ``quadrature_nm``: ``sqrt(mean(rms^2))`` over every frame (the paper's
+        single number and the project's ``rms_residual_wfs_nm``);
+        ``mean_per_frame_nm``: ``mean(rms)``, what an RMS timeline reads as its level;
+        ``no_reset_nm``: the quadrature with the frames within ``guard_frames`` of
+        each plate reset (``reset_frames``) left out. Non-finite frames are
+        ignored; None where no frame is left.
+    """
+    t = np.asarray(timeline, float)
+    keep = np.zeros(t.shape, bool)
+    keep[int(skip):] = True
+    keep &= np.isfinite(t)
+    clean = keep.copy()
+    for f in np.asarray(reset_frames, dtype=np.int64).ravel():
+        clean[max(0, int(f) - guard_frames): int(f) + guard_frames + 1] = False
+    q = t[keep]
+    c = t[clean]
+    return {
+        "quadrature_nm": float(np.sqrt(np.mean(q**2))) if q.size else None,
+        "mean_per_frame_nm": float(np.mean(q)) if q.size else None,
+        "no_reset_nm": float(np.sqrt(np.mean(c**2))) if c.size else None,
+    }

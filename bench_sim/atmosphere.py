@@ -435,6 +435,23 @@ class Atmosphere:
         p = [l.period_frames for l in self.layers if l.period_frames is not None]
         return max(p) if p else None
 
+    def reset_frames(self, n_frames: int) -> np.ndarray:
+        """Frames ``f`` in ``[1, n_frames)`` at which a moving "reset" plate jumps back to its start.
+
+        Frame ``f`` is a reset frame when the plate's travelled distance at ``f``
+        is smaller than at ``f - 1`` (the same rule as :meth:`PhasePlate.origin_fine`).
+        Wrapping plates never jump; an empty array without moving reset plates.
+        """
+        out: set[int] = set()
+        f = np.arange(int(n_frames), dtype=float)
+        for plate in self._active():
+            if plate.periodic or plate.speed == 0.0:
+                continue
+            s = (plate.speed * f) % plate.length
+            s[plate.length - s < 1e-9] = 0.0
+            out.update(int(i) for i in np.flatnonzero(np.diff(s) < 0) + 1)
+        return np.array(sorted(out), dtype=np.int64)
+
     def slopes(self, frame: int, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Noise-free open-loop slopes (nm/subap) of all layers and the static aberration.
 

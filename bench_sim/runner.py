@@ -31,7 +31,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from bench_sim.analysis import rms_timeline, time_rms
+from bench_sim.analysis import RESET_GUARD_FRAMES, residual_statistics, rms_timeline, time_rms
 from pfc_core.aperture import masked_rms
 from pfc_core.fourier import FourierGrid, from_modes
 from services.config import ConfigError, PfcConfig, dump_config_toml
@@ -148,6 +148,7 @@ def run_closed_loop(
     delay_frames: int | None = None,
     frames: int | None = None,
     coefficients=None,
+    atmosphere_seed: int | None = None,
     open_loop: bool = False,
     record: str | Path | None = None,
     keep_modes: bool = True,
@@ -173,6 +174,9 @@ def run_closed_loop(
         Override ``system.delay_frames`` (1..3).
     frames : int, optional
         Frames to run (default 4096, the paper's run length).
+    atmosphere_seed : int, optional
+        Override ``bench.atmosphere.seed`` (another phase screen, same statistics):
+        a learned predictor is tested on a screen it was not trained on.
     coefficients : CoefficientSet, optional
         Use this coefficient set for "pfc" / "dc-lqg" instead of building one.
     open_loop : bool
@@ -207,6 +211,8 @@ def run_closed_loop(
     over = _wind_overrides(cfg, wind)
     if delay_frames is not None:
         over["system.delay_frames"] = int(delay_frames)
+    if atmosphere_seed is not None:
+        over["bench.atmosphere.seed"] = int(atmosphere_seed)
     if over:
         cfg = with_overrides(cfg, over)
     n_frames = 4096 if frames is None else int(frames)
@@ -299,6 +305,8 @@ def run_closed_loop(
     stable = diverged_at is None and not unstable_modes
     skip_eff = min(skip, max(done - 1, 0))
     camera = _camera_results(bench)
+    resets = bench.atmosphere.reset_frames(done)
+    stats = residual_statistics(rms_wfs, skip_eff, resets)
     summary: dict[str, Any] = {
         "label": label,
         "controller": "open-loop" if open_loop else controller,
@@ -309,6 +317,10 @@ def run_closed_loop(
         "skip_frames": skip_eff,
         "rms_total_wfs_nm": _safe_rms(rms_pol, skip_eff),
         "rms_residual_wfs_nm": _safe_rms(rms_wfs, skip_eff),
+        "rms_residual_wfs_mean_per_frame_nm": stats["mean_per_frame_nm"],
+        "rms_residual_wfs_no_reset_nm": stats["no_reset_nm"],
+        "plate_reset_frames": [int(f) for f in resets],
+        "reset_guard_frames": RESET_GUARD_FRAMES,
         "rms_residual_true_nm": _safe_rms(rms_true, skip_eff),
         "strehl_peak": camera.get("strehl_peak"),
         "strehl_marechal": camera.get("strehl_marechal"),
@@ -434,6 +446,8 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
         "residual": (half, np.complex64, {"units": "nm, half-plane modes (unnormalised rfft2)", "layout": "[l, k]"}),
         "pol": (half, np.complex64, {"units": "nm, half-plane modes (unnormalised rfft2)", "layout": "[l, k]"}),
         "rms": ((3,), np.float32, {"units": "nm", "layout": "rms_wfs_nm, rms_pol_nm, rms_true_nm"}),
+        "tilt_pol": ((2,), np.float64, {"units": "nm/subap", "layout": "mean x, y open-loop slopes (noise-free)"}),
+        "tilt_residual": ((2,), np.float64, {"units": "nm/subap", "layout": "mean x, y slopes the FTR removed"}),
     }
     text = config_text if config_text is not None else dump_config_toml(cfg)
     t = result.telemetry
@@ -444,5 +458,7 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
         w.append_block("residual", frames, residual)
         w.append_block("pol", frames, pol)
         w.append_block("rms", frames, np.stack([t["rms_wfs_nm"], t["rms_pol_nm"], t["rms_true_nm"]], axis=1))
+        w.append_block("tilt_pol", frames, t["tilt_pol"])
+        w.append_block("tilt_residual", frames, t["tilt_residual"])
         if coeffs is not None:
             w.add_coefficients(coeffs)

@@ -52,6 +52,8 @@ def register(subparsers) -> None:
     run.add_argument("--filter-wind", type=_wind, default=None, metavar="VX,VY",
                      help="wind the PFC filter is built for (default: the true wind)")
     run.add_argument("--delay", type=int, choices=(1, 2, 3), default=None, help="frames of delay (override)")
+    run.add_argument("--atmosphere-seed", type=int, default=None, metavar="S",
+                     help="seed of the atmosphere's phase screen (override bench.atmosphere.seed)")
     run.add_argument("--frames", type=_positive_int, default=4096, help="frames to run (default: %(default)s)")
     run.add_argument("--coefficients", default=None, metavar="FILE", help="PFC/LQG coefficient file (services.wire)")
     run.add_argument("--open-loop", action="store_true", help="leave the loop open (reference for ETFs)")
@@ -97,8 +99,9 @@ def _run(args) -> int:
     result = run_closed_loop(
         cfg, controller, wind=args.wind, filter_wind=args.filter_wind, delay_frames=args.delay,
         frames=args.frames, coefficients=coefficients, open_loop=args.open_loop,
+        atmosphere_seed=args.atmosphere_seed,
         record=(out / "telemetry.h5") if out else None, keep_modes=False,
-        progress=False if args.no_progress else None, config_text=text if not (args.wind or args.delay) else None,
+        progress=False if args.no_progress else None, config_text=text if not (args.wind or args.delay or args.atmosphere_seed is not None) else None,
         label=f"pfc bench run --config {args.config}",
     )
     s = dict(result.summary)
@@ -122,7 +125,11 @@ def _print_summary(s: dict, out: Path | None) -> None:
     print(f"controller {s['controller']}  delay {sc['delay_frames']} frames  wind "
           f"{[l['velocity_subap_per_frame'] for l in sc['layers']]} subap/frame  ({s['frames']} frames)")
     print(f"  RMS total (WFS)        {_fmt(s['rms_total_wfs_nm'])} nm")
-    print(f"  RMS residual (WFS)     {_fmt(s['rms_residual_wfs_nm'])} nm")
+    print(f"  RMS residual (WFS)     {_fmt(s['rms_residual_wfs_nm'])} nm  (quadrature, all frames after "
+          f"the first {s['skip_frames']})")
+    print(f"    mean per-frame RMS   {_fmt(s['rms_residual_wfs_mean_per_frame_nm'])} nm")
+    print(f"    without resets       {_fmt(s['rms_residual_wfs_no_reset_nm'])} nm  "
+          f"(+-{s['reset_guard_frames']} frames of {len(s['plate_reset_frames'])} plate reset(s) left out)")
     print(f"  RMS residual (true)    {_fmt(s['rms_residual_true_nm'])} nm")
     print(f"  Strehl peak / Marechal {_fmt(s['strehl_peak'], '.3f')} / {_fmt(s['strehl_marechal'], '.3f')}")
     print(f"  clipping               {s['clip_counts']}")

@@ -55,6 +55,7 @@ SUMMARY_FIELDS = (
     "rms_total_wfs_nm", "rms_residual_wfs_nm", "rms_residual_true_nm", "strehl_peak", "strehl_marechal",
     "far_field_rms_nm", "clip_counts", "frames_per_s", "stable", "diverged_at_frame", "unstable_modes",
     "scenario", "software_version", "frames", "controller",
+    "rms_residual_wfs_mean_per_frame_nm", "rms_residual_wfs_no_reset_nm", "plate_reset_frames",
 )
 
 
@@ -98,6 +99,36 @@ def test_same_seed_same_result(tiny):
     assert a.summary["rms_residual_wfs_nm"] == b.summary["rms_residual_wfs_nm"]
     c = run_closed_loop(with_overrides(tiny, {"bench.wfs.seed": 99}), "integrator", frames=120)
     assert not np.array_equal(a.telemetry["residual"], c.telemetry["residual"])
+
+
+def test_three_statistics_and_plate_resets(tiny):
+    # 0.25 subap/frame on a 32-subaperture plate: a reset every 128 frames.
+    r = run_closed_loop(tiny, "integrator", frames=400)
+    s = r.summary
+    assert s["plate_reset_frames"] == [128, 256, 384]
+    rms = r.telemetry["rms_wfs_nm"]
+    skip = s["skip_frames"]
+    assert s["rms_residual_wfs_nm"] == pytest.approx(np.sqrt(np.mean(rms[skip:] ** 2)))
+    assert s["rms_residual_wfs_mean_per_frame_nm"] == pytest.approx(np.mean(rms[skip:]))
+    keep = np.ones(rms.size, bool)
+    keep[:skip] = False
+    for f in (128, 256, 384):
+        keep[f - 40 : f + 41] = False
+    assert s["rms_residual_wfs_no_reset_nm"] == pytest.approx(np.sqrt(np.mean(rms[keep] ** 2)))
+    # Jensen: the mean of the per-frame RMS never exceeds their quadrature
+    assert s["rms_residual_wfs_mean_per_frame_nm"] <= s["rms_residual_wfs_nm"]
+    # the resets are the frames the integrator cannot follow: leaving them out lowers the residual
+    assert s["rms_residual_wfs_no_reset_nm"] < s["rms_residual_wfs_nm"]
+    assert run_closed_loop(tiny, "integrator", wind=(0.0, 0.0), frames=200).summary["plate_reset_frames"] == []
+
+
+def test_atmosphere_seed_changes_the_screen_only(tiny):
+    a = run_closed_loop(tiny, "integrator", frames=120, open_loop=True)
+    b = run_closed_loop(tiny, "integrator", frames=120, open_loop=True, atmosphere_seed=6)
+    assert b.summary["scenario"]["seeds"]["atmosphere"] == 6
+    assert not np.allclose(a.telemetry["pol"], b.telemetry["pol"])
+    # same statistics: the total is calibrated whatever the screen
+    assert b.summary["rms_total_wfs_nm"] == pytest.approx(a.summary["rms_total_wfs_nm"], rel=0.25)
 
 
 def test_diverging_run_is_reported_not_raised(tiny):
