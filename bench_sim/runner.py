@@ -38,7 +38,7 @@ from services.config import ConfigError, PfcConfig, dump_config_toml
 
 __all__ = ["RunResult", "run_closed_loop", "with_overrides", "scenario_description", "CONTROLLERS"]
 
-CONTROLLERS = ("integrator", "dc-lqg", "pfc")
+CONTROLLERS = ("integrator", "dc-lqg", "pfc", "lmmse")
 
 #: A run is declared diverged when the WFS residual (over the grid, tilt
 #: excluded) exceeds this multiple of its open-loop value in the first frames
@@ -237,6 +237,7 @@ def run_closed_loop(
     # Mean slopes (nm/subap) the FTR removed (tip/tilt management): residual and open-loop.
     tilt_res = np.zeros((n_frames, 2))
     tilt_pol = np.zeros((n_frames, 2))
+    tilt_cmd = np.zeros((n_frames, 2))  # the tilt loop's command (what the WFS sees of the tilt mirror)
     manage_tt = bool(getattr(loop.reconstructor, "tip_tilt", False))
     ap_mask = bench.aperture
     n_ap = float(ap_mask.sum())
@@ -266,6 +267,7 @@ def run_closed_loop(
             tilt_res[i] = loop.reconstructor.last_tip_tilt
             ox, oy = bench.open_loop_slopes()
             tilt_pol[i] = (ox.sum() / n_ap, oy.sum() / n_ap)
+            tilt_cmd[i] = out.tip_tilt_state
         if i % true_every == 0:
             rms_true[i] = bench.true_residual_rms()
         if i >= last_quarter:
@@ -294,7 +296,8 @@ def run_closed_loop(
     rms_wfs = _wfs_rms(residual, tilt_res[:done] if manage_tt else None, loop.reconstructor, ap_mask)
     rms_pol = _wfs_rms(pol, tilt_pol[:done] if manage_tt else None, loop.reconstructor, ap_mask)
     tele = {"frame": np.arange(done), "rms_wfs_nm": rms_wfs, "rms_pol_nm": rms_pol, "rms_true_nm": rms_true,
-            "tilt_residual": tilt_res[:done], "tilt_pol": tilt_pol[:done]}
+            "tilt_residual": tilt_res[:done], "tilt_pol": tilt_pol[:done],
+            "tilt_pol_wfs": _measured_tilt_pol(tilt_res[:done], tilt_cmd[:done], cfg.system.delay_frames)}
     if keep_modes:
         tele["residual"] = residual
         tele["pol"] = pol
@@ -381,6 +384,13 @@ def _wfs_rms(modes: np.ndarray, tilt: np.ndarray | None, reconstructor, aperture
     return out
 
 
+def _measured_tilt_pol(tilt_residual: np.ndarray, tilt_command: np.ndarray, delay_frames: int) -> np.ndarray:
+    """The tilt POL as the loop measures it: removed mean slopes plus the tilt command in force (nm/subap)."""
+    out = np.array(tilt_residual, dtype=float)
+    out[delay_frames:] += tilt_command[: max(0, out.shape[0] - delay_frames)]
+    return out
+
+
 def _camera_results(bench) -> dict:
     cam = bench.camera
     if cam.exposures == 0:
@@ -447,6 +457,8 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
         "pol": (half, np.complex64, {"units": "nm, half-plane modes (unnormalised rfft2)", "layout": "[l, k]"}),
         "rms": ((3,), np.float32, {"units": "nm", "layout": "rms_wfs_nm, rms_pol_nm, rms_true_nm"}),
         "tilt_pol": ((2,), np.float64, {"units": "nm/subap", "layout": "mean x, y open-loop slopes (noise-free)"}),
+        "tilt_pol_wfs": ((2,), np.float64, {"units": "nm/subap",
+                                            "layout": "mean x, y slopes removed + tilt command in force"}),
         "tilt_residual": ((2,), np.float64, {"units": "nm/subap", "layout": "mean x, y slopes the FTR removed"}),
     }
     text = config_text if config_text is not None else dump_config_toml(cfg)
@@ -459,6 +471,7 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
         w.append_block("pol", frames, pol)
         w.append_block("rms", frames, np.stack([t["rms_wfs_nm"], t["rms_pol_nm"], t["rms_true_nm"]], axis=1))
         w.append_block("tilt_pol", frames, t["tilt_pol"])
+        w.append_block("tilt_pol_wfs", frames, t["tilt_pol_wfs"])
         w.append_block("tilt_residual", frames, t["tilt_residual"])
         if coeffs is not None:
             w.add_coefficients(coeffs)

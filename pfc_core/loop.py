@@ -334,9 +334,17 @@ class FastLoop:
         self._counters = {"frames": 0, "closed_frames": 0, "open_frames": 0, "controller_swaps": 0}
 
     # ------------------------------------------------------------------ helpers
-    @staticmethod
-    def _tip_tilt_lqg_of(controller) -> TipTiltLqg | None:
-        """The tilt loop's LQG carried by a coefficient set (``CoefficientSet.tip_tilt``), if any."""
+    def _tip_tilt_lqg_of(self, controller) -> TipTiltLqg | None:
+        """The tilt loop's LQG carried by a coefficient set (``CoefficientSet.tip_tilt``), if any.
+
+        A controller that predicts the tilt itself (:class:`pfc_core.lmmse.LmmseController`) offers its
+        own ``tip_tilt_controller`` and takes the frame's removed mean slopes before its step
+        (``observe_tip_tilt``).
+        """
+        own = getattr(controller, "tip_tilt_controller", None)
+        self._ctrl_sees_tilt = self.tip_tilt and callable(getattr(controller, "observe_tip_tilt", None))
+        if own is not None and self.tip_tilt:
+            return own
         tt = getattr(getattr(controller, "coefficients", None), "tip_tilt", None)
         return None if tt is None else TipTiltLqg(tt)
 
@@ -516,6 +524,8 @@ class FastLoop:
         out.residual_modes = r
         chain = self.dm_chain
         if self.loop_closed:
+            if self._ctrl_sees_tilt:
+                self.controller.observe_tip_tilt(*self.reconstructor.last_tip_tilt)
             d = self.controller.step(r)
             np.copyto(oldest, d)  # the slot of d[n-D] now holds d[n]
             t2 = clock()

@@ -32,6 +32,7 @@ from pfc_core.dm import WooferModel
 from pfc_core.dm_chain import DmChain
 from pfc_core.ftr import FourierReconstructor
 from pfc_core.kalman import design_dc_lqg, design_pfc, frozen_flow_model
+from pfc_core.lmmse import LmmseCoefficients, LmmseController
 from pfc_core.loop import FastLoop
 from pfc_core.priors import von_karman_mode_variance
 from services.config import PfcConfig
@@ -53,7 +54,7 @@ __all__ = [
     "identify_and_design",
 ]
 
-CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc")
+CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc", "lmmse")
 
 # Relative floor on the noise variance per mode: keeps the DARE well posed
 # when the configured WFS noise is 0 (a noiseless bench).
@@ -242,6 +243,11 @@ def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | N
         ftr = build_reconstructor(cfg)
         ic = cfg.controller.integrator
         return LeakyIntegrator(n, ic.gain, ic.leak, delay, controlled=ftr.controlled, measurement_gain=measurement_gain(ftr))
+    if kind == "lmmse":
+        if not isinstance(coefficients, LmmseCoefficients):
+            raise AssemblyError("the lmmse controller needs a trained coefficient set (pfc design lmmse RECORDING)")
+        coefficients.validate(n=n, delay_frames=delay)
+        return LmmseController(coefficients)
     if coefficients is None:
         coefficients = default_coefficients(cfg, kind)
     if not isinstance(coefficients, CoefficientSet):

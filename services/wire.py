@@ -82,7 +82,7 @@ SCHEMA_VERSION = 1
 #: Streams the fast loop publishes under ``telemetry/<stream>``.
 TELEMETRY_STREAMS = ("residual", "pol", "commands", "timing", "state")
 
-CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc")
+CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc", "lmmse")
 
 # dtypes a decoder accepts; anything else (big-endian, objects, strings) is refused.
 _ALLOWED_DTYPES = frozenset({"<f4", "<f8", "<c8", "<c16", "|b1", "|u1", "<i4", "<i8", "<u4", "<u8"})
@@ -853,7 +853,7 @@ class CoefficientHeader(_Msg):
 
     model_config = ConfigDict(extra="allow", frozen=True, strict=True)
     version: int = Field(ge=0, le=MAX_WIRE_INT)
-    kind: Literal["pfc", "dc-lqg"]
+    kind: Literal["pfc", "dc-lqg", "lmmse"]
     n: int = Field(ge=4, le=4096)
     delay_frames: int = Field(ge=1, le=3)
 
@@ -909,6 +909,8 @@ def decode_coefficients(
             "invalid", f"coefficient set is for delay {header.delay_frames} frames, this loop has {delay_frames}"
         )
     restored = _restore(d, "set")
+    if header.kind == "lmmse":
+        from pfc_core.lmmse import LmmseCoefficients as CoefficientSet  # noqa: N814 - same role, other kind
     try:
         cs = CoefficientSet.from_dict(restored)
     except WireError:

@@ -1,0 +1,190 @@
+"""The flow-following slope predictor (pfc_core.lmmse): training invariants, the coefficient file, the
+closed loop on a small bench, and the fast loop's hooks (tilt, hot swap)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench_sim.runner import run_closed_loop
+from pfc_core.coefficients import CoefficientError
+from pfc_core.fourier import FourierGrid
+from pfc_core.lmmse import (
+    LmmseCoefficients, LmmseController, find_discontinuities, lag_shifts, subaperture_classes, train_lmmse,
+    window_index,
+)
+from services.assembly import build_fast_loop, build_reconstructor, measurement_gain
+from services.config import load_config_text
+from services.wire import WireError, decode_coefficients, encode_coefficients, load_coefficients, save_coefficients
+from test_runner import TINY
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return load_config_text(TINY, "tiny")
+
+
+@pytest.fixture(scope="module")
+def trained(tiny):
+    """A predictor trained on another screen (atmosphere seed 7) than the one it is tested on (5)."""
+    tr = run_closed_loop(tiny, "integrator", frames=800, atmosphere_seed=7)
+    g = measurement_gain(build_reconstructor(tiny))
+    cs = train_lmmse(tr.telemetry["pol"], tr.telemetry["tilt_pol_wfs"], velocity_subap_per_frame=(0.25, 0.0),
+                     delay_frames=2, measurement_gain=g, history_frames=8, source="test, seed 7")
+    cs.validate(n=16, delay_frames=2)
+    return cs
+
+
+def _frozen_flow(n, frames, shift_per_frame, rng, smooth=False):
+    """Slopes (T, 2, N, N) of a random field moving by an integer number of subapertures per frame along x."""
+    from scipy.ndimage import gaussian_filter
+
+    big = rng.standard_normal((2, n + 4, n + frames * shift_per_frame + 8))
+    if smooth:  # correlated neighbours: a shift changes a frame little, a new screen a lot
+        big = gaussian_filter(big, (0, 2, 2))
+    big = big.astype(np.float32)
+    out = np.empty((frames, 2, n, n), np.float32)
+    for t in range(frames):
+        x0 = frames * shift_per_frame - t * shift_per_frame  # the window moves toward -x on the field
+        out[t] = big[:, 2 : 2 + n, x0 : x0 + n]
+    return out
+
+
+def test_window_geometry():
+    sh = lag_shifts((0.25, 0.0), 2, 4)
+    np.testing.assert_array_equal(sh, [[0, 0], [0, 1], [0, 1], [0, 1]])  # round(0.25 * (2 + j)), (dy, dx)
+    np.testing.assert_array_equal(lag_shifts((0.0, -0.5), 2, 2), [[-1, 0], [-2, 0]])
+    idx = window_index(8, lag_shifts((1.0, 0.0), 2, 1))
+    assert idx.shape == (64, 18)
+    # subaperture (4, 5), lag 0 (2 upwind), x axis, centre of the window: (4, 3)
+    assert idx[4 * 8 + 5, 4] == 4 * 8 + 3
+    # clamped at the grid's edge
+    assert idx[0, 0] == 0
+    cls = subaperture_classes(8, lag_shifts((1.0, 0.0), 2, 4))
+    # the leading columns see fewer upwind centres inside the pupil: their own classes
+    assert len(np.unique(cls[3, :])) >= 4 and np.all(cls[3, 6:] == cls[3, 6])
+
+
+def test_learns_a_pure_frozen_flow_shift():
+    rng = np.random.default_rng(1)
+    n, shift = 12, 1
+    s = _frozen_flow(n, 300, shift, rng)
+    half = FourierGrid(n).half_shape
+    cs = train_lmmse(np.zeros((300, *half), complex), None, velocity_subap_per_frame=(float(shift), 0.0),
+                     delay_frames=2, measurement_gain=np.ones(half), history_frames=2, ridge=1e-6, slopes=s)
+    # the interior is exactly predictable; the leading edge (new turbulence entering) is not
+    assert cs.training["heldout_relative_residual_per_class"][cs.interior_class()] < 1e-6
+    w = cs.weights[cs.class_map[6, 8]].reshape(2, 2, 2, 3, 3)  # (out, lag, axis, a, b)
+    # the two lags see the same patch at their centres: their weights share the value 1, nothing else
+    assert w[0, :, 0, 1, 1].sum() == pytest.approx(1.0, abs=1e-4)
+    assert w[1, :, 1, 1, 1].sum() == pytest.approx(1.0, abs=1e-4)
+    w[0, :, 0, 1, 1] = 0
+    w[1, :, 1, 1, 1] = 0
+    assert np.abs(w).max() < 1e-3
+
+
+def test_ridge_to_zero_is_least_squares():
+    rng = np.random.default_rng(2)
+    n, T, p = 8, 60, 2
+    s = rng.standard_normal((T, 2, n, n)).astype(np.float32)
+    half = FourierGrid(n).half_shape
+    cs = train_lmmse(np.zeros((T, *half), complex), None, velocity_subap_per_frame=(0.5, 0.25), delay_frames=1,
+                     measurement_gain=np.ones(half), history_frames=p, ridge=0.0, slopes=s,
+                     max_samples_per_class=10**9, exclude=np.zeros(T, bool))
+    # rebuild the fit of the interior class by hand: every sample, one in 8 held out in order
+    sh = lag_shifts((0.5, 0.25), 1, p)
+    idx = window_index(n, sh)
+    c = cs.interior_class()
+    subs = np.flatnonzero(cs.class_map.ravel() == c)
+    jumps = find_discontinuities(s)
+    ts = np.arange(p - 1, T - 1)
+    cum = np.concatenate([[0], np.cumsum(jumps)])
+    ts = ts[(cum[ts + 2] - cum[ts - p + 1]) == 0]
+    pick = np.arange(ts.size * subs.size)
+    tm, sm = ts[pick // subs.size], subs[pick % subs.size]
+    hist = np.stack([s[tm - j] for j in range(p)], axis=1).reshape(tm.size, -1)  # (m, p*2*N*N)
+    X = np.take_along_axis(hist, idx[sm], axis=1)
+    Y = np.stack([s[tm + 1, 0].reshape(tm.size, -1)[np.arange(tm.size), sm],
+                  s[tm + 1, 1].reshape(tm.size, -1)[np.arange(tm.size), sm]], axis=1)
+    keep = np.ones(tm.size, bool)
+    keep[::8] = False
+    ref = np.linalg.lstsq(X[keep].astype(float), Y[keep].astype(float), rcond=None)[0].T
+    np.testing.assert_allclose(cs.weights[c], ref, rtol=2e-3, atol=2e-4)
+
+
+def test_training_leaves_out_resets():
+    rng = np.random.default_rng(3)
+    s = _frozen_flow(12, 200, 1, rng, smooth=True)
+    s[120:] = _frozen_flow(12, 80, 1, np.random.default_rng(4), smooth=True)  # a new screen from frame 120
+    flags = find_discontinuities(s)
+    assert np.flatnonzero(flags).tolist() == [120]
+    half = FourierGrid(12).half_shape
+    cs = train_lmmse(np.zeros((200, *half), complex), None, velocity_subap_per_frame=(1.0, 0.0), delay_frames=2,
+                     measurement_gain=np.ones(half), history_frames=2, ridge=1e-6, slopes=s)
+    assert cs.training["discontinuities"] == 1
+    # no sample spans the jump
+    assert cs.training["heldout_relative_residual_per_class"][cs.interior_class()] < 1e-6
+
+
+def test_coefficient_file_round_trip_and_validation(trained, tmp_path):
+    path = save_coefficients(tmp_path / "lmmse.msgpack", trained)
+    back = load_coefficients(path, n=16, delay_frames=2)
+    assert isinstance(back, LmmseCoefficients) and back.kind == "lmmse"
+    for name in ("shifts", "class_map", "weights", "weights_single", "measurement_gain", "aperture"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(trained, name))
+    assert back.velocity_subap_per_frame == trained.velocity_subap_per_frame
+    assert back.training["frames"] == 800 and back.source == "test, seed 7"
+    with pytest.raises(WireError, match="grid"):
+        load_coefficients(path, n=32)
+    bad = trained.to_dict()
+    bad["weights"] = bad["weights"].copy()
+    bad["weights"][0, 0, 0] = np.nan
+    with pytest.raises(CoefficientError, match="non-finite"):
+        LmmseCoefficients.from_dict(bad).validate()
+    bad = trained.to_dict()
+    bad["class_map"] = bad["class_map"] + 100
+    with pytest.raises(WireError, match="class"):
+        decode_coefficients(encode_coefficients(LmmseCoefficients.from_dict(bad)))
+    # a predictor that amplifies: unstable once the plant gain is off by the guard's 20 %
+    hot = trained.to_dict()
+    hot["weights"] = hot["weights"] * 10.0
+    with pytest.raises(CoefficientError, match="unstable"):
+        LmmseCoefficients.from_dict(hot).validate()
+
+
+def test_beats_the_integrator_and_pfc_in_closed_loop_on_another_screen(tiny, trained):
+    integ = run_closed_loop(tiny, "integrator", frames=600).summary
+    pfc = run_closed_loop(tiny, "pfc", frames=600).summary
+    lm = run_closed_loop(tiny, "lmmse", frames=600, coefficients=trained).summary
+    assert lm["stable"] and lm["controller"] == "lmmse"
+    # measured (N = 16, 0.25 subap/frame, resets every 128 frames): 49.5 / 22.9 / 17.1 nm
+    assert lm["rms_residual_wfs_nm"] < 0.5 * integ["rms_residual_wfs_nm"]
+    assert lm["rms_residual_wfs_nm"] < 0.9 * pfc["rms_residual_wfs_nm"]
+    assert lm["rms_residual_wfs_no_reset_nm"] < 0.6 * pfc["rms_residual_wfs_no_reset_nm"]
+
+
+def test_tilt_path_jump_detection_and_hot_swap(tiny, trained):
+    from bench_sim.bench import Bench
+
+    bench = Bench(tiny, camera=False)
+    loop = build_fast_loop(tiny, "integrator")
+    ctrl = LmmseController(trained)
+    rms = []
+    for i in range(420):
+        if i == 150:
+            loop.set_controller(ctrl)  # hot swap, bumpless
+            assert loop.tip_tilt_controller is ctrl.tip_tilt_controller
+        sx, sy = bench.measure()
+        out = loop.step(sx, sy)
+        bench.apply(out.woofer_command, out.tweeter_command, out.tip_tilt_command)
+        rms.append(float(np.sqrt(np.mean(np.abs(out.residual_modes) ** 2))))
+        bench.advance()
+    rms = np.array(rms)
+    # the tilt command is the mean of the predicted slopes, sent on the loop's tilt path
+    np.testing.assert_allclose(out.tip_tilt_state, ctrl._tilt_out)
+    assert np.any(out.tip_tilt_state != 0)
+    # resets at frames 256 and 384: each detected as an innovation jump
+    assert ctrl.jumps >= 2
+    # hitless: no frame right after the swap is worse than the integrator's worst before it
+    assert rms[150:170].max() < 1.5 * rms[100:150].max()
+    assert np.median(rms[300:]) < 0.7 * np.median(rms[100:150])
