@@ -45,6 +45,7 @@ __all__ = [
     "build_woofer",
     "build_dm_chain",
     "measurement_gain",
+    "lmmse_coefficients",
     "mode_priors",
     "build_controller",
     "default_coefficients",
@@ -223,6 +224,29 @@ def default_coefficients(cfg: PfcConfig, kind: str) -> CoefficientSet:
         cfg.system.grid_size, v, noise, cfg.controller.lqg.static_alpha, cfg.system.delay_frames,
         controlled=ftr.controlled, measurement_gain=measurement_gain(ftr), source="priors (dc-lqg)",
     )
+
+
+def lmmse_coefficients(cfg: PfcConfig, pol_modes: np.ndarray, tilt_pol: np.ndarray | None,
+                       velocity_subap_per_frame, *, history_frames: int = 16, ridge: float = 1e-3,
+                       version: int = 0, source: str = "") -> LmmseCoefficients:
+    """Train the flow-following slope predictor (:func:`pfc_core.lmmse.train_lmmse`) for the configured loop.
+
+    The loop's delay (the horizon), reconstructor geometry, pupil and measurement gain come from
+    ``cfg``; the POL modes ``(T, N, N//2+1)`` and tilt POL ``(T, 2)`` (nm/subap, None: no tilt) from
+    telemetry; the wind that steers the windows from the wind ID (or a known wind). Validated.
+    """
+    from pfc_core.lmmse import train_lmmse
+
+    cfg = _check_cfg(cfg)
+    ftr = build_reconstructor(cfg)
+    cs = train_lmmse(
+        pol_modes, tilt_pol, velocity_subap_per_frame=velocity_subap_per_frame,
+        delay_frames=cfg.system.delay_frames, measurement_gain=measurement_gain(ftr),
+        history_frames=history_frames, geometry=cfg.system.reconstructor, aperture=build_aperture(cfg),
+        ridge=ridge, version=version, source=source,
+    )
+    cs.validate(n=cfg.system.grid_size, delay_frames=cfg.system.delay_frames)
+    return cs
 
 
 def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | None = None) -> Controller:

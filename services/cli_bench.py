@@ -45,8 +45,8 @@ def register(subparsers) -> None:
         "RMS total/residual (nm, WFS-measured and true), Strehl, clipping counts and frames/s.",
     )
     run.add_argument("--config", default="configs/paper.toml", help="TOML scenario (default: %(default)s)")
-    run.add_argument("--controller", choices=("integrator", "dc-lqg", "pfc"), default=None,
-                     help="controller (default: controller.initial of the config)")
+    run.add_argument("--controller", choices=("integrator", "dc-lqg", "pfc", "lmmse"), default=None,
+                     help="controller (default: the kind of --coefficients, else controller.initial of the config)")
     run.add_argument("--wind", type=_wind, default=None, metavar="VX,VY",
                      help="override the atmosphere's wind, subap/frame")
     run.add_argument("--filter-wind", type=_wind, default=None, metavar="VX,VY",
@@ -55,7 +55,7 @@ def register(subparsers) -> None:
     run.add_argument("--atmosphere-seed", type=int, default=None, metavar="S",
                      help="seed of the atmosphere's phase screen (override bench.atmosphere.seed)")
     run.add_argument("--frames", type=_positive_int, default=4096, help="frames to run (default: %(default)s)")
-    run.add_argument("--coefficients", default=None, metavar="FILE", help="PFC/LQG coefficient file (services.wire)")
+    run.add_argument("--coefficients", default=None, metavar="FILE", help="coefficient file (services.wire): PFC, DC-LQG or lmmse; runs its kind")
     run.add_argument("--open-loop", action="store_true", help="leave the loop open (reference for ETFs)")
     run.add_argument("--out", default=None, metavar="DIR", help="write DIR/summary.json and DIR/telemetry.h5")
     run.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
@@ -82,7 +82,7 @@ def _run(args) -> int:
 
     cfg = load_config(args.config)
     text = Path(args.config).read_text()
-    controller = args.controller or cfg.controller.initial
+    controller = args.controller
     if not args.no_progress:
         from services.kernel_cache import precompile
 
@@ -93,6 +93,10 @@ def _run(args) -> int:
         from services.wire import load_coefficients
 
         coefficients = load_coefficients(args.coefficients)
+        if controller is None:
+            controller = coefficients.kind  # the file says what it is
+    if controller is None:
+        controller = cfg.controller.initial
     out = Path(args.out) if args.out else None
     if out:
         out.mkdir(parents=True, exist_ok=True)

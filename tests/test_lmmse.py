@@ -188,3 +188,25 @@ def test_tilt_path_jump_detection_and_hot_swap(tiny, trained):
     # hitless: no frame right after the swap is worse than the integrator's worst before it
     assert rms[150:170].max() < 1.5 * rms[100:150].max()
     assert np.median(rms[300:]) < 0.7 * np.median(rms[100:150])
+
+
+def test_cli_design_then_bench_run_runs_the_kind_the_file_holds(tmp_path, capsys):
+    from services.cli import main
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    assert main(["bench", "run", "--config", str(cfg), "--controller", "integrator", "--frames", "600",
+                 "--atmosphere-seed", "7", "--out", str(tmp_path / "train"), "--no-progress"]) == 0
+    capsys.readouterr()
+    coeffs = tmp_path / "lmmse.msgpack"
+    assert main(["design", "lmmse", str(tmp_path / "train" / "telemetry.h5"), "--out", str(coeffs),
+                 "--history", "8", "--wind", "0.25,0", "--json"]) == 0
+    import json
+
+    design = json.loads(capsys.readouterr().out)
+    assert design["kind"] == "lmmse" and design["wind"] == "given" and design["history_frames"] == 8
+    assert main(["bench", "run", "--config", str(cfg), "--coefficients", str(coeffs), "--frames", "400",
+                 "--json", "--no-progress"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["controller"] == "lmmse" and s["stable"]
+    assert s["scenario"]["seeds"]["atmosphere"] == 5  # tested on the config's own screen, not the training one
