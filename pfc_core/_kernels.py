@@ -378,6 +378,75 @@ def _chain_back(d, act_out, use_tt, wmode, tmode, surface, w_share, tilt_t, tt, 
     return kw + kt
 
 
+def _lmmse_push(s, tilt, hist, head, margin):
+    """Newest POL slopes ``s`` (2, N, N) plus ``tilt`` (2,) into slot ``head`` of the padded history, edges replicated."""
+    n = s.shape[1]
+    m = margin
+    size = hist.shape[2]
+    for c in range(2):
+        t = tilt[c]
+        for y in range(size):
+            yy = min(max(y - m, 0), n - 1)
+            for x in range(size):
+                xx = min(max(x - m, 0), n - 1)
+                hist[head, c, y, x] = np.float32(s[c, yy, xx] + t)
+
+
+def _lmmse_predict(hist, head, margin, shifts, n_lags, w_int, w_all, edge_idx, edge_cls, out):
+    """The flow-following prediction (2, N, N) from the padded history (pfc_core.lmmse).
+
+    Every subaperture first gets the interior class's weights ``w_int`` (2, R), row by row
+    (contiguous, vectorised); the subapertures of ``edge_idx`` are then recomputed with their own
+    class's weights ``w_all[edge_cls]``. Lag ``j`` is slot ``(head + j) % p``; its window is centred
+    ``shifts[j]`` (dy, dx) upwind; ``margin`` is the history's replicated border.
+    """
+    p = hist.shape[0]
+    n = out.shape[1]
+    for o in range(2):
+        for y in range(n):
+            for x in range(n):
+                out[o, y, x] = 0.0
+    r = 0
+    for j in range(n_lags):
+        slot = (head + j) % p
+        dy = shifts[j, 0]
+        dx = shifts[j, 1]
+        for c in range(2):
+            for a in range(3):
+                for b in range(3):
+                    w0 = w_int[0, r]
+                    w1 = w_int[1, r]
+                    xo = margin - dx + b - 1
+                    for y in range(n):
+                        yy = y - dy + a - 1 + margin
+                        for x in range(n):
+                            v = hist[slot, c, yy, x + xo]
+                            out[0, y, x] += w0 * v
+                            out[1, y, x] += w1 * v
+                    r += 1
+    for e in range(edge_idx.shape[0]):
+        s = edge_idx[e]
+        y = s // n
+        x = s % n
+        k = edge_cls[e]
+        acc0 = np.float32(0.0)
+        acc1 = np.float32(0.0)
+        r = 0
+        for j in range(n_lags):
+            slot = (head + j) % p
+            yy0 = y - shifts[j, 0] - 1 + margin
+            xx0 = x - shifts[j, 1] - 1 + margin
+            for c in range(2):
+                for a in range(3):
+                    for b in range(3):
+                        v = hist[slot, c, yy0 + a, xx0 + b]
+                        acc0 += w_all[k, 0, r] * v
+                        acc1 += w_all[k, 1, r] * v
+                        r += 1
+        out[0, y, x] = acc0
+        out[1, y, x] = acc1
+
+
 _PY = {
     "ftr_load": _ftr_load,
     "ftr_load_z": _ftr_load_z,
@@ -389,6 +458,8 @@ _PY = {
     "integrate": _integrate,
     "loop_front": _loop_front,
     "chain_back": _chain_back,
+    "lmmse_push": _lmmse_push,
+    "lmmse_predict": _lmmse_predict,
 }
 
 # Helpers the kernels call: compiled first and bound to these module names (see `get`).
@@ -425,6 +496,9 @@ def _signatures(nb):
                                                  rc3, t.float64, f1, c2, rf2, t.boolean, c2, ri1, rc2,
                                                  rc3, c3, rc3, rf2, t.boolean, rc3, c3, f1, t.int64, f1,
                                                  t.UniTuple(t.int64, n_layers)),
+        "lmmse_push": t.void(ro(t.float64, 3), rf1, t.float32[:, :, :, ::1], t.int64, t.int64),
+        "lmmse_predict": t.void(ro(t.float32, 4), t.int64, t.int64, ro(t.int64, 2), t.int64, ro(t.float32, 2),
+                                ro(t.float32, 3), ri1, ri1, t.float32[:, :, ::1]),
         "chain_back": t.int64(rf1, f1, t.boolean, t.int64, t.int64, rf1, f1, rf2, rf1, f1,
                               f1, f1, t.float64, t.float64, i1, f1, f1, t.float64, t.float64, i1, i1),
     }

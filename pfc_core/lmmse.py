@@ -49,7 +49,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pfc_core import transfer
+from pfc_core import _kernels, transfer
 from pfc_core.coefficients import CoefficientError, WindLayer
 from pfc_core.fourier import FourierGrid
 from pfc_core.ftr import slope_filters
@@ -696,6 +696,27 @@ class LmmseController:
         self._tilt_in = np.zeros(2)
         self._tilt_out = np.zeros(2)
         self._d = np.zeros(self._half, complex)
+        # Compiled path (pfc_core._kernels): a history padded by replicated edges (no clamping in the
+        # kernel), the interior class's weights applied row by row, the edge classes per subaperture.
+        self._k_push = self._k_pred = None
+        if _kernels.enabled():
+            self._k_push = _kernels.entry("lmmse_push")
+            self._k_pred = _kernels.entry("lmmse_predict")
+            m = int(np.abs(np.asarray(cs.shifts)).max()) + WINDOW // 2
+            self._margin = m
+            self._hpad = np.zeros((p, 2, n + 2 * m, n + 2 * m), np.float32)
+            self._khead = 0
+            ci = cs.interior_class()
+            self._w_all = np.ascontiguousarray(cs.weights, np.float32)
+            self._w1_all = np.ascontiguousarray(cs.weights_single, np.float32)
+            self._w_int = np.ascontiguousarray(self._w_all[ci])
+            self._w1_int = np.ascontiguousarray(self._w1_all[ci])
+            edges = np.flatnonzero(cls != ci)
+            self._edge_idx = np.ascontiguousarray(edges, np.int64)
+            self._edge_cls = np.ascontiguousarray(cls[edges], np.int64)
+            self._shifts = np.ascontiguousarray(cs.shifts, np.int64)
+            self._kpred = np.zeros((2, n, n), np.float32)
+            self._tilt_buf = np.zeros(2)
         self.tip_tilt_controller = _TiltFromSlopes(self)
         self.jumps = 0  # innovation jumps detected (plate resets)
         self._countdown = p - 1
@@ -719,20 +740,37 @@ class LmmseController:
         tilt = self._tilt_in + self._tilt_ring[head]
         np.multiply(self._g_fwd, self._pol, out=self._spec)
         s = np.fft.irfft2(self._spec, s=(n, n))  # (2, N, N)
-        hist = self._hist
-        hist[1:] = hist[:-1]
-        hist[0] = s
-        hist[0, 0] += tilt[0]
-        hist[0, 1] += tilt[1]
+        compiled = self._k_pred is not None
+        if compiled:
+            self._khead = kh = (self._khead - 1) % p  # the newest frame's slot
+            self._tilt_buf[:] = tilt
+            self._k_push(s, self._tilt_buf, self._hpad, kh, self._margin)
+            s += tilt[:, None, None]
+            newest = s.reshape(2, -1)
+        else:
+            hist = self._hist
+            hist[1:] = hist[:-1]
+            hist[0] = s
+            hist[0, 0] += tilt[0]
+            hist[0, 1] += tilt[1]
+            newest = hist[0].reshape(2, -1)
         # innovation against the prediction made D frames ago
-        e = float(np.mean((hist[0].reshape(2, -1) - self._pred_ring[head]) ** 2))
+        e = float(np.mean((newest - self._pred_ring[head]) ** 2))
         self._frames += 1
         if self._frames > 2 * D + 4 and self._ema > 0 and e > JUMP_FACTOR * self._ema:
             self._countdown = p - 1
             self.jumps += 1
         else:
             self._ema = e if self._ema == 0 else (1 - _EMA) * self._ema + _EMA * e
-        if self._countdown > 0:
+        if compiled:
+            single = self._countdown > 0
+            if single:
+                self._countdown -= 1
+            self._k_pred(self._hpad, self._khead, self._margin, self._shifts, 1 if single else p,
+                         self._w1_int if single else self._w_int, self._w1_all if single else self._w_all,
+                         self._edge_idx, self._edge_cls, self._kpred)
+            pred = self._kpred.reshape(2, n * n)
+        elif self._countdown > 0:
             X = self._hist_flat[self._idx1]
             pred = np.einsum("sr,sor->os", X, self._w1, optimize=False)
             self._countdown -= 1
@@ -755,6 +793,8 @@ class LmmseController:
     def reset(self) -> None:
         """Empty history and commands; the one-frame predictor stands in until the history is full again."""
         self._hist[...] = 0.0
+        if self._k_pred is not None:
+            self._hpad[...] = 0.0
         self._ring[...] = 0.0
         self._tilt_ring[...] = 0.0
         self._pred_ring[...] = 0.0

@@ -210,3 +210,24 @@ def test_cli_design_then_bench_run_runs_the_kind_the_file_holds(tmp_path, capsys
     s = json.loads(capsys.readouterr().out)
     assert s["controller"] == "lmmse" and s["stable"]
     assert s["scenario"]["seeds"]["atmosphere"] == 5  # tested on the config's own screen, not the training one
+
+
+def test_compiled_and_numpy_paths_agree(trained, monkeypatch):
+    from pfc_core import _kernels
+
+    if not _kernels.enabled():
+        pytest.skip("numba not available")
+    fast = LmmseController(trained)
+    monkeypatch.setenv("PFC_NO_NUMBA", "1")
+    slow = LmmseController(trained)
+    assert fast._k_pred is not None and slow._k_pred is None
+    rng = np.random.default_rng(9)
+    half = FourierGrid(16).half_shape
+    for i in range(40):
+        r = (rng.standard_normal(half) + 1j * rng.standard_normal(half)) * 50
+        fast.observe_tip_tilt(0.3 * i, -0.1)
+        slow.observe_tip_tilt(0.3 * i, -0.1)
+        a, b = fast.step(r), slow.step(r)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3 * np.abs(b).max())
+        np.testing.assert_allclose(fast.tip_tilt_controller.step(0, 0), slow.tip_tilt_controller.step(0, 0),
+                                   rtol=1e-4, atol=1e-4)
