@@ -18,6 +18,7 @@ Usage::
 
     python benchmarks/fast_loop_step.py               # N = 36, 48, 64, 128; 3000 timed steps each
     python benchmarks/fast_loop_step.py --sizes 36 64 --steps 5000 --repeats 3
+    python benchmarks/fast_loop_step.py --kind lmmse --sizes 36 64   # the flow-following slope predictor
 
 Prints a table of p50 / p99 per step (microseconds) and the speed-up.
 Single-threaded by construction (pocketfft with one worker); set
@@ -260,13 +261,78 @@ def bench_size(n: int, steps: int, warmup: int, repeats: int) -> dict:
     }
 
 
+def lmmse_controller(n: int, numpy_path: bool, history_frames: int = 16):
+    """A flow-following slope predictor (kind ``lmmse``, p = 16, 0.25 subap/frame) for an N x N loop.
+
+    Trained on white POL: the weights' values do not change the cost, only their number does.
+    ``numpy_path``: the same controller built without the compiled kernel (the numpy baseline).
+    """
+    from pfc_core.lmmse import LmmseController
+    from services.assembly import lmmse_coefficients
+
+    cfg = config_for(n)
+    rng = np.random.default_rng(3)
+    half = (n, n // 2 + 1)
+    pol = (rng.standard_normal((256, *half)) + 1j * rng.standard_normal((256, *half))) * 30.0
+    cs = lmmse_coefficients(cfg, pol, rng.standard_normal((256, 2)), (0.25, 0.0), history_frames=history_frames,
+                            ridge=1e-2)
+    old = os.environ.get("PFC_NO_NUMBA")
+    if numpy_path:
+        os.environ["PFC_NO_NUMBA"] = "1"
+    try:
+        return LmmseController(cs)
+    finally:
+        if numpy_path:
+            if old is None:
+                os.environ.pop("PFC_NO_NUMBA", None)
+            else:
+                os.environ["PFC_NO_NUMBA"] = old
+
+
+def bench_lmmse(n: int, steps: int, warmup: int, repeats: int) -> dict:
+    """FastLoop.step with the lmmse controller: compiled prediction kernel against its numpy path, same run."""
+    cfg = config_for(n)
+    slopes = slope_sequence(n, 64)
+    res = {"n": n, "fast_p50": [], "fast_p99": [], "base_p50": [], "base_p99": [], "ctrl_p50": []}
+    for _ in range(repeats):
+        for name, numpy_path in (("fast", False), ("base", True)):
+            loop = build_fast_loop(cfg, lmmse_controller(n, numpy_path))
+            loop.warm_up()
+            stages = np.empty((steps, 5))
+            k = iter(range(steps))
+
+            def keep(o):
+                stages[next(k)] = o.timings_ns
+
+            t = time_steps(loop.step, slopes, warmup, steps, after=keep)
+            res[f"{name}_p50"].append(np.percentile(t, 50) / 1e3)
+            res[f"{name}_p99"].append(np.percentile(t, 99) / 1e3)
+            if name == "fast":
+                res["ctrl_p50"].append(float(np.median(stages[:, 1])) / 1e3)
+    return res
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[36, 48, 64, 128])
     ap.add_argument("--steps", type=int, default=3000, help="timed steps per size and repeat (>= 2000 recommended)")
     ap.add_argument("--warmup", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=1, help="independent runs per size (spread on a shared machine)")
+    ap.add_argument("--kind", choices=("pfc", "lmmse"), default="pfc",
+                    help="controller: pfc (against the numpy baseline above) or lmmse (its compiled kernel "
+                         "against its own numpy path, in the same run)")
     args = ap.parse_args(argv)
+
+    if args.kind == "lmmse":
+        print(f"lmmse (p = 16, 3x3 windows, both axes), float32; load {os.getloadavg()[0]:.2f}")
+        print("   N | kernel p50 | kernel p99 | numpy p50 | numpy p99 | p50 ratio | controller stage p50 us")
+        for n in args.sizes:
+            r = bench_lmmse(n, args.steps, args.warmup, args.repeats)
+            f50, f99, b50, b99, c50 = (np.median(r[k]) for k in ("fast_p50", "fast_p99", "base_p50", "base_p99",
+                                                                 "ctrl_p50"))
+            print(f"{n:4d} | {f50:10.1f} | {f99:10.1f} | {b50:9.1f} | {b99:9.1f} | {b50 / f50:8.2f}x | {c50:.1f}")
+            sys.stdout.flush()
+        return 0
 
     for n in args.sizes:
         check_same_commands(n)

@@ -418,11 +418,13 @@ def _lmmse_predict(hist, head, margin, shifts, n_lags, w_int, w_all, edge_idx, e
                     w1 = w_int[1, r]
                     xo = margin - dx + b - 1
                     for y in range(n):
-                        yy = y - dy + a - 1 + margin
+                        src = hist[slot, c, y - dy + a - 1 + margin, xo : xo + n]  # 1-D views: a plain,
+                        o0 = out[0, y]  # vectorisable loop over the row
+                        o1 = out[1, y]
                         for x in range(n):
-                            v = hist[slot, c, yy, x + xo]
-                            out[0, y, x] += w0 * v
-                            out[1, y, x] += w1 * v
+                            o0[x] += w0 * src[x]
+                        for x in range(n):
+                            o1[x] += w1 * src[x]
                     r += 1
     for e in range(edge_idx.shape[0]):
         s = edge_idx[e]
