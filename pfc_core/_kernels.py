@@ -392,20 +392,24 @@ def _lmmse_push(s, tilt, hist, head, margin):
                 hist[head, c, y, x] = np.float32(s[c, yy, xx] + t)
 
 
-def _lmmse_predict(hist, head, margin, shifts, n_lags, w_int, w_all, edge_idx, edge_cls, out):
+def _lmmse_predict(hist, p, size, head, margin, shifts, n_lags, w_int, w_all, edge_idx, edge_cls, scratch, out):
     """The flow-following prediction (2, N, N) from the padded history (pfc_core.lmmse).
 
-    Every subaperture first gets the interior class's weights ``w_int`` (2, R), row by row
-    (contiguous, vectorised); the subapertures of ``edge_idx`` are then recomputed with their own
-    class's weights ``w_all[edge_cls]``. Lag ``j`` is slot ``(head + j) % p``; its window is centred
-    ``shifts[j]`` (dy, dx) upwind; ``margin`` is the history's replicated border.
+    ``hist`` is the flat ``(p, 2, size, size)`` history, ``size = N + 2 margin``, edges replicated.
+    Every subaperture first gets the interior class's weights ``w_int`` (2, R): per regressor one
+    long contiguous multiply-add over the output in the history's row stride (``scratch``,
+    (2, N * size); the columns past N are not used), which vectorises. The subapertures of
+    ``edge_idx`` are then recomputed with their own class's weights ``w_all[edge_cls]``. Lag ``j``
+    is slot ``(head + j) % p``, its window centred ``shifts[j]`` (dy, dx) upwind.
     """
-    p = hist.shape[0]
     n = out.shape[1]
-    for o in range(2):
-        for y in range(n):
-            for x in range(n):
-                out[o, y, x] = 0.0
+    plane = size * size
+    count = (n - 1) * size + n  # last output element + 1, in the padded stride
+    s0 = scratch[0]
+    s1 = scratch[1]
+    for i in range(count):
+        s0[i] = 0.0
+        s1[i] = 0.0
     r = 0
     for j in range(n_lags):
         slot = (head + j) % p
@@ -416,32 +420,32 @@ def _lmmse_predict(hist, head, margin, shifts, n_lags, w_int, w_all, edge_idx, e
                 for b in range(3):
                     w0 = w_int[0, r]
                     w1 = w_int[1, r]
-                    xo = margin - dx + b - 1
-                    for y in range(n):
-                        src = hist[slot, c, y - dy + a - 1 + margin, xo : xo + n]  # 1-D views: a plain,
-                        o0 = out[0, y]  # vectorisable loop over the row
-                        o1 = out[1, y]
-                        for x in range(n):
-                            o0[x] += w0 * src[x]
-                        for x in range(n):
-                            o1[x] += w1 * src[x]
+                    base = (slot * 2 + c) * plane + (margin - dy + a - 1) * size + (margin - dx + b - 1)
+                    for i in range(count):
+                        v = hist[base + i]
+                        s0[i] += w0 * v
+                        s1[i] += w1 * v
                     r += 1
+    for y in range(n):
+        for x in range(n):
+            out[0, y, x] = s0[y * size + x]
+            out[1, y, x] = s1[y * size + x]
     for e in range(edge_idx.shape[0]):
-        s = edge_idx[e]
-        y = s // n
-        x = s % n
+        sub = edge_idx[e]
+        y = sub // n
+        x = sub % n
         k = edge_cls[e]
         acc0 = np.float32(0.0)
         acc1 = np.float32(0.0)
         r = 0
         for j in range(n_lags):
             slot = (head + j) % p
-            yy0 = y - shifts[j, 0] - 1 + margin
-            xx0 = x - shifts[j, 1] - 1 + margin
+            corner = slot * 2 * plane + (y - shifts[j, 0] + margin - 1) * size + (x - shifts[j, 1] + margin - 1)
             for c in range(2):
                 for a in range(3):
+                    q = corner + c * plane + a * size
                     for b in range(3):
-                        v = hist[slot, c, yy0 + a, xx0 + b]
+                        v = hist[q + b]
                         acc0 += w_all[k, 0, r] * v
                         acc1 += w_all[k, 1, r] * v
                         r += 1
@@ -499,8 +503,9 @@ def _signatures(nb):
                                                  rc3, c3, rc3, rf2, t.boolean, rc3, c3, f1, t.int64, f1,
                                                  t.UniTuple(t.int64, n_layers)),
         "lmmse_push": t.void(ro(t.float64, 3), rf1, t.float32[:, :, :, ::1], t.int64, t.int64),
-        "lmmse_predict": t.void(ro(t.float32, 4), t.int64, t.int64, ro(t.int64, 2), t.int64, ro(t.float32, 2),
-                                ro(t.float32, 3), ri1, ri1, t.float32[:, :, ::1]),
+        "lmmse_predict": t.void(ro(t.float32, 1), t.int64, t.int64, t.int64, t.int64, ro(t.int64, 2), t.int64,
+                                ro(t.float32, 2), ro(t.float32, 3), ri1, ri1, t.float32[:, ::1],
+                                t.float32[:, :, ::1]),
         "chain_back": t.int64(rf1, f1, t.boolean, t.int64, t.int64, rf1, f1, rf2, rf1, f1,
                               f1, f1, t.float64, t.float64, i1, f1, f1, t.float64, t.float64, i1, i1),
     }

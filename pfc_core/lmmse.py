@@ -716,6 +716,9 @@ class LmmseController:
             self._edge_cls = np.ascontiguousarray(cls[edges], np.int64)
             self._shifts = np.ascontiguousarray(cs.shifts, np.int64)
             self._kpred = np.zeros((2, n, n), np.float32)
+            self._hpad_flat = self._hpad.reshape(-1)
+            self._psize = n + 2 * m
+            self._scratch = np.zeros((2, n * self._psize), np.float32)
             self._tilt_buf = np.zeros(2)
         self.tip_tilt_controller = _TiltFromSlopes(self)
         self.jumps = 0  # innovation jumps detected (plate resets)
@@ -729,6 +732,16 @@ class LmmseController:
         self._tilt_in[0] = tx
         self._tilt_in[1] = ty
 
+    def observe_pol_slopes(self, sx: np.ndarray, sy: np.ndarray) -> None:
+        """POL slopes (N, N) nm/subap of this frame, tilt included, measured with an interaction model.
+
+        Call before :meth:`step`; that step then predicts from them instead of from the slopes the
+        POL modes make through the reconstructor's forward model (once: the next step goes back).
+        """
+        self._ext = np.stack([np.asarray(sx, float), np.asarray(sy, float)])
+
+    _ext = None
+
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:
             raise CoefficientError(f"residual_modes has shape {residual_modes.shape}, expected {self._half}")
@@ -738,8 +751,13 @@ class LmmseController:
         np.multiply(self._ring[head], self._gain_c, out=self._pol)
         self._pol += residual_modes
         tilt = self._tilt_in + self._tilt_ring[head]
-        np.multiply(self._g_fwd, self._pol, out=self._spec)
-        s = np.fft.irfft2(self._spec, s=(n, n))  # (2, N, N)
+        if self._ext is not None:
+            s = self._ext
+            self._ext = None
+            tilt = np.zeros(2)
+        else:
+            np.multiply(self._g_fwd, self._pol, out=self._spec)
+            s = np.fft.irfft2(self._spec, s=(n, n))  # (2, N, N)
         compiled = self._k_pred is not None
         if compiled:
             self._khead = kh = (self._khead - 1) % p  # the newest frame's slot
@@ -766,9 +784,9 @@ class LmmseController:
             single = self._countdown > 0
             if single:
                 self._countdown -= 1
-            self._k_pred(self._hpad, self._khead, self._margin, self._shifts, 1 if single else p,
+            self._k_pred(self._hpad_flat, p, self._psize, self._khead, self._margin, self._shifts, 1 if single else p,
                          self._w1_int if single else self._w_int, self._w1_all if single else self._w_all,
-                         self._edge_idx, self._edge_cls, self._kpred)
+                         self._edge_idx, self._edge_cls, self._scratch, self._kpred)
             pred = self._kpred.reshape(2, n * n)
         elif self._countdown > 0:
             X = self._hist_flat[self._idx1]
