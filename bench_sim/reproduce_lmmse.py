@@ -1,8 +1,10 @@
 """The flow-following slope predictor (controller kind ``lmmse``) on the paper's bench, against the integrator and PFC.
 
 For each wind: the integrator runs on another atmosphere seed (``train_seed``) and the
-predictor is trained on that run's POL; then integrator, PFC (built for the true wind, as in
-the paper) and the predictor run on the scenario's own screen. Robustness: the predictor's
+predictor is trained on that run's POL slopes (measured slopes plus the mirrors' modelled
+slopes, ``FastLoop.pol_slopes``; and, for comparison, on the slopes the POL modes make); then
+integrator, PFC (built for the true wind, as in the paper) and the predictor run on the
+scenario's own screen. Robustness: the predictor's
 windows steered by a wrong wind (direction off by 15 and 30 degrees, speed x0.8 and x1.2)
 against PFC built for the same wrong wind. Every number is one of the runner's three
 statistics (docs/REPRODUCE.md, "Definitions").
@@ -42,19 +44,23 @@ def run(config: str, winds, frames: int, train_frames: int, train_seed: int, his
     for wind in winds:
         t0 = time.perf_counter()
         tr = run_closed_loop(cfg, "integrator", wind=wind, frames=train_frames, atmosphere_seed=train_seed,
-                             progress=False)
-        pol, tilt = tr.telemetry["pol"], tr.telemetry["tilt_pol_wfs"]
+                             progress=False, keep_pol_slopes=True)
+        pol, tilt, slopes = tr.telemetry["pol"], tr.telemetry["tilt_pol_wfs"], tr.telemetry["pol_slopes"]
 
-        def train(steer):
+        def train(steer, measured=True):
             return lmmse_coefficients(cfg, pol, tilt, steer, history_frames=history,
+                                      pol_slopes=slopes if measured else None,
                                       source=f"reproduce_lmmse seed {train_seed}, steered by {steer}")
 
         cs = train(wind)
+        cs_modal = train(wind, measured=False)
         rows = {}
         rows["integrator"] = run_closed_loop(cfg, "integrator", wind=wind, frames=frames, progress=False).summary
         rows["pfc"] = run_closed_loop(cfg, "pfc", wind=wind, frames=frames, progress=False).summary
         rows["lmmse"] = run_closed_loop(cfg, "lmmse", wind=wind, frames=frames, coefficients=cs, progress=False).summary
-        entry = {"wind": list(wind), "training": cs.training,
+        rows["lmmse (modal slopes)"] = run_closed_loop(cfg, "lmmse", wind=wind, frames=frames, coefficients=cs_modal,
+                                                       progress=False).summary
+        entry = {"wind": list(wind), "training": cs.training, "training_modal": cs_modal.training,
                  "rows": [_row(k, v) for k, v in rows.items()], "robustness": []}
         log(f"wind {wind}: " + ", ".join(f"{k} {v['rms_residual_wfs_nm']:.2f}" for k, v in rows.items())
             + f" nm ({time.perf_counter() - t0:.0f} s)")

@@ -155,6 +155,7 @@ def run_closed_loop(
     skip_frames: int | None = None,
     progress: bool | Callable[[int, int, float], None] | None = None,
     true_every: int | None = None,
+    keep_pol_slopes: bool = False,
     config_text: str | None = None,
     label: str = "",
 ) -> RunResult:
@@ -191,6 +192,11 @@ def run_closed_loop(
         ``True`` prints progress to stderr about once a second; a callable gets
         ``(frame, frames, frames_per_s)``; default: on for runs > 2000 frames
         when stderr is a terminal.
+    keep_pol_slopes : bool
+        Keep the loop's POL slopes (measured + the mirrors' modelled slopes,
+        :attr:`pfc_core.loop.FastLoop.pol_slopes`) in ``telemetry["pol_slopes"]`` (T, 2, N, N)
+        float32 and in the recording: what a slope-domain predictor trains on. Only on the
+        loop's general path (not with the fused PFC frame, where they are not kept).
     true_every : int, optional
         Sample the (costly, fine-grid) true residual every this many frames
         (default: the camera's ``stack_every_frames``).
@@ -228,6 +234,10 @@ def run_closed_loop(
     loop = build_fast_loop(cfg, controller, coeffs)
     if open_loop:
         loop.open_loop()  # flat mirrors, controller not stepped: residual = POL = open-loop phase
+    keep_slopes = bool(keep_pol_slopes) and not loop._fused
+    loop.record_pol_slopes = keep_slopes
+    pol_slopes = np.zeros((n_frames if keep_slopes else 0, 2, cfg.system.grid_size, cfg.system.grid_size),
+                          np.float32)
     grid = FourierGrid(cfg.system.grid_size)
     half = grid.half_shape
 
@@ -263,6 +273,8 @@ def run_closed_loop(
         p_modes = out.pol_modes
         residual[i] = r_modes
         pol[i] = p_modes
+        if keep_slopes:
+            pol_slopes[i] = loop.pol_slopes
         if manage_tt:
             tilt_res[i] = loop.reconstructor.last_tip_tilt
             ox, oy = bench.open_loop_slopes()
@@ -301,6 +313,8 @@ def run_closed_loop(
     if keep_modes:
         tele["residual"] = residual
         tele["pol"] = pol
+    if keep_slopes:
+        tele["pol_slopes"] = pol_slopes[:done]
 
     # The per-mode check needs enough frames for a power estimate per mode.
     mode_check = diverged_at is None and not open_loop and done - last_quarter >= MODE_CHECK_MIN_FRAMES
@@ -461,6 +475,9 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
                                             "layout": "mean x, y slopes removed + tilt command in force"}),
         "tilt_residual": ((2,), np.float64, {"units": "nm/subap", "layout": "mean x, y slopes the FTR removed"}),
     }
+    if "pol_slopes" in result.telemetry:
+        streams["pol_slopes"] = ((2, n, n), np.float32, {"units": "nm/subap",
+                                                         "layout": "x, y: measured + modelled mirror slopes"})
     text = config_text if config_text is not None else dump_config_toml(cfg)
     t = result.telemetry
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -473,5 +490,7 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
         w.append_block("tilt_pol", frames, t["tilt_pol"])
         w.append_block("tilt_pol_wfs", frames, t["tilt_pol_wfs"])
         w.append_block("tilt_residual", frames, t["tilt_residual"])
+        if "pol_slopes" in t:
+            w.append_block("pol_slopes", frames, t["pol_slopes"])
         if coeffs is not None:
             w.add_coefficients(coeffs)

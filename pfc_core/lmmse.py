@@ -56,7 +56,7 @@ from pfc_core.ftr import slope_filters
 
 __all__ = [
     "KIND", "LmmseCoefficients", "LmmseController", "train_lmmse", "lag_shifts", "window_index",
-    "subaperture_classes", "pol_slopes", "find_discontinuities", "MIN_MEASUREMENT_GAIN", "JUMP_FACTOR",
+    "subaperture_classes", "pol_slopes", "MirrorSlopeModel", "find_discontinuities", "MIN_MEASUREMENT_GAIN", "JUMP_FACTOR",
 ]
 
 KIND = "lmmse"
@@ -173,6 +173,45 @@ def find_discontinuities(slopes: np.ndarray, factor: float = 3.0) -> np.ndarray:
     return flag
 
 
+class MirrorSlopeModel:
+    """The slopes (2, N, N) nm/subap the WFS sees of the mirrors' commands: an interaction model.
+
+    Tweeter: Fried slopes of the pixel commands on the subaperture corners, periodic (pixel
+    ``(y, x)`` on corner ``(y, x)``); woofer: each actuator's slopes (``woofer_sx``, ``woofer_sy``
+    (n_act, N, N), e.g. Fried slopes of its influence function on corners 0..N); tip/tilt mirror:
+    a plane of its command's slopes. POL slopes are the measured slopes plus these for the
+    commands in force. Built from the loop's own mirror models; a measured interaction matrix
+    (``pfc calibrate``, not built yet) would replace the woofer and tweeter parts.
+    """
+
+    def __init__(self, woofer_sx: np.ndarray, woofer_sy: np.ndarray, aperture: np.ndarray | None = None) -> None:
+        wx = np.asarray(woofer_sx, float)
+        wy = np.asarray(woofer_sy, float)
+        if wx.ndim != 3 or wx.shape != wy.shape or wx.shape[1] != wx.shape[2]:
+            raise ValueError(f"woofer slopes must be two (n_act, N, N) arrays, got {wx.shape} and {wy.shape}")
+        self.n = n = wx.shape[1]
+        self._w = np.ascontiguousarray(np.stack([wx, wy], axis=1).reshape(wx.shape[0], 2 * n * n).T)  # (2N^2, n_act)
+        self._ap = None if aperture is None or np.all(aperture) else np.asarray(aperture, bool)
+        self._c = np.zeros((n + 1, n + 1))
+
+    def slopes_into(self, woofer_command, tweeter_command, tip_tilt_command, out: np.ndarray) -> np.ndarray:
+        """Write the slopes of these commands into ``out`` (2, N, N); ``tip_tilt_command`` may be None."""
+        n = self.n
+        c = self._c
+        c[:n, :n] = tweeter_command
+        c[n, :n] = c[0, :n]
+        c[:, n] = c[:, 0]
+        out[0] = 0.5 * ((c[:n, 1:] - c[:n, :n]) + (c[1:, 1:] - c[1:, :n]))
+        out[1] = 0.5 * ((c[1:, :n] - c[:n, :n]) + (c[1:, 1:] - c[:n, 1:]))
+        out.reshape(-1)[:] += self._w @ np.asarray(woofer_command, float)
+        if tip_tilt_command is not None:
+            out[0] += tip_tilt_command[0]
+            out[1] += tip_tilt_command[1]
+        if self._ap is not None:
+            out *= self._ap
+        return out
+
+
 # --------------------------------------------------------------------------- the coefficient set
 @dataclass(frozen=True, eq=False)
 class LmmseCoefficients:
@@ -207,6 +246,11 @@ class LmmseCoefficients:
         Subapertures the tip/tilt mean is taken over.
     ridge : float
         Ridge parameter it was trained with (relative to the mean regressor power).
+    slope_source : {"modal", "measured"}
+        What it was trained on, and so what it must be run on: ``"modal"``, the slopes the POL
+        modes make through the reconstructor's forward model plus the tilt POL (:func:`pol_slopes`);
+        ``"measured"``, the measured slopes plus the mirrors' modelled slopes of the commands in
+        force (:class:`MirrorSlopeModel`, given by the fast loop, :meth:`LmmseController.observe_pol_slopes`).
     training : dict
         Metadata: frames, samples, held-out fit, seconds.
     source, created_unix
@@ -230,6 +274,7 @@ class LmmseCoefficients:
     source: str = ""
     created_unix: float = field(default_factory=time.time)
     delay_fraction: float = 0.0
+    slope_source: str = "modal"
     tip_tilt = None  # the tilt comes from the predicted slopes (no separate tilt LQG)
 
     @property
@@ -335,6 +380,8 @@ class LmmseCoefficients:
         if delay_frames is not None and delay_frames != self.delay_frames:
             raise CoefficientError(
                 f"coefficient set was designed for a {self.delay_frames}-frame delay, the loop runs {delay_frames}")
+        if self.slope_source not in ("modal", "measured"):
+            raise CoefficientError(f"slope_source must be 'modal' or 'measured', got {self.slope_source!r}")
         if self.geometry not in _GEOMETRIES:
             raise CoefficientError(f"geometry must be one of {_GEOMETRIES}, got {self.geometry!r}")
         if plant_gain is None and self.__dict__.get("_accepted", False):
@@ -417,6 +464,7 @@ class LmmseCoefficients:
             "measurement_gain": np.ascontiguousarray(self.measurement_gain, dtype=np.float64),
             "aperture": np.ascontiguousarray(self.aperture, dtype=bool),
             "ridge": float(self.ridge),
+            "slope_source": str(self.slope_source),
             "training": {str(k): v for k, v in self.training.items()},
             "source": str(self.source),
             "created_unix": float(self.created_unix),
@@ -441,6 +489,7 @@ class LmmseCoefficients:
                 weights_single=np.asarray(d["weights_single"], dtype=np.float32),
                 measurement_gain=np.asarray(d["measurement_gain"], dtype=np.float64),
                 aperture=np.asarray(d["aperture"], dtype=bool), ridge=float(d.get("ridge", 0.0)),
+                slope_source=str(d.get("slope_source", "modal")),
                 training=dict(training) if isinstance(training, dict) else {},
                 source=str(d.get("source", "")), created_unix=float(d.get("created_unix", time.time())),
             )
@@ -493,7 +542,9 @@ def train_lmmse(
         default :func:`find_discontinuities` (resets, glitches). Samples spanning
         a flagged frame's jump are always left out.
     slopes : (T, 2, N, N), optional
-        POL slopes already made (else :func:`pol_slopes`).
+        POL slopes measured with an interaction model (the fast loop's
+        :attr:`pfc_core.loop.FastLoop.pol_slopes`): the set is then of ``slope_source``
+        "measured"; else they are made from the modes (:func:`pol_slopes`, "modal").
 
     Returns
     -------
@@ -592,6 +643,7 @@ def _train(pol_modes, tilt_pol, velocity_subap_per_frame, delay_frames, measurem
         shifts=shifts, class_map=classes, weights=W, weights_single=W1,
         measurement_gain=np.ascontiguousarray(np.asarray(measurement_gain, float)), aperture=ap,
         ridge=float(ridge), training=training, source=source,
+        slope_source="modal" if slopes is None else "measured",
     )
 
 
@@ -648,6 +700,11 @@ class LmmseController:
     """
 
     kind = KIND
+
+    @property
+    def wants_pol_slopes(self) -> bool:
+        """True for a set trained on measured POL slopes: the loop should give them (observe_pol_slopes)."""
+        return self.coefficients.slope_source == "measured"
 
     def __init__(self, coefficients: LmmseCoefficients) -> None:
         if not isinstance(coefficients, LmmseCoefficients):

@@ -289,6 +289,17 @@ class FastLoop:
         )  # (2, n_act) nm/subap per nm of woofer command
         self._tt_woofer_mean = np.zeros(2)
         self._setup_woofer_terms(reconstructor, dm_chain, compensate_woofer)
+        # POL slopes (measured slopes + the interaction model's slopes of the commands in force) for a
+        # controller that predicts in the slope domain (``wants_pol_slopes``) or when asked for
+        # (``record_pol_slopes``); general path only. A ring of the mirrors' slopes per command frame.
+        from pfc_core.lmmse import MirrorSlopeModel  # noqa: PLC0415 - the model lives with its one user
+
+        self._mirror_model = MirrorSlopeModel(*self._woofer_slopes(reconstructor, dm_chain),
+                                              getattr(reconstructor, "aperture", None))
+        self._mslopes = np.zeros((self.delay_frames, 2, n, n))
+        self._pol_slopes = np.zeros((2, n, n))
+        self._mslopes_valid = 0  # consecutive frames whose mirror slopes are in the ring
+        self.record_pol_slopes = False
         # Compiled POL (pfc_core._kernels): r + g d[n-D] and the woofer terms in one call.
         self._k_pol = _kernels.entry("loop_pol") if _kernels.enabled() else None
         if self._k_pol is not None:
@@ -343,6 +354,7 @@ class FastLoop:
         """
         own = getattr(controller, "tip_tilt_controller", None)
         self._ctrl_sees_tilt = self.tip_tilt and callable(getattr(controller, "observe_tip_tilt", None))
+        self._ctrl_wants_slopes = bool(getattr(controller, "wants_pol_slopes", False))
         if own is not None and self.tip_tilt:
             return own
         tt = getattr(getattr(controller, "coefficients", None), "tip_tilt", None)
@@ -523,7 +535,14 @@ class FastLoop:
         out = self._out
         out.residual_modes = r
         chain = self.dm_chain
+        want_slopes = self._ctrl_wants_slopes or self.record_pol_slopes
+        if want_slopes:
+            ms = self._mslopes[head]  # the mirrors' slopes of the commands of frame n-D, in force now
+            np.add(sx, ms[0], out=self._pol_slopes[0])
+            np.add(sy, ms[1], out=self._pol_slopes[1])
         if self.loop_closed:
+            if self._ctrl_wants_slopes and self._mslopes_valid >= self.delay_frames:
+                self.controller.observe_pol_slopes(self._pol_slopes[0], self._pol_slopes[1])
             if self._ctrl_sees_tilt:
                 self.controller.observe_tip_tilt(*self.reconstructor.last_tip_tilt)
             d = self.controller.step(r)
@@ -542,6 +561,9 @@ class FastLoop:
             else:
                 chain.step(self._position)
             act[:-2] = chain.woofer_command
+            if want_slopes:
+                self._mirror_model.slopes_into(chain.woofer_command, chain.tweeter_command,
+                                               self._tt_mirror_cmd if self.tip_tilt_mirror else None, ms)
             t4 = clock()
             out.command_modes = oldest
             self._counters["closed_frames"] += 1
@@ -550,11 +572,23 @@ class FastLoop:
                 self._tt_res[:] = self.reconstructor.last_tip_tilt
             oldest.fill(0.0)
             act.fill(0.0)
+            if want_slopes:
+                ms.fill(0.0)
             t2 = t3 = t4 = clock()
             out.command_modes = self._zero_modes
             self._counters["open_frames"] += 1
+        self._mslopes_valid = self._mslopes_valid + 1 if want_slopes else 0
         self._head = (head + 1) % self.delay_frames
         return self._end_frame(out, t0, t1, t2, t3, t4)
+
+    @property
+    def pol_slopes(self) -> np.ndarray:
+        """The last frame's POL slopes (2, N, N) nm/subap: measured plus the mirrors' modelled slopes.
+
+        Computed on the general path while the controller wants them or ``record_pol_slopes`` is
+        set; exact from the ``D``-th such frame on (a buffer of the loop).
+        """
+        return self._pol_slopes
 
     def _step_fused(self, sx: np.ndarray, sy: np.ndarray) -> LoopOutput:
         """:meth:`step` of a closed PFC loop on validated slopes, in 2 kernels, 2 FFTs and 2-4 BLAS calls.
@@ -665,6 +699,8 @@ class FastLoop:
         what the mirrors will show.
         """
         self._check_controller(controller)
+        if self._fused:
+            self._mslopes_valid = 0  # the fused frame keeps no mirror slopes
         if bumpless and self.loop_closed:
             controller.start_from(self.last_command_modes.copy())
         else:
@@ -703,6 +739,8 @@ class FastLoop:
         self.dm_chain.reset()
         self._ring.fill(0.0)
         self._act_ring.fill(0.0)
+        self._mslopes.fill(0.0)
+        self._mslopes_valid = 0
         self._head = 0
         self._pol.fill(0.0)
         self._position.fill(0.0)

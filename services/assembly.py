@@ -228,12 +228,14 @@ def default_coefficients(cfg: PfcConfig, kind: str) -> CoefficientSet:
 
 def lmmse_coefficients(cfg: PfcConfig, pol_modes: np.ndarray, tilt_pol: np.ndarray | None,
                        velocity_subap_per_frame, *, history_frames: int = 16, ridge: float = 1e-3,
-                       version: int = 0, source: str = "") -> LmmseCoefficients:
+                       version: int = 0, source: str = "", pol_slopes: np.ndarray | None = None) -> LmmseCoefficients:
     """Train the flow-following slope predictor (:func:`pfc_core.lmmse.train_lmmse`) for the configured loop.
 
     The loop's delay (the horizon), reconstructor geometry, pupil and measurement gain come from
     ``cfg``; the POL modes ``(T, N, N//2+1)`` and tilt POL ``(T, 2)`` (nm/subap, None: no tilt) from
-    telemetry; the wind that steers the windows from the wind ID (or a known wind). Validated.
+    telemetry; the wind that steers the windows from the wind ID (or a known wind). With
+    ``pol_slopes`` (T, 2, N, N), the loop's measured POL slopes (``FastLoop.pol_slopes``), it is
+    trained on those and runs on them ("measured"); else on the slopes the modes make. Validated.
     """
     from pfc_core.lmmse import train_lmmse
 
@@ -243,7 +245,7 @@ def lmmse_coefficients(cfg: PfcConfig, pol_modes: np.ndarray, tilt_pol: np.ndarr
         pol_modes, tilt_pol, velocity_subap_per_frame=velocity_subap_per_frame,
         delay_frames=cfg.system.delay_frames, measurement_gain=measurement_gain(ftr),
         history_frames=history_frames, geometry=cfg.system.reconstructor, aperture=build_aperture(cfg),
-        ridge=ridge, version=version, source=source,
+        ridge=ridge, version=version, source=source, slopes=pol_slopes,
     )
     cs.validate(n=cfg.system.grid_size, delay_frames=cfg.system.delay_frames)
     return cs
