@@ -103,7 +103,7 @@ def _run(args) -> int:
     result = run_closed_loop(
         cfg, controller, wind=args.wind, filter_wind=args.filter_wind, delay_frames=args.delay,
         frames=args.frames, coefficients=coefficients, open_loop=args.open_loop,
-        atmosphere_seed=args.atmosphere_seed,
+        atmosphere_seed=args.atmosphere_seed, keep_pol_slopes=bool(out),  # what pfc design lmmse trains on
         record=(out / "telemetry.h5") if out else None, keep_modes=False,
         progress=False if args.no_progress else None, config_text=text if not (args.wind or args.delay or args.atmosphere_seed is not None) else None,
         label=f"pfc bench run --config {args.config}",

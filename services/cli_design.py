@@ -1,7 +1,8 @@
 """``pfc design lmmse RECORDING --out FILE``: train the flow-following slope predictor from telemetry.
 
-The recording's ``pol`` stream gives the POL modes, its ``tilt_pol_wfs`` stream
-(written by the experiment runner) the tilt POL; the wind that steers the
+The recording's ``pol_slopes`` stream (measured slopes plus the mirrors' modelled slopes,
+written by ``pfc bench run --out``) is what it trains on; without it, the slopes the ``pol``
+modes make plus the ``tilt_pol_wfs`` tilt; the wind that steers the
 windows is ``--wind`` or, by default, the wind identification of the same POL
 (its strongest layer). Heavy imports stay inside the handler.
 """
@@ -45,6 +46,8 @@ def register(subparsers) -> None:
     p.add_argument("--ridge", type=float, default=1e-3, help="relative ridge weight (default: %(default)s)")
     p.add_argument("--frames", type=int, default=None, metavar="T", help="use only the last T frames")
     p.add_argument("--version", type=int, default=0, help="version stamped on the coefficient set")
+    p.add_argument("--modal-slopes", action="store_true",
+                   help="train on the slopes the POL modes make even if the recording has measured POL slopes")
     p.add_argument("--json", action="store_true", help="print the training summary as JSON")
     p.set_defaults(handler=_design_lmmse)
 
@@ -69,6 +72,15 @@ def _design_lmmse(args) -> int:
         print("pfc design lmmse: the recording has no tilt POL (tilt_pol_wfs); the tilt is taken as zero",
               file=sys.stderr)
         tilt = None
+    slopes = None
+    if not args.modal_slopes:
+        try:
+            stream_info(args.recording, "pol_slopes")
+            slopes = np.asarray(open_recording(args.recording, streams=["pol_slopes"]).stream("pol_slopes")[1])
+            slopes = slopes[-pol.shape[0]:]
+        except (KeyError, ValueError):
+            print("pfc design lmmse: the recording has no measured POL slopes (pol_slopes); training on the "
+                  "slopes the POL modes make", file=sys.stderr)
     wind_source = "given"
     wind = args.wind
     if wind is None:
@@ -84,11 +96,11 @@ def _design_lmmse(args) -> int:
             print("pfc design lmmse: the wind identification found no layer; windows not steered "
                   "(give --wind VX,VY to steer them)", file=sys.stderr)
     cs = lmmse_coefficients(cfg, pol, tilt, wind, history_frames=args.history, ridge=args.ridge,
-                            version=args.version,
+                            version=args.version, pol_slopes=slopes,
                             source=f"pfc design lmmse {Path(args.recording).name}, wind {wind} {wind_source}")
     path = save_coefficients(args.out, cs)
     summary = {"file": str(path), "kind": cs.kind, "n": cs.n, "delay_frames": cs.delay_frames,
-               "history_frames": cs.history_frames, "classes": cs.n_classes,
+               "history_frames": cs.history_frames, "classes": cs.n_classes, "slope_source": cs.slope_source,
                "velocity_subap_per_frame": list(wind), "wind": wind_source, "ridge": cs.ridge,
                "training": cs.training}
     if args.json:

@@ -205,6 +205,7 @@ def test_cli_design_then_bench_run_runs_the_kind_the_file_holds(tmp_path, capsys
 
     design = json.loads(capsys.readouterr().out)
     assert design["kind"] == "lmmse" and design["wind"] == "given" and design["history_frames"] == 8
+    assert design["slope_source"] == "measured"  # the recording holds the loop's POL slopes
     assert main(["bench", "run", "--config", str(cfg), "--coefficients", str(coeffs), "--frames", "400",
                  "--json", "--no-progress"]) == 0
     s = json.loads(capsys.readouterr().out)
@@ -231,3 +232,56 @@ def test_compiled_and_numpy_paths_agree(trained, monkeypatch):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3 * np.abs(b).max())
         np.testing.assert_allclose(fast.tip_tilt_controller.step(0, 0), slow.tip_tilt_controller.step(0, 0),
                                    rtol=1e-4, atol=1e-4)
+
+
+def test_mirror_slope_model_matches_the_bench(tiny):
+    from bench_sim.bench import Bench
+    from pfc_core.lmmse import MirrorSlopeModel
+
+    bench = Bench(tiny, camera=False)
+    loop = build_fast_loop(tiny, "integrator")
+    model = MirrorSlopeModel(*loop._woofer_slopes(loop.reconstructor, loop.dm_chain))
+    rng = np.random.default_rng(5)
+    w = rng.standard_normal(loop.dm_chain.woofer.n_actuators) * 50
+    t = rng.standard_normal((16, 16)) * 20
+    tt = np.array([0.3, -0.2])
+    bench.apply(w, t, tt)
+    for _ in range(2):
+        bench.advance()
+    got = model.slopes_into(w, t, tt, np.zeros((2, 16, 16)))
+    ref = np.stack(bench.mirror_slopes())
+    assert np.sqrt(np.mean((got - ref) ** 2)) < 0.01 * np.sqrt(np.mean(ref**2))
+
+
+def test_measured_pol_slopes_in_closed_loop(tiny):
+    """Trained on the loop's measured POL slopes, run on them; the loop's slopes are the open-loop measurement."""
+    tr = run_closed_loop(tiny, "integrator", frames=800, atmosphere_seed=7, keep_pol_slopes=True)
+    s = tr.telemetry["pol_slopes"]
+    assert s.shape == (800, 2, 16, 16)
+    g = measurement_gain(build_reconstructor(tiny))
+    cs = train_lmmse(tr.telemetry["pol"], None, velocity_subap_per_frame=(0.25, 0.0), delay_frames=2,
+                     measurement_gain=g, history_frames=8, slopes=s)
+    assert cs.slope_source == "measured"
+    cs.validate()
+    assert LmmseController(cs).wants_pol_slopes
+    lm = run_closed_loop(tiny, "lmmse", frames=600, coefficients=cs).summary
+    integ = run_closed_loop(tiny, "integrator", frames=600).summary
+    assert lm["stable"] and lm["rms_residual_wfs_nm"] < 0.5 * integ["rms_residual_wfs_nm"]
+
+
+def test_loop_pol_slopes_are_the_open_loop_measurement(tiny):
+    from bench_sim.bench import Bench
+
+    bench = Bench(tiny, camera=False)
+    loop = build_fast_loop(tiny, "integrator")
+    loop.record_pol_slopes = True
+    errs = []
+    for i in range(60):
+        sx, sy = bench.measure()
+        ref = np.stack(bench.open_loop_measurement(bench.frame))
+        out = loop.step(sx, sy)
+        if i >= 2:
+            errs.append(np.sqrt(np.mean((loop.pol_slopes - ref) ** 2)) / np.sqrt(np.mean(ref**2)))
+        bench.apply(out.woofer_command, out.tweeter_command, out.tip_tilt_command)
+        bench.advance()
+    assert max(errs) < 0.01
