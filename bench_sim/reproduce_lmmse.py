@@ -33,12 +33,18 @@ def _row(label: str, s: dict) -> dict:
 
 
 def run(config: str, winds, frames: int, train_frames: int, train_seed: int, history: int, robustness: bool,
-        log=print) -> dict:
+        log=print, test_seed: int | None = None) -> dict:
     from bench_sim.runner import pfc_coefficients, run_closed_loop
     from services.assembly import lmmse_coefficients
     from services.config import load_config
 
     cfg = load_config(config)
+    if test_seed is not None:
+        from bench_sim.runner import with_overrides
+
+        cfg = with_overrides(cfg, {"bench.atmosphere.seed": int(test_seed)})
+    if cfg.bench.atmosphere.seed == train_seed:
+        raise ValueError(f"train and test on different screens: both seeds are {train_seed}")
     out: dict = {"config": config, "frames": frames, "train_frames": train_frames, "train_seed": train_seed,
                  "test_seed": cfg.bench.atmosphere.seed, "history_frames": history, "winds": []}
     for wind in winds:
@@ -114,13 +120,14 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=4096)
     p.add_argument("--train-frames", type=int, default=2048)
     p.add_argument("--train-seed", type=int, default=2)
+    p.add_argument("--test-seed", type=int, default=None, help="atmosphere seed of the test runs (default: the config's)")
     p.add_argument("--history", type=int, default=16)
     p.add_argument("--wind", action="append", default=None, metavar="VX,VY")
     p.add_argument("--no-robustness", action="store_true")
     args = p.parse_args(argv)
     winds = [tuple(float(c) for c in w.split(",")) for w in (args.wind or ["0.25,0", "0.1768,0.1768"])]
     res = run(args.config, winds, args.frames, args.train_frames, args.train_seed, args.history,
-              not args.no_robustness, log=lambda m: print(m, flush=True))
+              not args.no_robustness, log=lambda m: print(m, flush=True), test_seed=args.test_seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "lmmse.json").write_text(json.dumps(res, indent=2, default=float) + "\n")
