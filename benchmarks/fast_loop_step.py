@@ -304,7 +304,9 @@ def bench_lmmse(n: int, steps: int, warmup: int, repeats: int) -> dict:
             def keep(o):
                 stages[next(k)] = o.timings_ns
 
+            c0 = time.thread_time_ns()
             t = time_steps(loop.step, slopes, warmup, steps, after=keep)
+            res.setdefault(f"{name}_cpu", []).append((time.thread_time_ns() - c0) / (steps + warmup) / 1e3)
             res[f"{name}_p50"].append(np.percentile(t, 50) / 1e3)
             res[f"{name}_p99"].append(np.percentile(t, 99) / 1e3)
             if name == "fast":
@@ -325,12 +327,16 @@ def main(argv=None) -> int:
 
     if args.kind == "lmmse":
         print(f"lmmse (p = 16, 3x3 windows, both axes), float32; load {os.getloadavg()[0]:.2f}")
-        print("   N | kernel p50 | kernel p99 | numpy p50 | numpy p99 | p50 ratio | controller stage p50 us")
+        # wall clock per step, and the thread's CPU time per step (mean): on a shared machine the
+        # first includes the time the loop's thread waited for a core, the second does not
+        print("   N | kernel p50 | kernel p99 | kernel cpu | numpy p50 | numpy p99 | numpy cpu | p50 ratio "
+              "| controller stage p50 us")
         for n in args.sizes:
             r = bench_lmmse(n, args.steps, args.warmup, args.repeats)
-            f50, f99, b50, b99, c50 = (np.median(r[k]) for k in ("fast_p50", "fast_p99", "base_p50", "base_p99",
-                                                                 "ctrl_p50"))
-            print(f"{n:4d} | {f50:10.1f} | {f99:10.1f} | {b50:9.1f} | {b99:9.1f} | {b50 / f50:8.2f}x | {c50:.1f}")
+            f50, f99, b50, b99, c50, fc, bc = (np.median(r[k]) for k in (
+                "fast_p50", "fast_p99", "base_p50", "base_p99", "ctrl_p50", "fast_cpu", "base_cpu"))
+            print(f"{n:4d} | {f50:10.1f} | {f99:10.1f} | {fc:10.1f} | {b50:9.1f} | {b99:9.1f} | {bc:9.1f} | "
+                  f"{b50 / f50:8.2f}x | {c50:.1f}")
             sys.stdout.flush()
         return 0
 

@@ -392,15 +392,18 @@ def _lmmse_push(s, tilt, hist, head, margin):
                 hist[head, c, y, x] = np.float32(s[c, yy, xx] + t)
 
 
-def _lmmse_predict(hist, p, size, head, margin, shifts, n_lags, w_int, w_all, edge_idx, edge_cls, scratch, out):
+def _lmmse_predict(hist, p, size, head, margin, shifts, n_lags, w_int, w_all, edge_pos, group_bounds, group_cls,
+                   scratch, out):
     """The flow-following prediction (2, N, N) from the padded history (pfc_core.lmmse).
 
     ``hist`` is the flat ``(p, 2, size, size)`` history, ``size = N + 2 margin``, edges replicated.
-    Every subaperture first gets the interior class's weights ``w_int`` (2, R): per regressor one
-    long contiguous multiply-add over the output in the history's row stride (``scratch``,
-    (2, N * size); the columns past N are not used), which vectorises. The subapertures of
-    ``edge_idx`` are then recomputed with their own class's weights ``w_all[edge_cls]``. Lag ``j``
-    is slot ``(head + j) % p``, its window centred ``shifts[j]`` (dy, dx) upwind.
+    Every subaperture first gets the interior class's weights ``w_int`` (2, R): per regressor two
+    long contiguous multiply-adds over the output in the history's row stride (``scratch``,
+    (2, N * size); the columns past N are not used), which vectorise. The edge subapertures are
+    then recomputed with their own class's weights: ``edge_pos`` (their flat positions in that
+    stride) sorted by class, group ``g`` = ``edge_pos[group_bounds[g]:group_bounds[g+1]]`` of class
+    ``group_cls[g]``, one regressor at a time over the group. Lag ``j`` is slot ``(head + j) % p``,
+    its window centred ``shifts[j]`` (dy, dx) upwind.
     """
     n = out.shape[1]
     plane = size * size
@@ -421,36 +424,40 @@ def _lmmse_predict(hist, p, size, head, margin, shifts, n_lags, w_int, w_all, ed
                     w0 = w_int[0, r]
                     w1 = w_int[1, r]
                     base = (slot * 2 + c) * plane + (margin - dy + a - 1) * size + (margin - dx + b - 1)
+                    src = hist[base : base + count]
+                    for i in range(count):  # two plain saxpys vectorise better than one loop with two outputs
+                        s0[i] += w0 * src[i]
                     for i in range(count):
-                        v = hist[base + i]
-                        s0[i] += w0 * v
-                        s1[i] += w1 * v
+                        s1[i] += w1 * src[i]
                     r += 1
+    for g in range(group_cls.shape[0]):
+        k = group_cls[g]
+        lo = group_bounds[g]
+        hi = group_bounds[g + 1]
+        for e in range(lo, hi):
+            s0[edge_pos[e]] = 0.0
+            s1[edge_pos[e]] = 0.0
+        r = 0
+        for j in range(n_lags):
+            slot = (head + j) % p
+            dy = shifts[j, 0]
+            dx = shifts[j, 1]
+            for c in range(2):
+                for a in range(3):
+                    for b in range(3):
+                        w0 = w_all[k, 0, r]
+                        w1 = w_all[k, 1, r]
+                        base = (slot * 2 + c) * plane + (margin - dy + a - 1) * size + (margin - dx + b - 1)
+                        for e in range(lo, hi):
+                            q = edge_pos[e]
+                            v = hist[base + q]
+                            s0[q] += w0 * v
+                            s1[q] += w1 * v
+                        r += 1
     for y in range(n):
         for x in range(n):
             out[0, y, x] = s0[y * size + x]
             out[1, y, x] = s1[y * size + x]
-    for e in range(edge_idx.shape[0]):
-        sub = edge_idx[e]
-        y = sub // n
-        x = sub % n
-        k = edge_cls[e]
-        acc0 = np.float32(0.0)
-        acc1 = np.float32(0.0)
-        r = 0
-        for j in range(n_lags):
-            slot = (head + j) % p
-            corner = slot * 2 * plane + (y - shifts[j, 0] + margin - 1) * size + (x - shifts[j, 1] + margin - 1)
-            for c in range(2):
-                for a in range(3):
-                    q = corner + c * plane + a * size
-                    for b in range(3):
-                        v = hist[q + b]
-                        acc0 += w_all[k, 0, r] * v
-                        acc1 += w_all[k, 1, r] * v
-                        r += 1
-        out[0, y, x] = acc0
-        out[1, y, x] = acc1
 
 
 _PY = {
@@ -504,7 +511,7 @@ def _signatures(nb):
                                                  t.UniTuple(t.int64, n_layers)),
         "lmmse_push": t.void(ro(t.float64, 3), rf1, t.float32[:, :, :, ::1], t.int64, t.int64),
         "lmmse_predict": t.void(ro(t.float32, 1), t.int64, t.int64, t.int64, t.int64, ro(t.int64, 2), t.int64,
-                                ro(t.float32, 2), ro(t.float32, 3), ri1, ri1, t.float32[:, ::1],
+                                ro(t.float32, 2), ro(t.float32, 3), ri1, ri1, ri1, t.float32[:, ::1],
                                 t.float32[:, :, ::1]),
         "chain_back": t.int64(rf1, f1, t.boolean, t.int64, t.int64, rf1, f1, rf2, rf1, f1,
                               f1, f1, t.float64, t.float64, i1, f1, f1, t.float64, t.float64, i1, i1),

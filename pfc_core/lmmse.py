@@ -769,8 +769,12 @@ class LmmseController:
             self._w_int = np.ascontiguousarray(self._w_all[ci])
             self._w1_int = np.ascontiguousarray(self._w1_all[ci])
             edges = np.flatnonzero(cls != ci)
-            self._edge_idx = np.ascontiguousarray(edges, np.int64)
-            self._edge_cls = np.ascontiguousarray(cls[edges], np.int64)
+            edges = edges[np.argsort(cls[edges], kind="stable")]  # grouped by class
+            ecls = cls[edges]
+            self._edge_pos = np.ascontiguousarray((edges // n) * (n + 2 * m) + edges % n, np.int64)
+            groups, first = np.unique(ecls, return_index=True)
+            self._group_cls = np.ascontiguousarray(groups, np.int64)
+            self._group_bounds = np.ascontiguousarray(np.append(first, edges.size), np.int64)
             self._shifts = np.ascontiguousarray(cs.shifts, np.int64)
             self._kpred = np.zeros((2, n, n), np.float32)
             self._hpad_flat = self._hpad.reshape(-1)
@@ -843,7 +847,7 @@ class LmmseController:
                 self._countdown -= 1
             self._k_pred(self._hpad_flat, p, self._psize, self._khead, self._margin, self._shifts, 1 if single else p,
                          self._w1_int if single else self._w_int, self._w1_all if single else self._w_all,
-                         self._edge_idx, self._edge_cls, self._scratch, self._kpred)
+                         self._edge_pos, self._group_bounds, self._group_cls, self._scratch, self._kpred)
             pred = self._kpred.reshape(2, n * n)
         elif self._countdown > 0:
             X = self._hist_flat[self._idx1]
