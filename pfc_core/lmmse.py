@@ -278,6 +278,11 @@ class LmmseCoefficients:
     tip_tilt = None  # the tilt comes from the predicted slopes (no separate tilt LQG)
 
     @property
+    def predicts_tilt(self) -> bool:
+        """True if it was trained on slopes holding the tilt; else the loop keeps its own tilt loop."""
+        return bool(self.training.get("tilt", True))
+
+    @property
     def history_frames(self) -> int:
         return int(np.shape(self.shifts)[0])
 
@@ -633,6 +638,8 @@ def _train(pol_modes, tilt_pol, velocity_subap_per_frame, delay_frames, measurem
         counts.append(int(m))
     training = {
         "frames": int(T), "samples_used_frames": int(ts.size), "discontinuities": int(jumps.sum()),
+        # whether the slopes it learned from held the tilt: only then may it drive the tip/tilt mirror
+        "tilt": bool(slopes is not None or tilt_pol is not None),
         "samples_per_class": counts, "heldout_relative_residual": (held_num / held_den) if held_den else None,
         "heldout_relative_residual_per_class": per_class,
         "seconds": time.perf_counter() - t0,
@@ -781,7 +788,9 @@ class LmmseController:
             self._psize = n + 2 * m
             self._scratch = np.zeros((2, n * self._psize), np.float32)
             self._tilt_buf = np.zeros(2)
-        self.tip_tilt_controller = _TiltFromSlopes(self)
+        # a set trained without the tilt cannot predict it: the loop's tilt integrator stays in charge
+        self.tip_tilt_controller = _TiltFromSlopes(self) if cs.predicts_tilt else None
+        self._no_tilt = np.zeros(2)
         self.jumps = 0  # innovation jumps detected (plate resets)
         self._countdown = p - 1
         self._ema = 0.0
@@ -811,7 +820,7 @@ class LmmseController:
         # POL: r + g d[n-D]; tilt POL: removed mean + tilt command in force
         np.multiply(self._ring[head], self._gain_c, out=self._pol)
         self._pol += residual_modes
-        tilt = self._tilt_in + self._tilt_ring[head]
+        tilt = self._tilt_in + self._tilt_ring[head] if self.tip_tilt_controller is not None else self._no_tilt
         if self._ext is not None:
             s = self._ext
             self._ext = None

@@ -285,3 +285,17 @@ def test_loop_pol_slopes_are_the_open_loop_measurement(tiny):
         bench.apply(out.woofer_command, out.tweeter_command, out.tip_tilt_command)
         bench.advance()
     assert max(errs) < 0.01
+
+
+def test_a_set_trained_without_the_tilt_leaves_the_tilt_loop_alone(tiny):
+    tr = run_closed_loop(tiny, "integrator", frames=400, atmosphere_seed=7)
+    g = measurement_gain(build_reconstructor(tiny))
+    cs = train_lmmse(tr.telemetry["pol"], None, velocity_subap_per_frame=(0.25, 0.0), delay_frames=2,
+                     measurement_gain=g, history_frames=4)
+    assert not cs.predicts_tilt
+    back = LmmseCoefficients.from_dict(cs.to_dict())
+    assert not back.predicts_tilt
+    loop = build_fast_loop(tiny, LmmseController(back))
+    assert loop.tip_tilt_controller is None  # the loop's tilt integrator
+    r = run_closed_loop(tiny, "lmmse", frames=400, coefficients=cs).summary
+    assert r["stable"]
