@@ -299,3 +299,39 @@ def test_a_set_trained_without_the_tilt_leaves_the_tilt_loop_alone(tiny):
     assert loop.tip_tilt_controller is None  # the loop's tilt integrator
     r = run_closed_loop(tiny, "lmmse", frames=400, coefficients=cs).summary
     assert r["stable"]
+
+
+def _grid_rms(tele, n):
+    from pfc_core.replay import _plane_rms
+
+    grid = FourierGrid(n)
+    w = np.where(grid.piston_mask, 0.0, grid.mode_weight) / float(n) ** 4
+    r = tele["residual"].astype(complex)
+    modes = np.einsum("lk,tlk->t", w, r.real**2 + r.imag**2)
+    return np.sqrt(modes + _plane_rms(n) ** 2 * np.sum(tele["tilt_residual"] ** 2, axis=1))
+
+
+def test_replay_reproduces_the_closed_loop_and_judge_picks_by_margin(tiny, trained):
+    from pfc_core.replay import judge, replay
+    from services.assembly import build_controller
+
+    g = measurement_gain(build_reconstructor(tiny))
+    tt = dict(tip_tilt_gain=tiny.bench.dm.tip_tilt.gain, tip_tilt_leak=tiny.bench.dm.tip_tilt.leak)
+    for kind, cs in (("integrator", None), ("pfc", None), ("lmmse", trained)):
+        run = run_closed_loop(tiny, kind, frames=300, coefficients=cs, keep_pol_slopes=True)
+        t = run.telemetry
+        ctrl = build_controller(tiny, kind, cs)
+        got = replay(ctrl, t["pol"], measurement_gain=g, tilt_pol=t["tilt_pol_wfs"],
+                     pol_slopes=t.get("pol_slopes"), **tt)
+        ref = _grid_rms(t, 16)
+        # the woofer terms of the few uncompensated modes and complex64 telemetry: not exact
+        np.testing.assert_allclose(got[10:], ref[10:], rtol=2e-2, err_msg=kind)
+    # judged on the integrator's POL (another screen than the training one): the predictor wins
+    t = run_closed_loop(tiny, "integrator", frames=400, keep_pol_slopes=True).telemetry
+    cands = {k: build_controller(tiny, k, trained if k == "lmmse" else None) for k in ("integrator", "pfc", "lmmse")}
+    j = judge(cands, t["pol"], measurement_gain=g, tilt_pol=t["tilt_pol_wfs"], current="pfc", margin=0.1, **tt)
+    res = j["predicted_residual_nm"]
+    assert res["lmmse"] < res["pfc"] < res["integrator"]
+    assert j["pick"] == "lmmse" and j["best"] == "lmmse"
+    j = judge(cands, t["pol"], measurement_gain=g, tilt_pol=t["tilt_pol_wfs"], current="pfc", margin=0.99, **tt)
+    assert j["pick"] == "pfc"  # not by a 99 % margin
