@@ -238,6 +238,17 @@ class WindIdConfig(_Strict):
     model_vibrations: Annotated[
         bool, Field(description="model identified vibration lines (damped oscillators) in the designed set")
     ] = True
+    judge: Annotated[
+        bool, Field(description="also train the flow-following slope predictor (kind lmmse) on the same POL, "
+                                "replay integrator, PFC and it on held-out recent POL and publish the best "
+                                "(pfc_core.replay.judge)")
+    ] = False
+    judge_margin: Annotated[
+        float, Field(ge=0, lt=1, description="relative residual improvement a candidate needs over the kind in force")
+    ] = 0.05
+    judge_holdout: Annotated[
+        float, Field(gt=0, lt=1, description="fraction of the buffer (its most recent frames) the candidates are judged on")
+    ] = 0.25
 
 
 # --------------------------------------------------------------------------- transport

@@ -241,7 +241,9 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         }
         for L in result.layers
     ]
+    judged = _judge(cfg, modes, cs, result) if cfg.windid.judge and cs is not None and result.layers else {}
     return {
+        **judged,
         "layers": layers,
         "message": result.message,
         "metric": layers[0]["metric"] if layers else 0.0,
@@ -256,6 +258,34 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         "coefficients": cs.to_dict() if cs is not None else None,
         "reason": reason,
     }
+
+
+def _judge(cfg, modes: np.ndarray, pfc_set, result) -> dict:
+    """Train the flow-following predictor on the older part of ``modes`` and judge the candidates on the rest.
+
+    Candidates: the integrator, the PFC set just designed and the predictor (trained on the POL modes
+    before the held-out part, its windows steered by the first identified layer; no tilt POL here, so
+    it leaves the tilt to the loop's tilt integrator). Returns ``candidates`` (kind -> predicted
+    residual, nm), ``judged_best`` and ``coefficients_lmmse`` (``to_dict()``); {} if it cannot train.
+    """
+    from pfc_core.replay import judge
+    from services.assembly import build_controller, lmmse_coefficients, measurement_gain, build_reconstructor
+
+    t = modes.shape[0]
+    held = max(32, int(round(cfg.windid.judge_holdout * t)))
+    train = modes[: t - held]
+    try:
+        lm = lmmse_coefficients(cfg, train, None, tuple(result.layers[0].velocity_subap_per_frame),
+                                history_frames=min(16, max(1, train.shape[0] // 64)),
+                                source=f"windid judge, {train.shape[0]} frames")
+    except ValueError:
+        return {}
+    cands = {"integrator": build_controller(cfg, "integrator"), "pfc": build_controller(cfg, pfc_set.kind, pfc_set),
+             "lmmse": build_controller(cfg, "lmmse", lm)}
+    tt = getattr(cfg.bench.dm, "tip_tilt", None) or cfg.controller.integrator
+    j = judge(cands, modes[t - held:], measurement_gain=measurement_gain(build_reconstructor(cfg)),
+              skip_frames=min(64, held // 4), tip_tilt_gain=tt.gain, tip_tilt_leak=tt.leak)
+    return {"candidates": j["predicted_residual_nm"], "judged_best": j["best"], "coefficients_lmmse": lm.to_dict()}
 
 
 # --------------------------------------------------------------------------- the service
@@ -505,19 +535,37 @@ class WindIdService(Service):
             return
         res["wall_s"] = time.monotonic() - p.started
         cs_dict = res.pop("coefficients")
+        lm_dict = res.pop("coefficients_lmmse", None)
         published, version, why = False, -1, res.get("reason", "")
-        if cs_dict is not None:
+        kind = self._judged_kind(res) if res.get("candidates") else "pfc"
+        if kind == "lmmse" and lm_dict is not None:
+            published, version, why = self._maybe_publish(lm_dict, res, p.version, kind="lmmse")
+        elif kind != "pfc":
+            why = (f"judged: {kind} stays in force ("
+                   + ", ".join(f"{k} {v:.2f} nm" for k, v in res["candidates"].items()) + ")")
+        elif cs_dict is not None:
             published, version, why = self._maybe_publish(cs_dict, res, p.version)
         res["decision"] = why
         # the map travels on telemetry/windid; the status stays a few hundred bytes
         self.last_result = {k: v for k, v in res.items() if k != "metric_map"}
         self._publish_result(res, published=published, version=version)
 
-    def _maybe_publish(self, cs_dict: dict, res: dict, version: int) -> tuple[bool, int, str]:
+    def _judged_kind(self, res: dict) -> str:
+        """The kind to have in force after a judged identification: the best candidate if it beats
+        the kind in force by ``windid.judge_margin``, else the kind in force (PFC if that is none of them)."""
+        c = res["candidates"]
+        best = min(c, key=c.get)
+        now = self.controller_in_force
+        if now not in c:
+            return best
+        return best if best != now and c[best] < (1.0 - self.cfg.windid.judge_margin) * c[now] else now
+
+    def _maybe_publish(self, cs_dict: dict, res: dict, version: int, kind: str = "pfc") -> tuple[bool, int, str]:
         from pfc_core.coefficients import CoefficientSet
+        from pfc_core.lmmse import LmmseCoefficients
 
         try:
-            cs = CoefficientSet.from_dict(cs_dict)
+            cs = (LmmseCoefficients if kind == "lmmse" else CoefficientSet).from_dict(cs_dict)
             cs.validate(n=self.n, delay_frames=self.cfg.system.delay_frames)
         except ValueError as exc:
             self.last_error = f"designed set rejected: {exc}"
@@ -526,7 +574,8 @@ class WindIdService(Service):
         ours_in_force = self._our_version >= 0 and self.version_in_force == self._our_version
         if not self.cfg.windid.auto_swap:
             return False, -1, "auto_swap is off: set designed, not published"
-        if ours_in_force and not wind_changed(self._our_wind, wind):
+        same_kind = self.controller_in_force in ("", kind) or not res.get("candidates")
+        if ours_in_force and same_kind and not wind_changed(self._our_wind, wind):
             return False, self._our_version, f"wind unchanged; version {self._our_version} stays in force"
         for r in reversed(self.reverted):
             if not wind_changed([(L["vx"], L["vy"]) for L in r["layers"]], wind):
@@ -543,7 +592,9 @@ class WindIdService(Service):
                                "t_unix": time.time()})
         self.last_error = ""
         self.log.info("published coefficient set %d: %s", version, res.get("message"))
-        return True, version, f"published version {version}"
+        judged = res.get("candidates")
+        return True, version, (f"published version {version}" + (f" ({kind}; judged: " + ", ".join(
+            f"{k} {v:.2f} nm" for k, v in judged.items()) + ")" if judged else ""))
 
     def _publish_result(self, res: dict, *, published: bool, version: int) -> None:
         fields = {
@@ -559,6 +610,7 @@ class WindIdService(Service):
             "design_s": float(res.get("design_s", 0.0)),
             "wall_s": float(res.get("wall_s", 0.0)),
             "frames_used": int(res.get("frames", 0)),
+            "candidates": {str(k): float(v) for k, v in res.get("candidates", {}).items() if np.isfinite(v)},
         }
         metric_map = res.get("metric_map")
         arrays = dict(zip(wire.WINDID_MAP_ARRAYS, metric_map)) if metric_map is not None else {}

@@ -535,6 +535,7 @@ class WindIdFields(_Fields):
     design_s: _FiniteFloat = 0.0
     wall_s: _FiniteFloat = 0.0
     frames_used: _Count = 0
+    candidates: Annotated[dict[Literal["integrator", "pfc", "lmmse"], _FiniteFloat], Field(max_length=8)] = {}
 
 
 class WatchdogFields(_Fields):

@@ -54,3 +54,47 @@ def test_the_fast_loop_service_installs_an_lmmse_set_and_refuses_an_unstable_one
         st = transport.get_status(s, keys, "fastloop")["fastloop"]
         assert st["controller"] == "lmmse" and st["version"] == 5
         assert st["frames_lost"] == 0
+
+
+@pytest.mark.slow  # ~100 s on the 2-core host: 768 frames of POL, then the judged identification
+def test_the_wind_id_judges_by_replay_and_swaps_in_the_predictor_by_itself(procs, tmp_path):
+    """windid.judge: the wind ID trains the predictor beside PFC, replays integrator, PFC and it on
+    held-out POL, reports each one's predicted residual and publishes the best; the loop runs it."""
+    import time
+
+    import numpy as np
+
+    from services.config import load_config
+
+    cfg_d = small_config(free_port(), loop=f"jd{os.getpid()}",
+                         windid={"frames": 768, "segment_length": 128, "interval_s": 0.5, "auto_swap": True,
+                                 "judge": True, "judge_margin": 0.05})
+    cfg_d["bench"]["atmosphere"].update({"total_rms_nm": 150.0, "plate_length_subap": 96})
+    cfg_d["bench"]["atmosphere"]["layers"] = {}
+    path = write_config(tmp_path / "judge.toml", cfg_d)
+    text = path.read_text().replace("\n[bench.atmosphere.layers]\n", "\n")
+    text += "\n[[bench.atmosphere.layers]]\nvelocity_subap_per_frame = [0.25, 0.0]\npower_fraction = 1.0\n"
+    path.write_text(text)
+    cfg = load_config(path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    for name in ("bench", "fastloop", "windid"):
+        procs.start("serve", name, "--config", str(path), name=name)
+    with transport.open_session(cfg.zenoh, "pytest", hub=False) as s:
+        assert transport.wait_for_alive(s, keys, ["bench", "fastloop", "windid"], timeout_s=60)
+        wind = transport.ring_subscriber(s, keys.telemetry("windid"), capacity=16)
+        msgs = []
+
+        def judged():
+            while (m := wind.try_recv()) is not None:
+                msgs.append(wire.decode_telemetry(m.payload, "windid"))
+            return any(m.fields.get("candidates") for m in msgs)
+
+        wait_until(judged, 120, what="a judged identification on telemetry/windid")
+        c = next(m for m in msgs if m.fields.get("candidates")).fields["candidates"]
+        assert set(c) == {"integrator", "pfc", "lmmse"} and all(np.isfinite(v) and v > 0 for v in c.values())
+        assert c["lmmse"] < c["pfc"] < c["integrator"], c
+        st = wait_until(lambda: (lambda f: f if f.get("controller") == "lmmse" else None)(
+            transport.get_status(s, keys, "fastloop")["fastloop"]), 60, what="the predictor in force")
+        assert st["frames_lost"] == 0
+        status = transport.get_status(s, keys, "windid")["windid"]
+        assert "lmmse" in str(status)
