@@ -694,8 +694,9 @@ class LmmseController:
 
     Same contract as :class:`pfc_core.controllers.LeakyIntegrator` and
     :class:`pfc_core.controllers.PredictiveController`: half-plane residual in,
-    position command out (an internal buffer, valid until the next step), no
-    allocation of grid size beyond the FFTs and the gather. The tilt: the loop
+    position command out (an internal buffer, valid until the next step). Unlike
+    theirs, a step allocates a few grid-size temporaries (the two FFTs, the numpy
+    path's gather). The tilt: the loop
     passes the frame's removed mean slopes with :meth:`observe_tip_tilt` before
     :meth:`step`, and takes the predicted tilt from :attr:`tip_tilt_controller`
     after it (without them the tilt POL is taken as zero).
