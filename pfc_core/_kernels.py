@@ -399,11 +399,11 @@ def _lmmse_predict(hist, p, size, head, margin, shifts, n_lags, w_int, w_all, ed
     ``hist`` is the flat ``(p, 2, size, size)`` history, ``size = N + 2 margin``, edges replicated.
     Every subaperture first gets the interior class's weights ``w_int`` (2, R): per regressor two
     long contiguous multiply-adds over the output in the history's row stride (``scratch``,
-    (2, N * size); the columns past N are not used), which vectorise. The edge subapertures are
-    then recomputed with their own class's weights: ``edge_pos`` (their flat positions in that
+    (2, N * size + R); the columns past N are not used), which vectorise. The edge subapertures
+    are then recomputed with their own class's weights: ``edge_pos`` (their flat positions in that
     stride) sorted by class, group ``g`` = ``edge_pos[group_bounds[g]:group_bounds[g+1]]`` of class
-    ``group_cls[g]``, one regressor at a time over the group. Lag ``j`` is slot ``(head + j) % p``,
-    its window centred ``shifts[j]`` (dy, dx) upwind.
+    ``group_cls[g]``; each one's window is gathered into the scratch's tail and dotted with the
+    weights. Lag ``j`` is slot ``(head + j) % p``, its window centred ``shifts[j]`` (dy, dx) upwind.
     """
     n = out.shape[1]
     plane = size * size
@@ -430,30 +430,33 @@ def _lmmse_predict(hist, p, size, head, margin, shifts, n_lags, w_int, w_all, ed
                     for i in range(count):
                         s1[i] += w1 * src[i]
                     r += 1
+    # edges: gather each subaperture's window (n_lags * 18 values) into the scratch's tail, then two
+    # dot products with its class's weights
+    xw = scratch[0, count:]
     for g in range(group_cls.shape[0]):
         k = group_cls[g]
-        lo = group_bounds[g]
-        hi = group_bounds[g + 1]
-        for e in range(lo, hi):
-            s0[edge_pos[e]] = 0.0
-            s1[edge_pos[e]] = 0.0
-        r = 0
-        for j in range(n_lags):
-            slot = (head + j) % p
-            dy = shifts[j, 0]
-            dx = shifts[j, 1]
-            for c in range(2):
-                for a in range(3):
-                    for b in range(3):
-                        w0 = w_all[k, 0, r]
-                        w1 = w_all[k, 1, r]
-                        base = (slot * 2 + c) * plane + (margin - dy + a - 1) * size + (margin - dx + b - 1)
-                        for e in range(lo, hi):
-                            q = edge_pos[e]
-                            v = hist[base + q]
-                            s0[q] += w0 * v
-                            s1[q] += w1 * v
-                        r += 1
+        w0 = w_all[k, 0]
+        w1 = w_all[k, 1]
+        for e in range(group_bounds[g], group_bounds[g + 1]):
+            q = edge_pos[e]
+            r = 0
+            for j in range(n_lags):
+                slot = (head + j) % p
+                corner = slot * 2 * plane + (margin - shifts[j, 0] - 1) * size + (margin - shifts[j, 1] - 1) + q
+                for c in range(2):
+                    for a in range(3):
+                        row = corner + c * plane + a * size
+                        xw[r] = hist[row]
+                        xw[r + 1] = hist[row + 1]
+                        xw[r + 2] = hist[row + 2]
+                        r += 3
+            acc0 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            for i in range(r):
+                acc0 += w0[i] * xw[i]
+                acc1 += w1[i] * xw[i]
+            s0[q] = acc0
+            s1[q] = acc1
     for y in range(n):
         for x in range(n):
             out[0, y, x] = s0[y * size + x]
@@ -478,6 +481,10 @@ _PY = {
 # Helpers the kernels call: compiled first and bound to these module names (see `get`).
 _HELPERS = {"_pol_woofer_terms": _pol_woofer_terms,
             "_chain_split": _chain_split, "_integrate": _integrate, "_clip_tail": _clip_tail}
+
+#: Kernels allowed to reassociate sums (``fastmath``): those whose numpy path sums in another order
+#: anyway, so nothing is to be reproduced bit for bit (the lmmse prediction's dot products).
+_REASSOCIATED = frozenset({"lmmse_predict"})
 
 #: Names accepted by :func:`get`.
 KERNEL_NAMES = tuple(_PY)
@@ -576,7 +583,7 @@ def get(name: str, layers: int | None = None):
             sig = _signatures(nb)[name]
             if name in LAYERED:
                 sig = sig(layers)
-            fn = nb.njit(sig, cache=True, fastmath=False, nogil=True)(py)
+            fn = nb.njit(sig, cache=True, fastmath=name in _REASSOCIATED, nogil=True)(py)
             _compiled[key] = fn
     return fn
 

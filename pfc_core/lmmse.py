@@ -52,7 +52,7 @@ import numpy as np
 from pfc_core import _kernels, transfer
 from pfc_core.coefficients import CoefficientError, WindLayer
 from pfc_core.fourier import FourierGrid
-from pfc_core.ftr import slope_filters
+from pfc_core.ftr import _pocketfft, slope_filters
 
 __all__ = [
     "KIND", "LmmseCoefficients", "LmmseController", "train_lmmse", "lag_shifts", "window_index",
@@ -748,6 +748,8 @@ class LmmseController:
         ap = np.asarray(cs.aperture, bool)
         self._ap = ap.ravel()
         self._ap_count = float(ap.sum())
+        self._ap_mean = np.ascontiguousarray(ap.ravel().astype(np.float32) / self._ap_count)  # tilt = pred @ this
+        self._innov = np.zeros((2, n * n), np.float32)
         self._hist = np.zeros((p, 2, n, n), np.float32)
         self._hist_flat = self._hist.reshape(-1)
         self._slopes = np.zeros((2, n, n))
@@ -758,6 +760,7 @@ class LmmseController:
         self._head = 0
         self._pol = np.zeros(self._half, complex)
         self._spec = np.zeros((2, *self._half), complex)
+        self._spec32 = np.zeros((2, *self._half), np.complex64)
         self._tilt_in = np.zeros(2)
         self._tilt_out = np.zeros(2)
         self._d = np.zeros(self._half, complex)
@@ -787,7 +790,7 @@ class LmmseController:
             self._kpred = np.zeros((2, n, n), np.float32)
             self._hpad_flat = self._hpad.reshape(-1)
             self._psize = n + 2 * m
-            self._scratch = np.zeros((2, n * self._psize), np.float32)
+            self._scratch = np.zeros((2, n * self._psize + p * 2 * WINDOW * WINDOW), np.float32)
             self._tilt_buf = np.zeros(2)
         # a set trained without the tilt cannot predict it: the loop's tilt integrator stays in charge
         self.tip_tilt_controller = _TiltFromSlopes(self) if cs.predicts_tilt else None
@@ -828,7 +831,10 @@ class LmmseController:
             tilt = np.zeros(2)
         else:
             np.multiply(self._g_fwd, self._pol, out=self._spec)
-            s = np.fft.irfft2(self._spec, s=(n, n))  # (2, N, N)
+            if _pocketfft is not None:  # into our buffer, without the public wrapper's argument handling
+                s = _pocketfft.c2r(self._spec, (1, 2), n, False, 2, self._slopes, 1)
+            else:
+                s = np.fft.irfft2(self._spec, s=(n, n))  # (2, N, N)
         compiled = self._k_pred is not None
         if compiled:
             self._khead = kh = (self._khead - 1) % p  # the newest frame's slot
@@ -844,7 +850,10 @@ class LmmseController:
             hist[0, 1] += tilt[1]
             newest = hist[0].reshape(2, -1)
         # innovation against the prediction made D frames ago
-        e = float(np.mean((newest - self._pred_ring[head]) ** 2))
+        dif = self._innov
+        np.subtract(newest, self._pred_ring[head], out=dif, casting="same_kind")
+        dif_flat = dif.reshape(-1)
+        e = float(np.dot(dif_flat, dif_flat)) / dif_flat.size
         self._frames += 1
         if self._frames > 2 * D + 4 and self._ema > 0 and e > JUMP_FACTOR * self._ema:
             self._countdown = p - 1
@@ -868,9 +877,11 @@ class LmmseController:
             pred = np.einsum("sr,sor->os", X, self._w, optimize=False)
         self._pred_ring[head] = pred
         ps = pred.reshape(2, n, n)
-        self._tilt_out[0] = float(pred[0, self._ap].sum()) / self._ap_count
-        self._tilt_out[1] = float(pred[1, self._ap].sum()) / self._ap_count
-        spec = np.fft.rfft2(ps)
+        self._tilt_out[:] = pred @ self._ap_mean
+        if _pocketfft is not None:
+            spec = _pocketfft.r2c(ps, (1, 2), True, 0, self._spec32, 1)
+        else:
+            spec = np.fft.rfft2(ps)
         np.multiply(spec[0], self._h_cmd[0], out=self._d)
         self._d += spec[1] * self._h_cmd[1]
         self._ring[head] = self._d
