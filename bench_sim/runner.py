@@ -31,14 +31,14 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from bench_sim.analysis import rms_timeline, time_rms
+from bench_sim.analysis import RESET_GUARD_FRAMES, residual_statistics, rms_timeline, time_rms
 from pfc_core.aperture import masked_rms
 from pfc_core.fourier import FourierGrid, from_modes
 from services.config import ConfigError, PfcConfig, dump_config_toml
 
 __all__ = ["RunResult", "run_closed_loop", "with_overrides", "scenario_description", "CONTROLLERS"]
 
-CONTROLLERS = ("integrator", "dc-lqg", "pfc")
+CONTROLLERS = ("integrator", "dc-lqg", "pfc", "lmmse")
 
 #: A run is declared diverged when the WFS residual (over the grid, tilt
 #: excluded) exceeds this multiple of its open-loop value in the first frames
@@ -148,12 +148,14 @@ def run_closed_loop(
     delay_frames: int | None = None,
     frames: int | None = None,
     coefficients=None,
+    atmosphere_seed: int | None = None,
     open_loop: bool = False,
     record: str | Path | None = None,
     keep_modes: bool = True,
     skip_frames: int | None = None,
     progress: bool | Callable[[int, int, float], None] | None = None,
     true_every: int | None = None,
+    keep_pol_slopes: bool = False,
     config_text: str | None = None,
     label: str = "",
 ) -> RunResult:
@@ -173,6 +175,9 @@ def run_closed_loop(
         Override ``system.delay_frames`` (1..3).
     frames : int, optional
         Frames to run (default 4096, the paper's run length).
+    atmosphere_seed : int, optional
+        Override ``bench.atmosphere.seed`` (another phase screen, same statistics):
+        a learned predictor is tested on a screen it was not trained on.
     coefficients : CoefficientSet, optional
         Use this coefficient set for "pfc" / "dc-lqg" instead of building one.
     open_loop : bool
@@ -187,6 +192,11 @@ def run_closed_loop(
         ``True`` prints progress to stderr about once a second; a callable gets
         ``(frame, frames, frames_per_s)``; default: on for runs > 2000 frames
         when stderr is a terminal.
+    keep_pol_slopes : bool
+        Keep the loop's POL slopes (measured + the mirrors' modelled slopes,
+        :attr:`pfc_core.loop.FastLoop.pol_slopes`) in ``telemetry["pol_slopes"]`` (T, 2, N, N)
+        float32 and in the recording: what a slope-domain predictor trains on. Only on the
+        loop's general path (not with the fused PFC frame, where they are not kept).
     true_every : int, optional
         Sample the (costly, fine-grid) true residual every this many frames
         (default: the camera's ``stack_every_frames``).
@@ -207,6 +217,8 @@ def run_closed_loop(
     over = _wind_overrides(cfg, wind)
     if delay_frames is not None:
         over["system.delay_frames"] = int(delay_frames)
+    if atmosphere_seed is not None:
+        over["bench.atmosphere.seed"] = int(atmosphere_seed)
     if over:
         cfg = with_overrides(cfg, over)
     n_frames = 4096 if frames is None else int(frames)
@@ -222,6 +234,10 @@ def run_closed_loop(
     loop = build_fast_loop(cfg, controller, coeffs)
     if open_loop:
         loop.open_loop()  # flat mirrors, controller not stepped: residual = POL = open-loop phase
+    keep_slopes = bool(keep_pol_slopes) and not loop._fused
+    loop.record_pol_slopes = keep_slopes
+    pol_slopes = np.zeros((n_frames if keep_slopes else 0, 2, cfg.system.grid_size, cfg.system.grid_size),
+                          np.float32)
     grid = FourierGrid(cfg.system.grid_size)
     half = grid.half_shape
 
@@ -231,6 +247,7 @@ def run_closed_loop(
     # Mean slopes (nm/subap) the FTR removed (tip/tilt management): residual and open-loop.
     tilt_res = np.zeros((n_frames, 2))
     tilt_pol = np.zeros((n_frames, 2))
+    tilt_cmd = np.zeros((n_frames, 2))  # the tilt loop's command (what the WFS sees of the tilt mirror)
     manage_tt = bool(getattr(loop.reconstructor, "tip_tilt", False))
     ap_mask = bench.aperture
     n_ap = float(ap_mask.sum())
@@ -256,10 +273,13 @@ def run_closed_loop(
         p_modes = out.pol_modes
         residual[i] = r_modes
         pol[i] = p_modes
+        if keep_slopes:
+            pol_slopes[i] = loop.pol_slopes
         if manage_tt:
             tilt_res[i] = loop.reconstructor.last_tip_tilt
             ox, oy = bench.open_loop_slopes()
             tilt_pol[i] = (ox.sum() / n_ap, oy.sum() / n_ap)
+            tilt_cmd[i] = out.tip_tilt_state
         if i % true_every == 0:
             rms_true[i] = bench.true_residual_rms()
         if i >= last_quarter:
@@ -288,10 +308,13 @@ def run_closed_loop(
     rms_wfs = _wfs_rms(residual, tilt_res[:done] if manage_tt else None, loop.reconstructor, ap_mask)
     rms_pol = _wfs_rms(pol, tilt_pol[:done] if manage_tt else None, loop.reconstructor, ap_mask)
     tele = {"frame": np.arange(done), "rms_wfs_nm": rms_wfs, "rms_pol_nm": rms_pol, "rms_true_nm": rms_true,
-            "tilt_residual": tilt_res[:done], "tilt_pol": tilt_pol[:done]}
+            "tilt_residual": tilt_res[:done], "tilt_pol": tilt_pol[:done],
+            "tilt_pol_wfs": _measured_tilt_pol(tilt_res[:done], tilt_cmd[:done], cfg.system.delay_frames)}
     if keep_modes:
         tele["residual"] = residual
         tele["pol"] = pol
+    if keep_slopes:
+        tele["pol_slopes"] = pol_slopes[:done]
 
     # The per-mode check needs enough frames for a power estimate per mode.
     mode_check = diverged_at is None and not open_loop and done - last_quarter >= MODE_CHECK_MIN_FRAMES
@@ -299,6 +322,8 @@ def run_closed_loop(
     stable = diverged_at is None and not unstable_modes
     skip_eff = min(skip, max(done - 1, 0))
     camera = _camera_results(bench)
+    resets = bench.atmosphere.reset_frames(done)
+    stats = residual_statistics(rms_wfs, skip_eff, resets)
     summary: dict[str, Any] = {
         "label": label,
         "controller": "open-loop" if open_loop else controller,
@@ -309,6 +334,10 @@ def run_closed_loop(
         "skip_frames": skip_eff,
         "rms_total_wfs_nm": _safe_rms(rms_pol, skip_eff),
         "rms_residual_wfs_nm": _safe_rms(rms_wfs, skip_eff),
+        "rms_residual_wfs_mean_per_frame_nm": stats["mean_per_frame_nm"],
+        "rms_residual_wfs_no_reset_nm": stats["no_reset_nm"],
+        "plate_reset_frames": [int(f) for f in resets],
+        "reset_guard_frames": RESET_GUARD_FRAMES,
         "rms_residual_true_nm": _safe_rms(rms_true, skip_eff),
         "strehl_peak": camera.get("strehl_peak"),
         "strehl_marechal": camera.get("strehl_marechal"),
@@ -366,6 +395,13 @@ def _wfs_rms(modes: np.ndarray, tilt: np.ndarray | None, reconstructor, aperture
         maps = from_modes(modes[s : s + block], n) + reconstructor.tip_tilt_plane(tilt[s : s + block, 0],
                                                                                 tilt[s : s + block, 1])
         out[s : s + block] = masked_rms(maps, aperture)
+    return out
+
+
+def _measured_tilt_pol(tilt_residual: np.ndarray, tilt_command: np.ndarray, delay_frames: int) -> np.ndarray:
+    """The tilt POL as the loop measures it: removed mean slopes plus the tilt command in force (nm/subap)."""
+    out = np.array(tilt_residual, dtype=float)
+    out[delay_frames:] += tilt_command[: max(0, out.shape[0] - delay_frames)]
     return out
 
 
@@ -434,7 +470,14 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
         "residual": (half, np.complex64, {"units": "nm, half-plane modes (unnormalised rfft2)", "layout": "[l, k]"}),
         "pol": (half, np.complex64, {"units": "nm, half-plane modes (unnormalised rfft2)", "layout": "[l, k]"}),
         "rms": ((3,), np.float32, {"units": "nm", "layout": "rms_wfs_nm, rms_pol_nm, rms_true_nm"}),
+        "tilt_pol": ((2,), np.float64, {"units": "nm/subap", "layout": "mean x, y open-loop slopes (noise-free)"}),
+        "tilt_pol_wfs": ((2,), np.float64, {"units": "nm/subap",
+                                            "layout": "mean x, y slopes removed + tilt command in force"}),
+        "tilt_residual": ((2,), np.float64, {"units": "nm/subap", "layout": "mean x, y slopes the FTR removed"}),
     }
+    if "pol_slopes" in result.telemetry:
+        streams["pol_slopes"] = ((2, n, n), np.float32, {"units": "nm/subap",
+                                                         "layout": "x, y: measured + modelled mirror slopes"})
     text = config_text if config_text is not None else dump_config_toml(cfg)
     t = result.telemetry
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -444,5 +487,10 @@ def _record(path: Path, cfg: PfcConfig, config_text: str | None, result: RunResu
         w.append_block("residual", frames, residual)
         w.append_block("pol", frames, pol)
         w.append_block("rms", frames, np.stack([t["rms_wfs_nm"], t["rms_pol_nm"], t["rms_true_nm"]], axis=1))
+        w.append_block("tilt_pol", frames, t["tilt_pol"])
+        w.append_block("tilt_pol_wfs", frames, t["tilt_pol_wfs"])
+        w.append_block("tilt_residual", frames, t["tilt_residual"])
+        if "pol_slopes" in t:
+            w.append_block("pol_slopes", frames, t["pol_slopes"])
         if coeffs is not None:
             w.add_coefficients(coeffs)

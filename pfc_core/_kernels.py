@@ -378,6 +378,91 @@ def _chain_back(d, act_out, use_tt, wmode, tmode, surface, w_share, tilt_t, tt, 
     return kw + kt
 
 
+def _lmmse_push(s, tilt, hist, head, margin):
+    """Newest POL slopes ``s`` (2, N, N) plus ``tilt`` (2,) into slot ``head`` of the padded history, edges replicated."""
+    n = s.shape[1]
+    m = margin
+    size = hist.shape[2]
+    for c in range(2):
+        t = tilt[c]
+        for y in range(size):
+            yy = min(max(y - m, 0), n - 1)
+            for x in range(size):
+                xx = min(max(x - m, 0), n - 1)
+                hist[head, c, y, x] = np.float32(s[c, yy, xx] + t)
+
+
+def _lmmse_predict(hist, p, size, head, margin, shifts, n_lags, w_int, w_all, edge_pos, group_bounds, group_cls,
+                   scratch, out):
+    """The flow-following prediction (2, N, N) from the padded history (pfc_core.lmmse).
+
+    ``hist`` is the flat ``(p, 2, size, size)`` history, ``size = N + 2 margin``, edges replicated.
+    Every subaperture first gets the interior class's weights ``w_int`` (2, R): per regressor two
+    long contiguous multiply-adds over the output in the history's row stride (``scratch``,
+    (2, N * size + R); the columns past N are not used), which vectorise. The edge subapertures
+    are then recomputed with their own class's weights: ``edge_pos`` (their flat positions in that
+    stride) sorted by class, group ``g`` = ``edge_pos[group_bounds[g]:group_bounds[g+1]]`` of class
+    ``group_cls[g]``; each one's window is gathered into the scratch's tail and dotted with the
+    weights. Lag ``j`` is slot ``(head + j) % p``, its window centred ``shifts[j]`` (dy, dx) upwind.
+    """
+    n = out.shape[1]
+    plane = size * size
+    count = (n - 1) * size + n  # last output element + 1, in the padded stride
+    s0 = scratch[0]
+    s1 = scratch[1]
+    for i in range(count):
+        s0[i] = 0.0
+        s1[i] = 0.0
+    r = 0
+    for j in range(n_lags):
+        slot = (head + j) % p
+        dy = shifts[j, 0]
+        dx = shifts[j, 1]
+        for c in range(2):
+            for a in range(3):
+                for b in range(3):
+                    w0 = w_int[0, r]
+                    w1 = w_int[1, r]
+                    base = (slot * 2 + c) * plane + (margin - dy + a - 1) * size + (margin - dx + b - 1)
+                    src = hist[base : base + count]
+                    for i in range(count):  # two plain saxpys vectorise better than one loop with two outputs
+                        s0[i] += w0 * src[i]
+                    for i in range(count):
+                        s1[i] += w1 * src[i]
+                    r += 1
+    # edges: gather each subaperture's window (n_lags * 18 values) into the scratch's tail, then two
+    # dot products with its class's weights
+    xw = scratch[0, count:]
+    for g in range(group_cls.shape[0]):
+        k = group_cls[g]
+        w0 = w_all[k, 0]
+        w1 = w_all[k, 1]
+        for e in range(group_bounds[g], group_bounds[g + 1]):
+            q = edge_pos[e]
+            r = 0
+            for j in range(n_lags):
+                slot = (head + j) % p
+                corner = slot * 2 * plane + (margin - shifts[j, 0] - 1) * size + (margin - shifts[j, 1] - 1) + q
+                for c in range(2):
+                    for a in range(3):
+                        row = corner + c * plane + a * size
+                        xw[r] = hist[row]
+                        xw[r + 1] = hist[row + 1]
+                        xw[r + 2] = hist[row + 2]
+                        r += 3
+            acc0 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            for i in range(r):
+                acc0 += w0[i] * xw[i]
+                acc1 += w1[i] * xw[i]
+            s0[q] = acc0
+            s1[q] = acc1
+    for y in range(n):
+        for x in range(n):
+            out[0, y, x] = s0[y * size + x]
+            out[1, y, x] = s1[y * size + x]
+
+
 _PY = {
     "ftr_load": _ftr_load,
     "ftr_load_z": _ftr_load_z,
@@ -389,11 +474,17 @@ _PY = {
     "integrate": _integrate,
     "loop_front": _loop_front,
     "chain_back": _chain_back,
+    "lmmse_push": _lmmse_push,
+    "lmmse_predict": _lmmse_predict,
 }
 
 # Helpers the kernels call: compiled first and bound to these module names (see `get`).
 _HELPERS = {"_pol_woofer_terms": _pol_woofer_terms,
             "_chain_split": _chain_split, "_integrate": _integrate, "_clip_tail": _clip_tail}
+
+#: Kernels allowed to reassociate sums (``fastmath``): those whose numpy path sums in another order
+#: anyway, so nothing is to be reproduced bit for bit (the lmmse prediction's dot products).
+_REASSOCIATED = frozenset({"lmmse_predict"})
 
 #: Names accepted by :func:`get`.
 KERNEL_NAMES = tuple(_PY)
@@ -425,6 +516,10 @@ def _signatures(nb):
                                                  rc3, t.float64, f1, c2, rf2, t.boolean, c2, ri1, rc2,
                                                  rc3, c3, rc3, rf2, t.boolean, rc3, c3, f1, t.int64, f1,
                                                  t.UniTuple(t.int64, n_layers)),
+        "lmmse_push": t.void(ro(t.float64, 3), rf1, t.float32[:, :, :, ::1], t.int64, t.int64),
+        "lmmse_predict": t.void(ro(t.float32, 1), t.int64, t.int64, t.int64, t.int64, ro(t.int64, 2), t.int64,
+                                ro(t.float32, 2), ro(t.float32, 3), ri1, ri1, ri1, t.float32[:, ::1],
+                                t.float32[:, :, ::1]),
         "chain_back": t.int64(rf1, f1, t.boolean, t.int64, t.int64, rf1, f1, rf2, rf1, f1,
                               f1, f1, t.float64, t.float64, i1, f1, f1, t.float64, t.float64, i1, i1),
     }
@@ -488,7 +583,7 @@ def get(name: str, layers: int | None = None):
             sig = _signatures(nb)[name]
             if name in LAYERED:
                 sig = sig(layers)
-            fn = nb.njit(sig, cache=True, fastmath=False, nogil=True)(py)
+            fn = nb.njit(sig, cache=True, fastmath=name in _REASSOCIATED, nogil=True)(py)
             _compiled[key] = fn
     return fn
 

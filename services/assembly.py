@@ -32,6 +32,7 @@ from pfc_core.dm import WooferModel
 from pfc_core.dm_chain import DmChain
 from pfc_core.ftr import FourierReconstructor
 from pfc_core.kalman import design_dc_lqg, design_pfc, frozen_flow_model
+from pfc_core.lmmse import LmmseCoefficients, LmmseController
 from pfc_core.loop import FastLoop
 from pfc_core.priors import von_karman_mode_variance
 from services.config import PfcConfig
@@ -44,6 +45,7 @@ __all__ = [
     "build_woofer",
     "build_dm_chain",
     "measurement_gain",
+    "lmmse_coefficients",
     "mode_priors",
     "build_controller",
     "default_coefficients",
@@ -53,7 +55,7 @@ __all__ = [
     "identify_and_design",
 ]
 
-CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc")
+CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc", "lmmse")
 
 # Relative floor on the noise variance per mode: keeps the DARE well posed
 # when the configured WFS noise is 0 (a noiseless bench).
@@ -224,6 +226,31 @@ def default_coefficients(cfg: PfcConfig, kind: str) -> CoefficientSet:
     )
 
 
+def lmmse_coefficients(cfg: PfcConfig, pol_modes: np.ndarray, tilt_pol: np.ndarray | None,
+                       velocity_subap_per_frame, *, history_frames: int = 16, ridge: float = 1e-3,
+                       version: int = 0, source: str = "", pol_slopes: np.ndarray | None = None) -> LmmseCoefficients:
+    """Train the flow-following slope predictor (:func:`pfc_core.lmmse.train_lmmse`) for the configured loop.
+
+    The loop's delay (the horizon), reconstructor geometry, pupil and measurement gain come from
+    ``cfg``; the POL modes ``(T, N, N//2+1)`` and tilt POL ``(T, 2)`` (nm/subap, None: no tilt) from
+    telemetry; the wind that steers the windows from the wind ID (or a known wind). With
+    ``pol_slopes`` (T, 2, N, N), the loop's measured POL slopes (``FastLoop.pol_slopes``), it is
+    trained on those and runs on them ("measured"); else on the slopes the modes make. Validated.
+    """
+    from pfc_core.lmmse import train_lmmse
+
+    cfg = _check_cfg(cfg)
+    ftr = build_reconstructor(cfg)
+    cs = train_lmmse(
+        pol_modes, tilt_pol, velocity_subap_per_frame=velocity_subap_per_frame,
+        delay_frames=cfg.system.delay_frames, measurement_gain=measurement_gain(ftr),
+        history_frames=history_frames, geometry=cfg.system.reconstructor, aperture=build_aperture(cfg),
+        ridge=ridge, version=version, source=source, slopes=pol_slopes,
+    )
+    cs.validate(n=cfg.system.grid_size, delay_frames=cfg.system.delay_frames)
+    return cs
+
+
 def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | None = None) -> Controller:
     """A controller of ``kind`` for the configured loop.
 
@@ -242,6 +269,11 @@ def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | N
         ftr = build_reconstructor(cfg)
         ic = cfg.controller.integrator
         return LeakyIntegrator(n, ic.gain, ic.leak, delay, controlled=ftr.controlled, measurement_gain=measurement_gain(ftr))
+    if kind == "lmmse":
+        if not isinstance(coefficients, LmmseCoefficients):
+            raise AssemblyError("the lmmse controller needs a trained coefficient set (pfc design lmmse RECORDING)")
+        coefficients.validate(n=n, delay_frames=delay)
+        return LmmseController(coefficients)
     if coefficients is None:
         coefficients = default_coefficients(cfg, kind)
     if not isinstance(coefficients, CoefficientSet):

@@ -1,0 +1,100 @@
+"""An lmmse coefficient set sent to the running fast-loop service (real processes, real Zenoh on loopback)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from conftest import free_port, small_config, wait_until, write_config
+
+pytest.importorskip("services.assembly")
+
+from services import transport, wire  # noqa: E402
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def test_the_fast_loop_service_installs_an_lmmse_set_and_refuses_an_unstable_one(procs, tmp_path):
+    from bench_sim.runner import run_closed_loop
+    from pfc_core.lmmse import LmmseCoefficients
+    from services.assembly import lmmse_coefficients
+    from services.config import load_config
+
+    path = write_config(tmp_path / "pfc.toml", small_config(free_port(), loop=f"lm{os.getpid()}"))
+    cfg = load_config(path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    # trained offline on another screen, on the loop's measured POL slopes
+    tr = run_closed_loop(cfg, "integrator", frames=600, atmosphere_seed=11, keep_pol_slopes=True, progress=False)
+    cs = lmmse_coefficients(cfg, tr.telemetry["pol"], tr.telemetry["tilt_pol_wfs"], (0.25, 0.0), history_frames=8,
+                            pol_slopes=tr.telemetry["pol_slopes"], version=5, source="test")
+    procs.start("serve", "fastloop", "--config", str(path), name="fastloop")
+    procs.start("serve", "bench", "--config", str(path), name="bench")
+    with transport.open_session(cfg.zenoh, "pytest", hub=False) as s:
+        assert transport.wait_for_alive(s, keys, ["fastloop", "bench"], timeout_s=120), procs.log("fastloop")
+        wait_until(lambda: transport.get_status(s, keys, "fastloop").get("fastloop", {}).get("frames", 0) > 5,
+                   120, what="frames through the fast loop")
+        acks = transport.ring_subscriber(s, keys.coefficients_ack, 16)
+        pub = transport.declare_publisher(s, keys.coefficients, "control")
+
+        def put(c):
+            pub.put(wire.encode_coefficients(c))
+            return wire.decode_reply(wait_until(acks.try_recv, 60, what="coefficient ack").payload)
+
+        ack = put(cs)
+        assert ack.applied and ack.version == 5, ack
+        st = wait_until(lambda: (lambda f: f if f.get("controller") == "lmmse" else None)(
+            transport.get_status(s, keys, "fastloop")["fastloop"]), 30, what="lmmse in force")
+        frames = st["frames"]
+        wait_until(lambda: transport.get_status(s, keys, "fastloop")["fastloop"]["frames"] > frames + 50, 60,
+                   what="frames under lmmse")
+        hot = LmmseCoefficients.from_dict({**cs.to_dict(), "weights": cs.weights * 10.0, "version": 6})
+        ack = put(hot)
+        assert not ack.applied and "unstable" in ack.reason, ack
+        st = transport.get_status(s, keys, "fastloop")["fastloop"]
+        assert st["controller"] == "lmmse" and st["version"] == 5
+        assert st["frames_lost"] == 0
+
+
+@pytest.mark.slow  # ~100 s on the 2-core host: 768 frames of POL, then the judged identification
+def test_the_wind_id_judges_by_replay_and_swaps_in_the_predictor_by_itself(procs, tmp_path):
+    """windid.judge: the wind ID trains the predictor beside PFC, replays integrator, PFC and it on
+    held-out POL, reports each one's predicted residual and publishes the best; the loop runs it."""
+    import time
+
+    import numpy as np
+
+    from services.config import load_config
+
+    cfg_d = small_config(free_port(), loop=f"jd{os.getpid()}",
+                         windid={"frames": 768, "segment_length": 128, "interval_s": 0.5, "auto_swap": True,
+                                 "judge": True, "judge_margin": 0.05})
+    cfg_d["bench"]["atmosphere"].update({"total_rms_nm": 150.0, "plate_length_subap": 96})
+    cfg_d["bench"]["atmosphere"]["layers"] = {}
+    path = write_config(tmp_path / "judge.toml", cfg_d)
+    text = path.read_text().replace("\n[bench.atmosphere.layers]\n", "\n")
+    text += "\n[[bench.atmosphere.layers]]\nvelocity_subap_per_frame = [0.25, 0.0]\npower_fraction = 1.0\n"
+    path.write_text(text)
+    cfg = load_config(path)
+    keys = wire.Keys(cfg.zenoh.loop)
+    for name in ("bench", "fastloop", "windid"):
+        procs.start("serve", name, "--config", str(path), name=name)
+    with transport.open_session(cfg.zenoh, "pytest", hub=False) as s:
+        assert transport.wait_for_alive(s, keys, ["bench", "fastloop", "windid"], timeout_s=60)
+        wind = transport.ring_subscriber(s, keys.telemetry("windid"), capacity=16)
+        msgs = []
+
+        def judged():
+            while (m := wind.try_recv()) is not None:
+                msgs.append(wire.decode_telemetry(m.payload, "windid"))
+            return any(m.fields.get("candidates") for m in msgs)
+
+        wait_until(judged, 120, what="a judged identification on telemetry/windid")
+        c = next(m for m in msgs if m.fields.get("candidates")).fields["candidates"]
+        assert set(c) == {"integrator", "pfc", "lmmse"} and all(np.isfinite(v) and v > 0 for v in c.values())
+        assert c["lmmse"] < c["pfc"] < c["integrator"], c
+        st = wait_until(lambda: (lambda f: f if f.get("controller") == "lmmse" else None)(
+            transport.get_status(s, keys, "fastloop")["fastloop"]), 60, what="the predictor in force")
+        assert st["frames_lost"] == 0
+        status = transport.get_status(s, keys, "windid")["windid"]
+        assert "lmmse" in str(status)
