@@ -34,11 +34,12 @@ import numpy as np
 from bench_sim.analysis import RESET_GUARD_FRAMES, residual_statistics, rms_timeline, time_rms
 from pfc_core.aperture import masked_rms
 from pfc_core.fourier import FourierGrid, from_modes
+from pfc_core.kinds import CONTROLLER_KINDS
 from services.config import ConfigError, PfcConfig, dump_config_toml
 
 __all__ = ["RunResult", "run_closed_loop", "with_overrides", "scenario_description", "CONTROLLERS"]
 
-CONTROLLERS = ("integrator", "dc-lqg", "pfc", "lmmse")
+CONTROLLERS = CONTROLLER_KINDS
 
 #: A run is declared diverged when the WFS residual (over the grid, tilt
 #: excluded) exceeds this multiple of its open-loop value in the first frames

@@ -16,12 +16,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pfc_core.fourier import FourierGrid
 from pfc_core import transfer
+from pfc_core.fourier import FourierGrid
+from pfc_core.kinds import DESIGNED_KINDS
 
 __all__ = ["WindLayer", "CoefficientSet", "TipTiltCoefficients", "CoefficientError", "hermitian_mismatch", "enforce_hermitian"]
 
-KINDS = ("pfc", "dc-lqg")
+KINDS = DESIGNED_KINDS
 
 
 class CoefficientError(ValueError):

@@ -32,6 +32,7 @@ from pfc_core.dm import WooferModel
 from pfc_core.dm_chain import DmChain
 from pfc_core.ftr import FourierReconstructor
 from pfc_core.kalman import design_dc_lqg, design_pfc, frozen_flow_model
+from pfc_core.kinds import CONTROLLER_KINDS
 from pfc_core.lmmse import LmmseCoefficients, LmmseController
 from pfc_core.loop import FastLoop
 from pfc_core.priors import von_karman_mode_variance
@@ -55,7 +56,6 @@ __all__ = [
     "identify_and_design",
 ]
 
-CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc", "lmmse")
 
 # Relative floor on the noise variance per mode: keeps the DARE well posed
 # when the configured WFS noise is 0 (a noiseless bench).

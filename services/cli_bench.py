@@ -11,6 +11,8 @@ import json
 import sys
 from pathlib import Path
 
+from pfc_core.kinds import CONTROLLER_KINDS
+
 __all__ = ["register"]
 
 
@@ -45,7 +47,7 @@ def register(subparsers) -> None:
         "RMS total/residual (nm, WFS-measured and true), Strehl, clipping counts and frames/s.",
     )
     run.add_argument("--config", default="configs/paper.toml", help="TOML scenario (default: %(default)s)")
-    run.add_argument("--controller", choices=("integrator", "dc-lqg", "pfc", "lmmse"), default=None,
+    run.add_argument("--controller", choices=CONTROLLER_KINDS, default=None,
                      help="controller (default: the kind of --coefficients, else controller.initial of the config)")
     run.add_argument("--wind", type=_wind, default=None, metavar="VX,VY",
                      help="override the atmosphere's wind, subap/frame")

@@ -29,6 +29,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pfc_core.kinds import SELECTABLE_KINDS
+
 __all__ = ["register", "SERVE_TARGETS", "ServeTarget"]
 
 
@@ -94,7 +96,7 @@ def register(subparsers) -> None:
         p.set_defaults(handler=_cmd_serve, serve_target=name)
 
     p = subparsers.add_parser("swap", help="switch the running controller (replies with the frame it took effect)")
-    p.add_argument("controller", choices=["integrator", "dc-lqg", "pfc"])
+    p.add_argument("controller", choices=SELECTABLE_KINDS)
     _add_client_options(p)
     p.set_defaults(handler=_cmd_swap)
 
@@ -151,8 +153,9 @@ def _add_client_options(p: argparse.ArgumentParser) -> None:
 def client_config(args):
     """The configuration of a client command: ``--config`` with ``--connect``/``--loop`` (or
     ``PFC_CONNECT``/``PFC_LOOP``) applied; validated like a file (a bad loop name is an error)."""
-    from services.config import ConfigError, PfcConfig, load_config
     from pydantic import ValidationError
+
+    from services.config import ConfigError, PfcConfig, load_config
 
     cfg = load_config(getattr(args, "config", None))
     connect = getattr(args, "connect", None)

@@ -17,6 +17,8 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from pfc_core.kinds import SELECTABLE_KINDS
+
 __all__ = ["PfcConfig", "ConfigError", "load_config", "load_config_text", "dump_config_toml"]
 
 
@@ -222,7 +224,7 @@ class LqgConfig(_Strict):
 
 
 class ControllerConfig(_Strict):
-    initial: Literal["integrator", "dc-lqg", "pfc"] = "integrator"
+    initial: Literal[SELECTABLE_KINDS] = "integrator"
     integrator: IntegratorConfig = IntegratorConfig()
     lqg: LqgConfig = LqgConfig()
 

@@ -51,12 +51,13 @@ from typing import Any, Callable
 
 import numpy as np
 
+from pfc_core.kinds import COEFFICIENT_KINDS, DESIGNED_KINDS
+from pfc_core.watchdog import DivergenceWatchdog
 from services import wire
 from services.config import IntegratorConfig, PfcConfig, dump_config_toml, load_config_text
-from pfc_core.watchdog import DivergenceWatchdog
 from services.frame_trust import FrameGate
-from services.telemetry_ring import HEADER_FIELDS, RingLayout, TelemetryRing
 from services.scheduling import ArrivalPacer, tight_timers
+from services.telemetry_ring import HEADER_FIELDS, RingLayout, TelemetryRing
 from services.transport import Service, declare_publisher, ring_subscriber
 
 __all__ = ["FastLoopService", "serve"]
@@ -100,7 +101,7 @@ def _coefficient_worker(config_toml: str, conn) -> None:
     cfg = None
     try:
         cfg = load_config_text(config_toml, "<fast loop's configuration>")
-        defaults = {kind: assembly.default_coefficients(cfg, kind) for kind in ("pfc", "dc-lqg")}
+        defaults = {kind: assembly.default_coefficients(cfg, kind) for kind in DESIGNED_KINDS}
         for cs in defaults.values():
             cs.validate(cfg.system.grid_size, cfg.system.delay_frames)
     except Exception as exc:  # noqa: BLE001 - reported to the request that needs the set
@@ -153,8 +154,8 @@ class FastLoopService(Service):
             # before the session opens: Zenoh's threads inherit it. Not for lockstep naps,
             # which would then stop being ~100 us and become a spin.
             tight_timers()
-        from services import assembly
         from pfc_core.fourier import FourierGrid
+        from services import assembly
 
         self.assembly = assembly
         self.n = cfg.system.grid_size
@@ -718,7 +719,7 @@ class FastLoopService(Service):
         self.auto = on
         if not on:
             return self._reply("auto", applied=True, reason="controller pinned: wind-ID sets are kept, not installed")
-        proposals = [cs for kind, cs in self.latest.items() if kind in ("pfc", "dc-lqg")]
+        proposals = [cs for kind, cs in self.latest.items() if kind in COEFFICIENT_KINDS]
         newest = max(proposals, key=lambda cs: cs.version, default=None)
         if newest is None or (newest.kind == self.controller_kind and newest.version == self.version):
             return self._reply("auto", applied=True, reason="automatic: the wind ID's next set goes in")

@@ -34,6 +34,8 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from pfc_core.kinds import COEFFICIENT_KINDS, CONTROLLER_KINDS, SELECTABLE_KINDS
+
 __all__ = [
     "SCHEMA_VERSION",
     "MAX_WIRE_INT",
@@ -84,7 +86,6 @@ SCHEMA_VERSION = 1
 #: Streams the fast loop publishes under ``telemetry/<stream>``.
 TELEMETRY_STREAMS = ("residual", "pol", "commands", "timing", "state")
 
-CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc", "lmmse")
 
 # dtypes a decoder accepts; anything else (big-endian, objects, strings) is refused.
 _ALLOWED_DTYPES = frozenset({"<f4", "<f8", "<c8", "<c16", "|b1", "|u1", "<i4", "<i8", "<u4", "<u8"})
@@ -713,7 +714,7 @@ class ControllerRequest(_Msg):
     """``control/controller``: select the running controller."""
 
     type: Literal["controller"] = "controller"
-    controller: Literal["integrator", "dc-lqg", "pfc"]
+    controller: Literal[SELECTABLE_KINDS]
 
 
 class ValueRequest(_Msg):
@@ -881,7 +882,7 @@ class CoefficientHeader(_Msg):
 
     model_config = ConfigDict(extra="allow", frozen=True, strict=True)
     version: int = Field(ge=0, le=MAX_WIRE_INT)
-    kind: Literal["pfc", "dc-lqg", "lmmse"]
+    kind: Literal[COEFFICIENT_KINDS]
     n: int = Field(ge=4, le=4096)
     delay_frames: int = Field(ge=1, le=3)
 
