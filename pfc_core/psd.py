@@ -17,8 +17,9 @@ Frequencies are in cycles/frame. By default the bins are in ``np.fft.fftfreq``
 order (``0, 1/S, ..., -1/S``); ``shifted=True`` returns them ascending
 (``np.fft.fftshift`` order, ``-1/2 .. 1/2 - 1/S``).
 
-Modes are transformed in blocks (one FFT call over a ``(B, n_seg, S)`` stack
-each), so the working memory stays bounded however long the series is.
+Modes are transformed in blocks (one FFT call over an ``(n_seg, S, B)`` stack
+each, in the working precision: complex64 stays single precision), so the
+working memory stays bounded however long the series is.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
+from numpy.lib.stride_tricks import as_strided
+from scipy import fft as _fft
 
 __all__ = ["PsdError", "n_segments", "fit_segment_length", "blackman_window", "welch_psd", "window_line_kernel"]
 
@@ -137,17 +139,22 @@ def welch_psd(
     # half-overlapped segments are twice the series) stays a few tens of MB for any T.
     block = max(1, _WORK_ELEMENTS // max(1, 2 * n_frames))
     power = np.empty((s, n_modes), dtype=np.float64)
+    real = w.dtype
     for m0 in range(0, n_modes, block):
         xb = x2[:, m0 : m0 + block].astype(dtype, copy=False)
-        if remove_mean:
-            xb = xb - xb.mean(axis=0)
-        # (B, n_seg, S) stack with time last (contiguous FFT axis: ~3x faster than FFT along a
-        # strided axis), windowed into a fresh array: one FFT call per block of modes
-        xt = np.ascontiguousarray(xb.T)
-        segs = sliding_window_view(xt, s, axis=1)[:, ::hop][:, :nseg] * w
-        spec = np.fft.fft(segs, axis=-1)
-        pb = np.einsum("mij,mij->jm", spec.real, spec.real) + np.einsum("mij,mij->jm", spec.imag, spec.imag)
-        power[:, m0 : m0 + block] = pb.astype(np.float64) / norm
+        xb = xb - xb.mean(axis=0) if remove_mean else np.ascontiguousarray(xb)
+        nb = xb.shape[1]
+        # (n_seg, S, B) stack, a strided view of the (T, B) block (segment i starts at frame
+        # i * hop), windowed into a fresh array and transformed in place along its middle
+        # axis: no transpose of the series, and the power sum over the segments (the first
+        # axis) lands in the (S, B) layout of the result. scipy's FFT keeps complex64 in
+        # single precision and runs several series at once along a strided axis.
+        st0, st1 = xb.strides
+        segs = as_strided(xb, shape=(nseg, s, nb), strides=(hop * st0, st0, st1), writeable=False)
+        spec = _fft.fft(np.multiply(segs, w[None, :, None]), axis=1, overwrite_x=True, workers=1)
+        v = spec.view(real)  # (n_seg, S, 2B): real and imaginary parts interleaved
+        pv = np.einsum("isj,isj->sj", v, v)
+        power[:, m0 : m0 + nb] = (pv[:, 0::2] + pv[:, 1::2]) / norm
     freqs = np.fft.fftfreq(s)
     if shifted:
         freqs = np.fft.fftshift(freqs)

@@ -317,8 +317,13 @@ def _kernel_nearest(table: np.ndarray, rows, offset_bins: np.ndarray) -> np.ndar
 
 
 def _wrap(f):
-    """Frequencies wrapped into [-1/2, 1/2) cycles/frame."""
-    return (np.asarray(f) + 0.5) % 1.0 - 0.5
+    """Frequencies wrapped into [-1/2, 1/2) cycles/frame (NaN stays NaN).
+
+    ``f - floor(f + 1/2)``: the same values as ``(f + 1/2) % 1 - 1/2`` to rounding, and ~10x
+    faster on the peak tables, which are mostly NaN (a float remainder of NaN takes numpy's slow path).
+    """
+    f = np.asarray(f)
+    return f - np.floor(f + 0.5)
 
 
 # --------------------------------------------------------------------------- peaks
@@ -348,10 +353,29 @@ def _find_peaks(
     d_grid = np.linspace(-0.375, 0.375, 7)
 
     def correlate(r: np.ndarray) -> np.ndarray:
+        # out[i] = sum_jj ref[jj] r[(i + jj) % S]: slices of a copy wrapped by halfwidth rows
+        # at both ends (the terms in the order of the former np.roll sum, so the same values)
+        rp = np.concatenate([r[-halfwidth:], r, r[:halfwidth]], axis=0)
         out = np.zeros_like(r)
+        tmp = np.empty_like(r)
         for jj, kk in zip(j, ref):
-            out += kk * np.roll(r, -jj, axis=0)
+            np.multiply(rp[halfwidth + jj : halfwidth + jj + s], kk, out=tmp)
+            out += tmp
         return out
+
+    # The candidate centres lie on the table's 1/32-bin lattice (see dpar below): centre
+    # offset q / 32 bins, |q| <= 16 + 32 * 0.375. So the kernel values at the J local bins,
+    # g[a, q, j] = table[a, 32 j - q], and their energies are tabulated once, and the data's
+    # projections on all of them are one (Ma, J) x (J, A Q) product per round.
+    up = int(round(1.0 / _TABLE_STEP))
+    q_max = up // 2 + int(round(float(np.max(np.abs(d_grid))) * up))
+    q_all = np.arange(-q_max, q_max + 1)
+    n_q = q_all.size
+    g_lat = table[:, (up * j[None, :] - q_all[:, None]) % table.shape[1]]  # (A, Q, J)
+    gg_lat = np.einsum("aqj,aqj->aq", g_lat, g_lat)
+    g_mat = np.ascontiguousarray(g_lat.reshape(-1, j.size).T)  # (J, A Q)
+    d_steps = np.rint(d_grid * up).astype(np.intp)
+    a_base = (np.arange(n_a) * n_q)[:, None, None]
 
     corr = correlate(resid)
     chf = corr[hf_mask]
@@ -392,10 +416,11 @@ def _find_peaks(
         # local data and candidate line centres (bins), fitted on the |alpha| x offset grid
         y = resid[(i0[:, None] + j[None, :]) % s, act[:, None]]  # (Ma, J)
         centre = i0[:, None] + dpar[:, None] + d_grid[None, :]  # (Ma, D)
-        off = j[None, None, :] - (dpar[:, None, None] + d_grid[None, :, None])  # (Ma, D, J)
-        g = _kernel_nearest(table, None, off)  # (A, Ma, D, J)
-        gy = np.einsum("amdj,mj->amd", g, y)
-        gg = np.einsum("amdj,amdj->amd", g, g)
+        # lattice index of each candidate centre dpar + d (exact: both are multiples of 1/32)
+        qi = np.rint(dpar * up).astype(np.intp)[:, None] + d_steps[None, :] + q_max  # (Ma, D)
+        proj = y @ g_mat  # (Ma, A Q): the data against every tabulated kernel
+        gy = proj[ca[None, :, None], a_base + qi[None, :, :]]  # (A, Ma, D)
+        gg = gg_lat[:, qi]  # (A, Ma, D)
         yy = np.einsum("mj,mj->m", y, y)
         var = gy / gg
         sse = np.where(var > 0, yy[None, :, None] - gy * var, yy[None, :, None])
@@ -467,36 +492,49 @@ def _metric_map(
     # per mode and frequency bin: code = 1024 * matched + possible, so one gather and one sum
     # give both counts (matched needs a peak within tol_m of the bin centre)
     # occupancy: bin b of mode m is True if a peak lies within tol_m of the bin centre.
-    # Each peak covers a run of bins [lo, hi]; runs are drawn with a difference array on
-    # three periods (the run may wrap around +-1/2) and folded back.
+    # Each peak covers a run of bins [lo, hi] (it may wrap around +-1/2); the runs are drawn
+    # with a difference array on one period, a wrapped run as its two pieces.
     m_idx, p_idx = np.nonzero(np.isfinite(peak_freq))
     f = peak_freq[m_idx, p_idx]
     half_w = tol_m[m_idx] + 0.5 * width
     lo = np.ceil((f - half_w + 0.5) / width - 0.5).astype(np.int64) + n_bins
     hi = np.floor((f + half_w + 0.5) / width - 0.5).astype(np.int64) + n_bins
-    ext = np.zeros((k.size, 3 * n_bins + 1), dtype=np.int32)
-    np.add.at(ext, (m_idx, np.clip(lo, 0, 3 * n_bins)), 1)
-    np.add.at(ext, (m_idx, np.clip(hi + 1, 0, 3 * n_bins)), -1)
-    run = np.cumsum(ext[:, : 3 * n_bins], axis=1)
-    occ = (run[:, :n_bins] + run[:, n_bins : 2 * n_bins] + run[:, 2 * n_bins :]) > 0
+    drawn = hi >= lo
+    m_idx, lo, hi = m_idx[drawn], lo[drawn], hi[drawn]
+    full = hi - lo + 1 >= n_bins  # covers every bin
+    start = np.where(full, 0, lo % n_bins)
+    stop = np.where(full, n_bins, start + (hi - lo) + 1)  # exclusive, may pass the end of the period
+    wraps = stop > n_bins
+    diff = np.zeros((k.size, n_bins + 1), dtype=np.int16)
+    np.add.at(diff, (m_idx, start), 1)
+    np.add.at(diff, (m_idx, np.minimum(stop, n_bins)), -1)
+    np.add.at(diff, (m_idx[wraps], 0), 1)
+    np.add.at(diff, (m_idx[wraps], stop[wraps] - n_bins), -1)
+    occ = np.cumsum(diff[:, :n_bins], axis=1, dtype=np.int16) > 0
     code = (possible_bin[None, :] * (1 + 1024 * occ)).astype(np.int32)
     code_flat = code.ravel()
     base = (np.arange(k.size) * n_bins).astype(np.int32)
     # bin index of the predicted frequency, -(k vx + l vy)/N, shifted so that f = -1/2 is bin 0
     bx = (-k[None, :] * vx[:, None] / n) * n_bins  # (n_vx, M)
     by = (-l[None, :] * vy[:, None] / n) * n_bins + n_bins / 2  # (n_vy, M)
-    out = np.empty((vy.size, vx.size))
     mask = n_bins - 1
     # a positive multiple of n_bins makes truncation equal to floor
     bx = (bx + n_bins * (2 + int(np.ceil(np.abs(bx).max() / n_bins)))).astype(np.float32)
     by = (by + n_bins * (2 + int(np.ceil(np.abs(by).max() / n_bins)))).astype(np.float32)
-    for iy in range(vy.size):
-        idx = ((bx + by[iy]).astype(np.int32) & mask) + base
-        tot = code_flat[idx].sum(axis=1)
-        npos = tot % 1024
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[iy] = np.where(npos >= min_possible, (tot // 1024) / npos, np.nan)
-    return out
+    # every (vy, vx) node at once, in blocks of rows (bounded memory: ~1.5 MB per row at M = 700)
+    tot = np.empty((vy.size, vx.size), dtype=np.int64)
+    rows = max(1, (1 << 21) // max(1, vx.size * k.size))
+    idx = np.empty((min(rows, vy.size), vx.size, k.size), dtype=np.int32)
+    for iy0 in range(0, vy.size, rows):
+        b = by[iy0 : iy0 + rows]
+        ib = idx[: b.shape[0]]
+        np.add(bx[None, :, :], b[:, None, :], out=ib, casting="unsafe")
+        np.bitwise_and(ib, mask, out=ib)
+        ib += base
+        tot[iy0 : iy0 + b.shape[0]] = code_flat[ib].sum(axis=2)
+    npos = tot % 1024
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(npos >= min_possible, (tot // 1024) / npos, np.nan)
 
 
 def _match(
