@@ -13,6 +13,11 @@ closed-loop stability check); ``solve_mode_dare`` alone on the same model; and t
 vibration path with the tilt POL (the window's mean slopes plus a tip line; the
 screen's 512-frame period masked as a reset comb) and the design with its tilt LQG.
 
+BLAS and numba pools are capped to one thread first, as in the wind-ID service
+(``services.scheduling.single_threaded_math``), so CPU time is the cost on one core and
+wall time is not helped by the second core. Both are printed, with the load average
+before and after: on a shared machine the CPU time is the figure to compare.
+
 Run: ``python benchmarks/windid_speed.py [--frames 4096] [--repeat 5]``
 """
 
@@ -62,6 +67,10 @@ def main() -> None:
     ap.add_argument("--segment-length", type=int, default=256)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
+    from services.scheduling import single_threaded_math
+
+    single_threaded_math()  # as the wind-ID service does before its numerics
+    load0 = os.getloadavg()
 
     rng = np.random.default_rng(0)
     phase = windowed_plate(args.n, args.frames, (0.25, 0.0), rng)
@@ -89,7 +98,7 @@ def main() -> None:
     lay = res.layers[0]
     print(f"data: {args.frames} frames, {args.n}x{args.n}, S = {args.segment_length}, windowed plate v = (0.25, 0)")
     print(f"found: v = ({lay.velocity_subap_per_frame[0]:+.4f}, {lay.velocity_subap_per_frame[1]:+.4f}) "
-          f"metric {lay.metric:.3f}; load average {os.getloadavg()[0]:.1f}")
+          f"metric {lay.metric:.3f}; load average {load0[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
     rows = [
         ("identify_wind (complex64 modes)", tm),
         ("identify_wind (real phase, incl. rfft2)", tp),

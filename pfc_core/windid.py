@@ -721,6 +721,24 @@ def periodic_component(x: np.ndarray, period_frames: float) -> tuple[np.ndarray,
     return np.concatenate([comb] * reps, axis=0)[:t], fraction
 
 
+def _periodic_fraction(xm: np.ndarray, k: int, tp: int) -> float:
+    """The ``fraction`` of :func:`periodic_component` for ``K = k`` periods in ``T' = tp`` frames.
+
+    ``xm`` is the mean-removed series. By Parseval the power of the kept harmonic bins
+    ``h K`` of the stretch's real DFT is the power of the periodic part, so neither the
+    inverse transform nor the continued series is needed (what the period search evaluates
+    a few dozen times). As :func:`numpy.fft.irfft`, the Nyquist bin counts once, by its real part.
+    """
+    spec = np.fft.rfft(xm[:tp], axis=0)
+    kept = spec[k::k]
+    power = 2.0 * np.sum(kept.real**2 + kept.imag**2)
+    if tp % 2 == 0 and (tp // 2) % k == 0:  # the Nyquist bin is a harmonic: once, real part only
+        nyq = spec[tp // 2]
+        power -= np.sum(2.0 * (nyq.real**2 + nyq.imag**2) - nyq.real**2)
+    total = float(np.sum(xm[:tp] ** 2))
+    return float(power / tp / total) if total > 0 else 0.0
+
+
 def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range: float = 0.03,
                       min_fraction: float = 0.5) -> tuple[float | None, float]:
     """Period of a periodic component of ``x`` near a guess: the plate-reset comb of a bench.
@@ -757,6 +775,8 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
         return None, 0.0
     lo, hi = p0 * (1 - relative_range), p0 * (1 + relative_range)
     cache: dict[tuple[int, int], float] = {}
+    xm = np.asarray(x, dtype=float)
+    xm = xm - xm.mean(axis=0)
 
     def key(p: float) -> tuple[int, int]:
         # what periodic_component uses for this period: K whole periods in T' frames
@@ -769,7 +789,7 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
         # fit one more period) and is ~0 for a series with no comb
         kk = key(p)
         if kk not in cache:
-            f = periodic_component(x, kk[1] / kk[0])[1] if kk[0] >= 2 else -np.inf
+            f = _periodic_fraction(xm, *kk) if kk[0] >= 2 else -np.inf
             cache[kk] = (f * kk[0] - 1.0) / (kk[0] - 1.0) if kk[0] >= 2 else -np.inf
         return cache[kk]
 
@@ -1488,7 +1508,7 @@ def design_tilt_lqg(result: WindIdResult, lines: Sequence[IdentifiedVibration], 
     -------
     pfc_core.coefficients.TipTiltCoefficients
     """
-    from pfc_core.controllers import TipTiltLqg
+    from pfc_core import transfer
     from pfc_core.kalman import VibrationLine, design_tip_tilt
 
     vl = [VibrationLine(vb.frequency_cycles_per_frame, _line_radius(vb, result), vb.target, vb.variance)
@@ -1496,6 +1516,11 @@ def design_tilt_lqg(result: WindIdResult, lines: Sequence[IdentifiedVibration], 
     alphas = tuple(np.atleast_1d(np.asarray(static_alphas, dtype=float)))
     psd = result.tip_tilt_psd
     on_axis = [[ln.frequency_cycles_per_frame for ln in vl if ln.target == name] for name in ("tip", "tilt")]
+    # the ETF of each candidate on the PSD's bins and at the lines, from one evaluation of its
+    # polynomials (design_tip_tilt has validated it; TipTiltLqg.etf is this same expression)
+    f_eval = np.concatenate([np.asarray(result.freqs, dtype=float), on_axis[0], on_axis[1]])
+    n_f = np.size(result.freqs)
+    at_line = [slice(n_f, n_f + len(on_axis[0])), slice(n_f + len(on_axis[0]), f_eval.size)]
     best: list[tuple[float, float, float]] = [(np.inf, alphas[0], 1.0), (np.inf, alphas[0], 1.0)]
     for a in alphas:
         done = [False, False]
@@ -1503,13 +1528,13 @@ def design_tilt_lqg(result: WindIdResult, lines: Sequence[IdentifiedVibration], 
         while not all(done):
             tt = design_tip_tilt(result.tip_tilt_variance, result.tip_tilt_noise_variance, vl, delay_frames,
                                  static_alpha=a, line_weight=w)
-            ctrl = TipTiltLqg(tt)
-            pred = (np.sum(np.abs(ctrl.etf(result.freqs)) ** 2 * psd, axis=0) if psd is not None
-                    else np.zeros(2))
+            num, den = tt.polynomials()
+            e = transfer.etf(num, den, tt.delay_frames, f_eval, 1.0)
+            pred = (np.sum(np.abs(e[:n_f]) ** 2 * psd, axis=0) if psd is not None else np.zeros(2))
             for ax in range(2):
                 if done[ax]:
                     continue
-                deep = not on_axis[ax] or np.abs(ctrl.etf(on_axis[ax])[:, ax]).max() <= TIP_TILT_LINE_ETF
+                deep = not on_axis[ax] or np.abs(e[at_line[ax], ax]).max() <= TIP_TILT_LINE_ETF
                 if deep or w >= TIP_TILT_MAX_LINE_WEIGHT:
                     done[ax] = True
                     if pred[ax] < best[ax][0]:
