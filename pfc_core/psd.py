@@ -30,7 +30,8 @@ import numpy as np
 from numpy.lib.stride_tricks import as_strided
 from scipy import fft as _fft
 
-__all__ = ["PsdError", "n_segments", "fit_segment_length", "blackman_window", "welch_psd", "window_line_kernel"]
+__all__ = ["PsdError", "n_segments", "fit_segment_length", "blackman_window", "welch_psd", "welch_dof",
+           "window_line_kernel"]
 
 
 #: complex samples of series per block of modes in :func:`welch_psd` (bounds its working memory)
@@ -160,6 +161,45 @@ def welch_psd(
         freqs = np.fft.fftshift(freqs)
         power = np.fft.fftshift(power, axes=0)
     return freqs, power.reshape((s,) + trailing).astype(np.float64, copy=False)
+
+
+@lru_cache(maxsize=32)
+def welch_dof(n_frames: int, segment_length: int = 256) -> float:
+    """Equivalent degrees of freedom ``nu`` of one bin of :func:`welch_psd`.
+
+    For Gaussian noise each segment's periodogram bin (away from 0 and 1/2 cycles/frame
+    for a real series) is ``chi^2_2 / 2`` times the true PSD; averaging ``K`` half-overlapped
+    segments gives, to a good approximation, ``chi^2_nu / nu`` times the PSD with
+    ``nu = 2 K / (1 + 2 sum_j (1 - j/K) rho_j^2)``, ``rho_j`` the window's overlap
+    correlation at a shift of ``j`` hops (Welch 1967; only ``j = 1`` overlaps at half
+    overlap: ``rho_1 = 0.088`` for the Blackman window, so ``nu = 1.98 K``). It sets how far
+    above its continuum a bin may rise by chance (:func:`pfc_core.windid.identify_wind`'s
+    line threshold).
+
+    Parameters
+    ----------
+    n_frames, segment_length : int
+        ``T`` and ``S`` as given to :func:`welch_psd`.
+
+    Returns
+    -------
+    float
+        ``nu`` (``2 K`` at most).
+    """
+    s = _check_segment_length(segment_length)
+    k = n_segments(int(n_frames), s)
+    if k < 1:
+        raise PsdError(f"too few frames for the segment length: T = {n_frames} < segment_length = {s}")
+    w = blackman_window(s)
+    hop = s // 2
+    e = float(np.sum(w * w))
+    corr = 0.0
+    for j in range(1, k):
+        if j * hop >= s:
+            break
+        rho = float(np.sum(w[: s - j * hop] * w[j * hop :])) / e
+        corr += (1.0 - j / k) * rho**2
+    return 2.0 * k / (1.0 + 2.0 * corr)
 
 
 @lru_cache(maxsize=8)

@@ -59,6 +59,7 @@ __all__ = [
     "coefficients_from_identification",
     "DesignOutcome",
     "design_tilt_lqg",
+    "line_threshold",
 ]
 
 ALPHA_MIN = 0.95
@@ -811,8 +812,72 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
     return best_p, best_f
 
 
+#: Bins either side of a tip/tilt line (beyond the main lobes) whose PSD gives its local continuum.
+LINE_CONTINUUM_BINS = 12
+
+
+def line_threshold(n_frames: int, segment_length: int, n_tests: int, false_alarm: float,
+                   continuum_bins: float = 2 * (LINE_CONTINUUM_BINS - 6)) -> float:
+    """How many times its local continuum a Welch PSD bin must exceed to be a line.
+
+    A bin of :func:`pfc_core.psd.welch_psd` with no line in it is its continuum times
+    ``chi^2_nu / nu`` (``nu`` = :func:`pfc_core.psd.welch_dof`), and the continuum is itself
+    estimated from ``continuum_bins`` bins (:func:`_local_continuum`), so the ratio is close
+    to an F variable with ``(nu, nu_c)`` degrees of freedom, ``nu_c = nu * continuum_bins /
+    (B * pi / 2)``: ``B`` is the window's equivalent noise bandwidth in bins (1.73 for the
+    Blackman window; bins closer than that are not independent) and ``pi / 2`` the variance
+    of a median against a mean. Over ``n_tests`` bins searched, a ratio above the returned
+    factor happens by chance with probability at most ``false_alarm`` (per-bin tail
+    ``false_alarm / n_tests``, a union bound: neighbouring bins are correlated, so the true
+    rate is lower).
+    """
+    from scipy.special import fdtri
+
+    from pfc_core.psd import blackman_window, welch_dof
+
+    if not 0.0 < false_alarm < 1.0:
+        raise WindIdError(f"line_false_alarm must be in (0, 1), got {false_alarm}")
+    nu = welch_dof(int(n_frames), int(segment_length))
+    w = blackman_window(int(segment_length))
+    enbw = segment_length * float(np.sum(w * w)) / float(np.sum(w)) ** 2
+    nu_c = nu * max(float(continuum_bins), 1.0) / (enbw * np.pi / 2.0)
+    return float(fdtri(nu, nu_c, 1.0 - false_alarm / max(1, int(n_tests))))
+
+
+def _local_continuum(psd: np.ndarray, centre_bin: int, exclude: np.ndarray, nu: float,
+                     width: int = LINE_CONTINUUM_BINS) -> tuple[float, int]:
+    """The continuum under a line at positive bin ``centre_bin`` of a real series' (even) PSD.
+
+    On the bins ``1 .. S/2`` (the spectrum is even, 0 is the removed mean), within ``width``
+    bins below and above the line, the ``exclude`` ones left out (its main lobe): the median of each side divided by the median of
+    ``chi^2_nu / nu``, then the geometric mean of the two sides, exact for a continuum that
+    is locally a power law or an exponential (the tilt's steep spectrum at low frequency is
+    neither over- nor under-estimated) and insensitive to a neighbouring line. Both sides are
+    needed: a line with no bin left below its main lobe (within ~4 bins of 0) is not
+    accepted, since the continuum above it alone would underestimate a steep one.
+
+    Returns the continuum (``inf``: nothing to compare with, no line accepted) and the
+    number of bins it was estimated from.
+    """
+    from scipy.special import chdtri
+
+    half = psd.shape[0] // 2
+    med = []
+    used = 0
+    for lo, hi in ((centre_bin - width, centre_bin - 1), (centre_bin + 1, centre_bin + width)):
+        idx = np.arange(max(lo, 1), min(hi, half) + 1)
+        vals = psd[idx[~exclude[idx]]]
+        if vals.size == 0:
+            return float("inf"), 0
+        used += vals.size
+        med.append(max(float(np.median(vals)), 0.0))
+    unbias = float(chdtri(nu, 0.5)) / nu  # the median of chi^2_nu / nu, slightly below 1
+    return float(np.exp(np.mean(np.log(np.maximum(med, 1e-300))))) / unbias, used
+
+
 def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol: float, low_cut: float,
-                    max_peaks: int, nm_per_slope: float, comb_guesses: Sequence[float] = ()):
+                    max_peaks: int, nm_per_slope: float, comb_guesses: Sequence[float] = (),
+                    false_alarm: float = 1e-3):
     """Lines in the tilt POL (T, 2) nm/subap: mirrored peak pairs of its (even) spectrum.
 
     The same peak search as the modes' (the series is real, so a line is a pair at ``+-f``);
@@ -824,6 +889,15 @@ def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol:
     one the data confirm (:func:`reset_comb_period`) has its periodic component removed
     before the search, so the comb's harmonics are not taken for lines and no longer bury a
     real line between them. Returns the confirmed ``(period, share)`` pairs too.
+
+    Detection floor: the matched filter's test is against the high-frequency floor, which the
+    tilt's steep continuum exceeds by orders of magnitude at low frequency, and the spectrum
+    of a real series is even, so every chance peak comes with its mirror. A pair is
+    therefore a line only if the PSD at its peak (its bin or one beside it) exceeds the local
+    continuum (:func:`_local_continuum`) by :func:`line_threshold`: the factor that a bin
+    without a line passes with probability ``false_alarm`` over all the bins searched on both
+    axes (white noise alone or a smooth continuum then give a chance line in at most one
+    identification out of ``1 / false_alarm``).
     """
     a = np.asarray(tt, dtype=float)
     if a.ndim != 2 or a.shape[1] != 2 or not np.all(np.isfinite(a)):
@@ -842,11 +916,22 @@ def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol:
     resid = spsd - floor[None, :]
     pk = _find_peaks(resid.copy(), s, max_peaks, n_sigma, halfwidth, hf)
     pair = mirrored_peaks(pk.freq, tol, low_cut)
+    from pfc_core.psd import welch_dof
+
+    nu = welch_dof(a.shape[0], s)
+    n_tests = 2 * int(np.sum((freqs > 0) & (freqs >= low_cut)))  # positive bins searched, both axes
+    bins = np.arange(s)
     entries = []
     for ax, name in enumerate(("tip", "tilt")):
         sel = pair[ax] & (pk.freq[ax] > 0)
         for i in np.flatnonzero(sel):
             f = pk.freq[ax, i]
+            centre = int(np.rint(f * s)) % s
+            lobes = np.abs(bins - f * s) <= halfwidth + 0.5  # the line's own main lobe (positive side)
+            peak = float(spsd[(centre + np.arange(-1, 2)) % s, ax].max())
+            continuum, used = _local_continuum(spsd[:, ax], centre, lobes, nu)
+            if peak < line_threshold(a.shape[0], s, n_tests, false_alarm, used) * continuum:
+                continue  # no higher above its continuum than chance allows
             j = np.nanargmin(np.where(pair[ax], np.abs(pk.freq[ax] + f), np.inf))
             # the line's power summed over the main lobes at +-f (a fitted kernel narrower than the
             # line would miss its wings)
@@ -885,6 +970,7 @@ def identify_wind(
     line_min_frequency: float = 0.015,
     min_line_snr: float = 4.0,
     plate_length_subap: float | None = None,
+    line_false_alarm: float = 1e-3,
 ) -> WindIdResult:
     """Identify frozen-flow layers in pseudo-open-loop telemetry.
 
@@ -955,6 +1041,11 @@ def identify_wind(
         that periodic part is removed before the tip/tilt line search: the comb is masked,
         not reported, and a line between its harmonics stands out
         (``WindIdResult.reset_combs``). Without a periodic plate nothing is removed.
+    line_false_alarm : float
+        Detection floor of the tip/tilt lines: the probability that a tilt series without a
+        line (white noise, a smooth continuum) gives a chance line in one identification. A
+        line's PSD peak must exceed its local continuum by the factor this sets from the Welch
+        estimate's degrees of freedom (:func:`line_threshold`).
 
     Returns
     -------
@@ -1195,7 +1286,8 @@ def identify_wind(
             speeds = [float(np.hypot(*v)) for v, *_ in layers_raw]
             guesses = [float(plate_length_subap) / sp for sp in speeds if sp > 1e-3]
         tt_entries, tt_psd, tt_var, tt_noise, combs = _tip_tilt_lines(
-            tt, s, n_sigma, 3, tol, line_cut, max_peaks, tilt_nm_per_slope(aperture, n), guesses)
+            tt, s, n_sigma, 3, tol, line_cut, max_peaks, tilt_nm_per_slope(aperture, n), guesses,
+            false_alarm=line_false_alarm)
         if detect_vibrations:
             entries += tt_entries
     vibrations = tuple(_group_lines(entries, tol))

@@ -378,6 +378,7 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
         aperture=build_aperture(cfg),
         tip_tilt_pol=tip_tilt_pol,
         plate_length_subap=reset_plate_length(cfg),
+        line_false_alarm=w.line_false_alarm,
     )
     t1 = time.perf_counter()
     outcome = coefficients_from_identification(result, cfg.system.delay_frames, version=version, source=source,

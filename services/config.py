@@ -238,6 +238,10 @@ class WindIdConfig(_Strict):
     model_vibrations: Annotated[
         bool, Field(description="model identified vibration lines (damped oscillators) in the designed set")
     ] = True
+    line_false_alarm: Annotated[
+        float, Field(gt=0, lt=1, description="chance of a false tip/tilt vibration line per identification "
+                                             "(sets how far above its local continuum a line must stand)")
+    ] = 1e-3
 
 
 # --------------------------------------------------------------------------- transport

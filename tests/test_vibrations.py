@@ -330,6 +330,104 @@ def test_tilt_series_line_is_reported_on_its_axis(synthetic):
     assert e[0, 1] < 0.1 and e[0, 0] > 0.5
 
 
+# --------------------------------------------------------------------------- tip/tilt detection floor
+def test_welch_dof_is_the_spread_of_a_white_bin():
+    """On white noise a Welch bin is its mean times chi^2_nu / nu: its relative variance is 2 / nu."""
+    from pfc_core.psd import welch_dof, welch_psd
+
+    assert welch_dof(4096, 256) == pytest.approx(1.98 * 31, rel=0.01)  # 31 half-overlapped Blackman segments
+    x = np.random.default_rng(5).standard_normal((4096, 400))
+    _, p = welch_psd(x, 256)
+    rel = p[1:128] / p[1:128].mean(axis=1, keepdims=True)  # positive bins, away from 0 and 1/2
+    assert np.var(rel) == pytest.approx(2.0 / welch_dof(4096, 256), rel=0.1)
+
+
+def test_line_threshold_follows_the_false_alarm_and_the_record_length():
+    from pfc_core.windid import WindIdError, line_threshold
+
+    base = line_threshold(4096, 256, 240, 1e-3)
+    assert 2.0 < base < 2.6
+    assert line_threshold(4096, 256, 240, 1e-6) > base > line_threshold(4096, 256, 240, 0.1)
+    assert line_threshold(2048, 256, 240, 1e-3) > base > line_threshold(16384, 256, 240, 1e-3)
+    with pytest.raises(WindIdError, match="line_false_alarm"):
+        line_threshold(4096, 256, 240, 0.0)
+
+
+def _tilt_lines(res):
+    return [(v.target, round(v.frequency_cycles_per_frame, 4), round(v.rms_nm, 2))
+            for v in res.vibrations if isinstance(v.target, str)]
+
+
+@pytest.fixture(scope="module")
+def flow_only():
+    """Pure frozen flow at (0.25, 0) (2048 frames), for tilt series of every kind below."""
+    return np.fft.rfft2(periodic_flow([(0.25, 0.0)], [1.0], np.random.default_rng(8))).astype(np.complex64)
+
+
+def test_white_noise_on_tip_tilt_gives_no_line(flow_only):
+    """Before the floor, white noise alone gave a chance line of a few tenths of a nm now and then
+    (one seed in ten at 4096 frames); the peak must now exceed its local continuum by the factor
+    the estimate's degrees of freedom set for a 1e-3 false-alarm probability."""
+    for seed in range(12):
+        tt = 0.3 * np.random.default_rng(100 + seed).standard_normal((flow_only.shape[0], 2))
+        res = identify_wind(flow_only, segment_length=256, tip_tilt_pol=tt)
+        assert _tilt_lines(res) == [], seed
+        assert len(res.layers) == 1
+
+
+def _plate_tilt(rng, frames: int, v: float = 0.25, m: int = 1024) -> np.ndarray:
+    """Mean slopes (tip, tilt) of an N x N window on an m x m screen translating at (v, 0), plus noise.
+
+    The window's mean x slope is ``(P(x + N - 1) - P(x)) / (N - 1)`` with ``P`` the screen's
+    average over the window's rows, its mean y slope the window average of
+    ``(phi(N - 1, x) - phi(0, x)) / (N - 1)``: two 1-D profiles, shifted in Fourier (what
+    ``tests.test_windid.windowed_plate`` computes frame by frame, at a fraction of the cost).
+    The screen moves m / v = 4096 frames before it repeats: no period within the record.
+    """
+    from tests.test_windid import RMS_NM, kolmogorov_screen
+
+    phi = RMS_NM * kolmogorov_screen(m, rng)
+    p_rows = phi[:N].mean(axis=0)
+    q = np.convolve(np.tile(phi[N - 1] - phi[0], 2), np.ones(N) / N, mode="valid")[:m]  # window average
+    k = np.fft.fftfreq(m) * m
+    shift = np.exp(2j * np.pi * np.outer(v * np.arange(frames), k) / m)  # profile at x + v t
+    tip = (shift * (np.fft.fft(p_rows) * (np.exp(2j * np.pi * k * (N - 1) / m) - 1.0))).real.sum(axis=1) / m
+    tilt = (shift * np.fft.fft(q)).real.sum(axis=1) / m
+    return np.stack([tip, tilt], axis=1) / (N - 1) + 0.3 * rng.standard_normal((frames, 2))
+
+
+def test_frozen_flow_tilt_gives_no_line(flow_only):
+    """A frozen-flow tilt: a steep continuum (a window on a plate, no period within the record) and
+    a red one (AR(1), 0.995), with noise: no line, whatever the continuum's slope."""
+    from scipy.signal import lfilter
+
+    t = flow_only.shape[0]
+    for seed in range(3):
+        plate = _plate_tilt(np.random.default_rng(300 + seed), t)
+        assert _tilt_lines(identify_wind(flow_only, segment_length=256, tip_tilt_pol=plate)) == [], seed
+    for seed in range(6):
+        rng = np.random.default_rng(200 + seed)
+        red = lfilter([1.0], [1.0, -0.995], rng.standard_normal((t, 2)), axis=0) + 0.3 * rng.standard_normal((t, 2))
+        assert _tilt_lines(identify_wind(flow_only, segment_length=256, tip_tilt_pol=red)) == [], seed
+
+
+def test_tip_line_at_007_stands_out_of_the_continuum(flow_only):
+    """The issue's 5 nm tip line at 0.07 cycles/frame (0.48 nm/subap RMS on this grid), linewidth 0.001,
+    on a frozen-flow tilt and noise: found on tip, at its frequency; a stricter false-alarm
+    probability keeps it, and one small enough to demand more than the line has drops it."""
+    t = np.arange(flow_only.shape[0])
+    rng = np.random.default_rng(11)
+    amp = 5.0 / np.sqrt(np.mean((np.arange(N) - (N - 1) / 2) ** 2))  # nm over the pupil -> nm/subap
+    theta = 2 * np.pi * 0.07 * t + np.cumsum(rng.normal(0.0, np.sqrt(2 * np.pi * 0.001), t.size))
+    tt = _plate_tilt(rng, t.size)
+    tt[:, 0] += amp * np.sqrt(2) * np.cos(theta)
+    for p_fa in (1e-3, 1e-6):
+        ((target, f, rms),) = _tilt_lines(identify_wind(flow_only, segment_length=256, tip_tilt_pol=tt,
+                                                        line_false_alarm=p_fa))
+        assert target == "tip" and f == pytest.approx(0.07, abs=0.002) and rms == pytest.approx(5.0, rel=0.3)
+    assert _tilt_lines(identify_wind(flow_only, segment_length=256, tip_tilt_pol=tt, line_false_alarm=1e-300)) == []
+
+
 # --------------------------------------------------------------------------- plate-reset comb
 def _comb(period: float, rms: float, rng, t: np.ndarray) -> np.ndarray:
     """(T, 2) real series of period ``period`` frames: random harmonics falling as h^-1.5 (a reset plate's tilt)."""
