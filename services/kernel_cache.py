@@ -10,10 +10,20 @@ the cache (milliseconds). On later runs it costs the cache look-ups only.
 
 Where the cache lives is numba's choice: ``__pycache__`` next to
 ``pfc_core/_kernels.py`` when that is writable, otherwise numba's user-wide
-cache directory; ``NUMBA_CACHE_DIR`` overrides both (e.g. a read-only install
-or an image that ships a pre-built cache, see the Dockerfile). numba keys
-each entry by the source file's path, its modification time and size, the
-signature and the CPU, so a stale entry is never loaded.
+cache directory (a subdirectory named after the source directory's path);
+``NUMBA_CACHE_DIR`` overrides both (e.g. a read-only install or an image that
+ships a pre-built cache, see the Dockerfile). numba (0.68) stamps each index
+with the SHA-256 of the source file's *content* (not its modification time:
+a fresh clone or a reinstall of the same code at the same path finds its
+cache) and keys each entry by signature, CPU and the function's bytecode, so
+a stale entry is never loaded.
+
+A first run is recognised without importing numba (~0.5 s on an idle machine,
+seconds on a loaded one) by reading those indexes (:func:`_cache_missing`): an
+index missing, written by another numba version, stamped with another content
+of ``_kernels.py`` (an update of the code), or without the layer counts this
+configuration needs, means that the services would compile, each on its own
+and at once; the launcher then compiles instead, once, with progress.
 """
 
 from __future__ import annotations
@@ -48,20 +58,69 @@ def _cache_dirs(py_file: str) -> list[Path]:
     return [Path(src) / "__pycache__", user]
 
 
-def _cache_missing(kernels) -> bool:
-    """True if numba's cache holds no index for some kernel: a first run, everything will compile.
+def _installed_numba_version() -> str | None:
+    """numba's version from its package metadata (no import of numba), None if not installed."""
+    try:
+        from importlib.metadata import version
 
-    Reads the directories numba's cache locators use (without importing numba,
-    ~0.5 s); an index per compiled function, named ``<module>.<function>-<line>.py<ver>.nbi``.
+        return version("numba")
+    except Exception:  # noqa: BLE001 - not installed, or broken metadata: treat as missing
+        return None
+
+
+def _index_fresh(path: Path, numba_version: str | None, stamp: bytes, layers: Iterable[int]) -> bool:
+    """True if numba's index ``path`` is one this numba wrote for this content of the source file
+    and holds every layer count in ``layers`` (the ``UniTuple(int64 x L)`` of the layered kernels).
+
+    The index starts with numba's version (a pickled string), then a pickle of
+    ``(stamp, overloads)``: the stamp (the source's SHA-256) and the signatures appear in it
+    verbatim, so it is read as bytes, without unpickling numba's types.
+    """
+    import pickle
+
+    try:
+        with open(path, "rb") as f:
+            version = pickle.load(f)
+            data = f.read()
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError):
+        return False
+    if numba_version is not None and version != numba_version:
+        return False
+    if stamp not in data:
+        return False
+    return all(f"UniTuple(int64 x {int(n)})".encode() in data for n in layers)
+
+
+def _cache_missing(kernels, layers: Iterable[int] = ()) -> bool:
+    """True if numba's cache cannot serve every kernel: a first run, or a stale cache (everything compiles).
+
+    Reads the directories numba's cache locators use (without importing numba); an index per
+    compiled function, ``<module>.<function>-<line>.py<ver>.nbi``, must exist in one of them, be
+    fresh (:func:`_index_fresh`: this numba, this content of the kernels' source) and, for the
+    layered kernels, hold the default layer count and every count in ``layers``.
     """
     stem = Path(kernels.__file__).stem
-    names = {f"{stem}.{py.__name__}-" for py in kernels._PY.values()}
+    try:
+        stamp = hashlib.sha256(Path(kernels.__file__).read_bytes()).digest()
+    except OSError:
+        return True
+    nb_version = _installed_numba_version()
+    default = getattr(kernels, "_DEFAULT_LAYERS", None)
+    need = {}
+    for name, py in kernels._PY.items():
+        counts = set(layers) | ({default} if default else set()) if name in kernels.LAYERED else set()
+        need[f"{stem}.{py.__name__}-"] = sorted(counts)
     for d in _cache_dirs(kernels.__file__):
         try:
-            found = {n for n in names for f in os.listdir(d) if f.startswith(n) and f.endswith(".nbi")}
+            files = os.listdir(d)
         except OSError:
             continue
-        if found == names:
+        ok = 0
+        for prefix, counts in need.items():
+            index = [f for f in files if f.startswith(prefix) and f.endswith(".nbi")]
+            if any(_index_fresh(Path(d) / f, nb_version, stamp, counts) for f in index):
+                ok += 1
+        if ok == len(need):
             return False
     return True
 
@@ -80,9 +139,10 @@ def precompile(layers: Iterable[int] = (), out: TextIO | None = None, prefix: st
     prefix
         Start of each progress line (the command's name).
     only_if_missing
-        Do nothing when numba's cache already has an index for every kernel
-        (a later run: each process loads what it needs by itself, in
-        parallel, faster than loading everything here first).
+        Do nothing when numba's cache already serves every kernel (a fresh
+        index for each, with the layer counts asked for: a later run, where
+        each process loads what it needs by itself, in parallel, faster than
+        loading everything here first).
 
     Returns
     -------
@@ -94,7 +154,8 @@ def precompile(layers: Iterable[int] = (), out: TextIO | None = None, prefix: st
 
     out = sys.stderr if out is None else out
     t0 = time.perf_counter()
-    missing = _cache_missing(_kernels)
+    layers = tuple(layers)
+    missing = _cache_missing(_kernels, layers)
     if only_if_missing and not missing:
         return time.perf_counter() - t0  # without importing numba
     if not _kernels.enabled():
