@@ -114,6 +114,7 @@ def main() -> int:
         print(f"{name:28s} cold {cold:5.1f} s (cpu {cold_cpu:5.1f} s)   warm {warm[0]:5.1f} s (cpu {warm[1]:5.1f} s)"
               f"   load {load:.1f} -> {os.getloadavg()[0]:.1f}  ({a.config}{', fresh clone' if a.clone else ''})",
               flush=True)
+    print("targets (issue 10): warm pfc up first frame <= 3 s, warm pfc bench run --frames 16 <= 3 s")
     return 0
 
 

@@ -19,7 +19,10 @@ Compilation: the kernels are compiled on first request (:func:`get`), with
 explicit signatures (so a wrong argument type raises instead of silently
 compiling a new specialisation inside a timed frame) and ``cache=True`` (the
 machine code is kept in ``__pycache__`` and loaded in later processes in
-milliseconds). The objects request their kernels in their constructors;
+milliseconds). Processes that build the same kernel at the same time (the
+services of a system started without ``pfc up``, test workers) take a file
+lock per kernel in numba's cache directory first: one compiles, the others
+wait and then load its result from the cache, instead of all compiling it. The objects request their kernels in their constructors;
 :meth:`pfc_core.loop.FastLoop.warm_up` makes sure everything is built.
 
 This module is pure numerics (no I/O); the kernels write into the buffers
@@ -28,9 +31,11 @@ they are given and allocate nothing.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 from collections.abc import Iterable
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -430,6 +435,47 @@ def _signatures(nb):
     }
 
 
+def cache_dirs(py_file: str = __file__) -> list[str]:
+    """Where numba's cache locators look for the cache of functions defined in ``py_file``, in order.
+
+    ``NUMBA_CACHE_DIR`` (a subdirectory named after the source directory), else
+    ``__pycache__`` next to the file (when writable), else the per-user cache
+    directory (same subdirectory name); no import of numba.
+    """
+    src = os.path.dirname(os.path.abspath(py_file))
+    sub = f"{os.path.basename(src)}_{hashlib.sha1(src.encode()).hexdigest()}"
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return [os.path.join(os.environ["NUMBA_CACHE_DIR"], sub)]
+    home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return [os.path.join(src, "__pycache__"), os.path.join(home, "numba", sub)]
+
+
+@contextmanager
+def _compile_lock(name: str):
+    """Hold an exclusive lock (``flock``) on ``<cache dir>/<name>.compile.lock`` while numba
+    loads or compiles ``name``; without a writable cache directory or ``fcntl``, no lock."""
+    fd = None
+    try:
+        import fcntl
+
+        for d in cache_dirs():
+            try:
+                os.makedirs(d, exist_ok=True)
+                fd = os.open(os.path.join(d, f"{name}.compile.lock"), os.O_RDWR | os.O_CREAT, 0o666)
+                break
+            except OSError:
+                continue
+        if fd is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+    except (ImportError, OSError):
+        pass
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # releases the lock
+
+
 _helpers_bound = False
 
 
@@ -488,7 +534,8 @@ def get(name: str, layers: int | None = None):
             sig = _signatures(nb)[name]
             if name in LAYERED:
                 sig = sig(layers)
-            fn = nb.njit(sig, cache=True, fastmath=False, nogil=True)(py)
+            with _compile_lock(name):  # another process compiling it: wait, then load its result
+                fn = nb.njit(sig, cache=True, fastmath=False, nogil=True)(py)
             _compiled[key] = fn
     return fn
 

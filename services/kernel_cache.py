@@ -50,12 +50,9 @@ def layer_counts(cfg) -> range:
 
 def _cache_dirs(py_file: str) -> list[Path]:
     """Where numba looks for the cache of functions defined in ``py_file`` (its locators, in order)."""
-    src = os.path.dirname(os.path.abspath(py_file))
-    sub = f"{os.path.basename(src)}_{hashlib.sha1(src.encode()).hexdigest()}"
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return [Path(os.environ["NUMBA_CACHE_DIR"]) / sub]
-    user = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "numba" / sub
-    return [Path(src) / "__pycache__", user]
+    from pfc_core._kernels import cache_dirs
+
+    return [Path(d) for d in cache_dirs(py_file)]
 
 
 def _installed_numba_version() -> str | None:

@@ -4,6 +4,7 @@ without importing numba, on a real numba cache of a small kernel module."""
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 
 import pytest
@@ -43,7 +44,7 @@ def _compile(mod, layers):
 
 
 def test_fresh_stale_and_missing_layer_counts(tmp_path, monkeypatch):
-    if "NUMBA_CACHE_DIR" in __import__("os").environ:
+    if "NUMBA_CACHE_DIR" in os.environ:
         monkeypatch.delenv("NUMBA_CACHE_DIR")  # the locators as numba resolved them at import: in-tree
         if numba.config.CACHE_DIR:
             pytest.skip("numba was imported with NUMBA_CACHE_DIR set")
@@ -72,3 +73,22 @@ def test_another_numba_version_is_stale(tmp_path, monkeypatch):
     assert not kernel_cache._cache_missing(mod)
     monkeypatch.setattr(kernel_cache, "_installed_numba_version", lambda: "0.0.1")
     assert kernel_cache._cache_missing(mod)
+
+
+def test_compile_lock_excludes_another_process(tmp_path, monkeypatch):
+    """While one process loads or compiles a kernel, another that wants it waits on the same lock file."""
+    import subprocess
+
+    from pfc_core import _kernels
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    (d,) = _kernels.cache_dirs()
+    assert d.startswith(str(tmp_path))
+    probe = ("import fcntl, os, sys; fd = os.open(sys.argv[1], os.O_RDWR)\n"
+             "try:\n    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB); print('free')\n"
+             "except BlockingIOError:\n    print('held')\n")
+    with _kernels._compile_lock("chain_back"):
+        lock = os.path.join(d, "chain_back.compile.lock")
+        held = subprocess.run([sys.executable, "-c", probe, lock], capture_output=True, text=True, check=True)
+    free = subprocess.run([sys.executable, "-c", probe, lock], capture_output=True, text=True, check=True)
+    assert held.stdout.strip() == "held" and free.stdout.strip() == "free"
