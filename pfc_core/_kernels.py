@@ -19,10 +19,12 @@ Compilation: the kernels are compiled on first request (:func:`get`), with
 explicit signatures (so a wrong argument type raises instead of silently
 compiling a new specialisation inside a timed frame) and ``cache=True`` (the
 machine code is kept in ``__pycache__`` and loaded in later processes in
-milliseconds). Processes that build the same kernel at the same time (the
-services of a system started without ``pfc up``, test workers) take a file
-lock per kernel in numba's cache directory first: one compiles, the others
-wait and then load its result from the cache, instead of all compiling it. The objects request their kernels in their constructors;
+milliseconds). Processes that must compile the same kernel at the same time
+(the services of a system started without ``pfc up``, test workers in a
+fresh checkout) take a file lock per kernel in numba's cache directory
+first: one compiles, the others wait and then load its result from the
+cache, instead of all compiling it. A kernel the cache already serves is
+loaded without the lock. The objects request their kernels in their constructors;
 :meth:`pfc_core.loop.FastLoop.warm_up` makes sure everything is built.
 
 This module is pure numerics (no I/O); the kernels write into the buffers
@@ -450,11 +452,47 @@ def cache_dirs(py_file: str = __file__) -> list[str]:
     return [os.path.join(src, "__pycache__"), os.path.join(home, "numba", sub)]
 
 
+_source_digest: bytes | None = None
+
+
+def _cache_serves(py, layers: int | None) -> bool:
+    """True if numba's cache has a fresh entry for ``py`` (and, for a layered kernel, its ``layers``).
+
+    Read as bytes, without unpickling (see :mod:`services.kernel_cache`): the index must hold
+    the SHA-256 of this file's content (numba's stamp) and, for a layered kernel, the
+    ``UniTuple(int64 x L)`` of its signature. Then the load needs no lock: a loaded machine must
+    not make a process wait for another one's (possibly starved) cache load.
+    """
+    global _source_digest
+    try:
+        if _source_digest is None:
+            with open(__file__, "rb") as f:
+                _source_digest = hashlib.sha256(f.read()).digest()
+        prefix = f"{os.path.splitext(os.path.basename(__file__))[0]}.{py.__name__}-"
+        for d in cache_dirs():
+            try:
+                names = [n for n in os.listdir(d) if n.startswith(prefix) and n.endswith(".nbi")]
+            except OSError:
+                continue
+            for n in names:
+                with open(os.path.join(d, n), "rb") as f:
+                    data = f.read()
+                if _source_digest in data and (layers is None or f"UniTuple(int64 x {layers})".encode() in data):
+                    return True
+    except OSError:
+        return False
+    return False
+
+
 @contextmanager
-def _compile_lock(name: str):
+def _compile_lock(name: str, skip: bool = False):
     """Hold an exclusive lock (``flock``) on ``<cache dir>/<name>.compile.lock`` while numba
-    loads or compiles ``name``; without a writable cache directory or ``fcntl``, no lock."""
+    compiles ``name``; no lock with ``skip`` (the cache serves it), without a writable cache
+    directory or without ``fcntl``."""
     fd = None
+    if skip:
+        yield
+        return
     try:
         import fcntl
 
@@ -534,7 +572,8 @@ def get(name: str, layers: int | None = None):
             sig = _signatures(nb)[name]
             if name in LAYERED:
                 sig = sig(layers)
-            with _compile_lock(name):  # another process compiling it: wait, then load its result
+            # another process compiling it: wait, then load its result (no lock when it is cached)
+            with _compile_lock(name, skip=_cache_serves(py, layers if name in LAYERED else None)):
                 fn = nb.njit(sig, cache=True, fastmath=False, nogil=True)(py)
             _compiled[key] = fn
     return fn
