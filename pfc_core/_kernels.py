@@ -19,7 +19,12 @@ Compilation: the kernels are compiled on first request (:func:`get`), with
 explicit signatures (so a wrong argument type raises instead of silently
 compiling a new specialisation inside a timed frame) and ``cache=True`` (the
 machine code is kept in ``__pycache__`` and loaded in later processes in
-milliseconds). The objects request their kernels in their constructors;
+milliseconds). Processes that must compile the same kernel at the same time
+(the services of a system started without ``pfc up``, test workers in a
+fresh checkout) take a file lock per kernel in numba's cache directory
+first: one compiles, the others wait and then load its result from the
+cache, instead of all compiling it. A kernel the cache already serves is
+loaded without the lock. The objects request their kernels in their constructors;
 :meth:`pfc_core.loop.FastLoop.warm_up` makes sure everything is built.
 
 This module is pure numerics (no I/O); the kernels write into the buffers
@@ -28,9 +33,11 @@ they are given and allocate nothing.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 from collections.abc import Iterable
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -525,6 +532,83 @@ def _signatures(nb):
     }
 
 
+def cache_dirs(py_file: str = __file__) -> list[str]:
+    """Where numba's cache locators look for the cache of functions defined in ``py_file``, in order.
+
+    ``NUMBA_CACHE_DIR`` (a subdirectory named after the source directory), else
+    ``__pycache__`` next to the file (when writable), else the per-user cache
+    directory (same subdirectory name); no import of numba.
+    """
+    src = os.path.dirname(os.path.abspath(py_file))
+    sub = f"{os.path.basename(src)}_{hashlib.sha1(src.encode()).hexdigest()}"
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return [os.path.join(os.environ["NUMBA_CACHE_DIR"], sub)]
+    home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return [os.path.join(src, "__pycache__"), os.path.join(home, "numba", sub)]
+
+
+_source_digest: bytes | None = None
+
+
+def _cache_serves(py, layers: int | None) -> bool:
+    """True if numba's cache has a fresh entry for ``py`` (and, for a layered kernel, its ``layers``).
+
+    Read as bytes, without unpickling (see :mod:`services.kernel_cache`): the index must hold
+    the SHA-256 of this file's content (numba's stamp) and, for a layered kernel, the
+    ``UniTuple(int64 x L)`` of its signature. Then the load needs no lock: a loaded machine must
+    not make a process wait for another one's (possibly starved) cache load.
+    """
+    global _source_digest
+    try:
+        if _source_digest is None:
+            with open(__file__, "rb") as f:
+                _source_digest = hashlib.sha256(f.read()).digest()
+        prefix = f"{os.path.splitext(os.path.basename(__file__))[0]}.{py.__name__}-"
+        for d in cache_dirs():
+            try:
+                names = [n for n in os.listdir(d) if n.startswith(prefix) and n.endswith(".nbi")]
+            except OSError:
+                continue
+            for n in names:
+                with open(os.path.join(d, n), "rb") as f:
+                    data = f.read()
+                if _source_digest in data and (layers is None or f"UniTuple(int64 x {layers})".encode() in data):
+                    return True
+    except OSError:
+        return False
+    return False
+
+
+@contextmanager
+def _compile_lock(name: str, skip: bool = False):
+    """Hold an exclusive lock (``flock``) on ``<cache dir>/<name>.compile.lock`` while numba
+    compiles ``name``; no lock with ``skip`` (the cache serves it), without a writable cache
+    directory or without ``fcntl``."""
+    fd = None
+    if skip:
+        yield
+        return
+    try:
+        import fcntl
+
+        for d in cache_dirs():
+            try:
+                os.makedirs(d, exist_ok=True)
+                fd = os.open(os.path.join(d, f"{name}.compile.lock"), os.O_RDWR | os.O_CREAT, 0o666)
+                break
+            except OSError:
+                continue
+        if fd is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+    except (ImportError, OSError):
+        pass
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # releases the lock
+
+
 _helpers_bound = False
 
 
@@ -583,7 +667,9 @@ def get(name: str, layers: int | None = None):
             sig = _signatures(nb)[name]
             if name in LAYERED:
                 sig = sig(layers)
-            fn = nb.njit(sig, cache=True, fastmath=name in _REASSOCIATED, nogil=True)(py)
+            # another process compiling it: wait, then load its result (no lock when it is cached)
+            with _compile_lock(name, skip=_cache_serves(py, layers if name in LAYERED else None)):
+                fn = nb.njit(sig, cache=True, fastmath=name in _REASSOCIATED, nogil=True)(py)
             _compiled[key] = fn
     return fn
 

@@ -59,6 +59,7 @@ __all__ = [
     "coefficients_from_identification",
     "DesignOutcome",
     "design_tilt_lqg",
+    "line_threshold",
 ]
 
 ALPHA_MIN = 0.95
@@ -317,8 +318,13 @@ def _kernel_nearest(table: np.ndarray, rows, offset_bins: np.ndarray) -> np.ndar
 
 
 def _wrap(f):
-    """Frequencies wrapped into [-1/2, 1/2) cycles/frame."""
-    return (np.asarray(f) + 0.5) % 1.0 - 0.5
+    """Frequencies wrapped into [-1/2, 1/2) cycles/frame (NaN stays NaN).
+
+    ``f - floor(f + 1/2)``: the same values as ``(f + 1/2) % 1 - 1/2`` to rounding, and ~10x
+    faster on the peak tables, which are mostly NaN (a float remainder of NaN takes numpy's slow path).
+    """
+    f = np.asarray(f)
+    return f - np.floor(f + 0.5)
 
 
 # --------------------------------------------------------------------------- peaks
@@ -348,10 +354,29 @@ def _find_peaks(
     d_grid = np.linspace(-0.375, 0.375, 7)
 
     def correlate(r: np.ndarray) -> np.ndarray:
+        # out[i] = sum_jj ref[jj] r[(i + jj) % S]: slices of a copy wrapped by halfwidth rows
+        # at both ends (the terms in the order of the former np.roll sum, so the same values)
+        rp = np.concatenate([r[-halfwidth:], r, r[:halfwidth]], axis=0)
         out = np.zeros_like(r)
+        tmp = np.empty_like(r)
         for jj, kk in zip(j, ref):
-            out += kk * np.roll(r, -jj, axis=0)
+            np.multiply(rp[halfwidth + jj : halfwidth + jj + s], kk, out=tmp)
+            out += tmp
         return out
+
+    # The candidate centres lie on the table's 1/32-bin lattice (see dpar below): centre
+    # offset q / 32 bins, |q| <= 16 + 32 * 0.375. So the kernel values at the J local bins,
+    # g[a, q, j] = table[a, 32 j - q], and their energies are tabulated once, and the data's
+    # projections on all of them are one (Ma, J) x (J, A Q) product per round.
+    up = int(round(1.0 / _TABLE_STEP))
+    q_max = up // 2 + int(round(float(np.max(np.abs(d_grid))) * up))
+    q_all = np.arange(-q_max, q_max + 1)
+    n_q = q_all.size
+    g_lat = table[:, (up * j[None, :] - q_all[:, None]) % table.shape[1]]  # (A, Q, J)
+    gg_lat = np.einsum("aqj,aqj->aq", g_lat, g_lat)
+    g_mat = np.ascontiguousarray(g_lat.reshape(-1, j.size).T)  # (J, A Q)
+    d_steps = np.rint(d_grid * up).astype(np.intp)
+    a_base = (np.arange(n_a) * n_q)[:, None, None]
 
     corr = correlate(resid)
     chf = corr[hf_mask]
@@ -392,10 +417,11 @@ def _find_peaks(
         # local data and candidate line centres (bins), fitted on the |alpha| x offset grid
         y = resid[(i0[:, None] + j[None, :]) % s, act[:, None]]  # (Ma, J)
         centre = i0[:, None] + dpar[:, None] + d_grid[None, :]  # (Ma, D)
-        off = j[None, None, :] - (dpar[:, None, None] + d_grid[None, :, None])  # (Ma, D, J)
-        g = _kernel_nearest(table, None, off)  # (A, Ma, D, J)
-        gy = np.einsum("amdj,mj->amd", g, y)
-        gg = np.einsum("amdj,amdj->amd", g, g)
+        # lattice index of each candidate centre dpar + d (exact: both are multiples of 1/32)
+        qi = np.rint(dpar * up).astype(np.intp)[:, None] + d_steps[None, :] + q_max  # (Ma, D)
+        proj = y @ g_mat  # (Ma, A Q): the data against every tabulated kernel
+        gy = proj[ca[None, :, None], a_base + qi[None, :, :]]  # (A, Ma, D)
+        gg = gg_lat[:, qi]  # (A, Ma, D)
         yy = np.einsum("mj,mj->m", y, y)
         var = gy / gg
         sse = np.where(var > 0, yy[None, :, None] - gy * var, yy[None, :, None])
@@ -467,36 +493,49 @@ def _metric_map(
     # per mode and frequency bin: code = 1024 * matched + possible, so one gather and one sum
     # give both counts (matched needs a peak within tol_m of the bin centre)
     # occupancy: bin b of mode m is True if a peak lies within tol_m of the bin centre.
-    # Each peak covers a run of bins [lo, hi]; runs are drawn with a difference array on
-    # three periods (the run may wrap around +-1/2) and folded back.
+    # Each peak covers a run of bins [lo, hi] (it may wrap around +-1/2); the runs are drawn
+    # with a difference array on one period, a wrapped run as its two pieces.
     m_idx, p_idx = np.nonzero(np.isfinite(peak_freq))
     f = peak_freq[m_idx, p_idx]
     half_w = tol_m[m_idx] + 0.5 * width
     lo = np.ceil((f - half_w + 0.5) / width - 0.5).astype(np.int64) + n_bins
     hi = np.floor((f + half_w + 0.5) / width - 0.5).astype(np.int64) + n_bins
-    ext = np.zeros((k.size, 3 * n_bins + 1), dtype=np.int32)
-    np.add.at(ext, (m_idx, np.clip(lo, 0, 3 * n_bins)), 1)
-    np.add.at(ext, (m_idx, np.clip(hi + 1, 0, 3 * n_bins)), -1)
-    run = np.cumsum(ext[:, : 3 * n_bins], axis=1)
-    occ = (run[:, :n_bins] + run[:, n_bins : 2 * n_bins] + run[:, 2 * n_bins :]) > 0
+    drawn = hi >= lo
+    m_idx, lo, hi = m_idx[drawn], lo[drawn], hi[drawn]
+    full = hi - lo + 1 >= n_bins  # covers every bin
+    start = np.where(full, 0, lo % n_bins)
+    stop = np.where(full, n_bins, start + (hi - lo) + 1)  # exclusive, may pass the end of the period
+    wraps = stop > n_bins
+    diff = np.zeros((k.size, n_bins + 1), dtype=np.int16)
+    np.add.at(diff, (m_idx, start), 1)
+    np.add.at(diff, (m_idx, np.minimum(stop, n_bins)), -1)
+    np.add.at(diff, (m_idx[wraps], 0), 1)
+    np.add.at(diff, (m_idx[wraps], stop[wraps] - n_bins), -1)
+    occ = np.cumsum(diff[:, :n_bins], axis=1, dtype=np.int16) > 0
     code = (possible_bin[None, :] * (1 + 1024 * occ)).astype(np.int32)
     code_flat = code.ravel()
     base = (np.arange(k.size) * n_bins).astype(np.int32)
     # bin index of the predicted frequency, -(k vx + l vy)/N, shifted so that f = -1/2 is bin 0
     bx = (-k[None, :] * vx[:, None] / n) * n_bins  # (n_vx, M)
     by = (-l[None, :] * vy[:, None] / n) * n_bins + n_bins / 2  # (n_vy, M)
-    out = np.empty((vy.size, vx.size))
     mask = n_bins - 1
     # a positive multiple of n_bins makes truncation equal to floor
     bx = (bx + n_bins * (2 + int(np.ceil(np.abs(bx).max() / n_bins)))).astype(np.float32)
     by = (by + n_bins * (2 + int(np.ceil(np.abs(by).max() / n_bins)))).astype(np.float32)
-    for iy in range(vy.size):
-        idx = ((bx + by[iy]).astype(np.int32) & mask) + base
-        tot = code_flat[idx].sum(axis=1)
-        npos = tot % 1024
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[iy] = np.where(npos >= min_possible, (tot // 1024) / npos, np.nan)
-    return out
+    # every (vy, vx) node at once, in blocks of rows (bounded memory: ~1.5 MB per row at M = 700)
+    tot = np.empty((vy.size, vx.size), dtype=np.int64)
+    rows = max(1, (1 << 21) // max(1, vx.size * k.size))
+    idx = np.empty((min(rows, vy.size), vx.size, k.size), dtype=np.int32)
+    for iy0 in range(0, vy.size, rows):
+        b = by[iy0 : iy0 + rows]
+        ib = idx[: b.shape[0]]
+        np.add(bx[None, :, :], b[:, None, :], out=ib, casting="unsafe")
+        np.bitwise_and(ib, mask, out=ib)
+        ib += base
+        tot[iy0 : iy0 + b.shape[0]] = code_flat[ib].sum(axis=2)
+    npos = tot % 1024
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(npos >= min_possible, (tot // 1024) / npos, np.nan)
 
 
 def _match(
@@ -683,6 +722,24 @@ def periodic_component(x: np.ndarray, period_frames: float) -> tuple[np.ndarray,
     return np.concatenate([comb] * reps, axis=0)[:t], fraction
 
 
+def _periodic_fraction(xm: np.ndarray, k: int, tp: int) -> float:
+    """The ``fraction`` of :func:`periodic_component` for ``K = k`` periods in ``T' = tp`` frames.
+
+    ``xm`` is the mean-removed series. By Parseval the power of the kept harmonic bins
+    ``h K`` of the stretch's real DFT is the power of the periodic part, so neither the
+    inverse transform nor the continued series is needed (what the period search evaluates
+    a few dozen times). As :func:`numpy.fft.irfft`, the Nyquist bin counts once, by its real part.
+    """
+    spec = np.fft.rfft(xm[:tp], axis=0)
+    kept = spec[k::k]
+    power = 2.0 * np.sum(kept.real**2 + kept.imag**2)
+    if tp % 2 == 0 and (tp // 2) % k == 0:  # the Nyquist bin is a harmonic: once, real part only
+        nyq = spec[tp // 2]
+        power -= np.sum(2.0 * (nyq.real**2 + nyq.imag**2) - nyq.real**2)
+    total = float(np.sum(xm[:tp] ** 2))
+    return float(power / tp / total) if total > 0 else 0.0
+
+
 def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range: float = 0.03,
                       min_fraction: float = 0.5) -> tuple[float | None, float]:
     """Period of a periodic component of ``x`` near a guess: the plate-reset comb of a bench.
@@ -719,6 +776,8 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
         return None, 0.0
     lo, hi = p0 * (1 - relative_range), p0 * (1 + relative_range)
     cache: dict[tuple[int, int], float] = {}
+    xm = np.asarray(x, dtype=float)
+    xm = xm - xm.mean(axis=0)
 
     def key(p: float) -> tuple[int, int]:
         # what periodic_component uses for this period: K whole periods in T' frames
@@ -731,7 +790,7 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
         # fit one more period) and is ~0 for a series with no comb
         kk = key(p)
         if kk not in cache:
-            f = periodic_component(x, kk[1] / kk[0])[1] if kk[0] >= 2 else -np.inf
+            f = _periodic_fraction(xm, *kk) if kk[0] >= 2 else -np.inf
             cache[kk] = (f * kk[0] - 1.0) / (kk[0] - 1.0) if kk[0] >= 2 else -np.inf
         return cache[kk]
 
@@ -753,8 +812,72 @@ def reset_comb_period(x: np.ndarray, period_guess_frames: float, relative_range:
     return best_p, best_f
 
 
+#: Bins either side of a tip/tilt line (beyond the main lobes) whose PSD gives its local continuum.
+LINE_CONTINUUM_BINS = 12
+
+
+def line_threshold(n_frames: int, segment_length: int, n_tests: int, false_alarm: float,
+                   continuum_bins: float = 2 * (LINE_CONTINUUM_BINS - 6)) -> float:
+    """How many times its local continuum a Welch PSD bin must exceed to be a line.
+
+    A bin of :func:`pfc_core.psd.welch_psd` with no line in it is its continuum times
+    ``chi^2_nu / nu`` (``nu`` = :func:`pfc_core.psd.welch_dof`), and the continuum is itself
+    estimated from ``continuum_bins`` bins (:func:`_local_continuum`), so the ratio is close
+    to an F variable with ``(nu, nu_c)`` degrees of freedom, ``nu_c = nu * continuum_bins /
+    (B * pi / 2)``: ``B`` is the window's equivalent noise bandwidth in bins (1.73 for the
+    Blackman window; bins closer than that are not independent) and ``pi / 2`` the variance
+    of a median against a mean. Over ``n_tests`` bins searched, a ratio above the returned
+    factor happens by chance with probability at most ``false_alarm`` (per-bin tail
+    ``false_alarm / n_tests``, a union bound: neighbouring bins are correlated, so the true
+    rate is lower).
+    """
+    from scipy.special import fdtri
+
+    from pfc_core.psd import blackman_window, welch_dof
+
+    if not 0.0 < false_alarm < 1.0:
+        raise WindIdError(f"line_false_alarm must be in (0, 1), got {false_alarm}")
+    nu = welch_dof(int(n_frames), int(segment_length))
+    w = blackman_window(int(segment_length))
+    enbw = segment_length * float(np.sum(w * w)) / float(np.sum(w)) ** 2
+    nu_c = nu * max(float(continuum_bins), 1.0) / (enbw * np.pi / 2.0)
+    return float(fdtri(nu, nu_c, 1.0 - false_alarm / max(1, int(n_tests))))
+
+
+def _local_continuum(psd: np.ndarray, centre_bin: int, exclude: np.ndarray, nu: float,
+                     width: int = LINE_CONTINUUM_BINS) -> tuple[float, int]:
+    """The continuum under a line at positive bin ``centre_bin`` of a real series' (even) PSD.
+
+    On the bins ``1 .. S/2`` (the spectrum is even, 0 is the removed mean), within ``width``
+    bins below and above the line, the ``exclude`` ones left out (its main lobe): the median of each side divided by the median of
+    ``chi^2_nu / nu``, then the geometric mean of the two sides, exact for a continuum that
+    is locally a power law or an exponential (the tilt's steep spectrum at low frequency is
+    neither over- nor under-estimated) and insensitive to a neighbouring line. Both sides are
+    needed: a line with no bin left below its main lobe (within ~4 bins of 0) is not
+    accepted, since the continuum above it alone would underestimate a steep one.
+
+    Returns the continuum (``inf``: nothing to compare with, no line accepted) and the
+    number of bins it was estimated from.
+    """
+    from scipy.special import chdtri
+
+    half = psd.shape[0] // 2
+    med = []
+    used = 0
+    for lo, hi in ((centre_bin - width, centre_bin - 1), (centre_bin + 1, centre_bin + width)):
+        idx = np.arange(max(lo, 1), min(hi, half) + 1)
+        vals = psd[idx[~exclude[idx]]]
+        if vals.size == 0:
+            return float("inf"), 0
+        used += vals.size
+        med.append(max(float(np.median(vals)), 0.0))
+    unbias = float(chdtri(nu, 0.5)) / nu  # the median of chi^2_nu / nu, slightly below 1
+    return float(np.exp(np.mean(np.log(np.maximum(med, 1e-300))))) / unbias, used
+
+
 def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol: float, low_cut: float,
-                    max_peaks: int, nm_per_slope: float, comb_guesses: Sequence[float] = ()):
+                    max_peaks: int, nm_per_slope: float, comb_guesses: Sequence[float] = (),
+                    false_alarm: float = 1e-3):
     """Lines in the tilt POL (T, 2) nm/subap: mirrored peak pairs of its (even) spectrum.
 
     The same peak search as the modes' (the series is real, so a line is a pair at ``+-f``);
@@ -766,6 +889,15 @@ def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol:
     one the data confirm (:func:`reset_comb_period`) has its periodic component removed
     before the search, so the comb's harmonics are not taken for lines and no longer bury a
     real line between them. Returns the confirmed ``(period, share)`` pairs too.
+
+    Detection floor: the matched filter's test is against the high-frequency floor, which the
+    tilt's steep continuum exceeds by orders of magnitude at low frequency, and the spectrum
+    of a real series is even, so every chance peak comes with its mirror. A pair is
+    therefore a line only if the PSD at its peak (its bin or one beside it) exceeds the local
+    continuum (:func:`_local_continuum`) by :func:`line_threshold`: the factor that a bin
+    without a line passes with probability ``false_alarm`` over all the bins searched on both
+    axes (white noise alone or a smooth continuum then give a chance line in at most one
+    identification out of ``1 / false_alarm``).
     """
     a = np.asarray(tt, dtype=float)
     if a.ndim != 2 or a.shape[1] != 2 or not np.all(np.isfinite(a)):
@@ -784,11 +916,22 @@ def _tip_tilt_lines(tt: np.ndarray, s: int, n_sigma: float, halfwidth: int, tol:
     resid = spsd - floor[None, :]
     pk = _find_peaks(resid.copy(), s, max_peaks, n_sigma, halfwidth, hf)
     pair = mirrored_peaks(pk.freq, tol, low_cut)
+    from pfc_core.psd import welch_dof
+
+    nu = welch_dof(a.shape[0], s)
+    n_tests = 2 * int(np.sum((freqs > 0) & (freqs >= low_cut)))  # positive bins searched, both axes
+    bins = np.arange(s)
     entries = []
     for ax, name in enumerate(("tip", "tilt")):
         sel = pair[ax] & (pk.freq[ax] > 0)
         for i in np.flatnonzero(sel):
             f = pk.freq[ax, i]
+            centre = int(np.rint(f * s)) % s
+            lobes = np.abs(bins - f * s) <= halfwidth + 0.5  # the line's own main lobe (positive side)
+            peak = float(spsd[(centre + np.arange(-1, 2)) % s, ax].max())
+            continuum, used = _local_continuum(spsd[:, ax], centre, lobes, nu)
+            if peak < line_threshold(a.shape[0], s, n_tests, false_alarm, used) * continuum:
+                continue  # no higher above its continuum than chance allows
             j = np.nanargmin(np.where(pair[ax], np.abs(pk.freq[ax] + f), np.inf))
             # the line's power summed over the main lobes at +-f (a fitted kernel narrower than the
             # line would miss its wings)
@@ -827,6 +970,7 @@ def identify_wind(
     line_min_frequency: float = 0.015,
     min_line_snr: float = 4.0,
     plate_length_subap: float | None = None,
+    line_false_alarm: float = 1e-3,
 ) -> WindIdResult:
     """Identify frozen-flow layers in pseudo-open-loop telemetry.
 
@@ -897,6 +1041,11 @@ def identify_wind(
         that periodic part is removed before the tip/tilt line search: the comb is masked,
         not reported, and a line between its harmonics stands out
         (``WindIdResult.reset_combs``). Without a periodic plate nothing is removed.
+    line_false_alarm : float
+        Detection floor of the tip/tilt lines: the probability that a tilt series without a
+        line (white noise, a smooth continuum) gives a chance line in one identification. A
+        line's PSD peak must exceed its local continuum by the factor this sets from the Welch
+        estimate's degrees of freedom (:func:`line_threshold`).
 
     Returns
     -------
@@ -1137,7 +1286,8 @@ def identify_wind(
             speeds = [float(np.hypot(*v)) for v, *_ in layers_raw]
             guesses = [float(plate_length_subap) / sp for sp in speeds if sp > 1e-3]
         tt_entries, tt_psd, tt_var, tt_noise, combs = _tip_tilt_lines(
-            tt, s, n_sigma, 3, tol, line_cut, max_peaks, tilt_nm_per_slope(aperture, n), guesses)
+            tt, s, n_sigma, 3, tol, line_cut, max_peaks, tilt_nm_per_slope(aperture, n), guesses,
+            false_alarm=line_false_alarm)
         if detect_vibrations:
             entries += tt_entries
     vibrations = tuple(_group_lines(entries, tol))
@@ -1450,7 +1600,7 @@ def design_tilt_lqg(result: WindIdResult, lines: Sequence[IdentifiedVibration], 
     -------
     pfc_core.coefficients.TipTiltCoefficients
     """
-    from pfc_core.controllers import TipTiltLqg
+    from pfc_core import transfer
     from pfc_core.kalman import VibrationLine, design_tip_tilt
 
     vl = [VibrationLine(vb.frequency_cycles_per_frame, _line_radius(vb, result), vb.target, vb.variance)
@@ -1458,6 +1608,11 @@ def design_tilt_lqg(result: WindIdResult, lines: Sequence[IdentifiedVibration], 
     alphas = tuple(np.atleast_1d(np.asarray(static_alphas, dtype=float)))
     psd = result.tip_tilt_psd
     on_axis = [[ln.frequency_cycles_per_frame for ln in vl if ln.target == name] for name in ("tip", "tilt")]
+    # the ETF of each candidate on the PSD's bins and at the lines, from one evaluation of its
+    # polynomials (design_tip_tilt has validated it; TipTiltLqg.etf is this same expression)
+    f_eval = np.concatenate([np.asarray(result.freqs, dtype=float), on_axis[0], on_axis[1]])
+    n_f = np.size(result.freqs)
+    at_line = [slice(n_f, n_f + len(on_axis[0])), slice(n_f + len(on_axis[0]), f_eval.size)]
     best: list[tuple[float, float, float]] = [(np.inf, alphas[0], 1.0), (np.inf, alphas[0], 1.0)]
     for a in alphas:
         done = [False, False]
@@ -1465,13 +1620,13 @@ def design_tilt_lqg(result: WindIdResult, lines: Sequence[IdentifiedVibration], 
         while not all(done):
             tt = design_tip_tilt(result.tip_tilt_variance, result.tip_tilt_noise_variance, vl, delay_frames,
                                  static_alpha=a, line_weight=w)
-            ctrl = TipTiltLqg(tt)
-            pred = (np.sum(np.abs(ctrl.etf(result.freqs)) ** 2 * psd, axis=0) if psd is not None
-                    else np.zeros(2))
+            num, den = tt.polynomials()
+            e = transfer.etf(num, den, tt.delay_frames, f_eval, 1.0)
+            pred = (np.sum(np.abs(e[:n_f]) ** 2 * psd, axis=0) if psd is not None else np.zeros(2))
             for ax in range(2):
                 if done[ax]:
                     continue
-                deep = not on_axis[ax] or np.abs(ctrl.etf(on_axis[ax])[:, ax]).max() <= TIP_TILT_LINE_ETF
+                deep = not on_axis[ax] or np.abs(e[at_line[ax], ax]).max() <= TIP_TILT_LINE_ETF
                 if deep or w >= TIP_TILT_MAX_LINE_WEIGHT:
                     done[ax] = True
                     if pred[ax] < best[ax][0]:

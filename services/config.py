@@ -251,6 +251,10 @@ class WindIdConfig(_Strict):
     judge_holdout: Annotated[
         float, Field(gt=0, lt=1, description="fraction of the buffer (its most recent frames) the candidates are judged on")
     ] = 0.25
+    line_false_alarm: Annotated[
+        float, Field(gt=0, lt=1, description="chance of a false tip/tilt vibration line per identification "
+                                             "(sets how far above its local continuum a line must stand)")
+    ] = 1e-3
 
 
 # --------------------------------------------------------------------------- transport
