@@ -357,6 +357,7 @@ class SchedulingConfig(_Strict):
     io_rt_priority: Annotated[int, Field(ge=2, le=99, description="SCHED_FIFO priority of the frame path's I/O threads and the bench")] = 20
     loop_rt_priority: Annotated[int, Field(ge=1, le=98, description="SCHED_FIFO priority of the fast loop's thread (below io_rt_priority)")] = 10
     slow_services: Literal["auto", "idle", "nice"] = "auto"
+    telemetry_rt_priority: Annotated[int, Field(ge=1, le=97, description="SCHED_FIFO priority of the fast loop's telemetry publisher when the frame path is real time (below the loop's)")] = 1
     cpus: Literal["auto", "off"] = "auto"
     fastloop_cpu: Annotated[int | None, Field(ge=0, description="CPU the fast loop keeps (default: the last usable one)")] = None
     bench_cpu: Annotated[int | None, Field(ge=0, description="CPU the simulated bench keeps (default: the first usable one)")] = None
@@ -367,6 +368,9 @@ class SchedulingConfig(_Strict):
             raise ValueError(
                 f"loop_rt_priority ({self.loop_rt_priority}) must be below io_rt_priority ({self.io_rt_priority}): "
                 "the loop's thread would otherwise keep Zenoh's threads from delivering its own frames")
+        if self.telemetry_rt_priority >= self.loop_rt_priority - 1:
+            raise ValueError(f"telemetry_rt_priority ({self.telemetry_rt_priority}) must be below the loop's control "
+                             f"threads ({self.loop_rt_priority - 1}): telemetry must never delay a frame")
         if self.fastloop_cpu is not None and self.fastloop_cpu == self.bench_cpu:
             raise ValueError(f"fastloop_cpu and bench_cpu are both {self.fastloop_cpu}: the fast loop and the bench "
                              "must not share a core (each one's frame path would wait behind the other's)")

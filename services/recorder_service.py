@@ -3,13 +3,16 @@
 The recorder is its own process and a plain subscriber: the fast loop
 publishes telemetry with ``CongestionControl.DROP`` and never waits for it.
 The process runs at the lowest CPU priority (``SCHED_IDLE``, one BLAS thread:
-:func:`idle_priority`). Samples land in large ``FifoChannel`` handlers, one per
-recorded stream (about eight seconds at 1 kHz each), that the main thread
-drains, decodes and buffers; full chunks go to the writer thread (:class:`services.recording.RecordingWriter`
-with ``threaded=True``), which does every HDF5 call, so neither the Zenoh
-callbacks nor the drain ever wait on the disk. A full FIFO holds back the
-recorder's own session (backpressure toward the recorder; the loop's
-publisher drops instead of waiting).
+:func:`idle_priority`). Telemetry samples land in large ``RingChannel`` handlers,
+one per recorded stream (about eight seconds at 1 kHz each), that the main
+thread drains, decodes and buffers; full chunks go to the writer thread
+(:class:`services.recording.RecordingWriter` with ``threaded=True``), which
+does every HDF5 call, so neither the Zenoh callbacks nor the drain ever wait
+on the disk. A recorder more than that far behind loses its oldest samples
+(gaps, counted): it never holds back the telemetry publisher, whose POL the
+wind ID needs (at 2 kHz on two cores a full FIFO stalled the publisher and the
+wind ID never had 2048 contiguous frames). Raw frame messages use
+``FifoChannel`` handlers (their senders drop rather than wait).
 
 Every frame a recorded stream misses is a *gap*: written to the file
 (``/telemetry/<stream>/gaps``), counted in the status and in the file's
@@ -345,7 +348,7 @@ class RecorderService(Service):
             handler = zenoh.handlers.FifoChannel(RAW_FIFO_CAPACITY)
         else:
             key = self.keys.telemetry(stream)
-            handler = zenoh.handlers.FifoChannel(FIFO_CAPACITY_BY_STREAM.get(stream, FIFO_CAPACITY))
+            handler = zenoh.handlers.RingChannel(FIFO_CAPACITY_BY_STREAM.get(stream, FIFO_CAPACITY))
         self._subs.append((stream if stream in RAW_STREAMS else "", self.session.declare_subscriber(key, handler)))
         self._subscribed.add(stream)
         self.log.info("subscribed to %s for stream %s", key, stream)

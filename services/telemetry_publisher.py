@@ -230,7 +230,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parent", type=int, default=None, help="exit when this process is no longer our parent")
     a = ap.parse_args(argv)
     cfg = load_config_text(sys.stdin.read(), "<fast loop's configuration>")
-    scheduling.background_priority(cfg.scheduling.resolved(cfg.bench.clock))
+    sc = cfg.scheduling
+    # Real time below the whole frame path when the frame path is real time: the POL it carries is the
+    # wind ID's input, and at 2 kHz on two cores an idle-class publisher got too little of the CPU the
+    # frame path leaves (it then dropped whole records). Otherwise the lowest class, as before.
+    rt = sc.telemetry_rt_priority if sc.wants_realtime(cfg.bench.clock) and not scheduling.realtime_available() else None
+    if rt is None:
+        scheduling.background_priority(sc.resolved(cfg.bench.clock))
+    else:
+        scheduling.single_threaded_math()
+        scheduling.set_realtime(rt)  # threads started from here on (Zenoh's) inherit it
     log = transport.get_logger("fastloop-telemetry")
     ring = TelemetryRing.attach(RingLayout(a.capacity, cfg.system.grid_size, a.n_woofer), a.fd)
     stop = threading.Event()
@@ -238,7 +247,10 @@ def main(argv: list[str] | None = None) -> int:
     with transport.open_session(cfg.zenoh, "fastloop-telemetry") as session:
         pub = TelemetryPublisher(cfg, ring, session, parent_pid=a.parent)
         pub.stop = stop
-        log.info("publishing telemetry from a ring of %d frames", a.capacity)
+        if rt is not None:
+            scheduling.promote_realtime(rt, rt)  # Zenoh starts some threads lazily, from its own threads
+        log.info("publishing telemetry from a ring of %d frames (%s)", a.capacity,
+                 f"SCHED_FIFO {rt}" if rt is not None else "lowest priority")
         try:
             pub.run()
         finally:

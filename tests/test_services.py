@@ -467,8 +467,15 @@ def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_p
         st = transport.get_status(s, keys, "fastloop")["fastloop"]
         wst = transport.get_status(s, keys, "windid")["windid"]
     pub = st["telemetry_publisher_pid"]
+    # the publisher carries the wind ID's POL: real time below the whole frame path when the frame path
+    # is real time, else the slow services' class
+    rt_publisher = clock == "free" and not realtime_available()
     for pid in (wid.pid, pub):
-        if idle:
+        if pid == pub and rt_publisher:
+            assert _policies(pid) == {os.SCHED_FIFO}
+            assert {os.sched_getparam(int(t)).sched_priority for t in os.listdir(f"/proc/{pid}/task")} == {
+                cfg.scheduling.telemetry_rt_priority}
+        elif idle:
             assert _policies(pid) == {os.SCHED_IDLE}
         else:
             assert os.SCHED_IDLE not in _policies(pid) and os.getpriority(os.PRIO_PROCESS, pid) >= 10
