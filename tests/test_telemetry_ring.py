@@ -140,7 +140,9 @@ def test_publisher_sends_every_pol_frame_once_in_order_and_decimates_the_rest(sy
     for i in range(1, frames):
         _fill(system.ring, i, frame=i, version=3 if i < 120 else 4)
         if i % 16 == 0:
-            time.sleep(0.002)  # a paced writer, like the loop
+            # a writer the publisher keeps up with (one far behind thins the per-frame streams: the next
+            # tests), however loaded the machine is
+            wait_until(lambda: system.ring.header[H["read"]] >= i - 16, 20, what="the publisher to keep up")
     wait_until(lambda: len(system.pol_frames()) >= frames, 20, what=lambda: f"{len(system.pol_frames())} POL frames")
     time.sleep(0.2)
     system.collect()
