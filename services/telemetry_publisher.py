@@ -15,7 +15,7 @@ polled every few milliseconds and the records are turned into the
 
 Publishing uses the ``reliable`` QoS (congestion control ``BLOCK``): a slow
 subscriber such as the recorder slows this process down, never the loop.
-While this process is more than a quarter of the ring behind (its CPU share
+With a free-running bench, while this process is more than a quarter of the ring behind (its CPU share
 is what the frame path leaves, which at 2 kHz on two cores may not be
 enough), it publishes only the POL of the records it catches up on: the POL
 feeds the wind ID, which needs it unbroken, and is one message per
@@ -92,6 +92,8 @@ class TelemetryPublisher:
                     for s in wire.TELEMETRY_STREAMS}
         self.block = _PolBlock(POL_BLOCK_FRAMES, self.grid.half_shape)
         self.next_index = ring.written  # records written before we came up are not replayed twice
+        # thinning is for a free-running loop short of CPU; in lockstep nothing has a deadline to keep
+        self.shed_backlog = ring.capacity // 4 if cfg.bench.clock == "free" else ring.capacity
         self.dec = cfg.telemetry.decimation
         self.pol_dec = cfg.telemetry.pol_decimation
         self.kinds = wire.CONTROLLER_KINDS
@@ -120,7 +122,7 @@ class TelemetryPublisher:
             lost = written - (ring.capacity - 1) - start
             header[_H["dropped"]] += lost
             start += lost
-        shed = self.ring.capacity // 4
+        shed = self.shed_backlog
         for index in range(start, written):
             self._publish(index, pol_only=written - index > shed)
         self.next_index = written

@@ -85,9 +85,10 @@ def test_attach_refuses_a_too_small_mapping():
 class _System:
     """A hub session standing in for the fast loop, a ring, and the real publisher process."""
 
-    def __init__(self, tmp_path, capacity: int, decimation: int):
+    def __init__(self, tmp_path, capacity: int, decimation: int, clock: str = "lockstep"):
         port = free_port()
         d = small_config(port, loop=f"ring{port}")
+        d["bench"]["clock"] = clock
         d["telemetry"] = {"decimation": decimation, "ring_frames": max(capacity, 64)}
         self.cfg = load_config_text(dump_config_toml(d))
         self.keys = wire.Keys(self.cfg.zenoh.loop)
@@ -124,8 +125,8 @@ class _System:
 
 @pytest.fixture
 def system(tmp_path, request):
-    capacity, decimation = request.param
-    s = _System(tmp_path, capacity, decimation)
+    capacity, decimation, *clock = request.param
+    s = _System(tmp_path, capacity, decimation, *clock)
     yield s
     s.close()
     assert s.proc.returncode is not None
@@ -199,10 +200,11 @@ def test_records_the_publisher_could_not_keep_up_with_are_counted_not_published(
     assert len(set(frames)) == len(frames)
 
 
-@pytest.mark.parametrize("system", [(256, 1)], indirect=True)
+@pytest.mark.parametrize("system", [(256, 1, "free")], indirect=True)
 def test_a_publisher_far_behind_sends_every_pol_frame_and_thins_the_other_streams(system):
-    """More than a quarter of the ring behind, the publisher sends the POL of every record it catches up
-    on and counts the others' residual/commands/timing/state as thinned; near the head it sends all."""
+    """With a free-running bench, more than a quarter of the ring behind, the publisher sends the POL of
+    every record it catches up on and counts the others' residual/commands/timing/state as thinned;
+    near the head it sends all."""
     _fill(system.ring, 0, frame=0)
     wait_until(lambda: system.pol_frames(), 20, what="the first POL frame")
     total = 201
