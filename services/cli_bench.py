@@ -16,7 +16,8 @@ from pfc_core.kinds import CONTROLLER_KINDS
 __all__ = ["register"]
 
 
-def _wind(text: str) -> tuple[float, float]:
+def wind_argument(text: str) -> tuple[float, float]:
+    """``--wind VX,VY`` (subap/frame) as a pair of floats, or an argparse error that says what is expected."""
     try:
         vx, vy = (float(v) for v in text.split(","))
     except ValueError:
@@ -49,9 +50,9 @@ def register(subparsers) -> None:
     run.add_argument("--config", default="configs/paper.toml", help="TOML scenario (default: %(default)s)")
     run.add_argument("--controller", choices=CONTROLLER_KINDS, default=None,
                      help="controller (default: the kind of --coefficients, else controller.initial of the config)")
-    run.add_argument("--wind", type=_wind, default=None, metavar="VX,VY",
+    run.add_argument("--wind", type=wind_argument, default=None, metavar="VX,VY",
                      help="override the atmosphere's wind, subap/frame")
-    run.add_argument("--filter-wind", type=_wind, default=None, metavar="VX,VY",
+    run.add_argument("--filter-wind", type=wind_argument, default=None, metavar="VX,VY",
                      help="wind the PFC filter is built for (default: the true wind)")
     run.add_argument("--delay", type=int, choices=(1, 2, 3), default=None, help="frames of delay (override)")
     run.add_argument("--atmosphere-seed", type=int, default=None, metavar="S",

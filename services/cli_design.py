@@ -9,20 +9,13 @@ windows is ``--wind`` or, by default, the wind identification of the same POL
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
+from services.cli_bench import wind_argument
+
 __all__ = ["register"]
-
-
-def _wind(text: str) -> tuple[float, float]:
-    try:
-        vx, vy = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--wind expects VX,VY in subap/frame (e.g. 0.25,0), got {text!r}") from None
-    return vx, vy
 
 
 def register(subparsers) -> None:
@@ -40,7 +33,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="FILE", help="coefficient file to write (services.wire msgpack)")
     p.add_argument("--config", default=None, metavar="TOML",
                    help="configuration of the loop (default: the one stored in the recording)")
-    p.add_argument("--wind", type=_wind, default=None, metavar="VX,VY",
+    p.add_argument("--wind", type=wind_argument, default=None, metavar="VX,VY",
                    help="wind that steers the windows, subap/frame (default: identified from the POL)")
     p.add_argument("--history", type=int, default=16, metavar="P", help="frames of history p (default: %(default)s)")
     p.add_argument("--ridge", type=float, default=1e-3, help="relative ridge weight (default: %(default)s)")
