@@ -240,8 +240,8 @@ def pin_threads(cpu: int) -> int:
 
     Under ``SCHED_FIFO`` Linux moves a real-time thread to the other core
     whenever a higher-priority one wakes where it runs; a frame then crosses
-    cores several times and every stage starts with cold caches (the loop's
-    per-frame work took about twice as long, docs/BENCHMARKS.md). A process
+    cores several times and every stage starts with cold caches (docs/BENCHMARKS.md,
+    "Cores of their own"). A process
     that keeps one core also keeps its caches. Threads started later by a
     pinned thread inherit the mask; call this again, like
     :func:`promote_realtime`, for those started elsewhere. Processes started
