@@ -80,7 +80,7 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    from bench_sim.runner import run_closed_loop
+    from services.offline.runner import run_closed_loop
     from services.config import load_config
 
     cfg = load_config(args.config)
@@ -149,7 +149,7 @@ def _print_summary(s: dict, out: Path | None) -> None:
 
 
 def _reproduce(args) -> int:
-    from bench_sim.reproduce import reproduce
+    from services.offline.reproduce import reproduce
 
     report = reproduce(args.config, args.out, frames=args.frames, quick=args.quick, workers=args.workers)
     print(f"wrote {report}")

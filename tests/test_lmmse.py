@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench_sim.runner import run_closed_loop
+from services.offline.runner import run_closed_loop
 from pfc_core.coefficients import CoefficientError
 from pfc_core.fourier import FourierGrid
 from pfc_core.lmmse import (

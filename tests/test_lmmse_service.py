@@ -16,7 +16,7 @@ pytestmark = pytest.mark.timeout(240)
 
 
 def test_the_fast_loop_service_installs_an_lmmse_set_and_refuses_an_unstable_one(procs, tmp_path):
-    from bench_sim.runner import run_closed_loop
+    from services.offline.runner import run_closed_loop
     from pfc_core.lmmse import LmmseCoefficients
     from services.assembly import lmmse_coefficients
     from services.config import load_config

@@ -74,7 +74,7 @@ def test_modal_psd_units_obey_parseval_against_the_map_variance():
     import numpy as np
 
     from bench_sim.analysis import temporal_psd
-    from bench_sim.reproduce import modal_psd_nm2_per_cpf
+    from services.offline.reproduce import modal_psd_nm2_per_cpf
 
     n, seg, frames, k = 16, 64, 512, 3
     amplitude_nm, f_cpf = 7.0, -5 / seg  # a frozen-flow-like component moving toward +x

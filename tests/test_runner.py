@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bench_sim.analysis import etf_disagreement, measured_etf, rms_timeline, temporal_psd
-from bench_sim.runner import run_closed_loop, with_overrides
+from services.offline.runner import run_closed_loop, with_overrides
 from services.config import ConfigError, load_config_text
 from services.recording import open_recording
 

@@ -243,7 +243,7 @@ def test_fast_loop_runs_the_tilt_lqg_of_the_set_and_drops_it_on_swap():
     from tests.test_runner import TINY
 
     cfg = load_config_text(TINY, "tiny")
-    from bench_sim.runner import pfc_coefficients
+    from services.offline.runner import pfc_coefficients
 
     plain = pfc_coefficients(cfg)
     tt = _tt([VibrationLine(0.07, 0.997, "tip", 0.5)])
@@ -542,7 +542,7 @@ def _check_controlled(r, etf_max=0.1, ratio_min=10.0):
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_paper_tip_line_is_found_and_controlled(paper):
-    from bench_sim.reproduce_vibration import run_case
+    from services.offline.reproduce_vibration import run_case
 
     r = run_case(paper, [TIP])
     assert [v["target"] for v in r["reported"]] == ["tip"]
@@ -552,7 +552,7 @@ def test_paper_tip_line_is_found_and_controlled(paper):
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_paper_two_lines_tip_and_a_mode(paper):
-    from bench_sim.reproduce_vibration import run_case
+    from services.offline.reproduce_vibration import run_case
 
     mode = {"target": [6, 4], "frequency_cycles_per_frame": 0.23, "rms_nm": 5.0, "linewidth_cycles_per_frame": 0.001}
     r = run_case(paper, [TIP, mode])
@@ -564,7 +564,7 @@ def test_paper_two_lines_tip_and_a_mode(paper):
 @pytest.mark.timeout(1800)
 @pytest.mark.parametrize("f0", [0.15, 0.3, 0.45])
 def test_paper_tip_line_anywhere_in_band(paper, f0):
-    from bench_sim.reproduce_vibration import run_case
+    from services.offline.reproduce_vibration import run_case
 
     _check_controlled(run_case(paper, [dict(TIP, frequency_cycles_per_frame=f0)]))
 
@@ -576,7 +576,7 @@ def test_paper_tip_line_among_the_plate_reset_harmonics(paper):
     1/640 cycles/frame, one 0.0003 away) and the tilt's continuum: the slow loop masks the comb it
     expects from the identified wind (confirmed on the data), finds the line on tip and no harmonic,
     and the tilt predictor controls it (docs/VIBRATIONS.md)."""
-    from bench_sim.reproduce_vibration import run_case
+    from services.offline.reproduce_vibration import run_case
 
     r = run_case(paper, [dict(TIP, frequency_cycles_per_frame=0.02)])
     assert [v["target"] for v in r["reported"]] == ["tip"], r["reported"]
@@ -592,7 +592,7 @@ def test_paper_line_near_a_frozen_flow_peak(paper):
     The wind is still found without a false layer; the line is found from its mirror image
     (the one under the frozen-flow peak is hidden) and reported on the right mode.
     """
-    from bench_sim.reproduce_vibration import run_case
+    from services.offline.reproduce_vibration import run_case
 
     line = {"target": [6, 0], "frequency_cycles_per_frame": 0.05, "rms_nm": 5.0, "linewidth_cycles_per_frame": 0.001}
     r = run_case(paper, [line])
@@ -607,7 +607,7 @@ def test_paper_wind_faster_than_nyquist_aliases_recognised(paper):
     """0.6 subap/frame: aliases are attributed to the layer, the wind is found, the mode line too, and
     nothing else: the plate's reset comb (period 160 / 0.6 = 266.7 frames, harmonics every 0.00375
     cycles/frame in the tilt) is masked, so none of its harmonics is reported as a tip/tilt line."""
-    from bench_sim.reproduce_vibration import run_case
+    from services.offline.reproduce_vibration import run_case
 
     line = {"target": [6, 4], "frequency_cycles_per_frame": 0.23, "rms_nm": 5.0, "linewidth_cycles_per_frame": 0.001}
     r = run_case(paper, [line], wind=(0.6, 0.0))

@@ -233,7 +233,7 @@ def bench_run(request):
     # slow: only when selected with -m slow (the marker's documented meaning)
     if "slow" not in (request.config.getoption("-m") or "") or "not slow" in request.config.getoption("-m"):
         pytest.skip("bench-simulator runs are slow; run with -m slow")
-    from bench_sim.runner import run_closed_loop
+    from services.offline.runner import run_closed_loop
     from services.config import load_config
 
     cfg = load_config("configs/paper.toml")
@@ -253,7 +253,7 @@ def test_bench_closed_loop_telemetry(bench_run):
 
 @pytest.mark.slow
 def test_end_to_end_identified_pfc_close_to_true_wind_pfc(bench_run):
-    from bench_sim.runner import run_closed_loop
+    from services.offline.runner import run_closed_loop
     from services import assembly
 
     cfg, run = bench_run

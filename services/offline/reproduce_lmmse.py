@@ -9,7 +9,7 @@ windows steered by a wrong wind (direction off by 15 and 30 degrees, speed x0.8 
 against PFC built for the same wrong wind. Every number is one of the runner's three
 statistics (docs/REPRODUCE.md, "Definitions").
 
-    PYTHONPATH=. python3 -m bench_sim.reproduce_lmmse --config configs/paper.toml --out DIR
+    PYTHONPATH=. python3 -m services.offline.reproduce_lmmse --config configs/paper.toml --out DIR
 """
 
 from __future__ import annotations
@@ -34,13 +34,13 @@ def _row(label: str, s: dict) -> dict:
 
 def run(config: str, winds, frames: int, train_frames: int, train_seed: int, history: int, robustness: bool,
         log=print, test_seed: int | None = None) -> dict:
-    from bench_sim.runner import pfc_coefficients, run_closed_loop
+    from services.offline.runner import pfc_coefficients, run_closed_loop
     from services.assembly import lmmse_coefficients
     from services.config import load_config
 
     cfg = load_config(config)
     if test_seed is not None:
-        from bench_sim.runner import with_overrides
+        from services.offline.runner import with_overrides
 
         cfg = with_overrides(cfg, {"bench.atmosphere.seed": int(test_seed)})
     if cfg.bench.atmosphere.seed == train_seed:

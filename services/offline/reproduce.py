@@ -14,7 +14,7 @@ Experiments (Rudy et al. 2015, sections 2-4; docs/REPRODUCE.md):
 4. PFC filters built for a wrong wind (magnitude; direction errors 15-180 deg).
 5. Delays of 1, 2, 3 frames for integrator and PFC.
 6. The error budget (the paper's table 2).
-7. Vibration and aliasing analysis, lines controlled (bench_sim/reproduce_vibration.py).
+7. Vibration and aliasing analysis, lines controlled (services/offline/reproduce_vibration.py).
 
 Independent runs go to a process pool (both cores). Every output names the
 scenario, the grid the mode numbers refer to and the software version.
@@ -84,7 +84,7 @@ def _limit_threads() -> None:
 def _run_job(args: tuple) -> tuple[str, dict]:
     """Worker: run one job, return the compact result (summary, timelines, a few mode series)."""
     _limit_threads()
-    from bench_sim.runner import run_closed_loop, with_overrides
+    from services.offline.runner import run_closed_loop, with_overrides
     from pfc_core.fourier import FourierGrid
 
     job, cfg, frames = args
@@ -136,7 +136,7 @@ def _jobs(quick: bool) -> list[Job]:
 
 def _model_etf(cfg, controller: str, wind, mode, freqs, delay_frames=None) -> np.ndarray:
     """Model power ETF ``|ETF|^2`` of one mode, from the controller the loop actually runs."""
-    from bench_sim.runner import pfc_coefficients, with_overrides
+    from services.offline.runner import pfc_coefficients, with_overrides
     from pfc_core.fourier import FourierGrid
     from services.assembly import build_fast_loop
 
@@ -173,7 +173,7 @@ def reproduce(config: str | Path, out_dir: str | Path, *, frames: int | None = N
     -------
     Path of ``REPORT.md``.
     """
-    from bench_sim.runner import scenario_description
+    from services.offline.runner import scenario_description
     from services.config import load_config
     from services.recording import software_version
 
@@ -218,7 +218,7 @@ def reproduce(config: str | Path, out_dir: str | Path, *, frames: int | None = N
     results["experiment5"] = _experiment5(ctx)
     results["experiment6"] = _experiment6(ctx)
     results["profile_figure"] = _psf_profiles(ctx)
-    from bench_sim.reproduce_vibration import vibration_experiment, vibration_report_md  # docs/VIBRATIONS.md
+    from services.offline.reproduce_vibration import vibration_experiment, vibration_report_md  # docs/VIBRATIONS.md
 
     results["experiment_vibration"] = vibration_experiment(ctx)
     fps = [r["summary"]["frames_per_s"] for r in runs.values()]
@@ -241,7 +241,7 @@ def reproduce(config: str | Path, out_dir: str | Path, *, frames: int | None = N
 
 def _speed_benchmark(cfg, frames: int) -> dict[str, float]:
     """Runner frames/s, one process, after the pool has finished (integrator and PFC, camera on)."""
-    from bench_sim.runner import run_closed_loop
+    from services.offline.runner import run_closed_loop
 
     return {c: float(run_closed_loop(cfg, c, frames=frames, keep_modes=False, progress=False).summary["frames_per_s"])
             for c in ("integrator", "pfc")}

@@ -142,7 +142,7 @@ def run_case(cfg, vibrations: Sequence[dict], *, frames: int = 4096, wind=None, 
     ``vibrations``: ``[[bench.vibrations]]`` entries as dicts. Returns the numbers of the
     module docstring (JSON-ready).
     """
-    from bench_sim.runner import run_closed_loop
+    from services.offline.runner import run_closed_loop
     from pfc_core.psd import fit_segment_length
     from pfc_core.windid import coefficients_from_identification
     from pfc_core.windid import tilt_nm_per_slope
