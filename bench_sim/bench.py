@@ -47,7 +47,7 @@ from bench_sim.camera import FarFieldCamera
 from bench_sim.mirrors import TipTiltMirror, Tweeter, Woofer
 from bench_sim.vibrations import VibrationLines
 from bench_sim.wfs import NoisePool, ShackHartmann
-from pfc_core.aperture import masked_rms, pupil_mask
+from pfc_core.aperture import masked_rms
 from pfc_core.dm import WooferModel
 from pfc_core.ftr import FourierReconstructor
 
@@ -87,7 +87,17 @@ class Bench:
     Parameters
     ----------
     config : services.config.PfcConfig
-        Uses ``system`` (grid, pupil, delay, reconstructor) and ``bench``.
+        Uses ``system`` (grid, pupil, delay) and ``bench`` (atmosphere, WFS,
+        mirrors, camera). Read only; bench_sim never imports the configuration.
+    aperture : (N, N) bool
+        Illuminated subapertures of the pupil.
+    reconstructor : pfc_core.ftr.FourierReconstructor
+        The FTR of the WFS-measured calibration, with tip/tilt managed: a real
+        WFS sees the global tilt, which a periodic FTR on a pupil filling the grid
+        cannot represent (it would drop from the calibrated totals; with
+        L0 = 60 subap it is most of the power).
+    woofer_model : pfc_core.dm.WooferModel
+        Influence functions of the woofer.
     camera : bool
         Expose the far-field camera automatically every
         ``bench.camera.stack_every_frames`` frames (in :meth:`advance`, on the
@@ -107,22 +117,27 @@ class Bench:
     slope_noise_rms : float
         Calibrated per-axis slope noise (nm/subap).
     reconstructor : pfc_core.ftr.FourierReconstructor
-        The FTR used for calibration (the loop builds its own from the same config).
+        The FTR used for calibration.
     """
 
-    def __init__(self, config, camera: bool = True, *, open_loop_table_max_bytes: int = TABLE_MAX_BYTES) -> None:
+    def __init__(self, config, *, aperture: np.ndarray, reconstructor: FourierReconstructor,
+                 woofer_model: WooferModel, camera: bool = True,
+                 open_loop_table_max_bytes: int = TABLE_MAX_BYTES) -> None:
         self.config = config
         sysc, bc = config.system, config.bench
         self.n = n = sysc.grid_size
         self.os = os_ = bc.wfs.oversampling
         self.delay_frames = sysc.delay_frames
-        self.aperture = pupil_mask(n, sysc.pupil_diameter_subap, sysc.pupil_shape, sysc.central_obstruction)
+        aperture = np.asarray(aperture, dtype=bool)
+        if aperture.shape != (n, n):
+            raise BenchError(f"aperture has shape {aperture.shape}, the grid is {(n, n)}")
+        if reconstructor.n != n or woofer_model.n != n:
+            raise BenchError(f"reconstructor (N = {reconstructor.n}) and woofer model (N = {woofer_model.n}) "
+                             f"must be built for the bench's grid N = {n}")
+        self.aperture = aperture
         self.fine_pupil = fine_pupil_mask(n, os_, sysc.pupil_diameter_subap, sysc.pupil_shape,
                                           sysc.central_obstruction)
-        # Tip/tilt management on: a real WFS sees the global tilt, which a periodic
-        # FTR on a pupil filling the grid cannot represent (it would drop from the
-        # calibrated totals; with L0 = 60 subap it is most of the power).
-        self.reconstructor = FourierReconstructor(n, sysc.reconstructor, aperture=self.aperture, tip_tilt=True)
+        self.reconstructor = reconstructor
         self.wfs = ShackHartmann(n, os_, self.aperture)
 
         self.atmosphere = Atmosphere(bc.atmosphere, n, os_, self.wfs.slope_field, self.wfs_measured_rms,
@@ -135,8 +150,7 @@ class Bench:
         self._aperture_full = bool(self.aperture.all())  # nothing to mask (a square pupil filling the grid)
 
         wc, tc = bc.dm.woofer, bc.dm.tweeter
-        self.woofer_model = WooferModel(n, wc.actuators_across, sysc.pupil_diameter_subap, wc.modes_kept,
-                                        pupil_shape=sysc.pupil_shape, obstruction=sysc.central_obstruction)
+        self.woofer_model = woofer_model
         self.woofer = Woofer(self.woofer_model, self.wfs, wc.stroke_nm)
         self.tweeter = Tweeter(n, os_, tc.stroke_nm)
         self.tip_tilt = TipTiltMirror(n, os_, bc.dm.tip_tilt.stroke_nm)

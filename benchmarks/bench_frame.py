@@ -46,6 +46,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from bench_sim.bench import Bench  # noqa: E402
+from services.assembly import build_bench  # noqa: E402
 from bench_sim.mirrors import fried_slopes  # noqa: E402
 from services import wire  # noqa: E402
 from services.config import load_config  # noqa: E402
@@ -245,7 +246,7 @@ def main(argv=None) -> int:
           f"{platform.machine()}, load {os.getloadavg()[0]:.2f}")
     for name in args.configs:
         cfg = load_config(ROOT / name if not Path(name).is_absolute() else name)
-        bench = Bench(cfg, camera=False)
+        bench = build_bench(cfg, camera=False)
         worst = check_equal(bench)
         if worst > 1e-6:
             print(f"{name}: the two paths disagree by {worst:.3g} nm/subap", file=sys.stderr)

@@ -1,13 +1,17 @@
-"""Configuration -> fast-loop objects, shared by the offline runner and the fast-loop service.
+"""Configuration -> objects: the one place where the bench and the loop are built.
 
 Everything numerical is built here from one :class:`services.config.PfcConfig`
-so that the offline experiment and the real-time service run the same loop:
+so that the offline experiment and the real-time services run the same bench
+and the same loop:
 
+* :func:`build_bench` — the simulated bench, given the same pupil, FTR and
+  woofer model as the loop (:mod:`bench_sim` never reads the config into
+  pfc_core objects itself).
 * :func:`build_reconstructor` — the FTR for the pupil of ``system`` (tip/tilt
   managed, as the bench's calibration FTR, so the loop can close a tilt loop on
   the woofer).
 * :func:`build_woofer`, :func:`build_dm_chain` — mirrors of ``bench.dm``.
-* :func:`build_controller` — ``"integrator" | "dc-lqg" | "pfc"``.
+* :func:`build_controller` — any of :data:`pfc_core.kinds.CONTROLLER_KINDS`.
 * :func:`known_wind_coefficients` — the paper's PFC for an a-priori wind.
 * :func:`build_fast_loop` — all of the above in a :class:`pfc_core.loop.FastLoop`.
 
@@ -25,6 +29,8 @@ from typing import Sequence
 
 import numpy as np
 
+from bench_sim.atmosphere import TABLE_MAX_BYTES
+from bench_sim.bench import Bench
 from pfc_core.aperture import pupil_mask
 from pfc_core.coefficients import CoefficientSet, WindLayer
 from pfc_core.controllers import Controller, LeakyIntegrator, PredictiveController
@@ -108,6 +114,24 @@ def build_dm_chain(cfg: PfcConfig, woofer: WooferModel | None = None) -> DmChain
         woofer_stroke_nm=dm.woofer.stroke_nm,
         tweeter_stroke_nm=dm.tweeter.stroke_nm,
     )
+
+
+def build_bench(cfg: PfcConfig, *, camera: bool = True,
+                open_loop_table_max_bytes: int = TABLE_MAX_BYTES) -> Bench:
+    """The simulated bench of ``cfg``, given the same pupil, FTR and woofer model the loop is built with.
+
+    Parameters
+    ----------
+    cfg : PfcConfig
+        The system and bench sections are used.
+    camera : bool
+        Stack far-field exposures as the bench runs (the offline runner's Strehl).
+    open_loop_table_max_bytes : int
+        Largest open-loop slope table to build (0: gather every frame).
+    """
+    return Bench(_check_cfg(cfg), aperture=build_aperture(cfg), reconstructor=build_reconstructor(cfg),
+                 woofer_model=build_woofer(cfg), camera=camera,
+                 open_loop_table_max_bytes=open_loop_table_max_bytes)
 
 
 def measurement_gain(reconstructor: FourierReconstructor) -> np.ndarray:

@@ -76,9 +76,9 @@ class BenchService(Service):
         super().__init__(cfg, "bench")
         if cfg.bench.clock == "free":
             tight_timers()  # before the session opens: Zenoh's threads inherit it
-        from bench_sim.bench import Bench  # heavy import: only in the process that runs it
+        from services.assembly import build_bench  # heavy import: only in the process that runs it
 
-        self.bench = Bench(cfg, camera=False)
+        self.bench = build_bench(cfg, camera=False)
         self.n = cfg.system.grid_size
         self.n_woofer = int(self.bench.woofer.n_actuators)
         self.clock = cfg.bench.clock

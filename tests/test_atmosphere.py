@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from bench_sim.atmosphere import AtmosphereError, PhasePlate, fft_screen
-from bench_sim.bench import Bench
+from services.assembly import build_bench
 from bench_sim.wfs import ShackHartmann
 from pfc_core.fourier import FourierGrid
 from services.config import load_config_text
@@ -127,7 +127,7 @@ def test_wrap_run_mode_6_0_peaks_at_paper_frequency():
     """Mode (6, 0) of the reconstructed measured slopes at 0.25 subap/frame peaks at -6*0.25/36."""
     cfg = load_config_text(
         "[bench.atmosphere]\nboundary='wrap'\n[bench.wfs]\noversampling=2\nnoise_rms_nm=0.0\n", "wrap")
-    bench = Bench(cfg, camera=False)
+    bench = build_bench(cfg, camera=False)
     rec = bench.reconstructor
     grid = FourierGrid(36)
     frames = 640
@@ -147,7 +147,7 @@ def test_calibration_scales_to_total_rms():
         "plate_length_subap=40\n[[bench.atmosphere.layers]]\nvelocity_subap_per_frame=[0.2, 0.1]\n"
         "power_fraction=0.7\n[[bench.atmosphere.layers]]\nvelocity_subap_per_frame=[-0.1, 0.0]\n"
         "power_fraction=0.3\n[bench.wfs]\noversampling=2\n", "two layers")
-    bench = Bench(cfg, camera=False)
+    bench = build_bench(cfg, camera=False)
     for plate, share in zip(bench.atmosphere.layers, (0.7, 0.3)):
         ms = np.mean([bench.wfs_measured_rms(*plate.slopes(int(t))) ** 2 for t in plate.calibration_frames()])
         assert np.sqrt(ms) == pytest.approx(120 * np.sqrt(share), rel=1e-9)
@@ -160,7 +160,7 @@ def test_calibration_scales_to_total_rms():
 def test_still_plate_measures_total_exactly():
     cfg = load_config_text("[[bench.atmosphere.layers]]\nvelocity_subap_per_frame=[0.0, 0.0]\n"
                            "[bench.wfs]\noversampling=2\n", "still")
-    bench = Bench(cfg, camera=False)
+    bench = build_bench(cfg, camera=False)
     assert bench.wfs_measured_rms(*bench.open_loop_slopes(0)) == pytest.approx(180.0, rel=1e-9)
     assert bench.wfs_measured_rms(*bench.open_loop_slopes(500)) == pytest.approx(180.0, rel=1e-9)
 
@@ -218,7 +218,7 @@ def test_slope_table_equals_the_per_frame_gather(boundary, v, static, period):
     """The tabulated open-loop slopes are the plates' bilinear gathers, over and past a period
     (wrap: lcm of 200, 400 and 160 frames; reset: lcm of 40 / 0.5 and 40 / 0.25)."""
     cfg = load_config_text(_TWO_LAYERS.format(boundary=boundary, v=v, static=static), "table")
-    bench = Bench(cfg, camera=False)
+    bench = build_bench(cfg, camera=False)
     atm = bench.atmosphere
     assert atm.table_frames == period and atm.table_nbytes == period * 2 * 16 * 16 * 8
     out = np.empty((2, 16, 16))
@@ -230,7 +230,7 @@ def test_slope_table_equals_the_per_frame_gather(boundary, v, static, period):
         assert np.shares_memory(sx, out) and np.shares_memory(sy, out)
         np.testing.assert_allclose(out, ref, rtol=1e-8, atol=1e-8)
     # Too big for the budget: no table, the same slopes gathered per frame.
-    small = Bench(cfg, camera=False, open_loop_table_max_bytes=period * 2 * 16 * 16 * 8 - 1).atmosphere
+    small = build_bench(cfg, camera=False, open_loop_table_max_bytes=period * 2 * 16 * 16 * 8 - 1).atmosphere
     assert small.table_frames is None and small.table_nbytes == 0
     for f in [0, 3, period + 3]:
         np.testing.assert_allclose(np.stack(small.slopes(f)), np.stack(atm.slopes(f)), rtol=1e-12, atol=1e-9)
@@ -239,5 +239,5 @@ def test_slope_table_equals_the_per_frame_gather(boundary, v, static, period):
 def test_no_table_without_a_repeat_period():
     # A reset plate moving along (0.2, 0.1): speed sqrt(0.05), no whole number of frames per travel.
     cfg = load_config_text(_TWO_LAYERS.format(boundary="reset", v="0.2, 0.1", static=0.0), "irrational")
-    atm = Bench(cfg, camera=False).atmosphere
+    atm = build_bench(cfg, camera=False).atmosphere
     assert atm.repeat_frames() is None and atm.table_frames is None

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench_sim.bench import Bench
+from services.assembly import build_bench
 from bench_sim.mirrors import fried_slopes
 from pfc_core.aperture import masked_rms
 from services.config import ConfigError, load_config, load_config_text
@@ -18,7 +18,7 @@ QUIET = "[bench.atmosphere]\nenabled=false\n[bench.wfs]\nnoise_rms_nm=0.0\novers
 @pytest.mark.parametrize("delay", [1, 2, 3])
 def test_command_appears_exactly_delay_frames_later(delay):
     cfg = load_config_text(f"[system]\ndelay_frames={delay}\n" + QUIET, "delay")
-    b = Bench(cfg, camera=False)
+    b = build_bench(cfg, camera=False)
     rng = np.random.default_rng(0)
     cmd = rng.standard_normal((36, 36)) * 20
     woof = np.zeros(b.woofer.n_actuators)
@@ -41,7 +41,7 @@ def test_command_appears_exactly_delay_frames_later(delay):
 
 
 def test_woofer_command_is_seen_through_its_slope_response():
-    b = Bench(load_config_text(QUIET, "quiet"), camera=False)
+    b = build_bench(load_config_text(QUIET, "quiet"), camera=False)
     w = np.zeros(b.woofer.n_actuators)
     w[5] = 100.0
     b.apply(w, np.zeros((36, 36)))
@@ -60,7 +60,7 @@ def test_noise_calibration_gives_configured_rms(scenario):
     text = (ROOT / scenario).read_text().replace("[bench.atmosphere]", "[bench.atmosphere]\nenabled = false")
     text = text.replace("seed = 2", "seed = 77")  # draws independent of the calibration's
     cfg = load_config_text(text, scenario)
-    b = Bench(cfg, camera=False)
+    b = build_bench(cfg, camera=False)
     rms = []
     for _ in range(150):
         rms.append(b.wfs_measured_rms(*b.measure()))
@@ -70,7 +70,7 @@ def test_noise_calibration_gives_configured_rms(scenario):
 
 def test_total_calibration_with_plate_still_and_reproducibility():
     text = "[[bench.atmosphere.layers]]\nvelocity_subap_per_frame=[0.0, 0.0]\n[bench.wfs]\noversampling=2\n"
-    b = Bench(load_config_text(text, "still"), camera=False)
+    b = build_bench(load_config_text(text, "still"), camera=False)
     assert b.wfs_measured_rms(*b.open_loop_slopes()) == pytest.approx(180.0, rel=1e-9)
     a1 = b.measure()
     np.testing.assert_array_equal(a1[0], b.measure()[0])  # same frame, same reading
@@ -79,7 +79,7 @@ def test_total_calibration_with_plate_still_and_reproducibility():
     assert not np.array_equal(a1[0], a2[0])               # fresh noise each frame
     b.reset()
     np.testing.assert_array_equal(a1[0], b.measure()[0])
-    b2 = Bench(load_config_text(text, "still"), camera=False)
+    b2 = build_bench(load_config_text(text, "still"), camera=False)
     np.testing.assert_array_equal(a1[0], b2.measure()[0])
 
 
@@ -87,7 +87,7 @@ def test_true_residual_contains_what_the_wfs_cannot_see():
     """With the tweeter set to the phase at the corners, the WFS sees little but fitting error remains."""
     cfg = load_config_text("[bench.wfs]\nnoise_rms_nm=0.0\noversampling=4\n[system]\ndelay_frames=1\n"
                            "[[bench.atmosphere.layers]]\nvelocity_subap_per_frame=[0.0, 0.0]\n", "fit")
-    b = Bench(cfg, camera=False)
+    b = build_bench(cfg, camera=False)
     atm = b.atmosphere_phase()
     np.testing.assert_allclose(b.true_residual_phase(), atm * b.fine_pupil)
     corners = atm[::4, ::4][:36, :36]
@@ -102,7 +102,7 @@ def test_true_residual_contains_what_the_wfs_cannot_see():
 
 def test_camera_hook_exposes_every_stack_interval():
     cfg = load_config_text("[bench.camera]\nstack_every_frames=5\n" + QUIET, "cam")
-    b = Bench(cfg, camera=True)
+    b = build_bench(cfg, camera=True)
     for _ in range(12):
         b.measure()
         b.advance()
@@ -154,7 +154,7 @@ def _forward_model(b, frame, w, t, p):
 def test_frames_equal_the_straightforward_forward_model():
     """measure() and the free-running split (open_loop_measurement - mirror_slopes) against the
     forward model over 200 frames, commands taken a frame late, with clipping and the delay."""
-    b = Bench(load_config_text(SMALL, "small"), camera=False)
+    b = build_bench(load_config_text(SMALL, "small"), camera=False)
     assert b.atmosphere.table_frames == 160
     rng = np.random.default_rng(8)
     n_act = b.woofer.n_actuators
@@ -182,7 +182,7 @@ def test_frames_equal_the_straightforward_forward_model():
 
 
 def test_newer_commands_replace_pending_ones_and_buffers_are_reused_safely():
-    b = Bench(load_config_text("[system]\ndelay_frames=3\n" + QUIET, "delay3"), camera=False)
+    b = build_bench(load_config_text("[system]\ndelay_frames=3\n" + QUIET, "delay3"), camera=False)
     n_act = b.woofer.n_actuators
     rng = np.random.default_rng(9)
     cmds = [rng.standard_normal((36, 36)) * 10 for _ in range(6)]
@@ -209,7 +209,7 @@ def test_newer_commands_replace_pending_ones_and_buffers_are_reused_safely():
 
 def test_noise_is_the_frames_own_whatever_the_call_order():
     cfg = load_config_text(SMALL, "small")
-    a, b = Bench(cfg, camera=False), Bench(cfg, camera=False, open_loop_table_max_bytes=0)
+    a, b = build_bench(cfg, camera=False), build_bench(cfg, camera=False, open_loop_table_max_bytes=0)
     assert a.atmosphere.table_frames == 160 and b.atmosphere.table_frames is None
     forward = [np.stack(a.open_loop_measurement(f)) for f in range(5)]
     backward = [np.stack(b.open_loop_measurement(f)) for f in range(4, -1, -1)][::-1]
@@ -222,7 +222,7 @@ def test_noise_is_the_frames_own_whatever_the_call_order():
 
 
 def test_paper_bench_tables_fit_in_memory():
-    b = Bench(load_config(ROOT / "configs/paper.toml"), camera=False)
+    b = build_bench(load_config(ROOT / "configs/paper.toml"), camera=False)
     assert b.atmosphere.table_frames == 640                      # 160 subap at 0.25 subap/frame
     assert b.atmosphere.table_nbytes == 640 * 2 * 36 * 36 * 8    # 13 MB
     assert b.noise.nbytes == 2048 * 2 * 36 * 36 * 4              # 21 MB

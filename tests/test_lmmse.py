@@ -164,9 +164,9 @@ def test_beats_the_integrator_and_pfc_in_closed_loop_on_another_screen(tiny, tra
 
 
 def test_tilt_path_jump_detection_and_hot_swap(tiny, trained):
-    from bench_sim.bench import Bench
+    from services.assembly import build_bench
 
-    bench = Bench(tiny, camera=False)
+    bench = build_bench(tiny, camera=False)
     loop = build_fast_loop(tiny, "integrator")
     ctrl = LmmseController(trained)
     rms = []
@@ -235,10 +235,10 @@ def test_compiled_and_numpy_paths_agree(trained, monkeypatch):
 
 
 def test_mirror_slope_model_matches_the_bench(tiny):
-    from bench_sim.bench import Bench
+    from services.assembly import build_bench
     from pfc_core.lmmse import MirrorSlopeModel
 
-    bench = Bench(tiny, camera=False)
+    bench = build_bench(tiny, camera=False)
     loop = build_fast_loop(tiny, "integrator")
     model = MirrorSlopeModel(*loop._woofer_slopes(loop.reconstructor, loop.dm_chain))
     rng = np.random.default_rng(5)
@@ -270,9 +270,9 @@ def test_measured_pol_slopes_in_closed_loop(tiny):
 
 
 def test_loop_pol_slopes_are_the_open_loop_measurement(tiny):
-    from bench_sim.bench import Bench
+    from services.assembly import build_bench
 
-    bench = Bench(tiny, camera=False)
+    bench = build_bench(tiny, camera=False)
     loop = build_fast_loop(tiny, "integrator")
     loop.record_pol_slopes = True
     errs = []

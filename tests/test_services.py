@@ -322,12 +322,12 @@ def test_free_running_bench_precompute_is_the_measurement():
     import pathlib
     import tempfile
 
-    from bench_sim.bench import Bench
+    from services.assembly import build_bench
     from services.config import load_config
 
     with tempfile.TemporaryDirectory() as d:
         cfg = load_config(write_config(pathlib.Path(d) / "c.toml", small_config(free_port())))
-    ref, ahead = Bench(cfg, camera=False), Bench(cfg, camera=False)
+    ref, ahead = build_bench(cfg, camera=False), build_bench(cfg, camera=False)
     rng = np.random.default_rng(3)
     n_act = ref.woofer.n_actuators
     for n in range(80):

@@ -554,10 +554,10 @@ def _experiment5(ctx: _Context) -> dict:
 
 
 def _experiment6(ctx: _Context) -> dict:
-    from bench_sim.bench import Bench
+    from services.assembly import build_bench
     from bench_sim.budget import error_budget, fitting_and_aliasing, time_delay_term
 
-    bench = Bench(ctx.cfg, camera=False)
+    bench = build_bench(ctx.cfg, camera=False)
     period = bench.atmosphere.max_period_frames or 1.0
     frames = np.linspace(0, max(0.0, period - 1), 6).astype(int)
     phases = np.stack([bench.atmosphere.phase(int(f)) for f in frames])

@@ -210,7 +210,7 @@ def run_closed_loop(
     -------
     RunResult
     """
-    from bench_sim.bench import Bench
+    from services.assembly import build_bench
     from services.assembly import build_fast_loop
 
     if controller not in CONTROLLERS:
@@ -231,7 +231,7 @@ def run_closed_loop(
     if controller == "pfc" and coeffs is None:
         coeffs = pfc_coefficients(cfg, filter_wind)
 
-    bench = Bench(cfg)
+    bench = build_bench(cfg)
     loop = build_fast_loop(cfg, controller, coeffs)
     if open_loop:
         loop.open_loop()  # flat mirrors, controller not stepped: residual = POL = open-loop phase
