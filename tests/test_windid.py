@@ -229,10 +229,8 @@ def test_nan_frames_are_named():
 
 # --------------------------------------------------------------------------- bench simulator telemetry
 @pytest.fixture(scope="module")
-def bench_run(request):
-    # slow: only when selected with -m slow (the marker's documented meaning)
-    if "slow" not in (request.config.getoption("-m") or "") or "not slow" in request.config.getoption("-m"):
-        pytest.skip("bench-simulator runs are slow; run with -m slow")
+def bench_run():
+    """A 2048-frame closed loop on the paper's bench, for the tests marked slow that use it."""
     from services.offline.runner import run_closed_loop
     from services.config import load_config
 
