@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import json
 import time
+import zlib
 from functools import lru_cache
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,9 +157,15 @@ def single_precision(dtype) -> np.dtype:
 
 
 class _StreamBuffer:
-    """Frames of one stream held in memory until a chunk is full (h5py calls are per chunk, never per frame)."""
+    """Frames of one stream held in memory until a chunk is full (h5py calls are per chunk, never per frame).
 
-    def __init__(self, name: str, dataset, frames_ds, gaps_ds, shape: tuple[int, ...], dtype: np.dtype, chunk: int):
+    Row ``i`` of ``buf`` goes to row ``base + i`` of the file. With ``direct``
+    chunk writes, ``base`` stays on a chunk boundary: a partial flush writes
+    the chunk so far and keeps it, and the full chunk later replaces it whole.
+    """
+
+    def __init__(self, name: str, dataset, frames_ds, gaps_ds, shape: tuple[int, ...], dtype: np.dtype, chunk: int,
+                 direct: str | None = None, compression_level: int = 1):
         self.name = name
         self.dataset = dataset
         self.frames_ds = frames_ds
@@ -166,30 +173,60 @@ class _StreamBuffer:
         self.shape = shape
         self.dtype = dtype
         self.chunk = chunk
+        self.direct = direct  # None (h5py's write path), "none" or "gzip": how whole chunks are written
+        self.compression_level = int(compression_level)
         self.buf = np.empty((chunk, *shape), dtype=dtype)
         self.fbuf = np.empty(chunk, dtype=np.int64)
         self.used = 0
+        self.submitted = 0  # rows of buf already handed to the file
         self.last_frame: int | None = None
-        self.rows = 0  # rows handed to the file (written or queued)
+        self.base = 0
 
-    def take(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """The buffered rows (copies), emptying the buffer."""
-        if not self.used:
+    @property
+    def rows(self) -> int:
+        """Rows handed to the file or buffered."""
+        return self.base + self.used
+
+    def take(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """(first file row, rows, frame numbers) not yet handed to the file (copies), or None.
+
+        With direct chunk writes the rows returned start at the chunk's first
+        row: a chunk is always written whole.
+        """
+        if self.used == self.submitted:
             return None
-        out = self.buf[: self.used].copy(), self.fbuf[: self.used].copy()
-        self.rows += self.used
-        self.used = 0
+        start = self.base if self.direct is not None else self.base + self.submitted
+        first = 0 if self.direct is not None else self.submitted
+        out = start, self.buf[first: self.used].copy(), self.fbuf[first: self.used].copy()
+        if self.used == self.chunk or self.direct is None:
+            self.base += self.used
+            self.used = self.submitted = 0
+        else:
+            self.submitted = self.used
         return out
 
+    def chunk_bytes(self, rows: np.ndarray, fill) -> bytes:
+        """One whole chunk from its first ``len(rows)`` rows (the rest ``fill``), filtered like the dataset."""
+        if rows.shape[0] < self.chunk:
+            image = np.full((self.chunk, *rows.shape[1:]), fill, dtype=rows.dtype)
+            image[: rows.shape[0]] = rows
+            rows = image
+        raw = np.ascontiguousarray(rows).tobytes()
+        return zlib.compress(raw, self.compression_level) if self.direct == "gzip" else raw
 
-def _write_rows(s: _StreamBuffer, data: np.ndarray, frames: np.ndarray) -> None:
+
+def _write_rows(s: _StreamBuffer, start: int, data: np.ndarray, frames: np.ndarray) -> None:
     # frames after data: a reader of a killed file trusts a row only once its frame number is there
-    n0 = s.dataset.shape[0]
-    n1 = n0 + data.shape[0]
-    s.dataset.resize(n1, axis=0)
-    s.dataset[n0:n1] = data
-    s.frames_ds.resize(n1, axis=0)
-    s.frames_ds[n0:n1] = frames
+    n1 = start + data.shape[0]
+    for ds, rows, fill in ((s.dataset, data, 0), (s.frames_ds, frames, -1)):
+        if ds.shape[0] < n1:
+            ds.resize(n1, axis=0)
+        if s.direct is None:
+            ds[start:n1] = rows
+        else:
+            # h5py's general write path leaks a few kB of native memory per call (HDF5 2.0, h5py 3.16:
+            # ~10 MB per 100 000 frames of a recording); writing whole chunks as bytes does not
+            ds.id.write_direct_chunk((start,) + (0,) * (rows.ndim - 1), s.chunk_bytes(rows, fill))
 
 
 class RecordingWriter:
@@ -300,7 +337,9 @@ class RecordingWriter:
                                       fillvalue=-1, **filt)
             gaps = g.create_dataset("gaps", shape=(0, 2), maxshape=(None, 2), dtype=np.int64, chunks=(64, 2))
             gaps.attrs["layout"] = "first_missing_frame,n_missing"
-            self._streams[name] = _StreamBuffer(name, data, frames, gaps, shape, dtype, self._chunk)
+            self._streams[name] = _StreamBuffer(name, data, frames, gaps, shape, dtype, self._chunk,
+                                                direct=compression if compression in ("none", "gzip") else None,
+                                                compression_level=compression_level)
         self._versions: set[int] = set()
         self._pending_coefficients: list[dict] = []
         #: rows per stream on disk as of the last completed flush
@@ -438,7 +477,7 @@ class RecordingWriter:
     @property
     def rows(self) -> dict[str, int]:
         """Rows per stream handed to the file so far (buffered ones included)."""
-        return {k: s.rows + s.used for k, s in self._streams.items()}
+        return {k: s.rows for k, s in self._streams.items()}
 
     def close(self) -> None:
         """Flush buffered frames, write coefficient sets and metadata, close the file (idempotent)."""

@@ -117,6 +117,33 @@ def test_single_precision_and_compression_round_trip(tmp_path, compression):
     np.testing.assert_array_equal(np.concatenate([b[1] for b in blocks]), d[10:])
 
 
+@pytest.mark.parametrize("compression", ["none", "lzf", "gzip"])
+@pytest.mark.parametrize("threaded", [False, True])
+def test_partial_chunks_flushed_then_completed_read_back_exactly(tmp_path, compression, threaded):
+    """A chunk flushed part-full and later completed is on disk whole, and readable at every flush."""
+    import h5py
+
+    rng = np.random.default_rng(9)
+    modes = (rng.standard_normal((23, 8, 5)) + 1j * rng.standard_normal((23, 8, 5))).astype(np.complex64)
+    path = tmp_path / f"partial_{compression}_{threaded}.h5"
+    w = RecordingWriter(path, TOML, "t", {"pol": ((8, 5), np.complex64)}, chunk_frames=8,
+                        compression=compression, swmr=True, threaded=threaded)
+    # flushes at 3, 5 (same chunk twice), 8 (chunk boundary), 13, 13 again (nothing new) and the end
+    for count in (3, 5, 8, 13, 13, 23):
+        while w.rows["pol"] < count:
+            i = w.rows["pol"]
+            w.append("pol", 10 + 2 * i, modes[i])
+        w.flush()
+        if not threaded:  # inline writes: the file on disk has every row up to here
+            with h5py.File(path, "r", swmr=True) as f:
+                np.testing.assert_array_equal(f["telemetry/pol/data"][:], modes[:count])
+                np.testing.assert_array_equal(f["telemetry/pol/frame"][:], 10 + 2 * np.arange(count))
+    w.close()
+    f, d = open_recording(path).stream("pol")
+    np.testing.assert_array_equal(f, 10 + 2 * np.arange(23))
+    np.testing.assert_array_equal(d, modes)
+
+
 def test_failed_recording_file_says_why(tmp_path):
     from services.recording import open_recording, write_failed_recording
 
