@@ -7,6 +7,13 @@ to the fast loop: per-mode layer alphas and Kalman gains on the half plane
 numbers, ``|alpha| < 1``, Hermitian consistency of the self-paired columns,
 real Nyquist coefficients and the closed-loop stability of every controlled
 mode against the plant ``r = g (phi - z^-D d) + v`` for the set's own delay.
+
+Trust boundary: a set is validated where it is made (the designers) and where it
+arrives from outside the process (``services.wire.decode_coefficients``, which
+also reads coefficient files), and nowhere else. An accepted set is frozen and
+marked, so a controller or an install only checks the mark
+(:func:`require_validated`, a few attribute reads) and refuses a set that never
+passed :meth:`CoefficientSet.validate`.
 """
 
 from __future__ import annotations
@@ -20,13 +27,49 @@ from pfc_core import transfer
 from pfc_core.fourier import FourierGrid
 from pfc_core.kinds import DESIGNED_KINDS
 
-__all__ = ["WindLayer", "CoefficientSet", "TipTiltCoefficients", "CoefficientError", "hermitian_mismatch", "enforce_hermitian"]
+__all__ = ["WindLayer", "CoefficientSet", "TipTiltCoefficients", "CoefficientError", "hermitian_mismatch",
+           "enforce_hermitian", "is_validated", "require_validated"]
 
 KINDS = DESIGNED_KINDS
 
 
 class CoefficientError(ValueError):
     """A coefficient set that must not be installed; the message says why."""
+
+
+def is_validated(cs) -> bool:
+    """Whether ``cs`` (any coefficient set: Fourier modes, tip/tilt, lmmse) passed its ``validate()``.
+
+    Only a successful ``validate()`` without ``plant_gain`` sets the mark (on a frozen value whose
+    arrays it made read-only); unpickling keeps it, every other way of making a set starts without it.
+    """
+    return bool(getattr(cs, "__dict__", {}).get("_accepted", False))
+
+
+def require_validated(cs, *, n: int | None = None, delay_frames: int | None = None) -> None:
+    """Raise :class:`CoefficientError` unless ``cs`` passed ``validate()`` and fits the loop.
+
+    The cheap check made wherever a set is used (controller constructors, the assembly's
+    install), instead of validating it again.
+
+    Parameters
+    ----------
+    cs : CoefficientSet, TipTiltCoefficients or LmmseCoefficients
+        The set to be used.
+    n, delay_frames : int, optional
+        The running loop's grid size and delay; a mismatch is an error.
+    """
+    if not is_validated(cs):
+        version = getattr(cs, "version", None)
+        what = f"{type(cs).__name__}" + ("" if version is None else f" version {version}")
+        raise CoefficientError(
+            f"{what} was never validated: a controller runs only a set accepted by its validate() "
+            "(the designers and services.wire.decode_coefficients do that)")
+    if n is not None and int(cs.n) != int(n):
+        raise CoefficientError(f"coefficient set is for a {cs.n}x{cs.n} grid, the loop runs {n}x{n}")
+    if delay_frames is not None and int(cs.delay_frames) != int(delay_frames):
+        raise CoefficientError(
+            f"coefficient set was designed for a {cs.delay_frames}-frame delay, the loop runs {delay_frames}")
 
 
 @dataclass(frozen=True)
@@ -150,6 +193,21 @@ class TipTiltCoefficients:
         if np.any(radius >= 1.0 - 1e-9):
             axis = ("tip", "tilt")[int(np.argmax(radius))]
             raise CoefficientError(f"tip/tilt closed loop unstable on {axis}: pole at |z| = {radius.max():.6g}")
+        self._freeze()
+
+    def __setstate__(self, state: dict) -> None:
+        # an accepted set sent to another process (pickled) arrives accepted and frozen again
+        self.__dict__.update(state)
+        if state.get("_accepted"):
+            self._freeze()
+
+    def _freeze(self) -> None:
+        """Make the accepted set immutable and mark it (:func:`is_validated`)."""
+        for name in ("alphas", "gains"):
+            arr = getattr(self, name)
+            if isinstance(arr, np.ndarray):
+                arr.setflags(write=False)
+        object.__setattr__(self, "_accepted", True)
 
     def to_dict(self) -> dict:
         return {

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from pfc_core import _kernels, transfer
-from pfc_core.coefficients import CoefficientSet, TipTiltCoefficients
+from pfc_core.coefficients import CoefficientSet, TipTiltCoefficients, require_validated
 from pfc_core.fourier import FourierGrid
 from pfc_core.fused import FusedPredictor
 
@@ -220,13 +220,13 @@ class PredictiveController(Controller):
     Parameters
     ----------
     coefficients : CoefficientSet
-        Validated on construction (raises :class:`CoefficientError`).
+        A validated set (:meth:`CoefficientSet.validate`); any other raises :class:`CoefficientError`.
     """
 
     def __init__(self, coefficients: CoefficientSet):
         if not isinstance(coefficients, CoefficientSet):
             raise ControllerError(f"expected a CoefficientSet, got {type(coefficients).__name__}")
-        coefficients.validate()
+        require_validated(coefficients)
         cs = coefficients
         self.coefficients = cs
         self.kind = cs.kind
@@ -415,7 +415,7 @@ class TipTiltLqg:
     Parameters
     ----------
     coefficients : TipTiltCoefficients
-        Validated on construction.
+        A validated set; any other raises :class:`CoefficientError`.
     """
 
     kind = "tip-tilt-lqg"
@@ -423,7 +423,7 @@ class TipTiltLqg:
     def __init__(self, coefficients: TipTiltCoefficients):
         if not isinstance(coefficients, TipTiltCoefficients):
             raise ControllerError(f"expected TipTiltCoefficients, got {type(coefficients).__name__}")
-        coefficients.validate()
+        require_validated(coefficients)
         self.coefficients = coefficients
         self.delay_frames = int(coefficients.delay_frames)
         a = np.asarray(coefficients.alphas, dtype=complex)

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from pfc_core import _kernels, transfer
-from pfc_core.coefficients import CoefficientError, WindLayer
+from pfc_core.coefficients import CoefficientError, WindLayer, require_validated
 from pfc_core.fourier import FourierGrid
 from pfc_core.ftr import _pocketfft, slope_filters
 
@@ -704,7 +704,7 @@ class LmmseController:
     Parameters
     ----------
     coefficients : LmmseCoefficients
-        Validated on construction (raises :class:`CoefficientError`).
+        A validated set; any other raises :class:`CoefficientError`.
     """
 
     kind = KIND
@@ -717,7 +717,7 @@ class LmmseController:
     def __init__(self, coefficients: LmmseCoefficients) -> None:
         if not isinstance(coefficients, LmmseCoefficients):
             raise CoefficientError(f"expected LmmseCoefficients, got {type(coefficients).__name__}")
-        coefficients.validate()
+        require_validated(coefficients)
         cs = coefficients
         self.coefficients = cs
         self.n = n = int(cs.n)

@@ -26,7 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from pfc_core.aperture import pupil_mask
-from pfc_core.coefficients import CoefficientSet, WindLayer
+from pfc_core.coefficients import CoefficientSet, WindLayer, require_validated
 from pfc_core.controllers import Controller, LeakyIntegrator, PredictiveController
 from pfc_core.dm import WooferModel
 from pfc_core.dm_chain import DmChain
@@ -257,7 +257,9 @@ def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | N
     ``"integrator"``: ``controller.integrator`` gain and leak on the FTR's
     controlled modes. ``"dc-lqg"``: the given coefficients, else designed from
     the priors (static layer, ``controller.lqg.static_alpha``). ``"pfc"``: the
-    given coefficients, else :func:`known_wind_coefficients`.
+    given coefficients, else :func:`known_wind_coefficients`. A given set must
+    have been validated where it was made or received, and be for this grid and
+    delay (:func:`pfc_core.coefficients.require_validated`); it is not validated again.
     """
     cfg = _check_cfg(cfg)
     if kind not in CONTROLLER_KINDS:
@@ -272,7 +274,7 @@ def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | N
     if kind == "lmmse":
         if not isinstance(coefficients, LmmseCoefficients):
             raise AssemblyError("the lmmse controller needs a trained coefficient set (pfc design lmmse RECORDING)")
-        coefficients.validate(n=n, delay_frames=delay)
+        require_validated(coefficients, n=n, delay_frames=delay)
         return LmmseController(coefficients)
     if coefficients is None:
         coefficients = default_coefficients(cfg, kind)
@@ -280,7 +282,7 @@ def build_controller(cfg: PfcConfig, kind: str, coefficients: CoefficientSet | N
         raise AssemblyError(f"coefficients must be a CoefficientSet, got {type(coefficients).__name__}")
     if coefficients.kind != kind:
         raise AssemblyError(f"coefficient set is of kind {coefficients.kind!r}, not {kind!r}")
-    coefficients.validate(n=n, delay_frames=delay)
+    require_validated(coefficients, n=n, delay_frames=delay)
     return PredictiveController(coefficients)
 
 

@@ -101,9 +101,7 @@ def _coefficient_worker(config_toml: str, conn) -> None:
     cfg = None
     try:
         cfg = load_config_text(config_toml, "<fast loop's configuration>")
-        defaults = {kind: assembly.default_coefficients(cfg, kind) for kind in DESIGNED_KINDS}
-        for cs in defaults.values():
-            cs.validate(cfg.system.grid_size, cfg.system.delay_frames)
+        defaults = {kind: assembly.default_coefficients(cfg, kind) for kind in DESIGNED_KINDS}  # validated by design
     except Exception as exc:  # noqa: BLE001 - reported to the request that needs the set
         defaults = {"error": f"{type(exc).__name__}: {exc}"}
     conn.send(("defaults", defaults))
@@ -271,9 +269,7 @@ class FastLoopService(Service):
                 raise ValueError(f"the default {kind} coefficient set is still being designed; try again")
         if "error" in self._default_sets:
             raise ValueError(f"the default {kind} coefficient set could not be designed: {self._default_sets['error']}")
-        cs = self._default_sets[kind]
-        cs.validate(self.n, self.delay)  # accepted in the worker: only the grid and delay are compared here
-        return cs
+        return self._default_sets[kind]
 
     def _checked_coefficients(self, payload: bytes):
         """Decode and validate a coefficient set in the worker process (here if the worker is gone)."""
@@ -286,9 +282,7 @@ class FastLoopService(Service):
             if reply is None:
                 raise wire.WireError("timeout", f"the coefficient check took more than {_CHECK_WAIT_S:g} s")
             if reply[0] == "ok":
-                cs = reply[1]
-                cs.validate(self.n, self.delay)  # accepted in the worker: only the grid and delay are compared here
-                return cs
+                return reply[1]  # validated in the worker; unpickling keeps the mark the controllers check
             if reply[0] == "rejected":
                 raise wire.WireError(reply[1], reply[2])
         self.log.warning("coefficient worker not running (exit %s): checking the set on the control thread",

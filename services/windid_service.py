@@ -21,11 +21,12 @@ control thread (``Service`` base)
 
 Each result is published as the wind ID's own telemetry on
 ``telemetry/windid`` (layers, metric, timings, the version published, the
-message of the identification). A designed set is re-validated here against
-this loop's grid and delay, stamped with a version newer than any the loop
-has seen, and published on ``control/coefficients`` when ``auto_swap`` is on
-and the wind changed (or no set of ours is in force yet): the fast loop
-installs it between two frames and acknowledges it.
+message of the identification). A designed set (validated in the worker, where
+it was made; only its grid and delay are compared here) is stamped with a
+version newer than any the loop has seen, and published on
+``control/coefficients`` when ``auto_swap`` is on and the wind changed (or no
+set of ours is in force yet): the fast loop installs it between two frames and
+acknowledges it.
 """
 
 from __future__ import annotations
@@ -220,7 +221,8 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         modes: ``frequency_cycles_per_frame``, ``target``, ``rms_nm``; modelled in the set
         when ``windid.model_vibrations``), ``alias_counts``, ``metric_map`` (the map, its vx and
         vy axes: :func:`downsample_metric_map`), ``message``, ``metric``,
-        ``identify_s``, ``design_s``, ``coefficients`` (``to_dict()`` or None), ``reason``.
+        ``identify_s``, ``design_s``, ``coefficients`` (the validated set or None: pickled,
+        it keeps its validation mark), ``reason``.
     """
     from services.assembly import identify_and_design
     from services.config import PfcConfig
@@ -255,7 +257,7 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         "vibrations": [v.to_dict() for v in result.vibrations],
         "alias_counts": [int(c) for c in result.alias_counts],
         "metric_map": downsample_metric_map(result.metric_map, result.vx_grid, result.vy_grid),
-        "coefficients": cs.to_dict() if cs is not None else None,
+        "coefficients": cs,
         "reason": reason,
     }
 
@@ -266,7 +268,7 @@ def _judge(cfg, modes: np.ndarray, pfc_set, result) -> dict:
     Candidates: the integrator, the PFC set just designed and the predictor (trained on the POL modes
     before the held-out part, its windows steered by the first identified layer; no tilt POL here, so
     it leaves the tilt to the loop's tilt integrator). Returns ``candidates`` (kind -> predicted
-    residual, nm), ``judged_best`` and ``coefficients_lmmse`` (``to_dict()``); {} if it cannot train.
+    residual, nm), ``judged_best`` and ``coefficients_lmmse`` (the validated set); {} if it cannot train.
     """
     from pfc_core.replay import judge
     from services.assembly import build_controller, lmmse_coefficients, measurement_gain, build_reconstructor
@@ -285,7 +287,7 @@ def _judge(cfg, modes: np.ndarray, pfc_set, result) -> dict:
     tt = getattr(cfg.bench.dm, "tip_tilt", None) or cfg.controller.integrator
     j = judge(cands, modes[t - held:], measurement_gain=measurement_gain(build_reconstructor(cfg)),
               skip_frames=min(64, held // 4), tip_tilt_gain=tt.gain, tip_tilt_leak=tt.leak)
-    return {"candidates": j["predicted_residual_nm"], "judged_best": j["best"], "coefficients_lmmse": lm.to_dict()}
+    return {"candidates": j["predicted_residual_nm"], "judged_best": j["best"], "coefficients_lmmse": lm}
 
 
 # --------------------------------------------------------------------------- the service
@@ -534,17 +536,17 @@ class WindIdService(Service):
             self._publish_result({"message": self.last_error, "layers": []}, published=False, version=-1)
             return
         res["wall_s"] = time.monotonic() - p.started
-        cs_dict = res.pop("coefficients")
-        lm_dict = res.pop("coefficients_lmmse", None)
+        cs = res.pop("coefficients")
+        lm = res.pop("coefficients_lmmse", None)
         published, version, why = False, -1, res.get("reason", "")
         kind = self._judged_kind(res) if res.get("candidates") else "pfc"
-        if kind == "lmmse" and lm_dict is not None:
-            published, version, why = self._maybe_publish(lm_dict, res, p.version, kind="lmmse")
+        if kind == "lmmse" and lm is not None:
+            published, version, why = self._maybe_publish(lm, res, p.version, kind="lmmse")
         elif kind != "pfc":
             why = (f"judged: {kind} stays in force ("
                    + ", ".join(f"{k} {v:.2f} nm" for k, v in res["candidates"].items()) + ")")
-        elif cs_dict is not None:
-            published, version, why = self._maybe_publish(cs_dict, res, p.version)
+        elif cs is not None:
+            published, version, why = self._maybe_publish(cs, res, p.version)
         res["decision"] = why
         # the map travels on telemetry/windid; the status stays a few hundred bytes
         self.last_result = {k: v for k, v in res.items() if k != "metric_map"}
@@ -560,13 +562,15 @@ class WindIdService(Service):
             return best
         return best if best != now and c[best] < (1.0 - self.cfg.windid.judge_margin) * c[now] else now
 
-    def _maybe_publish(self, cs_dict: dict, res: dict, version: int, kind: str = "pfc") -> tuple[bool, int, str]:
-        from pfc_core.coefficients import CoefficientSet
-        from pfc_core.lmmse import LmmseCoefficients
+    def _maybe_publish(self, cs, res: dict, version: int, kind: str = "pfc") -> tuple[bool, int, str]:
+        """Publish the worker's set ``cs`` (validated where it was designed) if the policy says so.
+
+        Returns ``(published, version in force or proposed, why)``.
+        """
+        from pfc_core.coefficients import require_validated
 
         try:
-            cs = (LmmseCoefficients if kind == "lmmse" else CoefficientSet).from_dict(cs_dict)
-            cs.validate(n=self.n, delay_frames=self.cfg.system.delay_frames)
+            require_validated(cs, n=self.n, delay_frames=self.cfg.system.delay_frames)
         except ValueError as exc:
             self.last_error = f"designed set rejected: {exc}"
             return False, -1, self.last_error

@@ -104,8 +104,12 @@ def test_rejects_gain_on_uncontrolled_mode(paper_set):
 def test_rejects_unstable_sets(paper_set):
     with pytest.raises(CoefficientError, match="closed loop unstable for a 2-frame delay.*worst mode"):
         _replace(paper_set, gains=4.0 * paper_set.gains).validate()
+    unstable = _replace(paper_set, gains=4.0 * paper_set.gains)
     with pytest.raises(CoefficientError, match="unstable"):
-        PredictiveController(_replace(paper_set, gains=4.0 * paper_set.gains))
+        unstable.validate()
+    # a set that failed validation stays unaccepted: no controller runs it
+    with pytest.raises(CoefficientError, match="never validated"):
+        PredictiveController(unstable)
 
 
 def test_trap_row_instead_of_column_is_unstable(paper_set):

@@ -258,3 +258,63 @@ def test_fractional_delay_etf_interpolates_and_stays_stable():
     np.testing.assert_allclose(li.etf(f)[0, row, col], expected[0], rtol=1e-12)
     with pytest.raises(ControllerError, match="delay_fraction"):
         LeakyIntegrator(n, 0.3, 0.99, 2, delay_fraction=1.0)
+
+
+# --------------------------------------------------------------------------- trust boundary
+def _unvalidated_sets() -> dict:
+    """One hand-built (never validated) set per controller kind that takes one, each a valid set's copy."""
+    from pfc_core.coefficients import CoefficientSet, TipTiltCoefficients
+    from pfc_core.lmmse import LmmseCoefficients, train_lmmse
+
+    n = 8
+    V = von_karman_mode_variance(n, 20.0, 10.0)
+    pfc = design_pfc(frozen_flow_model(n, V, 1.0, [WindLayer((0.25, 0.0), 1.0)]), 2)
+    dc = design_dc_lqg(n, V, 1.0)
+    half = FourierGrid(n).half_shape
+    lm = train_lmmse(np.zeros((64, *half), complex), None, velocity_subap_per_frame=(0.5, 0.0), delay_frames=2,
+                     measurement_gain=np.ones(half), history_frames=1)
+    tip_tilt = TipTiltCoefficients(2, np.array([[0.99, 0.99]], complex), np.array([[0.5, 0.5]], complex))
+    return {
+        "pfc": CoefficientSet.from_dict(pfc.to_dict()),
+        "dc-lqg": CoefficientSet.from_dict(dc.to_dict()),
+        "lmmse": LmmseCoefficients.from_dict(lm.to_dict()),
+        "tip-tilt-lqg": tip_tilt,
+    }
+
+
+def test_every_controller_kind_refuses_a_set_that_was_never_validated_and_runs_it_once_validated():
+    """Validation happens where a set is made or received; a controller only checks the mark, so a
+    hand-built set is an error at construction, never a loop silently running unchecked numbers."""
+    from pfc_core.coefficients import CoefficientError, is_validated
+    from pfc_core.controllers import TipTiltLqg
+    from pfc_core.lmmse import LmmseController
+
+    build = {"pfc": PredictiveController, "dc-lqg": PredictiveController, "lmmse": LmmseController,
+             "tip-tilt-lqg": TipTiltLqg}
+    for kind, cs in _unvalidated_sets().items():
+        assert not is_validated(cs), kind
+        with pytest.raises(CoefficientError, match="never validated"):
+            build[kind](cs)
+        cs.validate()
+        assert is_validated(cs), kind
+        ctrl = build[kind](cs)
+        assert ctrl.coefficients is cs, kind
+
+
+def test_the_assembly_installs_only_validated_sets_for_its_own_grid_and_delay():
+    from pfc_core.coefficients import CoefficientError, CoefficientSet
+    from services.assembly import build_controller, build_fast_loop, known_wind_coefficients
+    from services.config import load_config_text
+    from tests.test_runner import TINY
+
+    cfg = load_config_text(TINY, "tiny")
+    designed = known_wind_coefficients(cfg)
+    raw = CoefficientSet.from_dict(designed.to_dict())
+    with pytest.raises(CoefficientError, match="never validated"):
+        build_controller(cfg, "pfc", raw)
+    with pytest.raises(CoefficientError, match="never validated"):
+        build_fast_loop(cfg, "pfc", raw)
+    other_delay = known_wind_coefficients(cfg, delay_frames=cfg.system.delay_frames + 1)
+    with pytest.raises(CoefficientError, match="delay"):
+        build_controller(cfg, "pfc", other_delay)
+    assert build_controller(cfg, "pfc", designed).coefficients is designed

@@ -293,8 +293,10 @@ def test_a_set_trained_without_the_tilt_leaves_the_tilt_loop_alone(tiny):
     cs = train_lmmse(tr.telemetry["pol"], None, velocity_subap_per_frame=(0.25, 0.0), delay_frames=2,
                      measurement_gain=g, history_frames=4)
     assert not cs.predicts_tilt
+    cs.validate()  # a fit, not yet a set a controller may run
     back = LmmseCoefficients.from_dict(cs.to_dict())
     assert not back.predicts_tilt
+    back.validate()
     loop = build_fast_loop(tiny, LmmseController(back))
     assert loop.tip_tilt_controller is None  # the loop's tilt integrator
     r = run_closed_loop(tiny, "lmmse", frames=400, coefficients=cs).summary

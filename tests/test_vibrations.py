@@ -247,7 +247,9 @@ def test_fast_loop_runs_the_tilt_lqg_of_the_set_and_drops_it_on_swap():
 
     plain = pfc_coefficients(cfg)
     tt = _tt([VibrationLine(0.07, 0.997, "tip", 0.5)])
-    loop = build_fast_loop(cfg, "pfc", dataclasses.replace(plain, tip_tilt=tt))
+    with_tilt = dataclasses.replace(plain, tip_tilt=tt)
+    with_tilt.validate()  # a new set: accepted before a controller may run it
+    loop = build_fast_loop(cfg, "pfc", with_tilt)
     assert isinstance(loop.tip_tilt_controller, TipTiltLqg) and not loop._fused
     ref = TipTiltLqg(tt)
     rng = np.random.default_rng(1)

@@ -179,7 +179,7 @@ def test_a_set_the_watchdog_reverted_is_not_proposed_again_until_the_wind_change
     svc = WindIdService(cfg)
     svc.pub_coefficients = transport.declare_publisher(wclient, keys.coefficients, "control")
     published = transport.ring_subscriber(wclient, keys.coefficients, 8)
-    cs = assembly.known_wind_coefficients(cfg).to_dict()
+    cs = assembly.known_wind_coefficients(cfg)
 
     def result(vx):
         return {"layers": [{"vx": vx, "vy": 0.0, "metric": 0.9}], "last_frame": 100, "message": f"wind {vx}"}
