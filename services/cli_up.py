@@ -1,10 +1,10 @@
-"""Subcommands for running the whole system: ``pfc up``, ``pfc router``, ``pfc record``.
+"""Subcommands for running the whole system: ``pfc up``, ``pfc router``, ``pfc credentials``.
 
 Heavy imports (zenoh, numpy, the services) stay inside the handlers so that
-``pfc --help`` is fast.  ``pfc serve windid`` and ``pfc serve recorder`` are
-served through the ``serve`` table of :mod:`services.cli_serve`; their entry
-points are :func:`services.windid_service.main` and
-:func:`services.recorder_service.main`.
+``pfc --help`` is fast. Every service, ``pfc serve windid`` and ``pfc serve
+recorder`` included, is started through the ``serve`` table of
+:mod:`services.cli_serve` (each module's ``serve()``); ``pfc record`` is
+:mod:`services.cli_record`.
 """
 
 from __future__ import annotations
@@ -70,34 +70,8 @@ def _view_args(args: argparse.Namespace) -> list[str] | None:
     return ["--port", str(args.view_port)] + (["--no-browser"] if args.no_browser else [])
 
 
-def _cmd_record(args: argparse.Namespace) -> int:
-    import tempfile
-    from pathlib import Path
-
-    from services.cli_serve import client_config
-    from services.config import dump_config_toml
-    from services.recorder_service import request_recording
-
-    cfg = client_config(args)
-    with tempfile.TemporaryDirectory(prefix="pfc-record-") as tmp:
-        # the recorder's client reads a file: this one carries --connect / --loop / PFC_* as well
-        path = Path(tmp) / "client.toml"
-        path.write_text(dump_config_toml(cfg))
-        return request_recording(
-            config_path=str(path),
-            path=args.file,
-            frames=args.frames,
-            streams=args.streams,
-            timeout_s=args.timeout,
-            precision=args.precision,
-            compression=args.compression,
-        )
-
-
 def register(sub: argparse._SubParsersAction) -> None:
-    from services.cli_serve import add_endpoint_options
-
-    """Add ``router``, ``up`` and ``record`` to the ``pfc`` dispatcher."""
+    """Add ``router``, ``credentials`` and ``up`` to the ``pfc`` dispatcher."""
     p = sub.add_parser(
         "router",
         help="run a Zenoh router session (router topology without the zenohd binary)",
@@ -159,20 +133,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--view-port", type=int, default=5006, metavar="P", help="with --view: HTTP port (default 5006)")
     p.add_argument("--no-browser", action="store_true", help="with --view: serve the dashboard, open no browser")
     p.set_defaults(handler=_cmd_up)
-
-    p = sub.add_parser(
-        "record",
-        help="ask the running recorder to record N frames into FILE",
-        description="Ask the recorder service (over Zenoh) to record N frames into an HDF5 file and wait.",
-    )
-    p.add_argument("file", metavar="FILE", help="HDF5 file to write (path as seen by the recorder)")
-    p.add_argument("--frames", type=int, required=True, metavar="N", help="number of frames to record")
-    p.add_argument("--config", default=None, help="scenario TOML giving the Zenoh endpoints and loop name")
-    add_endpoint_options(p)
-    p.add_argument("--streams", nargs="+", default=None, metavar="STREAM", help="telemetry streams (default: config's recorder.streams)")
-    p.add_argument("--timeout", type=float, default=120.0, metavar="S", help="give up after S seconds")
-    p.add_argument("--precision", choices=["single", "double"], default=None,
-                   help="float32/complex64 or float64/complex128 arrays (default: the recorder's)")
-    p.add_argument("--compression", choices=["none", "lzf", "gzip"], default=None,
-                   help="HDF5 chunk compression (default: the recorder's)")
-    p.set_defaults(handler=_cmd_record)

@@ -1,4 +1,4 @@
-"""`pfc serve recorder` and `pfc record`: telemetry to HDF5, off the fast path.
+"""`pfc serve recorder`: telemetry to HDF5, off the fast path.
 
 The recorder is its own process and a plain subscriber: the fast loop
 publishes telemetry with ``CongestionControl.DROP`` and never waits for it.
@@ -42,9 +42,10 @@ Two ways to record:
 
 * ``pfc serve recorder --output FILE [--frames N]`` records from start-up
   (``pfc up --record FILE`` uses this); without ``--frames`` until stopped.
-* ``pfc record --frames N FILE`` sends a :class:`services.wire.RecordRequest` to the
-  queryable ``control/record`` of a running recorder, then follows the job on
-  ``status/recorder`` until the file is closed and prints a summary.
+* ``pfc record --frames N FILE`` (the client, :mod:`services.cli_record`) sends a
+  :class:`services.wire.RecordRequest` to the queryable ``control/record`` of a
+  running recorder, then follows the job on ``status/recorder`` until the file
+  is closed and prints a summary.
 
 Mapping telemetry to recording streams: a telemetry stream with a single
 array is stored under its own name (``residual``, ``pol``: the half-plane
@@ -57,7 +58,6 @@ the stream carries no array (``timing``).
 from __future__ import annotations
 
 import argparse
-import os
 import queue
 import sys
 import threading
@@ -70,18 +70,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from services import scheduling, transport, wire
+from services import scheduling, wire
 from services.config import PfcConfig, load_config
-from services.recording import RecordingWriter, single_precision, write_failed_recording
+from services.recording import RecordingWriter, single_precision, software_version, write_failed_recording
 from services.transport import Service
 
-__all__ = [
-    "RecorderService",
-    "request_recording",
-    "main",
-    "serve",
-    "add_arguments",
-]
+__all__ = ["RecorderService", "serve", "idle_priority"]
 
 SERVICE = "recorder"
 #: messages buffered per stream between the network and the drain (≈ 8 s at 1 kHz, ~45 MB of modes at N = 36)
@@ -305,6 +299,8 @@ class RecorderService(Service):
     ):
         super().__init__(cfg, SERVICE)
         self.config_text = config_text
+        # found now (a git call), not when a recording starts and its first frames are waiting
+        self.software_version = software_version()
         rc = cfg.recorder
         self.default_streams = list(streams or rc.streams)
         self.precision = precision or rc.precision
@@ -574,7 +570,7 @@ class RecorderService(Service):
             ("dm_commands" if "dm_commands" in streams else streams[0])
         try:
             job.writer = RecordingWriter(
-                job.path, self.config_text, _software_version(), decl,
+                job.path, self.config_text, self.software_version, decl,
                 chunk_frames=rc.chunk_frames,
                 metadata={"service": SERVICE, "requested_streams": job.streams,
                           "missing_streams": [s for s in job.streams if s not in streams],
@@ -693,7 +689,7 @@ class RecorderService(Service):
         elif state == "failed":
             # a recording that never started still leaves a file that says why
             try:
-                write_failed_recording(job.path, self.config_text, _software_version(), error,
+                write_failed_recording(job.path, self.config_text, self.software_version, error,
                                        metadata={"service": SERVICE, "requested_streams": job.streams})
             except Exception as exc:  # noqa: BLE001
                 job.error += f" (and no file: {type(exc).__name__}: {exc})"
@@ -710,128 +706,26 @@ class RecorderService(Service):
         self._job = None
 
 
-def _software_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("pfc-rtc")
-    except Exception:  # noqa: BLE001
-        return "unknown"
-
-
-# --------------------------------------------------------------------------- process entry points
-#: ``pfc serve recorder`` / ``pfc record`` options that override the ``recorder`` config section
-PRECISION_CHOICES = ("single", "double")
-COMPRESSION_CHOICES = ("none", "lzf", "gzip")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of ``pfc serve recorder`` (besides ``--config``)."""
-    p.add_argument("--output", metavar="FILE", default=None, help="start recording into FILE at once")
-    p.add_argument("--frames", type=int, default=None, metavar="N", help="frames to record with --output (default: until stopped)")
-    p.add_argument("--streams", nargs="+", default=None, metavar="STREAM",
-                   help="streams (default: config's recorder.streams; also wfs_slopes, dm_commands)")
-    add_format_arguments(p)
-
-
-def add_format_arguments(p: argparse.ArgumentParser) -> None:
-    """``--precision`` and ``--compression`` (shared by ``pfc serve recorder`` and ``pfc record``)."""
-    p.add_argument("--precision", choices=PRECISION_CHOICES, default=None,
-                   help="single: float32/complex64 arrays, double: float64/complex128 (default: recorder.precision)")
-    p.add_argument("--compression", choices=COMPRESSION_CHOICES, default=None,
-                   help="HDF5 chunk compression (default: recorder.compression)")
-
-
-def _service(cfg: PfcConfig, args: argparse.Namespace) -> RecorderService:
-    path = getattr(args, "config", None)
-    text = Path(path).read_text() if path else ""
-    return RecorderService(
-        cfg, text, output=getattr(args, "output", None), frames=getattr(args, "frames", None),
-        streams=getattr(args, "streams", None), precision=getattr(args, "precision", None),
-        compression=getattr(args, "compression", None),
-    )
-
-
+# --------------------------------------------------------------------------- entry point
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
-    """`pfc serve recorder` entry point (services/cli_serve.py table)."""
+    """`pfc serve recorder` entry point (services/cli_serve.py table: ``--output``, ``--frames``, ...)."""
     how = idle_priority(cfg)  # first: before the session and the writer thread exist
-    svc = _service(cfg, args)
+    path = getattr(args, "config", None)
+    svc = RecorderService(
+        cfg, Path(path).read_text() if path else "", output=getattr(args, "output", None),
+        frames=getattr(args, "frames", None), streams=getattr(args, "streams", None),
+        precision=getattr(args, "precision", None), compression=getattr(args, "compression", None),
+    )
     svc.log.info("lowest CPU priority: %s", how)
     return svc.main()
-
-
-def main(args: argparse.Namespace) -> int:
-    """Run the recorder service (``args.config``, ``args.output``, ``args.frames``, ``args.streams``, ...)."""
-    cfg = load_config(getattr(args, "config", None))
-    how = idle_priority(cfg)
-    svc = _service(cfg, args)
-    svc.log.info("lowest CPU priority: %s", how)
-    return svc.main()
-
-
-def request_recording(
-    *, config_path: str | None, path: str, frames: int, streams: list[str] | None = None,
-    timeout_s: float = 120.0, out=None, precision: str | None = None, compression: str | None = None,
-) -> int:
-    """`pfc record`: ask the running recorder for a recording and wait until the file is closed.
-
-    Returns 0 when the recording completed, 1 when it was refused or failed,
-    3 when no recorder answered.
-    """
-    out = sys.stdout if out is None else out
-    cfg = load_config(config_path)
-    keys = wire.Keys(cfg.zenoh.loop)
-    req = wire.RecordRequest(path=str(path), frames=int(frames), streams=streams, precision=precision,
-                        compression=compression)
-    target = str(Path(path).expanduser().resolve()) if not os.path.isabs(path) else path
-    with transport.open_session(cfg.zenoh, "record", hub=False) as session:
-        if cfg.zenoh.auth == "on":
-            try:  # a refused link is silent in Zenoh: name it instead of "no recorder answered"
-                transport.require_link(session, cfg.zenoh, min(timeout_s, 10.0))
-            except transport.TransportError as exc:
-                print(f"pfc record: {exc}", file=sys.stderr)
-                return 3
-        replies = []
-        deadline = time.monotonic() + min(timeout_s, 10.0)
-        while not replies and time.monotonic() < deadline:
-            replies = transport.query(session, keys.control("record"), wire.encode_request(req), timeout_s=2.0)
-        if not replies:
-            print(f"pfc record: no recorder answered on {keys.control('record')} (is one running? with "
-                  "authentication on, only an operator's requests reach it)", file=sys.stderr)
-            return 3
-        _, payload, ok = replies[0]
-        reply = wire.decode_reply(payload) if ok else None
-        if reply is None or not reply.applied:
-            why = reply.reason if reply is not None else payload.decode(errors="replace")
-            print(f"pfc record: refused: {why}", file=sys.stderr)
-            return 1
-        print(reply.reason, file=out, flush=True)
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            st = transport.get_status(session, keys, SERVICE, timeout_s=2.0).get(SERVICE, {})
-            cur, last = st.get("recording") or {}, st.get("last_recording") or {}
-            if cur and cur.get("path") == target:
-                print(f"\r  frame {cur.get('last_frame')} rows {cur.get('rows', {}).get(cur['streams'][0], 0) if cur.get('streams') else 0}"
-                      f"/{frames}", end="", file=out, flush=True)
-            elif last and last.get("path") == target:
-                print("", file=out)
-                if last.get("state") != "done":
-                    print(f"pfc record: recording failed: {last.get('error')}", file=sys.stderr)
-                    return 1
-                print(
-                    f"recorded frames {last['start_frame']}..{last['end_frame']} into {last['path']}: "
-                    f"rows {last['rows']}, dropped {last['dropped']} in gaps {last.get('gaps', {})}, "
-                    f"rejected {last.get('rejected', {})}, coefficient sets {last['coefficient_versions']}",
-                    file=out,
-                )
-                return 0
-            time.sleep(0.2)
-    print(f"\npfc record: timed out after {timeout_s} s", file=sys.stderr)
-    return 1
 
 
 if __name__ == "__main__":  # `python -m services.recorder_service --config FILE` (same as `pfc serve recorder`)
+    from services.cli_serve import SERVE_TARGETS
+
     _p = argparse.ArgumentParser(prog="python -m services.recorder_service")
     _p.add_argument("--config", default=None)
-    add_arguments(_p)
-    sys.exit(main(_p.parse_args()))
+    for _flags, _kwargs in SERVE_TARGETS["recorder"].options:
+        _p.add_argument(*_flags, **_kwargs)
+    _a = _p.parse_args()
+    sys.exit(serve(load_config(_a.config), _a))
