@@ -8,6 +8,10 @@ the Python binding can run a session in ``router`` mode, which forwards
 samples, queries and liveliness tokens between its clients and peers.
 
 The router carries no application logic and knows nothing of the wire format.
+It is therefore not a :class:`services.transport.Service` (no loop name, keys,
+status or liveliness token of its own, nothing to serve): like ``zenohd`` it is
+one session in router mode, run by :func:`run_router` until a signal or its
+duration ends.
 """
 
 from __future__ import annotations

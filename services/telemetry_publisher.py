@@ -28,6 +28,13 @@ the fast loop's ``telemetry_dropped``) and never published torn.
 Run by the fast loop only: ``python -m services.telemetry_publisher --fd FD
 --capacity C --n-woofer W --parent PID`` with the configuration TOML on
 standard input. It exits when the parent is gone or on SIGTERM.
+
+Not a :class:`services.transport.Service` (and so no ``serve()``): it is a part
+of the fast-loop process, with no ``status/*`` queryable, liveliness token or
+control requests of its own; the access-control list lets its identity put the
+telemetry streams and nothing else, and the fast loop reports on it in its own
+status (``telemetry_publisher``, ``telemetry_dropped``). :func:`main` is the
+child's entry point and owns its session directly.
 """
 
 from __future__ import annotations
