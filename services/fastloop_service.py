@@ -6,29 +6,33 @@ decides *when* things happen.
 
 Per frame, on the main thread, three parts:
 
-wait (:meth:`FastLoopService._wait_for_slopes`)
+wait, the pacer (:meth:`FastLoopService._wait_for_slopes`)
     Polls ``try_recv()`` of the slopes ``RingChannel``. With ``fastloop.wait =
-    "spin"`` (the default with a free-running bench) it stays awake between
-    frames, polling: a frame is picked up within microseconds, with warm
-    caches, and the control thread gets the GIL within the switch interval. ``"nap"`` polls in ~100 us sleeps instead
-    (the default in lockstep, where the bench waits for the loop anyway).
-    Staged changes are installed here, between two frames.
+    "paced"`` (the default with a free-running bench) it sleeps until
+    ``fastloop.spin_margin_us`` before the next slopes are due
+    (:class:`services.scheduling.ArrivalPacer`), then polls, so a frame is
+    picked up within microseconds and the core is free the rest of the period;
+    ``"spin"`` polls all the time; ``"nap"`` polls in ~100 us sleeps (the
+    default in lockstep, where the bench waits for the loop anyway). Staged
+    changes are installed here, between two frames.
 step (:meth:`FastLoopService._run_frame`)
     Decode and check the slopes, step the loop, publish the commands.
 hand-off (:meth:`FastLoopService._hand_off`)
     Copy what telemetry needs into the next slot of a shared-memory ring
     (:mod:`services.telemetry_ring`), a few microseconds. A separate process
-    (:mod:`services.telemetry_publisher`, ``SCHED_IDLE``) encodes and publishes
+    (:mod:`services.telemetry_publisher`, below the whole frame path) encodes and publishes
     it, so telemetry never holds this interpreter's GIL; frames it could not
     keep up with are counted (``telemetry_dropped``), the loop never waits.
 
 The control thread (``Service`` base) answers ``control/controller|gain|leak|loop``
 and ``status/fastloop`` queries and receives ``control/coefficients`` puts. It
-decodes and validates, builds the new controller, stages it and waits (<= 2 s)
-for the main thread to install it between two frames; the reply (or, for a
-coefficient set, an acknowledgement on ``control/coefficients/ack``) carries
-the first frame computed with the change and the version in force. A rejected
-request leaves the running state untouched; it is counted.
+has the coefficient worker process decode and validate a set (the only
+validation a set gets in the fast loop), builds the new controller, stages it
+and waits (<= 2 s) for the main thread to install it between two frames; the
+reply (or, for a coefficient set, an acknowledgement on
+``control/coefficients/ack``) carries the first frame computed with the change
+and the version in force. A rejected request leaves the running state
+untouched; it is counted.
 
 Policy for coefficient sets: a valid set (right grid and delay, stable,
 version newer than the last received) is installed at once as the running
@@ -149,8 +153,7 @@ class FastLoopService(Service):
         self._pacer = (ArrivalPacer(int(round(1e9 / cfg.system.frame_rate_hz)), int(cfg.fastloop.spin_margin_us * 1e3))
                        if wait == "paced" else None)
         if free or wait == "paced":
-            # before the session opens: Zenoh's threads inherit it. Not for lockstep naps,
-            # which would then stop being ~100 us and become a spin.
+            # before the session opens, so Zenoh's threads inherit it (lockstep naps would become a spin)
             tight_timers()
         from pfc_core.fourier import FourierGrid
         from services import assembly
@@ -162,9 +165,8 @@ class FastLoopService(Service):
         self.integrator = cfg.controller.integrator
         kind = cfg.controller.initial
         self.loop = assembly.build_fast_loop(cfg, kind)
-        # Every layer count a swap can bring (the wind ID's sets, the bench's known wind, DC-LQG's
-        # static layer alone) is built now, before the token: a kernel built during a hot swap
-        # would hold the interpreter for milliseconds (cache) to seconds (first compile).
+        # every layer count a swap can bring is compiled before the token, since a kernel built during a swap
+        # would hold the interpreter for up to seconds
         most_layers = max(cfg.windid.max_layers, len(cfg.bench.atmosphere.layers)) + 1
         self.warm_up_s = self.loop.warm_up(layers=range(1, most_layers + 1))
         self.controller_kind = kind
@@ -193,8 +195,8 @@ class FastLoopService(Service):
         self.swaps: list[dict] = []
         self._step_us = np.full(_TIMING_RING, np.nan)
         self._loop_us = np.full(_TIMING_RING, np.nan)
-        # received -> step (decode, install), encode, put: where the frame's time goes besides the step
-        # and, before it, the slopes' transit from the bench's put (wall clocks: one host, or synchronised hosts)
+        # per frame: received -> step (decode, install), encode, put, and the slopes' transit from the bench
+        # (wall clocks, so one host or synchronised hosts)
         self._stage_us = np.full((_TIMING_RING, 4), np.nan)
         fc = cfg.fastloop
         self._max_abs_slope = fc.max_abs_slope_nm
@@ -365,23 +367,25 @@ class FastLoopService(Service):
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> None:
-        # A short switch interval bounds how long the control thread can keep the GIL from
-        # the loop (the default 5 ms would be 5-10 frames).
+        """The pacer, then the frame (decode, step, commands, telemetry hand-off), until stopped."""
+        self._enter_frame_path()
+        stop = self.stop
+        while not stop.is_set():
+            sample, t_recv = self._wait_for_slopes()
+            if sample is not None:
+                self._run_frame(sample, t_recv)
+
+    def _enter_frame_path(self) -> None:
+        """Make the calling thread the loop's: short GIL slices, no garbage collection pauses, real time."""
+        # the default 5 ms switch interval would let the control thread keep the GIL for several frames
         sys.setswitchinterval(5e-5)
-        # A full garbage collection walks every object of the process (numpy, numba, Zenoh,
-        # pydantic: ~130 000) in the middle of some frame. Everything allocated so far lives
-        # as long as the process: freeze it out of the collector.
+        # everything allocated so far lives as long as the process; a full collection would walk it mid-frame
         gc.collect()
         gc.freeze()
         self.enter_realtime()
         self.log.info("fast loop ready: N=%d, D=%d, controller %s, %s between frames, scheduling %s%s",
                       self.n, self.delay, self.controller_kind, self.wait_mode, self.realtime,
                       "" if self.cpu is None else f" on CPU {self.cpu}")
-        stop = self.stop
-        while not stop.is_set():
-            sample, t_recv = self._wait_for_slopes()
-            if sample is not None:
-                self._run_frame(sample, t_recv)
 
     def _wait_for_slopes(self):
         """The next slopes sample and its arrival time (perf ns), or ``(None, 0)`` once stopping.
@@ -462,8 +466,7 @@ class FastLoopService(Service):
             if msg.sx.dtype == np.float64:
                 out = self.loop.step(msg.sx, msg.sy)
             else:
-                # float32 on the wire; the loop's buffers are float64 (widening here is
-                # ~1 us, a float32 step would cast inside every stage)
+                # float32 on the wire: widened once here (~1 us), not cast inside every stage of the step
                 np.copyto(self._sx, msg.sx)
                 np.copyto(self._sy, msg.sy)
                 out = self.loop.step(self._sx, self._sy)
