@@ -168,7 +168,7 @@ def test_metric_map_for_the_wire_is_small_and_keeps_the_peak():
     assert msg.arrays["metric_map"].shape == (51, 51)
 
 
-def test_a_set_the_watchdog_reverted_is_not_proposed_again_until_the_wind_changes(windy_system, wclient):
+def test_a_set_the_watchdog_reverted_is_not_proposed_again_until_the_wind_changes(windy_system, wclient, monkeypatch):
     """telemetry/watchdog naming one of the wind ID's versions: that wind's set is held back (and shown
     in status) until the wind changes; a revert of somebody else's set changes nothing."""
     from services import assembly, transport, wire
@@ -189,8 +189,14 @@ def test_a_set_the_watchdog_reverted_is_not_proposed_again_until_the_wind_change
             "watchdog", frame, controller="integrator", version=-1,
             reverted_from_controller="pfc", reverted_from_version=version), "watchdog"))
 
-    ok, v, _ = svc._maybe_publish(cs, result(0.25), 0)
-    assert ok and wire.decode_coefficients(wait_until(published.try_recv, 10).payload).version == v
+    calls = []
+    original = type(cs).validate
+    with monkeypatch.context() as m:
+        m.setattr(type(cs), "validate", lambda self, *a, **k: (calls.append(self), original(self, *a, **k))[1])
+        ok, v, _ = svc._maybe_publish(cs, result(0.25), 0)
+        assert calls == []  # designed (validated) in the worker: stamped and published, not validated again
+        assert ok and wire.decode_coefficients(wait_until(published.try_recv, 10).payload).version == v
+        assert len(calls) == 1  # the receiving side's decode
     revert(v + 1000, 150)  # not ours: ignored
     assert svc.reverted == []
     revert(v, 200)
