@@ -915,6 +915,11 @@ def decode_coefficients(
 ):
     """Decode a coefficient set; with ``validate`` run ``CoefficientSet.validate(n, delay_frames)``.
 
+    The trust boundary of a set entering a process, from a message or from a file
+    (:func:`load_coefficients`): besides its designer, the only place a set is
+    validated. Without ``validate`` the set is a plain value that no controller
+    accepts (:func:`pfc_core.coefficients.require_validated`).
+
     Every failure (bad bytes, header, arrays, an unstable or mismatched set)
     is a :class:`WireError`; reason ``invalid`` carries the CoefficientError text.
     """
@@ -964,7 +969,7 @@ def save_coefficients(path: str | Path, cs: Any) -> Path:
 
 
 def load_coefficients(path: str | Path, *, n: int | None = None, delay_frames: int | None = None, validate: bool = True):
-    """Read a coefficient set written by :func:`save_coefficients` (validated by default)."""
+    """Read a coefficient set written by :func:`save_coefficients`, validated like one from the wire."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"coefficient file not found: {p}")
