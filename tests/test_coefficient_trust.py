@@ -95,3 +95,29 @@ def test_design_encode_decode_install_validates_once_where_designed_and_once_whe
     # decoded (and validated) once, in the worker; nothing on the loop's interpreter
     assert worker_calls.read_text().split() == ["design_pfc", "design_pfc", "decode_coefficients"]
     assert here == [], here
+
+
+def test_a_coefficient_file_is_checked_like_a_message_once_and_then_only_its_mark(tmp_path, monkeypatch):
+    """A file is a crossing: load_coefficients validates (through decode_coefficients), once; building the
+    controller from the loaded set then checks the mark, and an unstable file never loads."""
+    from pfc_core.coefficients import CoefficientSet, is_validated
+    from services import assembly, wire
+    from services.config import load_config
+
+    cfg = load_config(write_config(tmp_path / "pfc.toml", small_config(free_port())))
+    cs = assembly.known_wind_coefficients(cfg, version=2)
+    good = wire.save_coefficients(tmp_path / "good.msgpack", cs)
+    bad = wire.save_coefficients(tmp_path / "bad.msgpack", CoefficientSet.from_dict({**cs.to_dict(), "gains": 50 * cs.gains}))
+    calls: list[str] = []
+    monkeypatch.setattr(CoefficientSet, "validate", CoefficientSet.validate)  # restored at teardown
+    _count_validate(calls.append)
+    loaded = wire.load_coefficients(good, n=cfg.system.grid_size, delay_frames=cfg.system.delay_frames)
+    assert calls == ["decode_coefficients"] and is_validated(loaded)
+    assert assembly.build_fast_loop(cfg, "pfc", loaded).controller.coefficients is loaded
+    assert calls == ["decode_coefficients"]
+    with pytest.raises(wire.WireError, match="unstable"):
+        wire.load_coefficients(bad)
+    raw = wire.load_coefficients(good, validate=False)
+    assert not is_validated(raw)
+    with pytest.raises(ValueError, match="never validated"):
+        assembly.build_controller(cfg, "pfc", raw)
