@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from pfc_core import transfer
-from pfc_core.fourier import FourierGrid
+from pfc_core.fourier import FourierGrid, enforce_hermitian  # noqa: F401 - re-exported: callers import it from here
 from pfc_core.kinds import DESIGNED_KINDS
 
 __all__ = ["WindLayer", "CoefficientSet", "TipTiltCoefficients", "CoefficientError", "hermitian_mismatch", "enforce_hermitian"]
@@ -80,18 +80,6 @@ def hermitian_mismatch(a: np.ndarray, grid: FourierGrid) -> float:
         c = a[..., :, col]
         worst = max(worst, float(np.max(np.abs(c - np.conj(c[..., partner])), initial=0.0)))
     return worst
-
-
-def enforce_hermitian(a: np.ndarray, grid: FourierGrid) -> np.ndarray:
-    """Copy of ``a[..., l, k]`` made exactly Hermitian-consistent (partners conjugate, self-partners real)."""
-    a = np.array(a, copy=True)
-    n = grid.n
-    for col in (0, n // 2):
-        for row in range(1, n // 2):
-            a[..., n - row, col] = np.conj(a[..., row, col])
-        for row in (0, n // 2):
-            a[..., row, col] = a[..., row, col].real
-    return a
 
 
 def _as_bool_half(x, shape, name) -> np.ndarray:

@@ -27,6 +27,15 @@ Conventions
 * Nyquist modes (``k = N/2`` or ``l = -N/2``) cannot carry a frozen-flow
   rotation consistently with Hermitian symmetry; per-mode coefficients there
   must be real (see :func:`nyquist_mask`).
+
+What this module owns, so that no other module restates it: the frozen-flow
+frequency (:func:`frozen_flow_frequency`, also over grids of velocities), the
+per-mode AR(1) coefficient ``alpha`` of a frozen-flow layer and its magnitude
+clamp (:func:`frozen_flow_alpha`, :data:`MAX_ALPHA_MAGNITUDE`), the Hermitian
+partners (:func:`enforce_hermitian`, :meth:`FourierGrid.full_plane`) and the
+per-frame FFTs that write into caller-owned buffers (:func:`rfft2_into`,
+:func:`irfft2_into`, :func:`fft2_inplace`). ``tests/test_conventions_owner.py``
+fails when another module writes the frequency or the rotation out by hand.
 """
 
 from __future__ import annotations
@@ -36,14 +45,30 @@ from functools import cached_property
 
 import numpy as np
 
+try:  # scipy's pocketfft binding: writes into an output buffer and skips the public wrapper's checks
+    from scipy.fft._pocketfft import pypocketfft as pocketfft_binding
+except Exception:  # pragma: no cover - depends on the scipy build
+    pocketfft_binding = None
+
 __all__ = [
     "FourierGrid",
+    "MAX_ALPHA_MAGNITUDE",
+    "FAST_FFT",
     "half_shape",
     "to_modes",
     "from_modes",
     "frozen_flow_frequency",
     "frozen_flow_phase_per_frame",
+    "frozen_flow_alpha",
+    "enforce_hermitian",
+    "rfft2_into",
+    "irfft2_into",
+    "fft2_inplace",
 ]
+
+#: Largest ``|alpha|`` a frozen-flow layer is modelled with (docs/METHOD.md §2, P7): identified
+#: and a-priori magnitudes alike are clamped here, so no mode's model is closer to marginal.
+MAX_ALPHA_MAGNITUDE = 0.9998
 
 
 def half_shape(n: int) -> tuple[int, int]:
@@ -61,31 +86,145 @@ def from_modes(modes: np.ndarray, n: int) -> np.ndarray:
     return np.fft.irfft2(modes, s=(n, n))
 
 
-def frozen_flow_frequency(k, l, velocity_subap_per_frame, n: int):
+def frozen_flow_frequency(k, l, velocity_subap_per_frame, n: int) -> np.ndarray:
     """Temporal frequency (cycles/frame) of mode ``(k, l)`` under frozen flow.
 
     Parameters
     ----------
     k, l : int or array
-        Mode numbers (x and y spatial frequency, cycles per grid).
-    velocity_subap_per_frame : (vx, vy)
-        Screen velocity toward +x / +y in subapertures per frame.
+        Mode numbers (x and y spatial frequency, cycles per grid); broadcast
+        against each other.
+    velocity_subap_per_frame : array_like, shape (..., 2)
+        Screen velocity ``(vx, vy)`` toward +x / +y in subapertures per frame,
+        or a grid of them (last axis ``(vx, vy)``).
     n : int
         Grid size ``N``.
 
     Returns
     -------
-    float or array
-        ``-(k vx + l vy) / N``; for the paper's mode (6, 0) at (0.25, 0) on
-        N = 36 this is -0.0417 cycles/frame.
+    float or array, shape ``velocity.shape[:-1] + broadcast(k, l).shape``
+        ``-(k vx + l vy) / N`` for every velocity and mode; for the paper's mode
+        (6, 0) at (0.25, 0) on N = 36 this is -0.0417 cycles/frame.
     """
-    vx, vy = velocity_subap_per_frame
-    return -(np.asarray(k) * vx + np.asarray(l) * vy) / n
+    v = np.asarray(velocity_subap_per_frame, dtype=float)
+    if v.ndim == 0 or v.shape[-1] != 2:
+        raise ValueError(f"velocity_subap_per_frame must be (..., 2) = (vx, vy), got shape {v.shape}")
+    k = np.asarray(k)
+    l = np.asarray(l)  # noqa: E741 - the convention's name for the y mode number
+    modes_ndim = max(k.ndim, l.ndim)
+    # the velocity axes go in front of the mode axes: a grid of velocities gives a map per mode
+    vx = v[..., 0].reshape(v.shape[:-1] + (1,) * modes_ndim)
+    vy = v[..., 1].reshape(v.shape[:-1] + (1,) * modes_ndim)
+    return -(k * vx + l * vy) / n
 
 
 def frozen_flow_phase_per_frame(k, l, velocity_subap_per_frame, n: int):
     """Per-frame rotation angle (radians) of mode ``(k, l)``: ``2 pi f``."""
     return 2.0 * np.pi * frozen_flow_frequency(k, l, velocity_subap_per_frame, n)
+
+
+def frozen_flow_alpha(
+    grid: "FourierGrid",
+    magnitude,
+    *,
+    velocity_subap_per_frame=None,
+    frequency_cycles_per_frame=None,
+) -> np.ndarray:
+    """Per-mode AR(1) coefficient of a frozen-flow layer: ``alpha = |alpha| exp(2 i pi f)``.
+
+    The one constructor of a layer's alphas: from a velocity (``f`` is
+    :func:`frozen_flow_frequency` of every mode) or from a frequency per mode
+    (the identification's fitted peak frequencies). Nyquist modes get the real
+    ``|alpha|`` (no rotation can be Hermitian-consistent there) and the partners
+    in the ``k = 0`` and ``k = N/2`` columns are made exact conjugates.
+
+    Parameters
+    ----------
+    grid : FourierGrid
+    magnitude : float or (N, N//2+1) array
+        ``|alpha|`` per mode, in (0, 1); clamped to :data:`MAX_ALPHA_MAGNITUDE`.
+    velocity_subap_per_frame : (vx, vy), optional
+        Layer velocity, subapertures/frame.
+    frequency_cycles_per_frame : float or (N, N//2+1) array, optional
+        Rotation frequency per mode, cycles/frame. Exactly one of the two is given.
+
+    Returns
+    -------
+    (N, N//2+1) complex array
+    """
+    if (velocity_subap_per_frame is None) == (frequency_cycles_per_frame is None):
+        raise ValueError("give exactly one of velocity_subap_per_frame and frequency_cycles_per_frame")
+    if frequency_cycles_per_frame is None:
+        frequency_cycles_per_frame = grid.frequency(velocity_subap_per_frame)
+    f = np.broadcast_to(np.asarray(frequency_cycles_per_frame, dtype=float), grid.half_shape)
+    mag = np.minimum(np.broadcast_to(np.asarray(magnitude, dtype=float), grid.half_shape), MAX_ALPHA_MAGNITUDE)
+    rot = np.where(grid.nyquist_mask, 1.0, np.exp(2j * np.pi * f))
+    return enforce_hermitian(mag * rot, grid)
+
+
+def enforce_hermitian(a: np.ndarray, grid: "FourierGrid") -> np.ndarray:
+    """Copy of ``a[..., l, k]`` made exactly Hermitian-consistent (partners conjugate, self-partners real)."""
+    a = np.array(a, copy=True)
+    n = grid.n
+    for col in (0, n // 2):
+        for row in range(1, n // 2):
+            a[..., n - row, col] = np.conj(a[..., row, col])
+        for row in (0, n // 2):
+            a[..., row, col] = a[..., row, col].real
+    return a
+
+
+# --------------------------------------------------------------------------- per-frame FFTs
+def _binding_agrees() -> bool:
+    """Whether the private binding gives numpy's transforms (it is private: checked, not trusted)."""
+    if pocketfft_binding is None:
+        return False
+    try:
+        rng = np.random.default_rng(0)
+        a = rng.standard_normal((2, 8, 8))
+        half = np.empty((2, 8, 5), dtype=complex)
+        back = np.empty((2, 8, 8))
+        z = a[0] + 1j * a[1]
+        ok = np.allclose(pocketfft_binding.r2c(a, (1, 2), True, 0, half, 1), np.fft.rfft2(a), rtol=0, atol=1e-12)
+        ok &= np.allclose(pocketfft_binding.c2r(half, (1, 2), 8, False, 2, back, 1), a, rtol=0, atol=1e-12)
+        ok &= np.allclose(pocketfft_binding.c2c(z.copy(), (0, 1), True, 0, None, 1), np.fft.fft2(z), rtol=0, atol=1e-12)
+        return bool(ok)
+    except Exception:  # pragma: no cover - depends on the scipy build
+        return False
+
+
+#: True when the per-frame FFTs below run on scipy's pocketfft binding (measured: 5 us instead of
+#: 13 us for an inverse at N = 36, the public wrapper's argument handling being most of the cost);
+#: False: numpy's public functions, same values.
+FAST_FFT = _binding_agrees()
+if not FAST_FFT:  # pragma: no cover - depends on the scipy build
+    pocketfft_binding = None
+_LAST_TWO = (-2, -1)  # the transforms' axes (the binding takes negative axes like numpy)
+
+
+def rfft2_into(a: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Half-plane modes of real maps ``a[..., N, N]`` written into ``out[..., N, N//2+1]`` (complex128)."""
+    if FAST_FFT:
+        return pocketfft_binding.r2c(a, _LAST_TWO, True, 0, out, 1)
+    out[...] = np.fft.rfft2(a)  # pragma: no cover - fallback
+    return out  # pragma: no cover
+
+
+def irfft2_into(modes: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Real maps ``out[..., N, N]`` (float64) from half-plane modes; numpy's ``irfft2`` normalisation."""
+    n = out.shape[-1]
+    if FAST_FFT:
+        return pocketfft_binding.c2r(modes, _LAST_TWO, n, False, 2, out, 1)
+    out[...] = np.fft.irfft2(modes, s=(n, n))  # pragma: no cover - fallback
+    return out  # pragma: no cover
+
+
+def fft2_inplace(z: np.ndarray) -> np.ndarray:
+    """Full complex forward FFT (unnormalised) of ``z[..., N, N]`` (complex128), in place."""
+    if FAST_FFT:
+        return pocketfft_binding.c2c(z, _LAST_TWO, True, 0, z, 1)
+    z[...] = np.fft.fft2(z)  # pragma: no cover - fallback
+    return z  # pragma: no cover
 
 
 @dataclass(frozen=True)
@@ -182,6 +321,27 @@ class FourierGrid:
     def frequency(self, velocity_subap_per_frame) -> np.ndarray:
         """Frozen-flow temporal frequency of every half-plane mode (cycles/frame)."""
         return frozen_flow_frequency(self.k, self.l, velocity_subap_per_frame, self.n)
+
+    def full_plane(self, modes: np.ndarray, odd: bool = False) -> np.ndarray:
+        """The full ``(..., N, N)`` plane, numpy ``fft2`` layout ``[l_index, k_index]``, from half-plane arrays.
+
+        Entries with ``k < 0`` are the conjugates of their partners ``(-k, -l)``
+        (Hermitian symmetry of the transform of a real map), so
+        ``full_plane(rfft2(a)) == fft2(a)``. For a real quantity that flips sign
+        under conjugation (a frequency: the conjugate mode turns the other way)
+        give ``odd=True``: the partner's value is negated instead. Use
+        ``np.fft.fftshift(..., axes=(-2, -1))`` for ascending ``(l, k)``.
+        """
+        a = np.asarray(modes)
+        if a.shape[-2:] != self.half_shape:
+            raise ValueError(f"half-plane array must end in {self.half_shape}, got {a.shape}")
+        n = self.n
+        out = np.empty(a.shape[:-2] + (n, n), dtype=a.dtype)
+        out[..., : n // 2 + 1] = a
+        # column k_index = n - k (k = 1 .. N/2 - 1) holds mode (-k, -l): the partner (k, l) at row -l
+        partner = a[..., (-np.arange(n)) % n, :][..., 1 : n // 2][..., ::-1]
+        out[..., n // 2 + 1 :] = -partner if odd else np.conj(partner)
+        return out
 
     def index(self, k: int, l: int) -> tuple[int, int, bool]:
         """Half-plane ``(row, col, conjugate)`` that stores mode ``(k, l)``.

@@ -45,13 +45,9 @@ import scipy.fft as _sfft
 
 from pfc_core import _kernels
 from pfc_core.aperture import ApertureError, fills_grid, touches_edge, validate_aperture
-from pfc_core.fourier import FourierGrid
+from pfc_core.fourier import FAST_FFT, FourierGrid, fft2_inplace, rfft2_into
+from pfc_core.fourier import pocketfft_binding as _pocketfft  # noqa: F401 - pfc_core.lmmse imports it from here
 from pfc_core.fused import FusedReconstruction
-
-try:  # scipy's pocketfft binding: takes an output buffer and skips the public wrapper's checks
-    from scipy.fft._pocketfft import pypocketfft as _pocketfft
-except Exception:  # pragma: no cover - depends on the scipy build
-    _pocketfft = None
 
 __all__ = [
     "GEOMETRIES",
@@ -266,7 +262,7 @@ class FourierReconstructor:
         # Compiled fast path (pfc_core._kernels), chosen at construction: the load of a full-grid
         # frame (copy + sums) and the filter combination after the FFT, one call each.
         self._k_load = self._k_combine = self._k_load_z = None
-        if _kernels.enabled() and _pocketfft is not None:
+        if _kernels.enabled() and FAST_FFT:
             if self.aperture is None:
                 self._k_load = _kernels.entry("ftr_load")
                 self._k_load_z = _kernels.entry("ftr_load_z")
@@ -365,7 +361,7 @@ class FourierReconstructor:
             # Full grid: a constant only moves the zeroed (0, 0) bin, and that bin of the
             # forward FFT is each map's sum: the mean slopes and the finiteness check for free.
             k_load(sx, sy, s)
-            x = _pocketfft.r2c(s, (1, 2), True, 0, self._x, 1)
+            x = rfft2_into(s, self._x)
             sums = self._tt if self.tip_tilt else self._load_sums
             if not self._k_combine(x, self._h, out, sums, float(self._count)):
                 if check:
@@ -378,8 +374,8 @@ class FourierReconstructor:
                 np.add(x[0], x[1], out=out)
             return out
         self._load_general(sx, sy, check)
-        if out is not None and _pocketfft is not None:
-            x = _pocketfft.r2c(s, (1, 2), True, 0, self._x, 1)
+        if out is not None and FAST_FFT:
+            x = rfft2_into(s, self._x)
             if self._k_combine is not None and self._kernel_out_ok(out):
                 # (the sums it also returns are not wanted here: tip/tilt was handled above)
                 if self._k_combine(x, self._h, out, self._load_sums, 1.0):
@@ -437,11 +433,11 @@ class FourierReconstructor:
         z = self._z
         if self._k_load_z is not None:
             self._k_load_z(sx, sy, z)
-            return _pocketfft.c2c(z, (0, 1), True, 0, z, 1), True
+            return fft2_inplace(z), True
         self._load_general(sx, sy, True)
         np.copyto(z.real, self._s[0])
         np.copyto(z.imag, self._s[1])
-        return _pocketfft.c2c(z, (0, 1), True, 0, z, 1), False
+        return fft2_inplace(z), False
 
     def _check_fused(self, sx: np.ndarray, sy: np.ndarray) -> None:
         """After a failed :meth:`_forward_fused` (non-finite (0, 0) bin): raise, naming the bad map."""
@@ -450,7 +446,7 @@ class FourierReconstructor:
 
     @property
     def fused_ok(self) -> bool:
-        """Whether :meth:`_forward_fused` can be used (compiled kernels and the pocketfft binding)."""
+        """Whether :meth:`_forward_fused` can be used (compiled kernels and the fast FFTs, :data:`pfc_core.fourier.FAST_FFT`)."""
         return self._k_combine is not None
 
     def fused_plan(self) -> "FusedReconstruction | None":

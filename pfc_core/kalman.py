@@ -25,8 +25,8 @@ from typing import Sequence
 
 import numpy as np
 
-from pfc_core.coefficients import CoefficientSet, WindLayer, enforce_hermitian
-from pfc_core.fourier import FourierGrid
+from pfc_core.coefficients import CoefficientError, CoefficientSet, TipTiltCoefficients, WindLayer
+from pfc_core.fourier import MAX_ALPHA_MAGNITUDE, FourierGrid, enforce_hermitian, frozen_flow_alpha
 
 __all__ = [
     "WindLayer",
@@ -47,10 +47,6 @@ __all__ = [
     "design_dc_lqg",
     "MAX_ALPHA_MAGNITUDE",
 ]
-
-#: Identified ``|alpha|`` are clamped to this (docs/METHOD.md §2, P7).
-MAX_ALPHA_MAGNITUDE = 0.9998
-
 
 class ModelError(ValueError):
     """An inconsistent layer model (shapes, variances, alphas)."""
@@ -141,19 +137,6 @@ class ModalModel:
         return np.sum(self.driving_variance / (1.0 - np.abs(self.alphas) ** 2), axis=0)
 
 
-def frozen_flow_alpha(grid: FourierGrid, velocity_subap_per_frame, magnitude) -> np.ndarray:
-    """``alpha = |alpha| exp(2 i pi f)`` with ``f = grid.frequency(v)`` (cycles/frame).
-
-    Nyquist modes get the real ``|alpha|`` (no rotation), which keeps the
-    half plane Hermitian-consistent (their partner is themselves or another
-    stored Nyquist entry). ``magnitude`` is a scalar or a half-plane array.
-    """
-    mag = np.broadcast_to(np.asarray(magnitude, dtype=float), grid.half_shape)
-    rot = np.exp(2j * np.pi * grid.frequency(velocity_subap_per_frame))
-    rot = np.where(grid.nyquist_mask, 1.0, rot)
-    return enforce_hermitian(mag * rot, grid)
-
-
 def _default_controlled(grid: FourierGrid, controlled) -> np.ndarray:
     if controlled is None:
         return ~grid.piston_mask
@@ -223,8 +206,7 @@ def frozen_flow_model(
     fractions = [c0] + ([] if not layers else list((1.0 - c0) * shares / shares.sum()))
     alphas = [np.full(half, static_alpha, dtype=complex)]
     for lay in layers:
-        mag = min(lay.alpha_magnitude, MAX_ALPHA_MAGNITUDE)
-        alphas.append(frozen_flow_alpha(grid, lay.velocity_subap_per_frame, mag))
+        alphas.append(frozen_flow_alpha(grid, lay.alpha_magnitude, velocity_subap_per_frame=lay.velocity_subap_per_frame))
     alphas = np.stack(alphas)
     drive = (1.0 - np.abs(alphas) ** 2) * np.asarray(fractions)[:, None, None] * v
     g = np.ones(half) if measurement_gain is None else _half(measurement_gain, half, "measurement_gain")
@@ -681,8 +663,6 @@ def design_tip_tilt(
     pfc_core.coefficients.TipTiltCoefficients
         Validated (stable closed loop per axis).
     """
-    from pfc_core.coefficients import CoefficientError, TipTiltCoefficients
-
     tv = np.broadcast_to(np.asarray(total_variance, dtype=float), (2,))
     nv = np.broadcast_to(np.asarray(noise_variance, dtype=float), (2,))
     if not (np.all(np.isfinite(tv)) and np.all(tv >= 0) and np.all(np.isfinite(nv)) and np.all(nv >= 0)):

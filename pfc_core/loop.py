@@ -52,7 +52,7 @@ import numpy as np
 from pfc_core import _kernels
 from pfc_core.controllers import TipTiltLqg
 from pfc_core.dm_chain import DmChain
-from pfc_core.fourier import FourierGrid
+from pfc_core.fourier import FourierGrid, irfft2_into
 from pfc_core.ftr import FourierReconstructor
 
 __all__ = ["LoopError", "LoopOutput", "FastLoop", "TIMING_STAGES"]
@@ -68,39 +68,6 @@ _MIN_COMPENSATED_GAIN = 0.2
 
 class LoopError(ValueError):
     """Invalid fast-loop construction or use."""
-
-
-def _make_inverse(n: int):
-    """Half plane (N, N//2+1) -> real (N, N) map, written into ``out`` (numpy ``irfft2`` normalisation).
-
-    scipy's pocketfft binding accepts an output buffer and skips the public
-    wrapper's argument handling, which is most of the cost at N <= 64
-    (measured: 5 us vs 13 us at N = 36). It is a private module, so fall back
-    to the public function if it is missing or misbehaves.
-    """
-    try:
-        from scipy.fft._pocketfft import pypocketfft as _pp
-
-        probe = np.zeros((n, n // 2 + 1), dtype=complex)
-        probe[1, 2] = 1.0 + 0.5j
-        got = np.empty((n, n))
-        _pp.c2r(probe, (0, 1), n, False, 2, got, 1)
-        if np.allclose(got, np.fft.irfft2(probe, s=(n, n)), rtol=0, atol=1e-14):
-
-            def inverse(modes, out):
-                _pp.c2r(modes, (0, 1), n, False, 2, out, 1)
-                return out
-
-            return inverse
-    except Exception:  # pragma: no cover - depends on the scipy build
-        pass
-    import scipy.fft as _sfft
-
-    def inverse(modes, out):  # pragma: no cover - fallback
-        out[...] = _sfft.irfft2(modes, s=(n, n))
-        return out
-
-    return inverse
 
 
 class LoopOutput:
@@ -267,7 +234,7 @@ class FastLoop:
         self._pol_tmp = np.zeros(half, dtype=complex)
         self._zero_modes = np.zeros(half, dtype=complex)
         self._position = np.zeros((n, n))
-        self._inverse = _make_inverse(n)
+        self._inverse = irfft2_into  # half plane -> (N, N) map into the loop's buffer
         self._t = np.zeros(len(TIMING_STAGES), dtype=np.int64)
         # Actuator ring: woofer command (n_act) then tilt command (2) of the last D frames.
         self._act_ring = np.zeros((self.delay_frames, dm_chain.woofer.n_actuators + 2))

@@ -6,11 +6,18 @@ import numpy as np
 import pytest
 
 from pfc_core.fourier import (
+    FAST_FFT,
+    MAX_ALPHA_MAGNITUDE,
     FourierGrid,
+    enforce_hermitian,
+    fft2_inplace,
     from_modes,
+    frozen_flow_alpha,
     frozen_flow_frequency,
     frozen_flow_phase_per_frame,
     half_shape,
+    irfft2_into,
+    rfft2_into,
     to_modes,
 )
 
@@ -150,3 +157,105 @@ def test_grid_rejects_bad_sizes():
     for bad in (7, 2, 0, 12.0):
         with pytest.raises(ValueError, match="even integer"):
             FourierGrid(bad)
+
+
+# --------------------------------------------------------------------------- what the module owns
+def test_frozen_flow_frequency_broadcasts_over_velocity_grids():
+    n = 36
+    grid = FourierGrid(n)
+    vx = np.linspace(-1.0, 1.0, 5)
+    vy = np.linspace(-0.5, 0.7, 3)
+    v = np.stack(np.meshgrid(vx, vy), axis=-1)  # (3, 5, 2): [iy, ix] = (vx[ix], vy[iy])
+    f = frozen_flow_frequency(grid.k, grid.l, v, n)
+    assert f.shape == (3, 5) + grid.half_shape
+    for iy in range(3):
+        for ix in range(5):
+            # the scalar formula, written out here on purpose: the test pins the convention
+            expect = -(grid.k * vx[ix] + grid.l * vy[iy]) / n
+            np.testing.assert_array_equal(f[iy, ix], expect)
+            np.testing.assert_array_equal(f[iy, ix], grid.frequency((vx[ix], vy[iy])))
+    # flat mode lists broadcast the same way, and a scalar mode gives one value per velocity
+    k, l = grid.k.ravel(), grid.l.ravel()
+    np.testing.assert_array_equal(frozen_flow_frequency(k, l, v, n), f.reshape(3, 5, -1))
+    assert frozen_flow_frequency(6, 0, v, n).shape == (3, 5)
+    assert frozen_flow_frequency(6, 0, (0.25, 0.0), n) == -6 * 0.25 / n
+    with pytest.raises(ValueError, match=r"\(vx, vy\)"):
+        frozen_flow_frequency(6, 0, (0.25, 0.0, 1.0), n)
+
+
+@pytest.mark.parametrize("n", [4, 8, 36])
+def test_full_plane_round_trips_against_numpy_fft2(n):
+    grid = FourierGrid(n)
+    rng = np.random.default_rng(n)
+    a = rng.standard_normal((3, n, n))
+    full = grid.full_plane(np.fft.rfft2(a))
+    np.testing.assert_allclose(full, np.fft.fft2(a), rtol=0, atol=1e-10 * n * n)
+    assert full.shape == (3, n, n)
+    # and back: the stored half plane is the first N//2 + 1 columns
+    np.testing.assert_array_equal(full[..., : n // 2 + 1], np.fft.rfft2(a))
+    np.testing.assert_allclose(np.fft.ifft2(full).real, a, atol=1e-12)
+    # an odd quantity (a frequency map) is negated on the mirrored side instead of conjugated
+    f_half = grid.frequency((0.3, -0.2))
+    f_full = grid.full_plane(f_half, odd=True)
+    kf = np.fft.fftfreq(n, 1.0 / n)[None, :]
+    lf = np.fft.fftfreq(n, 1.0 / n)[:, None]
+    # off the Nyquist row and column (there k = N/2 and -N/2, l = N/2 and -N/2 are one entry)
+    inside = (kf != -n // 2) & (lf != -n // 2)
+    np.testing.assert_allclose(f_full[inside], frozen_flow_frequency(kf, lf, (0.3, -0.2), n)[inside],
+                               rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="half-plane"):
+        grid.full_plane(np.zeros((n, n)))
+
+
+def test_frozen_flow_alpha_sign_and_nyquist():
+    n = 36
+    grid = FourierGrid(n)
+    a = frozen_flow_alpha(grid, 0.999, velocity_subap_per_frame=(0.25, 0.0))
+    row, col, _ = grid.index(6, 0)
+    assert np.angle(a[row, col]) / (2 * np.pi) == pytest.approx(-6 * 0.25 / 36)
+    assert np.abs(a[row, col]) == pytest.approx(0.999)
+    assert np.all(a[grid.nyquist_mask].imag == 0)
+    # Hermitian partner in the k = 0 column: (0, -l) is conj of (0, l).
+    b = frozen_flow_alpha(grid, 0.99, velocity_subap_per_frame=(0.1, 0.3))
+    assert grid.mode(b, 0, -5) == pytest.approx(np.conj(grid.mode(b, 0, 5)))
+    assert grid.mode(b, 0, -5) == pytest.approx(0.99 * np.exp(2j * np.pi * 5 * 0.3 / n))
+    # from per-mode frequencies: the same alphas as from the velocity they follow
+    np.testing.assert_array_equal(
+        frozen_flow_alpha(grid, 0.99, frequency_cycles_per_frame=grid.frequency((0.1, 0.3))), b)
+    # the one clamp: no magnitude above MAX_ALPHA_MAGNITUDE, whatever the caller asks for
+    c = frozen_flow_alpha(grid, 0.99999, velocity_subap_per_frame=(0.1, 0.3))
+    assert np.abs(c).max() == pytest.approx(MAX_ALPHA_MAGNITUDE, abs=1e-15)
+    with pytest.raises(ValueError, match="exactly one"):
+        frozen_flow_alpha(grid, 0.99)
+    with pytest.raises(ValueError, match="exactly one"):
+        frozen_flow_alpha(grid, 0.99, velocity_subap_per_frame=(0.1, 0.0), frequency_cycles_per_frame=0.0)
+
+
+def test_enforce_hermitian_is_idempotent_and_mirrors_the_edge_columns():
+    n = 8
+    grid = FourierGrid(n)
+    rng = np.random.default_rng(1)
+    a = rng.standard_normal((2, *grid.half_shape)) + 1j * rng.standard_normal((2, *grid.half_shape))
+    h = enforce_hermitian(a, grid)
+    np.testing.assert_array_equal(enforce_hermitian(h, grid), h)
+    for col in (0, n // 2):
+        np.testing.assert_array_equal(h[:, (-np.arange(n)) % n, col], np.conj(h[:, :, col]))
+    assert np.all(h[:, grid.self_conjugate_mask].imag == 0)
+    np.testing.assert_array_equal(h[:, :, 1 : n // 2], a[:, :, 1 : n // 2])
+
+
+def test_buffer_ffts_match_numpy():
+    n = 12
+    rng = np.random.default_rng(2)
+    a = rng.standard_normal((2, n, n))
+    half = np.empty((2, n, n // 2 + 1), dtype=complex)
+    out = rfft2_into(a, half)
+    np.testing.assert_allclose(out, np.fft.rfft2(a), atol=1e-12)
+    back = np.empty((n, n))
+    np.testing.assert_allclose(irfft2_into(np.fft.rfft2(a[0]), back), a[0], atol=1e-12)
+    z = a[0] + 1j * a[1]
+    expect = np.fft.fft2(z)
+    got = fft2_inplace(z)
+    np.testing.assert_allclose(got, expect, atol=1e-12)
+    if FAST_FFT:  # the fast path writes into the caller's buffers, allocating nothing of grid size
+        assert out is half and got is z and irfft2_into(np.fft.rfft2(a[0]), back) is back

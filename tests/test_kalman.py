@@ -15,7 +15,6 @@ from pfc_core.kalman import (
     WindLayer,
     design_dc_lqg,
     design_pfc,
-    frozen_flow_alpha,
     frozen_flow_model,
     solve_mode_dare,
 )
@@ -93,20 +92,6 @@ def test_priors_reject_bad_input():
 
 
 # --------------------------------------------------------------------------- the model
-def test_frozen_flow_alpha_sign_and_nyquist():
-    n = 36
-    grid = FourierGrid(n)
-    a = frozen_flow_alpha(grid, (0.25, 0.0), 0.999)
-    row, col, _ = grid.index(6, 0)
-    assert np.angle(a[row, col]) / (2 * np.pi) == pytest.approx(-6 * 0.25 / 36)
-    assert np.abs(a[row, col]) == pytest.approx(0.999)
-    assert np.all(a[grid.nyquist_mask].imag == 0)
-    # Hermitian partner in the k = 0 column: (0, -l) is conj of (0, l).
-    b = frozen_flow_alpha(grid, (0.1, 0.3), 0.99)
-    assert grid.mode(b, 0, -5) == pytest.approx(np.conj(grid.mode(b, 0, 5)))
-    assert grid.mode(b, 0, -5) == pytest.approx(0.99 * np.exp(2j * np.pi * 5 * 0.3 / n))
-
-
 def test_frozen_flow_model_variances():
     n = 16
     grid = FourierGrid(n)
