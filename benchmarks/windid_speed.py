@@ -30,7 +30,8 @@ import time
 import numpy as np
 
 from pfc_core.kalman import solve_mode_dare
-from pfc_core.windid import coefficients_from_identification, identify_wind
+from pfc_core.wind_model import coefficients_from_identification
+from pfc_core.windid import identify_wind
 
 
 def windowed_plate(n: int, frames: int, v, rng, m: int = 128, rms: float = 180.0, noise: float = 10.0) -> np.ndarray:
@@ -98,7 +99,7 @@ def main() -> None:
     lay = res.layers[0]
     print(f"data: {args.frames} frames, {args.n}x{args.n}, S = {args.segment_length}, windowed plate v = (0.25, 0)")
     print(f"found: v = ({lay.velocity_subap_per_frame[0]:+.4f}, {lay.velocity_subap_per_frame[1]:+.4f}) "
-          f"metric {lay.metric:.3f}; load average {load0[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
+          f"metric {lay.diagnostics.metric:.3f}; load average {load0[0]:.1f} before, {os.getloadavg()[0]:.1f} after")
     rows = [
         ("identify_wind (complex64 modes)", tm),
         ("identify_wind (real phase, incl. rfft2)", tp),

@@ -20,7 +20,7 @@ from pfc_core import transfer
 from pfc_core.fourier import FourierGrid, enforce_hermitian  # noqa: F401 - re-exported: callers import it from here
 from pfc_core.kinds import DESIGNED_KINDS
 
-__all__ = ["WindLayer", "CoefficientSet", "TipTiltCoefficients", "CoefficientError", "hermitian_mismatch", "enforce_hermitian"]
+__all__ = ["WindLayer", "LayerDiagnostics", "CoefficientSet", "TipTiltCoefficients", "CoefficientError", "hermitian_mismatch", "enforce_hermitian"]
 
 KINDS = DESIGNED_KINDS
 
@@ -30,8 +30,30 @@ class CoefficientError(ValueError):
 
 
 @dataclass(frozen=True)
+class LayerDiagnostics:
+    """How the wind identification found a layer (:func:`pfc_core.windid.identify_wind`).
+
+    Attributes
+    ----------
+    metric : float
+        Fraction in [0, 1] of the possible (detectable, not too close to 0 Hz)
+        modes whose peaks match the layer's frequency plane.
+    n_matched, n_possible : int
+        Counts behind ``metric`` (each Hermitian pair once).
+    fitted_alpha_magnitude : float
+        Median fitted ``|alpha|`` over the matched modes; NaN when no matched
+        mode was counted (the layer's ``alpha_magnitude`` is then a default).
+    """
+
+    metric: float
+    n_matched: int
+    n_possible: int
+    fitted_alpha_magnitude: float
+
+
+@dataclass(frozen=True)
 class WindLayer:
-    """One frozen-flow layer of the per-mode model.
+    """One frozen-flow layer: of the per-mode model, of an a-priori wind, or identified.
 
     Attributes
     ----------
@@ -42,11 +64,14 @@ class WindLayer:
         the layers by :func:`pfc_core.kalman.frozen_flow_model`).
     alpha_magnitude : float
         ``|alpha|`` of the layer's AR(1) model, ``0 < |alpha| < 1``.
+    diagnostics : LayerDiagnostics, optional
+        Set on identified layers; not part of the model (not compared, not serialised).
     """
 
     velocity_subap_per_frame: tuple[float, float]
     power_fraction: float
     alpha_magnitude: float = 0.999
+    diagnostics: LayerDiagnostics | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         v = tuple(float(c) for c in self.velocity_subap_per_frame)

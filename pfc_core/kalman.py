@@ -654,7 +654,7 @@ def design_tip_tilt(
     line_weight : float or (2,) float
         The oscillators' driving variance is their line's variance times this (per axis): a
         weight above 1 deepens the notch at the lines beyond the minimum-variance design, at a
-        small cost elsewhere (:func:`pfc_core.windid.coefficients_from_identification` uses it
+        small cost elsewhere (:func:`pfc_core.wind_model.coefficients_from_identification` uses it
         when the minimum-variance notch is too shallow). The static layer still carries the
         measured variance minus the lines' own.
 

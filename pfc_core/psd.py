@@ -31,7 +31,7 @@ from numpy.lib.stride_tricks import as_strided
 from scipy import fft as _fft
 
 __all__ = ["PsdError", "n_segments", "fit_segment_length", "blackman_window", "welch_psd", "welch_dof",
-           "window_line_kernel"]
+           "window_line_kernel", "wrap_frequency"]
 
 
 #: complex samples of series per block of modes in :func:`welch_psd` (bounds its working memory)
@@ -40,6 +40,16 @@ _WORK_ELEMENTS = 1 << 20
 
 class PsdError(ValueError):
     """Input that cannot give a PSD (too short, non-finite, wrong shape)."""
+
+
+def wrap_frequency(f):
+    """Frequencies (cycles/frame) wrapped into [-1/2, 1/2), the band of the PSD's bins (NaN stays NaN).
+
+    ``f - floor(f + 1/2)``: the same values as ``(f + 1/2) % 1 - 1/2`` to rounding, and ~10x
+    faster on the peak tables, which are mostly NaN (a float remainder of NaN takes numpy's slow path).
+    """
+    f = np.asarray(f)
+    return f - np.floor(f + 0.5)
 
 
 def n_segments(n_frames: int, segment_length: int) -> int:

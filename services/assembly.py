@@ -346,7 +346,7 @@ def wind_model_options(cfg: PfcConfig) -> dict:
 
 def tip_tilt_static_alphas(cfg: PfcConfig) -> tuple[float, ...]:
     """Static alphas the tilt predictor's design may pick: none closer to 1 than the tilt loop's own leak."""
-    from pfc_core.windid import TIP_TILT_STATIC_ALPHAS
+    from pfc_core.wind_model import TIP_TILT_STATIC_ALPHAS
 
     top = min(cfg.bench.dm.tip_tilt.leak, 0.9999)
     return tuple(a for a in TIP_TILT_STATIC_ALPHAS if a <= top) or (top,)
@@ -385,7 +385,7 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
     Returns
     -------
     result : pfc_core.windid.WindIdResult
-    outcome : pfc_core.windid.DesignOutcome
+    outcome : pfc_core.wind_model.DesignOutcome
         ``coefficients`` (None when nothing was found or the design failed) and ``reason``.
     timings_s : dict
         ``identify`` and ``design`` wall times.
@@ -393,7 +393,8 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
     import time
 
     from pfc_core.psd import fit_segment_length
-    from pfc_core.windid import coefficients_from_identification, identify_wind
+    from pfc_core.wind_model import coefficients_from_identification
+    from pfc_core.windid import identify_wind
 
     w = _check_cfg(cfg).windid
     opts = wind_model_options(cfg)

@@ -82,7 +82,7 @@ def _design_lmmse(args) -> int:
         result = identify_wind(pol, plate_length_subap=cfg.bench.atmosphere.plate_length_subap)
         if result.layers:
             wind = tuple(float(c) for c in result.layers[0].velocity_subap_per_frame)
-            wind_source = f"identified (metric {result.layers[0].metric:.2f})"
+            wind_source = f"identified (metric {result.layers[0].diagnostics.metric:.2f})"
         else:  # the windows are then not steered: the fit still learns the local flow, a little less well
             wind = (0.0, 0.0)
             wind_source = "none identified: windows not steered"

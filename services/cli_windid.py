@@ -129,10 +129,10 @@ def _summary(path, result, outcome, seg) -> dict:
         "layers": [
             {
                 "velocity_subap_per_frame": [float(v) for v in L.velocity_subap_per_frame],
-                "metric": float(L.metric),
-                "n_matched": int(L.n_matched),
-                "n_possible": int(L.n_possible),
-                "alpha_magnitude": float(L.alpha_magnitude),
+                "metric": float(L.diagnostics.metric),
+                "n_matched": int(L.diagnostics.n_matched),
+                "n_possible": int(L.diagnostics.n_possible),
+                "alpha_magnitude": float(L.diagnostics.fitted_alpha_magnitude),
                 "power_fraction": float(L.power_fraction),
             }
             for L in result.layers
@@ -171,25 +171,18 @@ def _signed(v: float, decimals: int = 3) -> str:
     return f"{(r if r != 0 else 0.0):+.{decimals}f}"
 
 
-def _full_plane(half, n: int, conj_sign: float = 1.0):
-    """(N, N) map over (l, k) in ascending order from a half-plane array.
+def _full_plane(half, n: int, odd: bool = False):
+    """``(ks, map)``: the (N, N) map over ascending ``(l, k)`` of a half-plane array (:meth:`FourierGrid.full_plane`).
 
-    Entries with ``k < 0`` take their partner ``(-k, -l)``; ``conj_sign = -1``
-    negates them (a peak frequency flips sign under conjugation).
+    ``odd``: the quantity flips sign under conjugation (a peak frequency), so the mirrored
+    half shows the partner's value negated instead of conjugated.
     """
     import numpy as np
 
     from pfc_core.fourier import FourierGrid
 
-    g = FourierGrid(n)
-    ks = np.arange(-n // 2, n // 2)
-    out = np.empty((n, n), dtype=np.asarray(half).dtype)
-    for iy, l in enumerate(ks):
-        for ix, k in enumerate(ks):
-            row, col, conj = g.index(int(k), int(l))
-            v = half[row, col]
-            out[iy, ix] = conj_sign * v if conj else v
-    return ks, out
+    full = FourierGrid(n).full_plane(np.asarray(half), odd=odd)
+    return np.arange(-n // 2, n // 2), np.fft.fftshift(full, axes=(-2, -1))
 
 
 def _plot_matching(result, path: Path) -> Path:
@@ -204,7 +197,7 @@ def _plot_matching(result, path: Path) -> Path:
 
     n = result.n
     g = FourierGrid(n)
-    ks, fmap = _full_plane(result.dominant_peak_frequency(), n, conj_sign=-1.0)
+    ks, fmap = _full_plane(result.dominant_peak_frequency(), n, odd=True)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), constrained_layout=True)
     ext = (ks[0] - 0.5, ks[-1] + 0.5, ks[0] - 0.5, ks[-1] + 0.5)
     lim = np.nanmax(np.abs(fmap)) if np.isfinite(fmap).any() else 0.5
@@ -222,7 +215,7 @@ def _plot_matching(result, path: Path) -> Path:
         cat = np.where(result.best_matched, 3, np.where(near0, 1, 2))
         cat = np.where(countable, cat, 0)
         title = (f"v = ({_signed(v[0])}, {_signed(v[1])}) subap/frame: "
-                 f"{100 * result.layers[0].metric:.0f}% of possible modes matched")
+                 f"{100 * result.layers[0].diagnostics.metric:.0f}% of possible modes matched")
     else:
         cat = np.where(countable, 2, 0)
         title = "no layer found"
@@ -272,7 +265,7 @@ def _plot_metric_map(result, path: Path) -> Path:
     for i, L in enumerate(result.layers):
         v = L.velocity_subap_per_frame
         ax.plot(*v, "+", color="tab:red", ms=16, mew=2.5)
-        ax.annotate(f"layer {i}: v = ({_signed(v[0])}, {_signed(v[1])})\nmetric {L.metric:.2f}", v,
+        ax.annotate(f"layer {i}: v = ({_signed(v[0])}, {_signed(v[1])})\nmetric {L.diagnostics.metric:.2f}", v,
                     color="tab:red", xytext=(12, 14 + 34 * i), textcoords="offset points", fontsize=11,
                     fontweight="bold", path_effects=outline,
                     bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="tab:red", alpha=0.85),

@@ -11,7 +11,7 @@ main thread
     copy to the worker.
 worker process (spawned, at the service's CPU priority)
     :func:`pfc_core.windid.identify_wind` then
-    :func:`pfc_core.windid.coefficients_from_identification` (which validates
+    :func:`pfc_core.wind_model.coefficients_from_identification` (which validates
     the set, closed-loop stability included). In its own process the numerics
     never hold this service's GIL, so the Zenoh I/O stays responsive, and at a
     lower priority it yields the two cores to the bench and the fast loop.
@@ -232,12 +232,13 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         {
             "vx": float(L.velocity_subap_per_frame[0]),
             "vy": float(L.velocity_subap_per_frame[1]),
-            "metric": float(L.metric),
-            # NaN when no matched mode was counted: 0 on the wire, where every number is finite
-            "alpha_magnitude": float(L.alpha_magnitude) if np.isfinite(L.alpha_magnitude) else 0.0,
+            "metric": float(L.diagnostics.metric),
+            # the fitted |alpha|, NaN when no matched mode was counted: 0 on the wire, where every number is finite
+            "alpha_magnitude": (float(L.diagnostics.fitted_alpha_magnitude)
+                                if np.isfinite(L.diagnostics.fitted_alpha_magnitude) else 0.0),
             "power_fraction": float(L.power_fraction),
-            "n_matched": int(L.n_matched),
-            "n_possible": int(L.n_possible),
+            "n_matched": int(L.diagnostics.n_matched),
+            "n_possible": int(L.diagnostics.n_possible),
         }
         for L in result.layers
     ]

@@ -158,6 +158,6 @@ def test_windid_streamed_input_gives_the_same_layers_as_the_whole_file(tmp_path)
     assert r_whole.found and len(r_whole.layers) >= 1
     assert np.linalg.norm(np.subtract(r_whole.layers[0].velocity_subap_per_frame, v)) < 0.05
     assert [L.velocity_subap_per_frame for L in r_stream.layers] == [L.velocity_subap_per_frame for L in r_whole.layers]
-    assert [L.n_matched for L in r_stream.layers] == [L.n_matched for L in r_whole.layers]
+    assert [L.diagnostics.n_matched for L in r_stream.layers] == [L.diagnostics.n_matched for L in r_whole.layers]
     # the last-T selection streams only the tail
     np.testing.assert_array_equal(load_pol(path, frames=300, block_frames=64), whole[-300:])

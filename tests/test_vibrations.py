@@ -23,7 +23,9 @@ from pfc_core.kalman import (
     oscillator_alphas,
     solve_mode_dare,
 )
-from pfc_core.windid import alias_frequencies, coefficients_from_identification, identify_wind, mirrored_peaks
+from pfc_core.vibrations import alias_frequencies, mirrored_peaks
+from pfc_core.wind_model import coefficients_from_identification
+from pfc_core.windid import identify_wind
 from services.config import ConfigError, dump_config_toml, load_config_text
 from tests.test_windid import N, periodic_flow
 
@@ -343,7 +345,8 @@ def test_welch_dof_is_the_spread_of_a_white_bin():
 
 
 def test_line_threshold_follows_the_false_alarm_and_the_record_length():
-    from pfc_core.windid import WindIdError, line_threshold
+    from pfc_core.vibrations import line_threshold
+    from pfc_core.windid import WindIdError
 
     base = line_threshold(4096, 256, 240, 1e-3)
     assert 2.0 < base < 2.6
@@ -443,7 +446,7 @@ def test_periodic_component_finds_a_fractional_period_and_spares_a_line():
     comb = _comb(800 / 3, 4.0, rng, t)  # 160 subap / 0.6 subap/frame: not a whole number of frames
     line = 0.5 * np.sqrt(2) * np.cos(2 * np.pi * 0.0213 * t)
     x = comb + line[:, None] + 0.3 * rng.standard_normal((t.size, 2))
-    from pfc_core.windid import periodic_component, reset_comb_period
+    from pfc_core.vibrations import periodic_component, reset_comb_period
 
     period, share = reset_comb_period(x, 160 / 0.606)  # the guess from a wind 1 % off
     assert period == pytest.approx(800 / 3, abs=1.0 / 15) and share > 0.95
@@ -454,7 +457,7 @@ def test_periodic_component_finds_a_fractional_period_and_spares_a_line():
 
 def test_reset_comb_period_is_found_when_the_guess_fits_one_period_fewer():
     """T = 8 periods exactly; a guess 0.3 % long fits only 7: the search must still reach the true period."""
-    from pfc_core.windid import reset_comb_period
+    from pfc_core.vibrations import reset_comb_period
 
     t = np.arange(4096)
     rng = np.random.default_rng(2)
@@ -464,7 +467,7 @@ def test_reset_comb_period_is_found_when_the_guess_fits_one_period_fewer():
 
 
 def test_reset_comb_period_refuses_a_series_without_one():
-    from pfc_core.windid import reset_comb_period
+    from pfc_core.vibrations import reset_comb_period
 
     walk = np.cumsum(np.random.default_rng(1).standard_normal((4096, 2)), axis=0)
     period, share = reset_comb_period(walk, 640.0)

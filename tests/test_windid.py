@@ -12,12 +12,8 @@ import pytest
 
 import helpers
 from pfc_core.fourier import FourierGrid
-from pfc_core.windid import (
-    WindIdError,
-    coefficients_from_identification,
-    identify_wind,
-    model_from_identification,
-)
+from pfc_core.wind_model import coefficients_from_identification, model_from_identification
+from pfc_core.windid import WindIdError, identify_wind
 
 N = 36
 T = 2048
@@ -94,9 +90,9 @@ def test_single_layer_recovered(which, request):
     assert len(r.layers) == 1, r.message
     lay = r.layers[0]
     assert speed_error(lay, (0.25, 0.0)) <= 0.005
-    assert lay.metric >= 0.95
+    assert lay.diagnostics.metric >= 0.95
     assert lay.velocity_subap_per_frame[0] > 0  # moving toward +x gives +vx
-    assert 0.0 <= lay.metric <= 1.0 and lay.power_fraction == pytest.approx(1.0)
+    assert 0.0 <= lay.diagnostics.metric <= 1.0 and lay.power_fraction == pytest.approx(1.0)
     # the paper's mode (6, 0): peak at -6 * 0.25 / 36 = -0.0417 cycles/frame
     g = FourierGrid(N)
     row, col, _ = g.index(6, 0)
@@ -141,7 +137,7 @@ def test_two_layers_two_to_one(generator):
     assert speed_error(weak, v2) <= 0.01
     assert strong.power_fraction == pytest.approx(2 / 3, abs=0.1)
     assert strong.power_fraction + weak.power_fraction == pytest.approx(1.0)
-    assert min(strong.metric, weak.metric) >= 0.7
+    assert min(strong.diagnostics.metric, weak.diagnostics.metric) >= 0.7
 
 
 def test_static_plate_gives_no_layer_and_no_coefficients():
@@ -196,6 +192,31 @@ def test_a_priori_wind_builds_a_model_without_identified_layers(windowed_result)
     assert out.coefficients.delay_frames == 1
 
 
+def test_identified_layers_are_wind_layers_with_their_diagnostics(windowed_result):
+    import dataclasses
+
+    from pfc_core.coefficients import LayerDiagnostics, WindLayer
+    from pfc_core.fourier import MAX_ALPHA_MAGNITUDE
+    from pfc_core.peaks import ALPHA_MIN
+
+    lay = windowed_result.layers[0]
+    assert type(lay) is WindLayer and isinstance(lay.diagnostics, LayerDiagnostics)
+    d = lay.diagnostics
+    assert 0 < d.n_matched <= d.n_possible and d.metric == pytest.approx(d.n_matched / d.n_possible)
+    # the layer's |alpha| is the fitted median, clamped into the fitted range
+    assert lay.alpha_magnitude == pytest.approx(float(np.clip(d.fitted_alpha_magnitude, ALPHA_MIN, MAX_ALPHA_MAGNITUDE)))
+    # diagnostics are not part of the model: not compared, not serialised
+    assert lay == dataclasses.replace(lay, diagnostics=None)
+    assert WindLayer.from_dict(lay.to_dict()) == lay and "diagnostics" not in lay.to_dict()
+    # the designed set carries the modelled layers; an identified layer given back as a-priori is the same model
+    out = coefficients_from_identification(windowed_result, 2)
+    again = coefficients_from_identification(windowed_result, 2, layers=list(windowed_result.layers))
+    np.testing.assert_array_equal(out.coefficients.alphas, again.coefficients.alphas)
+    np.testing.assert_array_equal(out.coefficients.gains, again.coefficients.gains)
+    with pytest.raises(WindIdError, match="WindLayer"):
+        model_from_identification(windowed_result, layers=[{"velocity_subap_per_frame": (0.25, 0.0)}])
+
+
 def test_measurement_gain_scales_the_model(windowed_result):
     m1 = model_from_identification(windowed_result)
     m2 = model_from_identification(windowed_result, measurement_gain=0.5)
@@ -248,7 +269,7 @@ def test_bench_closed_loop_telemetry(bench_run):
     assert r.found, r.message
     lay = r.layers[0]
     assert speed_error(lay, (0.25, 0.0)) <= 0.005
-    assert lay.metric >= 0.95
+    assert lay.diagnostics.metric >= 0.95
 
 
 @pytest.mark.slow

@@ -128,7 +128,7 @@ def _model_etf(coefficients, target, f0: float, n: int) -> float:
 
 def _without_comb(x: np.ndarray, periods: Sequence[float]) -> np.ndarray:
     """``x`` with its periodic parts of the given periods (frames) removed (the plate-reset comb)."""
-    from pfc_core.windid import periodic_component
+    from pfc_core.vibrations import periodic_component
 
     y = np.asarray(x, dtype=float) - np.mean(x)
     for p in periods:
@@ -144,8 +144,8 @@ def run_case(cfg, vibrations: Sequence[dict], *, frames: int = 4096, wind=None, 
     """
     from services.offline.runner import run_closed_loop
     from pfc_core.psd import fit_segment_length
-    from pfc_core.windid import coefficients_from_identification
-    from pfc_core.windid import tilt_nm_per_slope
+    from pfc_core.vibrations import tilt_nm_per_slope
+    from pfc_core.wind_model import coefficients_from_identification
     from services.assembly import build_aperture, identify_and_design, wind_model_options
 
     c = _with(cfg, vibrations, wind)
