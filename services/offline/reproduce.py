@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from pfc_core.fourier import frozen_flow_frequency
+
 __all__ = ["PAPER", "reproduce", "Job"]
 
 #: The paper's numbers the report compares against.
@@ -355,7 +357,7 @@ def _experiment2(ctx: _Context) -> dict:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     wind = (0.25, 0.0)
     n = ctx.cfg.system.grid_size
-    f_wind = -6 * wind[0] / n
+    f_wind = float(frozen_flow_frequency(6, 0, wind, n))  # the paper's mode (6, 0)
     cases = [("5,5", "dclqg_0.25", "dc-lqg", axes[0], "DC-only LQG"), ("6,0", "pfc_0.25", "pfc", axes[1], "PFC")]
     for mode, key, ctrl, ax, name in cases:
         if mode not in open_:
@@ -434,7 +436,7 @@ def _experiment3(ctx: _Context) -> dict:
             f, p = temporal_psd(ctx.runs[key]["series"][mode], seg)
             k = int(mode.split(",")[0])
             ax.semilogy(f, modal_psd_nm2_per_cpf(p, n, seg), color=c, lw=0.9, label=f"k={k}, l=0")
-            expect = -k * 0.25 / n
+            expect = float(frozen_flow_frequency(k, 0, (0.25, 0.0), n))
             ax.axvline(expect, color=c, ls=":", lw=0.8)
             if key == "int_0.25":
                 fo, po = temporal_psd(ctx.runs["open_0.25"]["series"][mode], seg)
