@@ -36,7 +36,7 @@ from pfc_core.kinds import CONTROLLER_KINDS
 from pfc_core.lmmse import LmmseCoefficients, LmmseController
 from pfc_core.loop import FastLoop
 from pfc_core.priors import von_karman_mode_variance
-from services.config import PfcConfig
+from services.config import LayerConfig, PfcConfig
 
 __all__ = [
     "AssemblyError",
@@ -136,23 +136,21 @@ def mode_priors(cfg: PfcConfig, reconstructor: FourierReconstructor | None = Non
     return v, np.maximum(noise, floor)
 
 
-def _layers(cfg: PfcConfig, layers) -> tuple[WindLayer, ...]:
+def _layers(cfg: PfcConfig, layers: Sequence[WindLayer | LayerConfig] | None) -> tuple[WindLayer, ...]:
+    """The wind layers to design for: :class:`WindLayer` as given, a config :class:`LayerConfig`
+    with ``controller.lqg.layer_alpha_magnitude``; default ``controller.lqg.known_wind``, else
+    ``bench.atmosphere.layers``."""
     lqg = cfg.controller.lqg
     if layers is None:
-        src = lqg.known_wind or cfg.bench.atmosphere.layers
-        layers = [(tuple(l.velocity_subap_per_frame), l.power_fraction) for l in src]
+        layers = lqg.known_wind or cfg.bench.atmosphere.layers
     out = []
     for lay in layers:
-        if isinstance(lay, WindLayer):
-            out.append(lay)
-            continue
-        if isinstance(lay, dict):
-            vel, frac = lay["velocity_subap_per_frame"], lay.get("power_fraction", 1.0)
-        elif hasattr(lay, "velocity_subap_per_frame"):
-            vel, frac = lay.velocity_subap_per_frame, getattr(lay, "power_fraction", 1.0)
-        else:
-            vel, frac = lay
-        out.append(WindLayer(tuple(float(c) for c in vel), float(frac), lqg.layer_alpha_magnitude))
+        if isinstance(lay, LayerConfig):
+            lay = WindLayer(tuple(float(c) for c in lay.velocity_subap_per_frame), float(lay.power_fraction),
+                            lqg.layer_alpha_magnitude)
+        elif not isinstance(lay, WindLayer):
+            raise AssemblyError(f"a wind layer is a WindLayer or a config LayerConfig, got {type(lay).__name__}")
+        out.append(lay)
     if not out:
         raise AssemblyError("no wind layer: set controller.lqg.known_wind or bench.atmosphere.layers")
     return tuple(out)
@@ -160,7 +158,7 @@ def _layers(cfg: PfcConfig, layers) -> tuple[WindLayer, ...]:
 
 def known_wind_coefficients(
     cfg: PfcConfig,
-    layers: Sequence | None = None,
+    layers: Sequence[WindLayer | LayerConfig] | None = None,
     delay_frames: int | None = None,
     *,
     version: int = 0,
@@ -170,11 +168,9 @@ def known_wind_coefficients(
     Parameters
     ----------
     cfg : PfcConfig
-    layers : sequence, optional
-        :class:`WindLayer`, ``(velocity, power_fraction)`` pairs, dicts or
-        config ``LayerConfig``; default ``controller.lqg.known_wind`` or else
-        ``bench.atmosphere.layers``. ``|alpha|`` of config layers is
-        ``controller.lqg.layer_alpha_magnitude``.
+    layers : sequence of WindLayer or LayerConfig, optional
+        Default ``controller.lqg.known_wind`` or else ``bench.atmosphere.layers``.
+        ``|alpha|`` of config layers is ``controller.lqg.layer_alpha_magnitude``.
     delay_frames : int, optional
         Default ``system.delay_frames``.
     version : int

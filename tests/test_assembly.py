@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from pfc_core.coefficients import CoefficientError
+from pfc_core.coefficients import CoefficientError, WindLayer
 from pfc_core.controllers import LeakyIntegrator, PredictiveController
 from pfc_core.fourier import FourierGrid
 from pfc_core.loop import FastLoop
 from services import assembly
-from services.config import PfcConfig
+from services.config import LayerConfig, PfcConfig
 
 
 def cfg_of(**sections) -> PfcConfig:
@@ -72,9 +72,17 @@ def test_known_wind_coefficients_use_the_real_plant(cfg):
     np.testing.assert_allclose(noise[ftr.controlled], ftr.noise_variance_per_mode(s)[ftr.controlled])
     assert ftr.phase_noise_rms(s) == pytest.approx(8.0)
     # other delay, explicit layers
-    cs3 = assembly.known_wind_coefficients(cfg, layers=[((0.0, 0.5), 1.0)], delay_frames=3, version=7)
+    cs3 = assembly.known_wind_coefficients(cfg, layers=[LayerConfig(velocity_subap_per_frame=(0.0, 0.5))],
+                                           delay_frames=3, version=7)
     assert cs3.delay_frames == 3 and cs3.version == 7
     assert np.angle(grid.mode(cs3.alphas[1], 0, 2)) / (2 * np.pi) == pytest.approx(-2 * 0.5 / 16)
+    assert abs(grid.mode(cs3.alphas[1], 0, 2)) == pytest.approx(cfg.controller.lqg.layer_alpha_magnitude)
+    # a WindLayer is taken as it is (its own |alpha|); anything else is refused
+    cs4 = assembly.known_wind_coefficients(cfg, layers=[WindLayer((0.0, 0.5), 1.0, 0.99)], delay_frames=3)
+    assert abs(grid.mode(cs4.alphas[1], 0, 2)) == pytest.approx(0.99)
+    for bad in (((0.0, 0.5), 1.0), {"velocity_subap_per_frame": (0.0, 0.5)}):
+        with pytest.raises(assembly.AssemblyError, match="WindLayer or a config LayerConfig"):
+            assembly.known_wind_coefficients(cfg, layers=[bad])
 
 
 def test_known_wind_prefers_the_configured_known_wind(cfg):

@@ -48,9 +48,9 @@ def test_round_trip_streams_config_and_frames(tmp_path):
 def test_coefficients_by_version_round_trip(tmp_path):
     from pfc_core.coefficients import CoefficientSet
     from services.assembly import known_wind_coefficients
-    from services.config import load_config_text
+    from services.config import LayerConfig, load_config_text
 
-    cs = known_wind_coefficients(load_config_text(TOML), [((0.25, 0.0), 1.0)], version=7)
+    cs = known_wind_coefficients(load_config_text(TOML), [LayerConfig(velocity_subap_per_frame=(0.25, 0.0))], version=7)
     path = tmp_path / "c.h5"
     with _writer(path) as w:
         w.add_coefficients(cs)
@@ -88,9 +88,9 @@ def test_single_precision_and_compression_round_trip(tmp_path, compression):
     from services.recording import RecordingWriter, iter_stream, open_recording, single_precision, stream_info
 
     from services.assembly import known_wind_coefficients
-    from services.config import load_config_text
+    from services.config import LayerConfig, load_config_text
 
-    cs = known_wind_coefficients(load_config_text(TOML), [((0.25, 0.0), 1.0)], version=5)
+    cs = known_wind_coefficients(load_config_text(TOML), [LayerConfig(velocity_subap_per_frame=(0.25, 0.0))], version=5)
     rng = np.random.default_rng(4)
     modes = (rng.standard_normal((300, 8, 5)) + 1j * rng.standard_normal((300, 8, 5)))  # complex128
     path = tmp_path / f"opt_{compression}.h5"

@@ -371,8 +371,10 @@ def pfc_coefficients(cfg: PfcConfig, filter_wind: Sequence[float] | None = None)
     bench's true layers.
     """
     from services.assembly import known_wind_coefficients
+    from services.config import LayerConfig
 
-    layers = None if filter_wind is None else [((float(filter_wind[0]), float(filter_wind[1])), 1.0)]
+    layers = None if filter_wind is None else [
+        LayerConfig(velocity_subap_per_frame=(float(filter_wind[0]), float(filter_wind[1])), power_fraction=1.0)]
     return known_wind_coefficients(cfg, layers)
 
 
