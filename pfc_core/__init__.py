@@ -29,7 +29,7 @@ _EXPORTS = {
     "CoefficientError": "pfc_core.coefficients",
     "FastLoop": "pfc_core.loop",
     "identify_wind": "pfc_core.windid",
-    "coefficients_from_identification": "pfc_core.windid",
+    "coefficients_from_identification": "pfc_core.wind_model",
 }
 
 __all__ = [

@@ -273,7 +273,6 @@ def _power_shares(powers: list[float], per_mode_power: np.ndarray, counted: np.n
     return np.asarray(powers) / total if total > 0 else np.full(n_l, 1.0 / n_l)
 
 
-
 # --------------------------------------------------------------------------- stages of identify_wind
 #: ``|alpha|`` of an identified layer whose matched modes gave no fit (the model's default too).
 _UNFITTED_ALPHA_MAGNITUDE = 0.999
@@ -365,8 +364,9 @@ class _FoundLayer(NamedTuple):
     n_possible: int
 
 
-def _best_layer(metric_map, freq, matching: _Matching, velocity_grid, velocity_step, metric_threshold,
-                min_possible, min_modes, n_detected):
+def _best_layer(metric_map: np.ndarray, freq: np.ndarray, matching: _Matching, velocity_grid: np.ndarray,
+                velocity_step: float, metric_threshold: float, min_possible: int, min_modes: int,
+                n_detected: int) -> tuple[_FoundLayer | None, np.ndarray | None, np.ndarray | None, str]:
     """The metric map's best velocity, refined off the grid, if it is a layer.
 
     Returns ``(layer, within, nearest, reason)``: the layer and, per mode, whether a peak
@@ -393,8 +393,9 @@ def _best_layer(metric_map, freq, matching: _Matching, velocity_grid, velocity_s
     return _FoundLayer(v, metric, n_matched, n_possible), within, nearest, ""
 
 
-def _search_layers(candidates: Peaks, detectable: np.ndarray, matching: _Matching, *, velocity_grid,
-                   velocity_step, metric_threshold, min_modes, min_possible_fraction, max_layers, mask_aliases):
+def _search_layers(candidates: Peaks, detectable: np.ndarray, matching: _Matching, *, velocity_grid: np.ndarray,
+                   velocity_step: float, metric_threshold: float, min_modes: int, min_possible_fraction: float,
+                   max_layers: int, mask_aliases: bool) -> tuple[list[_FoundLayer], np.ndarray | None, str]:
     """Layers one at a time, each on the peaks the previous ones left (and, with ``mask_aliases``,
     not at their alias frequencies).
 
@@ -436,8 +437,8 @@ class _Assignment(NamedTuple):
     per_mode_power: np.ndarray  # (L, M) matched peak variance per counted mode
 
 
-def _assign_peaks(candidates: Peaks, found: list[_FoundLayer], detectable, controlled, counted,
-                  matching: _Matching, mode_weight) -> _Assignment:
+def _assign_peaks(candidates: Peaks, found: list[_FoundLayer], detectable: np.ndarray, controlled: np.ndarray,
+                  counted: np.ndarray, matching: _Matching, mode_weight: np.ndarray) -> _Assignment:
     """Each candidate peak to at most one layer, in search order, against all candidate peaks."""
     n_layers, n_modes = len(found), candidates.freq.shape[0]
     possible = np.zeros((n_layers, n_modes), dtype=bool)
@@ -465,7 +466,8 @@ def _assign_peaks(candidates: Peaks, found: list[_FoundLayer], detectable, contr
     return _Assignment(possible, matched, matched_peak, taken, diagnostics, powers, per_mode_power)
 
 
-def _ranked_layers(found: list[_FoundLayer], assignment: _Assignment, counted) -> tuple[list[WindLayer], np.ndarray]:
+def _ranked_layers(found: list[_FoundLayer], assignment: _Assignment,
+                   counted: np.ndarray) -> tuple[list[WindLayer], np.ndarray]:
     """The layers with their power shares, dominant first, and that order (indices into ``found``)."""
     shares = _power_shares(assignment.powers, assignment.per_mode_power, counted)
     layers = []
@@ -477,7 +479,8 @@ def _ranked_layers(found: list[_FoundLayer], assignment: _Assignment, counted) -
     return [layers[i] for i in order], order
 
 
-def _message(layers: list[WindLayer], why_none: str, n_detectable: int, lines, combs, alias_counts) -> str:
+def _message(layers: list[WindLayer], why_none: str, n_detectable: int, lines: tuple[IdentifiedVibration, ...],
+             combs: list[tuple[float, float]], alias_counts: list[int]) -> str:
     """The identification's one-line summary (``alias_counts`` in search order)."""
     if layers:
         message = f"found {len(layers)} layer(s): " + "; ".join(
