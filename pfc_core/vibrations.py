@@ -38,6 +38,7 @@ __all__ = [
     "alias_frequencies",
     "alias_mask",
     "mode_lines",
+    "ModeLines",
     "tilt_lines",
     "TiltLines",
     "group_lines",

@@ -125,7 +125,7 @@ def model_from_identification(
     Parameters
     ----------
     result : WindIdResult
-        From :func:`identify_wind`.
+        From :func:`pfc_core.windid.identify_wind`.
     layers : sequence of WindLayer, optional
         Winds to model instead of ``result.layers`` (a-priori ones, or a choice of the
         identified ones); the per-mode fits are still used where peaks match them.
@@ -322,7 +322,7 @@ def coefficients_from_identification(
     Parameters
     ----------
     result : WindIdResult
-        From :func:`identify_wind`.
+        From :func:`pfc_core.windid.identify_wind`.
     delay_frames : int
         Loop delay ``D`` (1..3) the set is designed for.
     layers : optional
