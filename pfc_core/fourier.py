@@ -96,7 +96,8 @@ def frozen_flow_frequency(k, l, velocity_subap_per_frame, n: int) -> np.ndarray:
         against each other.
     velocity_subap_per_frame : array_like, shape (..., 2)
         Screen velocity ``(vx, vy)`` toward +x / +y in subapertures per frame,
-        or a grid of them (last axis ``(vx, vy)``).
+        or a grid of them (last axis ``(vx, vy)``; stack component arrays with
+        ``np.stack([vx, vy], axis=-1)``, a pair of arrays is not a grid).
     n : int
         Grid size ``N``.
 
