@@ -24,11 +24,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from pfc_core import transfer
-from pfc_core.fourier import FourierGrid
+from pfc_core.fourier import FourierGrid, enforce_hermitian  # noqa: F401 - re-exported: callers import it from here
 from pfc_core.kinds import DESIGNED_KINDS
 
-__all__ = ["WindLayer", "CoefficientSet", "TipTiltCoefficients", "CoefficientError", "hermitian_mismatch",
-           "enforce_hermitian", "is_validated", "require_validated"]
+__all__ = ["WindLayer", "LayerDiagnostics", "CoefficientSet", "TipTiltCoefficients", "CoefficientError",
+           "hermitian_mismatch", "enforce_hermitian", "is_validated", "require_validated"]
 
 KINDS = DESIGNED_KINDS
 
@@ -73,8 +73,30 @@ def require_validated(cs, *, n: int | None = None, delay_frames: int | None = No
 
 
 @dataclass(frozen=True)
+class LayerDiagnostics:
+    """How the wind identification found a layer (:func:`pfc_core.windid.identify_wind`).
+
+    Attributes
+    ----------
+    metric : float
+        Fraction in [0, 1] of the possible (detectable, not too close to 0 Hz)
+        modes whose peaks match the layer's frequency plane.
+    n_matched, n_possible : int
+        Counts behind ``metric`` (each Hermitian pair once).
+    fitted_alpha_magnitude : float
+        Median fitted ``|alpha|`` over the matched modes; NaN when no matched
+        mode was counted (the layer's ``alpha_magnitude`` is then a default).
+    """
+
+    metric: float
+    n_matched: int
+    n_possible: int
+    fitted_alpha_magnitude: float
+
+
+@dataclass(frozen=True)
 class WindLayer:
-    """One frozen-flow layer of the per-mode model.
+    """One frozen-flow layer: of the per-mode model, of an a-priori wind, or identified.
 
     Attributes
     ----------
@@ -85,11 +107,14 @@ class WindLayer:
         the layers by :func:`pfc_core.kalman.frozen_flow_model`).
     alpha_magnitude : float
         ``|alpha|`` of the layer's AR(1) model, ``0 < |alpha| < 1``.
+    diagnostics : LayerDiagnostics, optional
+        Set on identified layers; not part of the model (not compared, not serialised).
     """
 
     velocity_subap_per_frame: tuple[float, float]
     power_fraction: float
     alpha_magnitude: float = 0.999
+    diagnostics: LayerDiagnostics | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         v = tuple(float(c) for c in self.velocity_subap_per_frame)
@@ -123,18 +148,6 @@ def hermitian_mismatch(a: np.ndarray, grid: FourierGrid) -> float:
         c = a[..., :, col]
         worst = max(worst, float(np.max(np.abs(c - np.conj(c[..., partner])), initial=0.0)))
     return worst
-
-
-def enforce_hermitian(a: np.ndarray, grid: FourierGrid) -> np.ndarray:
-    """Copy of ``a[..., l, k]`` made exactly Hermitian-consistent (partners conjugate, self-partners real)."""
-    a = np.array(a, copy=True)
-    n = grid.n
-    for col in (0, n // 2):
-        for row in range(1, n // 2):
-            a[..., n - row, col] = np.conj(a[..., row, col])
-        for row in (0, n // 2):
-            a[..., row, col] = a[..., row, col].real
-    return a
 
 
 def _as_bool_half(x, shape, name) -> np.ndarray:

@@ -42,7 +42,7 @@ from pfc_core.kinds import CONTROLLER_KINDS
 from pfc_core.lmmse import LmmseCoefficients, LmmseController
 from pfc_core.loop import FastLoop
 from pfc_core.priors import von_karman_mode_variance
-from services.config import PfcConfig
+from services.config import LayerConfig, PfcConfig
 
 __all__ = [
     "AssemblyError",
@@ -160,23 +160,21 @@ def mode_priors(cfg: PfcConfig, reconstructor: FourierReconstructor | None = Non
     return v, np.maximum(noise, floor)
 
 
-def _layers(cfg: PfcConfig, layers) -> tuple[WindLayer, ...]:
+def _layers(cfg: PfcConfig, layers: Sequence[WindLayer | LayerConfig] | None) -> tuple[WindLayer, ...]:
+    """The wind layers to design for: :class:`WindLayer` as given, a config :class:`LayerConfig`
+    with ``controller.lqg.layer_alpha_magnitude``; default ``controller.lqg.known_wind``, else
+    ``bench.atmosphere.layers``."""
     lqg = cfg.controller.lqg
     if layers is None:
-        src = lqg.known_wind or cfg.bench.atmosphere.layers
-        layers = [(tuple(l.velocity_subap_per_frame), l.power_fraction) for l in src]
+        layers = lqg.known_wind or cfg.bench.atmosphere.layers
     out = []
     for lay in layers:
-        if isinstance(lay, WindLayer):
-            out.append(lay)
-            continue
-        if isinstance(lay, dict):
-            vel, frac = lay["velocity_subap_per_frame"], lay.get("power_fraction", 1.0)
-        elif hasattr(lay, "velocity_subap_per_frame"):
-            vel, frac = lay.velocity_subap_per_frame, getattr(lay, "power_fraction", 1.0)
-        else:
-            vel, frac = lay
-        out.append(WindLayer(tuple(float(c) for c in vel), float(frac), lqg.layer_alpha_magnitude))
+        if isinstance(lay, LayerConfig):
+            lay = WindLayer(tuple(float(c) for c in lay.velocity_subap_per_frame), float(lay.power_fraction),
+                            lqg.layer_alpha_magnitude)
+        elif not isinstance(lay, WindLayer):
+            raise AssemblyError(f"a wind layer is a WindLayer or a config LayerConfig, got {type(lay).__name__}")
+        out.append(lay)
     if not out:
         raise AssemblyError("no wind layer: set controller.lqg.known_wind or bench.atmosphere.layers")
     return tuple(out)
@@ -184,7 +182,7 @@ def _layers(cfg: PfcConfig, layers) -> tuple[WindLayer, ...]:
 
 def known_wind_coefficients(
     cfg: PfcConfig,
-    layers: Sequence | None = None,
+    layers: Sequence[WindLayer | LayerConfig] | None = None,
     delay_frames: int | None = None,
     *,
     version: int = 0,
@@ -194,11 +192,9 @@ def known_wind_coefficients(
     Parameters
     ----------
     cfg : PfcConfig
-    layers : sequence, optional
-        :class:`WindLayer`, ``(velocity, power_fraction)`` pairs, dicts or
-        config ``LayerConfig``; default ``controller.lqg.known_wind`` or else
-        ``bench.atmosphere.layers``. ``|alpha|`` of config layers is
-        ``controller.lqg.layer_alpha_magnitude``.
+    layers : sequence of WindLayer or LayerConfig, optional
+        Default ``controller.lqg.known_wind`` or else ``bench.atmosphere.layers``.
+        ``|alpha|`` of config layers is ``controller.lqg.layer_alpha_magnitude``.
     delay_frames : int, optional
         Default ``system.delay_frames``.
     version : int
@@ -372,7 +368,7 @@ def wind_model_options(cfg: PfcConfig) -> dict:
 
 def tip_tilt_static_alphas(cfg: PfcConfig) -> tuple[float, ...]:
     """Static alphas the tilt predictor's design may pick: none closer to 1 than the tilt loop's own leak."""
-    from pfc_core.windid import TIP_TILT_STATIC_ALPHAS
+    from pfc_core.wind_model import TIP_TILT_STATIC_ALPHAS
 
     top = min(cfg.bench.dm.tip_tilt.leak, 0.9999)
     return tuple(a for a in TIP_TILT_STATIC_ALPHAS if a <= top) or (top,)
@@ -411,7 +407,7 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
     Returns
     -------
     result : pfc_core.windid.WindIdResult
-    outcome : pfc_core.windid.DesignOutcome
+    outcome : pfc_core.wind_model.DesignOutcome
         ``coefficients`` (None when nothing was found or the design failed) and ``reason``.
     timings_s : dict
         ``identify`` and ``design`` wall times.
@@ -419,7 +415,8 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
     import time
 
     from pfc_core.psd import fit_segment_length
-    from pfc_core.windid import coefficients_from_identification, identify_wind
+    from pfc_core.wind_model import coefficients_from_identification
+    from pfc_core.windid import identify_wind
 
     w = _check_cfg(cfg).windid
     opts = wind_model_options(cfg)

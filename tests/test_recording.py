@@ -48,9 +48,9 @@ def test_round_trip_streams_config_and_frames(tmp_path):
 def test_coefficients_by_version_round_trip(tmp_path):
     from pfc_core.coefficients import CoefficientSet
     from services.assembly import known_wind_coefficients
-    from services.config import load_config_text
+    from services.config import LayerConfig, load_config_text
 
-    cs = known_wind_coefficients(load_config_text(TOML), [((0.25, 0.0), 1.0)], version=7)
+    cs = known_wind_coefficients(load_config_text(TOML), [LayerConfig(velocity_subap_per_frame=(0.25, 0.0))], version=7)
     path = tmp_path / "c.h5"
     with _writer(path) as w:
         w.add_coefficients(cs)
@@ -88,9 +88,9 @@ def test_single_precision_and_compression_round_trip(tmp_path, compression):
     from services.recording import RecordingWriter, iter_stream, open_recording, single_precision, stream_info
 
     from services.assembly import known_wind_coefficients
-    from services.config import load_config_text
+    from services.config import LayerConfig, load_config_text
 
-    cs = known_wind_coefficients(load_config_text(TOML), [((0.25, 0.0), 1.0)], version=5)
+    cs = known_wind_coefficients(load_config_text(TOML), [LayerConfig(velocity_subap_per_frame=(0.25, 0.0))], version=5)
     rng = np.random.default_rng(4)
     modes = (rng.standard_normal((300, 8, 5)) + 1j * rng.standard_normal((300, 8, 5)))  # complex128
     path = tmp_path / f"opt_{compression}.h5"
@@ -185,6 +185,6 @@ def test_windid_streamed_input_gives_the_same_layers_as_the_whole_file(tmp_path)
     assert r_whole.found and len(r_whole.layers) >= 1
     assert np.linalg.norm(np.subtract(r_whole.layers[0].velocity_subap_per_frame, v)) < 0.05
     assert [L.velocity_subap_per_frame for L in r_stream.layers] == [L.velocity_subap_per_frame for L in r_whole.layers]
-    assert [L.n_matched for L in r_stream.layers] == [L.n_matched for L in r_whole.layers]
+    assert [L.diagnostics.n_matched for L in r_stream.layers] == [L.diagnostics.n_matched for L in r_whole.layers]
     # the last-T selection streams only the tail
     np.testing.assert_array_equal(load_pol(path, frames=300, block_frames=64), whole[-300:])
