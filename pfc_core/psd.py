@@ -31,6 +31,7 @@ from numpy.lib.stride_tricks import as_strided
 from scipy import fft as _fft
 
 __all__ = ["PsdError", "n_segments", "fit_segment_length", "blackman_window", "welch_psd", "welch_dof",
+           "segment_validity", "usable_segments",
            "window_line_kernel", "wrap_frequency"]
 
 
@@ -94,6 +95,7 @@ def welch_psd(
     remove_mean: bool = True,
     shifted: bool = False,
     dtype=np.complex128,
+    valid: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Welch PSD of every series along axis 0.
 
@@ -112,6 +114,12 @@ def welch_psd(
         Return ascending frequencies (fftshift order) instead of fftfreq order.
     dtype : numpy complex dtype
         Working precision of the FFT (complex64 halves memory and time).
+    valid : (T,) bool array, optional
+        Frames that were really measured. Telemetry lost on the way leaves
+        holes a PSD must not see: only the segments made entirely of valid
+        frames are averaged (:func:`usable_segments` of them), and the mean is
+        taken over the valid frames. Invalid frames must still be finite
+        (zeros, say); their values are never used.
 
     Returns
     -------
@@ -138,11 +146,12 @@ def welch_psd(
     if not np.all(np.isfinite(x)):
         bad = np.flatnonzero(~np.isfinite(x).reshape(n_frames, -1).all(axis=1))
         raise PsdError(f"series contains NaN or inf values (first bad frame {int(bad[0])}, {bad.size} frames)")
+    used = None if valid is None else _used_segments(valid, n_frames, s)
 
     trailing = x.shape[1:]
     x2 = x.reshape(n_frames, -1)
     n_modes = x2.shape[1]
-    nseg = n_segments(n_frames, s)
+    nseg = n_segments(n_frames, s) if used is None else int(used.size)
     hop = s // 2
     w = blackman_window(s).astype(np.zeros(1, dtype=dtype).real.dtype)
     norm = nseg * s * float(np.sum(w.astype(np.float64) ** 2))
@@ -153,7 +162,10 @@ def welch_psd(
     real = w.dtype
     for m0 in range(0, n_modes, block):
         xb = x2[:, m0 : m0 + block].astype(dtype, copy=False)
-        xb = xb - xb.mean(axis=0) if remove_mean else np.ascontiguousarray(xb)
+        if remove_mean:
+            xb = xb - (xb.mean(axis=0) if valid is None else xb[valid].mean(axis=0))
+        else:
+            xb = np.ascontiguousarray(xb)
         nb = xb.shape[1]
         # (n_seg, S, B) stack, a strided view of the (T, B) block (segment i starts at frame
         # i * hop), windowed into a fresh array and transformed in place along its middle
@@ -161,7 +173,10 @@ def welch_psd(
         # axis) lands in the (S, B) layout of the result. scipy's FFT keeps complex64 in
         # single precision and runs several series at once along a strided axis.
         st0, st1 = xb.strides
-        segs = as_strided(xb, shape=(nseg, s, nb), strides=(hop * st0, st0, st1), writeable=False)
+        segs = as_strided(xb, shape=(n_segments(n_frames, s), s, nb), strides=(hop * st0, st0, st1),
+                          writeable=False)
+        if used is not None:
+            segs = segs[used]
         spec = _fft.fft(np.multiply(segs, w[None, :, None]), axis=1, overwrite_x=True, workers=1)
         v = spec.view(real)  # (n_seg, S, 2B): real and imaginary parts interleaved
         pv = np.einsum("isj,isj->sj", v, v)
@@ -171,6 +186,49 @@ def welch_psd(
         freqs = np.fft.fftshift(freqs)
         power = np.fft.fftshift(power, axes=0)
     return freqs, power.reshape((s,) + trailing).astype(np.float64, copy=False)
+
+
+def _used_segments(valid: np.ndarray, n_frames: int, s: int) -> np.ndarray:
+    v = np.asarray(valid, dtype=bool)
+    if v.shape != (n_frames,):
+        raise PsdError(f"valid must be a ({n_frames},) bool array, one flag per frame; got shape {v.shape}")
+    used = np.flatnonzero(segment_validity(v, s))
+    if used.size == 0:
+        raise PsdError(f"no {s} consecutive valid frames: no Welch segment can be formed "
+                       f"({int(v.sum())} of {n_frames} frames valid)")
+    return used
+
+
+def segment_validity(valid: np.ndarray, segment_length: int) -> np.ndarray:
+    """Which half-overlapped segments of :func:`welch_psd` hold only valid frames.
+
+    Parameters
+    ----------
+    valid : (T,) bool array
+        Frames that were really measured.
+    segment_length : int
+        ``S`` (frames).
+
+    Returns
+    -------
+    (K,) bool array
+        One flag per segment (segment ``i`` starts at frame ``i * S/2``), ``K`` =
+        :func:`n_segments` ``(T, S)``.
+    """
+    s = _check_segment_length(segment_length)
+    v = np.asarray(valid, dtype=bool)
+    k = n_segments(v.size, s)
+    if k < 1:
+        return np.zeros(0, dtype=bool)
+    # invalid frames counted over each window by a cumulative sum: O(T), no (K, S) stack
+    bad = np.concatenate(([0], np.cumsum(~v)))
+    starts = np.arange(k) * (s // 2)
+    return bad[starts + s] - bad[starts] == 0
+
+
+def usable_segments(valid: np.ndarray, segment_length: int) -> int:
+    """Number of segments :func:`welch_psd` averages for this validity mask."""
+    return int(segment_validity(valid, segment_length).sum())
 
 
 @lru_cache(maxsize=32)

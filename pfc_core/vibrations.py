@@ -399,7 +399,8 @@ def mirrored_line_peaks(candidates: Peaks, counted: np.ndarray, tol: float, line
     pair_freq = np.where(paired, freq, np.nan)
     pair_power = np.where(paired, power, 0.0)
     distance = np.abs(pair_freq[:, :, None] + pair_freq[:, None, :])
-    ratio = pair_power[:, :, None] / np.maximum(pair_power[:, None, :], 1e-300)
+    with np.errstate(over="ignore"):  # a huge power over the 1e-300 floor is inf: outside both bounds below
+        ratio = pair_power[:, :, None] / np.maximum(pair_power[:, None, :], 1e-300)
     paired &= ((np.where(np.isfinite(distance), distance, np.inf) <= tol) & (ratio < 4.0) & (ratio > 0.25)).any(axis=2)
     n_pair_modes = int((paired.any(axis=1) & counted).sum())
     n_with_peak = int((counted & candidates.found.any(axis=1)).sum())

@@ -308,18 +308,19 @@ class _Spectra(NamedTuple):
     mean_power: np.ndarray  # (N, N//2+1) |mean|^2 removed before the PSD
 
 
-def _spectra(modes: np.ndarray, segment_length: int) -> _Spectra:
+def _spectra(modes: np.ndarray, segment_length: int, valid: np.ndarray | None = None) -> _Spectra:
     """Welch PSDs of the modes and their noise floors (the median over the high-frequency band)."""
     try:
-        freqs, psd = welch_psd(modes, segment_length, remove_mean=True, dtype=np.complex64)
+        freqs, psd = welch_psd(modes, segment_length, remove_mean=True, dtype=np.complex64, valid=valid)
     except PsdError as exc:
         raise WindIdError(str(exc)) from None
+    mean = modes.mean(axis=0) if valid is None else modes[valid].mean(axis=0)
     per_mode = psd.reshape(segment_length, -1)
     noise_band = np.abs(freqs) >= _NOISE_BAND
     floor = np.median(per_mode[noise_band], axis=0)
     above = per_mode - floor[None, :]
     return _Spectra(freqs, psd, noise_band, floor, above, np.clip(above, 0.0, None).sum(axis=0),
-                    np.abs(modes.mean(axis=0)) ** 2)
+                    np.abs(mean) ** 2)
 
 
 class _Static(NamedTuple):
@@ -531,6 +532,7 @@ def identify_wind(
     min_line_snr: float = 4.0,
     plate_length_subap: float | None = None,
     line_false_alarm: float = 1e-3,
+    valid: np.ndarray | None = None,
 ) -> WindIdResult:
     """Identify frozen-flow layers in pseudo-open-loop telemetry.
 
@@ -606,6 +608,11 @@ def identify_wind(
         line (white noise, a smooth continuum) gives a chance line in one identification. A
         line's PSD peak must exceed its local continuum by the factor this sets from the Welch
         estimate's degrees of freedom (:func:`line_threshold`).
+    valid : (T,) bool array, optional
+        Frames really received (default: all). The spectra average only the Welch segments
+        without a missing frame (:func:`pfc_core.psd.welch_psd`), so telemetry lost in bursts
+        costs segments, not the identification. Missing frames must hold finite values. Not
+        with ``tip_tilt_pol``, whose reset-comb search needs an unbroken series.
 
     Returns
     -------
@@ -624,7 +631,15 @@ def identify_wind(
     grid = FourierGrid(n)
     controlled_modes = _controlled_modes(controlled, grid)
     s = int(segment_length)
-    spectra = _spectra(modes, s)
+    if valid is not None:
+        valid = np.asarray(valid, dtype=bool)
+        if valid.shape != (modes.shape[0],):
+            raise WindIdError(f"valid must have one flag per frame, shape ({modes.shape[0]},); got {valid.shape}")
+        if valid.all():
+            valid = None
+        elif tip_tilt_pol is not None:
+            raise WindIdError("tip_tilt_pol needs frames without gaps: its reset-comb search runs on the series")
+    spectra = _spectra(modes, s, valid)
     peaks = find_peaks(spectra.above_floor.copy(), s, max_peaks, n_sigma, _HALFWIDTH_BINS, spectra.noise_band)
     static, candidates = _split_static(peaks, static_cut_bins / s, min_peak_rms_ratio)
     # modes the metric counts: each Hermitian pair once, no Nyquist (no frozen-flow rotation there)

@@ -386,7 +386,8 @@ def reset_plate_length(cfg: PfcConfig) -> float | None:
 
 
 def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, source: str = "windid",
-                        segment_length: int | None = None, tip_tilt_pol: np.ndarray | None = None):
+                        segment_length: int | None = None, tip_tilt_pol: np.ndarray | None = None,
+                        valid: np.ndarray | None = None):
     """Fourier Wind Identification on POL telemetry, then the validated coefficient set, per ``cfg.windid``.
 
     The one path used by ``pfc windid`` and the wind-ID service.
@@ -403,6 +404,8 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
         Pseudo-open-loop mean slopes (nm/subap) of the same frames: vibration lines on tip/tilt
         are searched there and, with ``windid.model_vibrations``, controlled by a tilt LQG
         carried by the set.
+    valid : (T,) bool, optional
+        The frames that really arrived (default: all); see :func:`pfc_core.windid.identify_wind`.
 
     Returns
     -------
@@ -434,6 +437,7 @@ def identify_and_design(cfg: PfcConfig, pol: np.ndarray, *, version: int = 0, so
         tip_tilt_pol=tip_tilt_pol,
         plate_length_subap=reset_plate_length(cfg),
         line_false_alarm=w.line_false_alarm,
+        valid=valid,
     )
     t1 = time.perf_counter()
     outcome = coefficients_from_identification(result, cfg.system.delay_frames, version=version, source=source,

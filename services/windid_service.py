@@ -53,14 +53,16 @@ __all__ = ["WindIdService", "PolBuffer", "identify_job", "serve", "wind_changed"
 SERVICE = "windid"
 #: POL samples buffered between drains of the main thread
 RING_CAPACITY = 2048
-#: gaps up to this many frames are bridged by holding the last frame; longer ones restart the buffer
+#: gaps up to this many frames are bridged by holding the last frame; longer ones are marked missing
 MAX_BRIDGED_GAP = 4
+#: an identification needs at least this fraction of its Welch segments free of missing frames
+MIN_USABLE_SEGMENTS = 0.5
 #: a new identification replaces the set in force only if a velocity moved this much (subap/frame)
 VELOCITY_CHANGE = 0.02
 
 
 class PolBuffer:
-    """The last ``capacity`` frames of POL modes, contiguous in frame number.
+    """The last ``capacity`` frames of POL modes by frame number, with the frames that never arrived marked.
 
     Parameters
     ----------
@@ -71,10 +73,13 @@ class PolBuffer:
 
     Notes
     -----
-    Welch PSDs assume uniform sampling, so a frame lost on the way (ring
-    overrun) is bridged by repeating the previous frame when the gap is short
-    (a few frames in thousands bias nothing measurable) and the buffer starts
-    over when it is long.
+    Welch PSDs assume uniform sampling. A frame lost on the way is bridged by
+    repeating the previous one when the gap is short (a few frames in
+    thousands bias nothing measurable). A longer gap is kept as missing
+    frames (zeros, flagged in :attr:`valid`): the identification then averages
+    only the Welch segments without a missing frame, so telemetry that arrives
+    with holes (a publisher short of CPU at a high frame rate) still gets
+    identified. A gap longer than the buffer starts it over.
     """
 
     def __init__(self, capacity: int, shape: tuple[int, int], gate: FrameGate | None = None):
@@ -84,10 +89,12 @@ class PolBuffer:
         # must neither blind the buffer nor restart it
         self.gate = gate if gate is not None else FrameGate(256, 3)
         self.data = np.zeros((self.capacity, *self.shape), dtype=np.complex64)
-        self.count = 0  # valid frames (<= capacity)
+        self.present = np.zeros(self.capacity, dtype=bool)  # per slot: the frame really arrived
+        self.count = 0  # frames in the window, missing ones included (<= capacity)
         self.head = 0  # next write index
         self.last_frame = -1
         self.bridged = 0
+        self.missing_total = 0  # frames marked missing since the start
         self.restarts = 0
 
     def push(self, frame: int, modes: np.ndarray, epoch: int = 0) -> tuple[str, str] | None:
@@ -102,9 +109,12 @@ class PolBuffer:
             self.last_frame = -1
         if self.last_frame >= 0:
             gap = frame - self.last_frame - 1
-            if gap > MAX_BRIDGED_GAP:
+            if gap >= self.capacity:
                 self.count = 0
                 self.restarts += 1
+            elif gap > MAX_BRIDGED_GAP:
+                self._skip(gap)
+                self.missing_total += gap
             elif gap > 0:
                 prev = self.data[(self.head - 1) % self.capacity].copy()
                 for _ in range(gap):
@@ -116,16 +126,44 @@ class PolBuffer:
 
     def _put(self, modes: np.ndarray) -> None:
         self.data[self.head] = modes
+        self.present[self.head] = True
         self.head = (self.head + 1) % self.capacity
         self.count = min(self.count + 1, self.capacity)
 
+    def _skip(self, frames: int) -> None:
+        idx = (self.head + np.arange(frames)) % self.capacity
+        self.data[idx] = 0
+        self.present[idx] = False
+        self.head = (self.head + frames) % self.capacity
+        self.count = min(self.count + frames, self.capacity)
+
+    def _order(self) -> np.ndarray:
+        start = (self.head - self.count) % self.capacity
+        return (start + np.arange(self.count)) % self.capacity
+
     def snapshot(self) -> np.ndarray:
-        """The valid frames in time order, ``(count, N, N//2+1)`` complex64 (a copy)."""
-        if self.count < self.capacity:
-            start = (self.head - self.count) % self.capacity
-            idx = (start + np.arange(self.count)) % self.capacity
-            return self.data[idx]
-        return np.concatenate([self.data[self.head :], self.data[: self.head]])
+        """The frames in time order, ``(count, N, N//2+1)`` complex64 (a copy; missing frames are 0)."""
+        return self.data[self._order()]
+
+    @property
+    def valid(self) -> np.ndarray:
+        """``(count,)`` bool in the order of :meth:`snapshot`: True where the frame arrived."""
+        return self.present[self._order()]
+
+    @property
+    def missing(self) -> int:
+        """Frames of the window that never arrived."""
+        return int(self.count - self.valid.sum())
+
+    def usable(self, segment_length: int) -> bool:
+        """Enough Welch segments without a missing frame for an identification."""
+        from pfc_core.psd import n_segments, usable_segments
+
+        valid = self.valid
+        if valid.all():
+            return True
+        total = n_segments(valid.size, segment_length)
+        return total > 0 and usable_segments(valid, segment_length) >= max(3, MIN_USABLE_SEGMENTS * total)
 
     @property
     def full(self) -> bool:
@@ -202,7 +240,8 @@ def downsample_metric_map(metric_map: np.ndarray, vx: np.ndarray, vy: np.ndarray
     return m.astype(np.float32), axes[1], axes[0]
 
 
-def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int) -> dict:
+def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int,
+                 valid: np.ndarray | None = None) -> dict:
     """Identify the wind in ``modes`` and design the coefficient set (worker-process entry point).
 
     Parameters
@@ -210,9 +249,11 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
     cfg_json : str
         The configuration as JSON (``PfcConfig.model_dump_json``).
     modes : (T, N, N//2+1) complex
-        POL modes, contiguous frames ending at ``last_frame``.
+        POL modes, consecutive frames ending at ``last_frame``.
     version : int
         Version to stamp on the set.
+    valid : (T,) bool, optional
+        The frames that arrived (default: all); missing ones are left out of the spectra.
 
     Returns
     -------
@@ -228,7 +269,8 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
     from services.config import PfcConfig
 
     cfg = PfcConfig.model_validate_json(cfg_json)
-    result, out, timings = identify_and_design(cfg, modes, version=version, source=f"windid frames..{last_frame}")
+    result, out, timings = identify_and_design(cfg, modes, version=version, source=f"windid frames..{last_frame}",
+                                               valid=valid)
     cs, reason = out.coefficients, out.reason
     layers = [
         {
@@ -244,13 +286,18 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         }
         for L in result.layers
     ]
-    judged = _judge(cfg, modes, cs, result) if cfg.windid.judge and cs is not None and result.layers else {}
+    judged = {}
+    if cfg.windid.judge and cs is not None and result.layers:
+        # a replay runs the loop frame by frame: it needs the frames that really came, in a row
+        run = modes if valid is None else modes[_last_unbroken_run(valid)]
+        judged = _judge(cfg, run, cs, result) if run.shape[0] >= 4 * cfg.windid.segment_length else {}
     return {
         **judged,
         "layers": layers,
         "message": result.message,
         "metric": layers[0]["metric"] if layers else 0.0,
         "frames": int(modes.shape[0]),
+        "frames_missing": 0 if valid is None else int(modes.shape[0] - np.count_nonzero(valid)),
         "segment_length": int(result.segment_length),
         "last_frame": int(last_frame),
         "identify_s": timings["identify"],
@@ -261,6 +308,14 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         "coefficients": cs,
         "reason": reason,
     }
+
+
+def _last_unbroken_run(valid: np.ndarray) -> slice:
+    """The longest stretch of valid frames that ends the series' last valid frame."""
+    v = np.asarray(valid, dtype=bool)
+    end = int(np.flatnonzero(v)[-1]) + 1 if v.any() else 0
+    gaps = np.flatnonzero(~v[:end])
+    return slice(int(gaps[-1]) + 1 if gaps.size else 0, end)
 
 
 def _judge(cfg, modes: np.ndarray, pfc_set, result) -> dict:
@@ -427,6 +482,8 @@ class WindIdService(Service):
             buffer_frames=self.buffer.count,
             buffer_capacity=self.buffer.capacity,
             frames_bridged=self.buffer.bridged,
+            frames_missing=self.buffer.missing,
+            frames_missing_total=self.buffer.missing_total,
             buffer_restarts=self.buffer.restarts,
             interval_s=self.interval_s,
             auto_swap=self.cfg.windid.auto_swap,
@@ -452,7 +509,8 @@ class WindIdService(Service):
             self._collect()
             now = time.monotonic()
             requested = self._identify_requests > 0
-            if self._pending is None and self.buffer.count >= self._min_frames() and (requested or now >= self._next_t):
+            if (self._pending is None and self.buffer.count >= self._min_frames()
+                    and (requested or now >= self._next_t) and self.buffer.usable(self.cfg.windid.segment_length)):
                 self._identify_requests = 0
                 self._submit("request" if requested else "interval")
                 self._next_t = now + self.interval_s
@@ -518,10 +576,13 @@ class WindIdService(Service):
         if self.last_error.startswith("telemetry.pol_decimation"):
             return
         version = max(self.next_version, self.version_seen + 1)
-        modes = self.buffer.snapshot()
-        fut = self._pool.submit(identify_job, self.cfg.model_dump_json(), modes, self.buffer.last_frame, version)
+        modes, valid = self.buffer.snapshot(), self.buffer.valid
+        missing = int(valid.size - np.count_nonzero(valid))
+        fut = self._pool.submit(identify_job, self.cfg.model_dump_json(), modes, self.buffer.last_frame, version,
+                                valid if missing else None)
         self._pending = _Pending(fut, version, why, time.monotonic())
-        self.log.info("identifying the wind on %d frames (%s), candidate version %d", modes.shape[0], why, version)
+        self.log.info("identifying the wind on %d frames%s (%s), candidate version %d", modes.shape[0],
+                      f", {missing} of them missing" if missing else "", why, version)
 
     def _collect(self) -> None:
         p = self._pending

@@ -82,3 +82,50 @@ def test_line_kernel_sums_to_one_and_narrows_with_alpha():
 def test_bad_input(x, s, match):
     with pytest.raises(PsdError, match=match):
         welch_psd(x, s)
+
+
+def test_segment_validity_flags_the_segments_without_a_missing_frame():
+    from pfc_core.psd import segment_validity, usable_segments
+
+    valid = np.ones(1024, dtype=bool)
+    assert segment_validity(valid, 256).all() and usable_segments(valid, 256) == n_segments(1024, 256) == 7
+    valid[300] = False  # inside segments starting at 128 and 256 (each 256 long)
+    np.testing.assert_array_equal(segment_validity(valid, 256), [1, 0, 0, 1, 1, 1, 1])
+    valid[:] = True
+    valid[383:385] = False  # frames 383, 384: segments from 128, 256 and 384
+    np.testing.assert_array_equal(segment_validity(valid, 256), [1, 0, 0, 0, 1, 1, 1])
+
+
+def test_missing_frames_are_left_out_exactly():
+    """With a validity mask the PSD is the average of the whole-valid segments' periodograms, whatever
+    the missing frames hold, and the mean removed is the valid frames' mean."""
+    from pfc_core.psd import blackman_window
+
+    rng = np.random.default_rng(5)
+    s, t = 64, 640
+    x = rng.standard_normal((t, 3)) + 1j * rng.standard_normal((t, 3)) + 2.0
+    valid = np.ones(t, dtype=bool)
+    valid[100:140] = False
+    valid[500] = False
+    garbage = x.copy()
+    garbage[~valid] = 1e6  # finite nonsense where nothing was received
+    _, p = welch_psd(garbage, s, valid=valid)
+    w = blackman_window(s)
+    mean = x[valid].mean(axis=0)
+    starts = [i * s // 2 for i in range(n_segments(t, s)) if valid[i * s // 2: i * s // 2 + s].all()]
+    assert 0 < len(starts) < n_segments(t, s)
+    expected = sum(np.abs(np.fft.fft(w[:, None] * (x[a: a + s] - mean), axis=0)) ** 2 for a in starts)
+    expected /= len(starts) * s * np.sum(w**2)
+    np.testing.assert_allclose(p, expected, rtol=1e-9)
+    # an all-valid mask is the plain estimate
+    np.testing.assert_allclose(welch_psd(x, s, valid=np.ones(t, bool))[1], welch_psd(x, s)[1], rtol=1e-12)
+
+
+def test_a_mask_that_leaves_no_segment_is_a_clear_error():
+    x = np.zeros((256, 2))
+    valid = np.ones(256, dtype=bool)
+    valid[::50] = False
+    with pytest.raises(PsdError, match="no 64 consecutive valid frames"):
+        welch_psd(x, 64, valid=valid)
+    with pytest.raises(PsdError, match="one flag per frame"):
+        welch_psd(x, 64, valid=np.ones(10, bool))

@@ -126,6 +126,34 @@ def test_modes_input_gives_the_same_answer(windowed_pol, windowed_result):
     assert speed_error(r.layers[0], windowed_result.layers[0].velocity_subap_per_frame) < 1e-3
 
 
+def test_telemetry_lost_in_bursts_still_gives_the_wind(windowed_pol, windowed_result):
+    """Frames that never arrived (zeros, flagged) cost Welch segments, not the identification."""
+    modes = np.fft.rfft2(windowed_pol).astype(np.complex64)
+    valid = np.ones(T, dtype=bool)
+    for start in (300, 900, 1500):  # three bursts of 80 lost frames
+        valid[start: start + 80] = False
+    # whatever the missing frames hold is never used: loud junk there, taken as data, hides the wind
+    rng = np.random.default_rng(3)
+    junk = 10 * np.abs(modes).max() * (rng.standard_normal(modes.shape) + 1j * rng.standard_normal(modes.shape))
+    holed = np.where(valid[:, None, None], modes, junk.astype(np.complex64))
+    assert not identify_wind(holed, segment_length=256).found
+    r = identify_wind(holed, segment_length=256, valid=valid)
+    assert r.found and len(r.layers) == 1, r.message
+    assert speed_error(r.layers[0], (0.25, 0.0)) <= 0.005
+    assert speed_error(r.layers[0], windowed_result.layers[0].velocity_subap_per_frame) <= 0.002
+    # the services' path (assembly.identify_and_design, as the wind-ID worker calls it) passes the mask on
+    from services.assembly import identify_and_design
+    from services.config import load_config
+
+    result, outcome, _ = identify_and_design(load_config("configs/paper.toml"), holed, valid=valid)
+    assert result.found and outcome.coefficients is not None, result.message
+    assert speed_error(result.layers[0], (0.25, 0.0)) <= 0.005
+    with pytest.raises(WindIdError, match="one flag per frame"):
+        identify_wind(holed, segment_length=256, valid=valid[:-1])
+    with pytest.raises(WindIdError, match="without gaps"):
+        identify_wind(holed, segment_length=256, valid=valid, tip_tilt_pol=np.zeros((T, 2)))
+
+
 @pytest.mark.parametrize("generator", [periodic_flow, windowed_plate])
 def test_two_layers_two_to_one(generator):
     v1, v2 = (0.25, 0.0), (-0.1, 0.2)

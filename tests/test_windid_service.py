@@ -207,3 +207,48 @@ def test_a_set_the_watchdog_reverted_is_not_proposed_again_until_the_wind_change
     ok, v2, _ = svc._maybe_publish(cs, result(0.5), 0)  # the wind changed: a new proposal
     assert ok and v2 > v
     assert svc.status()["reverted"][-1]["version"] == v
+
+
+def test_pol_buffer_keeps_long_gaps_as_missing_frames_and_restarts_only_beyond_its_window():
+    from services.windid_service import MAX_BRIDGED_GAP, PolBuffer
+
+    buf = PolBuffer(64, (4, 3))
+    frame_value = lambda f: np.full((4, 3), f, dtype=np.complex64)  # noqa: E731 - a frame is its number
+    for f in range(10):
+        assert buf.push(f, frame_value(f)) is None
+    buf.push(10 + MAX_BRIDGED_GAP, frame_value(10 + MAX_BRIDGED_GAP))  # a short gap: bridged
+    assert buf.bridged == MAX_BRIDGED_GAP and buf.missing == 0
+    last = 10 + MAX_BRIDGED_GAP
+    buf.push(last + 21, frame_value(last + 21))  # 20 frames never arrived
+    assert (buf.count, buf.missing, buf.missing_total, buf.restarts) == (last + 22, 20, 20, 0)
+    snap, valid = buf.snapshot(), buf.valid
+    assert snap.shape == (last + 22, 4, 3) and valid.shape == (last + 22,)
+    np.testing.assert_array_equal(valid, np.r_[np.ones(last + 1, bool), np.zeros(20, bool), True])
+    np.testing.assert_array_equal(snap[valid][:, 0, 0].real, np.r_[np.arange(10), [9] * MAX_BRIDGED_GAP,
+                                                                   last, last + 21])
+    assert not snap[~valid].any()
+    # the window moves on: once the hole has left it, every frame is valid again
+    for f in range(last + 22, last + 22 + 64):
+        buf.push(f, frame_value(f))
+    assert buf.full and buf.missing == 0 and buf.valid.all()
+    np.testing.assert_array_equal(buf.snapshot()[:, 0, 0].real, np.arange(last + 22, last + 22 + 64))
+    # a gap as long as the window: nothing of the old series is left to keep
+    buf.push(last + 22 + 64 + 64, frame_value(0))
+    assert (buf.count, buf.restarts, buf.missing) == (1, 1, 0)
+
+
+def test_pol_buffer_asks_for_enough_whole_segments():
+    from services.windid_service import PolBuffer
+
+    zero = np.zeros((2, 2), np.complex64)
+    one_burst = PolBuffer(1024, (2, 2))
+    for f in range(1024):
+        if not 200 <= f < 260:  # one burst of 60 frames lost: 3 of the 31 segments of 64 frames
+            one_burst.push(f, zero)
+    assert one_burst.missing == 60 and one_burst.usable(64)
+    holes = PolBuffer(1024, (2, 2))
+    for f in range(1024):
+        if f % 40 >= 10:  # 10 frames lost in every 40: no 64 frames in a row arrived
+            holes.push(f, zero)
+    assert holes.count == 1014 and holes.missing == 250 and not holes.usable(64)
+    assert holes.usable(8)  # segments short enough to fit between the holes
