@@ -51,8 +51,9 @@ from services.transport import Service, declare_publisher, get_status
 __all__ = ["WindIdService", "PolBuffer", "identify_job", "serve", "wind_changed"]
 
 SERVICE = "windid"
-#: POL samples buffered between drains of the main thread
-RING_CAPACITY = 2048
+#: POL samples buffered between drains of the main thread: the fast loop's blocks of 8 frames make it
+#: 4 096 frames (~90 MB at N = 36 when the service falls that far behind; older samples are dropped)
+RING_CAPACITY = 512
 #: gaps up to this many frames are bridged by holding the last frame; longer ones are marked missing
 MAX_BRIDGED_GAP = 4
 #: an identification needs at least this fraction of its Welch segments free of missing frames
