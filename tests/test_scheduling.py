@@ -107,7 +107,12 @@ def test_pin_threads_keeps_every_thread_on_the_core_and_threads_started_later_in
         f"again = scheduling.pin_threads({cpu})\n"
         "seen = {}\n"
         "u = threading.Thread(target=lambda: seen.update(m=sorted(os.sched_getaffinity(0)))); u.start(); u.join()\n"
-        "masks = [sorted(os.sched_getaffinity(int(tid))) for tid in os.listdir('/proc/self/task')]\n"
+        "def mask(tid):\n"
+        "    try:\n"
+        "        return sorted(os.sched_getaffinity(int(tid)))\n"
+        "    except ProcessLookupError:\n"
+        "        return None  # a thread that just ended (u) can linger in /proc for a moment\n"
+        "masks = [m for m in map(mask, os.listdir('/proc/self/task')) if m is not None]\n"
         "print(json.dumps({'n': n, 'again': again, 'masks': masks, 'later': seen['m']}))\n"
     )
     r = _child_json(code)
