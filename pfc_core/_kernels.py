@@ -385,89 +385,216 @@ def _chain_back(d, act_out, use_tt, wmode, tmode, surface, w_share, tilt_t, tt, 
     return kw + kt
 
 
-def _lmmse_push(s, tilt, hist, head, margin):
-    """Newest POL slopes ``s`` (2, N, N) plus ``tilt`` (2,) into slot ``head`` of the padded history, edges replicated."""
+def _lmmse_front(r, oldest, gain, g_fwd, spec):
+    """POL modes ``r + g d[n-D]`` (``g`` real) through the forward model: ``spec[c] = g_fwd[c] pol`` (complex64).
+
+    The two spectra go to a single-precision inverse FFT: the history they feed is float32.
+    """
+    n0, n1 = r.shape
+    for i in range(n0):
+        for j in range(n1):
+            o = oldest[i, j]
+            g = gain[i, j]
+            pol = r[i, j] + complex(o.real * g, o.imag * g)
+            spec[0, i, j] = g_fwd[0, i, j] * pol
+            spec[1, i, j] = g_fwd[1, i, j] * pol
+
+
+def _lmmse_push(s, tilt, hist, hist_t, t_cols, head, top, left, pred):
+    """Newest POL slopes ``s + tilt`` into slot ``head`` of the padded history; returns the innovation's sum of squares.
+
+    ``s`` (2, N, N) float32, ``tilt`` (2,); ``hist`` (p, 2, rows, size) with the grid at row
+    ``top``, column ``left`` and the edges replicated into the margins (so the prediction reads
+    windows without clamping). ``hist_t`` (p, 2, size, rows) is the same history transposed,
+    kept only in the columns ``t_cols`` (padded coordinates) that the prediction's column runs
+    read (``hist_t`` may be empty). The innovation is ``s + tilt - pred`` with ``pred``
+    (2, N, N) the prediction made ``D`` frames ago.
+    """
     n = s.shape[1]
-    m = margin
-    size = hist.shape[2]
+    rows = hist.shape[2]
+    size = hist.shape[3]
+    e = 0.0
     for c in range(2):
         t = tilt[c]
-        for y in range(size):
-            yy = min(max(y - m, 0), n - 1)
-            for x in range(size):
-                xx = min(max(x - m, 0), n - 1)
-                hist[head, c, y, x] = np.float32(s[c, yy, xx] + t)
+        for y in range(rows):
+            src = s[c, min(max(y - top, 0), n - 1)]
+            dst = hist[head, c, y]
+            v = np.float32(src[0] + t)
+            for x in range(left):
+                dst[x] = v
+            for x in range(n):
+                dst[left + x] = np.float32(src[x] + t)
+            v = np.float32(src[n - 1] + t)
+            for x in range(left + n, size):
+                dst[x] = v
+        for k in range(t_cols.shape[0]):
+            xp = t_cols[k]
+            dst = hist_t[head, c, xp]
+            xx = min(max(xp - left, 0), n - 1)
+            v = np.float32(s[c, 0, xx] + t)
+            for y in range(top):
+                dst[y] = v
+            for y in range(n):
+                dst[top + y] = np.float32(s[c, y, xx] + t)
+            v = np.float32(s[c, n - 1, xx] + t)
+            for y in range(top + n, rows):
+                dst[y] = v
+        for y in range(n):
+            src = s[c, y]
+            old = pred[c, y]
+            for x in range(n):
+                d = np.float32(src[x] + t) - old[x]
+                e += d * d
+    return e
 
 
-def _lmmse_predict(hist, p, size, head, margin, shifts, n_lags, w_int, w_all, edge_pos, group_bounds, group_cls,
-                   scratch, out):
-    """The flow-following prediction (2, N, N) from the padded history (pfc_core.lmmse).
+def _lmmse_taps(h, base, step, count, w0, w1, k, transposed, o0, o1, first):
+    """One lag and slope axis of the prediction over ``count`` consecutive outputs (3 x 3 taps, two outputs).
 
-    ``hist`` is the flat ``(p, 2, size, size)`` history, ``size = N + 2 margin``, edges replicated.
-    Every subaperture first gets the interior class's weights ``w_int`` (2, R): per regressor two
-    long contiguous multiply-adds over the output in the history's row stride (``scratch``,
-    (2, N * size + R); the columns past N are not used), which vectorise. The edge subapertures
-    are then recomputed with their own class's weights: ``edge_pos`` (their flat positions in that
-    stride) sorted by class, group ``g`` = ``edge_pos[group_bounds[g]:group_bounds[g+1]]`` of class
-    ``group_cls[g]``; each one's window is gathered into the scratch's tail and dotted with the
-    weights. Lag ``j`` is slot ``(head + j) % p``, its window centred ``shifts[j]`` (dy, dx) upwind.
+    ``o_c[i] (+)= sum_ab w_c[k + 3a + b] h[base + i + a * step + b]`` (``first``: ``=``); in a
+    transposed history the roles of ``a`` and ``b`` swap (``h[base + i + b * step + a]``). Three
+    row slices and nine scalar weights: a loop LLVM vectorises.
+    """
+    if transposed:
+        a0, a1, a2, a3, a4, a5, a6, a7, a8 = (w0[k], w0[k + 3], w0[k + 6], w0[k + 1], w0[k + 4], w0[k + 7],
+                                              w0[k + 2], w0[k + 5], w0[k + 8])
+        b0, b1, b2, b3, b4, b5, b6, b7, b8 = (w1[k], w1[k + 3], w1[k + 6], w1[k + 1], w1[k + 4], w1[k + 7],
+                                              w1[k + 2], w1[k + 5], w1[k + 8])
+    else:
+        a0, a1, a2, a3, a4, a5, a6, a7, a8 = (w0[k], w0[k + 1], w0[k + 2], w0[k + 3], w0[k + 4], w0[k + 5],
+                                              w0[k + 6], w0[k + 7], w0[k + 8])
+        b0, b1, b2, b3, b4, b5, b6, b7, b8 = (w1[k], w1[k + 1], w1[k + 2], w1[k + 3], w1[k + 4], w1[k + 5],
+                                              w1[k + 6], w1[k + 7], w1[k + 8])
+    r0 = h[base : base + count + 2]
+    r1 = h[base + step : base + step + count + 2]
+    r2 = h[base + 2 * step : base + 2 * step + count + 2]
+    if first:
+        for i in range(count):
+            h0, h1, h2 = r0[i], r0[i + 1], r0[i + 2]
+            h3, h4, h5 = r1[i], r1[i + 1], r1[i + 2]
+            h6, h7, h8 = r2[i], r2[i + 1], r2[i + 2]
+            o0[i] = a0 * h0 + a1 * h1 + a2 * h2 + a3 * h3 + a4 * h4 + a5 * h5 + a6 * h6 + a7 * h7 + a8 * h8
+            o1[i] = b0 * h0 + b1 * h1 + b2 * h2 + b3 * h3 + b4 * h4 + b5 * h5 + b6 * h6 + b7 * h7 + b8 * h8
+    else:
+        for i in range(count):
+            h0, h1, h2 = r0[i], r0[i + 1], r0[i + 2]
+            h3, h4, h5 = r1[i], r1[i + 1], r1[i + 2]
+            h6, h7, h8 = r2[i], r2[i + 1], r2[i + 2]
+            o0[i] += a0 * h0 + a1 * h1 + a2 * h2 + a3 * h3 + a4 * h4 + a5 * h5 + a6 * h6 + a7 * h7 + a8 * h8
+            o1[i] += b0 * h0 + b1 * h1 + b2 * h2 + b3 * h3 + b4 * h4 + b5 * h5 + b6 * h6 + b7 * h7 + b8 * h8
+
+
+def _lmmse_predict(hist, hist_t, rows, size, p, head, n_lags, shifts, top, left, w_int, w_all, segments, singles,
+                   scratch, ap_weight, out, tilt):
+    """The flow-following prediction ``out`` (2, N, N) and its tilt from the padded history (pfc_core.lmmse).
+
+    ``hist`` / ``hist_t``: the flat histories of :func:`_lmmse_push` (``rows`` x ``size`` per
+    plane; ``hist_t`` may be empty when no segment is a column). Lag ``j`` is slot
+    ``(head + j) % p``, its window centred ``shifts[j]`` (dy, dx) upwind; weights in
+    ``(lag, axis, a, b)`` order, ``w_int`` (2, R) the interior class's, ``w_all`` (C, 2, R) all.
+
+    1. Every subaperture gets the interior class's weights: per lag and axis one pass of nine
+       taps over the whole plane in the padded row stride (the columns past N are computed and
+       dropped), into ``scratch`` (2, N * size + tail).
+    2. The other classes' subapertures are recomputed: ``segments`` (S, 5) rows
+       ``(transposed, y0, x0, length, class)`` are runs of one class along a row (``transposed``
+       0, in ``hist``) or a column (1, in ``hist_t``, where a column is contiguous), computed
+       the same way into the scratch's tail and scattered; ``singles`` (E, 2) rows
+       ``(flat position in the padded stride, class)`` are lone subapertures, whose windows are
+       gathered into the tail and dotted with their weights.
+    3. The result is copied out, and ``tilt`` (2,) = ``sum(out * ap_weight)`` (the mean over the
+       aperture).
     """
     n = out.shape[1]
-    plane = size * size
-    count = (n - 1) * size + n  # last output element + 1, in the padded stride
+    plane = rows * size
+    count = (n - 1) * size + n  # last output + 1, in the padded stride
     s0 = scratch[0]
     s1 = scratch[1]
-    for i in range(count):
-        s0[i] = 0.0
-        s1[i] = 0.0
-    r = 0
     for j in range(n_lags):
         slot = (head + j) % p
         dy = shifts[j, 0]
         dx = shifts[j, 1]
         for c in range(2):
-            for a in range(3):
-                for b in range(3):
-                    w0 = w_int[0, r]
-                    w1 = w_int[1, r]
-                    base = (slot * 2 + c) * plane + (margin - dy + a - 1) * size + (margin - dx + b - 1)
-                    src = hist[base : base + count]
-                    for i in range(count):  # two plain saxpys vectorise better than one loop with two outputs
-                        s0[i] += w0 * src[i]
-                    for i in range(count):
-                        s1[i] += w1 * src[i]
-                    r += 1
-    # edges: gather each subaperture's window (n_lags * 18 values) into the scratch's tail, then two
-    # dot products with its class's weights
-    xw = scratch[0, count:]
-    for g in range(group_cls.shape[0]):
-        k = group_cls[g]
-        w0 = w_all[k, 0]
-        w1 = w_all[k, 1]
-        for e in range(group_bounds[g], group_bounds[g + 1]):
-            q = edge_pos[e]
-            r = 0
-            for j in range(n_lags):
-                slot = (head + j) % p
-                corner = slot * 2 * plane + (margin - shifts[j, 0] - 1) * size + (margin - shifts[j, 1] - 1) + q
-                for c in range(2):
-                    for a in range(3):
-                        row = corner + c * plane + a * size
-                        xw[r] = hist[row]
-                        xw[r + 1] = hist[row + 1]
-                        xw[r + 2] = hist[row + 2]
-                        r += 3
-            acc0 = np.float32(0.0)
-            acc1 = np.float32(0.0)
-            for i in range(r):
-                acc0 += w0[i] * xw[i]
-                acc1 += w1[i] * xw[i]
-            s0[q] = acc0
-            s1[q] = acc1
+            base = (slot * 2 + c) * plane + (top - dy - 1) * size + (left - dx - 1)
+            _lmmse_taps(hist, base, size, count, w_int[0], w_int[1], (j * 2 + c) * 9, False, s0, s1,
+                        j == 0 and c == 0)
+    t0 = scratch[0, n * size :]
+    t1 = scratch[1, n * size :]
+    for g in range(segments.shape[0]):
+        transposed = segments[g, 0] != 0
+        y0 = segments[g, 1]
+        x0 = segments[g, 2]
+        length = segments[g, 3]
+        w = w_all[segments[g, 4]]
+        for j in range(n_lags):
+            slot = (head + j) % p
+            dy = shifts[j, 0]
+            dx = shifts[j, 1]
+            for c in range(2):
+                if transposed:
+                    base = (slot * 2 + c) * plane + (left - dx - 1 + x0) * rows + (top - dy - 1 + y0)
+                    _lmmse_taps(hist_t, base, rows, length, w[0], w[1], (j * 2 + c) * 9, True, t0, t1,
+                                j == 0 and c == 0)
+                else:
+                    base = (slot * 2 + c) * plane + (top - dy - 1 + y0) * size + (left - dx - 1 + x0)
+                    _lmmse_taps(hist, base, size, length, w[0], w[1], (j * 2 + c) * 9, False, t0, t1,
+                                j == 0 and c == 0)
+        if transposed:
+            for e in range(length):
+                q = (y0 + e) * size + x0
+                s0[q] = t0[e]
+                s1[q] = t1[e]
+        else:
+            q = y0 * size + x0
+            for e in range(length):
+                s0[q + e] = t0[e]
+                s1[q + e] = t1[e]
+    for g in range(singles.shape[0]):
+        q = singles[g, 0]
+        w = w_all[singles[g, 1]]
+        w0 = w[0]
+        w1 = w[1]
+        r = 0
+        for j in range(n_lags):
+            slot = (head + j) % p
+            corner = slot * 2 * plane + (top - shifts[j, 0] - 1) * size + (left - shifts[j, 1] - 1) + q
+            for c in range(2):
+                for a in range(3):
+                    row = corner + c * plane + a * size
+                    t0[r] = hist[row]
+                    t0[r + 1] = hist[row + 1]
+                    t0[r + 2] = hist[row + 2]
+                    r += 3
+        acc0 = np.float32(0.0)
+        acc1 = np.float32(0.0)
+        for i in range(r):
+            acc0 += w0[i] * t0[i]
+            acc1 += w1[i] * t0[i]
+        s0[q] = acc0
+        s1[q] = acc1
+    m0 = 0.0
+    m1 = 0.0
     for y in range(n):
         for x in range(n):
-            out[0, y, x] = s0[y * size + x]
-            out[1, y, x] = s1[y * size + x]
+            v0 = s0[y * size + x]
+            v1 = s1[y * size + x]
+            out[0, y, x] = v0
+            out[1, y, x] = v1
+            a = ap_weight[y * n + x]
+            m0 += a * v0
+            m1 += a * v1
+    tilt[0] = m0
+    tilt[1] = m1
+
+
+def _lmmse_command(spec, h_cmd, d, ring_slot):
+    """The command ``d = h_cmd[0] spec[0] + h_cmd[1] spec[1]`` (the FTR of the predicted slopes over ``g``), also into ``ring_slot``."""
+    n0, n1 = d.shape
+    for i in range(n0):
+        for j in range(n1):
+            v = spec[0, i, j] * h_cmd[0, i, j] + spec[1, i, j] * h_cmd[1, i, j]
+            d[i, j] = v
+            ring_slot[i, j] = v
 
 
 _PY = {
@@ -481,17 +608,23 @@ _PY = {
     "integrate": _integrate,
     "loop_front": _loop_front,
     "chain_back": _chain_back,
+    "lmmse_front": _lmmse_front,
     "lmmse_push": _lmmse_push,
     "lmmse_predict": _lmmse_predict,
+    "lmmse_command": _lmmse_command,
 }
 
 # Helpers the kernels call: compiled first and bound to these module names (see `get`).
 _HELPERS = {"_pol_woofer_terms": _pol_woofer_terms,
-            "_chain_split": _chain_split, "_integrate": _integrate, "_clip_tail": _clip_tail}
+            "_chain_split": _chain_split, "_integrate": _integrate, "_clip_tail": _clip_tail,
+            "_lmmse_taps": _lmmse_taps}
 
 #: Kernels allowed to reassociate sums (``fastmath``): those whose numpy path sums in another order
 #: anyway, so nothing is to be reproduced bit for bit (the lmmse prediction's dot products).
-_REASSOCIATED = frozenset({"lmmse_predict"})
+_REASSOCIATED = frozenset({"lmmse_predict", "lmmse_push"})
+#: The reassociating kernels' LLVM flags: contraction and reassociation, but no assumption that
+#: values are finite (a NaN must come out as a NaN, not as whatever the optimiser assumed).
+_FASTMATH = frozenset({"contract", "reassoc", "nsz", "arcp"})
 
 #: Names accepted by :func:`get`.
 KERNEL_NAMES = tuple(_PY)
@@ -502,6 +635,7 @@ def _signatures(nb):
     f1, f2, f3 = t.float64[::1], t.float64[:, ::1], t.float64[:, :, ::1]
     c2, c3 = t.complex128[:, ::1], t.complex128[:, :, ::1]
     i1 = t.int64[::1]
+    f32_4 = t.float32[:, :, :, ::1]
 
     def ro(dtype, ndim):  # read-only inputs: writable arrays convert to these too
         return t.Array(dtype, ndim, "C", readonly=True)
@@ -523,10 +657,13 @@ def _signatures(nb):
                                                  rc3, t.float64, f1, c2, rf2, t.boolean, c2, ri1, rc2,
                                                  rc3, c3, rc3, rf2, t.boolean, rc3, c3, f1, t.int64, f1,
                                                  t.UniTuple(t.int64, n_layers)),
-        "lmmse_push": t.void(ro(t.float64, 3), rf1, t.float32[:, :, :, ::1], t.int64, t.int64),
-        "lmmse_predict": t.void(ro(t.float32, 1), t.int64, t.int64, t.int64, t.int64, ro(t.int64, 2), t.int64,
-                                ro(t.float32, 2), ro(t.float32, 3), ri1, ri1, ri1, t.float32[:, ::1],
-                                t.float32[:, :, ::1]),
+        "lmmse_front": t.void(rc2, rc2, rf2, rc3, t.complex64[:, :, ::1]),
+        "lmmse_push": t.float64(ro(t.float32, 3), rf1, f32_4, f32_4, ri1, t.int64, t.int64, t.int64,
+                                ro(t.float32, 3)),
+        "lmmse_predict": t.void(ro(t.float32, 1), ro(t.float32, 1), t.int64, t.int64, t.int64, t.int64, t.int64,
+                                ro(t.int64, 2), t.int64, t.int64, ro(t.float32, 2), ro(t.float32, 3),
+                                ro(t.int64, 2), ro(t.int64, 2), t.float32[:, ::1], rf1, t.float32[:, :, ::1], f1),
+        "lmmse_command": t.void(ro(t.complex64, 3), rc3, c2, c2),
         "chain_back": t.int64(rf1, f1, t.boolean, t.int64, t.int64, rf1, f1, rf2, rf1, f1,
                               f1, f1, t.float64, t.float64, i1, f1, f1, t.float64, t.float64, i1, i1),
     }
@@ -669,7 +806,8 @@ def get(name: str, layers: int | None = None):
                 sig = sig(layers)
             # another process compiling it: wait, then load its result (no lock when it is cached)
             with _compile_lock(name, skip=_cache_serves(py, layers if name in LAYERED else None)):
-                fn = nb.njit(sig, cache=True, fastmath=name in _REASSOCIATED, nogil=True)(py)
+                fn = nb.njit(sig, cache=True, fastmath=set(_FASTMATH) if name in _REASSOCIATED else False,
+                               nogil=True)(py)
             _compiled[key] = fn
     return fn
 

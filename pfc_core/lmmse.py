@@ -56,7 +56,7 @@ from pfc_core.ftr import _pocketfft, slope_filters
 
 __all__ = [
     "KIND", "LmmseCoefficients", "LmmseController", "train_lmmse", "lag_shifts", "window_index",
-    "subaperture_classes", "pol_slopes", "MirrorSlopeModel", "find_discontinuities", "MIN_MEASUREMENT_GAIN", "JUMP_FACTOR",
+    "subaperture_classes", "edge_runs", "pol_slopes", "MirrorSlopeModel", "find_discontinuities", "MIN_MEASUREMENT_GAIN", "JUMP_FACTOR",
 ]
 
 KIND = "lmmse"
@@ -71,6 +71,7 @@ _EMA = 0.02
 #: Relative plant-gain errors the stability check also accepts.
 GAIN_GUARD = (0.8, 1.2)
 _GEOMETRIES = ("hudgin", "fried", "mod-hud")
+_C128 = np.dtype(np.complex128)
 
 
 # --------------------------------------------------------------------------- geometry of the windows
@@ -138,6 +139,66 @@ def subaperture_classes(n: int, shifts: np.ndarray, aperture: np.ndarray | None 
     key = count * 2 + side
     _, ids = np.unique(key.ravel(), return_inverse=True)
     return ids.reshape(n, n).astype(np.int64)
+
+
+#: Runs of one edge class shorter than this are predicted subaperture by subaperture (a gather
+#: and a dot product), longer ones as a run (a vectorised pass per lag and axis over the run).
+MIN_RUN = 3
+
+
+def edge_runs(class_map: np.ndarray, interior: int, min_run: int = MIN_RUN) -> tuple[np.ndarray, np.ndarray]:
+    """The subapertures outside class ``interior`` as runs of one class along rows or columns, and lone ones.
+
+    Each such subaperture goes with the direction (row or column) in which its class extends
+    further from it; the runs are then the maximal stretches of one class in that direction.
+
+    Returns
+    -------
+    runs : (S, 5) int64
+        ``(along_column, y0, x0, length, class)``; a column run covers ``(y0 .. y0 + length - 1, x0)``.
+    singles : (E, 3) int64
+        ``(y, x, class)`` of the subapertures in runs shorter than ``min_run``.
+    """
+    cm = np.asarray(class_map, np.int64)
+    n0, n1 = cm.shape
+    edge = cm != int(interior)
+
+    def run_lengths(c: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """Length of the run (same class, all edge) along axis 1 holding each element (0 off the edges)."""
+        out = np.zeros(c.shape, np.int64)
+        for i in range(c.shape[0]):
+            j = 0
+            while j < c.shape[1]:
+                if not e[i, j]:
+                    j += 1
+                    continue
+                k = j
+                while k < c.shape[1] and e[i, k] and c[i, k] == c[i, j]:
+                    k += 1
+                out[i, j:k] = k - j
+                j = k
+        return out
+
+    along_col = run_lengths(cm.T, edge.T).T > run_lengths(cm, edge)
+    runs: list[tuple[int, int, int, int, int]] = []
+    singles: list[tuple[int, int, int]] = []
+    for col, c, e in ((0, cm, edge & ~along_col), (1, cm.T, (edge & along_col).T)):
+        for i in range(c.shape[0]):
+            j = 0
+            while j < c.shape[1]:
+                if not e[i, j]:
+                    j += 1
+                    continue
+                k = j
+                while k < c.shape[1] and e[i, k] and c[i, k] == c[i, j]:
+                    k += 1
+                y, x = (j, i) if col else (i, j)
+                if k - j >= min_run:
+                    runs.append((col, y, x, k - j, int(c[i, j])))
+                else:
+                    singles.extend(((y + t, x) if col else (y, x + t)) + (int(c[i, j]),) for t in range(k - j))
+                j = k
+    return np.array(runs, np.int64).reshape(-1, 5), np.array(singles, np.int64).reshape(-1, 3)
 
 
 def pol_slopes(pol_modes: np.ndarray, tilt_pol: np.ndarray | None, geometry: str = "mod-hud") -> np.ndarray:
@@ -695,8 +756,8 @@ class LmmseController:
     Same contract as :class:`pfc_core.controllers.LeakyIntegrator` and
     :class:`pfc_core.controllers.PredictiveController`: half-plane residual in,
     position command out (an internal buffer, valid until the next step). Unlike
-    theirs, a step allocates a few grid-size temporaries (the two FFTs, the numpy
-    path's gather). The tilt: the loop
+    theirs, the numpy path's step allocates a few grid-size temporaries (its gather, the FFTs);
+    the compiled path (:mod:`pfc_core._kernels`) allocates nothing. The tilt: the loop
     passes the frame's removed mean slopes with :meth:`observe_tip_tilt` before
     :meth:`step`, and takes the predicted tilt from :attr:`tip_tilt_controller`
     after it (without them the tilt POL is taken as zero).
@@ -739,12 +800,14 @@ class LmmseController:
                                                      np.where(seen, np.conj(gy) / np.where(seen, g2, 1.0), 0.0)])
                                            * inv_g)
         self._gain_c = self.measurement_gain.astype(complex)
-        idx = window_index(n, cs.shifts)
         cls = np.asarray(cs.class_map).ravel()
-        self._idx = idx  # (N*N, R) into the (p, 2, N, N) history
-        self._idx1 = np.ascontiguousarray(idx[:, : 2 * WINDOW * WINDOW])
-        self._w = np.ascontiguousarray(np.asarray(cs.weights, np.float32)[cls])  # (N*N, 2, R)
-        self._w1 = np.ascontiguousarray(np.asarray(cs.weights_single, np.float32)[cls])
+        compiled = _kernels.enabled() and _pocketfft is not None
+        if not compiled:  # the numpy path's gather tables and per-subaperture weights
+            idx = window_index(n, cs.shifts)
+            self._idx = idx  # (N*N, R) into the (p, 2, N, N) history
+            self._idx1 = np.ascontiguousarray(idx[:, : 2 * WINDOW * WINDOW])
+            self._w = np.ascontiguousarray(np.asarray(cs.weights, np.float32)[cls])  # (N*N, 2, R)
+            self._w1 = np.ascontiguousarray(np.asarray(cs.weights_single, np.float32)[cls])
         ap = np.asarray(cs.aperture, bool)
         self._ap = ap.ravel()
         self._ap_count = float(ap.sum())
@@ -764,34 +827,14 @@ class LmmseController:
         self._tilt_in = np.zeros(2)
         self._tilt_out = np.zeros(2)
         self._d = np.zeros(self._half, complex)
-        # Compiled path (pfc_core._kernels): a history padded by replicated edges (no clamping in the
-        # kernel), the interior class's weights applied row by row, the edge classes per subaperture.
-        self._k_push = self._k_pred = None
-        if _kernels.enabled():
-            self._k_push = _kernels.entry("lmmse_push")
-            self._k_pred = _kernels.entry("lmmse_predict")
-            m = int(np.abs(np.asarray(cs.shifts)).max()) + WINDOW // 2
-            self._margin = m
-            self._hpad = np.zeros((p, 2, n + 2 * m, n + 2 * m), np.float32)
-            self._khead = 0
-            ci = cs.interior_class()
-            self._w_all = np.ascontiguousarray(cs.weights, np.float32)
-            self._w1_all = np.ascontiguousarray(cs.weights_single, np.float32)
-            self._w_int = np.ascontiguousarray(self._w_all[ci])
-            self._w1_int = np.ascontiguousarray(self._w1_all[ci])
-            edges = np.flatnonzero(cls != ci)
-            edges = edges[np.argsort(cls[edges], kind="stable")]  # grouped by class
-            ecls = cls[edges]
-            self._edge_pos = np.ascontiguousarray((edges // n) * (n + 2 * m) + edges % n, np.int64)
-            groups, first = np.unique(ecls, return_index=True)
-            self._group_cls = np.ascontiguousarray(groups, np.int64)
-            self._group_bounds = np.ascontiguousarray(np.append(first, edges.size), np.int64)
-            self._shifts = np.ascontiguousarray(cs.shifts, np.int64)
-            self._kpred = np.zeros((2, n, n), np.float32)
-            self._hpad_flat = self._hpad.reshape(-1)
-            self._psize = n + 2 * m
-            self._scratch = np.zeros((2, n * self._psize + p * 2 * WINDOW * WINDOW), np.float32)
-            self._tilt_buf = np.zeros(2)
+        # Compiled path (pfc_core._kernels), float32 from the POL spectrum on: a history padded by
+        # replicated edges (windows read without clamping) in lag slots, the interior class's weights
+        # applied to the whole plane, the other classes' subapertures recomputed as runs (see
+        # _kernels._lmmse_predict). It needs scipy's pocketfft binding (single-precision transforms
+        # into our buffers).
+        self._k_pred = None
+        if compiled:
+            self._setup_compiled(cs, cls.reshape(n, n))
         # a set trained without the tilt cannot predict it: the loop's tilt integrator stays in charge
         self.tip_tilt_controller = _TiltFromSlopes(self) if cs.predicts_tilt else None
         self._no_tilt = np.zeros(2)
@@ -799,6 +842,48 @@ class LmmseController:
         self._countdown = p - 1
         self._ema = 0.0
         self._frames = 0
+
+    def _setup_compiled(self, cs: LmmseCoefficients, class_map: np.ndarray) -> None:
+        """Buffers and tables of the compiled step (:meth:`_step_compiled`)."""
+        n, p, D = self.n, self._p, self.delay_frames
+        self._k_front = _kernels.entry("lmmse_front")
+        self._k_push = _kernels.entry("lmmse_push")
+        self._k_pred = _kernels.entry("lmmse_predict")
+        self._k_cmd = _kernels.entry("lmmse_command")
+        sh = np.ascontiguousarray(cs.shifts, np.int64)
+        self._k_shifts = sh
+        # margins: the windows reach max(shift) + 1 back and 1 - min(shift) forward
+        self._k_top = top = max(0, int(sh[:, 0].max()) + 1)
+        self._k_left = left = max(0, int(sh[:, 1].max()) + 1)
+        self._k_rows = rows = n + top + max(0, 1 - int(sh[:, 0].min()))
+        self._k_size = size = n + left + max(0, 1 - int(sh[:, 1].min()))
+        ci = cs.interior_class()
+        runs, singles = edge_runs(class_map, ci)
+        self._k_runs = np.ascontiguousarray(runs)
+        self._k_singles = np.ascontiguousarray(np.stack([singles[:, 0] * size + singles[:, 1], singles[:, 2]], axis=1))
+        self._k_hist = np.zeros((p, 2, rows, size), np.float32)
+        # a transposed copy for the column runs (there a column is contiguous), kept up to date only
+        # in the columns their windows read
+        cols = runs[runs[:, 0] == 1, 2]
+        reach = np.arange(left - int(sh[:, 1].max()) - 1, left - int(sh[:, 1].min()) + 2)
+        self._k_t_cols = np.unique((cols[:, None] + reach[None, :]).ravel()).astype(np.int64)
+        self._k_hist_t = np.zeros((p if cols.size else 0, 2, size, rows), np.float32)
+        self._k_hist_flat = self._k_hist.reshape(-1)
+        self._k_hist_t_flat = self._k_hist_t.reshape(-1)
+        self._k_head = 0
+        self._k_w = np.ascontiguousarray(cs.weights, np.float32)
+        self._k_w1 = np.ascontiguousarray(cs.weights_single, np.float32)
+        self._k_w_int = np.ascontiguousarray(self._k_w[ci])
+        self._k_w1_int = np.ascontiguousarray(self._k_w1[ci])
+        self._k_scratch = np.zeros((2, n * size + max(n, p * 2 * WINDOW * WINDOW)), np.float32)
+        self._k_ap = np.ascontiguousarray(self._ap_mean, np.float64)
+        self._k_gain = np.ascontiguousarray(self.measurement_gain, np.float64)
+        self._k_spec = np.zeros((2, *self._half), np.complex64)
+        self._k_slopes = np.zeros((2, n, n), np.float32)
+        self._k_tilt = np.zeros(2)
+        self._k_pred_slots = list(self._pred_ring.reshape(D, 2, n, n))
+        self._k_ring_slots = list(self._ring)
+        self._k_tilt_slots = list(self._tilt_ring)
 
     # ------------------------------------------------------------------ per frame
     def observe_tip_tilt(self, tx: float, ty: float) -> None:
@@ -812,13 +897,22 @@ class LmmseController:
         Call before :meth:`step`; that step then predicts from them instead of from the slopes the
         POL modes make through the reconstructor's forward model (once: the next step goes back).
         """
-        self._ext = np.stack([np.asarray(sx, float), np.asarray(sy, float)])
+        if self._k_pred is not None:  # straight into the compiled step's float32 buffer
+            np.copyto(self._k_slopes[0], sx, casting="same_kind")
+            np.copyto(self._k_slopes[1], sy, casting="same_kind")
+            self._ext = self._k_slopes
+        else:
+            self._ext = np.stack([np.asarray(sx, float), np.asarray(sy, float)])
 
     _ext = None
 
     def step(self, residual_modes: np.ndarray) -> np.ndarray:
         if residual_modes.shape != self._half:
             raise CoefficientError(f"residual_modes has shape {residual_modes.shape}, expected {self._half}")
+        if self._k_pred is not None:
+            if residual_modes.dtype is not _C128 or not residual_modes.flags.c_contiguous:
+                residual_modes = np.ascontiguousarray(residual_modes, dtype=_C128)  # the kernel's layout
+            return self._step_compiled(residual_modes)
         n, p, D = self.n, self._p, self.delay_frames
         head = self._head
         # POL: r + g d[n-D]; tilt POL: removed mean + tilt command in force
@@ -835,43 +929,19 @@ class LmmseController:
                 s = _pocketfft.c2r(self._spec, (1, 2), n, False, 2, self._slopes, 1)
             else:
                 s = np.fft.irfft2(self._spec, s=(n, n))  # (2, N, N)
-        compiled = self._k_pred is not None
-        if compiled:
-            self._khead = kh = (self._khead - 1) % p  # the newest frame's slot
-            self._tilt_buf[:] = tilt
-            self._k_push(s, self._tilt_buf, self._hpad, kh, self._margin)
-            s += tilt[:, None, None]
-            newest = s.reshape(2, -1)
-        else:
-            hist = self._hist
-            hist[1:] = hist[:-1]
-            hist[0] = s
-            hist[0, 0] += tilt[0]
-            hist[0, 1] += tilt[1]
-            newest = hist[0].reshape(2, -1)
+        hist = self._hist
+        hist[1:] = hist[:-1]
+        hist[0] = s
+        hist[0, 0] += tilt[0]
+        hist[0, 1] += tilt[1]
+        newest = hist[0].reshape(2, -1)
         # innovation against the prediction made D frames ago
         dif = self._innov
         np.subtract(newest, self._pred_ring[head], out=dif, casting="same_kind")
         dif_flat = dif.reshape(-1)
-        e = float(np.dot(dif_flat, dif_flat)) / dif_flat.size
-        self._frames += 1
-        if self._frames > 2 * D + 4 and self._ema > 0 and e > JUMP_FACTOR * self._ema:
-            self._countdown = p - 1
-            self.jumps += 1
-        else:
-            self._ema = e if self._ema == 0 else (1 - _EMA) * self._ema + _EMA * e
-        if compiled:
-            single = self._countdown > 0
-            if single:
-                self._countdown -= 1
-            self._k_pred(self._hpad_flat, p, self._psize, self._khead, self._margin, self._shifts, 1 if single else p,
-                         self._w1_int if single else self._w_int, self._w1_all if single else self._w_all,
-                         self._edge_pos, self._group_bounds, self._group_cls, self._scratch, self._kpred)
-            pred = self._kpred.reshape(2, n * n)
-        elif self._countdown > 0:
+        if self._single_frame(float(np.dot(dif_flat, dif_flat)) / dif_flat.size):
             X = self._hist_flat[self._idx1]
             pred = np.einsum("sr,sor->os", X, self._w1, optimize=False)
-            self._countdown -= 1
         else:
             X = self._hist_flat[self._idx]
             pred = np.einsum("sr,sor->os", X, self._w, optimize=False)
@@ -889,12 +959,64 @@ class LmmseController:
         self._head = (head + 1) % D
         return self._d
 
+    def _single_frame(self, innovation: float) -> bool:
+        """Book this frame's mean squared innovation; True if the one-frame predictor must run (after a jump)."""
+        self._frames += 1
+        if self._frames > 2 * self.delay_frames + 4 and self._ema > 0 and innovation > JUMP_FACTOR * self._ema:
+            self._countdown = self._p - 1
+            self.jumps += 1
+        else:
+            self._ema = innovation if self._ema == 0 else (1 - _EMA) * self._ema + _EMA * innovation
+        if self._countdown > 0:
+            self._countdown -= 1
+            return True
+        return False
+
+    def _step_compiled(self, residual_modes: np.ndarray) -> np.ndarray:
+        """:meth:`step` in four kernels and two single-precision FFTs (``residual_modes`` complex128, C order)."""
+        n, p = self.n, self._p
+        head = self._head
+        ring = self._k_ring_slots[head]
+        tilt = self._k_tilt
+        if self._ext is not None:  # the POL slopes are in the buffer already (observe_pol_slopes)
+            self._ext = None
+            tilt[:] = 0.0
+        else:
+            self._k_front(residual_modes, ring, self._k_gain, self._g_fwd, self._k_spec)
+            _pocketfft.c2r(self._k_spec, (1, 2), n, False, 2, self._k_slopes, 1)
+            if self.tip_tilt_controller is not None:
+                np.add(self._tilt_in, self._k_tilt_slots[head], out=tilt)
+            else:
+                tilt[:] = 0.0
+        self._k_head = kh = (self._k_head - 1) % p  # the newest frame's slot
+        pred = self._k_pred_slots[head]  # the prediction of this frame, made D frames ago; then of frame n + D
+        e = self._k_push(self._k_slopes, tilt, self._k_hist, self._k_hist_t, self._k_t_cols, kh, self._k_top,
+                         self._k_left, pred)
+        single = self._single_frame(e / (2 * n * n))
+        self._k_pred(self._k_hist_flat, self._k_hist_t_flat, self._k_rows, self._k_size, p, kh, 1 if single else p,
+                     self._k_shifts, self._k_top, self._k_left, self._k_w1_int if single else self._k_w_int,
+                     self._k_w1 if single else self._k_w, self._k_runs, self._k_singles, self._k_scratch, self._k_ap,
+                     pred, self._tilt_out)
+        _pocketfft.r2c(pred, (1, 2), True, 0, self._k_spec, 1)
+        self._k_cmd(self._k_spec, self._h_cmd, self._d, ring)
+        self._k_tilt_slots[head][:] = self._tilt_out
+        self._head = (head + 1) % self.delay_frames
+        return self._d
+
+    def _history(self) -> np.ndarray:
+        """The POL slope history (p, 2, N, N) float32, newest first, whichever path keeps it."""
+        if self._k_pred is None:
+            return self._hist.copy()
+        n, p, t, l = self.n, self._p, self._k_top, self._k_left
+        return np.stack([self._k_hist[(self._k_head + j) % p, :, t : t + n, l : l + n] for j in range(p)])
+
     # ------------------------------------------------------------------ between frames
     def reset(self) -> None:
         """Empty history and commands; the one-frame predictor stands in until the history is full again."""
         self._hist[...] = 0.0
         if self._k_pred is not None:
-            self._hpad[...] = 0.0
+            self._k_hist[...] = 0.0
+            self._k_hist_t[...] = 0.0
         self._ring[...] = 0.0
         self._tilt_ring[...] = 0.0
         self._pred_ring[...] = 0.0
@@ -921,7 +1043,7 @@ class LmmseController:
         self._tilt_ring[...] = tilt[None]
 
     def state(self) -> dict[str, np.ndarray]:
-        return {"command": self._d.copy(), "history": self._hist.copy(), "tilt_command": self._tilt_out.copy()}
+        return {"command": self._d.copy(), "history": self._history(), "tilt_command": self._tilt_out.copy()}
 
     # ------------------------------------------------------------------ transfer views (interior class)
     def polynomials(self):

@@ -335,3 +335,70 @@ def test_replay_reproduces_the_closed_loop_and_judge_picks_by_margin(tiny, train
     assert j["pick"] == "lmmse" and j["best"] == "lmmse"
     j = judge(cands, t["pol"], measurement_gain=g, tilt_pol=t["tilt_pol_wfs"], current="pfc", margin=0.99, **tt)
     assert j["pick"] == "pfc"  # not by a 99 % margin
+
+
+def _random_set(n, velocity, history_frames, aperture=None, delay_frames=2, seed=3):
+    """A validated set trained on white POL: its weights are arbitrary but fixed (for the twin test)."""
+    rng = np.random.default_rng(seed)
+    half = FourierGrid(n).half_shape
+    pol = (rng.standard_normal((160, *half)) + 1j * rng.standard_normal((160, *half))) * 30.0
+    g = np.clip(np.abs(rng.standard_normal(half)), 0.3, 1.0)
+    cs = train_lmmse(pol, rng.standard_normal((160, 2)), velocity_subap_per_frame=velocity,
+                     delay_frames=delay_frames, measurement_gain=g, history_frames=history_frames,
+                     aperture=aperture, ridge=1e-2, seed=seed)
+    cs.validate()
+    return cs
+
+
+@pytest.mark.parametrize("velocity, history_frames, circular", [
+    ((0.25, 0.0), 8, False),      # leading edge along x: column runs
+    ((0.18, -0.27), 6, False),    # diagonal, negative y shifts: rows and columns
+    ((-0.3, 0.1), 5, True),       # a circular pupil: irregular classes, many lone subapertures
+])
+def test_compiled_prediction_is_the_numpy_prediction_to_float32_rounding(monkeypatch, velocity, history_frames,
+                                                                          circular):
+    """The compiled step (padded float32 history, runs, single-precision FFTs) against the numpy gather.
+
+    Every frame's predicted slopes and command agree to 1e-5 of their RMS, through the one-frame
+    start, a detected jump, externally given POL slopes and a bumpless restart.
+    """
+    from pfc_core import _kernels
+    from pfc_core.aperture import pupil_mask
+
+    if not _kernels.enabled():
+        pytest.skip("numba not available")
+    n = 16
+    ap = pupil_mask(n, 15.0, "circular", 0.0) if circular else None
+    cs = _random_set(n, velocity, history_frames, ap)
+    fast = LmmseController(cs)
+    monkeypatch.setenv("PFC_NO_NUMBA", "1")
+    slow = LmmseController(cs)
+    assert fast._k_pred is not None and slow._k_pred is None
+    assert len(fast._k_runs) and (len(fast._k_singles) or not circular)
+    rng = np.random.default_rng(11)
+    half = FourierGrid(n).half_shape
+    rel = lambda a, b: np.abs(a - b).max() / np.sqrt(np.mean(np.abs(b) ** 2))  # noqa: E731
+    worst_pred = worst_cmd = 0.0
+    for i in range(70):
+        r = (rng.standard_normal(half) + 1j * rng.standard_normal(half)) * (50 if i != 40 else 5000)  # 40: a jump
+        if i == 55:
+            for c in (fast, slow):
+                c.start_from(c.state()["command"])
+        if i == 30:
+            ext = rng.standard_normal((2, n, n)) * 20
+            fast.observe_pol_slopes(*ext)
+            slow.observe_pol_slopes(*ext)
+        fast.observe_tip_tilt(0.3 * np.sin(i), -0.1)
+        slow.observe_tip_tilt(0.3 * np.sin(i), -0.1)
+        a, b = fast.step(r), slow.step(r)
+        head = (fast._head - 1) % fast.delay_frames
+        pa, pb = fast._pred_ring[head], slow._pred_ring[head]
+        worst_pred = max(worst_pred, rel(pa, pb))
+        worst_cmd = max(worst_cmd, rel(a, b))
+        np.testing.assert_allclose(fast.tip_tilt_controller.step(0, 0), slow.tip_tilt_controller.step(0, 0),
+                                   rtol=0, atol=1e-5 * np.sqrt(np.mean(pb**2)))
+        assert fast._countdown == slow._countdown
+    assert fast.jumps == slow.jumps >= 1
+    assert worst_pred < 1e-5 and worst_cmd < 1e-5, (worst_pred, worst_cmd)
+    np.testing.assert_allclose(fast.state()["history"], slow.state()["history"], rtol=0,
+                               atol=1e-6 * np.abs(slow.state()["history"]).max())
