@@ -41,9 +41,14 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["enabled", "numba_available", "get", "entry", "warm_up", "KERNEL_NAMES", "LAYERED", "MAX_LAYERS"]
+__all__ = ["enabled", "numba_available", "get", "entry", "warm_up", "KERNEL_NAMES", "LAYERED", "MAX_LAYERS",
+           "TT_NONE", "TT_WOOFER", "TT_MIRROR"]
 
 _TRUE = {"1", "true", "yes", "on"}
+
+#: Tip/tilt routing codes of the fused front kernels (``tt_mode``; :data:`pfc_core.loop.TT_NONE` ...):
+#: not managed (or stepped by the caller), integrator to the woofer, integrator to a tip/tilt mirror.
+TT_NONE, TT_WOOFER, TT_MIRROR = 0, 1, 2
 _lock = threading.Lock()
 _compiled: dict[str, object] = {}
 _numba = None  # the module once imported, False if it is not importable
@@ -272,12 +277,12 @@ def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
     gives the mean slopes ``sums`` and the finiteness check: returns False,
     with nothing written, if either is not finite.
 
-    Tip/tilt (``tt_mode`` 1: to the woofer, 2: to a tip/tilt mirror; 0: not
-    managed): one step of the loop's leaky integrator on the mean slopes
+    Tip/tilt (``tt_mode`` :data:`TT_WOOFER`: to the woofer, :data:`TT_MIRROR`: to a tip/tilt
+    mirror; :data:`TT_NONE`: not managed): one step of the loop's leaky integrator on the mean slopes
     ``sums``, as ``FastLoop._update_tip_tilt``. ``tt`` (6,) is the loop's
     buffer ``[residual x, y, integrator x, y, mirror command x, y]``; the
-    command also goes to ``tt_out`` (2,) (the chain's tilt input) in mode 1,
-    to the mirror entries in mode 2.
+    command also goes to ``tt_out`` (2,) (the chain's tilt input) with
+    :data:`TT_WOOFER`, to the mirror entries with :data:`TT_MIRROR`.
 
     ``layers`` is a tuple of ``L`` (the number of PFC layers) zeros: its
     length is a compile-time constant, so each ``L`` gets its own machine
@@ -291,7 +296,7 @@ def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
             return False
         sums[0] = s0 / count
         sums[1] = s1 / count
-    if tt_mode:
+    if tt_mode != TT_NONE:
         tx = sums[0]
         ty = sums[1]
         cx = tt_leak * tt[2] + tt_gain * tx
@@ -300,7 +305,7 @@ def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
         tt[1] = ty
         tt[2] = cx
         tt[3] = cy
-        if tt_mode == 1:
+        if tt_mode == TT_WOOFER:
             tt_out[0] = cx
             tt_out[1] = cy
         else:
@@ -344,6 +349,56 @@ def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
                 t[layer, i, j] = tj
                 acc_d = acc_d + tj
             oldest[i, j] = acc_d
+    _pol_woofer_terms(pol, index, matrix, act)
+    return True
+
+
+def _loop_front_modes(z, want_sums, oldest, act, tt_gain, tt_leak, ab, count, sums, r, gain, use_gain, pol, index,
+                      matrix, tt, tt_mode, tt_out):
+    """:func:`_loop_front` without the PFC recursion: residual modes ``r``, POL and tip/tilt of a closed frame.
+
+    For a controller that is stepped on its own between this kernel and the DM chain (no fused
+    recursion): the FTR's combination of the ``sx + i sy`` spectrum ``z`` into ``r``, the mean
+    slopes from the (0, 0) bin with ``want_sums`` (False, nothing written, if not finite), the
+    tip/tilt integrator for ``tt_mode`` :data:`TT_WOOFER` / :data:`TT_MIRROR` (:data:`TT_NONE`:
+    none, or the controller's own tilt loop, which the caller runs), ``pol = r + g d[n-D]`` with ``d[n-D]`` read from ``oldest`` (``g`` real),
+    then the woofer POL terms. Same arithmetic per mode as :func:`_loop_front`.
+    """
+    if want_sums:
+        s0 = z[0, 0].real
+        s1 = z[0, 0].imag
+        if not (np.isfinite(s0) and np.isfinite(s1)):
+            return False
+        sums[0] = s0 / count
+        sums[1] = s1 / count
+    if tt_mode != TT_NONE:
+        tx = sums[0]
+        ty = sums[1]
+        cx = tt_leak * tt[2] + tt_gain * tx
+        cy = tt_leak * tt[3] + tt_gain * ty
+        tt[0] = tx
+        tt[1] = ty
+        tt[2] = cx
+        tt[3] = cy
+        if tt_mode == TT_WOOFER:
+            tt_out[0] = cx
+            tt_out[1] = cy
+        else:
+            tt[4] = cx
+            tt[5] = cy
+    n0, n1 = r.shape
+    for i in range(n0):
+        ic = n0 - i if i > 0 else 0  # row of -k
+        for j in range(n1):
+            jc = n0 - j if j > 0 else 0  # column of -k (the grid is square)
+            rij = ab[0, i, j] * z[i, j] + ab[1, i, j] * z[ic, jc].conjugate()
+            r[i, j] = rij
+            o = oldest[i, j]
+            if use_gain:
+                g = gain[i, j]
+                pol[i, j] = rij + complex(o.real * g, o.imag * g)
+            else:
+                pol[i, j] = rij + o
     _pol_woofer_terms(pol, index, matrix, act)
     return True
 
@@ -607,6 +662,7 @@ _PY = {
     "chain_split": _chain_split,
     "integrate": _integrate,
     "loop_front": _loop_front,
+    "loop_front_modes": _loop_front_modes,
     "chain_back": _chain_back,
     "lmmse_front": _lmmse_front,
     "lmmse_push": _lmmse_push,
@@ -657,6 +713,8 @@ def _signatures(nb):
                                                  rc3, t.float64, f1, c2, rf2, t.boolean, c2, ri1, rc2,
                                                  rc3, c3, rc3, rf2, t.boolean, rc3, c3, f1, t.int64, f1,
                                                  t.UniTuple(t.int64, n_layers)),
+        "loop_front_modes": t.boolean(rc2, t.boolean, c2, rf1, t.float64, t.float64, rc3, t.float64, f1, c2, rf2,
+                                      t.boolean, c2, ri1, rc2, f1, t.int64, f1),
         "lmmse_front": t.void(rc2, rc2, rf2, rc3, t.complex64[:, :, ::1]),
         "lmmse_push": t.float64(ro(t.float32, 3), rf1, f32_4, f32_4, ri1, t.int64, t.int64, t.int64,
                                 ro(t.float32, 3)),

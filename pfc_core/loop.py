@@ -55,12 +55,16 @@ from pfc_core.dm_chain import DmChain
 from pfc_core.fourier import FourierGrid
 from pfc_core.ftr import FourierReconstructor
 
-__all__ = ["LoopError", "LoopOutput", "FastLoop", "TIMING_STAGES"]
+__all__ = ["LoopError", "LoopOutput", "FastLoop", "TIMING_STAGES", "TT_NONE", "TT_WOOFER", "TT_MIRROR"]
 
 #: Names of the entries of :attr:`LoopOutput.timings_ns`.
 TIMING_STAGES = ("ftr", "controller", "position", "dm_chain", "total")
 
 _F64 = np.dtype(np.float64)
+
+#: Where the tip/tilt loop's command goes (``FastLoop._tt_mode``; the fused kernels take the same codes):
+#: not managed, to the woofer, to a tip/tilt mirror.
+TT_NONE, TT_WOOFER, TT_MIRROR = _kernels.TT_NONE, _kernels.TT_WOOFER, _kernels.TT_MIRROR
 
 # Below this measurement gain a mode is not compensated for the woofer (1/g amplification).
 _MIN_COMPENSATED_GAIN = 0.2
@@ -258,7 +262,7 @@ class FastLoop:
         self._tt_cmd = self._tt_buf[2:4]  # the tip/tilt integrator
         self.tip_tilt_mirror = bool(tip_tilt_mirror) and self.tip_tilt
         self._tt_mirror_cmd = self._tt_buf[4:6]  # what a tip/tilt mirror gets (zeros in woofer mode)
-        self._tt_mode = 0 if not self.tip_tilt else (2 if self.tip_tilt_mirror else 1)
+        self._tt_mode = TT_NONE if not self.tip_tilt else (TT_MIRROR if self.tip_tilt_mirror else TT_WOOFER)
         self.tip_tilt_controller = self._tip_tilt_lqg_of(controller)
 
         self._ring = np.zeros((self.delay_frames, *half), dtype=complex)  # d[n-D] .. d[n-1]
@@ -320,9 +324,10 @@ class FastLoop:
             self._position_flat = self._position.reshape(-1)
             self._ring_slots = list(self._ring)  # views, indexed per frame without making new ones
             self._act_slots = list(self._act_ring)
-            self._tt_to_woofer = self._tt_mode == 1
+            self._tt_to_woofer = self._tt_mode == TT_WOOFER
             self._k_gain_r = self._gain if self._gain is not None else np.ones(half)  # real: see loop_front
-        self._fused = False
+            self._k_modes = _kernels.entry("loop_front_modes")
+        self._fused = self._front = False
         self._update_fused()
 
         out = LoopOutput()
@@ -373,6 +378,15 @@ class FastLoop:
             p = None
         self._ctrl_plan = p
         self._fused = p is not None
+        # any other controller: the fused frame's FTR, POL and chain around the controller's own step
+        self._front = not self._fused and self._ftr_plan is not None and self._chain_plan is not None
+        if self._front:
+            f = self._ftr_plan
+            own_tilt = self.tip_tilt_controller is not None  # stepped here, after the controller
+            self._k_modes_args = (f.filters, f.count, f.mean_slopes, self._residual, self._k_gain_r,
+                                  self._gain is not None, self._pol, self._k_pol_index, self._k_pol_matrix,
+                                  self._tt_buf, TT_NONE if own_tilt else self._tt_mode,
+                                  self._chain_plan.tilt_command)
         if self._fused:
             f = self._ftr_plan
             self._k_front_call = p.kernel
@@ -496,7 +510,7 @@ class FastLoop:
         shape or with NaN/inf inside the aperture, before any state changes.
         """
         if (
-            self._fused
+            (self._fused or self._front)
             and self.loop_closed
             and type(sx) is np.ndarray
             and type(sy) is np.ndarray
@@ -507,7 +521,7 @@ class FastLoop:
             and sx.shape == self._position.shape
             and sy.shape == self._position.shape
         ):
-            return self._step_fused(sx, sy)
+            return self._step_fused(sx, sy) if self._fused else self._step_front(sx, sy)
         clock = time.perf_counter_ns
         t0 = clock()
         if self._ftr_out:
@@ -618,10 +632,10 @@ class FastLoop:
         position = self._position
         self._inverse(oldest, position)
         t3 = clock()
-        # the tilt command is in the chain's input (tt_mode 1) or in the mirror command (2)
+        # the tilt command is in the chain's input (TT_WOOFER) or in the mirror command (TT_MIRROR)
         chain = self.dm_chain
         self._chain_plan.step(position, self._position_flat, self._tt_to_woofer, act)
-        if self._tt_mode == 2:
+        if self._tt_mode == TT_MIRROR:
             self._decouple_tip_tilt(self._tt_cmd, chain.woofer_command)
         t4 = clock()
         out = self._out
@@ -629,6 +643,64 @@ class FastLoop:
         out.command_modes = oldest
         self._head = (head + 1) % self.delay_frames
         self._counters["closed_frames"] += 1
+        return self._end_frame(out, t0, t1, t2, t3, t4)
+
+    def _step_front(self, sx: np.ndarray, sy: np.ndarray) -> LoopOutput:
+        """:meth:`step` of a closed loop whose controller has no fused recursion, on validated slopes.
+
+        The fused frame's parts around the controller's own ``step``: the FTR's load and forward
+        FFT, then one kernel for the residual modes, the mean slopes, the POL and (unless the
+        controller brings its own tilt loop) the tip/tilt integrator; the controller; the inverse
+        FFT; the compiled DM chain. Same numbers as the general path to rounding
+        (tests/test_kernels.py). Timing stages as the general path's (``ftr`` includes the POL).
+        """
+        clock = time.perf_counter_ns
+        t0 = clock()
+        ftr = self._ftr_plan
+        z, pending = ftr.forward(sx, sy)
+        head = self._head
+        oldest = self._ring_slots[head]  # d[n-D], overwritten by d[n]
+        act = self._act_slots[head]
+        if not self._k_modes(z, pending, oldest, act, self.tip_tilt_gain, self.tip_tilt_leak, *self._k_modes_args):
+            ftr.check(sx, sy)  # raises, naming the bad map; nothing was changed
+            raise LoopError("slopes are not finite")  # pragma: no cover - check raised
+        t1 = clock()
+        ctrl = self.controller
+        want_slopes = self._ctrl_wants_slopes or self.record_pol_slopes
+        if want_slopes:
+            ms = self._mslopes[head]  # the mirrors' slopes of the commands of frame n-D, in force now
+            np.add(sx, ms[0], out=self._pol_slopes[0])
+            np.add(sy, ms[1], out=self._pol_slopes[1])
+            if self._ctrl_wants_slopes and self._mslopes_valid >= self.delay_frames:
+                ctrl.observe_pol_slopes(self._pol_slopes[0], self._pol_slopes[1])
+        tilt = ftr.mean_slopes
+        if self._ctrl_sees_tilt:
+            ctrl.observe_tip_tilt(float(tilt[0]), float(tilt[1]))
+        np.copyto(oldest, ctrl.step(self._residual))  # the slot of d[n-D] now holds d[n]
+        t2 = clock()
+        position = self._position
+        self._inverse(oldest, position)
+        t3 = clock()
+        chain = self.dm_chain
+        plan = self._chain_plan
+        to_woofer = self._tt_mode == TT_WOOFER
+        if self.tip_tilt_controller is not None and self.tip_tilt:
+            tt = self._update_tip_tilt(float(tilt[0]), float(tilt[1]))
+            if to_woofer:
+                plan.tilt_command[:] = tt
+        plan.step(position, self._position_flat, to_woofer, act)
+        if self._tt_mode == TT_MIRROR:
+            self._decouple_tip_tilt(self._tt_cmd, chain.woofer_command)
+        if want_slopes:
+            self._mirror_model.slopes_into(chain.woofer_command, chain.tweeter_command,
+                                           self._tt_mirror_cmd if self.tip_tilt_mirror else None, ms)
+        t4 = clock()
+        out = self._out
+        out.residual_modes = self._residual
+        out.command_modes = oldest
+        self._counters["closed_frames"] += 1
+        self._mslopes_valid = self._mslopes_valid + 1 if want_slopes else 0
+        self._head = (head + 1) % self.delay_frames
         return self._end_frame(out, t0, t1, t2, t3, t4)
 
     def _update_tip_tilt(self, tx: float, ty: float) -> np.ndarray:

@@ -397,9 +397,93 @@ def test_fused_frame_contract_each_part_exports_a_plan_and_the_loop_reads_nothin
             np.testing.assert_array_equal(cp.layers, ctrl.state()["layer_prediction"])  # the controller's own state
         m = delay - 1
         assert heads == ([(-i) % m for i in range(5)] if m else [0] * 5)
-    # a controller without a plan (the integrator) takes the general path
+    # a controller without a plan (the integrator): the fused front and chain around its own step
     loop.set_controller(LeakyIntegrator(N, 0.3, 0.99, delay, controlled=ftr.controlled))
-    assert not loop._fused
+    assert not loop._fused and loop._front
     source = Path(loop_mod.__file__).read_text()
     peeks = re.findall(r"\b(?:ftr|ctrl|chain|reconstructor|dm_chain|controller|c)\._[a-z]\w*", source)
     assert not peeks, f"loop.py reads private attributes of other classes: {sorted(set(peeks))}"
+
+
+def _lmmse_set(gain, measured: bool):
+    """A slope predictor for the N x N loop (white training data: arbitrary but fixed weights)."""
+    from pfc_core.lmmse import train_lmmse
+
+    rng = np.random.default_rng(4)
+    half = FourierGrid(N).half_shape
+    pol = _crandn(rng, (120, *half)) * 30.0
+    slopes = rng.normal(size=(120, 2, N, N)) * 5.0 if measured else None
+    cs = train_lmmse(pol, rng.normal(size=(120, 2)), velocity_subap_per_frame=(0.25, -0.1), delay_frames=2,
+                     measurement_gain=gain, history_frames=6, ridge=1e-2, slopes=slopes)
+    cs.validate()
+    return cs
+
+
+@pytest.mark.parametrize("kind, mirror", [("integrator", False), ("integrator", True), ("lmmse", True),
+                                          ("lmmse", False), ("lmmse-measured", True)])
+def test_front_frame_same_as_general_path(monkeypatch, kind, mirror):
+    """A controller without a fused recursion (integrator, slope predictor) runs between the fused
+    frame's front kernel (FTR, POL, tip/tilt) and its compiled chain: the same outputs as the general
+    path with the same compiled parts, through open/close and a swap; the slope predictor's own tilt
+    loop and measured POL slopes included."""
+    from pfc_core.lmmse import LmmseController
+
+    if not _kernels.enabled():
+        pytest.skip("compiled kernels disabled")
+    woofer = WooferModel(N)
+    gain = np.where(FourierReconstructor(N, "mod-hud", tip_tilt=True).controlled, 0.9, 1.0)
+    cs = _lmmse_set(gain, kind == "lmmse-measured") if kind != "integrator" else None
+
+    def controller():
+        if cs is None:
+            return LeakyIntegrator(N, 0.3, 0.99, 2, measurement_gain=gain)
+        return LmmseController(cs)
+
+    def make():
+        ftr = FourierReconstructor(N, "mod-hud", tip_tilt=True)
+        return FastLoop(ftr, controller(), DmChain(woofer, 0.99, 0.995, 1e4, 1e4), 2, measurement_gain=gain,
+                        tip_tilt_mirror=mirror)
+
+    monkeypatch.setenv("PFC_NO_NUMBA", "0")
+    a, b = make(), make()
+    assert b._front and not b._fused and b.compiled
+    a._front = False  # the general path
+    assert (b.tip_tilt_controller is not None) == (kind != "integrator")
+    fronts = []
+    front = b._step_front
+    b._step_front = lambda sx, sy: fronts.append(1) or front(sx, sy)
+    pa, pb = _Plant(woofer, 2), _Plant(woofer, 2)
+    rng = np.random.default_rng(8)
+    grid = FourierGrid(N)
+    modes = _crandn(rng, grid.half_shape) / np.maximum(np.hypot(grid.k, grid.l), 1) ** 2
+    screen = np.fft.irfft2(np.where(grid.piston_mask, 0, modes), s=(N, N)) * 50.0
+    tilt = np.add.outer(np.arange(N) * 0.3, np.arange(N) * -0.2)
+    # the slope predictor's float32 arithmetic can round a last-bit difference of its input either way
+    tol = TOL if cs is None else 1e-6
+    for i in range(60):
+        phase = np.fft.irfft2(np.fft.rfft2(screen) * np.exp(-2j * np.pi * grid.k * 0.25 * i / N), s=(N, N))
+        phase = phase + tilt * np.sin(0.1 * i)
+        mean = np.array([0.4, -0.3])[:, None, None] * np.sin(0.15 * i)  # a tilt the periodic plant cannot make
+        oa = a.step(*(pa.slopes(phase) + mean))
+        ob = b.step(*(pb.slopes(phase) + mean))
+        for name in ("woofer_command", "tweeter_command", "residual_modes", "pol_modes", "command_modes",
+                     "position", "tip_tilt_residual", "tip_tilt_state", "tip_tilt_command"):
+            x, y = getattr(ob, name), getattr(oa, name)
+            np.testing.assert_allclose(x, y, rtol=0, atol=tol * max(np.abs(y).max(), 1.0), err_msg=f"{name} {i}")
+        if cs is not None and cs.slope_source == "measured":
+            np.testing.assert_allclose(b.pol_slopes, a.pol_slopes, rtol=0, atol=1e-9 * np.abs(a.pol_slopes).max())
+        pa.apply(oa.woofer_command, oa.tweeter_command)
+        pb.apply(ob.woofer_command, ob.tweeter_command)
+        if i == 25:
+            a.open_loop()
+            b.open_loop()
+        if i == 30:
+            a.close_loop()
+            b.close_loop()
+        if i == 45:
+            a.set_controller(controller())
+            b.set_controller(controller())
+            a._front = False
+    assert np.abs(ob.tip_tilt_state).max() > 0.01  # the tilt path carried a signal
+    assert a.counters == b.counters
+    assert len(fronts) == b.counters["closed_frames"]  # every closed frame took the front path
