@@ -286,8 +286,8 @@ def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
 
     ``layers`` is a tuple of ``L`` (the number of PFC layers) zeros: its
     length is a compile-time constant, so each ``L`` gets its own machine
-    code with the per-layer loop unrolled (measured 10.4 -> 8.8 us at N = 36,
-    25.4 -> 22.7 us at N = 64 with L = 4); :func:`get` ``(..., layers=L)``.
+    code with the per-layer loop unrolled, which removes the loop's per-mode
+    overhead (docs/BENCHMARKS.md); :func:`get` ``(..., layers=L)``.
     """
     if want_sums:
         s0 = z[0, 0].real
@@ -327,7 +327,7 @@ def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
                 pol[i, j] = rij + complex(o.real * g, o.imag * g)
             else:
                 pol[i, j] = rij + o
-            # the PFC recursion, exactly as in _pfc_step (a helper called per mode ran 15x slower)
+            # the PFC recursion, exactly as in _pfc_step (inline: a helper call per mode costs reference counting)
             if m > 0:
                 acc = c[0, i, j] * hist[head, i, j]
                 for k in range(1, m):
@@ -873,10 +873,10 @@ def get(name: str, layers: int | None = None):
 def entry(name: str, layers: int | None = None):
     """The native entry point of kernel ``name``: the compiled code without numba's dispatch.
 
-    numba's dispatcher resolves the type of every argument on every call
-    (measured ~0.13 us per array argument and more for read-only ones, ~5 us
-    per frame over the fast loop's calls at N = 36); the entry point of the
-    one explicit signature only unboxes them (~0.06 us each). It does **not**
+    numba's dispatcher resolves the type of every argument on every call, a
+    cost per array argument that adds up over the fast loop's calls to a
+    noticeable part of the frame (docs/BENCHMARKS.md); the entry point of the
+    one explicit signature only unboxes them. It does **not**
     check types: callers pass only buffers they allocated with the kernel's
     dtypes and layouts, and inputs they have validated (dtype float64 /
     complex128, C-contiguous, expected shape). Use :func:`get` otherwise.

@@ -619,7 +619,7 @@ def train_lmmse(
         relative residual on held-out samples and the seconds it took.
     """
     # one BLAS thread: on a shared machine a multi-threaded BLAS spends its time waiting for cores
-    # (measured on the 2-core bench host under load: 5.1 s with the default pool, 1.6 s with one thread)
+    # (docs/BENCHMARKS.md)
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):

@@ -79,7 +79,7 @@ def _make_inverse(n: int):
 
     scipy's pocketfft binding accepts an output buffer and skips the public
     wrapper's argument handling, which is most of the cost at N <= 64
-    (measured: 5 us vs 13 us at N = 36). It is a private module, so fall back
+    (docs/BENCHMARKS.md). It is a private module, so fall back
     to the public function if it is missing or misbehaves.
     """
     try:
@@ -285,8 +285,8 @@ class FastLoop:
         if self.tip_tilt and not self.tip_tilt_mirror:
             self._calibrate_tilt(reconstructor, dm_chain)
         # With a tip/tilt mirror the woofer (pinned, not periodic) still makes mean slopes, which the
-        # tilt loop would see as disturbance of its own making (measured on the paper's bench: 12.7 nm
-        # of tilt residual instead of 11.8). The mirror takes them back: it is sent the tilt loop's
+        # tilt loop would see as disturbance of its own making (it raises the tilt residual,
+        # docs/BENCHMARKS.md). The mirror takes them back: it is sent the tilt loop's
         # command minus the woofer's mean slopes, so the WFS sees the tilt loop's plane alone.
         self._tt_from_woofer = (
             np.stack(self._woofer_mean_slopes(reconstructor, dm_chain)) if self.tip_tilt_mirror else None
@@ -514,7 +514,7 @@ class FastLoop:
             and self.loop_closed
             and type(sx) is np.ndarray
             and type(sy) is np.ndarray
-            and sx.dtype is _F64  # identity: 0.2 us cheaper than ==; another float64 descriptor only
+            and sx.dtype is _F64  # identity, cheaper than ==; another float64 descriptor only
             and sy.dtype is _F64  # sends the frame to the general path
             and sx.flags.c_contiguous
             and sy.flags.c_contiguous
@@ -611,8 +611,8 @@ class FastLoop:
         compares them); the tip/tilt integrator runs inside ``loop_front``.
         Timing stages: ``ftr`` is the load and forward FFT, ``controller`` the
         filter combination, POL and PFC update (one pass). Each Python-level
-        operation here costs 0.05-0.3 us, a tenth of a percent of the frame
-        budget apiece: the buffers are bound once, nothing is looked up twice.
+        operation here is a measurable share of the frame (docs/BENCHMARKS.md):
+        the buffers are bound once, nothing is looked up twice.
         """
         clock = time.perf_counter_ns
         t0 = clock()
