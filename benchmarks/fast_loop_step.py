@@ -18,7 +18,13 @@ Usage::
 
     python benchmarks/fast_loop_step.py               # N = 36, 48, 64, 128; 3000 timed steps each
     python benchmarks/fast_loop_step.py --sizes 36 64 --steps 5000 --repeats 3
-    python benchmarks/fast_loop_step.py --kind lmmse --sizes 36 64   # the flow-following slope predictor
+    python benchmarks/fast_loop_step.py --kind lmmse --sizes 36 64 --repeats 3   # the flow-following slope predictor
+
+With ``--kind lmmse`` the step is FastLoop.step with the slope predictor (p = 16), once making its
+POL slopes from the modes ("modal") and once given the loop's measured POL slopes ("measured", as
+in the paper reproduction); the baseline is the same loop built on the numpy path
+(``PFC_NO_NUMBA=1``: numpy gather and einsum, float64 FFTs, the general loop path), timed in the
+same run, alternating with the compiled one; their commands are compared first.
 
 Prints a table of p50 / p99 per step (microseconds) and the speed-up.
 Single-threaded by construction (pocketfft with one worker); set
@@ -261,42 +267,75 @@ def bench_size(n: int, steps: int, warmup: int, repeats: int) -> dict:
     }
 
 
-def lmmse_controller(n: int, numpy_path: bool, history_frames: int = 16):
+class _numpy_path:
+    """Within the block, new fast-loop objects take the numpy path (``PFC_NO_NUMBA=1``) when ``on``."""
+
+    def __init__(self, on: bool) -> None:
+        self.on = on
+
+    def __enter__(self):
+        self.old = os.environ.get("PFC_NO_NUMBA")
+        if self.on:
+            os.environ["PFC_NO_NUMBA"] = "1"
+
+    def __exit__(self, *exc):
+        if self.old is None:
+            os.environ.pop("PFC_NO_NUMBA", None)
+        else:
+            os.environ["PFC_NO_NUMBA"] = self.old
+
+
+def lmmse_set(n: int, measured: bool, history_frames: int = 16):
     """A flow-following slope predictor (kind ``lmmse``, p = 16, 0.25 subap/frame) for an N x N loop.
 
     Trained on white POL: the weights' values do not change the cost, only their number does.
-    ``numpy_path``: the same controller built without the compiled kernel (the numpy baseline).
+    ``measured``: trained on (white) POL slopes, so the loop gives it its measured POL slopes each
+    frame (the interaction model, as in the paper reproduction); else it makes them from the modes.
     """
-    from pfc_core.lmmse import LmmseController
     from services.assembly import lmmse_coefficients
 
     cfg = config_for(n)
     rng = np.random.default_rng(3)
     half = (n, n // 2 + 1)
     pol = (rng.standard_normal((256, *half)) + 1j * rng.standard_normal((256, *half))) * 30.0
-    cs = lmmse_coefficients(cfg, pol, rng.standard_normal((256, 2)), (0.25, 0.0), history_frames=history_frames,
-                            ridge=1e-2)
-    old = os.environ.get("PFC_NO_NUMBA")
-    if numpy_path:
-        os.environ["PFC_NO_NUMBA"] = "1"
-    try:
-        return LmmseController(cs)
-    finally:
-        if numpy_path:
-            if old is None:
-                os.environ.pop("PFC_NO_NUMBA", None)
-            else:
-                os.environ["PFC_NO_NUMBA"] = old
+    slopes = rng.standard_normal((256, 2, n, n)).astype(np.float32) * 5.0 if measured else None
+    return lmmse_coefficients(cfg, pol, rng.standard_normal((256, 2)), (0.25, 0.0), history_frames=history_frames,
+                              ridge=1e-2, pol_slopes=slopes)
 
 
-def bench_lmmse(n: int, steps: int, warmup: int, repeats: int) -> dict:
-    """FastLoop.step with the lmmse controller: compiled prediction kernel against its numpy path, same run."""
-    cfg = config_for(n)
+def lmmse_loop(n: int, cs, numpy_path: bool):
+    """FastLoop (as the services build it) with the slope predictor; ``numpy_path``: everything built
+    without the compiled kernels (the numpy baseline)."""
+    from pfc_core.lmmse import LmmseController
+
+    with _numpy_path(numpy_path):
+        loop = build_fast_loop(config_for(n), LmmseController(cs))
+    assert loop.compiled != numpy_path
+    return loop
+
+
+def check_lmmse_paths(n: int, cs, frames: int = 64) -> float:
+    """The compiled loop against the numpy one on the same slopes, open loop on a plant-less input:
+    the largest command difference relative to the command's RMS (float32 rounding, ~1e-6)."""
+    fast, base = lmmse_loop(n, cs, False), lmmse_loop(n, cs, True)
+    slopes = slope_sequence(n, frames, seed=1)
+    worst = 0.0
+    for i in range(frames):
+        a = fast.step(slopes[0, i], slopes[1, i])
+        b = base.step(slopes[0, i], slopes[1, i])
+        for x, y in ((a.tweeter_command, b.tweeter_command), (a.woofer_command, b.woofer_command)):
+            worst = max(worst, float(np.abs(x - y).max() / max(np.sqrt(np.mean(y**2)), 1e-30)))
+    return worst
+
+
+def bench_lmmse(n: int, steps: int, warmup: int, repeats: int, measured: bool = False) -> dict:
+    """FastLoop.step with the slope predictor: the compiled loop against the numpy path, same run, alternating."""
+    cs = lmmse_set(n, measured)
     slopes = slope_sequence(n, 64)
-    res = {"n": n, "fast_p50": [], "fast_p99": [], "base_p50": [], "base_p99": [], "ctrl_p50": []}
+    res = {"n": n, "fast_p50": [], "fast_p99": [], "base_p50": [], "base_p99": [], "fast_ctrl": [], "base_ctrl": []}
     for _ in range(repeats):
         for name, numpy_path in (("fast", False), ("base", True)):
-            loop = build_fast_loop(cfg, lmmse_controller(n, numpy_path))
+            loop = lmmse_loop(n, cs, numpy_path)
             loop.warm_up()
             stages = np.empty((steps, 5))
             k = iter(range(steps))
@@ -305,12 +344,11 @@ def bench_lmmse(n: int, steps: int, warmup: int, repeats: int) -> dict:
                 stages[next(k)] = o.timings_ns
 
             c0 = time.thread_time_ns()
-            t = time_steps(loop.step, slopes, warmup, steps, after=keep)
-            res.setdefault(f"{name}_cpu", []).append((time.thread_time_ns() - c0) / (steps + warmup) / 1e3)
+            t = time_steps(loop.step, slopes, warmup, steps if name == "fast" else max(steps // 4, 500), after=keep)
+            res.setdefault(f"{name}_cpu", []).append((time.thread_time_ns() - c0) / (t.size + warmup) / 1e3)
             res[f"{name}_p50"].append(np.percentile(t, 50) / 1e3)
             res[f"{name}_p99"].append(np.percentile(t, 99) / 1e3)
-            if name == "fast":
-                res["ctrl_p50"].append(float(np.median(stages[:, 1])) / 1e3)
+            res[f"{name}_ctrl"].append(float(np.median(stages[: t.size, 1])) / 1e3)
     return res
 
 
@@ -321,23 +359,38 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=1, help="independent runs per size (spread on a shared machine)")
     ap.add_argument("--kind", choices=("pfc", "lmmse"), default="pfc",
-                    help="controller: pfc (against the numpy baseline above) or lmmse (its compiled kernel "
-                         "against its own numpy path, in the same run)")
+                    help="controller: pfc (against the numpy baseline above) or lmmse (the compiled loop with "
+                         "the slope predictor against the whole loop on the numpy path, in the same run)")
     args = ap.parse_args(argv)
 
     if args.kind == "lmmse":
-        print(f"lmmse (p = 16, 3x3 windows, both axes), float32; load {os.getloadavg()[0]:.2f}")
+        from pfc_core import _kernels
+
+        if not _kernels.enabled():
+            print("numba missing or PFC_NO_NUMBA set: nothing to compare the numpy path with", file=sys.stderr)
+            return 2
+        import numba
+
+        print(f"lmmse (p = 16, 3x3 windows, both axes, 0.25 subap/frame), float32; python {platform.python_version()}, "
+              f"numpy {np.__version__}, numba {numba.__version__}, {os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}")
         # wall clock per step, and the thread's CPU time per step (mean): on a shared machine the
         # first includes the time the loop's thread waited for a core, the second does not
-        print("   N | kernel p50 | kernel p99 | kernel cpu | numpy p50 | numpy p99 | numpy cpu | p50 ratio "
-              "| controller stage p50 us")
+        print("   N | POL slopes | compiled p50 | p99    | cpu    | numpy p50 | p99     | cpu     | p50 ratio | "
+              "controller stage p50 (compiled / numpy) us | compiled p50 per run")
         for n in args.sizes:
-            r = bench_lmmse(n, args.steps, args.warmup, args.repeats)
-            f50, f99, b50, b99, c50, fc, bc = (np.median(r[k]) for k in (
-                "fast_p50", "fast_p99", "base_p50", "base_p99", "ctrl_p50", "fast_cpu", "base_cpu"))
-            print(f"{n:4d} | {f50:10.1f} | {f99:10.1f} | {fc:10.1f} | {b50:9.1f} | {b99:9.1f} | {bc:9.1f} | "
-                  f"{b50 / f50:8.2f}x | {c50:.1f}")
-            sys.stdout.flush()
+            for measured in (False, True):
+                worst = check_lmmse_paths(n, lmmse_set(n, measured))
+                if worst > 1e-4:
+                    print(f"error: N={n}: compiled and numpy commands differ by {worst:.2e} of their RMS", file=sys.stderr)
+                    return 1
+                r = bench_lmmse(n, args.steps, args.warmup, args.repeats, measured)
+                f50, f99, b50, b99, fc, bc, fcpu, bcpu = (np.median(r[k]) for k in (
+                    "fast_p50", "fast_p99", "base_p50", "base_p99", "fast_ctrl", "base_ctrl", "fast_cpu", "base_cpu"))
+                runs = ", ".join(f"{x:.1f}" for x in r["fast_p50"])
+                print(f"{n:4d} | {'measured' if measured else 'modal':10s} | {f50:12.1f} | {f99:6.1f} | {fcpu:6.1f} | "
+                      f"{b50:9.1f} | {b99:7.1f} | {bcpu:7.1f} | {b50 / f50:8.2f}x | {fc:.1f} / {bc:.1f} | {runs}")
+                sys.stdout.flush()
+        print("compiled and numpy commands agree (64 frames, relative to their RMS, float32 rounding) before timing")
         return 0
 
     for n in args.sizes:

@@ -33,8 +33,14 @@ plane (pinned edges); what the FTR sees of it per unit command is precomputed
 and added to the POL with the delayed tilt commands, so the POL stays the
 measured open-loop phase. A coefficient set that carries a tilt predictor
 (``CoefficientSet.tip_tilt``: vibration lines on tip/tilt, docs/VIBRATIONS.md)
-replaces the tilt integrator while it is in force; such a loop runs the general
-path (the fused kernel has the integrator built in).
+replaces the tilt integrator while it is in force; such a loop steps it around the
+controller (the fused PFC kernel has the integrator built in).
+
+Paths (compiled kernels, closed loop, C-contiguous float64 slopes): a PFC controller
+runs the fused frame (:meth:`FastLoop._step_fused`, its recursion inside the front
+kernel); any other controller, or PFC with a tilt LQG, runs the same FTR, POL and DM
+chain kernels around its own ``step`` (:meth:`FastLoop._step_front`); everything else
+(numpy path, open loop, other inputs) the general path.
 
 Buffers: every array in a :class:`LoopOutput` is a buffer owned by the loop
 (or its reconstructor, chain or controller), valid until the next step; the
@@ -295,7 +301,7 @@ class FastLoop:
         self._setup_woofer_terms(reconstructor, dm_chain, compensate_woofer)
         # POL slopes (measured slopes + the interaction model's slopes of the commands in force) for a
         # controller that predicts in the slope domain (``wants_pol_slopes``) or when asked for
-        # (``record_pol_slopes``); general path only. A ring of the mirrors' slopes per command frame.
+        # (``record_pol_slopes``); not in the fused PFC frame. A ring of the mirrors' slopes per command frame.
         from pfc_core.lmmse import MirrorSlopeModel  # noqa: PLC0415 - the model lives with its one user
 
         self._mirror_model = MirrorSlopeModel(*self._woofer_slopes(reconstructor, dm_chain),
@@ -373,7 +379,7 @@ class FastLoop:
         c = self.controller
         plan_of = getattr(c, "fused_plan", None)
         p = plan_of() if (self._ftr_plan is not None and self._chain_plan is not None and plan_of is not None) else None
-        # a tilt LQG (vibration lines on tip/tilt) runs on the general path; the fused one is the integrator's
+        # a tilt LQG (vibration lines on tip/tilt) runs around the controller (_step_front); the fused one is the integrator's
         if self.tip_tilt_controller is not None:
             p = None
         self._ctrl_plan = p
@@ -599,8 +605,8 @@ class FastLoop:
     def pol_slopes(self) -> np.ndarray:
         """The last frame's POL slopes (2, N, N) nm/subap: measured plus the mirrors' modelled slopes.
 
-        Computed on the general path while the controller wants them or ``record_pol_slopes`` is
-        set; exact from the ``D``-th such frame on (a buffer of the loop).
+        Computed (except in the fused PFC frame) while the controller wants them or
+        ``record_pol_slopes`` is set; exact from the ``D``-th such frame on (a buffer of the loop).
         """
         return self._pol_slopes
 
