@@ -440,6 +440,35 @@ def _chain_back(d, act_out, use_tt, wmode, tmode, surface, w_share, tilt_t, tt, 
     return kw + kt
 
 
+def _mirror_slopes(t, woofer_slopes, tt, use_tt, ap, use_ap, out):
+    """The interaction model's slopes (see pfc_core.lmmse.MirrorSlopeModel) of the tweeter command ``t``.
+
+    Fried slopes of ``t`` (N, N) on the subaperture corners, periodic (pixel ``(y, x)`` on
+    corner ``(y, x)``), plus ``woofer_slopes`` (2, N, N) (the woofer's, from BLAS), plus the
+    plane ``tt`` with ``use_tt``, times the aperture ``ap`` with ``use_ap``; into ``out``
+    (2, N, N). The numpy model's arithmetic, element by element, in its order.
+    """
+    n = t.shape[0]
+    for y in range(n):
+        y1 = y + 1 if y + 1 < n else 0
+        for x in range(n):
+            x1 = x + 1 if x + 1 < n else 0
+            c00 = t[y, x]
+            c01 = t[y, x1]
+            c10 = t[y1, x]
+            c11 = t[y1, x1]
+            sx = 0.5 * ((c01 - c00) + (c11 - c10)) + woofer_slopes[0, y, x]
+            sy = 0.5 * ((c10 - c00) + (c11 - c01)) + woofer_slopes[1, y, x]
+            if use_tt:
+                sx = sx + tt[0]
+                sy = sy + tt[1]
+            if use_ap:
+                sx = sx * ap[y, x]
+                sy = sy * ap[y, x]
+            out[0, y, x] = sx
+            out[1, y, x] = sy
+
+
 def _lmmse_front(r, oldest, gain, g_fwd, spec):
     """POL modes ``r + g d[n-D]`` (``g`` real) through the forward model: ``spec[c] = g_fwd[c] pol`` (complex64).
 
@@ -664,6 +693,7 @@ _PY = {
     "loop_front": _loop_front,
     "loop_front_modes": _loop_front_modes,
     "chain_back": _chain_back,
+    "mirror_slopes": _mirror_slopes,
     "lmmse_front": _lmmse_front,
     "lmmse_push": _lmmse_push,
     "lmmse_predict": _lmmse_predict,
@@ -715,6 +745,7 @@ def _signatures(nb):
                                                  t.UniTuple(t.int64, n_layers)),
         "loop_front_modes": t.boolean(rc2, t.boolean, c2, rf1, t.float64, t.float64, rc3, t.float64, f1, c2, rf2,
                                       t.boolean, c2, ri1, rc2, f1, t.int64, f1),
+        "mirror_slopes": t.void(rf2, ro(t.float64, 3), rf1, t.boolean, rf2, t.boolean, f3),
         "lmmse_front": t.void(rc2, rc2, rf2, rc3, t.complex64[:, :, ::1]),
         "lmmse_push": t.float64(ro(t.float32, 3), rf1, f32_4, f32_4, ri1, t.int64, t.int64, t.int64,
                                 ro(t.float32, 3)),

@@ -254,10 +254,29 @@ class MirrorSlopeModel:
         self._w = np.ascontiguousarray(np.stack([wx, wy], axis=1).reshape(wx.shape[0], 2 * n * n).T)  # (2N^2, n_act)
         self._ap = None if aperture is None or np.all(aperture) else np.asarray(aperture, bool)
         self._c = np.zeros((n + 1, n + 1))
+        # compiled: the woofer's slopes from BLAS, the rest in one pass (pfc_core._kernels)
+        self._kernel = _kernels.entry("mirror_slopes") if _kernels.enabled() else None
+        if self._kernel is not None:
+            self._wbuf = np.zeros((2, n, n))
+            self._wbuf_flat = self._wbuf.reshape(-1)
+            self._k_ap = np.ones((n, n)) if self._ap is None else self._ap.astype(float)
+            self._k_tt = np.zeros(2)
 
     def slopes_into(self, woofer_command, tweeter_command, tip_tilt_command, out: np.ndarray) -> np.ndarray:
         """Write the slopes of these commands into ``out`` (2, N, N); ``tip_tilt_command`` may be None."""
         n = self.n
+        if (self._kernel is not None and isinstance(out, np.ndarray) and out.dtype == np.float64
+                and out.shape == (2, n, n) and out.flags.c_contiguous and out.flags.writeable):
+            t = np.ascontiguousarray(tweeter_command, dtype=float)
+            if t.shape != (n, n):
+                raise ValueError(f"tweeter command has shape {t.shape}, expected {(n, n)}")
+            np.dot(self._w, np.asarray(woofer_command, float), out=self._wbuf_flat)
+            use_tt = tip_tilt_command is not None
+            if use_tt:
+                self._k_tt[0] = tip_tilt_command[0]
+                self._k_tt[1] = tip_tilt_command[1]
+            self._kernel(t, self._wbuf, self._k_tt, use_tt, self._k_ap, self._ap is not None, out)
+            return out
         c = self._c
         c[:n, :n] = tweeter_command
         c[n, :n] = c[0, :n]

@@ -402,3 +402,26 @@ def test_compiled_prediction_is_the_numpy_prediction_to_float32_rounding(monkeyp
     assert worst_pred < 1e-5 and worst_cmd < 1e-5, (worst_pred, worst_cmd)
     np.testing.assert_allclose(fast.state()["history"], slow.state()["history"], rtol=0,
                                atol=1e-6 * np.abs(slow.state()["history"]).max())
+
+
+@pytest.mark.parametrize("circular, tilt", [(False, True), (True, True), (True, False)])
+def test_mirror_slope_model_compiled_and_numpy_agree(monkeypatch, circular, tilt):
+    from pfc_core import _kernels
+    from pfc_core.aperture import pupil_mask
+    from pfc_core.lmmse import MirrorSlopeModel
+
+    if not _kernels.enabled():
+        pytest.skip("numba not available")
+    n, rng = 12, np.random.default_rng(6)
+    wx, wy = rng.standard_normal((2, 9, n, n))
+    ap = pupil_mask(n, 11.0, "circular", 0.0) if circular else None
+    fast = MirrorSlopeModel(wx, wy, ap)
+    monkeypatch.setenv("PFC_NO_NUMBA", "1")
+    slow = MirrorSlopeModel(wx, wy, ap)
+    assert fast._kernel is not None and slow._kernel is None
+    w, t, tt = rng.standard_normal(9) * 30, rng.standard_normal((n, n)) * 20, (np.array([0.4, -0.3]) if tilt else None)
+    a = fast.slopes_into(w, t.T, tt, np.full((2, n, n), np.nan))  # a non-contiguous command too
+    b = slow.slopes_into(w, t.T, tt, np.full((2, n, n), np.nan))
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * np.abs(b).max())
+    if circular:
+        assert np.all(a[:, ~ap] == 0) and np.abs(a[:, ap]).max() > 1.0  # outside the pupil: no slopes
