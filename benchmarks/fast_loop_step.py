@@ -371,8 +371,9 @@ def main(argv=None) -> int:
             return 2
         import numba
 
-        print(f"lmmse (p = 16, 3x3 windows, both axes, 0.25 subap/frame), float32; python {platform.python_version()}, "
-              f"numpy {np.__version__}, numba {numba.__version__}, {os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}")
+        print(f"lmmse (p = 16, 3x3 windows, both axes, 0.25 subap/frame), float32; "
+              f"python {platform.python_version()}, numpy {np.__version__}, numba {numba.__version__}, "
+              f"{os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}")
         # wall clock per step, and the thread's CPU time per step (mean): on a shared machine the
         # first includes the time the loop's thread waited for a core, the second does not
         print("   N | POL slopes | compiled p50 | p99    | cpu    | numpy p50 | p99     | cpu     | p50 ratio | "
@@ -381,7 +382,8 @@ def main(argv=None) -> int:
             for measured in (False, True):
                 worst = check_lmmse_paths(n, lmmse_set(n, measured))
                 if worst > 1e-4:
-                    print(f"error: N={n}: compiled and numpy commands differ by {worst:.2e} of their RMS", file=sys.stderr)
+                    print(f"error: N={n}: compiled and numpy commands differ by {worst:.2e} of their RMS",
+                          file=sys.stderr)
                     return 1
                 r = bench_lmmse(n, args.steps, args.warmup, args.repeats, measured)
                 f50, f99, b50, b99, fc, bc, fcpu, bcpu = (np.median(r[k]) for k in (

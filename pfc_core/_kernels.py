@@ -361,8 +361,9 @@ def _loop_front_modes(z, want_sums, oldest, act, tt_gain, tt_leak, ab, count, su
     recursion): the FTR's combination of the ``sx + i sy`` spectrum ``z`` into ``r``, the mean
     slopes from the (0, 0) bin with ``want_sums`` (False, nothing written, if not finite), the
     tip/tilt integrator for ``tt_mode`` :data:`TT_WOOFER` / :data:`TT_MIRROR` (:data:`TT_NONE`:
-    none, or the controller's own tilt loop, which the caller runs), ``pol = r + g d[n-D]`` with ``d[n-D]`` read from ``oldest`` (``g`` real),
-    then the woofer POL terms. Same arithmetic per mode as :func:`_loop_front`.
+    none, or the controller's own tilt loop, which the caller runs), ``pol = r + g d[n-D]``
+    with ``d[n-D]`` read from ``oldest`` (``g`` real), then the woofer POL terms. Same arithmetic
+    per mode as :func:`_loop_front`.
     """
     if want_sums:
         s0 = z[0, 0].real
@@ -672,7 +673,10 @@ def _lmmse_predict(hist, hist_t, rows, size, p, head, n_lags, shifts, top, left,
 
 
 def _lmmse_command(spec, h_cmd, d, ring_slot):
-    """The command ``d = h_cmd[0] spec[0] + h_cmd[1] spec[1]`` (the FTR of the predicted slopes over ``g``), also into ``ring_slot``."""
+    """The command ``d = h_cmd[0] spec[0] + h_cmd[1] spec[1]`` (the FTR of the predicted slopes over ``g``).
+
+    Written to ``d`` and to ``ring_slot``.
+    """
     n0, n1 = d.shape
     for i in range(n0):
         for j in range(n1):

@@ -56,7 +56,8 @@ from pfc_core.ftr import _pocketfft, slope_filters
 
 __all__ = [
     "KIND", "LmmseCoefficients", "LmmseController", "train_lmmse", "lag_shifts", "window_index",
-    "subaperture_classes", "edge_runs", "pol_slopes", "MirrorSlopeModel", "find_discontinuities", "MIN_MEASUREMENT_GAIN", "JUMP_FACTOR",
+    "subaperture_classes", "edge_runs", "pol_slopes", "MirrorSlopeModel", "find_discontinuities",
+    "MIN_MEASUREMENT_GAIN", "JUMP_FACTOR", "MIN_RUN",
 ]
 
 KIND = "lmmse"
@@ -932,7 +933,7 @@ class LmmseController:
             if residual_modes.dtype is not _C128 or not residual_modes.flags.c_contiguous:
                 residual_modes = np.ascontiguousarray(residual_modes, dtype=_C128)  # the kernel's layout
             return self._step_compiled(residual_modes)
-        n, p, D = self.n, self._p, self.delay_frames
+        n, D = self.n, self.delay_frames
         head = self._head
         # POL: r + g d[n-D]; tilt POL: removed mean + tilt command in force
         np.multiply(self._ring[head], self._gain_c, out=self._pol)

@@ -379,7 +379,8 @@ class FastLoop:
         c = self.controller
         plan_of = getattr(c, "fused_plan", None)
         p = plan_of() if (self._ftr_plan is not None and self._chain_plan is not None and plan_of is not None) else None
-        # a tilt LQG (vibration lines on tip/tilt) runs around the controller (_step_front); the fused one is the integrator's
+        # a tilt LQG (vibration lines on tip/tilt) runs around the controller (_step_front); the fused
+        # kernel has the integrator built in
         if self.tip_tilt_controller is not None:
             p = None
         self._ctrl_plan = p

@@ -377,7 +377,7 @@ def test_compiled_prediction_is_the_numpy_prediction_to_float32_rounding(monkeyp
     assert len(fast._k_runs) and (len(fast._k_singles) or not circular)
     rng = np.random.default_rng(11)
     half = FourierGrid(n).half_shape
-    rel = lambda a, b: np.abs(a - b).max() / np.sqrt(np.mean(np.abs(b) ** 2))  # noqa: E731
+    rel = lambda a, b: np.abs(a - b).max() / np.sqrt(np.mean(np.abs(b) ** 2))
     worst_pred = worst_cmd = 0.0
     for i in range(70):
         r = (rng.standard_normal(half) + 1j * rng.standard_normal(half)) * (50 if i != 40 else 5000)  # 40: a jump
