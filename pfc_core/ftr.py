@@ -46,7 +46,6 @@ import scipy.fft as _sfft
 from pfc_core import _kernels
 from pfc_core.aperture import ApertureError, fills_grid, touches_edge, validate_aperture
 from pfc_core.fourier import FAST_FFT, FourierGrid, fft2_inplace, rfft2_into
-from pfc_core.fourier import pocketfft_binding as _pocketfft  # noqa: F401 - pfc_core.lmmse imports it from here
 from pfc_core.fused import FusedReconstruction
 
 __all__ = [

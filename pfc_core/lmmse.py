@@ -51,8 +51,8 @@ import numpy as np
 
 from pfc_core import _kernels, transfer
 from pfc_core.coefficients import CoefficientError, WindLayer, require_validated
-from pfc_core.fourier import FourierGrid
-from pfc_core.ftr import _pocketfft, slope_filters
+from pfc_core.fourier import FourierGrid, irfft2_into, rfft2_into
+from pfc_core.ftr import slope_filters
 
 __all__ = [
     "KIND", "LmmseCoefficients", "LmmseController", "train_lmmse", "lag_shifts", "window_index",
@@ -821,7 +821,7 @@ class LmmseController:
                                            * inv_g)
         self._gain_c = self.measurement_gain.astype(complex)
         cls = np.asarray(cs.class_map).ravel()
-        compiled = _kernels.enabled() and _pocketfft is not None
+        compiled = _kernels.enabled()
         if not compiled:  # the numpy path's gather tables and per-subaperture weights
             idx = window_index(n, cs.shifts)
             self._idx = idx  # (N*N, R) into the (p, 2, N, N) history
@@ -850,8 +850,7 @@ class LmmseController:
         # Compiled path (pfc_core._kernels), float32 from the POL spectrum on: a history padded by
         # replicated edges (windows read without clamping) in lag slots, the interior class's weights
         # applied to the whole plane, the other classes' subapertures recomputed as runs (see
-        # _kernels._lmmse_predict). It needs scipy's pocketfft binding (single-precision transforms
-        # into our buffers).
+        # _kernels._lmmse_predict); its two FFTs run in single precision into the controller's buffers.
         self._k_pred = None
         if compiled:
             self._setup_compiled(cs, cls.reshape(n, n))
@@ -945,10 +944,7 @@ class LmmseController:
             tilt = np.zeros(2)
         else:
             np.multiply(self._g_fwd, self._pol, out=self._spec)
-            if _pocketfft is not None:  # into our buffer, without the public wrapper's argument handling
-                s = _pocketfft.c2r(self._spec, (1, 2), n, False, 2, self._slopes, 1)
-            else:
-                s = np.fft.irfft2(self._spec, s=(n, n))  # (2, N, N)
+            s = irfft2_into(self._spec, self._slopes)  # (2, N, N), into our buffer
         hist = self._hist
         hist[1:] = hist[:-1]
         hist[0] = s
@@ -968,10 +964,7 @@ class LmmseController:
         self._pred_ring[head] = pred
         ps = pred.reshape(2, n, n)
         self._tilt_out[:] = pred @ self._ap_mean
-        if _pocketfft is not None:
-            spec = _pocketfft.r2c(ps, (1, 2), True, 0, self._spec32, 1)
-        else:
-            spec = np.fft.rfft2(ps)
+        spec = rfft2_into(ps, self._spec32)
         np.multiply(spec[0], self._h_cmd[0], out=self._d)
         self._d += spec[1] * self._h_cmd[1]
         self._ring[head] = self._d
@@ -1003,7 +996,7 @@ class LmmseController:
             tilt[:] = 0.0
         else:
             self._k_front(residual_modes, ring, self._k_gain, self._g_fwd, self._k_spec)
-            _pocketfft.c2r(self._k_spec, (1, 2), n, False, 2, self._k_slopes, 1)
+            irfft2_into(self._k_spec, self._k_slopes)
             if self.tip_tilt_controller is not None:
                 np.add(self._tilt_in, self._k_tilt_slots[head], out=tilt)
             else:
@@ -1017,7 +1010,7 @@ class LmmseController:
                      self._k_shifts, self._k_top, self._k_left, self._k_w1_int if single else self._k_w_int,
                      self._k_w1 if single else self._k_w, self._k_runs, self._k_singles, self._k_scratch, self._k_ap,
                      pred, self._tilt_out)
-        _pocketfft.r2c(pred, (1, 2), True, 0, self._k_spec, 1)
+        rfft2_into(pred, self._k_spec)
         self._k_cmd(self._k_spec, self._h_cmd, self._d, ring)
         self._k_tilt_slots[head][:] = self._tilt_out
         self._head = (head + 1) % self.delay_frames

@@ -41,6 +41,8 @@ PATTERNS = {
     _ROTATION: re.compile(rf"exp\(\s*[-+]?\s*{_TWO_PI_I}"),
     # the private binding: fourier.py wraps it (rfft2_into, irfft2_into, fft2_inplace)
     "private pocketfft binding imported": re.compile(r"_pocketfft\s+import\s+pypocketfft"),
+    # `_pocketfft.c2r(...)`, `pocketfft_binding.r2c(...)`: the binding called through a re-export
+    "private pocketfft binding called": re.compile(r"\b\w*pocketfft\w*\.(?:r2c|c2r|c2c)\("),
 }
 
 #: (pattern, file, distinctive text of the line) -> why that line is not a second owner
@@ -99,6 +101,8 @@ def test_every_allowance_is_still_needed():
     ("rot = np.where(nyq, 1.0, np.exp(2j * np.pi * np.nan_to_num(f_use)))", "2 pi i rotation built by hand"),
     ("z = np.exp(-1j * 2 * np.pi * f)", "2 pi i rotation built by hand"),
     ("        from scipy.fft._pocketfft import pypocketfft as _pp", "private pocketfft binding imported"),
+    ("                s = _pocketfft.c2r(self._spec, (1, 2), n, False, 2, self._slopes, 1)",
+     "private pocketfft binding called"),
 ])
 def test_the_patterns_catch_what_they_are_for(line, what):
     assert PATTERNS[what].search(line), (what, line)
