@@ -129,12 +129,58 @@ class TelemetryPublisher:
             lost = written - (ring.capacity - 1) - start
             header[_H["dropped"]] += lost
             start += lost
-        shed = self.shed_backlog
-        for index in range(start, written):
-            self._publish(index, pol_only=written - index > shed)
+        index = start
+        while index < written:
+            index = self._publish_run(index, written)
         self.next_index = written
         header[_H["read"]] = written
         return written - start
+
+    def _publish_run(self, index: int, written: int) -> int:
+        """Publish from record ``index`` on; returns the next record to publish.
+
+        A record with per-frame streams to send goes through :meth:`_publish`.
+        A run of records that only feed the POL block (decimated, or thinned
+        while far behind) is copied into the block with one array copy: at
+        2 kHz those are most records, and per-record Python was the
+        publisher's whole cost.
+        """
+        ring, blk = self.ring, self.block
+        cap = ring.capacity
+        slot = index & (cap - 1)
+        n = min(written - index, cap - slot, blk.capacity - blk.count)  # no ring wrap, no block overflow
+        ints = ring.ints[slot: slot + n].copy()
+        frames = ints[:, _I["frame"]]
+        behind = written - (index + np.arange(n))
+        per_frame = frames % self.dec == 0
+        send = per_frame & (behind <= self.shed_backlog)
+        if send[0]:
+            self._publish(index)
+            return index + 1
+        head = ints[0, [_I["controller"], _I["version"], _I["epoch"]]]
+        same = (ints[:, [_I["controller"], _I["version"], _I["epoch"]]] == head).all(axis=1)
+        stop = np.flatnonzero(send | ~same)
+        m = int(stop[0]) if stop.size else n  # >= 1: record `index` itself is in the run
+        code, version, epoch = (int(v) for v in head)
+        kind = self.kinds[code] if 0 <= code < len(self.kinds) else ""
+        want_pol = frames[:m] % self.pol_dec == 0
+        q = int(want_pol.sum())
+        self.ring.header[_H["thinned"]] += int(per_frame[:m].sum())  # per-frame streams shed (behind)
+        if q:
+            if blk.count and blk.header != (kind, version, epoch):
+                self._flush_pol()  # a block never spans a swap or a new epoch
+            c = blk.count
+            np.compress(want_pol, ring.pol[slot: slot + m], axis=0, out=blk.modes[c: c + q])
+            blk.frames[c: c + q] = frames[:m][want_pol]
+            if ring.overwritten(index):
+                # the loop lapped us while we copied: some of these records may be torn
+                self.ring.header[_H["dropped"]] += q
+            else:
+                blk.count = c + q
+                blk.header = (kind, version, epoch)
+                if blk.count == blk.capacity:
+                    self._flush_pol()
+        return index + m
 
     def _publish(self, index: int, pol_only: bool = False) -> None:
         ints, floats, residual, pol, woofer, tweeter, tip_tilt = (
