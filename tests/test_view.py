@@ -163,6 +163,9 @@ def _fastloop_controller(cfg) -> str | None:
 
 
 @pytest.mark.timeout(400)
+# slow: 10 s alone, but up to ~190 s inside the parallel default run (a browser, a viewer and a
+# free-running system beside the other worker's services): run it with -m slow
+@pytest.mark.slow
 @pytest.mark.skipif(not _HAVE_BROWSER, reason=f"needs chromium and chromedriver ({CHROMIUM}, {CHROMEDRIVER}); "
                                                "apt-get install chromium chromium-driver")
 def test_page_updates_live_and_a_swap_clicked_on_the_page_reaches_the_loop(tmp_path, procs):
