@@ -123,8 +123,13 @@ def test_no_malformed_message_on_any_key_stops_a_service_or_reaches_the_mirrors(
         text, _ = up.communicate(timeout=120)
     finally:
         if up.poll() is None:
-            up.kill()
-            up.wait(10)
+            # SIGTERM: pfc up stops its children (each leads its own process group); SIGKILL would orphan them
+            up.terminate()
+            try:
+                up.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                up.kill()
+                up.wait(10)
     assert up.returncode == 0, text
     assert "CRASHED" not in text and "RESTARTED" not in text, text
     assert re.search(r"RMS residual", text), text
