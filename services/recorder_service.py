@@ -331,7 +331,10 @@ class RecorderService(Service):
     def setup(self) -> None:
         for stream in self.default_streams:
             self._subscribe(stream)
-        self.add_subscription(self.keys.coefficients, self._on_coefficients, capacity=16)
+        # drained by the main loop before the telemetry (not on the control thread): a set published
+        # before the frames that use it is then always in hand when they are written
+        self._coefficient_sub = self.session.declare_subscriber(self.keys.coefficients,
+                                                                zenoh.handlers.RingChannel(16))
         self.add_subscription(self.keys.coefficients_ack, self._on_ack, capacity=16)
         self.add_queryable(self.keys.control("record"), self._on_record)
 
@@ -355,6 +358,14 @@ class RecorderService(Service):
         )
         with self._lock:
             self._coefficients[int(cs.version)] = cs
+
+    def _drain_coefficients(self) -> None:
+        sub = getattr(self, "_coefficient_sub", None)
+        while sub is not None and (sample := sub.try_recv()) is not None:
+            try:
+                self._on_coefficients(sample)
+            except Exception as exc:  # noqa: BLE001 - a bad set is counted, it never stops the recorder
+                self.reject("coefficients", exc)
 
     def _on_ack(self, sample) -> None:
         reply = wire.decode_reply(sample.payload)
@@ -415,6 +426,7 @@ class RecorderService(Service):
 
     # ---------------------------------------------------------------- main loop
     def _drain(self, limit: int = 2048) -> int:
+        self._drain_coefficients()
         n = 0
         for raw, sub in list(self._subs):
             k = 0
@@ -655,6 +667,8 @@ class RecorderService(Service):
         if job is None or job.state != "recording":
             return
         # a version that appeared before its coefficient set arrived gets a second chance
+        if job.missing_versions:
+            self._drain_coefficients()
         for v in list(job.missing_versions):
             self._add_version(job, v)
         end = job.end_frame
@@ -673,6 +687,7 @@ class RecorderService(Service):
         job.finished_unix = time.time()
         if job.writer is not None:
             try:
+                self._drain_coefficients()
                 for v in list(job.missing_versions):
                     self._add_version(job, v)
                 job.writer.update_metadata(
