@@ -60,8 +60,6 @@ def test_the_fast_loop_service_installs_an_lmmse_set_and_refuses_an_unstable_one
 def test_the_wind_id_judges_by_replay_and_swaps_in_the_predictor_by_itself(procs, tmp_path):
     """windid.judge: the wind ID trains the predictor beside PFC, replays integrator, PFC and it on
     held-out POL, reports each one's predicted residual and publishes the best; the loop runs it."""
-    import time
-
     import numpy as np
 
     from services.config import load_config
