@@ -164,9 +164,8 @@ def edge_runs(class_map: np.ndarray, interior: int, min_run: int = MIN_RUN) -> t
     n0, n1 = cm.shape
     edge = cm != int(interior)
 
-    def run_lengths(c: np.ndarray, e: np.ndarray) -> np.ndarray:
-        """Length of the run (same class, all edge) along axis 1 holding each element (0 off the edges)."""
-        out = np.zeros(c.shape, np.int64)
+    def row_runs(c: np.ndarray, e: np.ndarray):
+        """``(i, j, k)`` for each maximal stretch ``c[i, j:k]`` of one class, all of it marked in ``e``."""
         for i in range(c.shape[0]):
             j = 0
             while j < c.shape[1]:
@@ -176,29 +175,26 @@ def edge_runs(class_map: np.ndarray, interior: int, min_run: int = MIN_RUN) -> t
                 k = j
                 while k < c.shape[1] and e[i, k] and c[i, k] == c[i, j]:
                     k += 1
-                out[i, j:k] = k - j
+                yield i, j, k
                 j = k
+
+    def run_lengths(c: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """Length of the run (same class, all edge) along axis 1 holding each element (0 off the edges)."""
+        out = np.zeros(c.shape, np.int64)
+        for i, j, k in row_runs(c, e):
+            out[i, j:k] = k - j
         return out
 
     along_col = run_lengths(cm.T, edge.T).T > run_lengths(cm, edge)
     runs: list[tuple[int, int, int, int, int]] = []
     singles: list[tuple[int, int, int]] = []
     for col, c, e in ((0, cm, edge & ~along_col), (1, cm.T, (edge & along_col).T)):
-        for i in range(c.shape[0]):
-            j = 0
-            while j < c.shape[1]:
-                if not e[i, j]:
-                    j += 1
-                    continue
-                k = j
-                while k < c.shape[1] and e[i, k] and c[i, k] == c[i, j]:
-                    k += 1
-                y, x = (j, i) if col else (i, j)
-                if k - j >= min_run:
-                    runs.append((col, y, x, k - j, int(c[i, j])))
-                else:
-                    singles.extend(((y + t, x) if col else (y, x + t)) + (int(c[i, j]),) for t in range(k - j))
-                j = k
+        for i, j, k in row_runs(c, e):
+            y, x = (j, i) if col else (i, j)
+            if k - j >= min_run:
+                runs.append((col, y, x, k - j, int(c[i, j])))
+            else:
+                singles.extend(((y + t, x) if col else (y, x + t)) + (int(c[i, j]),) for t in range(k - j))
     return np.array(runs, np.int64).reshape(-1, 5), np.array(singles, np.int64).reshape(-1, 3)
 
 
