@@ -255,6 +255,38 @@ def _clip_tail(c, share, prev, stroke, mode, clip_total):
     return k
 
 
+def _tilt_loop(z, want_sums, count, sums, tt, tt_mode, tt_gain, tt_leak, tt_out):
+    """The mean slopes from the (0, 0) bin (with ``want_sums``) and the tip/tilt integrator of ``tt_mode``.
+
+    False, with nothing written, if the mean slopes are not finite. ``tt`` holds
+    ``(tx, ty, cx, cy, mirror cx, mirror cy)``; the command goes to ``tt_out``
+    (:data:`TT_WOOFER`) or to ``tt[4:6]`` (:data:`TT_MIRROR`).
+    """
+    if want_sums:
+        s0 = z[0, 0].real
+        s1 = z[0, 0].imag
+        if not (np.isfinite(s0) and np.isfinite(s1)):
+            return False
+        sums[0] = s0 / count
+        sums[1] = s1 / count
+    if tt_mode != TT_NONE:
+        tx = sums[0]
+        ty = sums[1]
+        cx = tt_leak * tt[2] + tt_gain * tx
+        cy = tt_leak * tt[3] + tt_gain * ty
+        tt[0] = tx
+        tt[1] = ty
+        tt[2] = cx
+        tt[3] = cy
+        if tt_mode == TT_WOOFER:
+            tt_out[0] = cx
+            tt_out[1] = cy
+        else:
+            tt[4] = cx
+            tt[5] = cy
+    return True
+
+
 def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
                 ab, count, sums, r, gain, use_gain, pol, index, matrix,
                 c, hist, alphas, a0r, a0_real, b, t, tt, tt_mode, tt_out, layers):
@@ -289,28 +321,8 @@ def _loop_front(z, want_sums, oldest, act, head, tt_gain, tt_leak,
     code with the per-layer loop unrolled, which removes the loop's per-mode
     overhead (docs/BENCHMARKS.md); :func:`get` ``(..., layers=L)``.
     """
-    if want_sums:
-        s0 = z[0, 0].real
-        s1 = z[0, 0].imag
-        if not (np.isfinite(s0) and np.isfinite(s1)):
-            return False
-        sums[0] = s0 / count
-        sums[1] = s1 / count
-    if tt_mode != TT_NONE:
-        tx = sums[0]
-        ty = sums[1]
-        cx = tt_leak * tt[2] + tt_gain * tx
-        cy = tt_leak * tt[3] + tt_gain * ty
-        tt[0] = tx
-        tt[1] = ty
-        tt[2] = cx
-        tt[3] = cy
-        if tt_mode == TT_WOOFER:
-            tt_out[0] = cx
-            tt_out[1] = cy
-        else:
-            tt[4] = cx
-            tt[5] = cy
+    if not _tilt_loop(z, want_sums, count, sums, tt, tt_mode, tt_gain, tt_leak, tt_out):
+        return False
     m = c.shape[0]
     nl = len(layers)  # == t.shape[0]; a constant of this specialisation
     slot = (head + m - 1) % m if m > 0 else 0
@@ -365,28 +377,8 @@ def _loop_front_modes(z, want_sums, oldest, act, tt_gain, tt_leak, ab, count, su
     with ``d[n-D]`` read from ``oldest`` (``g`` real), then the woofer POL terms. Same arithmetic
     per mode as :func:`_loop_front`.
     """
-    if want_sums:
-        s0 = z[0, 0].real
-        s1 = z[0, 0].imag
-        if not (np.isfinite(s0) and np.isfinite(s1)):
-            return False
-        sums[0] = s0 / count
-        sums[1] = s1 / count
-    if tt_mode != TT_NONE:
-        tx = sums[0]
-        ty = sums[1]
-        cx = tt_leak * tt[2] + tt_gain * tx
-        cy = tt_leak * tt[3] + tt_gain * ty
-        tt[0] = tx
-        tt[1] = ty
-        tt[2] = cx
-        tt[3] = cy
-        if tt_mode == TT_WOOFER:
-            tt_out[0] = cx
-            tt_out[1] = cy
-        else:
-            tt[4] = cx
-            tt[5] = cy
+    if not _tilt_loop(z, want_sums, count, sums, tt, tt_mode, tt_gain, tt_leak, tt_out):
+        return False
     n0, n1 = r.shape
     for i in range(n0):
         ic = n0 - i if i > 0 else 0  # row of -k
@@ -705,7 +697,7 @@ _PY = {
 }
 
 # Helpers the kernels call: compiled first and bound to these module names (see `get`).
-_HELPERS = {"_pol_woofer_terms": _pol_woofer_terms,
+_HELPERS = {"_pol_woofer_terms": _pol_woofer_terms, "_tilt_loop": _tilt_loop,
             "_chain_split": _chain_split, "_integrate": _integrate, "_clip_tail": _clip_tail,
             "_lmmse_taps": _lmmse_taps}
 
