@@ -22,7 +22,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 def array(m):

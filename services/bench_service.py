@@ -305,7 +305,7 @@ class BenchService(Service):
         bench.mirror_slopes(out=self._mirrors)
         pair = self._pair
         np.subtract(self._open_loop, self._mirrors, out=pair, casting="same_kind")
-        return bytearray(wire.encode_slopes(bench.frame, pair[0], pair[1], t_ns=time.time_ns(), epoch=self.epoch))
+        return wire.encode_slopes(bench.frame, pair[0], pair[1], t_ns=time.time_ns(), epoch=self.epoch)
 
     def _collect(self, frame: int, deadline_ns: int) -> None:
         """Take arriving commands until those of ``frame`` are in or ``deadline_ns`` (perf clock) passes.

@@ -207,6 +207,8 @@ class FastLoopService(Service):
         self.reverts: list[dict] = []
         self._sx = np.empty((self.n, self.n))
         self._sy = np.empty((self.n, self.n))
+        # the commands message is packed into one buffer made once (Zenoh copies it at the put)
+        self._commands = wire.CommandsEncoder(self.n, int(self.loop.dm_chain.woofer.n_actuators))
         self._rate_t0 = time.perf_counter()
         self._rate_f0 = 0
         self.rate_hz = 0.0
@@ -475,7 +477,7 @@ class FastLoopService(Service):
             self.reject("slopes", wire.WireError("invalid", f"frame {frame}: {exc}"))
             return
         t1 = perf()
-        payload = wire.encode_commands(
+        payload = self._commands.encode(
             frame, out.woofer_command, out.tweeter_command, out.tip_tilt_command,
             t_slopes_ns=msg.t_ns, controller=self.controller_kind, version=self.version, epoch=msg.epoch,
         )

@@ -1,20 +1,21 @@
 """The one wire format of the system: key expressions, messages, encode/decode.
 
-Every message is a msgpack map with two fixed fields, ``schema`` (the integer
-:data:`SCHEMA_VERSION`) and ``type`` (what the map is). Arrays travel as a
-nested map ``{"dtype": "<f8", "shape": [36, 36], "data": <bin>}`` whose
-``data`` is the C-order, little-endian raw buffer (numpy dtype strings, so
-any language can rebuild it). ``docs/PROTOCOL.md`` is the reference for
-clients; this module is the implementation and the two must agree.
+``docs/PROTOCOL.md`` is the reference for clients; this module is the
+implementation and the two must agree. Two kinds of message:
 
-Two paths:
-
-* **Frame messages** (slopes, DM commands) run every frame, so they are
-  built and checked without pydantic: a plain dict for msgpack and a fixed
-  list of checks (type, schema, frame, dtype, shape, finite values).
-  Encoding and decoding a 36x36 frame costs a few microseconds.
-* **Control messages** (requests, replies, coefficient sets, status) are rare
-  and have pydantic headers.
+* **Frame messages** (``wfs/slopes``, ``dm/commands``) run every frame, so
+  they have a fixed binary layout (:data:`SLOPES_LAYOUT`,
+  :data:`COMMANDS_LAYOUT`): a little-endian header of fixed size that starts
+  with a 4-byte magic and the schema, then the arrays' raw bytes. They are
+  built into preallocated buffers and checked without pydantic or msgpack: a
+  fixed list of checks (size, magic, schema, dtype, grid, non-negative frame
+  numbers, finite values).
+* **Everything else** (telemetry, requests, replies, coefficient sets,
+  status) is a msgpack map with two fixed fields, ``schema`` (the integer
+  :data:`SCHEMA_VERSION`) and ``type`` (what the map is). Arrays travel as a
+  nested map ``{"dtype": "<f8", "shape": [36, 36], "data": <bin>}`` whose
+  ``data`` is the C-order, little-endian raw buffer (numpy dtype strings, so
+  any language can rebuild it). Control messages have pydantic headers.
 
 Every decoder raises :class:`WireError` (a ``ValueError``) with a short
 machine-readable ``reason`` (``"garbage"``, ``"schema"``, ``"type"``,
@@ -25,6 +26,7 @@ services count in their status, and a human-readable message.
 from __future__ import annotations
 
 import math
+import struct
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,8 +49,14 @@ __all__ = [
     "decode_array",
     "pack",
     "unpack",
+    "FrameLayout",
+    "FRAME_LAYOUTS",
+    "SLOPES_LAYOUT",
+    "COMMANDS_LAYOUT",
+    "frame_header",
     "SlopesMsg",
     "CommandsMsg",
+    "CommandsEncoder",
     "TelemetryMsg",
     "encode_slopes",
     "restamp_slopes",
@@ -81,7 +89,7 @@ __all__ = [
 ]
 
 #: Bumped whenever a field changes meaning or layout; decoders reject any other value.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: Streams the fast loop publishes under ``telemetry/<stream>``.
 TELEMETRY_STREAMS = ("residual", "pol", "commands", "timing", "state")
@@ -273,11 +281,55 @@ def _int_field(m: dict, name: str, minimum: int = 0) -> int:
 
 
 # --------------------------------------------------------------------------- frame messages
+# Slopes and commands run every frame, at up to kHz rates: they have a fixed binary layout (a
+# little-endian header of fixed size, then the arrays' raw bytes), decoded with one struct unpack
+# and one frombuffer and checked field by field (size, magic, schema, dtype, grid, frame order,
+# finite values). A generic msgpack walk cost 3-4x more per frame, paced (docs/BENCHMARKS.md), and
+# a bench written in C reads a fixed header more easily than a map.
+@dataclass(frozen=True)
+class FrameLayout:
+    """The fixed header of a frame message (docs/PROTOCOL.md, "Frame messages").
+
+    ``header`` is the :class:`struct.Struct` of the whole header (padding
+    included); ``fields`` names its values in order; ``magic`` is its first
+    four bytes, which say what the message is; ``arrays`` names the arrays
+    that follow the header, in order.
+    """
+
+    type: str
+    magic: bytes
+    header: struct.Struct
+    fields: tuple[str, ...]
+    arrays: tuple[str, ...]
+
+    @property
+    def size(self) -> int:
+        """Header bytes; the arrays start here (a multiple of 8)."""
+        return self.header.size
+
+
+#: ``wfs/slopes``: magic, schema, dtype (item size 4 or 8), pad, N, pad, epoch, frame, t_ns; then
+#: the (2, N, N) slopes. ``t_ns`` is last so a prepared message can be re-stamped in place.
+SLOPES_LAYOUT = FrameLayout("slopes", b"PFCs", struct.Struct("<4sHBxI4xqqq"),
+                            ("magic", "schema", "dtype", "n", "epoch", "frame", "t_ns"), ("slopes",))
+#: ``dm/commands``: magic, schema, dtype, pad, N, n_act, version, epoch, frame, t_ns, t_slopes_ns,
+#: controller (16 bytes of ASCII, NUL-padded); then woofer (n_act,), tweeter (N, N), tip_tilt (2,).
+COMMANDS_LAYOUT = FrameLayout("commands", b"PFCc", struct.Struct("<4sHBxIIqqqqq16s"),
+                              ("magic", "schema", "dtype", "n", "n_act", "version", "epoch", "frame", "t_ns",
+                               "t_slopes_ns", "controller"), ("woofer", "tweeter", "tip_tilt"))
+#: the frame layouts by their magic
+FRAME_LAYOUTS = {layout.magic: layout for layout in (SLOPES_LAYOUT, COMMANDS_LAYOUT)}
+#: the header's dtype byte is the item size of the little-endian float type of every array
+_FRAME_DTYPES = {4: np.dtype("<f4"), 8: np.dtype("<f8")}
+_SLOPES_T_NS = slice(SLOPES_LAYOUT.size - 8, SLOPES_LAYOUT.size)
+_CONTROLLER_BYTES = 16
+
+
 @dataclass(frozen=True, slots=True)
 class SlopesMsg:
     """One WFS frame. ``sx``, ``sy``: (N, N) nm of phase difference per subaperture.
 
-    On the wire they are one array ``slopes`` of shape (2, N, N): ``[0]`` = x, ``[1]`` = y.
+    On the wire they are one array of shape (2, N, N): ``[0]`` = x, ``[1]`` = y.
     """
 
     frame: int
@@ -310,53 +362,100 @@ class CommandsMsg:
     epoch: int = 0
 
 
-def encode_slopes(frame: int, sx: np.ndarray, sy: np.ndarray, t_ns: int | None = None, *, epoch: int = 0) -> bytes:
+def _frame_dtype(*arrays: np.ndarray) -> np.dtype:
+    dt = np.result_type(*arrays)
+    return _FRAME_DTYPES[4] if dt == np.float32 else _FRAME_DTYPES[8]
+
+
+def encode_slopes(frame: int, sx: np.ndarray, sy: np.ndarray, t_ns: int | None = None, *,
+                  epoch: int = 0) -> bytearray:
     """Slopes message of WFS frame ``frame`` (``t_ns``: wall clock, ns since epoch).
 
-    ``epoch``: the sender's run (the bench's start time, ns): frame numbers count
-    within one epoch, and a restarted sender announces a new one
-    (:mod:`services.frame_trust`). ``t_ns`` is the map's last entry, so a
-    message prepared ahead of time can be re-stamped at publication with
-    :func:`restamp_slopes`.
+    float32 slopes travel as float32, anything else as float64. ``epoch``: the
+    sender's run (the bench's start time, ns): frame numbers count within one
+    epoch, and a restarted sender announces a new one
+    (:mod:`services.frame_trust`). A message prepared ahead of time is
+    re-stamped at publication with :func:`restamp_slopes`.
     """
-    return pack(
-        {
-            "schema": SCHEMA_VERSION,
-            "type": "slopes",
-            "epoch": int(epoch),
-            "frame": int(frame),
-            "slopes": _encode_pair(sx, sy),
-            "t_ns": time.time_ns() if t_ns is None else int(t_ns),
-        }
-    )
+    sx, sy = np.asarray(sx), np.asarray(sy)
+    if sx.ndim != 2 or sx.shape[0] != sx.shape[1] or sy.shape != sx.shape:
+        raise ValueError(f"slopes must be two (N, N) arrays, got {sx.shape} and {sy.shape}")
+    n = sx.shape[0]
+    dtype = _frame_dtype(sx, sy)
+    buf = bytearray(SLOPES_LAYOUT.size + 2 * n * n * dtype.itemsize)
+    SLOPES_LAYOUT.header.pack_into(buf, 0, SLOPES_LAYOUT.magic, SCHEMA_VERSION, dtype.itemsize, n, int(epoch),
+                                   int(frame), time.time_ns() if t_ns is None else int(t_ns))
+    pair = np.frombuffer(buf, dtype, offset=SLOPES_LAYOUT.size).reshape(2, n, n)
+    pair[0] = sx
+    pair[1] = sy
+    return buf
 
 
 def restamp_slopes(payload: bytearray, t_ns: int | None = None) -> bytearray:
     """Overwrite, in place, the ``t_ns`` of a slopes message made by :func:`encode_slopes`.
 
     A free-running bench encodes frame ``n + 1`` while it waits, then stamps
-    it just before the put (no re-encoding on the frame's path). Works for any
-    wall-clock ``t_ns`` (>= 2**32 ns, packed as a msgpack uint64: the last 9
-    bytes of the message).
+    it just before the put (no re-encoding on the frame's path).
     """
+    if len(payload) < SLOPES_LAYOUT.size or bytes(payload[:4]) != SLOPES_LAYOUT.magic:
+        raise ValueError("not a slopes message (encode it with wire.encode_slopes)")
     t = time.time_ns() if t_ns is None else int(t_ns)
-    if len(payload) < 9 or payload[-9] != 0xCF or not (2**32 <= t < 2**64):
-        raise ValueError("not a slopes message with a uint64 t_ns at its end (encode it with a wall-clock t_ns)")
-    payload[-8:] = t.to_bytes(8, "big")
+    payload[_SLOPES_T_NS] = t.to_bytes(8, "little", signed=True)
     return payload
 
 
-def _encode_pair(sx: np.ndarray, sy: np.ndarray) -> dict:
-    # One (2, N, N) buffer instead of two arrays: one frombuffer and one finite
-    # check per frame on the decoding side.
-    sx = np.asarray(sx)
-    dt = np.result_type(sx, sy)
-    if dt not in (np.float32, np.float64):
-        dt = np.float64
-    pair = np.empty((2,) + sx.shape, dtype=np.dtype(dt).newbyteorder("<"))
-    pair[0] = sx
-    pair[1] = sy
-    return {"dtype": pair.dtype.str, "shape": list(pair.shape), "data": pair.tobytes()}
+def _frame_bytes(payload: Any) -> bytes | bytearray | memoryview:
+    if hasattr(payload, "to_bytes"):
+        payload = payload.to_bytes()
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise WireError("garbage", f"payload must be bytes, got {type(payload).__name__}")
+    return payload
+
+
+def frame_header(payload: Any) -> dict[str, Any]:
+    """The header fields of any frame message (slopes or commands) by name, unchecked beyond the magic.
+
+    For tools and tests that look at a message without knowing its grid;
+    receivers use :func:`decode_slopes` / :func:`decode_commands`.
+    """
+    b = _frame_bytes(payload)
+    layout = FRAME_LAYOUTS.get(bytes(b[:4]))
+    if layout is None:
+        raise WireError("garbage", "not a frame message (unknown magic)")
+    if len(b) < layout.size:
+        raise WireError("shape", f"{layout.type} message of {len(b)} bytes, its header alone is {layout.size}")
+    values = dict(zip(layout.fields, layout.header.unpack_from(b), strict=True))
+    values["magic"] = values["magic"].decode("latin-1")
+    if layout is COMMANDS_LAYOUT:
+        values["controller"] = values["controller"].rstrip(b"\0").decode("latin-1")
+    return values
+
+
+def _frame_start(b, layout: FrameLayout) -> tuple:
+    """Header values of a frame message of ``layout``, after the checks every frame message gets."""
+    magic = bytes(b[:4])
+    if magic != layout.magic:
+        other = FRAME_LAYOUTS.get(magic)
+        if other is not None:
+            raise WireError("type", f"a {other.type} message, expected {layout.type}")
+        raise WireError("garbage", f"not a {layout.type} message (magic {magic!r})")
+    if len(b) < layout.size:
+        raise WireError("shape", f"{layout.type} message of {len(b)} bytes, its header alone is {layout.size}")
+    values = layout.header.unpack_from(b)
+    if values[1] != SCHEMA_VERSION:
+        raise WireError("schema", f"schema version {values[1]}, this build speaks {SCHEMA_VERSION}")
+    if values[2] not in _FRAME_DTYPES:
+        raise WireError("dtype", f"{layout.type} dtype byte {values[2]}, expected 4 (<f4) or 8 (<f8)")
+    return values
+
+
+def _check_values(a: np.ndarray, name: str, max_abs: float | None) -> None:
+    # max and min: two passes without a temporary (NaN propagates into both, inf shows in one)
+    peak = max(float(a.max()), -float(a.min())) if a.size else 0.0
+    if not math.isfinite(peak):
+        raise WireError("nonfinite", f"{name} contains NaN or infinite values")
+    if max_abs is not None and peak > max_abs:
+        raise WireError("range", f"{name} reach {peak:.3g} nm/subap, beyond the physical range {max_abs:g}")
 
 
 def decode_slopes(payload: Any, n: int, *, max_abs: float | None = None) -> SlopesMsg:
@@ -364,18 +463,76 @@ def decode_slopes(payload: Any, n: int, *, max_abs: float | None = None) -> Slop
 
     ``max_abs`` (nm/subap): also reject (reason ``"range"``) slopes whose magnitude
     exceeds what the WFS can measure; finite but absurd values would otherwise
-    overflow the reconstructor's sums or saturate the mirrors.
+    overflow the reconstructor's sums or saturate the mirrors. The arrays are
+    read-only views of the payload.
     """
-    m = unpack(payload, "slopes")
-    pair = decode_array(m.get("slopes"), "slopes", shape=(2, n, n), dtypes=_FLOAT_DTYPES, finite=max_abs is None)
-    if max_abs is not None:
-        # max and min: two passes without a temporary (NaN propagates into both, inf shows in one)
-        peak = max(float(pair.max()), -float(pair.min())) if pair.size else 0.0
-        if not math.isfinite(peak):
-            raise WireError("nonfinite", "slopes contains NaN or infinite values")
-        if peak > max_abs:
-            raise WireError("range", f"slopes reach {peak:.3g} nm/subap, beyond the physical range {max_abs:g}")
-    return SlopesMsg(_int_field(m, "frame"), _int_field(m, "t_ns"), pair[0], pair[1], _int_field(m, "epoch"))
+    b = _frame_bytes(payload)
+    _, _, itemsize, grid, epoch, frame, t_ns = _frame_start(b, SLOPES_LAYOUT)
+    if grid != n:
+        raise WireError("shape", f"slopes of a {grid} x {grid} grid, this loop has {n} x {n}")
+    if len(b) != SLOPES_LAYOUT.size + 2 * n * n * itemsize:
+        raise WireError("shape", f"slopes message of {len(b)} bytes, a {n} x {n} grid of <f{itemsize} needs "
+                                 f"{SLOPES_LAYOUT.size + 2 * n * n * itemsize}")
+    if epoch < 0 or frame < 0 or t_ns < 0:
+        raise WireError("field", f"epoch, frame and t_ns must be integers in [0, 2**63 - 1], got {epoch}, "
+                                 f"{frame} and {t_ns}")
+    pair = np.frombuffer(b, _FRAME_DTYPES[itemsize], offset=SLOPES_LAYOUT.size).reshape(2, n, n)
+    _check_values(pair, "slopes", max_abs)
+    return SlopesMsg(frame, t_ns, pair[0], pair[1], epoch)
+
+
+class CommandsEncoder:
+    """Commands messages of one loop, written into one buffer allocated once.
+
+    The fast loop's per-frame encoder: :meth:`encode` packs the header and
+    copies the three arrays into place, nothing else (Zenoh copies the buffer
+    when it is put, so it can be reused at once).
+
+    Parameters
+    ----------
+    n : int
+        Grid size (the tweeter is ``n x n``).
+    n_act : int
+        Woofer actuators.
+    dtype : numpy dtype
+        float32 or float64 on the wire.
+    """
+
+    def __init__(self, n: int, n_act: int, dtype: Any = np.float64) -> None:
+        dt = np.dtype(dtype)
+        if dt not in (np.float32, np.float64):
+            raise ValueError(f"commands travel as float32 or float64, not {dt}")
+        self.dtype = _FRAME_DTYPES[dt.itemsize]
+        self.n, self.n_act = int(n), int(n_act)
+        count = self.n_act + self.n * self.n + 2
+        self.buffer = bytearray(COMMANDS_LAYOUT.size + count * self.dtype.itemsize)
+        flat = np.frombuffer(self.buffer, self.dtype, offset=COMMANDS_LAYOUT.size)
+        self.woofer = flat[:self.n_act]
+        self.tweeter = flat[self.n_act:self.n_act + self.n * self.n].reshape(self.n, self.n)
+        self.tip_tilt = flat[self.n_act + self.n * self.n:]
+        self._names: dict[str, bytes] = {}
+
+    def _name(self, controller: str) -> bytes:
+        b = self._names.get(controller)
+        if b is None:
+            b = controller.encode("ascii")
+            if len(b) > _CONTROLLER_BYTES or not b.isascii() or not all(32 < c < 127 for c in b):
+                raise ValueError(f"controller name must be at most {_CONTROLLER_BYTES} printable ASCII "
+                                 f"characters, got {controller!r}")
+            self._names[controller] = b
+        return b
+
+    def encode(self, frame: int, woofer: np.ndarray, tweeter: np.ndarray, tip_tilt: np.ndarray, *,
+               t_slopes_ns: int = 0, controller: str = "", version: int = -1, t_ns: int | None = None,
+               epoch: int = 0) -> bytearray:
+        """The commands of ``frame`` in :attr:`buffer` (overwritten by the next call)."""
+        COMMANDS_LAYOUT.header.pack_into(
+            self.buffer, 0, COMMANDS_LAYOUT.magic, SCHEMA_VERSION, self.dtype.itemsize, self.n, self.n_act,
+            version, epoch, frame, time.time_ns() if t_ns is None else t_ns, t_slopes_ns, self._name(controller))
+        np.copyto(self.woofer, woofer, casting="same_kind")
+        np.copyto(self.tweeter, tweeter, casting="same_kind")
+        np.copyto(self.tip_tilt, tip_tilt, casting="same_kind")
+        return self.buffer
 
 
 def encode_commands(
@@ -389,49 +546,49 @@ def encode_commands(
     version: int = -1,
     t_ns: int | None = None,
     epoch: int = 0,
-) -> bytes:
+) -> bytearray:
     """Commands message for the DMs, computed from WFS frame ``frame`` of ``epoch``.
 
-    ``woofer`` (n_act,) nm, ``tweeter`` (N, N) nm, ``tip_tilt`` (2,) nm/subap.
+    ``woofer`` (n_act,) nm, ``tweeter`` (N, N) nm, ``tip_tilt`` (2,) nm/subap;
+    float32 if all three are float32, float64 otherwise. A new buffer per call
+    (:class:`CommandsEncoder` reuses one).
     """
-    return pack(
-        {
-            "schema": SCHEMA_VERSION,
-            "type": "commands",
-            "epoch": int(epoch),
-            "frame": int(frame),
-            "t_ns": time.time_ns() if t_ns is None else int(t_ns),
-            "t_slopes_ns": int(t_slopes_ns),
-            "controller": controller,
-            "version": int(version),
-            "woofer": encode_array(woofer),
-            "tweeter": encode_array(tweeter),
-            "tip_tilt": encode_array(tip_tilt),
-        }
-    )
+    woofer, tweeter, tip_tilt = np.asarray(woofer), np.asarray(tweeter), np.asarray(tip_tilt)
+    if woofer.ndim != 1 or tweeter.ndim != 2 or tweeter.shape[0] != tweeter.shape[1] or tip_tilt.shape != (2,):
+        raise ValueError(f"commands must be woofer (n_act,), tweeter (N, N) and tip_tilt (2,), got "
+                         f"{woofer.shape}, {tweeter.shape} and {tip_tilt.shape}")
+    enc = CommandsEncoder(tweeter.shape[0], woofer.shape[0], _frame_dtype(woofer, tweeter, tip_tilt))
+    return enc.encode(int(frame), woofer, tweeter, tip_tilt, t_slopes_ns=int(t_slopes_ns), controller=controller,
+                      version=int(version), t_ns=None if t_ns is None else int(t_ns), epoch=int(epoch))
 
 
 def decode_commands(payload: Any, n: int, n_woofer: int) -> CommandsMsg:
     """Decode and validate a commands message: woofer (n_woofer,), tweeter (n, n), tip_tilt (2,), finite."""
-    m = unpack(payload, "commands")
-    controller = m.get("controller")
-    if not isinstance(controller, str):
-        raise WireError("field", f"controller must be a string, got {controller!r}")
-    version = m.get("version")
-    if not isinstance(version, int) or isinstance(version, bool) or not -1 <= version <= MAX_WIRE_INT:
-        raise WireError("field", f"version must be an integer in [-1, 2**63 - 1], got {version!r}")
+    b = _frame_bytes(payload)
+    values = _frame_start(b, COMMANDS_LAYOUT)
+    _, _, itemsize, grid, n_act, version, epoch, frame, t_ns, t_slopes_ns, name = values
+    if grid != n or n_act != n_woofer:
+        raise WireError("shape", f"commands for a {grid} x {grid} tweeter and {n_act} woofer actuators, this "
+                                 f"loop has {n} x {n} and {n_woofer}")
+    count = n_woofer + n * n + 2
+    if len(b) != COMMANDS_LAYOUT.size + count * itemsize:
+        raise WireError("shape", f"commands message of {len(b)} bytes, this loop's needs "
+                                 f"{COMMANDS_LAYOUT.size + count * itemsize}")
+    if epoch < 0 or frame < 0 or t_ns < 0 or t_slopes_ns < 0:
+        raise WireError("field", f"epoch, frame, t_ns and t_slopes_ns must be integers in [0, 2**63 - 1], got "
+                                 f"{epoch}, {frame}, {t_ns} and {t_slopes_ns}")
+    if version < -1:
+        raise WireError("field", f"version must be an integer in [-1, 2**63 - 1], got {version}")
+    controller = name.rstrip(b"\0")
+    if not all(32 < c < 127 for c in controller):
+        raise WireError("field", f"controller must be printable ASCII padded with NUL bytes, got {name!r}")
+    flat = np.frombuffer(b, _FRAME_DTYPES[itemsize], offset=COMMANDS_LAYOUT.size)
+    _check_values(flat, "commands", None)
     return CommandsMsg(
-        frame=_int_field(m, "frame"),
-        t_ns=_int_field(m, "t_ns"),
-        t_slopes_ns=_int_field(m, "t_slopes_ns"),
-        woofer=decode_array(m.get("woofer"), "woofer", shape=(n_woofer,), dtypes=_FLOAT_DTYPES, finite=True),
-        tweeter=decode_array(m.get("tweeter"), "tweeter", shape=(n, n), dtypes=_FLOAT_DTYPES, finite=True),
-        tip_tilt=decode_array(m.get("tip_tilt"), "tip_tilt", shape=(2,), dtypes=_FLOAT_DTYPES, finite=True),
-        controller=controller,
-        version=version,
-        epoch=_int_field(m, "epoch"),
+        frame=frame, t_ns=t_ns, t_slopes_ns=t_slopes_ns,
+        woofer=flat[:n_woofer], tweeter=flat[n_woofer:n_woofer + n * n].reshape(n, n), tip_tilt=flat[n_woofer + n * n:],
+        controller=controller.decode("ascii"), version=version, epoch=epoch,
     )
-
 
 # --------------------------------------------------------------------------- telemetry
 @dataclass(frozen=True, slots=True)

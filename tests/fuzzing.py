@@ -5,17 +5,24 @@ ones: raw-byte damage (empty, garbage, truncated, trailing junk, flipped
 bytes), every top-level field deleted or replaced by a value of the wrong type
 or an out-of-range number, every array map given a wrong dtype, shape or
 length, nested maps broken the same way one level down, and unknown fields
-added. Nothing here knows what a field means: the generator works from the
-message's own structure, so a field added to the protocol is fuzzed without
-touching this file.
+added. Frame messages (slopes, commands: a fixed binary header and raw arrays,
+``services.wire.FrameLayout``) get every header field set to boundary and
+wrong values, a wrong length, and non-finite or absurd array values. Nothing
+here knows what a field means: the generator works from the message's own
+structure (the msgpack map, or the layout's field list), so a field added to
+the protocol is fuzzed without touching this file.
 """
 
 from __future__ import annotations
 
 import random
+import struct
 from collections.abc import Iterator
 
 import msgpack
+import numpy as np
+
+from services import wire
 
 #: values that are wrong for most fields: wrong types, absurd or out-of-range numbers
 BAD_VALUES: tuple = (
@@ -79,6 +86,37 @@ def _map_mutants(m: dict, depth: int) -> Iterator[dict]:
     yield {**m, 1: "an integer key"}
 
 
+#: values for an integer header field of a frame message (each is tried where its struct code holds it)
+BAD_HEADER_INTS: tuple = (0, 1, -1, 2, 3, 7, 255, 2**15, 2**16 - 1, 2**31, 2**32 - 1, 2**63 - 1, -(2**63))
+#: values written into a frame message's arrays
+BAD_ARRAY_VALUES: tuple = (float("nan"), float("inf"), -float("inf"), 1e30, 3.0e38, 1.797e308)
+
+
+def _frame_mutants(payload: bytes, layout: wire.FrameLayout, rng: random.Random) -> Iterator[bytes]:
+    values = dict(zip(layout.fields, layout.header.unpack_from(payload)))
+    codes = [c for c in layout.header.format.lstrip("<") if c != "x"]
+    for field, code in zip(layout.fields, codes):
+        candidates = ([b"PFCx", b"\0\0\0\0", wire.COMMANDS_LAYOUT.magic, wire.SLOPES_LAYOUT.magic]
+                      if field == "magic" else
+                      [b"\xff" * 16, b"p\x00fc", b"", b"a" * 16] if code.endswith("s") else BAD_HEADER_INTS)
+        for bad in candidates:
+            try:
+                head = layout.header.pack(*(bad if f == field else values[f] for f in layout.fields))
+            except struct.error:
+                continue  # does not fit the field: nobody can send it
+            yield head + payload[layout.size:]
+    for cut in (layout.size - 1, layout.size, len(payload) - 8, len(payload) - 1):
+        yield payload[:cut]
+    yield payload + b"\0" * 8
+    dtype = np.dtype("<f4") if values["dtype"] == 4 else np.dtype("<f8")
+    count = (len(payload) - layout.size) // dtype.itemsize
+    for bad in BAD_ARRAY_VALUES:
+        arr = np.frombuffer(payload, dtype, count, offset=layout.size).copy()
+        with np.errstate(over="ignore"):
+            arr[rng.randrange(count)] = bad
+        yield payload[:layout.size] + arr.tobytes()
+
+
 def mutants(payload: bytes, *, seed: int = 0, depth: int = 2, limit: int | None = None) -> list[bytes]:
     """Broken variants of the valid msgpack message ``payload`` (deterministic for a ``seed``).
 
@@ -95,6 +133,10 @@ def mutants(payload: bytes, *, seed: int = 0, depth: int = 2, limit: int | None 
     """
     rng = random.Random(seed)
     out = list(_raw_damage(payload, rng))
+    layout = wire.FRAME_LAYOUTS.get(bytes(payload[:4]))
+    if layout is not None:
+        out.extend(_frame_mutants(payload, layout, rng))
+        return rng.sample(out, limit) if limit is not None and len(out) > limit else out
     m = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     if isinstance(m, dict):
         for variant in _map_mutants(m, depth):

@@ -83,8 +83,13 @@ def test_every_field_the_services_send_is_documented(tmp_path, procs):
     def on_sample(sample):
         key = str(sample.key_expr)[len(keys.prefix) + 1:]
         if key not in captured:
+            payload = sample.payload.to_bytes()
             try:
-                captured[key] = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+                layout = wire.FRAME_LAYOUTS.get(payload[:4])
+                if layout is not None:  # a frame message: its header fields and its arrays
+                    captured[key] = {**wire.frame_header(payload), **dict.fromkeys(layout.arrays)}
+                else:
+                    captured[key] = msgpack.unpackb(payload, raw=False)
             except Exception:  # noqa: BLE001 - a foreign payload is not ours to document
                 pass
 

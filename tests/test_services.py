@@ -251,7 +251,9 @@ def test_garbage_on_every_input_is_rejected_and_counted(running):
     z = np.zeros((n, n))
     nan = z.copy()
     nan[1, 2] = np.nan
-    slopes = [b"", b"\xc1\xc1", msgpack.packb({"schema": 99, "type": "slopes"}),
+    schema_99 = bytearray(wire.encode_slopes(10**9, z, z))
+    schema_99[4:6] = (99).to_bytes(2, "little")  # the header's schema field
+    slopes = [b"", b"\xc1\xc1", bytes(schema_99),
               wire.encode_slopes(10**9, nan, z), wire.encode_slopes(10**9, np.zeros((4, 4)), np.zeros((4, 4)))]
     commands = [b"junk", wire.encode_commands(10**9, np.zeros(3), z, np.zeros(2)),
                 wire.encode_commands(10**9, np.zeros(16), nan, np.zeros(2)),
@@ -265,7 +267,7 @@ def test_garbage_on_every_input_is_rejected_and_counted(running):
         time.sleep(0.05)
     zclient.put(keys.coefficients, b"\x00not msgpack")
     for name in ("controller", "gain", "leak", "loop"):
-        for payload in (b"\xff\xfe", msgpack.packb({"schema": 1, "type": name, "value": "x", "state": 3})):
+        for payload in (b"\xff\xfe", msgpack.packb({"schema": wire.SCHEMA_VERSION, "type": name, "value": "x", "state": 3})):
             replies = transport.query(zclient, keys.control(name), payload, 5.0)
             assert replies, f"no reply on control/{name}"
             r = wire.decode_reply(replies[0][1])

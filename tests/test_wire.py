@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 
 import msgpack
 import numpy as np
@@ -82,48 +83,84 @@ def test_array_checks():
 
 
 # ----------------------------------------------------------------------------- frames
+def _patched(payload, layout, **changes) -> bytes:
+    """``payload`` with some header fields re-packed (the rest, arrays included, unchanged)."""
+    b = bytearray(payload)
+    values = dict(zip(layout.fields, layout.header.unpack_from(b)))
+    values.update(changes)
+    layout.header.pack_into(b, 0, *(values[f] for f in layout.fields))
+    return bytes(b)
+
+
 def test_slopes_round_trip():
     sx, sy = _rng().normal(size=(2, N, N))
-    msg = wire.decode_slopes(wire.encode_slopes(42, sx, sy, t_ns=123), N)
-    assert (msg.frame, msg.t_ns) == (42, 123)
+    msg = wire.decode_slopes(wire.encode_slopes(42, sx, sy, t_ns=123, epoch=77), N)
+    assert (msg.frame, msg.t_ns, msg.epoch) == (42, 123, 77)
     np.testing.assert_array_equal(msg.sx, sx)
     np.testing.assert_array_equal(msg.sy, sy)
     # float32 travels as float32 (half the bytes) and is accepted
-    m32 = wire.decode_slopes(wire.encode_slopes(1, sx.astype(np.float32), sy.astype(np.float32)), N)
-    assert m32.sx.dtype == np.float32
+    p32 = wire.encode_slopes(1, sx.astype(np.float32), sy.astype(np.float32))
+    m32 = wire.decode_slopes(p32, N)
+    assert m32.sx.dtype == np.float32 and len(p32) == wire.SLOPES_LAYOUT.size + 2 * N * N * 4
     np.testing.assert_allclose(m32.sy, sy, rtol=1e-6)
 
 
 def test_slopes_layout_is_the_documented_one():
+    """Byte for byte what docs/PROTOCOL.md says, read back with struct and numpy alone."""
     sx = np.arange(N * N, dtype=float).reshape(N, N)
     sy = -sx
-    m = msgpack.unpackb(wire.encode_slopes(3, sx, sy))
-    assert m["schema"] == wire.SCHEMA_VERSION and m["type"] == "slopes" and m["frame"] == 3
-    assert m["slopes"]["dtype"] == "<f8" and m["slopes"]["shape"] == [2, N, N]
-    raw = np.frombuffer(m["slopes"]["data"], "<f8").reshape(2, N, N)
+    b = bytes(wire.encode_slopes(3, sx, sy, t_ns=2**40 + 5, epoch=11))
+    assert struct.unpack_from("<4sHBxI4xqqq", b) == (b"PFCs", wire.SCHEMA_VERSION, 8, N, 11, 3, 2**40 + 5)
+    assert wire.SLOPES_LAYOUT.size == 40 and len(b) == 40 + 2 * N * N * 8
+    raw = np.frombuffer(b, "<f8", offset=40).reshape(2, N, N)
     np.testing.assert_array_equal(raw[0], sx)
     np.testing.assert_array_equal(raw[1], sy)
+    assert wire.frame_header(b) == {"magic": "PFCs", "schema": wire.SCHEMA_VERSION, "dtype": 8, "n": N,
+                                    "epoch": 11, "frame": 3, "t_ns": 2**40 + 5}
 
 
-def test_commands_round_trip():
+def test_commands_round_trip_and_layout():
     w = _rng().normal(size=12)
     t = _rng().normal(size=(N, N))
     tt = np.array([1.25, -0.5])
-    payload = wire.encode_commands(9, w, t, tt, t_slopes_ns=5, controller="pfc", version=3)
+    payload = bytes(wire.encode_commands(9, w, t, tt, t_slopes_ns=5, controller="pfc", version=3, t_ns=8, epoch=2))
     msg = wire.decode_commands(payload, N, 12)
-    assert (msg.frame, msg.t_slopes_ns, msg.controller, msg.version) == (9, 5, "pfc", 3)
+    assert (msg.frame, msg.t_ns, msg.t_slopes_ns, msg.controller, msg.version, msg.epoch) == (9, 8, 5, "pfc", 3, 2)
     np.testing.assert_array_equal(msg.woofer, w)
     np.testing.assert_array_equal(msg.tweeter, t)
     np.testing.assert_array_equal(msg.tip_tilt, tt)
-    # the documented layout: a (2,) little-endian float array map, (tx, ty)
-    m = msgpack.unpackb(payload)
-    assert m["tip_tilt"]["shape"] == [2] and m["tip_tilt"]["dtype"] in ("<f8", "<f4")
-    assert np.frombuffer(m["tip_tilt"]["data"], m["tip_tilt"]["dtype"]).tolist() == [1.25, -0.5]
+    # the documented layout, read with struct and numpy alone
+    head = struct.unpack_from("<4sHBxIIqqqqq16s", payload)
+    assert head == (b"PFCc", wire.SCHEMA_VERSION, 8, N, 12, 3, 2, 9, 8, 5, b"pfc" + b"\0" * 13)
+    assert wire.COMMANDS_LAYOUT.size == 72 and len(payload) == 72 + (12 + N * N + 2) * 8
+    flat = np.frombuffer(payload, "<f8", offset=72)
+    assert flat[-2:].tolist() == [1.25, -0.5]  # tip_tilt (tx, ty) last
+    np.testing.assert_array_equal(flat[12:12 + N * N].reshape(N, N), t)
+    # no coefficient set in force: version -1
+    assert wire.decode_commands(wire.encode_commands(1, w, t, tt), N, 12).version == -1
+
+
+def test_the_fast_loops_encoder_reuses_one_buffer_and_matches_the_plain_one():
+    enc = wire.CommandsEncoder(N, 12)
+    w, t, tt = _rng().normal(size=12), _rng().normal(size=(N, N)), np.array([0.5, 2.0])
+    first = enc.encode(4, w, t, tt, t_slopes_ns=3, controller="lmmse", version=7, t_ns=11, epoch=5)
+    assert bytes(first) == bytes(wire.encode_commands(4, w, t, tt, t_slopes_ns=3, controller="lmmse", version=7,
+                                                      t_ns=11, epoch=5))
+    second = enc.encode(5, 2 * w, t, tt, controller="pfc", t_ns=12, epoch=5)
+    assert second is first  # one buffer
+    msg = wire.decode_commands(bytes(second), N, 12)
+    assert (msg.frame, msg.controller, msg.version) == (5, "pfc", -1)
+    np.testing.assert_array_equal(msg.woofer, 2 * w)
+    with pytest.raises(ValueError, match="ASCII"):
+        enc.encode(6, w, t, tt, controller="a-name-longer-than-16")
+    with pytest.raises(ValueError, match="float32 or float64"):
+        wire.CommandsEncoder(N, 12, np.int32)
 
 
 def _bad_slopes_messages():
     sx = np.zeros((N, N))
-    good = msgpack.unpackb(wire.encode_slopes(1, sx, sx))
+    good = bytes(wire.encode_slopes(1, sx, sx, epoch=3))
+    lay = wire.SLOPES_LAYOUT
     nan = sx.copy()
     nan[3, 4] = np.nan
     inf = sx.copy()
@@ -131,18 +168,23 @@ def _bad_slopes_messages():
     yield b"", "garbage"
     yield b"\xc1\xc1\xc1", "garbage"
     yield bytes(range(256)), "garbage"
-    yield msgpack.packb([1, 2, 3]), "garbage"
-    yield msgpack.packb({**good, "schema": 2}), "schema"
-    yield msgpack.packb({**good, "schema": True}), "schema"
-    yield msgpack.packb({k: v for k, v in good.items() if k != "schema"}), "schema"
-    yield msgpack.packb({**good, "type": "commands"}), "type"
-    yield msgpack.packb({**good, "frame": -1}), "field"
-    yield msgpack.packb({**good, "frame": "7"}), "field"
-    yield msgpack.packb({k: v for k, v in good.items() if k != "slopes"}), "field"
-    yield wire.encode_slopes(1, np.zeros((N + 2, N + 2)), np.zeros((N + 2, N + 2))), "shape"
-    yield msgpack.packb({**good, "slopes": {**good["slopes"], "dtype": "<i8"}}), "dtype"
-    yield wire.encode_slopes(1, nan, sx), "nonfinite"
-    yield wire.encode_slopes(1, sx, inf), "nonfinite"
+    yield msgpack.packb({"schema": wire.SCHEMA_VERSION, "type": "slopes"}), "garbage"  # the old map layout
+    yield good[:30], "shape"  # a header cut short
+    yield good[:-1], "shape"
+    yield good + b"\0" * 8, "shape"  # trailing bytes
+    yield _patched(good, lay, schema=1), "schema"
+    yield _patched(good, lay, schema=3), "schema"
+    yield bytes(wire.encode_commands(1, np.zeros(12), sx, np.zeros(2))), "type"
+    yield _patched(good, lay, frame=-1), "field"
+    yield _patched(good, lay, epoch=-(2**63)), "field"
+    yield _patched(good, lay, t_ns=-5), "field"
+    yield bytes(wire.encode_slopes(1, np.zeros((N + 2, N + 2)), np.zeros((N + 2, N + 2)))), "shape"
+    yield _patched(good, lay, n=N + 2), "shape"  # a header that lies about the grid
+    yield _patched(good, lay, dtype=4), "shape"  # float32 announced, float64 bytes
+    yield _patched(good, lay, dtype=2), "dtype"
+    yield _patched(good, lay, dtype=0), "dtype"
+    yield bytes(wire.encode_slopes(1, nan, sx)), "nonfinite"
+    yield bytes(wire.encode_slopes(1, sx, inf)), "nonfinite"
 
 
 _BAD_SLOPES = list(_bad_slopes_messages())
@@ -160,37 +202,38 @@ def test_bad_slopes_are_rejected_with_a_reason(payload, reason):
     assert isinstance(ei.value, ValueError)
 
 
-def test_bad_commands_are_rejected():
+def _bad_commands_messages():
     t = np.zeros((N, N))
-    tt = np.zeros(2)
-    with pytest.raises(WireError, match="woofer"):
-        wire.decode_commands(wire.encode_commands(1, np.zeros(5), t, tt), N, 12)
-    with pytest.raises(WireError, match="tweeter"):
-        wire.decode_commands(wire.encode_commands(1, np.zeros(12), np.zeros((N, 2)), tt), N, 12)
+    good = bytes(wire.encode_commands(1, np.zeros(12), t, np.zeros(2), controller="pfc", version=2))
+    lay = wire.COMMANDS_LAYOUT
     w = np.zeros(12)
     w[0] = np.inf
-    with pytest.raises(WireError) as ei:
-        wire.decode_commands(wire.encode_commands(1, w, t, tt), N, 12)
-    assert ei.value.reason == "nonfinite"
-    with pytest.raises(WireError) as ei:
-        wire.decode_commands(wire.encode_slopes(1, t, t), N, 12)
-    assert ei.value.reason == "type"
+    yield bytes(wire.encode_commands(1, np.zeros(5), t, np.zeros(2))), "shape"  # woofer
+    yield bytes(wire.encode_commands(1, np.zeros(12), np.zeros((N + 2, N + 2)), np.zeros(2))), "shape"  # tweeter
+    yield good[:-16], "shape"  # tip_tilt missing: never read as a flat mirror
+    yield good + b"\0" * 8, "shape"
+    yield _patched(good, lay, n_act=11), "shape"
+    yield bytes(wire.encode_commands(1, w, t, np.zeros(2))), "nonfinite"
+    yield bytes(wire.encode_commands(1, np.zeros(12), t, np.array([0.0, np.nan]))), "nonfinite"
+    yield bytes(wire.encode_slopes(1, t, t)), "type"
+    yield _patched(good, lay, version=-2), "field"
+    yield _patched(good, lay, frame=-1), "field"
+    yield _patched(good, lay, t_slopes_ns=-1), "field"
+    yield _patched(good, lay, controller=b"p\x01c"), "field"
+    yield _patched(good, lay, controller=b"\xffpfc"), "field"
+    yield _patched(good, lay, schema=9), "schema"
+    yield _patched(good, lay, dtype=16), "dtype"
+
+
+_BAD_COMMANDS = list(_bad_commands_messages())
 
 
 @pytest.mark.parametrize(
-    "tip_tilt,reason",
-    [(np.zeros(3), "shape"), (np.zeros((2, 1)), "shape"), (np.array([0.0, np.nan]), "nonfinite"),
-     (np.array([np.inf, 0.0]), "nonfinite"), (np.zeros(2, dtype=np.int64), "dtype"), (None, "field")],
-    ids=["three", "column", "nan", "inf", "int", "missing"],
+    "payload,reason", _BAD_COMMANDS, ids=[f"{i}-{r}" for i, (_, r) in enumerate(_BAD_COMMANDS)]
 )
-def test_bad_tip_tilt_is_rejected(tip_tilt, reason):
-    good = msgpack.unpackb(wire.encode_commands(1, np.zeros(12), np.zeros((N, N)), np.zeros(2)))
-    if tip_tilt is None:
-        del good["tip_tilt"]  # required: an old producer without the field is refused, not read as flat
-    else:
-        good["tip_tilt"] = wire.encode_array(tip_tilt)
-    with pytest.raises(WireError, match="tip_tilt") as ei:
-        wire.decode_commands(msgpack.packb(good), N, 12)
+def test_bad_commands_are_rejected_with_a_reason(payload, reason):
+    with pytest.raises(WireError) as ei:
+        wire.decode_commands(payload, N, 12)
     assert ei.value.reason == reason
 
 
@@ -222,16 +265,16 @@ def test_requests_and_replies():
         wire.decode_request(wire.encode_request(wire.ValueRequest(type="gain", value=0.3)), "leak")
     assert ei.value.reason == "type"
     for bad in (
-        {"schema": 1, "type": "controller", "controller": "magic"},
-        {"schema": 1, "type": "gain", "value": float("nan")},
-        {"schema": 1, "type": "gain", "value": "high"},
-        {"schema": 1, "type": "loop", "state": "open", "extra": 1},
+        {"schema": wire.SCHEMA_VERSION, "type": "controller", "controller": "magic"},
+        {"schema": wire.SCHEMA_VERSION, "type": "gain", "value": float("nan")},
+        {"schema": wire.SCHEMA_VERSION, "type": "gain", "value": "high"},
+        {"schema": wire.SCHEMA_VERSION, "type": "loop", "state": "open", "extra": 1},
     ):
         with pytest.raises(WireError) as ei:
             wire.decode_request(msgpack.packb(bad), bad["type"])
         assert ei.value.reason == "field"
     with pytest.raises(WireError) as ei:
-        wire.decode_request(msgpack.packb({"schema": 1, "type": "reboot"}))
+        wire.decode_request(msgpack.packb({"schema": wire.SCHEMA_VERSION, "type": "reboot"}))
     assert ei.value.reason == "type"
     r = wire.ControlReply(request="controller", applied=True, frame=12, controller="pfc", version=2)
     assert wire.decode_reply(wire.encode_reply(r)) == r
@@ -305,9 +348,9 @@ def test_slopes_restamped_in_place_keep_everything_else():
     assert msg.sx.dtype == np.float32
     np.testing.assert_array_equal(msg.sx, sx)
     np.testing.assert_array_equal(msg.sy, sy)
-    # a message whose t_ns is not a trailing uint64 is refused rather than corrupted
-    with pytest.raises(ValueError, match="uint64"):
-        wire.restamp_slopes(bytearray(wire.encode_slopes(4, sx, sy, t_ns=5)))
+    # anything but a slopes message is refused rather than corrupted
+    with pytest.raises(ValueError, match="not a slopes message"):
+        wire.restamp_slopes(wire.encode_commands(4, np.zeros(2), sx, np.zeros(2)))
 
 
 def test_telemetry_blocks_split_back_into_frames():
@@ -350,11 +393,6 @@ def test_requests_take_numbers_only(value):
 
 @pytest.mark.parametrize("version", [2**63, 2**64 - 1])
 def test_versions_and_frames_beyond_int64_are_refused(version):
-    z = np.zeros((4, 4))
-    cmd = msgpack.unpackb(wire.encode_commands(1, np.zeros(2), z, np.zeros(2)))
-    cmd["version"] = version
-    with pytest.raises(wire.WireError, match="version"):
-        wire.decode_commands(msgpack.packb(cmd), 4, 2)
     tel = msgpack.unpackb(wire.encode_telemetry("residual", 3))
     tel["version"] = version
     with pytest.raises(wire.WireError, match="version"):
