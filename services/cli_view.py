@@ -70,6 +70,9 @@ def _cmd_view(args: argparse.Namespace) -> int:
     from services.view.app import run_view
 
     cfg = viewer_config(args)
+    from services import scheduling
+
+    scheduling.leave_loop_core(cfg.scheduling)  # a viewer beside the loop stays off its core, like the slow services
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port must be in 0..65535, got {args.port}")
     return run_view(cfg, port=args.port, address=args.address, open_browser=not args.no_browser,

@@ -349,8 +349,14 @@ class SchedulingConfig(_Strict):
     loop on ``fastloop_cpu`` (default: the last usable CPU), the simulated
     bench on ``bench_cpu`` (default: the first). Real-time threads left free
     move between cores at nearly every wake-up and start each stage with cold
-    caches (:func:`services.scheduling.pin_threads`). The slow services are
-    never pinned. ``off``: the kernel places every thread.
+    caches (:func:`services.scheduling.pin_threads`). ``off``: the kernel
+    places every thread.
+
+    ``slow_services_cpus``: ``not_loop`` keeps the wind ID, the recorder, the
+    viewer and the fast loop's telemetry publisher off the fast loop's core
+    (with ``cpus = "auto"``), so the loop finds its caches as it left them at
+    each frame; ``all``: they run on any core, in the time the frame path
+    leaves.
     """
 
     realtime: Literal["auto", "on", "off"] = "auto"
@@ -361,6 +367,7 @@ class SchedulingConfig(_Strict):
     cpus: Literal["auto", "off"] = "auto"
     fastloop_cpu: Annotated[int | None, Field(ge=0, description="CPU the fast loop keeps (default: the last usable one)")] = None
     bench_cpu: Annotated[int | None, Field(ge=0, description="CPU the simulated bench keeps (default: the first usable one)")] = None
+    slow_services_cpus: Literal["all", "not_loop"] = "all"
 
     @model_validator(mode="after")
     def _loop_below_io(self) -> "SchedulingConfig":

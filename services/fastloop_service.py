@@ -207,8 +207,11 @@ class FastLoopService(Service):
         self.reverts: list[dict] = []
         self._sx = np.empty((self.n, self.n))
         self._sy = np.empty((self.n, self.n))
-        # the commands message is packed into one buffer made once (Zenoh copies it at the put)
-        self._commands = wire.CommandsEncoder(self.n, int(self.loop.dm_chain.woofer.n_actuators))
+        # the commands message is packed into one buffer made once (Zenoh copies it at the put), in the
+        # float type the slopes came in: float32 from a free-running bench (half the bytes to encrypt and
+        # send; 1e-7 relative, far below the mirrors' resolution), float64 in lockstep (bit-exact runs)
+        n_act = int(self.loop.dm_chain.woofer.n_actuators)
+        self._commands = {np.dtype(dt): wire.CommandsEncoder(self.n, n_act, dt) for dt in (np.float32, np.float64)}
         self._rate_t0 = time.perf_counter()
         self._rate_f0 = 0
         self.rate_hz = 0.0
@@ -477,7 +480,7 @@ class FastLoopService(Service):
             self.reject("slopes", wire.WireError("invalid", f"frame {frame}: {exc}"))
             return
         t1 = perf()
-        payload = self._commands.encode(
+        payload = self._commands[msg.sx.dtype].encode(
             frame, out.woofer_command, out.tweeter_command, out.tip_tilt_command,
             t_slopes_ns=msg.t_ns, controller=self.controller_kind, version=self.version, epoch=msg.epoch,
         )

@@ -106,6 +106,7 @@ def idle_priority(cfg: PfcConfig) -> str:
     or the fast loop.
     """
     mode = cfg.scheduling.resolved(cfg.bench.clock)
+    scheduling.leave_loop_core(cfg.scheduling)
     ok = scheduling.background_priority(mode)
     scheduling.return_freed_memory()
     return ("SCHED_IDLE" if mode == "idle" else "nice 10") + ("" if ok else " (not available here)")

@@ -235,6 +235,36 @@ def frame_path_cpu(role: str, usable: list[int], requested: int | None = None) -
     return usable[-1] if role == "fastloop" else usable[0]
 
 
+def leave_loop_core(sched) -> int | None:
+    """Keep every thread of this process, and those it starts, off the fast loop's core; that core, or None.
+
+    For the slow services and the fast loop's telemetry publisher, with
+    ``sched`` the ``[scheduling]`` section: acts when ``sched.cpus == "auto"``
+    and ``sched.slow_services_cpus == "not_loop"`` and at least two CPUs are
+    usable. The loop's core is the one :func:`frame_path_cpu` gives it. Work
+    that runs on the loop's core while the loop sleeps between frames leaves
+    it cold caches: its decode and step took 3-5x their back-to-back time with
+    the slow services free to run there (docs/BENCHMARKS.md). Call it first
+    thing, before any other thread exists.
+    """
+    if getattr(sched, "cpus", "off") != "auto" or getattr(sched, "slow_services_cpus", "all") != "not_loop":
+        return None
+    usable = usable_cpus()
+    try:
+        loop_cpu = frame_path_cpu("fastloop", usable, sched.fastloop_cpu)
+    except ValueError:
+        return None  # the loop's configured CPU is not ours to avoid
+    others = set(usable) - {loop_cpu} if loop_cpu is not None else set()
+    if not others:
+        return None
+    for tid in _thread_ids() or [0]:
+        try:
+            os.sched_setaffinity(tid, others)
+        except (ProcessLookupError, OSError):
+            continue
+    return loop_cpu
+
+
 def pin_threads(cpu: int) -> int:
     """Keep every thread of this process on ``cpu``; how many had to be moved.
 

@@ -286,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     cfg = load_config_text(sys.stdin.read(), "<fast loop's configuration>")
     sc = cfg.scheduling
+    scheduling.leave_loop_core(sc)
     # Real time below the whole frame path when the frame path is real time: the POL it carries is the
     # wind ID's input, and at 2 kHz on two cores an idle-class publisher got too little of the CPU the
     # frame path leaves (it then dropped whole records). Otherwise the lowest class, as before.

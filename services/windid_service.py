@@ -695,6 +695,7 @@ class WindIdService(Service):
 # --------------------------------------------------------------------------- entry points
 def serve(cfg: PfcConfig, args: argparse.Namespace) -> int:
     """`pfc serve windid` entry point (services/cli_serve.py table)."""
+    scheduling.leave_loop_core(cfg.scheduling)
     scheduling.background_priority(cfg.scheduling.resolved(cfg.bench.clock))
     scheduling.return_freed_memory()
     return WindIdService(cfg, interval_s=getattr(args, "interval", None)).main()

@@ -121,6 +121,33 @@ def test_pin_threads_keeps_every_thread_on_the_core_and_threads_started_later_in
     assert r["masks"] and all(m == [cpu] for m in r["masks"]) and r["later"] == [cpu]
 
 
+@pytest.mark.skipif(len(scheduling.usable_cpus()) < 2, reason="needs two usable CPUs")
+@pytest.mark.parametrize("placement", ["not_loop", "all"])
+def test_slow_services_can_keep_off_the_loops_core_and_threads_started_later_stay_off(placement):
+    usable = scheduling.usable_cpus()
+    code = (
+        "import os, threading, json\n"
+        "from services import scheduling\n"
+        "from services.config import SchedulingConfig\n"
+        "ev = threading.Event()\n"
+        "t = threading.Thread(target=ev.wait, daemon=True); t.start()\n"
+        f"avoided = scheduling.leave_loop_core(SchedulingConfig(slow_services_cpus={placement!r}))\n"
+        "seen = {}\n"
+        "u = threading.Thread(target=lambda: seen.update(m=sorted(os.sched_getaffinity(0)))); u.start(); u.join()\n"
+        "masks = [sorted(os.sched_getaffinity(int(tid))) for tid in (os.getpid(), t.native_id)]\n"
+        "print(json.dumps({'avoided': avoided, 'masks': masks, 'later': seen['m']}))\n"
+    )
+    r = _child_json(code)
+    if placement == "all":
+        assert r["avoided"] is None and all(m == usable for m in r["masks"]) and r["later"] == usable
+    else:
+        assert r["avoided"] == usable[-1]  # the fast loop's default core
+        rest = [c for c in usable if c != usable[-1]]
+        assert all(m == rest for m in r["masks"]) and r["later"] == rest
+    # cpus = "off" leaves every thread where the kernel puts it
+    assert scheduling.leave_loop_core(SchedulingConfig(cpus="off", slow_services_cpus="not_loop")) is None
+
+
 def _child_json(code: str) -> dict:
     """Run ``code`` in a fresh interpreter (its scheduling is its own) and parse the JSON it prints last."""
     import json
