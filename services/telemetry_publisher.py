@@ -55,10 +55,12 @@ from services.telemetry_ring import FLOAT_FIELDS, HEADER_FIELDS, INT_FIELDS, Rin
 
 __all__ = ["POL_BLOCK_FRAMES", "TelemetryPublisher", "spawn", "wait_ready", "main"]
 
-#: POL frames per telemetry message
-POL_BLOCK_FRAMES = 8
-#: how often the ring is polled (s): a block of POL every 8 ms at 1 kHz needs no faster
-_POLL_S = 0.002
+#: POL frames per telemetry message at most (32: 31 messages a second at 1 kHz for the wind ID and the
+#: recorder to decode, a quarter of what 8 cost them and the publisher)
+POL_BLOCK_FRAMES = 32
+#: how often the ring is polled (s): each poll publishes what came since in as few messages as it can, and
+#: a viewer refreshing 5 times a second or a wind ID identifying every few seconds needs no faster
+_POLL_S = 0.008
 
 _I = {name: i for i, name in enumerate(INT_FIELDS)}
 _F = {name: i for i, name in enumerate(FLOAT_FIELDS)}
