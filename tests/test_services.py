@@ -490,27 +490,54 @@ def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_p
         assert st["realtime"].startswith("unavailable")
     else:
         assert st["realtime"] == "fifo"
-        prio = {}
-        for t in os.listdir(f"/proc/{fl.pid}/task"):
-            name = open(f"/proc/{fl.pid}/task/{t}/comm").read().strip()
-            zenoh_thread = name.startswith(("rx-", "tx-", "acc-", "net-", "app-"))
-            if os.sched_getscheduler(int(t)) == os.SCHED_FIFO:
-                group = name.split("-")[0] if zenoh_thread else ("main" if int(t) == fl.pid else "other")
-                prio.setdefault(group, set()).add(os.sched_getparam(int(t)).sched_priority)
-        io, loop_prio = cfg.scheduling.io_rt_priority, cfg.scheduling.loop_rt_priority
-        assert prio.get("rx") == {io} and prio.get("tx") == {io}, prio
-        # the loop's thread below Zenoh's; the control thread (and any other Python thread) one below the
-        # loop's, so that the loop takes their shared core from them the moment a frame arrives
-        assert prio.get("main") == {loop_prio} and prio.get("other") == {loop_prio - 1}, prio
-        # every thread of the loop on a core of its own (the last usable one); the slow services and the
-        # loop's own background processes (started before the pinning) free to run anywhere
-        usable = sorted(os.sched_getaffinity(0))
-        if len(usable) > 1:
-            assert st["cpu"] == usable[-1]
-            masks = {t: sorted(os.sched_getaffinity(int(t))) for t in os.listdir(f"/proc/{fl.pid}/task")}
-            assert set(map(tuple, masks.values())) == {(usable[-1],)}, masks
-            for pid in (wid.pid, pub, st["coefficient_worker_pid"]):
-                assert sorted(os.sched_getaffinity(pid)) == usable
+        # The service moves the threads Zenoh starts late on its control thread's next sweep: under load
+        # that can take a while, so the placement is checked until it holds (bounded), not at one instant.
+        last: list[str] = []
+
+        def placed() -> bool:
+            last[:] = _realtime_placement_problems(fl.pid, cfg, st, (wid.pid, pub))
+            return not last
+
+        wait_until(placed, timeout_s=20, what=lambda: f"the fast loop's threads placed ({'; '.join(last)})")
+
+
+def _realtime_placement_problems(fl_pid: int, cfg, st: dict, others: tuple[int, ...]) -> list[str]:
+    """What is wrong with the real-time placement of the fast loop's threads (empty: nothing)."""
+    import os
+
+    prio: dict[str, set[int]] = {}
+    masks: dict[str, list[int]] = {}
+    for t in os.listdir(f"/proc/{fl_pid}/task"):
+        try:
+            name = open(f"/proc/{fl_pid}/task/{t}/comm").read().strip()
+            policy, param = os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority
+            masks[t] = sorted(os.sched_getaffinity(int(t)))
+        except (FileNotFoundError, ProcessLookupError):
+            continue  # a thread that just ended
+        zenoh_thread = name.startswith(("rx-", "tx-", "acc-", "net-", "app-"))
+        if policy == os.SCHED_FIFO:
+            group = name.split("-")[0] if zenoh_thread else ("main" if int(t) == fl_pid else "other")
+            prio.setdefault(group, set()).add(param)
+    io, loop_prio = cfg.scheduling.io_rt_priority, cfg.scheduling.loop_rt_priority
+    problems = []
+    if prio.get("rx") != {io} or prio.get("tx") != {io}:
+        problems.append(f"Zenoh's threads not all at {io}: {prio}")
+    # the loop's thread below Zenoh's; the control thread (and any other Python thread) one below the
+    # loop's, so that the loop takes their shared core from them the moment a frame arrives
+    if prio.get("main") != {loop_prio} or prio.get("other") != {loop_prio - 1}:
+        problems.append(f"loop {loop_prio} and its other threads {loop_prio - 1} expected: {prio}")
+    # every thread of the loop on a core of its own (the last usable one); the slow services and the
+    # loop's own background processes (started before the pinning) free to run anywhere
+    usable = sorted(os.sched_getaffinity(0))
+    if len(usable) > 1:
+        if st["cpu"] != usable[-1]:
+            problems.append(f"status cpu {st['cpu']}, expected {usable[-1]}")
+        if set(map(tuple, masks.values())) != {(usable[-1],)}:
+            problems.append(f"threads not all on CPU {usable[-1]}: {masks}")
+        for pid in (*others, st["coefficient_worker_pid"]):
+            if sorted(os.sched_getaffinity(pid)) != usable:
+                problems.append(f"process {pid} pinned: {sorted(os.sched_getaffinity(pid))}")
+    return problems
 
 
 def test_a_lone_bad_frame_number_or_absurd_slopes_neither_stall_halt_nor_kill_the_loop(running):
