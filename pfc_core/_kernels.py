@@ -714,7 +714,7 @@ KERNEL_NAMES = tuple(_PY)
 
 def _signatures(nb):
     t = nb.types
-    f1, f2, f3 = t.float64[::1], t.float64[:, ::1], t.float64[:, :, ::1]
+    f1, f3 = t.float64[::1], t.float64[:, :, ::1]
     c2, c3 = t.complex128[:, ::1], t.complex128[:, :, ::1]
     i1 = t.int64[::1]
     f32_4 = t.float32[:, :, :, ::1]
