@@ -352,6 +352,10 @@ class SchedulingConfig(_Strict):
     caches (:func:`services.scheduling.pin_threads`). ``off``: the kernel
     places every thread.
 
+    ``slow_services_io``: ``normal`` (where permitted) moves the Zenoh threads
+    of idle-class slow services to the normal class, still below the whole
+    real-time frame path (:func:`services.scheduling.lift_idle_io_threads`).
+
     ``slow_services_cpus``: ``not_loop`` keeps the wind ID, the recorder, the
     viewer and the fast loop's telemetry publisher off the fast loop's core
     (with ``cpus = "auto"``), so the loop finds its caches as it left them at
@@ -368,6 +372,12 @@ class SchedulingConfig(_Strict):
     fastloop_cpu: Annotated[int | None, Field(ge=0, description="CPU the fast loop keeps (default: the last usable one)")] = None
     bench_cpu: Annotated[int | None, Field(ge=0, description="CPU the simulated bench keeps (default: the first usable one)")] = None
     slow_services_cpus: Literal["all", "not_loop"] = "all"
+    slow_services_io: Annotated[
+        Literal["normal", "idle"],
+        Field(description="class of the Zenoh I/O threads of the idle-class slow services (wind ID, recorder): "
+                          "normal (where permitted) empties their sockets even when they get no CPU, so a "
+                          "starved subscriber never blocks the telemetry publisher for the others"),
+    ] = "normal"
 
     @model_validator(mode="after")
     def _loop_below_io(self) -> "SchedulingConfig":

@@ -209,6 +209,43 @@ def promote_realtime(io_priority: int, other_priority: int | None = None, *,
     return moved
 
 
+def lift_idle_io_threads(prefixes: tuple[str, ...] = ZENOH_THREAD_PREFIXES, *, done: set[int] | None = None) -> int:
+    """Move this process's ``SCHED_IDLE`` Zenoh threads to the normal class; how many were moved.
+
+    For the slow services: their Python threads stay at ``SCHED_IDLE``, but
+    the threads that read their sockets must not. An idle-class reader runs
+    only when a core has nothing else to do; while it waits, the sender's
+    reliable publication (congestion control ``BLOCK``) waits for it, so one
+    starved subscriber (the recorder) stalls the telemetry publisher and
+    starves every other one (the wind ID) with it. In the normal class the
+    readers empty the sockets into the service's bounded channels, where a
+    slow service loses its own samples, counted, and no one else's. They are
+    still below the whole real-time frame path. Zenoh starts threads lazily:
+    call it after the session is up and again from time to time, with
+    ``done`` keeping the threads already moved. Leaving ``SCHED_IDLE`` needs
+    ``CAP_SYS_NICE`` (or an ``RLIMIT_NICE``): ``PermissionError`` otherwise.
+    """
+    done = set() if done is None else done
+    moved = 0
+    for tid in _thread_ids():
+        if tid in done:
+            continue
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+            if not name.startswith(prefixes):
+                continue
+            if os.sched_getscheduler(tid) == getattr(os, "SCHED_IDLE", -1):
+                set_normal(tid)
+                moved += 1
+        except (OSError, ProcessLookupError) as exc:
+            if isinstance(exc, PermissionError):
+                raise
+            continue  # the thread ended
+        done.add(tid)
+    return moved
+
+
 def usable_cpus() -> list[int]:
     """The CPUs this process may run on, sorted (empty where the platform cannot say)."""
     try:

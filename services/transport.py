@@ -406,6 +406,11 @@ class Service:
         self._rt_io: int | None = None
         self._rt_main: int | None = None
         self._rt_done: dict[int, int | None] = {}
+        # a slow service's Zenoh threads leave SCHED_IDLE (scheduling.lift_idle_io_threads); None: not done
+        sc = cfg.scheduling
+        self._io_lifted: set[int] | None = (
+            set() if not self.frame_path and sc.slow_services_io == "normal" and sc.resolved(cfg.bench.clock) == "idle"
+            else None)
         self.cpu: int | None = None  # the core a real-time frame-path process keeps (scheduling.cpus)
 
     # ------------------------------------------------------------ lifecycle
@@ -419,6 +424,7 @@ class Service:
         self.add_queryable(self.keys.status(self.name), lambda q: wire.encode_status(self.name, self.status()))
         self.setup()
         self._promote_io_threads()
+        self._lift_io_threads()
         self._control_thread = threading.Thread(target=self._control_loop, name=f"{self.name}-control", daemon=True)
         self._control_thread.start()
         self._token = declare_alive(self.session, self.keys, self.name)
@@ -563,13 +569,23 @@ class Service:
         s = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
         self._subscriptions.append((key, s, handler))
 
+    def _lift_io_threads(self) -> None:
+        if self._io_lifted is None:
+            return
+        try:
+            scheduling.lift_idle_io_threads(done=self._io_lifted)
+        except PermissionError:
+            self.log.info("Zenoh's threads stay at SCHED_IDLE (leaving it needs CAP_SYS_NICE)")
+            self._io_lifted = None
+
     def _control_loop(self) -> None:
         self._promote_io_threads()  # this thread included
         next_sweep = time.monotonic() + self.realtime_sweep_s
         while not self.stop.is_set():
-            if self._rt_io is not None and time.monotonic() >= next_sweep:
+            if (self._rt_io is not None or self._io_lifted is not None) and time.monotonic() >= next_sweep:
                 self._control_turn()
                 self._promote_io_threads()
+                self._lift_io_threads()
                 next_sweep = time.monotonic() + self.realtime_sweep_s
             busy = False
             for key, q, handler in self._queryables:

@@ -148,6 +148,33 @@ def test_slow_services_can_keep_off_the_loops_core_and_threads_started_later_sta
     assert scheduling.leave_loop_core(SchedulingConfig(cpus="off", slow_services_cpus="not_loop")) is None
 
 
+def test_a_slow_services_zenoh_threads_leave_sched_idle_and_its_python_threads_stay():
+    code = (
+        "import os, threading, json\n"
+        "from services import scheduling\n"
+        "ev = threading.Event()\n"
+        "io = threading.Thread(target=ev.wait, daemon=True); io.start()\n"
+        "py = threading.Thread(target=ev.wait, daemon=True); py.start()\n"
+        "open(f'/proc/self/task/{io.native_id}/comm', 'w').write('rx-7')  # named like a Zenoh thread\n"
+        "scheduling.background_priority('idle')\n"
+        "done = set()\n"
+        "try:\n"
+        "    moved = scheduling.lift_idle_io_threads(done=done)\n"
+        "except PermissionError:\n"
+        "    moved = None\n"
+        "again = scheduling.lift_idle_io_threads(done=done) if moved is not None else None\n"
+        "pol = {k: os.sched_getscheduler(t) for k, t in (('io', io.native_id), ('py', py.native_id), "
+        "('main', os.getpid()))}\n"
+        "print(json.dumps({'moved': moved, 'again': again, 'pol': pol, 'idle': os.SCHED_IDLE, "
+        "'other': os.SCHED_OTHER}))\n"
+    )
+    r = _child_json(code)
+    if r["moved"] is None:
+        pytest.skip("leaving SCHED_IDLE is not permitted here")
+    assert r["moved"] == 1 and r["again"] == 0
+    assert r["pol"] == {"io": r["other"], "py": r["idle"], "main": r["idle"]}
+
+
 def _child_json(code: str) -> dict:
     """Run ``code`` in a fresh interpreter (its scheduling is its own) and parse the JSON it prints last."""
     import json

@@ -424,6 +424,23 @@ def test_free_bench_never_counts_a_frame_both_missing_and_in_time(tmp_path):
     svc.close()
 
 
+def _policies_by_kind(pid: int) -> tuple[set[int], set[int]]:
+    """Scheduling policies of a live process's Python threads and of its Zenoh threads."""
+    import os
+
+    from services.scheduling import ZENOH_THREAD_PREFIXES
+
+    py, io = set(), set()
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            name = open(f"/proc/{pid}/task/{t}/comm").read().strip()
+            policy = os.sched_getscheduler(int(t))
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        (io if name.startswith(ZENOH_THREAD_PREFIXES) else py).add(policy)
+    return py, io
+
+
 def _policies(pid: int) -> set[int]:
     """Scheduling policies of every thread of a live process."""
     import os
@@ -478,7 +495,13 @@ def test_the_wind_id_and_the_telemetry_publisher_run_below_the_loop(procs, tmp_p
             assert {os.sched_getparam(int(t)).sched_priority for t in os.listdir(f"/proc/{pid}/task")} == {
                 cfg.scheduling.telemetry_rt_priority}
         elif idle:
-            assert _policies(pid) == {os.SCHED_IDLE}
+            # every Python thread idle; Zenoh's socket readers in the normal class where that is permitted
+            # (a starved reader would block the publisher for every subscriber), idle otherwise
+            want_io = {os.SCHED_IDLE} if realtime_available() or pid == pub else {os.SCHED_OTHER}
+            # (threads Zenoh starts late are moved at the service's next sweep: checked until it holds)
+            seen = wait_until(lambda: (k := _policies_by_kind(pid)) == ({os.SCHED_IDLE}, want_io) and k,
+                              timeout_s=20, what=lambda: f"policies {_policies_by_kind(pid)} of {pid}")
+            assert seen[0] == {os.SCHED_IDLE}
         else:
             assert os.SCHED_IDLE not in _policies(pid) and os.getpriority(os.PRIO_PROCESS, pid) >= 10
     assert os.SCHED_IDLE not in _policies(fl.pid)
