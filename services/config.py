@@ -372,6 +372,12 @@ class SchedulingConfig(_Strict):
     fastloop_cpu: Annotated[int | None, Field(ge=0, description="CPU the fast loop keeps (default: the last usable one)")] = None
     bench_cpu: Annotated[int | None, Field(ge=0, description="CPU the simulated bench keeps (default: the first usable one)")] = None
     slow_services_cpus: Literal["all", "not_loop"] = "all"
+    cpu_wakeup_latency_us: Annotated[
+        int | None,
+        Field(ge=0, description="while the frame path runs real time, hold Linux's PM QoS request for CPU wake-up "
+                                "latency at this many us (/dev/cpu_dma_latency; 0: idle CPUs poll instead of "
+                                "halting); none: leave the power management alone"),
+    ] = None
     slow_services_io: Annotated[
         Literal["normal", "idle"],
         Field(description="class of the Zenoh I/O threads of the idle-class slow services (wind ID, recorder): "

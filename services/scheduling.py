@@ -246,6 +246,34 @@ def lift_idle_io_threads(prefixes: tuple[str, ...] = ZENOH_THREAD_PREFIXES, *, d
     return moved
 
 
+#: Linux's PM QoS request for the CPU wake-up latency (held while its descriptor stays open)
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+def hold_cpu_wakeup_latency(max_us: int, device: str = CPU_LATENCY_DEVICE) -> int | None:
+    """Ask Linux to keep every CPU's wake-up latency at most ``max_us`` while this process lives.
+
+    The request (``/dev/cpu_dma_latency``, PM QoS) lasts while the returned
+    descriptor is open; it closes with the process. With ``0`` an idle CPU
+    polls instead of halting: no deep C-state on hardware, and on a virtual
+    machine whose idle driver halts the vCPU (``haltpoll``) no exit to the
+    host, which may give the physical core to other work meanwhile and hand it
+    back with cold caches. Costs power (an idle core spins). Returns the
+    descriptor, or None where the device is missing or not writable (root
+    only, by default).
+    """
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError:
+        return None
+    try:
+        os.write(fd, int(max_us).to_bytes(4, "little", signed=True))
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
 def usable_cpus() -> list[int]:
     """The CPUs this process may run on, sorted (empty where the platform cannot say)."""
     try:

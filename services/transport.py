@@ -412,6 +412,7 @@ class Service:
             set() if not self.frame_path and sc.slow_services_io == "normal" and sc.resolved(cfg.bench.clock) == "idle"
             else None)
         self.cpu: int | None = None  # the core a real-time frame-path process keeps (scheduling.cpus)
+        self._latency_fd: int | None = None  # the PM QoS request held (scheduling.hold_cpu_wakeup_latency)
 
     # ------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -478,13 +479,25 @@ class Service:
             self.realtime = f"lost: {exc}"
 
     def enter_realtime(self) -> None:
-        """Run the calling thread (the service's main loop) under ``SCHED_FIFO``, if in use."""
+        """Run the calling thread (the service's main loop) under ``SCHED_FIFO``, if in use.
+
+        Also holds the CPU wake-up latency request of ``scheduling.cpu_wakeup_latency_us``, if set,
+        until :meth:`close` (logged).
+        """
         if self._rt_io is None:
             return
         try:
             scheduling.set_realtime(self._rt_main)
         except OSError as exc:
             self.log.warning("could not run the main loop at real-time priority: %s", exc)
+        want = self.cfg.scheduling.cpu_wakeup_latency_us
+        if want is not None and self._latency_fd is None:
+            self._latency_fd = scheduling.hold_cpu_wakeup_latency(want)
+            if self._latency_fd is None:
+                self.log.warning("could not hold the CPU wake-up latency at %d us (%s is root's)", want,
+                                 scheduling.CPU_LATENCY_DEVICE)
+            else:
+                self.log.info("holding the CPU wake-up latency at %d us while running", want)
 
     def run(self) -> None:  # pragma: no cover - abstract
         """The service's main loop; must return soon after ``self.stop`` is set."""
@@ -493,6 +506,9 @@ class Service:
     def close(self) -> None:
         """Stop the control thread, undeclare the token and close the session (idempotent)."""
         self.stop.set()
+        if self._latency_fd is not None:
+            os.close(self._latency_fd)  # the PM QoS request ends with it
+            self._latency_fd = None
         if self._control_thread is not None and self._control_thread is not threading.current_thread():
             self._control_thread.join(timeout=2.0)
         if self._token is not None:

@@ -175,6 +175,16 @@ def test_a_slow_services_zenoh_threads_leave_sched_idle_and_its_python_threads_s
     assert r["pol"] == {"io": r["other"], "py": r["idle"], "main": r["idle"]}
 
 
+def test_the_cpu_wakeup_latency_request_is_written_as_linux_reads_it_and_refused_quietly(tmp_path):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    fd = scheduling.hold_cpu_wakeup_latency(7, device=str(dev))
+    assert fd is not None
+    os.close(fd)
+    assert dev.read_bytes() == (7).to_bytes(4, "little")  # a native int32, what the PM QoS device takes
+    assert scheduling.hold_cpu_wakeup_latency(0, device=str(tmp_path / "missing" / "dev")) is None
+
+
 def _child_json(code: str) -> dict:
     """Run ``code`` in a fresh interpreter (its scheduling is its own) and parse the JSON it prints last."""
     import json
