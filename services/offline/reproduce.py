@@ -15,6 +15,9 @@ Experiments (Rudy et al. 2015, sections 2-4; docs/REPRODUCE.md):
 5. Delays of 1, 2, 3 frames for integrator and PFC.
 6. The error budget (the paper's table 2).
 7. Vibration and aliasing analysis, lines controlled (services/offline/reproduce_vibration.py).
+8. The learned predictor (kind ``lmmse``, trained on another atmosphere seed) against the
+   integrator, PFC and the clairvoyant and causal-oracle bounds on the same screen, with its
+   robustness to wind errors (services/offline/reproduce_lmmse.py).
 
 Independent runs go to a process pool (both cores). Every output names the
 scenario, the grid the mode numbers refer to and the software version.
@@ -35,7 +38,7 @@ import numpy as np
 
 from pfc_core.fourier import frozen_flow_frequency
 
-__all__ = ["PAPER", "reproduce", "Job"]
+__all__ = ["PAPER", "reproduce", "Job", "run_jobs"]
 
 #: The paper's numbers the report compares against.
 PAPER = {
@@ -92,8 +95,21 @@ def _run_job(args: tuple) -> tuple[str, dict]:
     job, cfg, frames = args
     if job.overrides:
         cfg = with_overrides(cfg, job.overrides)
+    kwargs, training = job.kwargs, None
+    if job.controller == "bounds":  # not a run: the clairvoyant and causal oracle of this screen
+        from services.offline.reproduce_lmmse import bounds_run
+
+        return job.key, bounds_run(cfg, kwargs["wind"], frames)
+    if job.controller == "lmmse":  # the predictor is trained here, on another screen (reproduce_lmmse)
+        from services.offline.reproduce_lmmse import lmmse_run_kwargs
+
+        kwargs = lmmse_run_kwargs(cfg, kwargs)
+        training = kwargs["coefficients"].training
     res = run_closed_loop(cfg, job.controller, frames=frames, keep_modes=True, progress=False,
-                          label=job.key, **job.kwargs)
+                          label=job.key, **kwargs)
+    if training is not None:
+        res.summary["lmmse_training"] = training
+        res.summary["lmmse_steered_by"] = list(kwargs["coefficients"].velocity_subap_per_frame)
     t = res.telemetry
     grid = FourierGrid(cfg.system.grid_size)
     series = {}
@@ -111,9 +127,13 @@ def _run_job(args: tuple) -> tuple[str, dict]:
     return job.key, out
 
 
-def _jobs(quick: bool) -> list[Job]:
+def _jobs(quick: bool, cfg=None, frames: int | None = None) -> list[Job]:
+    from services.offline.reproduce_lmmse import predictor_jobs
+
     winds = (0.25,) if quick else PAPER["winds"]
-    jobs = [
+    # experiment 8's jobs first: the longest ones, so that the pool ends balanced
+    jobs = [] if cfg is None else predictor_jobs(cfg, quick, frames=frames)
+    jobs += [
         Job("cal_still_open", "integrator", {"wind": (0.0, 0.0), "open_loop": True}),
         Job("cal_noatm_open", "integrator", {"open_loop": True}, {"bench.atmosphere.enabled": False}),
         Job("open_0.25", "integrator", {"wind": (0.25, 0.0), "open_loop": True}),
@@ -185,20 +205,9 @@ def reproduce(config: str | Path, out_dir: str | Path, *, frames: int | None = N
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     n_frames = int(frames or (512 if quick else 4096))
-    jobs = _jobs(quick)
+    jobs = _jobs(quick, cfg, n_frames)
     n_workers = int(workers or min(2, os.cpu_count() or 1))
-    runs: dict[str, dict] = {}
-    args = [(j, cfg, n_frames) for j in jobs]
-    if n_workers > 1:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("fork")) as ex:
-            for key, res in ex.map(_run_job, args):
-                runs[key] = res
-    else:
-        for a in args:
-            key, res = _run_job(a)
-            runs[key] = res
+    runs, bounds = run_jobs(jobs, cfg, n_frames, n_workers)
     t_runs = time.perf_counter() - t_start
     bench_fps = _speed_benchmark(cfg, min(n_frames, 1024))
 
@@ -223,6 +232,14 @@ def reproduce(config: str | Path, out_dir: str | Path, *, frames: int | None = N
     from services.offline.reproduce_vibration import vibration_experiment, vibration_report_md  # docs/VIBRATIONS.md
 
     results["experiment_vibration"] = vibration_experiment(ctx)
+    from services.offline import reproduce_lmmse as e8
+
+    lm_jobs = [j for j in jobs if j.controller == "lmmse"]
+    results["experiment8"] = e8.predictor_experiment(
+        runs, bounds, train_seed=lm_jobs[0].kwargs["train_seed"], test_seed=int(cfg.bench.atmosphere.seed),
+        frames=n_frames, train_frames=lm_jobs[0].kwargs["train_frames"])
+    results["experiment8"]["figure"] = e8.predictor_figure(runs, bounds, out, ctx.caption())
+    results["experiment8"]["bounds_wall_s"] = {k: b["elapsed_s"] for k, b in bounds.items()}
     fps = [r["summary"]["frames_per_s"] for r in runs.values()]
     results["speed"] = {
         "runs": len(runs),
@@ -234,11 +251,35 @@ def reproduce(config: str | Path, out_dir: str | Path, *, frames: int | None = N
         "total_wall_s": time.perf_counter() - t_start,
     }
     results["acceptance"] = _acceptance(results)
+    results["acceptance"].update(e8.acceptance(results["experiment8"]))
     results["runs"] = {k: r["summary"] for k, r in runs.items()}
     (out / "results.json").write_text(json.dumps(_jsonable(results), indent=2) + "\n")
     report = out / "REPORT.md"
-    report.write_text(_report_md(ctx, results) + "\n" + vibration_report_md(results["experiment_vibration"]))
+    report.write_text(_report_md(ctx, results) + "\n" + vibration_report_md(results["experiment_vibration"]) + "\n"
+                      + e8.predictor_report_md(results["experiment8"], results["experiment8"]["figure"]))
     return report
+
+
+def run_jobs(jobs: list[Job], cfg, frames: int, workers: int | None = None) -> tuple[dict, dict]:
+    """Run independent jobs on a process pool: ``(runs, bounds)``, each keyed by the job's key.
+
+    ``runs`` holds the closed-loop runs (summary, timelines, a few mode series); ``bounds`` the
+    clairvoyant / causal-oracle results (:func:`services.offline.reproduce_lmmse.bounds_run`).
+    """
+    n_workers = int(workers or min(2, os.cpu_count() or 1))
+    runs: dict[str, dict] = {}
+    bounds: dict[str, dict] = {}
+    args = [(j, cfg, frames) for j in jobs]
+    if n_workers > 1:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("fork")) as ex:
+            results = list(ex.map(_run_job, args))
+    else:
+        results = [_run_job(a) for a in args]
+    for key, res in results:
+        (bounds if res.get("kind") == "bounds" else runs)[key] = res
+    return runs, bounds
 
 
 def _speed_benchmark(cfg, frames: int) -> dict[str, float]:
@@ -800,7 +841,7 @@ def _report_md(ctx: _Context, r: dict) -> str:
     a("- `results.json`: every number above, plus each run's full summary (scenario, software version, "
       "clipping counts, frames/s, stability).")
     a("- `fig1_rms_timelines.png`, `fig2_etf.png`, `fig3_psd.png`, `fig4_wrong_wind.png`, `fig5_delays.png`, "
-      "`fig6_psf_profile.png`.")
+      "`fig6_psf_profile.png`, `fig8_predictor.png` (experiment 8, below the vibration analysis).")
     return "\n".join(L) + "\n"
 
 
