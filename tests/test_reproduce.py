@@ -10,7 +10,7 @@ from services.cli import main
 from tests.test_runner import TINY
 
 FIGURES = ("fig1_rms_timelines.png", "fig2_etf.png", "fig3_psd.png", "fig4_wrong_wind.png",
-           "fig5_delays.png", "fig6_psf_profile.png")
+           "fig5_delays.png", "fig6_psf_profile.png", "fig8_predictor.png")
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +31,8 @@ def test_quick_reproduce_writes_report_results_and_figures(quick_run):
         assert p.is_file() and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     report = (out / "REPORT.md").read_text()
     for needle in ("Calibration", "Integrator versus PFC", "Error transfer functions", "Temporal PSDs",
-                   "wrong wind", "Delays", "Error budget", "16x16 phase grid", "pfc-rtc", "Acceptance"):
+                   "wrong wind", "Delays", "Error budget", "16x16 phase grid", "pfc-rtc", "Acceptance",
+                   "learned predictor", "causal oracle", "clairvoyant"):
         assert needle in report, needle
     res = json.loads((out / "results.json").read_text())
     assert res["scenario"]["grid_size"] == 16
@@ -43,6 +44,30 @@ def test_quick_reproduce_writes_report_results_and_figures(quick_run):
                                       "etf_6_0_notch_le_1e-2", "direction_errors_le_45deg_stable"}
     # calibration is measured, not copied: the tiny scenario's total is its own 100 nm
     assert res["calibration"]["plate_still_total_wfs_nm"] == pytest.approx(100.0, rel=0.03)
+
+
+def test_quick_reproduce_shows_the_predictor_against_the_bounds(quick_run):
+    """Experiment 8: the predictor, trained on another screen, beside integrator, PFC and both bounds."""
+    _, out = quick_run
+    e8 = json.loads((out / "results.json").read_text())["experiment8"]
+    assert e8["train_seed"] != e8["test_seed"] == 5
+    (wind,) = e8["winds"]
+    rows = {r["label"]: r for r in wind["rows"]}
+    assert set(rows) == {"integrator", "PFC", "lmmse", "causal oracle", "clairvoyant"}
+    stats = ("rms_residual_wfs_nm", "rms_residual_wfs_mean_per_frame_nm", "rms_residual_wfs_no_reset_nm")
+    for r in rows.values():
+        assert all(r[s] is not None and r[s] > 0 for s in stats), r
+        assert r["ratio_to_integrator"]["rms_residual_wfs_nm"] == pytest.approx(
+            rows["integrator"]["rms_residual_wfs_nm"] / r["rms_residual_wfs_nm"])
+    # the clairvoyant is the calibrated WFS noise (3 nm), the oracle between it and every controller
+    assert rows["clairvoyant"]["rms_residual_wfs_nm"] == pytest.approx(3.0, rel=0.1)
+    assert wind["bounds_ordered"]
+    acc = json.loads((out / "results.json").read_text())["acceptance"]
+    assert acc["bounds_ordered_every_wind"] and acc["lmmse_trained_on_another_seed"]
+    # the predictor's set was trained in the worker, on the training run's frames
+    run = json.loads((out / "results.json").read_text())["runs"]["lmmse_0.25,0"]
+    assert run["controller"] == "lmmse" and run["lmmse_training"]["frames"] == e8["train_frames"]
+    assert run["lmmse_steered_by"] == [0.25, 0.0]
 
 
 def test_bench_run_cli_writes_summary_and_telemetry(tmp_path):

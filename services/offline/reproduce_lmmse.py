@@ -326,18 +326,19 @@ def predictor_figure(runs: dict, bounds: dict, out: Path, caption: str, name: st
     for ax, wind in zip(axes[:, 0], winds):
         w = _wkey(wind)
         ik, pk = ("int_0.25", "pfc_0.25") if wind == (0.25, 0.0) else (f"int_{w}", f"pfc_{w}")
-        curves = [("integrator", runs[ik]["rms_wfs_nm"], runs[ik]["summary"], "tab:green"),
-                  ("PFC", runs[pk]["rms_wfs_nm"], runs[pk]["summary"], "tab:blue"),
-                  ("lmmse", runs[f"lmmse_{w}"]["rms_wfs_nm"], runs[f"lmmse_{w}"]["summary"], "tab:red")]
+        curves = []
         b = bounds.get(f"bounds_{w}")
-        if b is not None:
-            for label, k, c in (("causal oracle", "causal_oracle", "black"), ("clairvoyant", "clairvoyant", "0.6")):
+        if b is not None:  # drawn first, under the controllers: each controller is read against them
+            for label, k, c in (("clairvoyant", "clairvoyant", "0.6"), ("causal oracle", "causal_oracle", "black")):
                 curves.append((label, b[k]["rms_wfs_nm"], {s: b[k][_STAT_OF_BOUNDS[s]] for s in STATS}, c))
+        curves += [("integrator", runs[ik]["rms_wfs_nm"], runs[ik]["summary"], "tab:green"),
+                   ("PFC", runs[pk]["rms_wfs_nm"], runs[pk]["summary"], "tab:blue"),
+                   ("lmmse", runs[f"lmmse_{w}"]["rms_wfs_nm"], runs[f"lmmse_{w}"]["summary"], "tab:red")]
         for label, t, s, c in curves:
             ax.plot(t, color=c, lw=0.7, label=f"{label}: " + " / ".join(
                 "n/a" if s[x] is None else f"{s[x]:.1f}" for x in STATS) + " nm")
         ax.set_yscale("log")
-        ax.yaxis.set_major_locator(FixedLocator([5, 10, 20, 35, 50, 100, 200, 500]))
+        ax.yaxis.set_major_locator(FixedLocator([2, 5, 10, 20, 35, 50, 100, 200, 500]))
         ax.yaxis.set_major_formatter(ScalarFormatter())
         ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_ylabel("RMS residual (WFS) [nm]")
