@@ -120,7 +120,7 @@ def bounds_run(cfg, wind, frames: int) -> dict[str, Any]:
 
 
 def predictor_jobs(cfg, quick: bool, *, train_seed: int | None = None, train_frames: int | None = None,
-                   frames: int | None = None) -> list:
+                   frames: int | None = None, robustness: bool = True) -> list:
     """The experiment's jobs for ``pfc reproduce``'s pool (:class:`services.offline.reproduce.Job`).
 
     Keys: ``lmmse_{w}`` (predictor), ``lmmse_modal_{w}``, ``bounds_{w}``, ``int_{w}`` / ``pfc_{w}`` for
@@ -144,7 +144,7 @@ def predictor_jobs(cfg, quick: bool, *, train_seed: int | None = None, train_fra
         if wind != (0.25, 0.0):
             jobs.append(Job(f"int_{w}", "integrator", {"wind": wind}))
             jobs.append(Job(f"pfc_{w}", "pfc", {"wind": wind}))
-        if quick:
+        if quick or not robustness:
             continue
         for name, (deg, scale) in ERRORS.items():
             wrong = _rotate(wind, deg, scale)
@@ -355,7 +355,7 @@ def predictor_figure(runs: dict, bounds: dict, out: Path, caption: str, name: st
 
 # --------------------------------------------------------------------------- alone
 def run(config: str, *, frames: int = 4096, train_seed: int | None = None, test_seed: int | None = None,
-        quick: bool = False, workers: int | None = None, out: Path | None = None) -> dict:
+        quick: bool = False, workers: int | None = None, out: Path | None = None, robustness: bool = True) -> dict:
     """The experiment alone (its jobs, plus integrator and PFC along x and experiment 4's two PFC runs)."""
     from services.config import load_config
     from services.offline.reproduce import Job, run_jobs
@@ -365,9 +365,9 @@ def run(config: str, *, frames: int = 4096, train_seed: int | None = None, test_
     if test_seed is not None:
         cfg = with_overrides(cfg, {"bench.atmosphere.seed": int(test_seed)})
     seed = train_seed_for(cfg, train_seed)
-    jobs = predictor_jobs(cfg, quick, train_seed=seed, frames=frames)
+    jobs = predictor_jobs(cfg, quick, train_seed=seed, frames=frames, robustness=robustness)
     jobs += [Job("int_0.25", "integrator", {"wind": (0.25, 0.0)}), Job("pfc_0.25", "pfc", {"wind": (0.25, 0.0)})]
-    if not quick:
+    if not quick and robustness:
         for deg in (15, 30):
             a = math.radians(deg)
             jobs.append(Job(f"wrong_dir_{deg}", "pfc", {"wind": (0.25, 0.0),
@@ -391,13 +391,14 @@ def main(argv=None) -> int:
                    "(default: the test seed + 1; never the test seed)")
     p.add_argument("--test-seed", type=int, default=None, help="atmosphere seed of the test runs (default: the config's)")
     p.add_argument("--quick", action="store_true", help="the x wind only, no robustness")
+    p.add_argument("--no-robustness", action="store_true", help="no wrong-wind runs")
     p.add_argument("--workers", type=int, default=None)
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     res = run(args.config, frames=args.frames, train_seed=args.train_seed, test_seed=args.test_seed,
-              quick=args.quick, workers=args.workers, out=out)
+              quick=args.quick, workers=args.workers, out=out, robustness=not args.no_robustness)
     res["wall_s"] = time.perf_counter() - t0
     from services.offline.reproduce import _jsonable
 
