@@ -238,19 +238,43 @@ class MirrorSlopeModel:
     ``(y, x)`` on corner ``(y, x)``); woofer: each actuator's slopes (``woofer_sx``, ``woofer_sy``
     (n_act, N, N), e.g. Fried slopes of its influence function on corners 0..N); tip/tilt mirror:
     a plane of its command's slopes. POL slopes are the measured slopes plus these for the
-    commands in force. Built from the loop's own mirror models; a measured interaction matrix
-    (``pfc calibrate``, not built yet) would replace the woofer and tweeter parts.
+    commands in force. Built from the loop's own mirror models, or measured (``pfc calibrate``,
+    :class:`pfc_core.calibration.InteractionModel`): then the tweeter is a measured kernel
+    around each pixel and the tip/tilt mirror two measured slope maps.
+
+    Parameters
+    ----------
+    woofer_sx, woofer_sy : (n_act, N, N)
+        Slopes per nm of each woofer actuator.
+    aperture : (N, N) bool, optional
+        The slopes are zero outside.
+    tweeter_kernel : (2, K, K), optional
+        Measured slopes around a pixel poked with 1 nm (``kernel[a, r + dy, r + dx]`` at
+        subaperture ``pixel + (dy, dx)``, periodic); None: the Fried model.
+    tip_tilt_slopes : (2, 2, N, N), optional
+        Measured slopes ``[i, a]`` per nm/subap of tip/tilt command ``i``; None: a plane.
+
+    The measured path (either given) runs in numpy: the tweeter's kernel is applied as its
+    transfer function (two real FFTs and an inverse pair per call), the tip/tilt maps as two
+    more columns of the woofer's matrix. Without them the model is the built-in one, unchanged.
     """
 
-    def __init__(self, woofer_sx: np.ndarray, woofer_sy: np.ndarray, aperture: np.ndarray | None = None) -> None:
+    def __init__(self, woofer_sx: np.ndarray, woofer_sy: np.ndarray, aperture: np.ndarray | None = None, *,
+                 tweeter_kernel: np.ndarray | None = None, tip_tilt_slopes: np.ndarray | None = None) -> None:
         wx = np.asarray(woofer_sx, float)
         wy = np.asarray(woofer_sy, float)
         if wx.ndim != 3 or wx.shape != wy.shape or wx.shape[1] != wx.shape[2]:
             raise ValueError(f"woofer slopes must be two (n_act, N, N) arrays, got {wx.shape} and {wy.shape}")
         self.n = n = wx.shape[1]
+        self.n_act = wx.shape[0]
         self._w = np.ascontiguousarray(np.stack([wx, wy], axis=1).reshape(wx.shape[0], 2 * n * n).T)  # (2N^2, n_act)
         self._ap = None if aperture is None or np.all(aperture) else np.asarray(aperture, bool)
         self._c = np.zeros((n + 1, n + 1))
+        self.measured = tweeter_kernel is not None or tip_tilt_slopes is not None
+        if self.measured:
+            self._setup_measured(tweeter_kernel, tip_tilt_slopes)
+            self._kernel = None
+            return
         # compiled: the woofer's slopes from BLAS, the rest in one pass (pfc_core._kernels)
         self._kernel = _kernels.entry("mirror_slopes") if _kernels.enabled() else None
         if self._kernel is not None:
@@ -259,8 +283,52 @@ class MirrorSlopeModel:
             self._k_ap = np.ones((n, n)) if self._ap is None else self._ap.astype(float)
             self._k_tt = np.zeros(2)
 
+    def _setup_measured(self, tweeter_kernel, tip_tilt_slopes) -> None:
+        """The measured path's matrices: the tweeter kernel's transfer function, tip/tilt as two more columns."""
+        n = self.n
+        if tweeter_kernel is None:
+            from pfc_core.calibration import fried_kernel  # noqa: PLC0415 - calibration imports lmmse lazily too
+
+            tweeter_kernel = fried_kernel(1)
+        k = np.asarray(tweeter_kernel, float)
+        if k.ndim != 3 or k.shape[0] != 2 or k.shape[1] != k.shape[2] or k.shape[1] % 2 != 1 or k.shape[1] > n:
+            raise ValueError(f"tweeter kernel must be (2, K, K) with K odd and <= {n}, got {k.shape}")
+        r = k.shape[1] // 2
+        full = np.zeros((2, n, n))
+        d = np.arange(-r, r + 1) % n
+        full[:, d[:, None], d[None, :]] = k  # periodic: the offset (dy, dx) at (dy mod N, dx mod N)
+        self._tw_h = np.fft.rfft2(full)  # (2, N, N//2+1): slopes = irfft2(rfft2(c) H), a periodic convolution
+        if tip_tilt_slopes is None:
+            tt = np.zeros((2, 2, n, n))
+            tt[0, 0] = tt[1, 1] = 1.0  # a plane of the command's slopes
+        else:
+            tt = np.asarray(tip_tilt_slopes, float)
+            if tt.shape != (2, 2, n, n):
+                raise ValueError(f"tip/tilt slopes must be (2, 2, {n}, {n}), got {tt.shape}")
+        self._w = np.ascontiguousarray(np.concatenate([self._w, tt.reshape(2, 2 * n * n).T], axis=1))
+        self._cmd = np.zeros(self._w.shape[1])  # woofer command then tip/tilt command
+
+    def _measured_slopes_into(self, woofer_command, tweeter_command, tip_tilt_command, out: np.ndarray) -> np.ndarray:
+        n = self.n
+        t = np.asarray(tweeter_command, float)
+        if t.shape != (n, n):
+            raise ValueError(f"tweeter command has shape {t.shape}, expected {(n, n)}")
+        cmd = self._cmd
+        cmd[: self.n_act] = woofer_command
+        if tip_tilt_command is None:
+            cmd[self.n_act:] = 0.0
+        else:
+            cmd[self.n_act:] = tip_tilt_command[:2]
+        out.reshape(-1)[:] = self._w @ cmd
+        out += np.fft.irfft2(np.fft.rfft2(t)[None] * self._tw_h, s=(n, n))
+        if self._ap is not None:
+            out *= self._ap
+        return out
+
     def slopes_into(self, woofer_command, tweeter_command, tip_tilt_command, out: np.ndarray) -> np.ndarray:
         """Write the slopes of these commands into ``out`` (2, N, N); ``tip_tilt_command`` may be None."""
+        if self.measured:
+            return self._measured_slopes_into(woofer_command, tweeter_command, tip_tilt_command, out)
         n = self.n
         if (self._kernel is not None and isinstance(out, np.ndarray) and out.dtype == np.float64
                 and out.shape == (2, n, n) and out.flags.c_contiguous and out.flags.writeable):

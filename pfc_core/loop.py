@@ -163,6 +163,11 @@ class FastLoop:
         Send the tip/tilt loop's command to a separate tip/tilt mirror
         (:attr:`LoopOutput.tip_tilt_command`, a plane of those slopes) instead
         of the woofer.
+    mirror_model : pfc_core.lmmse.MirrorSlopeModel, optional
+        The interaction model of the POL slopes (:attr:`pol_slopes`), e.g. a measured one
+        (:meth:`pfc_core.calibration.InteractionModel.mirror_slope_model`, ``pfc calibrate``);
+        default: built from the loop's own mirror models. It must have the loop's grid and
+        woofer actuators. The POL modes and the woofer compensation keep the built-in model.
 
     Attributes
     ----------
@@ -189,6 +194,7 @@ class FastLoop:
         tip_tilt_leak: float = 0.99,
         compensate_woofer: bool = True,
         tip_tilt_mirror: bool = False,
+        mirror_model=None,
     ) -> None:
         n = int(getattr(reconstructor, "n", -1))
         try:
@@ -271,8 +277,17 @@ class FastLoop:
         # (``record_pol_slopes``); not in the fused PFC frame. A ring of the mirrors' slopes per command frame.
         from pfc_core.lmmse import MirrorSlopeModel  # noqa: PLC0415 - the model lives with its one user
 
-        self._mirror_model = MirrorSlopeModel(*self._woofer_slopes(reconstructor, dm_chain),
-                                              getattr(reconstructor, "aperture", None))
+        if mirror_model is None:
+            mirror_model = MirrorSlopeModel(*self._woofer_slopes(reconstructor, dm_chain),
+                                            getattr(reconstructor, "aperture", None))
+        elif not isinstance(mirror_model, MirrorSlopeModel):
+            raise LoopError(f"mirror_model must be a MirrorSlopeModel, got {type(mirror_model).__name__}")
+        elif mirror_model.n != n or mirror_model.n_act != dm_chain.woofer.n_actuators:
+            raise LoopError(f"mirror_model is for N = {mirror_model.n} with {mirror_model.n_act} woofer actuators; "
+                            f"the loop has N = {n} and {dm_chain.woofer.n_actuators}")
+        self._mirror_model = mirror_model
+        self._poke = None  # a running poke session (start_calibration)
+        self._poke_restore_closed = False
         self._mslopes = np.zeros((self.delay_frames, 2, n, n))
         self._pol_slopes = np.zeros((2, n, n))
         self._mslopes_valid = 0  # consecutive frames whose mirror slopes are in the ring
@@ -496,6 +511,8 @@ class FastLoop:
             and sy.shape == self._position.shape
         ):
             return self._step_fused(sx, sy) if self._fused else self._step_front(sx, sy)
+        if self._poke is not None and self._poke.done:
+            self.stop_calibration()  # the loop's own state is back from this frame on
         clock = time.perf_counter_ns
         t0 = clock()
         if self._ftr_out:
@@ -562,6 +579,8 @@ class FastLoop:
             act.fill(0.0)
             if want_slopes:
                 ms.fill(0.0)
+            if self._poke is not None:
+                self._poke_frame(sx, sy, out)
             t2 = t3 = t4 = clock()
             out.command_modes = self._zero_modes
             self._counters["open_frames"] += 1
@@ -757,6 +776,53 @@ class FastLoop:
             self.tip_tilt_controller.start_from(self._tt_cmd)
         self._update_fused()
         self._counters["controller_swaps"] += 1
+
+    # ------------------------------------------------------------ calibration
+    @property
+    def calibrating(self) -> bool:
+        """True while a poke session (:meth:`start_calibration`) has the mirrors."""
+        return self._poke is not None
+
+    def start_calibration(self, session) -> None:
+        """Hand the mirrors to a poke session (:class:`pfc_core.calibration.PokeSession`) from the next frame.
+
+        The loop opens (its controller stops, the DM chain is flattened), and each frame's
+        outputs carry the session's commands instead of zeros, after the session has seen the
+        frame's slopes. When the session is done (its last frames send zeros, so the mirrors
+        are flat again) the loop's own command buffers come back and, if the loop was closed,
+        it closes again from flat mirrors. The POL during the session counts no mirrors (it is
+        not an open-loop phase then). :meth:`stop_calibration` ends it early.
+        """
+        if self._poke is not None:
+            raise LoopError("a calibration is already running")
+        for name, shape in (("woofer_command", (self.dm_chain.woofer.n_actuators,)),
+                            ("tweeter_command", (self.n, self.n)), ("tip_tilt_command", (2,))):
+            if np.shape(getattr(session, name, None)) != shape:
+                raise LoopError(f"poke session's {name} is not a {shape} array")
+        self._poke_restore_closed = self.loop_closed
+        self.open_loop()
+        self._poke = session
+
+    def stop_calibration(self) -> None:
+        """End a poke session now (the mirrors flatten from the next command; the loop state comes back)."""
+        if self._poke is None:
+            return
+        self._poke = None
+        out = self._out
+        out.woofer_command = self.dm_chain.woofer_command
+        out.tweeter_command = self.dm_chain.tweeter_command
+        out.tip_tilt_command = self._tt_mirror_cmd
+        if self._poke_restore_closed:
+            self.close_loop()
+
+    def _poke_frame(self, sx, sy, out: LoopOutput) -> None:
+        """One frame of the poke session: it sees the slopes, the outputs carry its commands."""
+        p = self._poke
+        p.observe(sx, sy)
+        p.command()  # zeros over the session's last D frames: the mirrors are flat when it ends
+        out.woofer_command = p.woofer_command
+        out.tweeter_command = p.tweeter_command
+        out.tip_tilt_command = p.tip_tilt_command
 
     def open_loop(self) -> None:
         """Flatten the DMs and stop the controller (POL = residual once the in-flight commands have landed)."""

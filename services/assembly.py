@@ -32,6 +32,7 @@ import numpy as np
 from bench_sim.atmosphere import TABLE_MAX_BYTES
 from bench_sim.bench import Bench
 from pfc_core.aperture import pupil_mask
+from pfc_core.calibration import InteractionModel, PokePlan, config_fingerprint
 from pfc_core.coefficients import CoefficientSet, WindLayer, require_validated
 from pfc_core.controllers import Controller, LeakyIntegrator, PredictiveController
 from pfc_core.dm import WooferModel
@@ -58,6 +59,9 @@ __all__ = [
     "default_coefficients",
     "known_wind_coefficients",
     "build_fast_loop",
+    "calibration_identity",
+    "poke_plan",
+    "load_interaction_model",
     "wind_model_options",
     "identify_and_design",
 ]
@@ -340,6 +344,10 @@ def build_fast_loop(
     else:
         ctrl = controller
     tt = getattr(cfg.bench.dm, "tip_tilt", None) or cfg.controller.integrator
+    mirror_model = None
+    if cfg.fastloop.calibration:
+        mirror_model = load_interaction_model(cfg, cfg.fastloop.calibration,
+                                              tip_tilt_mirror=tip_tilt_mirror).mirror_slope_model()
     return FastLoop(
         ftr,
         ctrl,
@@ -349,7 +357,53 @@ def build_fast_loop(
         tip_tilt_gain=tt.gain,
         tip_tilt_leak=tt.leak,
         tip_tilt_mirror=tip_tilt_mirror,
+        mirror_model=mirror_model,
     )
+
+
+def calibration_identity(cfg: PfcConfig, *, tip_tilt_mirror: bool = True) -> dict:
+    """What an interaction model depends on: grid, pupil, delay, the mirrors' actuators.
+
+    Not the atmosphere, the noise, strokes, leaks or the controller: a file stays valid
+    while those change. Hashed into the file's fingerprint (:func:`pfc_core.calibration.config_fingerprint`).
+    """
+    s, dm = _check_cfg(cfg).system, cfg.bench.dm
+    return {
+        "grid_size": s.grid_size, "pupil_diameter_subap": s.pupil_diameter_subap, "pupil_shape": s.pupil_shape,
+        "central_obstruction": s.central_obstruction, "delay_frames": s.delay_frames,
+        "woofer_actuators_across": dm.woofer.actuators_across, "tip_tilt_mirror": bool(tip_tilt_mirror),
+        "wfs_oversampling": cfg.bench.wfs.oversampling,
+    }
+
+
+def poke_plan(cfg: PfcConfig) -> PokePlan:
+    """The :class:`pfc_core.calibration.PokePlan` of ``calibration`` for this system."""
+    c = _check_cfg(cfg).calibration
+    d = cfg.system.delay_frames
+    r = c.tweeter_radius
+    return PokePlan(
+        n=cfg.system.grid_size, n_act=build_woofer(cfg).n_actuators, delay_frames=d,
+        woofer_amplitude_nm=c.woofer_amplitude_nm, tweeter_amplitude_nm=c.tweeter_amplitude_nm,
+        tip_tilt_amplitude_nm=c.tip_tilt_amplitude_nm,
+        settle_frames=d + 1 if c.settle_frames is None else c.settle_frames,  # a frame late is not a poke lost
+        average_frames=c.average_frames, code_spread=c.code_spread, tweeter_radius=r,
+        tweeter_spacing=2 * r + 1 if c.tweeter_spacing is None else c.tweeter_spacing,
+    )
+
+
+def load_interaction_model(cfg: PfcConfig, path, *, tip_tilt_mirror: bool = True) -> InteractionModel:
+    """The interaction model in ``path``, checked against this configuration.
+
+    Raises :class:`pfc_core.calibration.CalibrationError` naming the file and what differs
+    (grid, actuators, delay, or which fingerprinted field) for a file made for another system.
+    """
+    from services.calibration_file import read_interaction_model  # noqa: PLC0415 - file I/O only when asked
+
+    model = read_interaction_model(path)
+    identity = calibration_identity(cfg, tip_tilt_mirror=tip_tilt_mirror)
+    model.check_system(cfg.system.grid_size, build_woofer(cfg).n_actuators, cfg.system.delay_frames,
+                       config_fingerprint(identity), identity, what=f"calibration file {path}")
+    return model
 
 
 def wind_model_options(cfg: PfcConfig) -> dict:

@@ -436,6 +436,31 @@ class FastLoopConfig(_Strict):
         float, Field(ge=1, le=10, allow_inf_nan=False,
                      description="an integrator gain/leak is taken only if the loop is still stable at this times the gain"),
     ] = 1.5
+    calibration: Annotated[
+        str | None,
+        Field(description="interaction-model file (`pfc calibrate --out`) the POL slopes use; None: the built-in model"),
+    ] = None
+
+
+class CalibrationConfig(_Strict):
+    """The poke plan of ``pfc calibrate`` (docs/CALIBRATION.md): amplitudes, frames, tweeter kernel."""
+
+    woofer_amplitude_nm: Annotated[
+        float, Field(ge=0, allow_inf_nan=False, description="woofer actuator poke, nm (0: woofer not poked)")] = 500.0
+    tweeter_amplitude_nm: Annotated[
+        float, Field(ge=0, allow_inf_nan=False, description="tweeter pixel poke, nm (0: tweeter not poked)")] = 200.0
+    tip_tilt_amplitude_nm: Annotated[
+        float, Field(ge=0, allow_inf_nan=False, description="tip/tilt plane poke, nm/subap (0: not poked)")] = 50.0
+    settle_frames: Annotated[
+        int | None, Field(ge=1, le=100, description="frames discarded after each poke (None: delay + 1)")] = None
+    average_frames: Annotated[int, Field(ge=1, le=1000, description="frames averaged per block of a poke code")] = 1
+    code_spread: Annotated[
+        int, Field(ge=2, le=1024, description="Hadamard code order >= this x (modes + 1): a longer plan, "
+                                              "a narrower band, less turbulence in the responses")] = 16
+    tweeter_radius: Annotated[int, Field(ge=1, le=8, description="half width of the measured tweeter kernel")] = 2
+    tweeter_spacing: Annotated[
+        int | None, Field(ge=3, le=64, description="pixels between pokes of a tweeter comb (None: 2 radius + 1)")] = None
+    timeout_s: Annotated[float, Field(gt=0, le=3600, description="`pfc calibrate` gives up after this long")] = 120.0
 
 
 class RecorderConfig(_Strict):
@@ -477,6 +502,7 @@ class PfcConfig(_Strict):
     fastloop: FastLoopConfig = FastLoopConfig()
     scheduling: SchedulingConfig = SchedulingConfig()
     recorder: RecorderConfig = RecorderConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
 
     @model_validator(mode="after")
     def _vibrations_on_grid(self) -> "PfcConfig":
