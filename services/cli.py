@@ -12,7 +12,7 @@ import sys
 
 _COMMAND_MODULES = (
     "services.cli_bench", "services.cli_windid", "services.cli_serve", "services.cli_up", "services.cli_record",
-    "services.cli_export", "services.cli_view", "services.cli_design",
+    "services.cli_export", "services.cli_view", "services.cli_design", "services.cli_calibrate",
 )
 
 

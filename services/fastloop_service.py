@@ -24,7 +24,7 @@ hand-off (:meth:`FastLoopService._hand_off`)
     it, so telemetry never holds this interpreter's GIL; frames it could not
     keep up with are counted (``telemetry_dropped``), the loop never waits.
 
-The control thread (``Service`` base) answers ``control/controller|gain|leak|loop``
+The control thread (``Service`` base) answers ``control/controller|gain|leak|loop|auto|calibrate``
 and ``status/fastloop`` queries and receives ``control/coefficients`` puts. It
 has the coefficient worker process decode and validate a set (the only
 validation a set gets in the fast loop), builds the new controller, stages it
@@ -210,6 +210,7 @@ class FastLoopService(Service):
         self._rate_t0 = time.perf_counter()
         self._rate_f0 = 0
         self.rate_hz = 0.0
+        self._calibration: tuple[Any, int, str] | None = None  # (PokeSession, first frame, failure) of the last one
 
     @staticmethod
     def _version_of(controller) -> int:
@@ -223,7 +224,7 @@ class FastLoopService(Service):
         self.pub_commands = declare_publisher(self.session, k.commands, "loop")
         self.pub_ack = declare_publisher(self.session, k.coefficients_ack, "control")
         self.pub_watchdog = declare_publisher(self.session, k.telemetry("watchdog"), "control")
-        for name in ("controller", "gain", "leak", "loop", "auto"):
+        for name in ("controller", "gain", "leak", "loop", "auto", "calibrate"):
             self.add_queryable(k.control(name), self._make_control_handler(name))
         self.add_subscription(k.coefficients, self._on_coefficients)
         self._start_publisher()
@@ -674,7 +675,63 @@ class FastLoopService(Service):
 
         return _Change(what, apply, "integrator", -1)
 
+    def _calibrate(self, req) -> bytes:
+        """``control/calibrate``: start the poke plan, report on it, or cancel it (docs/CALIBRATION.md).
+
+        The session runs in the loop's thread (:meth:`pfc_core.loop.FastLoop.start_calibration`:
+        the loop opens, its outputs carry the pokes, its state comes back when the plan ends);
+        this thread only stages it and, once it is done, decodes nothing more than the sums the
+        session kept. ``result`` replies with a ``calibration`` message.
+        """
+        cal = self._calibration
+        if req.action == "result":
+            if cal is None:
+                return wire.encode_calibration("idle", reason="no calibration was started")
+            session, first_frame, failed = cal
+            common = {"frames_done": min(session.frame, session.total_frames), "frames_total": session.total_frames,
+                      "plan": session.plan.to_dict(), "tip_tilt": session.tip_tilt, "first_frame": first_frame}
+            if failed:
+                return wire.encode_calibration("failed", reason=failed, **common)
+            if not session.done:
+                return wire.encode_calibration("running", **common)
+            responses, spares = session.responses()
+            return wire.encode_calibration("done", responses=responses, spares=spares,
+                                           aperture=self.assembly.build_aperture(self.cfg), **common)
+        if req.action == "cancel":
+            if cal is None or cal[0].done or cal[2]:
+                return self._reply("calibrate", applied=False, reason="no calibration is running")
+            ch = self._stage(_Change("calibrate", self.loop.stop_calibration, self.controller_kind, self.version))
+            if ch.frame >= 0:
+                self._calibration = (cal[0], cal[1], "cancelled by the operator")
+            return self._reply("calibrate", ch, reason="cancelled; the loop's state is restored")
+        if self.loop.calibrating:
+            raise ValueError("a calibration is already running (`pfc calibrate` follows it; cancel it first)")
+        done = self.frames_done
+        deadline = time.monotonic() + 1.0
+        while self.frames_done == done and time.monotonic() < deadline:
+            time.sleep(0.005)
+        if self.frames_done == done:
+            raise ValueError("the loop is not running: no slopes arrived in the last second (is the bench up?)")
+        from pfc_core.calibration import PokeSession
+
+        cfg = self.cfg
+        if req.code_spread is not None:
+            cfg = cfg.model_copy(update={"calibration": cfg.calibration.model_copy(
+                update={"code_spread": req.code_spread})})
+        session = PokeSession(self.assembly.poke_plan(cfg), tip_tilt=self.loop.tip_tilt_mirror)
+        ch = self._stage(_Change("calibrate", lambda: self.loop.start_calibration(session), self.controller_kind,
+                                 self.version))
+        if ch.frame >= 0:
+            self._calibration = (session, ch.frame, "")
+            self.log.info("calibration: %d modes poked over %d frames from frame %d", session.n_modes,
+                          session.total_frames, ch.frame)
+        return self._reply("calibrate", ch, reason=f"{session.n_modes} modes over {session.total_frames} frames")
+
     def _handle(self, name: str, req) -> bytes:
+        if name == "calibrate":
+            return self._calibrate(req)
+        if self.loop.calibrating and name in ("loop", "controller", "gain", "leak", "auto"):
+            raise ValueError("a calibration has the mirrors: wait for it (or `pfc calibrate` cancel) and ask again")
         if name == "auto":
             return self._set_auto(req.state == "on")
         if name == "loop":

@@ -139,7 +139,7 @@ def _rules() -> dict[str, dict]:
         _rule("view-presence", ["liveliness_token"], [f"{_L}/alive/view"]),
         _rule("view-serve", ["declare_queryable", "reply"], _serves("view")),
     ]
-    controls = {"fastloop": ("controller", "gain", "leak", "loop", "auto"), "windid": ("identify",),
+    controls = {"fastloop": ("controller", "gain", "leak", "loop", "auto", "calibrate"), "windid": ("identify",),
                 "recorder": ("record",), "bench": ()}
     for name, queryables in controls.items():
         # alive/<service> and status/<service> come only from that service

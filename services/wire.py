@@ -67,6 +67,10 @@ __all__ = [
     "AutoRequest",
     "IdentifyRequest",
     "RecordRequest",
+    "CalibrateRequest",
+    "CalibrationMsg",
+    "encode_calibration",
+    "decode_calibration",
     "ControlReply",
     "encode_request",
     "decode_request",
@@ -772,7 +776,21 @@ class RecordRequest(_Msg):
         return v
 
 
+class CalibrateRequest(_Msg):
+    """``control/calibrate``: the fast loop's poke plan (``pfc calibrate``, docs/CALIBRATION.md).
+
+    ``start`` runs the plan of the fast loop's ``[calibration]`` (``code_spread`` may override its
+    length) from the next frame; ``result`` asks for its progress, then its decoded responses
+    (a ``calibration`` message); ``cancel`` stops it and restores the loop's state.
+    """
+
+    type: Literal["calibrate"] = "calibrate"
+    action: Literal["start", "result", "cancel"] = "start"
+    code_spread: int | None = Field(default=None, ge=2, le=1024)
+
+
 _REQUESTS: dict[str, type[_Msg]] = {
+    "calibrate": CalibrateRequest,
     "record": RecordRequest,
     "controller": ControllerRequest,
     "gain": ValueRequest,
@@ -797,6 +815,75 @@ class ControlReply(_Msg):
     frame: int = Field(default=-1, ge=-2, le=MAX_WIRE_INT)
     controller: str = ""
     version: int = Field(default=-1, ge=-1, le=MAX_WIRE_INT)
+
+
+@dataclass(frozen=True)
+class CalibrationMsg:
+    """Reply to ``control/calibrate`` ``result``: the state of the fast loop's calibration and, once done, its data.
+
+    ``responses`` (M, 2, N, N) float32: slopes per unit command of each mode of the plan
+    (:meth:`pfc_core.calibration.PokePlan.modes` order); ``spares`` (M, 2, N, N): the spare rows
+    of the code decoded the same way (the disturbance alone, for the error estimate); ``aperture``
+    (N, N) bool. Arrays only when ``state == "done"``.
+    """
+
+    state: str  # idle | running | done | failed
+    frames_done: int
+    frames_total: int
+    reason: str
+    plan: dict
+    tip_tilt: bool
+    first_frame: int
+    responses: np.ndarray | None = None
+    spares: np.ndarray | None = None
+    aperture: np.ndarray | None = None
+
+
+_CALIBRATION_STATES = ("idle", "running", "done", "failed")
+
+
+def encode_calibration(state: str, *, frames_done: int = 0, frames_total: int = 0, reason: str = "",
+                       plan: dict | None = None, tip_tilt: bool = False, first_frame: int = -1,
+                       responses: np.ndarray | None = None, spares: np.ndarray | None = None,
+                       aperture: np.ndarray | None = None) -> bytes:
+    """msgpack bytes of a ``calibration`` message (float32 responses: 4 bytes of an estimate good to ~1e-3)."""
+    if state not in _CALIBRATION_STATES:
+        raise WireError("field", f"calibration state {state!r} is not one of {_CALIBRATION_STATES}")
+    m = {"schema": SCHEMA_VERSION, "type": "calibration", "t_ns": time.time_ns(), "state": state,
+         "frames_done": int(frames_done), "frames_total": int(frames_total), "reason": str(reason),
+         "plan": _plain(plan or {}), "tip_tilt": bool(tip_tilt), "first_frame": int(first_frame)}
+    if state == "done":
+        m["arrays"] = {"responses": encode_array(np.asarray(responses, np.float32)),
+                       "spares": encode_array(np.asarray(spares, np.float32)),
+                       "aperture": encode_array(np.asarray(aperture, bool))}
+    return pack(m)
+
+
+def decode_calibration(payload: Any) -> CalibrationMsg:
+    """Decode and check a ``calibration`` message (arrays' shapes against each other, finite values)."""
+    m = unpack(payload, "calibration")
+    state = m.get("state")
+    if state not in _CALIBRATION_STATES:
+        raise WireError("field", f"calibration state {state!r} is not one of {_CALIBRATION_STATES}")
+    for name in ("frames_done", "frames_total", "first_frame"):
+        if not isinstance(m.get(name), int) or isinstance(m.get(name), bool):
+            raise WireError("field", f"calibration {name} must be an integer, got {m.get(name)!r}")
+    if not isinstance(m.get("plan"), dict) or not isinstance(m.get("tip_tilt"), bool):
+        raise WireError("field", "calibration plan must be a map and tip_tilt a boolean")
+    arrays: dict[str, np.ndarray | None] = {"responses": None, "spares": None, "aperture": None}
+    if state == "done":
+        a = m.get("arrays")
+        if not isinstance(a, dict):
+            raise WireError("field", "a finished calibration carries its arrays")
+        r = decode_array(a.get("responses"), "responses", dtypes=("<f4", "<f8"), finite=True)
+        z = decode_array(a.get("spares"), "spares", dtypes=("<f4", "<f8"), finite=True)
+        if r.ndim != 4 or r.shape[1] != 2 or r.shape[2] != r.shape[3] or z.ndim != 4 or z.shape[1:] != r.shape[1:]:
+            raise WireError("field", f"calibration responses {r.shape} / spares {z.shape} are not (M, 2, N, N)")
+        ap = decode_array(a.get("aperture"), "aperture", shape=r.shape[2:], dtypes=("|b1",))
+        arrays = {"responses": r, "spares": z, "aperture": ap}
+    return CalibrationMsg(state=state, frames_done=m["frames_done"], frames_total=m["frames_total"],
+                          reason=str(m.get("reason", "")), plan=m["plan"], tip_tilt=m["tip_tilt"],
+                          first_frame=m["first_frame"], **arrays)
 
 
 def _model_to_msg(model: _Msg) -> bytes:
