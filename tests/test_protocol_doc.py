@@ -53,7 +53,8 @@ def test_the_parser_reads_tables_under_field_headings():
     assert documented_fields(text) == {"x": {"a", "b", "c"}}
     doc = documented_fields(DOC.read_text())
     for key in ("slopes", "commands", "telemetry", "telemetry/residual", "telemetry/windid", "status",
-                "status/fastloop", "status/windid", "status/recorder", "reply", "record", "coefficients"):
+                "status/fastloop", "status/windid", "status/recorder", "reply", "record", "coefficients",
+                "request/calibrate", "calibration", "calibration.arrays"):
         assert doc.get(key), f"PROTOCOL.md has no field table for {key}"
 
 
@@ -95,6 +96,21 @@ def test_every_field_the_services_send_is_documented(tmp_path, procs):
                   *(f"telemetry/{s}" for s in (*wire.TELEMETRY_STREAMS, "bench", "windid"))}
         wait_until(lambda: wanted <= set(captured), timeout_s=60,
                    what=lambda: f"messages on {sorted(wanted - set(captured))}")
+        # a calibration's reply, its progress, then its data (the shortest plan: 2 modes' worth of code)
+        calibrate = {}
+        for action in ("start", "result"):
+            got = transport.query(session, keys.control("calibrate"), wire.encode_request(
+                wire.CalibrateRequest(action=action, code_spread=2)), timeout_s=5.0)
+            assert got and got[0][2], "control/calibrate did not answer"
+            calibrate[action] = msgpack.unpackb(got[0][1], raw=False)
+
+        def calibration_done():
+            got = transport.query(session, keys.control("calibrate"), wire.encode_request(
+                wire.CalibrateRequest(action="result")), timeout_s=5.0)
+            m = msgpack.unpackb(got[0][1], raw=False) if got else {}
+            return m if m.get("state") == "done" else None
+
+        calibrate["done"] = wait_until(calibration_done, timeout_s=60, what="a finished calibration")
         replies = {}
         for name, req in (("controller", wire.encode_request(wire.ControllerRequest(controller="integrator"))),
                           ("identify", None),
@@ -133,8 +149,12 @@ def test_every_field_the_services_send_is_documented(tmp_path, procs):
         check(f"control/{name} reply", ("reply",), r)
     check("control/record request", ("record",), msgpack.unpackb(
         encode_record_request(RecordRequest(path="x.h5", frames=1, streams=["pol"])), raw=False))
+    check("control/calibrate start reply", ("reply",), calibrate["start"])
+    check("control/calibrate result", ("calibration",), calibrate["result"])
+    check("control/calibrate done", ("calibration",), calibrate["done"])
+    check("control/calibrate arrays", ("calibration.arrays",), calibrate["done"]["arrays"])
     for req in (wire.ControllerRequest(controller="pfc"), wire.ValueRequest(type="gain", value=0.2),
-                wire.LoopRequest(state="open")):
+                wire.LoopRequest(state="open"), wire.CalibrateRequest()):
         check(f"control/{req.type} request", (f"request/{req.type}",), msgpack.unpackb(wire.encode_request(req)))
     for name, st in status.items():
         check(f"status/{name}", ("status", f"status/{name}"), st)
