@@ -518,7 +518,7 @@ def _kernel_samples(plan: PokePlan, offset, response: np.ndarray, aperture: np.n
 
 def fit_interaction(plan: PokePlan, responses: np.ndarray, aperture: np.ndarray, *, tip_tilt: bool = True,
                     spare_responses: np.ndarray | None = None, fingerprint: str = "", identity: dict | None = None,
-                    source: str = "") -> InteractionModel:
+                    source: str = "", woofer_support_sigma: float = 3.0) -> InteractionModel:
     """The interaction model of a finished poke session's responses (:meth:`PokeSession.responses`).
 
     Parameters
@@ -532,6 +532,11 @@ def fit_interaction(plan: PokePlan, responses: np.ndarray, aperture: np.ndarray,
     spare_responses : (S, 2, N, N), optional
         The decoding of the code's spare rows per unit amplitude (:meth:`PokeSession.responses`):
         disturbance alone, their RMS over an amplitude is the error estimate of a response.
+    woofer_support_sigma : float
+        With the spares: woofer slopes weaker than this many times one value's estimated error,
+        and not next to a stronger one, are set to zero (an actuator's reach is local; what is
+        measured beyond it is turbulence). 0 keeps every value as measured. The woofer's
+        ``noise`` entry is the error *before* this step (an upper bound after it).
     """
     modes = plan.modes(tip_tilt)
     n = plan.n
@@ -556,16 +561,37 @@ def fit_interaction(plan: PokePlan, responses: np.ndarray, aperture: np.ndarray,
                                "use a smaller tweeter_radius")
     k = 2 * plan.tweeter_radius + 1
     kernel = np.mean(samples, axis=0) if samples else np.zeros((2, k, k))
-    tt = r[idx["tip_tilt"]] if idx["tip_tilt"] else None
+    area = max(int(ap.sum()), 1)
+    tt = None
+    if idx["tip_tilt"]:
+        # the tip/tilt mirror is a plane: its slopes are a constant per axis (a 2 x 2 matrix, cross-talk
+        # and gain), averaged over the aperture rather than kept per subaperture (N^2 times less noise)
+        plane = r[idx["tip_tilt"]].sum(axis=(2, 3)) / area  # (2 commands, 2 axes)
+        tt = plane[:, :, None, None] * ap
     noise: dict = {}
+    base = None
     if spare_responses is not None and len(spare_responses):
         # the spare rows hold the disturbance alone, per unit amplitude: per mirror, divide by its amplitude
-        area = max(int(ap.sum()), 1)
         base = float(np.sqrt(np.sum((np.asarray(spare_responses, float) * ap) ** 2) / (len(spare_responses) * 2 * area)))
+    if base is not None and idx["woofer"] and woofer_support_sigma > 0:
+        # an actuator moves the mirror near itself only: where its measured slopes are below
+        # woofer_support_sigma times the error of one value (and not next to such a place), what
+        # was measured is the disturbance, and zero is the better estimate
+        thresh = woofer_support_sigma * base / plan.woofer_amplitude_nm
+        strong = (wx ** 2 + wy ** 2) > 2.0 * thresh ** 2
+        near = strong.copy()
+        near[:, 1:] |= strong[:, :-1]
+        near[:, :-1] |= strong[:, 1:]
+        near[:, :, 1:] |= near[:, :, :-1].copy()
+        near[:, :, :-1] |= near[:, :, 1:].copy()
+        wx, wy = wx * near, wy * near
+    if base is not None:
         for mirror, ids in idx.items():
             if not ids:
                 continue
             err = base / plan.amplitude(mirror)
+            if mirror == "tip_tilt":  # the plane averages the aperture
+                err /= np.sqrt(area)
             sig = float(np.sqrt(np.sum(r[ids] ** 2) / (len(ids) * 2 * area)))
             if mirror == "tweeter":  # the kernel is the mean of every poked pixel's window
                 err_k = err / np.sqrt(max(len(samples), 1))

@@ -30,7 +30,8 @@ def _synthetic(rng, n_act=9, radius=2, tip_tilt=True):
     """A known interaction: (woofer (n_act, 2, N, N), kernel (2, K, K), tip/tilt (2, 2, N, N))."""
     w = rng.standard_normal((n_act, 2, N, N)) * 0.05
     k = rng.standard_normal((2, 2 * radius + 1, 2 * radius + 1)) * 0.3
-    tt = rng.standard_normal((2, 2, N, N)) * 0.1 + np.eye(2)[:, :, None, None] if tip_tilt else None
+    # a tip/tilt mirror is a plane: its slopes per command a 2 x 2 matrix (gain and cross-talk)
+    tt = (np.eye(2) + 0.1 * rng.standard_normal((2, 2)))[:, :, None, None] * np.ones((N, N)) if tip_tilt else None
     return w, k, tt
 
 
@@ -79,7 +80,7 @@ def test_the_fit_with_a_drifting_noisy_disturbance_is_within_its_bound():
     drift = rng.standard_normal((2, N, N))
     s = _run_plant(plan, w, k, tt, lambda i: sigma * rng.standard_normal((2, N, N)) + 0.5 * i * drift, 2)
     r, spare = s.responses()
-    m = fit_interaction(plan, r, np.ones((N, N), bool), spare_responses=spare)
+    m = fit_interaction(plan, r, np.ones((N, N), bool), spare_responses=spare, woofer_support_sigma=0)
     blocks = 2 * plan.code_order()
     bound_w = sigma / (plan.woofer_amplitude_nm * np.sqrt(blocks))  # per element, one frame per block
     err_w = np.stack([m.woofer_sx, m.woofer_sy], 1) - w
@@ -89,9 +90,29 @@ def test_the_fit_with_a_drifting_noisy_disturbance_is_within_its_bound():
     # the kernel averages every poked pixel's window: far better than one response
     err_k = np.sqrt(np.mean((m.tweeter_kernel - k) ** 2))
     assert err_k < sigma / (plan.tweeter_amplitude_nm * np.sqrt(blocks))
-    assert np.sqrt(np.mean((m.tip_tilt_slopes - tt) ** 2)) < 1.2 * sigma / (plan.tip_tilt_amplitude_nm * np.sqrt(blocks))
+    # the plane averages the N^2 subapertures
+    assert np.sqrt(np.mean((m.tip_tilt_slopes - tt) ** 2)) < 1.5 * sigma / (plan.tip_tilt_amplitude_nm
+                                                                           * np.sqrt(blocks * N * N))
     # the error estimate from the spare rows is the real error within 25 %
     assert m.noise["woofer_rms"] == pytest.approx(np.sqrt(np.mean(err_w ** 2)), rel=0.25)
+
+
+def test_the_woofer_support_keeps_an_actuators_reach_and_drops_the_turbulence_beyond():
+    """Local responses (a few subapertures each) in noise: zero beyond the reach is closer to the truth."""
+    rng = np.random.default_rng(4)
+    _, k, tt = _synthetic(rng)
+    yy, xx = np.mgrid[0:N, 0:N]
+    centres = [(4, 4), (4, 11), (11, 4), (11, 11)]
+    w = np.stack([np.stack([np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 4.0) * s for s in (0.3, -0.2)])
+                  for cy, cx in centres])
+    plan = PokePlan(N, len(centres), 2, code_spread=4)
+    s = _run_plant(plan, w, k, tt, lambda i: 20.0 * rng.standard_normal((2, N, N)), 2)
+    r, spare = s.responses()
+    kept = fit_interaction(plan, r, np.ones((N, N), bool), spare_responses=spare, woofer_support_sigma=0)
+    cut = fit_interaction(plan, r, np.ones((N, N), bool), spare_responses=spare)
+    err = {name: _rel(np.stack([m.woofer_sx, m.woofer_sy], 1), w) for name, m in (("kept", kept), ("cut", cut))}
+    assert err["cut"] < 0.6 * err["kept"], err
+    assert not cut.woofer_sx[0, 12:, 12:].any()  # far from actuator 0: zero
 
 
 def test_the_code_is_orthogonal_and_its_pairs_cancel_a_constant():
