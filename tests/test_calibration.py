@@ -122,7 +122,7 @@ def test_the_code_is_orthogonal_and_its_pairs_cancel_a_constant():
     gram = allrows @ allrows.T
     np.testing.assert_array_equal(gram, np.eye(len(allrows)) * allrows.shape[1])
     np.testing.assert_array_equal(allrows.sum(axis=1), 0)  # a constant disturbance decodes to 0
-    np.testing.assert_array_equal(allrows @ np.arange(allrows.shape[1]) % allrows.shape[1], 0)  # and a drift
+    np.testing.assert_array_equal(allrows @ np.arange(allrows.shape[1]), 0)  # and a linear drift
     assert code.shape[0] == len(plan.modes())
     # every actuator and pixel carries one mode: the commands never exceed the amplitudes
     s = PokeSession(plan)
