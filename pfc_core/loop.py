@@ -18,6 +18,11 @@ keeps adding them back and equals the residual from the ``D``-th open frame on.
 :meth:`FastLoop.close_loop` resets the controller and closes the loop from flat
 mirrors.
 
+Calibration: :meth:`FastLoop.start_calibration` hands the mirrors to a poke session
+(:mod:`pfc_core.calibration`, ``pfc calibrate``): the loop opens and each frame's outputs carry
+the session's commands after it has seen the frame's slopes; when the session ends the loop's
+state comes back. The POL *slopes* may use a measured interaction model (``mirror_model``).
+
 Tip/tilt: when the reconstructor manages tip/tilt (``reconstructor.tip_tilt``)
 its modes exclude the global tilt, which a periodic FTR and tweeter cannot
 represent on a pupil that fills the grid. The loop then closes a separate
@@ -844,7 +849,9 @@ class FastLoop:
             self.loop_closed = True
 
     def reset(self) -> None:
-        """Back to the state after construction (flat mirrors, empty buffers, loop closed)."""
+        """Back to the state after construction (flat mirrors, empty buffers, loop closed, no calibration)."""
+        self._poke_restore_closed = False
+        self.stop_calibration()
         self.controller.reset()
         if self.tip_tilt_controller is not None:
             self.tip_tilt_controller.reset()
