@@ -38,7 +38,15 @@ def register(subparsers) -> None:
     p.set_defaults(handler=_cmd_calibrate)
 
 
+_shown = [0.0]
+
+
 def _progress(done: int, total: int) -> None:
+    """One progress line on stderr, rewritten at most twice a second (and at the end)."""
+    now = time.monotonic()
+    if done < total and now - _shown[0] < 0.5:
+        return
+    _shown[0] = now
     print(f"\rpfc calibrate: {done}/{total} frames ({100.0 * done / max(total, 1):.0f} %)", end="",
           file=sys.stderr, flush=True)
 
