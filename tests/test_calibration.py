@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO, free_port, small_config, write_config
+from conftest import REPO, free_port, small_config, wait_until, write_config
 from pfc_core.calibration import (CalibrationError, InteractionModel, PokePlan, PokeSession, fit_interaction,
                                   fried_kernel)
 from pfc_core.lmmse import MirrorSlopeModel
@@ -313,5 +313,28 @@ def test_pfc_calibrate_over_the_running_system(procs, tmp_path):
         res = wire.decode_calibration(transport.query(session, keys.control("calibrate"), wire.encode_request(
             wire.CalibrateRequest(action="result")), 5.0)[0][1])
         assert res.state == "done" and res.responses.shape[0] == len(PokePlan(**res.plan).modes(res.tip_tilt))
+
+        # a long plan: while it runs the loop is the calibration's, and a cancel gives the loop back
+        def ask(action, spread=None):
+            got = transport.query(session, keys.control("calibrate"), wire.encode_request(
+                wire.CalibrateRequest(action=action, code_spread=spread)), 10.0)
+            return got[0][1]
+
+        assert wire.decode_reply(ask("start", 64)).applied
+        busy = transport.request(session, keys, wire.LoopRequest(state="open"), 10.0)
+        assert not busy.applied and "calibration has the mirrors" in busy.reason, busy
+        again = wire.decode_reply(ask("start"))
+        assert not again.applied and "already running" in again.reason, again
+        assert wire.decode_calibration(ask("result")).state == "running"
+        assert wire.decode_reply(ask("cancel")).applied
+        res = wire.decode_calibration(ask("result"))
+        assert res.state == "failed" and "cancelled" in res.reason and res.responses is None
+
+        def closed_and_stepping():
+            st = transport.get_status(session, keys, "fastloop")["fastloop"]
+            return st.get("loop_closed") and st
+        first = wait_until(closed_and_stepping, 20, what="the loop closed again")
+        wait_until(lambda: transport.get_status(session, keys, "fastloop")["fastloop"]["frames"] > first["frames"],
+                   20, what="frames after the cancel")
     finally:
         session.close()
