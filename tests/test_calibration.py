@@ -72,7 +72,7 @@ def test_the_fit_recovers_a_known_interaction_exactly_without_disturbance(delay)
 
 
 def test_the_fit_with_a_drifting_noisy_disturbance_is_within_its_bound():
-    """White noise sigma per slope plus a linear drift: each response is within 4 sigma / (a sqrt(2L))."""
+    """White noise sigma per slope plus a linear drift: the responses are within 1.2 sigma / (a sqrt(2L)) RMS."""
     rng = np.random.default_rng(3)
     w, k, tt = _synthetic(rng)
     plan = PokePlan(N, w.shape[0], 2, code_spread=4)
