@@ -299,6 +299,12 @@ class ZenohConfig(_Strict):
         Field(description="a client's own identity file (<identity>.json); --credentials and $PFC_CREDENTIALS "
                           "override it"),
     ] = None
+    refusals: Annotated[
+        Literal["off", "links", "all"],
+        Field(description="what a service counts of what Zenoh refuses it (auth on; status 'refused'): links: "
+                          "refused links (TLS, user/password), free per message; all: also every message its "
+                          "access control drops, at a CPU cost on every admitted message (docs/SECURITY.md)"),
+    ] = "links"
 
 
 def _power_of_two(v: int) -> int:

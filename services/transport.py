@@ -34,7 +34,7 @@ from typing import Any
 
 import zenoh
 
-from services import scheduling, wire
+from services import refusals, scheduling, wire
 from services.config import PfcConfig, ZenohConfig
 
 __all__ = [
@@ -515,6 +515,9 @@ class Service:
     def main(self) -> int:
         """Process entry point: signals, open, run, close; returns the exit status."""
         install_stop_signals(self.stop)
+        if self.cfg.zenoh.auth == "on":
+            # before the first session: Zenoh's log is set up once per process (services/refusals.py)
+            refusals.install(self.cfg.zenoh.refusals)
         try:
             self.open()
             self.state = "running"
@@ -532,6 +535,7 @@ class Service:
     # ------------------------------------------------------------ status and rejects
     def status(self) -> dict:
         """Status map answered on ``status/<name>``; subclasses add their fields."""
+        refused = refusals.counts()
         return {
             "state": self.state,
             "pid": os.getpid(),
@@ -541,6 +545,10 @@ class Service:
             "cpu": self.cpu,
             "rejected_total": sum(self.rejects.values()),
             "rejected": dict(self.rejects),
+            # what Zenoh refused this process before any of its code saw it (links, ACL drops)
+            "refusals": refusals.mode(),
+            "refused_total": sum(refused.values()),
+            "refused": refused,
         }
 
     def reject(self, source: str, err: Exception) -> None:
