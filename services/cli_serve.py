@@ -387,6 +387,8 @@ def _status_row(name: str, s: dict | None) -> list[str]:
         c.append(f"dropped {dropped} msgs")
     if s.get("rejected_total"):
         c.append(f"rejected {s['rejected_total']} msgs")
+    if s.get("refused_total"):  # what Zenoh refused before the service saw it (services/refusals.py)
+        c.append(f"REFUSED {s['refused_total']} ({', '.join(f'{k} {v}' for k, v in sorted((s.get('refused') or {}).items()))})")
     rt = str(s.get("realtime", "off"))
     if rt != "off":  # the frame path's scheduling: "fifo", or why it is not
         if rt == "fifo":

@@ -142,8 +142,14 @@ class RefusalCounter:
         return rest
 
     # ------------------------------------------------------------ one line
+    #: distinct counter keys kept; past it a refusal counts under ``<kind>:(other keys)``: a
+    #: refused declaration's key expression is the sender's choice, and must not grow the map
+    max_keys = 64
+
     def _count(self, key: str) -> bool:
         with self._lock:
+            if key not in self.counts and len(self.counts) >= self.max_keys:
+                key = key.split(":", 1)[0] + ":(other keys)"
             self.counts[key] += 1
             return _should_log(self.counts[key])
 

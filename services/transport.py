@@ -543,6 +543,8 @@ class Service:
             "frame": self.log.frame,
             "realtime": self.realtime,
             "cpu": self.cpu,
+            # the session's Zenoh id: a client can tell whether it links to this process directly
+            "zid": str(self.session.info.zid()) if self.session is not None else None,
             "rejected_total": sum(self.rejects.values()),
             "rejected": dict(self.rejects),
             # what Zenoh refused this process before any of its code saw it (links, ACL drops)

@@ -289,6 +289,10 @@ class UpSummary:
     record_path: str | None = None
     #: what came from another system on this loop's keys and was not counted
     foreign: list[str] = field(default_factory=list)
+    #: service -> its status's "refused" map (what Zenoh refused it: links, ACL-dropped messages)
+    refused: dict = field(default_factory=dict)
+    #: service -> what it counts ("links", "all", "off"), from its status
+    refusals_mode: dict = field(default_factory=dict)
     log_dir: str | None = None
 
     def lines(self) -> list[str]:
@@ -323,6 +327,8 @@ class UpSummary:
             out.append(f"  slopes -> commands at the bench: p50 {self.latency_us_p50:.0f} us, p99 {self.latency_us_p99:.0f} us")
         if self.record_path:
             out.append(f"  recording: {self.record_path}")
+        if any(m != "off" for m in self.refusals_mode.values()):  # auth off: nothing is refused
+            out.append("  refused by Zenoh (links, access control): " + self.refused_line())
         if self.foreign:
             out.append(f"  FOREIGN (another system on this loop, not counted): {'; '.join(self.foreign)}")
         if self.restarted:
@@ -332,6 +338,16 @@ class UpSummary:
         if self.log_dir:
             out.append(f"  service logs: {self.log_dir}")
         return out
+
+
+    def refused_line(self) -> str:
+        """``bench 0, fastloop 3 (acl:observer:Query:control/gain 3) ...``, what each service counts."""
+        parts = []
+        for name in sorted(self.refusals_mode):
+            got = self.refused.get(name) or {}
+            what = f" ({', '.join(f'{k} {v}' for k, v in sorted(got.items()))})" if got else ""
+            parts.append(f"{name} {sum(got.values())}{what} [{self.refusals_mode[name]}]")
+        return "; ".join(parts)
 
 
 class _Observer:
@@ -639,6 +655,12 @@ def run_up(
         bench_st = obs.status("bench") or bench_st
         fast_st = obs.status("fastloop") or fast_st
         _fill_summary(summary, obs, bench_st, fast_st, time.monotonic() - (t_run or t_start))
+        for c in children:
+            st = {"bench": bench_st, "fastloop": fast_st}.get(c.name) or (
+                obs.status(c.name) if c.name in ("windid", "recorder") else {})
+            if "refusals" in st:  # a service that reports what Zenoh refused it
+                summary.refusals_mode[c.name] = str(st["refusals"])
+                summary.refused[c.name] = {str(k): int(v) for k, v in (st.get("refused") or {}).items()}
     finally:
         stop_children(children)
         if obs is not None:

@@ -132,6 +132,71 @@ def test_router_config_file_carries_the_systems_acl():
     assert json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")) == "/run/secrets/pfc/users.txt"
 
 
+# --------------------------------------------------------------------------- counting refusals
+def _zlog(thread: str, level: str, target: str, msg: str) -> bytes:
+    """One line as Zenoh 1.10's log formatter writes it (colours included)."""
+    return (f"\x1b[2m2026-12-18T01:20:59.018170Z\x1b[0m \x1b[35m{level}\x1b[0m {thread} "
+            f"\x1b[2m{target}\x1b[0m\x1b[2m:\x1b[0m {msg}\n").encode()
+
+
+ACL = "zenoh::net::routing::interceptor::access_control"
+OBS_ZID, FL_ZID = "c11d89c6ff96e0c8f1fa5cabb06afdeb", "b87d048f2b1488e3e941b4e3e4446e53"
+
+
+def _subject(ident: str, zid: str) -> str:
+    return f"{zid} on Interface(lo)+CertCommonName({ident})+Username({ident})+Transport(Tls)+{zid}"
+
+
+def test_refusal_counter_counts_dropped_messages_and_refused_links_not_cache_decisions():
+    """The parser of services/refusals.py on the lines Zenoh 1.10.2 writes: when the ACL caches the
+    permissions of a key it decides all nine message types, most of them "unauthorized" — those
+    are not refusals; a cached or uncached decision about a message is; allowed ones are dropped
+    from the log, everything else passes through, a line split across two chunks included."""
+    from services.refusals import RefusalCounter, directives
+
+    assert directives("off") == ""
+    assert "access_control" not in directives("links") and f"{ACL}=trace" in directives("all")
+    with pytest.raises(ValueError):
+        directives("most")
+    c = RefusalCounter()
+    key = "pfc/up-1/dm/commands"
+    labels = ["Query", "Reply", "Put", "Delete", "Declare/Undeclare Subscriber", "Declare/Undeclare Queryable",
+              "Declare/Undeclare Liveliness Token", "Liveliness Query", "Declare Liveliness Subscriber"]
+    cache = [_zlog("ThreadId(01)", "TRACE", ACL, f"ACL (ingress): caching permissions for `{key}` ...")]
+    for lab in labels:
+        verdict = "is authorized to" if lab == "Put" else "is unauthorized to"
+        cache.append(_zlog("ThreadId(01)", "TRACE", ACL, f"{_subject('fastloop', FL_ZID)} {verdict} {lab} (ingress) on {key}"))
+    # the observer's own cache block, on another thread, interleaved with the fast loop's
+    obs_cache = [_zlog("rx-1 ThreadId(10)", "TRACE", ACL, f"ACL (ingress): caching permissions for `{key}` ...")]
+    obs_cache += [_zlog("rx-1 ThreadId(10)", "TRACE", ACL, f"{_subject('observer', OBS_ZID)} is unauthorized to "
+                        f"{lab} (ingress) on {key}") for lab in labels]
+    mixed = [x for pair in zip(cache, obs_cache) for x in pair] + cache[len(obs_cache):]
+    allowed = _zlog("rx-0 ThreadId(09)", "TRACE", ACL, f"Using cached result: {FL_ZID} is authorized to Put (ingress) on {key}")
+    cached_deny = _zlog("rx-0 ThreadId(09)", "TRACE", ACL,
+                        f"Using cached result: {OBS_ZID} is unauthorized to Put (ingress) on {key}")
+    uncached_deny = _zlog("rx-1 ThreadId(10)", "TRACE", ACL, f"{_subject('observer', OBS_ZID)} is unauthorized to "
+                          "Query (ingress) on pfc/up-1/control/gain")
+    tls = _zlog("acc-0 ThreadId(05)", " WARN", "zenoh_link_tls::unicast",
+                "received fatal alert: DecryptError. Hint: increase the system open file limit.")
+    pwd = _zlog("acc-0 ThreadId(05)", "DEBUG", "zenoh_transport::unicast::establishment::accept",
+                "UsrPwd extension - Recv OpenSyn. Invalid password. at usrpwd.rs:424.")
+    other = _zlog("ThreadId(01)", "DEBUG", ACL, "Access control is enabled")
+    text = b"".join(mixed) + allowed * 5 + cached_deny * 3 + uncached_deny + tls * 2 + pwd + other + b"print()\n"
+    out = c.feed(text[:1000]) + c.feed(text[1000:]) + c.flush()
+    assert c.snapshot() == {"acl:observer:Put:dm/commands": 3, "acl:observer:Query:control/gain": 1,
+                            "link:tls": 2, "link:usrpwd": 1}
+    assert c.total() == 7
+    # the refusals and everything that is not an ACL decision reach the log; allowed decisions do not
+    assert out == cached_deny * 3 + uncached_deny + tls * 2 + pwd + other + b"print()\n"
+    # a chunk without any refusal target is passed on as it is, without being split
+    assert c.feed(b"plain text, no newline yet") == b"plain text, no newline yet"
+    # the map is bounded: a sender choosing new keys lands in one bucket
+    for i in range(100):
+        c.feed(_zlog("rx-1 ThreadId(10)", "TRACE", ACL, f"{_subject('observer', OBS_ZID)} is unauthorized to "
+                     f"Declare Subscriber (ingress) on pfc/up-1/x{i}"))
+    assert len(c.snapshot()) == c.max_keys + 1 and c.snapshot()["acl:(other keys)"] == 100 - (c.max_keys - 4)
+
+
 # --------------------------------------------------------------------------- a real system
 class _System:
     """A `pfc up` subprocess (auth on) and what it printed for clients."""
@@ -141,6 +206,9 @@ class _System:
         cfg = small_config(free_port(), loop=f"sec{os.getpid()}")
         del cfg["zenoh"]["auth"]  # the default: on
         cfg["windid"] = {"interval_s": 2.0, "frames": 512}
+        # every refusal counted, ACL drops included (the default counts refused links only: the ACL
+        # part costs CPU on every admitted message, docs/SECURITY.md); a 500 Hz N = 16 loop affords it
+        cfg["zenoh"]["refusals"] = "all"
         self.config = write_config(tmp / "sec.toml", cfg)
         self.out = tmp / "up.out"
         with open(self.out, "wb") as f:
@@ -202,6 +270,9 @@ def system(tmp_path):
     finally:
         s.stop()
     assert s.proc.returncode == 0, s.text()
+    # the summary says what Zenoh refused each service (the observer's puts on dm/commands at the bench)
+    summary = next((ln for ln in s.text().splitlines() if "refused by Zenoh" in ln), "")
+    assert "bench " in summary and "acl:observer:Put:dm/commands" in summary and "[all]" in summary, s.text()
 
 
 def _status(session, loop, service):
@@ -302,7 +373,13 @@ def _fake_commands_status_and_liveliness_from_a_non_role_identity_reach_nobody(s
             last.update({n: _status(checker, system.loop, n).get("rejected_total") for n in SERVICES})
             return dict(last) if None not in last.values() else None
 
-        base = wait_until(counters, timeout_s=30, what=lambda: f"every service's status, got {last}")
+        # A status reply needs a direct link from the checker to each service (a peer does not
+        # forward between two others), which the slow services, niced, open when they get the CPU:
+        # on a loaded 2-core machine that took over 30 s. Their liveliness tokens say the link is
+        # there; then each status query is answered by the service's control thread.
+        assert transport.wait_for_alive(checker, keys, SERVICES, 120), \
+            f"the checker sees alive {sorted(transport.alive_services(checker, keys, 1.0))}, not all of {SERVICES}"
+        base = wait_until(counters, timeout_s=90, what=lambda: f"every service's status (rejected_total), got {last}")
         attackers = []
         try:
             for ident in ("observer", "windid"):
@@ -362,14 +439,120 @@ def _fake_commands_status_and_liveliness_from_a_non_role_identity_reach_nobody(s
                     pass
 
 
+def _refused(session, loop) -> dict[str, dict]:
+    """``service -> status`` of every service, once each answers (a status is small and cheap)."""
+    got: dict[str, dict] = {}
+
+    def every():
+        for n in SERVICES:
+            if n not in got:
+                st = _status(session, loop, n)
+                if "refused" in st:
+                    got[n] = st
+        return dict(got) if len(got) == len(SERVICES) else None
+
+    return wait_until(every, timeout_s=90, what=lambda: f"the refusal counters of {SERVICES}, got {sorted(got)}")
+
+
+def _every_refusal_is_counted_where_it_happens(system, tmp_path):
+    """Each session counts what its Zenoh refused (services/refusals.py): an observer's puts on
+    the frame-path keys and its control queries, exactly, at every service that drops them; a
+    stranger's refused links (one count per attempt: Zenoh retries); nothing for legitimate traffic."""
+    import zenoh
+
+    from services import transport, wire
+
+    keys = wire.Keys(system.loop)
+    with transport.open_session(system.zcfg(system.operator), "pytest") as op:
+        transport.require_link(op, system.zcfg(system.operator), 30)
+        first = _refused(op, system.loop)
+        assert all(st["refusals"] == "all" for st in first.values()), {n: st["refusals"] for n, st in first.items()}
+        # the system ran, frames flowing, status asked, and nobody was refused anything
+        assert {n: st["refused"] for n, st in first.items()} == {n: {} for n in SERVICES}
+        zids = {n: st["zid"] for n, st in first.items()}
+
+        n_put, n_query = 20, 5
+        cfg = system.zcfg(system.observer, peer_listen=["tcp/127.0.0.1:0"])
+        with transport.open_session(cfg, "pytest") as obs:
+            transport.require_link(obs, cfg, 10)
+            # linked to every service directly (gossip), so each message reaches each subscriber once
+            wait_until(lambda: set(zids.values()) <= {str(z) for z in obs.info.peers_zid()}, timeout_s=60,
+                       what=lambda: f"the observer linked to every service {zids}")
+            pub = obs.declare_publisher(keys.commands)
+            wait_until(lambda: pub.matching_status.matching, timeout_s=30, what="a subscriber of dm/commands")
+            time.sleep(1.0)  # the services' declarations are all in after the links
+            for i in range(n_put):
+                pub.put(MARK)  # a declared key: Zenoh's cached decision
+                for k in (keys.slopes, keys.coefficients, keys.telemetry("pol")):
+                    obs.put(k, MARK)  # undeclared keys: a decision each time
+            for _ in range(n_query):
+                assert [r for r in obs.get(keys.control("gain"), payload=b"0.5", timeout=1.0) if r.ok] == []
+            pub.undeclare()
+
+        def counted():
+            now = _refused(op, system.loop)
+            # each at every session subscribed to the key (the recorder records telemetry, not the
+            # raw frame keys, in this system), once per message
+            want = {
+                ("bench", "acl:observer:Put:dm/commands"): n_put,
+                ("fastloop", "acl:observer:Put:wfs/slopes"): n_put,
+                ("fastloop", "acl:observer:Put:control/coefficients"): n_put,
+                ("recorder", "acl:observer:Put:control/coefficients"): n_put,
+                ("windid", "acl:observer:Put:telemetry/pol"): n_put,
+                ("fastloop", "acl:observer:Query:control/gain"): n_query,
+            }
+            got = {k: now[k[0]]["refused"].get(k[1], 0) for k in want}
+            return now if got == want else None
+
+        last = wait_until(counted, timeout_s=30, what=lambda: f"the observer's refusals counted: "
+                          f"{ {n: st['refused'] for n, st in _refused(op, system.loop).items()} }")
+        # and nothing else: only the observer's messages, each counted exactly (the recorder's
+        # telemetry/pol too if it records that stream), totals that add up
+        for n, st in last.items():
+            assert all(k.startswith("acl:observer:") for k in st["refused"]), (n, st["refused"])
+            assert all(v == (n_query if ":Query:" in k else n_put) for k, v in st["refused"].items()), (n, st)
+            assert st["refused_total"] == sum(st["refused"].values())
+
+        # strangers at the hub (the service listening on the endpoint clients are given): no TLS at
+        # all, another system's CA, this system's CA with a wrong password
+        from services.config import load_config
+        from services.security import write_credentials
+
+        hub = load_config(str(system.config)).zenoh.hub
+        assert hub in SERVICES
+
+        other = write_credentials(tmp_path / "stranger")
+        bad = json.loads(Path(system.observer).read_text())
+        bad["password"] = "not-the-password"
+        badf = tmp_path / "bad.json"
+        badf.write_text(json.dumps(bad))
+        os.chmod(badf, 0o600)
+        plain = system.zcfg(None, auth="off").model_copy(update={"connect": [system.endpoint.replace("tls/", "tcp/")]})
+        for zc in (plain, system.zcfg(str(other / "operator.json")), system.zcfg(str(badf))):
+            with transport.open_session(zc, "pytest") as s:
+                with pytest.raises(transport.TransportError):
+                    transport.require_link(s, zc, 2.0)
+
+        def strangers():
+            got = _refused(op, system.loop)[hub]["refused"]
+            # at least one per stranger (each redials while its session is open)
+            return got if got.get("link:tls", 0) >= 2 and got.get("link:usrpwd", 0) >= 1 else None
+
+        wait_until(strangers, timeout_s=30, what=lambda: f"the strangers' links counted at the hub, {hub}: "
+                   f"{_refused(op, system.loop)[hub]['refused']}")
+    del zenoh
+
+
 def test_secured_pfc_up_refuses_strangers_limits_observers_and_drops_fakes(system, tmp_path):
     """One real `pfc up` (a system costs half a minute on a loaded 2-core machine), three properties:
 
+    * every refusal is counted by the service whose Zenoh refused it, legitimate traffic by none;
     * a session without the system's credentials is refused, and the CLI says so;
     * an observer reads telemetry and status and cannot swap, set, loop, auto or record;
     * fake commands, slopes, coefficients, liveliness tokens and status replies from identities
       without the role reach nobody, not even sessions they are directly linked to.
     """
+    _every_refusal_is_counted_where_it_happens(system, tmp_path)
     _a_session_without_the_systems_credentials_is_refused(system, tmp_path)
     _an_observer_reads_telemetry_and_status_but_cannot_command(system)
     _fake_commands_status_and_liveliness_from_a_non_role_identity_reach_nobody(system)

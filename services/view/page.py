@@ -50,7 +50,8 @@ def _fmt(v, spec: str = ".1f") -> str:
     if isinstance(v, float):
         return format(v, spec)
     if isinstance(v, dict):
-        return ", ".join(f"{k} {_fmt(x, spec)}" for k, x in v.items()) or "none"
+        # keys escaped too: a refusal's key expression is chosen by whoever sent the refused message
+        return ", ".join(f"{html.escape(str(k))} {_fmt(x, spec)}" for k, x in v.items()) or "none"
     return html.escape(str(v))
 
 
@@ -430,6 +431,8 @@ class Dashboard:
                             f"{_fmt(state.get('leak', fl.get('leak')), '.4g')}"),
             ("telemetry dropped", _fmt(state.get("telemetry_dropped", fl.get("telemetry_dropped")))),
             ("rejected", _fmt(fl.get("rejected") or {})),
+            # what Zenoh refused the fast loop (links, ACL drops): docs/SECURITY.md
+            ("refused by Zenoh", _fmt(fl.get("refused") or {})),
         ])
         counts = bench.get("counts") or {}
         bench_rows = [
@@ -441,13 +444,15 @@ class Dashboard:
             ("stale / overrun", f"{_fmt(counts.get('stale'))} / {_fmt(counts.get('overrun'))}"),
             ("clipped", _fmt(bench.get("clip_counts") or {})),
             ("rejected", _fmt(bench.get("rejected") or {})),
+            ("refused by Zenoh", _fmt(bench.get("refused") or {})),
         ]
         lat = st["bench_latency_us"]
         if lat is not None and lat.size:
             good = lat[np.isfinite(lat)]
             if good.size:
                 bench_rows.insert(2, ("last block p50 / max", f"{np.percentile(good, 50):.0f} / {good.max():.0f} µs"))
-        others = [(name, f"{_fmt(s.get('state'))}, rejected {_fmt(s.get('rejected_total'))}")
+        others = [(name, f"{_fmt(s.get('state'))}, rejected {_fmt(s.get('rejected_total'))}"
+                         f", refused {_fmt(s.get('refused_total'))}")
                   for name, s in sorted(status.items()) if name not in ("fastloop", "bench")]
         viewer = [("streams received", _fmt(st["received"]))]
         if st["rejected"]:
