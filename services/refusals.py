@@ -270,7 +270,7 @@ def install(mode: str) -> RefusalCounter | None:
             except (OSError, ValueError):
                 pass
             os.dup2(real, 1)
-            t.join(timeout=2.0)
+            t.join(timeout=1.0)  # within the shutdown budget (transport.SHUTDOWN_BUDGET_S)
 
         atexit.register(_restore)
         user = os.environ.get("RUST_LOG")
