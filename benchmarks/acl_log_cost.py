@@ -16,8 +16,8 @@ Cases, interleaved (A B C A B C ...) so that a machine's load drifts through all
 ``link``     only the link-refusal targets services/refusals.py enables (warn/debug, no
              per-message line), fd 1 through the counting pipe: must equal ``off``
 ``acl-null`` the ACL target at trace, stdout to ``/dev/null`` (the formatting alone)
-``acl-pipe`` the ACL target at trace, stdout to a pipe drained by a thread in the
-             echo's own process (an in-process counter)
+``acl-pipe`` the ACL target at trace, stdout to a pipe drained by a thread of the
+             same process that parses it as a service does (services/refusals.py)
 
 Reported per case: round trip p50/p99 (µs), CPU time per round trip of each process
 (µs, from ``getrusage``: less sensitive to a loaded machine than latency), and Zenoh
@@ -76,21 +76,28 @@ def _cpu_s() -> float:
 
 
 class _PipeCounter:
-    """fd 1 -> a pipe; a thread counts the lines (and the denials) Zenoh writes there."""
+    """fd 1 -> a pipe; a thread feeds what Zenoh writes there to the services' own
+    :class:`~services.refusals.RefusalCounter` (the parsing a service does) and counts the lines."""
 
     def __init__(self) -> None:
+        from services.refusals import RefusalCounter
+
         r, w = os.pipe()
         os.dup2(w, 1)
         os.close(w)
         self.fd = r
         self.lines = 0
-        self.denied = 0
+        self.counter = RefusalCounter()
         threading.Thread(target=self._drain, daemon=True).start()
+
+    @property
+    def denied(self) -> int:
+        return self.counter.total()
 
     def _drain(self) -> None:
         while chunk := os.read(self.fd, 1 << 16):
             self.lines += chunk.count(b"\n")
-            self.denied += chunk.count(b" is unauthorized to ")
+            self.counter.feed(chunk)
 
 
 def _session(role: str, port: int, creds: str):

@@ -27,9 +27,9 @@ So a process that counts refusals (:func:`install`, once, before its first sessi
       its *allowed* decisions at the same level under the same target
       (access_control.rs, 1.10.2: ``trace!`` for both arms of every decision), so
       no filter on target or level separates them: every admitted message is also
-      formatted and written to the pipe, then discarded here. Measured: a few µs
-      of CPU per admitted message per process (docs/SECURITY.md). Not for a frame-path
-      process at kHz rates unless that cost is accepted.
+      formatted and written to the pipe, then discarded here. Measured: ~8 µs of
+      CPU per admitted message crossing two sessions (docs/SECURITY.md, "Refusals").
+      Not for a frame-path process at kHz rates unless that cost is accepted.
 
 The counts are exact for what the enabled targets log: one line per refused
 message (``all``), one per refused link attempt — a stranger's session retries,
@@ -61,6 +61,9 @@ _CACHE_LABELS = (
     b"Query", b"Reply", b"Put", b"Delete", b"Declare/Undeclare Subscriber", b"Declare/Undeclare Queryable",
     b"Declare/Undeclare Liveliness Token", b"Liveliness Query", b"Declare Liveliness Subscriber",
 )
+_ACL_B = _ACL_TARGET.encode()
+#: what a chunk of ACL lines holds besides allowed decisions: denials, cache computations, link refusals
+_NOT_PLAIN = (b"unauthoriz", b"authorization error", b"caching permissions", b"zenoh_link_tls", b"UsrPwd")
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
 _THREAD = re.compile(rb"ThreadId\((\d+)\)")
 _DECISION = re.compile(
@@ -123,14 +126,21 @@ class RefusalCounter:
     def feed(self, data: bytes) -> bytes:
         """Take a chunk of log text; return the bytes to write on to the real stdout."""
         data = self._partial + data
+        acl = _ACL_B in data
         # most chunks hold no refusal and no ACL line: passed on whole, no per-line work
-        if _ACL_TARGET.encode() not in data and b"zenoh_link_tls" not in data and b"UsrPwd" not in data:
+        if not acl and b"zenoh_link_tls" not in data and b"UsrPwd" not in data:
             self._partial = b""
             return data
         cut = data.rfind(b"\n") + 1
         self._partial = data[cut:]
+        body = data[:cut]
+        lines = body.splitlines(keepends=True)
+        if acl and not self._caching and not any(m in body for m in _NOT_PLAIN):
+            # with refusals = "all" nearly every chunk: allowed decisions only (a line per admitted
+            # message), dropped without being parsed; no cache is being computed, so no state to keep
+            return b"".join([ln for ln in lines if _ACL_B not in ln])
         out = []
-        for line in data[:cut].splitlines(keepends=True):
+        for line in lines:
             keep = self._line(line)
             if keep:
                 out.append(line)
@@ -155,7 +165,9 @@ class RefusalCounter:
 
     def _line(self, raw: bytes) -> bool:
         """Count ``raw`` if it is a refusal; True if it goes on to the log."""
-        if _ACL_TARGET.encode() in raw:
+        if _ACL_B in raw:
+            if b"Using cached result: " in raw and b" is authorized to " in raw:
+                return False  # an admitted message (a cached decision is never part of a cache block)
             return self._acl(_ANSI.sub(b"", raw).rstrip())
         if b"zenoh_link_tls::unicast" in raw and b"WARN" in raw and b"Hint:" in raw:
             # the TLS listener's accept error (a handshake that failed), logged at warn

@@ -188,6 +188,8 @@ def test_refusal_counter_counts_dropped_messages_and_refused_links_not_cache_dec
     assert c.total() == 7
     # the refusals and everything that is not an ACL decision reach the log; allowed decisions do not
     assert out == cached_deny * 3 + uncached_deny + tls * 2 + pwd + other + b"print()\n"
+    # the common chunk with refusals = "all": admitted messages only, dropped unparsed, the rest kept
+    assert c.feed(allowed * 50 + b"print()\n" + allowed) == b"print()\n" and c.total() == 7
     # a chunk without any refusal target is passed on as it is, without being split
     assert c.feed(b"plain text, no newline yet") == b"plain text, no newline yet"
     # the map is bounded: a sender choosing new keys lands in one bucket
