@@ -101,15 +101,12 @@ class _PipeCounter:
 
 
 def _session(role: str, port: int, creds: str):
-    import zenoh
-
     from services import transport
     from services.config import ZenohConfig
 
     ep = f"tcp/127.0.0.1:{port}"
     z = ZenohConfig(loop="aclcost", hub="bench", hub_listen=[ep], connect=[ep], credentials_dir=creds,
                     multicast_scouting=False)
-    del zenoh
     return transport.open_session(z, role)
 
 
@@ -129,8 +126,6 @@ def _log_setup(case: str):
 
 def echo_main(case: str, port: int, creds: str, n: int) -> None:
     """The fast loop's stand-in: every slopes message goes straight back as a command."""
-    import zenoh
-
     from services import transport
 
     out = os.fdopen(os.dup(1), "w")  # the result line, whatever fd 1 becomes
@@ -163,7 +158,6 @@ def echo_main(case: str, port: int, creds: str, n: int) -> None:
     out.write(json.dumps(res) + "\n")
     out.flush()
     s.close()
-    del zenoh
 
 
 def bench_main(case: str, port: int, creds: str, n: int, rate: float) -> dict:

@@ -460,8 +460,6 @@ def _every_refusal_is_counted_where_it_happens(system, tmp_path):
     """Each session counts what its Zenoh refused (services/refusals.py): an observer's puts on
     the frame-path keys and its control queries, exactly, at every service that drops them; a
     stranger's refused links (one count per attempt: Zenoh retries); nothing for legitimate traffic."""
-    import zenoh
-
     from services import transport, wire
 
     keys = wire.Keys(system.loop)
@@ -542,7 +540,6 @@ def _every_refusal_is_counted_where_it_happens(system, tmp_path):
 
         wait_until(strangers, timeout_s=30, what=lambda: f"the strangers' links counted at the hub, {hub}: "
                    f"{_refused(op, system.loop)[hub]['refused']}")
-    del zenoh
 
 
 def test_secured_pfc_up_refuses_strangers_limits_observers_and_drops_fakes(system, tmp_path):
