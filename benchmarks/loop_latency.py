@@ -77,6 +77,20 @@ def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | Non
     return dump_config_toml(d)
 
 
+def _http_up(port: int, timeout_s: float) -> bool:
+    """Whether an HTTP server answers on 127.0.0.1:``port`` within ``timeout_s``."""
+    import urllib.request
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2.0):
+                return True
+        except OSError:
+            time.sleep(0.2)
+    return False
+
+
 def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: bool = True,
             windid: bool = True, recorder: bool = True, telemetry: dict | None = None,
             overrides: list[str] = (), view: bool = False) -> dict:
@@ -112,10 +126,13 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         start("serve", "recorder", "--config", str(cfg_path), "--output", str(workdir / f"rec_{int(rate)}.h5"),
               name="recorder")
         others.append("recorder")
+    view_port = None
     if view:
-        # the dashboard's server side, as `pfc up --view` runs it (no browser attached)
-        start("view", "--config", str(cfg_path), "--port", str(_free_port()), "--no-browser", name="view")
-        others.append("view")
+        # the dashboard's server side, as `pfc up --view` runs it (no browser attached). It is a client
+        # that never listens, so its liveliness reaches only the sessions it dials (the hub): it is
+        # waited for on its HTTP port instead
+        view_port = _free_port()
+        start("view", "--config", str(cfg_path), "--port", str(view_port), "--no-browser", name="view")
     session = None
     fl_status: dict = {}
     cpu: dict = {}
@@ -124,7 +141,10 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
     try:
         session = transport.open_session(cfg.zenoh, "bench-client", hub=False)
         if not transport.wait_for_alive(session, keys, others, timeout_s=60):
-            raise RuntimeError(f"services {others} did not come up; logs in {workdir}")
+            missing = sorted(set(others) - transport.alive_services(session, keys, 2.0))
+            raise RuntimeError(f"services {missing} of {others} did not come up; logs in {workdir}")
+        if view_port is not None and not _http_up(view_port, 60.0):
+            raise RuntimeError(f"the dashboard did not answer on port {view_port}; logs in {workdir}")
         st0 = transport.get_status(session, keys, "fastloop", 3.0).get("fastloop", {})
         pids = {name: p.pid for name, p in procs}
         if st0.get("telemetry_publisher_pid"):

@@ -381,9 +381,10 @@ class SchedulingConfig(_Strict):
     cpu_wakeup_latency_us: Annotated[
         int | None,
         Field(ge=0, description="while the frame path runs real time, hold Linux's PM QoS request for CPU wake-up "
-                                "latency at this many us (/dev/cpu_dma_latency; 0: idle CPUs poll instead of "
-                                "halting); none: leave the power management alone"),
-    ] = None
+                                "latency at this many us (/dev/cpu_dma_latency, root only; 0: idle CPUs poll "
+                                "instead of halting, as real-time controllers run); none: leave the power "
+                                "management alone"),
+    ] = 0
     slow_services_io: Annotated[
         Literal["normal", "idle"],
         Field(description="class of the Zenoh I/O threads of the idle-class slow services (wind ID, recorder): "

@@ -494,8 +494,9 @@ class Service:
         if want is not None and self._latency_fd is None:
             self._latency_fd = scheduling.hold_cpu_wakeup_latency(want)
             if self._latency_fd is None:
-                self.log.warning("could not hold the CPU wake-up latency at %d us (%s is root's)", want,
-                                 scheduling.CPU_LATENCY_DEVICE)
+                # not an error: most accounts may not, and the loop runs anyway (with slower wake-ups)
+                self.log.info("CPU wake-up latency left to the power management (%s needs root; "
+                              "scheduling.cpu_wakeup_latency_us = none silences this)", scheduling.CPU_LATENCY_DEVICE)
             else:
                 self.log.info("holding the CPU wake-up latency at %d us while running", want)
 
