@@ -67,6 +67,9 @@ class TransportError(RuntimeError):
 
 # QoS per topic class. Keys are the names services use; values are the
 # declare_publisher keyword arguments.
+#: how long a link's opening (handshake, authentication) may take before Zenoh gives up (ms)
+_LINK_ESTABLISH_MS = 30_000
+
 QOS: dict[str, dict[str, Any]] = {
     # slopes and DM commands: never batched, never block, highest priority
     "loop": dict(
@@ -145,6 +148,12 @@ def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) ->
     # priority) read buffers the publisher had already reused: 433 corrupt POL messages in one
     # 60 s run, all rejected by the wire checks. Telemetry must not depend on a reader's pace.
     conf.insert_json5("transport/shared_memory/enabled", "false")
+    # A link to a peer learnt by gossip is opened once: if the TLS handshake and the user/password
+    # exchange outlast Zenoh's 10 s default (a loaded two-core machine, real-time threads of another
+    # system on both cores), the two peers stay unlinked for the whole run and, in peer-to-peer
+    # routing, nothing flows between them. Give establishment time instead.
+    conf.insert_json5("transport/unicast/open_timeout", json.dumps(_LINK_ESTABLISH_MS))
+    conf.insert_json5("transport/unicast/accept_timeout", json.dumps(_LINK_ESTABLISH_MS))
     return conf
 
 

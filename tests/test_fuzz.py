@@ -37,6 +37,7 @@ def _one(session, key: str, seconds: float = 30.0) -> bytes:
         sub.undeclare()
 
 
+@pytest.mark.slow  # ~50 s inside the parallel run: run by .ci/run after the default suite
 def test_no_malformed_message_on_any_key_stops_a_service_or_reaches_the_mirrors(tmp_path):
     loop = f"fuzz{time.monotonic_ns() % 10**8}"
     port = free_port()

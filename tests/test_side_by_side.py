@@ -131,6 +131,7 @@ def test_a_crashed_fast_loop_ends_the_run_and_its_logs_stay(tmp_path):
     assert (logs / "fastloop.log").is_file() and (logs / "bench.log").is_file() and (logs / "config.toml").is_file()
 
 
+@pytest.mark.slow  # ~40 s of backoff and restart: run by .ci/run after the default suite
 @pytest.mark.timeout(360)
 def test_a_dead_wind_id_is_restarted_with_backoff_and_the_run_goes_on(tmp_path):
     """Slow services are supervised: kill -9 of the wind ID mid-run, pfc up starts it again (after
