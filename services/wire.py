@@ -288,8 +288,9 @@ def _int_field(m: dict, name: str, minimum: int = 0) -> int:
 # Slopes and commands run every frame, at up to kHz rates: they have a fixed binary layout (a
 # little-endian header of fixed size, then the arrays' raw bytes), decoded with one struct unpack
 # and one frombuffer and checked field by field (size, magic, schema, dtype, grid, frame order,
-# finite values). A generic msgpack walk cost 3-4x more per frame, paced (docs/BENCHMARKS.md), and
-# a bench written in C reads a fixed header more easily than a map.
+# finite values). The msgpack walk it replaces took twice as long back to back (8 against 4 us at
+# N = 36) and 70 against 55 us paced in the fast loop (docs/BENCHMARKS.md), and a bench written in
+# C reads a fixed header more easily than a map.
 @dataclass(frozen=True)
 class FrameLayout:
     """The fixed header of a frame message (docs/PROTOCOL.md, "Frame messages").
