@@ -330,6 +330,11 @@ _SLOPES_T_NS = slice(SLOPES_LAYOUT.size - 8, SLOPES_LAYOUT.size)
 _CONTROLLER_BYTES = 16
 
 
+def _printable(name: bytes) -> bool:
+    """Whether a controller name is printable ASCII without spaces (the one rule, for encoder and decoder)."""
+    return all(32 < c < 127 for c in name)
+
+
 @dataclass(frozen=True, slots=True)
 class SlopesMsg:
     """One WFS frame. ``sx``, ``sy``: (N, N) nm of phase difference per subaperture.
@@ -521,7 +526,7 @@ class CommandsEncoder:
         b = self._names.get(controller)
         if b is None:
             b = controller.encode("ascii")
-            if len(b) > _CONTROLLER_BYTES or not b.isascii() or not all(32 < c < 127 for c in b):
+            if len(b) > _CONTROLLER_BYTES or not _printable(b):
                 raise ValueError(f"controller name must be at most {_CONTROLLER_BYTES} printable ASCII "
                                  f"characters, got {controller!r}")
             self._names[controller] = b
@@ -585,7 +590,7 @@ def decode_commands(payload: Any, n: int, n_woofer: int) -> CommandsMsg:
     if version < -1:
         raise WireError("field", f"version must be an integer in [-1, 2**63 - 1], got {version}")
     controller = name.rstrip(b"\0")
-    if not all(32 < c < 127 for c in controller):
+    if not _printable(controller):
         raise WireError("field", f"controller must be printable ASCII padded with NUL bytes, got {name!r}")
     flat = np.frombuffer(b, _FRAME_DTYPES[itemsize], offset=COMMANDS_LAYOUT.size)
     _check_values(flat, "commands", None)
