@@ -264,6 +264,8 @@ class ZenohConfig(_Strict):
     Peer mode: the service named ``hub`` listens on ``hub_listen``; every other
     process listens on ``peer_listen`` (ephemeral ports, so peers can also
     reach each other directly after gossip) and connects to ``connect``.
+    With ``telemetry_listen`` set, the fast loop's telemetry publisher listens
+    there instead and every other process dials it as well as ``connect``.
     Client mode (router topology): nobody listens, everybody connects to
     ``connect`` (a router: ``pfc router`` or the eclipse/zenoh container).
 
@@ -279,6 +281,11 @@ class ZenohConfig(_Strict):
     hub_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     peer_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    telemetry_listen: list[str] = Field(
+        default_factory=list,
+        description="peer mode: endpoints the fast loop's telemetry publisher listens on, which every other "
+                    "process also dials, so that telemetry never waits on a link learnt by gossip (pfc up "
+                    "takes a free port; empty: peer_listen, and the link is learnt by gossip)")
     multicast_scouting: bool = False
     command_timeout_s: Annotated[
         float, Field(gt=0, description="lockstep bench: wait for a frame's commands this long, then count and go on")

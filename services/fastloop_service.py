@@ -82,6 +82,10 @@ _DEFAULT_DESIGN_WAIT_S = 60.0
 _CHECK_WAIT_S = 10.0
 
 
+#: nice value of the coefficient worker (a background designer and checker, see below)
+_WORKER_NICE = 10
+
+
 def _coefficient_worker(config_toml: str, conn) -> None:
     """Worker process of the fast loop: designs the default sets, then checks every set that arrives.
 
@@ -99,7 +103,8 @@ def _coefficient_worker(config_toml: str, conn) -> None:
     from services import assembly
 
     try:
-        os.nice(10)
+        if os.getpriority(os.PRIO_PROCESS, 0) < _WORKER_NICE:  # the parent may have niced it already
+            os.nice(_WORKER_NICE - os.getpriority(os.PRIO_PROCESS, 0))
     except OSError:
         pass
     cfg = None
@@ -160,6 +165,10 @@ class FastLoopService(Service):
 
         self.assembly = assembly
         self.n = cfg.system.grid_size
+        self.ring: TelemetryRing | None = None
+        self._publisher: subprocess.Popen | None = None
+        # the publisher's start-up (an interpreter, its imports, a session) overlaps this one's
+        self._spawn_publisher(int(assembly.build_woofer(cfg).n_actuators))
         self.delay = cfg.system.delay_frames
         self.grid = FourierGrid(self.n)
         self.integrator = cfg.controller.integrator
@@ -183,10 +192,14 @@ class FastLoopService(Service):
         self._worker = ctx.Process(target=_coefficient_worker, args=(dump_config_toml(cfg), theirs),
                                    name="fastloop-coefficients", daemon=True)
         self._worker.start()
+        try:
+            # niced from its first instruction, not only once it has imported: its start-up (~0.6 s of
+            # CPU) would otherwise compete with the bench's and this loop's while they get ready
+            os.setpriority(os.PRIO_PROCESS, self._worker.pid, _WORKER_NICE)
+        except OSError:
+            pass
         theirs.close()
         self._default_sets: dict[str, Any] | None = None
-        self.ring: TelemetryRing | None = None
-        self._publisher: subprocess.Popen | None = None
         self._ring_index = 0
         self.last_frame = -1
         self.frames_done = 0
@@ -232,15 +245,21 @@ class FastLoopService(Service):
         for name in ("controller", "gain", "leak", "loop", "auto", "calibrate"):
             self.add_queryable(k.control(name), self._make_control_handler(name))
         self.add_subscription(k.coefficients, self._on_coefficients)
-        self._start_publisher()
+        self._await_publisher()
 
-    def _start_publisher(self) -> None:
+    def _spawn_publisher(self, n_woofer: int) -> None:
         """The telemetry ring and the process that publishes it (see the module docstring)."""
         from services import telemetry_publisher
 
-        layout = RingLayout(self.cfg.telemetry.ring_frames, self.n, int(self.loop.dm_chain.woofer.n_actuators))
+        layout = RingLayout(self.cfg.telemetry.ring_frames, self.n, n_woofer)
         self.ring = TelemetryRing.create(layout, f"pfc-{self.cfg.zenoh.loop}-telemetry")
         self._publisher = telemetry_publisher.spawn(self.cfg, self.ring)
+
+    def _await_publisher(self) -> None:
+        """Wait until the publisher has its session (it was spawned in ``__init__``)."""
+        from services import telemetry_publisher
+
+        layout = self.ring.layout
         if not telemetry_publisher.wait_ready(self.ring, self._publisher, _PUBLISHER_START_S, self.stop):
             self.log.error("telemetry publisher did not start (exit %s); the loop runs without telemetry",
                            self._publisher.poll())

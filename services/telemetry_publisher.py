@@ -302,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     ring = TelemetryRing.attach(RingLayout(a.capacity, cfg.system.grid_size, a.n_woofer), a.fd)
     stop = threading.Event()
     transport.install_stop_signals(stop)
-    with transport.open_session(cfg.zenoh, "fastloop-telemetry") as session:
+    with transport.open_session(cfg.zenoh, transport.TELEMETRY_SESSION,
+                                scouting_delay_ms=transport.SERVICE_SCOUTING_DELAY_MS) as session:
         pub = TelemetryPublisher(cfg, ring, session, parent_pid=a.parent)
         pub.stop = stop
         if rt is not None:

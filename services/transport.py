@@ -69,6 +69,15 @@ class TransportError(RuntimeError):
 # declare_publisher keyword arguments.
 #: how long a link's opening (handshake, authentication) may take before Zenoh gives up (ms)
 _LINK_ESTABLISH_MS = 30_000
+#: session name of the fast loop's telemetry publisher (services/telemetry_publisher.py)
+TELEMETRY_SESSION = "fastloop-telemetry"
+#: how long a long-running process's session open waits for its links (Zenoh's default is 500 ms):
+#: services wait for what they need explicitly (the bench for the fast loop's liveliness, subscribers
+#: for the links that bring their data), and at start-up those 0.5 s came one after another (the
+#: fast loop, then its telemetry publisher, before frame 0)
+SERVICE_SCOUTING_DELAY_MS = 50
+#: how a peer re-dials an endpoint that did not answer: first after 50 ms, then 1.5x, at most 1 s apart
+_CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 1.5}
 
 QOS: dict[str, dict[str, Any]] = {
     # slopes and DM commands: never batched, never block, highest priority
@@ -99,7 +108,9 @@ QOS: dict[str, dict[str, Any]] = {
 
 
 # --------------------------------------------------------------------------- sessions
-def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) -> zenoh.Config:
+def zenoh_config(
+    zcfg: ZenohConfig, service: str, *, hub: bool | None = None, scouting_delay_ms: int | None = None
+) -> zenoh.Config:
     """The ``zenoh.Config`` of one process.
 
     Parameters
@@ -111,6 +122,9 @@ def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) ->
         the service named ``zcfg.hub`` listens on ``zcfg.hub_listen``.
     hub : bool, optional
         Force (or forbid) the hub role, e.g. for a launcher that is the hub itself.
+    scouting_delay_ms : int, optional
+        How long opening a peer session waits for its links before it returns
+        (Zenoh's default: 500 ms). Services pass :data:`SERVICE_SCOUTING_DELAY_MS`.
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(zcfg.mode))
@@ -128,6 +142,14 @@ def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) ->
         # must be able to reach each other directly (learnt through gossip).
         listen = list(zcfg.peer_listen)
         connect = list(zcfg.connect)
+    if zcfg.mode == "peer" and zcfg.telemetry_listen:
+        # Every telemetry reader dials the publisher itself. Left to gossip, a link between two
+        # non-hub peers is opened once, when the news of the other arrives; on a loaded machine
+        # that attempt can fail or come ~10 s late, and meanwhile nothing flows between them.
+        if service == TELEMETRY_SESSION:
+            listen = list(zcfg.telemetry_listen)
+        elif not is_hub:  # the publisher dials the hub
+            connect += [e for e in zcfg.telemetry_listen if e not in connect and e not in listen]
     if zcfg.auth == "on":
         from services import security  # the credentials are read here, where a bad file is named
 
@@ -154,13 +176,23 @@ def zenoh_config(zcfg: ZenohConfig, service: str, *, hub: bool | None = None) ->
     # routing, nothing flows between them. Give establishment time instead.
     conf.insert_json5("transport/unicast/open_timeout", json.dumps(_LINK_ESTABLISH_MS))
     conf.insert_json5("transport/unicast/accept_timeout", json.dumps(_LINK_ESTABLISH_MS))
+    # A peer started before its hub listens dials again after 1, 2, 4 s by Zenoh's default: the
+    # services of `pfc up` start together, so most of their first second went on that back-off.
+    conf.insert_json5("connect/retry", json.dumps(_CONNECT_RETRY))
+    if scouting_delay_ms is not None:
+        conf.insert_json5("scouting/delay", json.dumps(int(scouting_delay_ms)))
     return conf
 
 
 def open_session(
-    zcfg: ZenohConfig, service: str, *, hub: bool | None = None, timeout_s: float = 10.0
+    zcfg: ZenohConfig, service: str, *, hub: bool | None = None, timeout_s: float = 10.0,
+    scouting_delay_ms: int | None = None,
 ) -> zenoh.Session:
-    """Open a session for ``service``; a client retries until a router answers or ``timeout_s``."""
+    """Open a session for ``service``; a client retries until a router answers or ``timeout_s``.
+
+    ``scouting_delay_ms``: see :func:`zenoh_config` (default: Zenoh's 500 ms, which a
+    one-shot command needs: its query goes out as soon as the session is open).
+    """
     if os.environ.get("RUST_LOG"):
         # Zenoh's own log (e.g. the access-control decisions, docs/SECURITY.md) only on request
         zenoh.try_init_log_from_env()
@@ -168,7 +200,7 @@ def open_session(
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            return zenoh.open(zenoh_config(*conf_args, hub=hub))
+            return zenoh.open(zenoh_config(*conf_args, hub=hub, scouting_delay_ms=scouting_delay_ms))
         except zenoh.ZError as exc:
             # peers come up without their hub (Zenoh retries in the background);
             # a client fails at once if the router is not there yet
@@ -430,7 +462,8 @@ class Service:
         # Zenoh's threads started while the session opens inherit the real-time policy;
         # those it starts later are moved by the control thread (scheduling.promote_realtime)
         with scheduling.realtime_section(self._rt_io):
-            self.session = open_session(self.cfg.zenoh, self.name, hub=self._hub)
+            self.session = open_session(self.cfg.zenoh, self.name, hub=self._hub,
+                                        scouting_delay_ms=SERVICE_SCOUTING_DELAY_MS)
         self.add_queryable(self.keys.status(self.name), lambda q: wire.encode_status(self.name, self.status()))
         self.setup()
         self._promote_io_threads()

@@ -67,6 +67,12 @@ RESTARTABLE = ("windid", "recorder")
 #: restarts per slow service before it is given up, and the first wait (doubled each time)
 MAX_RESTARTS = 5
 RESTART_BACKOFF_S = 1.0
+#: services started only once the loop runs: nothing on the frame path waits for them, and their
+#: start-up (imports, a worker process, ~0.8 s of CPU for the wind ID) would otherwise take the two
+#: cores from the bench and the fast loop while those get ready for frame 0
+DEFERRED_SERVICES = ("windid", "view")
+#: ... or this long after the launch, whichever comes first (a loop that does not start is still seen)
+DEFER_MAX_S = 10.0
 
 
 @dataclass
@@ -215,7 +221,9 @@ def own_network(cfg, port: int | None = None, loop: str | None = None):
     * the hub port is ``port``, else the config's ``zenoh.hub_listen`` port if
       the file sets it, else a free port; a fixed port that is taken raises
       :class:`PortInUse` before anything starts. Every process connects to the
-      hub endpoint.
+      hub endpoint;
+    * the telemetry publisher listens on a free port of the same host (unless the
+      file sets ``zenoh.telemetry_listen``), which every other process dials too.
 
     Client mode (a router topology) keeps its endpoints; only the loop name applies.
 
@@ -251,6 +259,12 @@ def own_network(cfg, port: int | None = None, loop: str | None = None):
             chosen = _free_port(host)
         endpoint = f"tcp/{m['host']}:{chosen}"
         update.update(hub_listen=[endpoint], connect=[endpoint])
+        if "telemetry_listen" not in z.model_fields_set:
+            # the telemetry publisher's own port, dialled by every reader (services/transport.py)
+            telemetry = chosen
+            while telemetry == chosen:
+                telemetry = _free_port(host)
+            update["telemetry_listen"] = [f"tcp/{m['host']}:{telemetry}"]
     data = cfg.model_dump()
     data["zenoh"] = {**z.model_dump(), **update}
     return PfcConfig.model_validate(data), endpoint
@@ -360,7 +374,7 @@ class _Observer:
         self.transport = transport
         self.keys = wire.Keys(cfg.zenoh.loop)
         # zenoh_config decides: if cfg.zenoh.hub == "up" this session is the hub and listens
-        self.session = transport.open_session(cfg.zenoh, "up")
+        self.session = transport.open_session(cfg.zenoh, "up", scouting_delay_ms=transport.SERVICE_SCOUTING_DELAY_MS)
         self.is_hub = cfg.zenoh.mode == "peer" and cfg.zenoh.hub == "up"
         self.sub_res = transport.ring_subscriber(self.session, self.keys.telemetry("residual"), capacity=4096)
         self.sub_wind = transport.ring_subscriber(self.session, self.keys.telemetry("windid"), capacity=16)
@@ -518,6 +532,7 @@ def run_up(
     """
     from services.config import dump_config_toml, load_config
     from services.kernel_cache import layer_counts, precompile
+    from services.security import secure_endpoint
 
     out = sys.stdout if out is None else out
     cfg = load_config(config_path)  # fails here, with the field named, before anything starts
@@ -536,7 +551,7 @@ def run_up(
     if cfg.zenoh.auth == "on":
         # a fresh credentials set per system: only processes given these files can join it
         from services.config import PfcConfig
-        from services.security import secure_endpoint, write_credentials
+        from services.security import write_credentials
 
         creds_dir = write_credentials(log_dir / "credentials", overwrite=True)
         endpoint = secure_endpoint(endpoint)  # every link of the system is TLS
@@ -572,7 +587,9 @@ def run_up(
         precompile(layer_counts(cfg), out=out, prefix="pfc up")
         if cfg.zenoh.mode == "peer" and cfg.zenoh.hub == "up":
             obs = _Observer(cfg)  # the hub first, so the services find it at once
-        children = launch_children(names, str(run_config), log_dir, record_path, view_args)
+        deferred = [n for n in names if n in DEFERRED_SERVICES]
+        children = launch_children([n for n in names if n not in deferred], str(run_config), log_dir,
+                                   record_path, view_args)
         if obs is None:
             obs = _Observer(cfg)
         obs.own_pids = {c.name: c.pid for c in children}
@@ -580,21 +597,25 @@ def run_up(
         print(
             f"pfc up: {', '.join(f'{c.name}[{c.pid}]' for c in children)}; loop '{loop_name}', "
             f"hub {cfg.zenoh.hub} on {endpoint}; "
-            + ("until interrupted" if duration_s <= 0 else f"{duration_s:g} s"),
+            + ("until interrupted" if duration_s <= 0 else f"{duration_s:g} s")
+            + (f"; {', '.join(deferred)} once the loop runs" if deferred else ""),
             file=out, flush=True,
         )
+        # clients dial the hub and the telemetry publisher, as the services do
+        dial = [endpoint] + [secure_endpoint(e) if creds_dir is not None else e for e in cfg.zenoh.telemetry_listen]
+        flags = " ".join(f"--connect {e}" for e in dial)
         if creds_dir is not None:
             print(
-                f"pfc up: clients: --connect {endpoint} --loop {loop_name} --credentials {creds_dir}/operator.json   "
-                f"(or: export PFC_CONNECT={endpoint} PFC_LOOP={loop_name} "
+                f"pfc up: clients: {flags} --loop {loop_name} --credentials {creds_dir}/operator.json   "
+                f"(or: export PFC_CONNECT={','.join(dial)} PFC_LOOP={loop_name} "
                 f"PFC_CREDENTIALS={creds_dir}/operator.json); read-only: {creds_dir}/observer.json; "
                 f"logs in {log_dir}",
                 file=out, flush=True,
             )
         else:
             print(
-                f"pfc up: clients: --connect {endpoint} --loop {loop_name}   "
-                f"(or: export PFC_CONNECT={endpoint} PFC_LOOP={loop_name}); logs in {log_dir}; "
+                f"pfc up: clients: {flags} --loop {loop_name}   "
+                f"(or: export PFC_CONNECT={','.join(dial)} PFC_LOOP={loop_name}); logs in {log_dir}; "
                 "UNAUTHENTICATED (zenoh.auth = \"off\")",
                 file=out, flush=True,
             )
@@ -630,6 +651,15 @@ def run_up(
             first = t_run is None and obs.last_frame >= 0
             if first:
                 t_run = now
+            if deferred and (t_run is not None or now - t_launch >= DEFER_MAX_S):
+                later = launch_children(deferred, str(run_config), log_dir, record_path, view_args)
+                children += later
+                obs.own_pids.update({c.name: c.pid for c in later})
+                print(("\n" if tty and not quiet else "")
+                      + f"pfc up: {', '.join(f'{c.name}[{c.pid}]' for c in later)} started"
+                      + (" (the loop runs)" if t_run is not None else f" (no frame after {DEFER_MAX_S:g} s)"),
+                      file=out, flush=True)
+                deferred = []
             if now >= next_status or first:
                 next_status = now + status_interval_s
                 bench_st = obs.status("bench") or bench_st

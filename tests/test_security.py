@@ -221,8 +221,10 @@ class _System:
                 env=dict(os.environ, PYTHONUNBUFFERED="1"),
             )
         line = wait_until(self._clients_line, timeout_s=120, what=lambda: f"pfc up's client line:\n{self.text()}")
-        m = re.search(r"--connect (\S+) --loop (\S+) --credentials (\S+)", line)
-        self.endpoint, self.loop, self.operator = m[1], m[2], m[3]
+        m = re.search(r"clients: ((?:--connect \S+ )+)--loop (\S+) --credentials (\S+)", line)
+        # the hub, then the telemetry publisher (both are dialled, as pfc up's services do)
+        self.endpoints = m[1].replace("--connect", "").split()
+        self.endpoint, self.loop, self.operator = self.endpoints[0], m[2], m[3]
         self.creds = Path(self.operator).parent
         self.observer = str(self.creds / "observer.json")
 
@@ -237,11 +239,11 @@ class _System:
     def zcfg(self, credentials: str | None, **kw):
         from services.config import ZenohConfig
 
-        return ZenohConfig(loop=self.loop, connect=[self.endpoint], credentials=credentials, **kw)
+        return ZenohConfig(loop=self.loop, connect=list(self.endpoints), credentials=credentials, **kw)
 
     def pfc(self, *args: str, credentials: str | None = None, timeout: float = 60) -> subprocess.CompletedProcess:
         env = {k: v for k, v in os.environ.items() if k not in ("PFC_CONNECT", "PFC_LOOP", "PFC_CREDENTIALS")}
-        env.update(PFC_CONNECT=self.endpoint, PFC_LOOP=self.loop)
+        env.update(PFC_CONNECT=",".join(self.endpoints), PFC_LOOP=self.loop)
         if credentials:
             env["PFC_CREDENTIALS"] = credentials
         return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO, env=env,

@@ -73,8 +73,8 @@ def _kill_once_frames_flow(p: subprocess.Popen, service: str) -> tuple[int | Non
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_two_pfc_up_side_by_side_count_only_their_own_frames_and_swaps(tmp_path):
-    a = _up(_config(tmp_path, "a", auto_swap=False), "--duration", "15")
-    b = _up(_config(tmp_path, "b", auto_swap=True), "--duration", "15")
+    a = _up(_config(tmp_path, "a", auto_swap=False), "--duration", "20")
+    b = _up(_config(tmp_path, "b", auto_swap=True), "--duration", "20")
     try:
         out_a, _ = a.communicate(timeout=200)
         out_b, _ = b.communicate(timeout=200)
@@ -86,7 +86,7 @@ def test_two_pfc_up_side_by_side_count_only_their_own_frames_and_swaps(tmp_path)
     assert b.returncode == 0, out_b
     ends = []
     for out in (out_a, out_b):
-        m = re.search(r"--connect (tcp/\S+) --loop (\S+)", out)
+        m = re.search(r"--connect ((?:tcp|tls)/\S+) .*--loop (\S+)", out)
         assert m, out
         ends.append(m.groups())
         assert "FOREIGN" not in out and "CRASHED" not in out, out

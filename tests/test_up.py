@@ -62,6 +62,11 @@ def test_pfc_up_runs_the_story_prints_a_summary_exits_0_and_leaves_nothing(tmp_p
     assert m and int(m.group(1)) >= 1, text
     assert "frames lost: 0" in text, text
     assert "CRASHED" not in text
+    # the wind ID is started once the loop runs (its start-up does not delay frame 0), and then it is up
+    lines = text.splitlines()
+    first_frame = next(i for i, ln in enumerate(lines) if re.search(r"\| frame \d+", ln))
+    started = next(i for i, ln in enumerate(lines) if re.search(r"windid\[\d+\] started \(the loop runs\)", ln))
+    assert "windid[" not in lines[0] and started <= first_frame + 1, text
     # the recording closed cleanly at shutdown
     from services.recording import open_recording
 
@@ -113,6 +118,33 @@ def test_own_network_gives_each_run_its_own_port_and_loop_and_honours_fixed_ones
     client = load_config_text('[zenoh]\nmode = "client"\nhub_listen = []\nconnect = ["tcp/router:7447"]\n')
     cfg4, ep4 = own_network(client)
     assert ep4 == "tcp/router:7447" and cfg4.zenoh.connect == ["tcp/router:7447"]
+    assert cfg4.zenoh.telemetry_listen == []
+
+
+def test_every_telemetry_reader_dials_the_publisher_on_its_own_port():
+    """pfc up gives the telemetry publisher a port of its own that every reader dials (no gossip needed)."""
+    import json
+
+    from services import transport
+    from services.config import PfcConfig
+    from services.up import own_network
+
+    cfg, hub = own_network(PfcConfig(zenoh={"auth": "off"}))
+    (tel,) = cfg.zenoh.telemetry_listen
+    assert tel.startswith("tcp/127.0.0.1:") and tel != hub
+
+    def endpoints(service):
+        conf = transport.zenoh_config(cfg.zenoh, service)
+        return json.loads(conf.get_json("listen/endpoints")), json.loads(conf.get_json("connect/endpoints"))
+
+    assert endpoints(transport.TELEMETRY_SESSION) == ([tel], [hub])
+    assert endpoints("fastloop") == ([hub], [])  # the hub: the publisher dials it
+    for reader in ("windid", "recorder", "up", "view", "cli"):
+        listen, connect = endpoints(reader)
+        assert connect == [hub, tel] and tel not in listen, reader
+    # without the field (a hand-written peer network) nothing changes: the link is learnt by gossip
+    plain = PfcConfig(zenoh={"auth": "off"}).zenoh
+    assert json.loads(transport.zenoh_config(plain, "windid").get_json("connect/endpoints")) == plain.connect
 
 
 def test_status_of_a_process_this_run_did_not_launch_is_foreign(system_config, procs):

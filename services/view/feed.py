@@ -147,7 +147,8 @@ class Feed:
         #: POL frames filled in by holding the previous modes (lost frames, dropped samples)
         self.pol_held = 0
         self._rate_ref: tuple[float, int] | None = None
-        self.session = transport.open_session(cfg.zenoh, "view", hub=False)
+        self.session = transport.open_session(cfg.zenoh, "view", hub=False,
+                                              scouting_delay_ms=transport.SERVICE_SCOUTING_DELAY_MS)
         self._subs = {
             name: transport.ring_subscriber(self.session, self.keys.telemetry(name), cap)
             for name, cap in _RINGS.items() if name != "pol"  # POL: by runs, in the drain thread
