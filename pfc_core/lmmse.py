@@ -356,6 +356,48 @@ class MirrorSlopeModel:
             out *= self._ap
         return out
 
+    def slopes_batch(self, woofer_commands: np.ndarray, tweeter_commands: np.ndarray,
+                     tip_tilt_commands: np.ndarray | None) -> np.ndarray:
+        """The slopes (K, 2, N, N) nm/subap of K frames' commands at once (what :meth:`slopes_into` gives each).
+
+        For a consumer off the frame path (the telemetry publisher makes the POL slopes of a
+        block with it): one matrix product and a few whole-array operations instead of K calls.
+
+        Parameters
+        ----------
+        woofer_commands : (K, n_act)
+        tweeter_commands : (K, N, N)
+        tip_tilt_commands : (K, 2), or None for no tip/tilt mirror
+        """
+        n = self.n
+        w = np.asarray(woofer_commands, float).reshape(-1, self.n_act)
+        t = np.asarray(tweeter_commands, float)
+        k = w.shape[0]
+        if t.shape != (k, n, n):
+            raise ValueError(f"tweeter commands have shape {t.shape}, expected {(k, n, n)}")
+        tt = None if tip_tilt_commands is None else np.asarray(tip_tilt_commands, float).reshape(k, 2)
+        if self.measured:
+            cmd = np.zeros((k, self._w.shape[1]))
+            cmd[:, : self.n_act] = w
+            if tt is not None:
+                cmd[:, self.n_act:] = tt
+            out = (cmd @ self._w.T).reshape(k, 2, n, n)
+            out += np.fft.irfft2(np.fft.rfft2(t)[:, None] * self._tw_h[None], s=(n, n))
+        else:
+            # the periodic Fried slopes of slopes_into, every frame at once (np.roll wraps as c[n] = c[0])
+            t01 = np.roll(t, -1, axis=2)
+            t10 = np.roll(t, -1, axis=1)
+            t11 = np.roll(t01, -1, axis=1)
+            out = np.empty((k, 2, n, n))
+            out[:, 0] = 0.5 * ((t01 - t) + (t11 - t10))
+            out[:, 1] = 0.5 * ((t10 - t) + (t11 - t01))
+            out.reshape(k, -1)[:] += w @ self._w.T
+            if tt is not None:
+                out += tt[:, :, None, None]
+        if self._ap is not None:
+            out *= self._ap
+        return out
+
 
 # --------------------------------------------------------------------------- the coefficient set
 @dataclass(frozen=True, eq=False)

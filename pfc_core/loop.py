@@ -283,8 +283,7 @@ class FastLoop:
         from pfc_core.lmmse import MirrorSlopeModel  # noqa: PLC0415 - the model lives with its one user
 
         if mirror_model is None:
-            mirror_model = MirrorSlopeModel(*self._woofer_slopes(reconstructor, dm_chain),
-                                            getattr(reconstructor, "aperture", None))
+            mirror_model = self.default_mirror_model(reconstructor, dm_chain)
         elif not isinstance(mirror_model, MirrorSlopeModel):
             raise LoopError(f"mirror_model must be a MirrorSlopeModel, got {type(mirror_model).__name__}")
         elif mirror_model.n != n or mirror_model.n_act != dm_chain.woofer.n_actuators:
@@ -400,6 +399,17 @@ class FastLoop:
         cd = getattr(controller, "delay_frames", self.delay_frames)
         if cd != self.delay_frames:
             raise LoopError(f"controller was designed for delay {cd} frames, the loop has {self.delay_frames}")
+
+    @classmethod
+    def default_mirror_model(cls, reconstructor, dm_chain):
+        """The interaction model a loop without a calibration file uses (:class:`pfc_core.lmmse.MirrorSlopeModel`).
+
+        Built from the loop's own mirror models; also what the telemetry publisher rebuilds the
+        POL slopes with (docs/PROTOCOL.md, ``telemetry/pol_slopes``), so both see the same mirrors.
+        """
+        from pfc_core.lmmse import MirrorSlopeModel  # noqa: PLC0415 - the model lives with its one user
+
+        return MirrorSlopeModel(*cls._woofer_slopes(reconstructor, dm_chain), getattr(reconstructor, "aperture", None))
 
     @staticmethod
     def _woofer_slopes(reconstructor, dm_chain) -> tuple[np.ndarray, np.ndarray]:

@@ -60,6 +60,7 @@ __all__ = [
     "known_wind_coefficients",
     "build_fast_loop",
     "calibration_identity",
+    "build_mirror_model",
     "poke_plan",
     "load_interaction_model",
     "wind_model_options",
@@ -359,6 +360,18 @@ def build_fast_loop(
         tip_tilt_mirror=tip_tilt_mirror,
         mirror_model=mirror_model,
     )
+
+
+def build_mirror_model(cfg: PfcConfig, *, tip_tilt_mirror: bool = True):
+    """The interaction model :func:`build_fast_loop` gives its loop (:class:`pfc_core.lmmse.MirrorSlopeModel`).
+
+    The calibration file's (``fastloop.calibration``) when there is one, else the loop's own
+    mirror models. The telemetry publisher rebuilds the POL slopes with it, off the frame path.
+    """
+    cfg = _check_cfg(cfg)
+    if cfg.fastloop.calibration:
+        return load_interaction_model(cfg, cfg.fastloop.calibration, tip_tilt_mirror=tip_tilt_mirror).mirror_slope_model()
+    return FastLoop.default_mirror_model(build_reconstructor(cfg), build_dm_chain(cfg))
 
 
 def calibration_identity(cfg: PfcConfig, *, tip_tilt_mirror: bool = True) -> dict:

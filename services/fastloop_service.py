@@ -516,7 +516,7 @@ class FastLoopService(Service):
         self._stage_us[i, 1] = (t_enc - t1) / 1e3
         self._stage_us[i, 2] = (t2 - t_enc) / 1e3
         self._stage_us[i, 3] = transit_us
-        self._hand_off(frame, msg.epoch, out, msg.t_ns, (t1 - t0) / 1e3, (t2 - t_recv) / 1e3)
+        self._hand_off(frame, msg.epoch, out, msg.t_ns, (t1 - t0) / 1e3, (t2 - t_recv) / 1e3, msg.sx, msg.sy)
         r = out.residual_modes
         if self._watchdog.observe(float(np.vdot(r, r).real)):
             self._revert(frame)
@@ -542,8 +542,13 @@ class FastLoopService(Service):
         self.reject("slopes", wire.WireError(*refused))
         return False
 
-    def _hand_off(self, frame: int, epoch: int, out, t_slopes_ns: int, step_us: float, loop_us: float) -> None:
-        """Copy the frame's telemetry into the ring (the publisher process takes it from there)."""
+    def _hand_off(self, frame: int, epoch: int, out, t_slopes_ns: int, step_us: float, loop_us: float,
+                  sx: np.ndarray | None = None, sy: np.ndarray | None = None) -> None:
+        """Copy the frame's telemetry into the ring (the publisher process takes it from there).
+
+        ``sx``, ``sy``: the frame's measured slopes, from which the publisher rebuilds the POL
+        slopes (``telemetry/pol_slopes``); copied only while someone subscribes to those.
+        """
         ring = self.ring
         if ring is None:
             return
@@ -557,6 +562,8 @@ class FastLoopService(Service):
         ints[:] = (frame, _KIND_CODE.get(self.controller_kind, -1), self.version, t_slopes_ns, time.time_ns(),
                    out.loop_closed, self.frames_lost, sum(self.rejects.values()) if self.rejects else 0, epoch)
         floats[:] = (step_us, loop_us, self.integrator.gain, self.integrator.leak)
+        if sx is not None:
+            ring.put_slopes(index, frame, sx, sy, out.tip_tilt_residual, out.tip_tilt_state)
         ring.commit(index)
         self._ring_index = index + 1
 

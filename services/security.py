@@ -113,7 +113,8 @@ def _rules() -> dict[str, dict]:
     """Every rule of the ACL by id. Ingress rules say what a remote may *send* us; the one egress
     rule lets everything leave, because Zenoh pushes a put only to a remote whose subscriber
     declaration was admitted, so the ingress rules on declarations decide who receives what."""
-    telemetry_streams = ("residual", "pol", "commands", "timing", "state")  # services.wire.TELEMETRY_STREAMS
+    # services.wire.TELEMETRY_STREAMS and POL_SLOPES_STREAM
+    telemetry_streams = ("residual", "pol", "commands", "timing", "state", "pol_slopes")
     r = [
         _rule("egress", _ALL_MESSAGES, ["pfc/**"], ("egress",)),
         # everybody may watch liveliness and ask for status

@@ -11,7 +11,14 @@ polled every few milliseconds and the records are turned into the
   :data:`POL_BLOCK_FRAMES` frames (one message instead of K for the network and
   every subscriber; a block never mixes controllers or versions);
 * ``residual``, ``commands``, ``timing`` and ``state`` every
-  ``telemetry.decimation``-th frame.
+  ``telemetry.decimation``-th frame;
+* ``pol_slopes`` (the POL slopes and tilt POL, blocks like ``pol``, every
+  ``telemetry.pol_decimation``-th frame) only while it has a subscriber: the
+  publisher then sets the ring's ``slopes_wanted`` and the loop copies its
+  measured slopes into the ring; the POL slopes are made here, off the frame
+  path, as the loop makes them: the measured slopes of record ``i`` plus the
+  interaction model's slopes of the commands of record ``i - D``
+  (:func:`services.assembly.build_mirror_model`, the loop's own model).
 
 Publishing uses the ``reliable`` QoS (congestion control ``BLOCK``): a slow
 subscriber such as the recorder slows this process down, never the loop.
@@ -51,7 +58,7 @@ import numpy as np
 
 from services import scheduling, transport, wire
 from services.config import PfcConfig, dump_config_toml, load_config_text
-from services.telemetry_ring import FLOAT_FIELDS, HEADER_FIELDS, INT_FIELDS, RingLayout, TelemetryRing
+from services.telemetry_ring import FLOAT_FIELDS, HEADER_FIELDS, INT_FIELDS, TILT_FIELDS, RingLayout, TelemetryRing
 
 __all__ = ["POL_BLOCK_FRAMES", "TelemetryPublisher", "spawn", "wait_ready", "main"]
 
@@ -62,7 +69,11 @@ POL_BLOCK_FRAMES = 32
 #: a viewer refreshing 5 times a second or a wind ID identifying every few seconds needs no faster
 _POLL_S = 0.008
 
+#: how often the publisher asks Zenoh whether ``telemetry/pol_slopes`` has a subscriber (s)
+_MATCHING_POLL_S = 0.25
+
 _I = {name: i for i, name in enumerate(INT_FIELDS)}
+_T = {name: i for i, name in enumerate(TILT_FIELDS)}
 _F = {name: i for i, name in enumerate(FLOAT_FIELDS)}
 _H = {name: i for i, name in enumerate(HEADER_FIELDS)}
 
@@ -85,6 +96,18 @@ class _PolBlock:
         self.count = i + 1
 
 
+class _SlopeBlock:
+    """POL slopes and tilt POL waiting to go out as one ``pol_slopes`` block."""
+
+    def __init__(self, capacity: int, n: int):
+        self.capacity = capacity
+        self.slopes = np.empty((capacity, 2, n, n), dtype=np.float32)
+        self.tilt = np.empty((capacity, 2), dtype=np.float64)
+        self.frames = np.empty(capacity, dtype=np.int64)
+        self.count = 0
+        self.header = ("", -1, 0)
+
+
 class TelemetryPublisher:
     """Reads records from a ring and publishes them (see the module docstring)."""
 
@@ -98,8 +121,12 @@ class TelemetryPublisher:
         self.parent_pid = parent_pid
         self.stop = threading.Event()
         self.pub = {s: transport.declare_publisher(session, self.keys.telemetry(s), "reliable")
-                    for s in wire.TELEMETRY_STREAMS}
+                    for s in (*wire.TELEMETRY_STREAMS, wire.POL_SLOPES_STREAM)}
         self.block = _PolBlock(POL_BLOCK_FRAMES, self.grid.half_shape)
+        self.slope_block = _SlopeBlock(POL_BLOCK_FRAMES, cfg.system.grid_size)
+        self.delay_frames = cfg.system.delay_frames
+        self._mirror = None  # the loop's interaction model, built at the first subscriber
+        self._matching_t = 0.0
         self.next_index = ring.written  # records written before we came up are not replayed twice
         # thinning is for a free-running loop short of CPU; in lockstep nothing has a deadline to keep
         self.shed_backlog = ring.capacity // 4 if cfg.bench.clock == "free" else ring.capacity
@@ -115,11 +142,30 @@ class TelemetryPublisher:
         while not self.stop.is_set():
             if self.parent_pid is not None and os.getppid() != self.parent_pid:
                 break  # the fast loop is gone: nothing more will be written
+            self._check_slopes_wanted()
             if not self.drain():
                 self._flush_pol()  # the loop is idle: don't sit on a partial block
+                self._flush_slopes()
                 self.stop.wait(_POLL_S)
         self.drain()
         self._flush_pol()
+        self._flush_slopes()
+
+    def _check_slopes_wanted(self) -> None:
+        """Ask the loop for its measured slopes while ``telemetry/pol_slopes`` has a subscriber, only then."""
+        now = time.monotonic()
+        if now - self._matching_t < _MATCHING_POLL_S:
+            return
+        self._matching_t = now
+        try:
+            wanted = bool(self.pub[wire.POL_SLOPES_STREAM].matching_status.matching)
+        except Exception:  # noqa: BLE001 - a session going away: publish nothing more
+            wanted = False
+        if wanted and self._mirror is None:
+            from services.assembly import build_mirror_model  # noqa: PLC0415 - only with a subscriber
+
+            self._mirror = build_mirror_model(self.cfg)
+        self.ring.header[_H["slopes_wanted"]] = int(wanted)
 
     def drain(self) -> int:
         """Publish every record written since the last call; returns how many were taken."""
@@ -134,6 +180,10 @@ class TelemetryPublisher:
         index = start
         while index < written:
             index = self._publish_run(index, written)
+        if self._mirror is not None and self.ring.header[_H["slopes_wanted"]]:
+            index = start
+            while index < written:
+                index = self._publish_slopes(index, written)
         self.next_index = written
         header[_H["read"]] = written
         return written - start
@@ -237,6 +287,69 @@ class TelemetryPublisher:
             loop_closed=bool(iv[_I["loop_closed"]]), gain=float(fv[_F["gain"]]), leak=float(fv[_F["leak"]]),
             telemetry_dropped=int(self.ring.header[_H["dropped"]]), frames_lost=int(iv[_I["frames_lost"]]),
             rejected_total=int(iv[_I["rejected_total"]])))
+
+    def _publish_slopes(self, index: int, written: int) -> int:
+        """Add the POL slopes of records ``index`` on to the ``pol_slopes`` block; returns the next record.
+
+        Record ``i``'s POL slopes are its measured slopes plus the interaction model's slopes of
+        record ``i - D``'s commands (zero if the loop was open then), its tilt POL the removed
+        mean slopes plus record ``i - D``'s tilt state: what the loop computes
+        (:attr:`pfc_core.loop.FastLoop.pol_slopes`), here for a whole run of records at once. A
+        record is left out when its slopes, or those of ``i - D``, were not copied (nobody
+        subscribed yet), or when the loop lapped us while we read.
+        """
+        ring, blk = self.ring, self.slope_block
+        cap, d = ring.capacity, self.delay_frames
+        slot = index & (cap - 1)
+        n = min(written - index, cap - slot, blk.capacity - blk.count)
+        idx = index + np.arange(n)
+        src = (idx - d) & (cap - 1)
+        ints = ring.ints[slot: slot + n].copy()
+        frames = ints[:, _I["frame"]]
+        src_ints = ring.ints[src]
+        ok = ((ring.slopes_frame[slot: slot + n] == frames) & (ring.slopes_frame[src] == src_ints[:, _I["frame"]])
+              & (idx - d >= 0) & (frames % self.pol_dec == 0))
+        head = ints[0, [_I["controller"], _I["version"], _I["epoch"]]]
+        same = (ints[:, [_I["controller"], _I["version"], _I["epoch"]]] == head).all(axis=1)
+        stop = np.flatnonzero(~same)
+        m = int(stop[0]) if stop.size else n  # a block never spans a swap or a new epoch
+        ok = ok[:m]
+        q = int(ok.sum())
+        if q:
+            code, version, epoch = (int(v) for v in head)
+            kind = self.kinds[code] if 0 <= code < len(self.kinds) else ""
+            if blk.count and blk.header != (kind, version, epoch):
+                self._flush_slopes()
+            take = np.flatnonzero(ok)
+            rec, old = slot + take, src[take]
+            closed = src_ints[take, _I["loop_closed"]] != 0
+            mirrors = self._mirror.slopes_batch(ring.woofer[old], ring.tweeter[old], ring.tip_tilt[old])
+            mirrors[~closed] = 0.0  # an open loop's mirrors are flat: the POL slopes are the measured ones
+            tilt, tilt_src = ring.tilt[rec], ring.tilt[old]
+            measured = ring.slopes[rec]
+            if ring.overwritten(index - d) or ring.overwritten(index):
+                self.ring.header[_H["dropped"]] += q  # lapped while we read: nothing torn goes out
+            else:
+                c = blk.count
+                np.add(measured, mirrors, out=blk.slopes[c: c + q], casting="same_kind")
+                blk.tilt[c: c + q, 0] = tilt[:, _T["residual_x"]] + np.where(closed, tilt_src[:, _T["state_x"]], 0.0)
+                blk.tilt[c: c + q, 1] = tilt[:, _T["residual_y"]] + np.where(closed, tilt_src[:, _T["state_y"]], 0.0)
+                blk.frames[c: c + q] = frames[take]
+                blk.count = c + q
+                blk.header = (kind, version, epoch)
+                if blk.count == blk.capacity:
+                    self._flush_slopes()
+        return index + m
+
+    def _flush_slopes(self) -> None:
+        blk = self.slope_block
+        if not blk.count:
+            return
+        k = blk.count
+        self._put(wire.POL_SLOPES_STREAM, wire.encode_telemetry_block(
+            wire.POL_SLOPES_STREAM, blk.frames[:k], controller=blk.header[0], version=blk.header[1],
+            epoch=blk.header[2], arrays={"slopes": blk.slopes[:k], "tilt": blk.tilt[:k]}))
+        blk.count = 0
 
     def _flush_pol(self) -> None:
         blk = self.block

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RingLayout", "TelemetryRing", "INT_FIELDS", "FLOAT_FIELDS", "HEADER_FIELDS"]
+__all__ = ["RingLayout", "TelemetryRing", "INT_FIELDS", "FLOAT_FIELDS", "HEADER_FIELDS", "TILT_FIELDS"]
 
 #: per-frame integers, in slot order
 INT_FIELDS = (
@@ -46,7 +46,10 @@ INT_FIELDS = (
 #: per-frame floats, in slot order
 FLOAT_FIELDS = ("step_us", "recv_to_publish_us", "gain", "leak")
 #: ring header (int64): written by the writer (count) and by the reader (the rest)
-HEADER_FIELDS = ("written", "read", "dropped", "published_messages", "reader_pid", "reader_ready", "thinned")
+HEADER_FIELDS = ("written", "read", "dropped", "published_messages", "reader_pid", "reader_ready", "thinned",
+                 "slopes_wanted")
+#: the per-frame tilt floats of :attr:`TelemetryRing.tilt`, in order (nm/subap)
+TILT_FIELDS = ("residual_x", "residual_y", "state_x", "state_y")
 
 _PAGE = mmap.PAGESIZE
 
@@ -76,6 +79,11 @@ class RingLayout:
             ("woofer", (c, self.n_woofer), np.dtype(np.float64)),
             ("tweeter", (c, n, n), np.dtype(np.float64)),
             ("tip_tilt", (c, 2), np.dtype(np.float64)),
+            # the measured slopes and the tilt loop, for the POL slopes the publisher rebuilds
+            # (telemetry/pol_slopes); written only while the publisher asks (header slopes_wanted)
+            ("slopes", (c, 2, n, n), np.dtype(np.float32)),
+            ("tilt", (c, len(TILT_FIELDS)), np.dtype(np.float64)),
+            ("slopes_frame", (c,), np.dtype(np.int64)),
         ]
 
     def offsets(self) -> tuple[dict[str, int], int]:
@@ -108,6 +116,14 @@ class TelemetryRing:
     tweeter : (capacity, N, N) float64
     tip_tilt : (capacity, 2) float64
         DM commands (nm; tip/tilt in nm/subap).
+    slopes : (capacity, 2, N, N) float32
+        The frame's measured slopes (nm/subap), written by :meth:`put_slopes` only while the
+        reader sets the header's ``slopes_wanted``.
+    tilt : (capacity, 4) float64
+        :data:`TILT_FIELDS`: the mean slopes the FTR removed and the tilt loop's state (nm/subap).
+    slopes_frame : (capacity,) int64
+        The frame number ``slopes`` and ``tilt`` of a slot hold (-1: never written): a slot's slopes
+        are the record's only when it equals the record's frame.
     """
 
     def __init__(self, layout: RingLayout, fd: int, owner: bool):
@@ -126,6 +142,9 @@ class TelemetryRing:
              self.tip_tilt[i])
             for i in range(layout.capacity)
         ] if owner else []
+        self._slope_slots = [(self.slopes[i, 0], self.slopes[i, 1], self.tilt[i]) for i in range(layout.capacity)
+                             ] if owner else []
+        self._wanted = self.header[HEADER_FIELDS.index("slopes_wanted"):HEADER_FIELDS.index("slopes_wanted") + 1]
 
     @classmethod
     def create(cls, layout: RingLayout, name: str = "pfc-telemetry") -> "TelemetryRing":
@@ -135,6 +154,7 @@ class TelemetryRing:
         ring = cls(layout, fd, owner=True)
         # touch every page now: a first write to a page costs a page fault, which must not land on a frame
         np.frombuffer(ring._map, dtype=np.uint8).fill(0)
+        ring.slopes_frame.fill(-1)
         return ring
 
     @classmethod
@@ -153,6 +173,27 @@ class TelemetryRing:
         """Views ``(ints, floats, residual, pol, woofer, tweeter, tip_tilt)`` of frame record ``index``."""
         return self._slots[index & self._mask]
 
+    def put_slopes(self, index: int, frame: int, sx: np.ndarray, sy: np.ndarray, tilt_residual: np.ndarray,
+                   tilt_state: np.ndarray) -> None:
+        """Add the frame's measured slopes and tilt loop to record ``index`` (before :meth:`commit`), if wanted.
+
+        Nothing is copied while no one reads them (the header's ``slopes_wanted``, set by the
+        publisher while ``telemetry/pol_slopes`` has a subscriber): then the frame path pays one
+        integer read. Otherwise two (N, N) copies narrowed to float32 and four floats, ~1-2 us at N = 36.
+        """
+        i = index & self._mask
+        if not self._wanted[0]:
+            self.slopes_frame[i] = -1  # a stale slot must never pass for this record's
+            return
+        x, y, t = self._slope_slots[i]
+        np.copyto(x, sx, casting="same_kind")
+        np.copyto(y, sy, casting="same_kind")
+        t[0] = tilt_residual[0]
+        t[1] = tilt_residual[1]
+        t[2] = tilt_state[0]
+        t[3] = tilt_state[1]
+        self.slopes_frame[i] = frame
+
     def commit(self, index: int) -> None:
         """Publish record ``index`` (after its slot was filled): the reader may take it."""
         self.header[0] = index + 1
@@ -167,6 +208,8 @@ class TelemetryRing:
         for name, _, _ in self.layout.arrays():
             setattr(self, name, None)
         self._slots = []
+        self._slope_slots = []
+        self._wanted = None
         try:
             self._map.close()
         except BufferError:  # a caller still holds a view; the mapping goes with the process

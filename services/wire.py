@@ -42,6 +42,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "MAX_WIRE_INT",
     "TELEMETRY_STREAMS",
+    "POL_SLOPES_STREAM",
     "CONTROLLER_KINDS",
     "WireError",
     "Keys",
@@ -97,6 +98,10 @@ SCHEMA_VERSION = 2
 
 #: Streams the fast loop publishes under ``telemetry/<stream>``.
 TELEMETRY_STREAMS = ("residual", "pol", "commands", "timing", "state")
+#: The fast loop's POL slopes (measured slopes + the interaction model's slopes of the commands in
+#: force) and tilt POL, in blocks like ``pol``: published only while someone subscribes (the wind ID
+#: with ``windid.judge``), so not among the streams every recording takes.
+POL_SLOPES_STREAM = "pol_slopes"
 
 
 # dtypes a decoder accepts; anything else (big-endian, objects, strings) is refused.

@@ -237,3 +237,83 @@ def test_background_priority_moves_every_thread_to_sched_idle(tmp_path):
     assert out[0] == "True"
     assert int(out[1]) >= 3
     assert out[2:4] == [f"[{os.SCHED_IDLE}]", "1"]
+
+
+def test_pol_slopes_stream_carries_the_fast_loops_own_pol_slopes_and_tilt_pol(tmp_path):
+    """Round trip of ``telemetry/pol_slopes``: a real loop on a real bench writes the ring through the fast
+    loop service's own hand-off, the real publisher process rebuilds the POL slopes; they must be the
+    loop's own (``FastLoop.pol_slopes``, computed in its step) and the tilt POL the removed mean slopes
+    plus the tilt state in force. Before anyone subscribes, the loop copies no slopes."""
+    from types import SimpleNamespace
+
+    from services import assembly
+    from services.fastloop_service import FastLoopService
+
+    port = free_port()
+    cfg = load_config_text(dump_config_toml(small_config(port, loop=f"pols{port}", telemetry={"ring_frames": 256})))
+    n, d = cfg.system.grid_size, cfg.system.delay_frames
+    bench = assembly.build_bench(cfg, camera=False)
+    loop = assembly.build_fast_loop(cfg, "integrator")
+    loop.record_pol_slopes = True  # the loop's own POL slopes, the reference
+    ring = TelemetryRing.create(RingLayout(256, n, loop.dm_chain.woofer.n_actuators))
+    session = transport.open_session(cfg.zenoh, "fastloop")
+    proc = telemetry_publisher.spawn(cfg, ring)
+    stub = SimpleNamespace(ring=ring, _ring_index=0, controller_kind="integrator", version=-1, frames_lost=0,
+                           rejects={}, integrator=SimpleNamespace(gain=0.25, leak=0.99))
+    try:
+        assert telemetry_publisher.wait_ready(ring, proc, 30.0), "publisher did not start"
+        expected: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        state = {}
+
+        def frame(i: int) -> None:
+            sx, sy = bench.measure()
+            out = loop.step(sx, sy)
+            bench.apply(out.woofer_command, out.tweeter_command, out.tip_tilt_command)
+            bench.advance()
+            state[i] = out.tip_tilt_state.copy()
+            tilt_pol = out.tip_tilt_residual + (state[i - d] if i >= d else 0.0)
+            expected[i] = (loop.pol_slopes.copy(), tilt_pol)
+            FastLoopService._hand_off(stub, i, 0, out, 0, 1.0, 2.0, sx.astype(np.float32), sy.astype(np.float32))
+
+        for i in range(20):
+            frame(i)
+        assert (ring.slopes_frame == -1).all(), "slopes copied while nobody subscribed"
+        sub = session.declare_subscriber(f"pfc/{cfg.zenoh.loop}/telemetry/{wire.POL_SLOPES_STREAM}",
+                                         zenoh.handlers.FifoChannel(10_000))
+        wait_until(lambda: ring.header[H["slopes_wanted"]] == 1, 20, what="the publisher to ask for slopes")
+        for i in range(20, 220):
+            frame(i)
+            if i % 16 == 0:
+                wait_until(lambda: ring.header[H["read"]] >= i - 16, 20, what="the publisher to keep up")
+        got: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+        def collect():
+            while (s := sub.try_recv()) is not None:
+                for m in wire.split_telemetry_block(wire.decode_telemetry(s.payload, wire.POL_SLOPES_STREAM)):
+                    assert m.arrays["slopes"].dtype == np.float32 and m.arrays["slopes"].shape == (2, n, n)
+                    got[m.frame] = (m.arrays["slopes"], m.arrays["tilt"])
+            return 219 in got
+
+        wait_until(collect, 20, what="the POL slopes up to the last frame")
+        first = min(got)
+        # from the first frame whose own slopes and those D records before were copied, every frame, in order
+        assert 20 < first <= 20 + d + 8 and sorted(got) == list(range(first, 220))
+        scale = float(np.sqrt(np.mean(np.stack([e[0] for e in expected.values()]) ** 2)))
+        for f, (slopes, tilt) in got.items():
+            want_slopes, want_tilt = expected[f]
+            # float32 on the wire: the slopes to its rounding of the measurement
+            assert np.abs(slopes - want_slopes).max() <= 1e-5 * scale, f
+            np.testing.assert_allclose(tilt, want_tilt, rtol=1e-6, atol=1e-6 * scale)
+        # the tilt POL is the mean of the POL slopes over the pupil (the tilt mirror takes back the woofer's)
+        assert np.allclose(got[219][1], got[219][0].reshape(2, -1).mean(axis=1), atol=1e-3 * scale)
+        sub.undeclare()
+        wait_until(lambda: ring.header[H["slopes_wanted"]] == 0, 20, what="the publisher to stop asking")
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except Exception:  # noqa: BLE001
+            proc.kill()
+            proc.wait(5)
+        session.close()
+        ring.close()
