@@ -48,12 +48,14 @@ from services.config import PfcConfig, load_config
 from services.frame_trust import FrameGate
 from services.transport import Service, declare_publisher, get_status
 
-__all__ = ["WindIdService", "PolBuffer", "identify_job", "serve", "wind_changed"]
+__all__ = ["WindIdService", "PolBuffer", "SlopeStore", "identify_job", "serve", "wind_changed"]
 
 SERVICE = "windid"
 #: POL samples buffered between drains of the main thread: the fast loop's blocks of 8 frames make it
 #: 4 096 frames (~90 MB at N = 36 when the service falls that far behind; older samples are dropped)
 RING_CAPACITY = 512
+#: POL-slope blocks buffered between drains (32 frames each)
+SLOPE_RING_CAPACITY = 64
 #: gaps up to this many frames are bridged by holding the last frame; longer ones are marked missing
 MAX_BRIDGED_GAP = 4
 #: an identification needs at least this fraction of its Welch segments free of missing frames
@@ -171,6 +173,45 @@ class PolBuffer:
         return self.count >= self.capacity
 
 
+class SlopeStore:
+    """The fast loop's POL slopes and tilt POL (``telemetry/pol_slopes``) of the last ``capacity`` frames, by frame number.
+
+    The judge (``windid.judge``) trains and replays the slope predictor on them beside the POL
+    modes of :class:`PolBuffer`; the two streams arrive separately, so each frame's slopes are
+    kept in slot ``frame % capacity`` with the frame number, and looked up by it: a frame whose
+    slopes did not arrive (or were overwritten) is simply not there.
+    """
+
+    def __init__(self, capacity: int, n: int):
+        self.capacity = int(capacity)
+        self.frames = np.full(self.capacity, -1, dtype=np.int64)
+        self.slopes = np.zeros((self.capacity, 2, n, n), dtype=np.float32)
+        self.tilt = np.zeros((self.capacity, 2), dtype=np.float64)
+        self.received = 0
+
+    def push(self, frames: np.ndarray, slopes: np.ndarray, tilt: np.ndarray) -> None:
+        """Keep frames ``frames`` (K,) with their POL slopes (K, 2, N, N) nm/subap and tilt POL (K, 2)."""
+        idx = np.asarray(frames, np.int64) % self.capacity
+        self.frames[idx] = frames
+        self.slopes[idx] = slopes
+        self.tilt[idx] = tilt
+        self.received += int(idx.size)
+
+    def lookup(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(slopes (T, 2, N, N) float32, tilt (T, 2), present (T,) bool)`` of ``frames`` (zeros where absent)."""
+        frames = np.asarray(frames, np.int64)
+        idx = frames % self.capacity
+        present = (self.frames[idx] == frames) & (frames >= 0)
+        slopes = self.slopes[idx]
+        tilt = self.tilt[idx]
+        slopes[~present] = 0.0
+        tilt[~present] = 0.0
+        return slopes, tilt, present
+
+    def reset(self) -> None:
+        self.frames.fill(-1)
+
+
 def wind_changed(old: list[tuple[float, float]], new: list[tuple[float, float]], tol: float = VELOCITY_CHANGE) -> bool:
     """True if the layer velocities (subap/frame) differ in number or by more than ``tol``."""
     if len(old) != len(new):
@@ -242,7 +283,8 @@ def downsample_metric_map(metric_map: np.ndarray, vx: np.ndarray, vy: np.ndarray
 
 
 def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int,
-                 valid: np.ndarray | None = None) -> dict:
+                 valid: np.ndarray | None = None, pol_slopes: np.ndarray | None = None,
+                 tilt_pol: np.ndarray | None = None, slopes_present: np.ndarray | None = None) -> dict:
     """Identify the wind in ``modes`` and design the coefficient set (worker-process entry point).
 
     Parameters
@@ -255,6 +297,10 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         Version to stamp on the set.
     valid : (T,) bool, optional
         The frames that arrived (default: all); missing ones are left out of the spectra.
+    pol_slopes, tilt_pol, slopes_present : (T, 2, N, N) float32, (T, 2), (T,) bool, optional
+        The loop's POL slopes and tilt POL of the same frames (``telemetry/pol_slopes``) and where
+        they arrived: with them the judge trains and replays the full predictor (measured slopes,
+        tilt predicted); without, the modal one that leaves the tilt to the loop's integrator.
 
     Returns
     -------
@@ -290,8 +336,18 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
     judged = {}
     if cfg.windid.judge and cs is not None and result.layers:
         # a replay runs the loop frame by frame: it needs the frames that really came, in a row
-        run = modes if valid is None else modes[_last_unbroken_run(valid)]
-        judged = _judge(cfg, run, cs, result) if run.shape[0] >= 4 * cfg.windid.segment_length else {}
+        ok = np.ones(modes.shape[0], bool) if valid is None else np.asarray(valid, bool)
+        with_slopes = slopes_present is not None and pol_slopes is not None and tilt_pol is not None
+        if with_slopes:
+            both = ok & np.asarray(slopes_present, bool)
+            run_s = _last_unbroken_run(both)
+            # the slopes are worth more than a longer run of modes alone (docs/REPRODUCE.md, experiment 8)
+            with_slopes = run_s.stop - run_s.start >= 4 * cfg.windid.segment_length
+        run = _last_unbroken_run(both) if with_slopes else _last_unbroken_run(ok)
+        if run.stop - run.start >= 4 * cfg.windid.segment_length:
+            judged = _judge(cfg, modes[run], cs, result,
+                            pol_slopes=pol_slopes[run] if with_slopes else None,
+                            tilt_pol=tilt_pol[run] if with_slopes else None)
     return {
         **judged,
         "layers": layers,
@@ -319,13 +375,18 @@ def _last_unbroken_run(valid: np.ndarray) -> slice:
     return slice(int(gaps[-1]) + 1 if gaps.size else 0, end)
 
 
-def _judge(cfg, modes: np.ndarray, pfc_set, result) -> dict:
+def _judge(cfg, modes: np.ndarray, pfc_set, result, *, pol_slopes: np.ndarray | None = None,
+           tilt_pol: np.ndarray | None = None) -> dict:
     """Train the flow-following predictor on the older part of ``modes`` and judge the candidates on the rest.
 
-    Candidates: the integrator, the PFC set just designed and the predictor (trained on the POL modes
-    before the held-out part, its windows steered by the first identified layer; no tilt POL here, so
-    it leaves the tilt to the loop's tilt integrator). Returns ``candidates`` (kind -> predicted
-    residual, nm), ``judged_best`` and ``coefficients_lmmse`` (the validated set); {} if it cannot train.
+    Candidates: the integrator, the PFC set just designed and the predictor (trained on the frames
+    before the held-out part, its windows steered by the first identified layer). With the loop's
+    POL slopes and tilt POL (``telemetry/pol_slopes``) it is the full predictor, the one
+    ``pfc design lmmse`` makes from a recording: trained on the measured slopes, predicting the tilt
+    itself, and every candidate is replayed with the tilt. Without them it is trained on the slopes
+    the POL modes make and leaves the tilt to the loop's integrator (which the replay then leaves out
+    for all). Returns ``candidates`` (kind -> predicted residual, nm), ``judged_best``,
+    ``slope_source`` and ``coefficients_lmmse`` (the validated set); {} if it cannot train.
     """
     from pfc_core.replay import judge
     from services.assembly import build_controller, lmmse_coefficients, measurement_gain, build_reconstructor
@@ -333,18 +394,25 @@ def _judge(cfg, modes: np.ndarray, pfc_set, result) -> dict:
     t = modes.shape[0]
     held = max(32, int(round(cfg.windid.judge_holdout * t)))
     train = modes[: t - held]
+    measured = pol_slopes is not None
     try:
-        lm = lmmse_coefficients(cfg, train, None, tuple(result.layers[0].velocity_subap_per_frame),
+        lm = lmmse_coefficients(cfg, train, None if tilt_pol is None else tilt_pol[: t - held],
+                                tuple(result.layers[0].velocity_subap_per_frame),
                                 history_frames=min(16, max(1, train.shape[0] // 64)),
-                                source=f"windid judge, {train.shape[0]} frames")
+                                pol_slopes=pol_slopes[: t - held] if measured else None,
+                                source=f"windid judge, {train.shape[0]} frames of "
+                                       + ("measured POL slopes" if measured else "POL modes"))
     except ValueError:
         return {}
     cands = {"integrator": build_controller(cfg, "integrator"), "pfc": build_controller(cfg, pfc_set.kind, pfc_set),
              "lmmse": build_controller(cfg, "lmmse", lm)}
     tt = getattr(cfg.bench.dm, "tip_tilt", None) or cfg.controller.integrator
     j = judge(cands, modes[t - held:], measurement_gain=measurement_gain(build_reconstructor(cfg)),
+              tilt_pol=None if tilt_pol is None else tilt_pol[t - held:],
+              pol_slopes=pol_slopes[t - held:] if measured else None,
               skip_frames=min(64, held // 4), tip_tilt_gain=tt.gain, tip_tilt_leak=tt.leak)
-    return {"candidates": j["predicted_residual_nm"], "judged_best": j["best"], "coefficients_lmmse": lm}
+    return {"candidates": j["predicted_residual_nm"], "judged_best": j["best"], "coefficients_lmmse": lm,
+            "slope_source": lm.slope_source, "judged_frames": int(held), "trained_frames": int(t - held)}
 
 
 # --------------------------------------------------------------------------- the service
@@ -365,6 +433,10 @@ class WindIdService(Service):
         self.interval_s = float(interval_s if interval_s is not None else cfg.windid.interval_s)
         self.buffer = PolBuffer(cfg.windid.frames, (self.n, self.n // 2 + 1),
                                 FrameGate(cfg.fastloop.frame_window, cfg.fastloop.resync_frames))
+        # the loop's POL slopes, for the judge only: the fast loop publishes them while someone subscribes
+        # (a margin over the POL buffer: the two streams arrive a block apart)
+        self.slopes = SlopeStore(cfg.windid.frames + 4 * 32, self.n) if cfg.windid.judge else None
+        self._slope_ring = None
         self.version_seen = -1  # newest coefficient version seen anywhere (telemetry, acks, status)
         self.next_version = 0
         self.controller_in_force = ""
@@ -394,6 +466,10 @@ class WindIdService(Service):
         self._ring = self.session.declare_subscriber(
             self.keys.telemetry("pol"), zenoh.handlers.RingChannel(RING_CAPACITY)
         )
+        if self.slopes is not None:
+            # ~330 kB a block at N = 36: a few seconds' worth, the main thread drains it every few ms
+            self._slope_ring = self.session.declare_subscriber(
+                self.keys.telemetry(wire.POL_SLOPES_STREAM), zenoh.handlers.RingChannel(SLOPE_RING_CAPACITY))
         self.pub_coefficients = declare_publisher(self.session, self.keys.coefficients, "control")
         self.pub_result = declare_publisher(self.session, self.keys.telemetry(SERVICE), "control")
         self.add_subscription(self.keys.coefficients_ack, self._on_ack)
@@ -498,6 +574,7 @@ class WindIdService(Service):
             last_error=self.last_error,
             acks=self.acks[-5:],
             reverted=self.reverted[-5:],
+            slopes_frames=0 if self.slopes is None else int(self.slopes.received),
         )
         return s
 
@@ -524,8 +601,39 @@ class WindIdService(Service):
             self.buffer.capacity, 4 * self.cfg.windid.segment_length
         )
 
-    def _drain(self) -> int:
+    def _drain_slopes(self) -> int:
+        """Keep the POL slopes that arrived (``telemetry/pol_slopes``); a malformed block is counted and dropped."""
+        if self._slope_ring is None:
+            return 0
         n = 0
+        shape = (2, self.n, self.n)
+        while n < SLOPE_RING_CAPACITY:
+            sample = self._slope_ring.try_recv()
+            if sample is None:
+                break
+            n += 1
+            try:
+                msg = wire.decode_telemetry(sample.payload, wire.POL_SLOPES_STREAM)
+                frames, sl, tilt = (msg.arrays.get(k) for k in ("frames", "slopes", "tilt"))
+                if frames is None or sl is None or tilt is None:
+                    raise wire.WireError("field", "pol_slopes needs arrays frames, slopes and tilt")
+                k = frames.shape[0] if frames.ndim == 1 else -1
+                if k < 1 or sl.shape != (k, *shape) or tilt.shape != (k, 2):
+                    raise wire.WireError("shape", f"pol_slopes {sl.shape} / {tilt.shape} for {frames.shape} frames, "
+                                                  f"expected (K, {', '.join(map(str, shape))}) / (K, 2)")
+                if sl.dtype.kind != "f" or tilt.dtype.kind != "f" or frames.dtype.kind not in "iu":
+                    raise wire.WireError("dtype", "pol_slopes must be float slopes and tilt, integer frames")
+                if not (np.isfinite(sl).all() and np.isfinite(tilt).all()) or (frames < 0).any():
+                    raise wire.WireError("nonfinite", "pol_slopes must be finite, frames non-negative")
+            except wire.WireError as exc:
+                self.reject(wire.POL_SLOPES_STREAM, exc)
+                continue
+            self.slopes.push(frames, sl, tilt)
+        return n
+
+    def _drain(self) -> int:
+        restarts = self.buffer.restarts
+        n = self._drain_slopes()
         while n < RING_CAPACITY:
             sample = self._ring.try_recv()
             if sample is None:
@@ -562,6 +670,8 @@ class WindIdService(Service):
             self.version_in_force = taken.version
             if taken.version > self.version_seen:
                 self.version_seen = taken.version
+        if self.slopes is not None and self.buffer.restarts != restarts:
+            self.slopes.reset()  # frame numbers count again: slopes kept by number would pass for the new ones
         return n
 
     def _refresh_versions(self) -> None:
@@ -579,8 +689,14 @@ class WindIdService(Service):
         version = max(self.next_version, self.version_seen + 1)
         modes, valid = self.buffer.snapshot(), self.buffer.valid
         missing = int(valid.size - np.count_nonzero(valid))
+        extra = {}
+        if self.slopes is not None and self.slopes.received:
+            # the buffer's slot i holds frame last_frame - count + 1 + i (gaps are bridged or kept as missing)
+            frames = self.buffer.last_frame - self.buffer.count + 1 + np.arange(self.buffer.count)
+            sl, tilt, present = self.slopes.lookup(frames)
+            extra = {"pol_slopes": sl, "tilt_pol": tilt, "slopes_present": present}
         fut = self._pool.submit(identify_job, self.cfg.model_dump_json(), modes, self.buffer.last_frame, version,
-                                valid if missing else None)
+                                valid if missing else None, **extra)
         self._pending = _Pending(fut, version, why, time.monotonic())
         self.log.info("identifying the wind on %d frames%s (%s), candidate version %d", modes.shape[0],
                       f", {missing} of them missing" if missing else "", why, version)

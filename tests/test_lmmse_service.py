@@ -56,16 +56,15 @@ def test_the_fast_loop_service_installs_an_lmmse_set_and_refuses_an_unstable_one
         assert st["frames_lost"] == 0
 
 
-@pytest.mark.slow  # ~100 s on the 2-core host: 768 frames of POL, then the judged identification
-def test_the_wind_id_judges_by_replay_and_swaps_in_the_predictor_by_itself(procs, tmp_path):
-    """windid.judge: the wind ID trains the predictor beside PFC, replays integrator, PFC and it on
-    held-out POL, reports each one's predicted residual and publishes the best; the loop runs it."""
-    import numpy as np
+#: POL frames the judge's wind ID keeps: on this N = 16 system 768 (576 to train on, the predictor's
+#: p = 9) left the predictor at 26.8 nm against PFC's 25.1 in the replay; 1536 give 13.3 against 22.0
+JUDGE_FRAMES = 1536
 
-    from services.config import load_config
 
-    cfg_d = small_config(free_port(), loop=f"jd{os.getpid()}",
-                         windid={"frames": 768, "segment_length": 128, "interval_s": 0.5, "auto_swap": True,
+def _judge_config(tmp_path, port: int, loop: str):
+    """The tiny lockstep system with one frozen-flow layer at 0.25 subap/frame and the judge on."""
+    cfg_d = small_config(port, loop=loop,
+                         windid={"frames": JUDGE_FRAMES, "segment_length": 128, "interval_s": 0.5, "auto_swap": True,
                                  "judge": True, "judge_margin": 0.05})
     cfg_d["bench"]["atmosphere"].update({"total_rms_nm": 150.0, "plate_length_subap": 96})
     cfg_d["bench"]["atmosphere"]["layers"] = {}
@@ -73,6 +72,72 @@ def test_the_wind_id_judges_by_replay_and_swaps_in_the_predictor_by_itself(procs
     text = path.read_text().replace("\n[bench.atmosphere.layers]\n", "\n")
     text += "\n[[bench.atmosphere.layers]]\nvelocity_subap_per_frame = [0.25, 0.0]\npower_fraction = 1.0\n"
     path.write_text(text)
+    return path
+
+
+def test_the_wind_ids_judge_trains_the_full_predictor_on_the_pol_slopes_it_received(tmp_path):
+    """What the wind ID does with ``telemetry/pol_slopes``: blocks through the wire into its SlopeStore,
+    looked up by the POL buffer's frame numbers, trained (measured slopes, tilt predicted) and judged.
+    The set it proposes must be the one ``lmmse_coefficients`` (``pfc design lmmse``) makes from the
+    same frames: a slip of one frame between the two streams would change its weights."""
+    import numpy as np
+
+    from services.assembly import lmmse_coefficients
+    from services.config import load_config
+    from services.offline.runner import run_closed_loop
+    from services.windid_service import PolBuffer, SlopeStore, identify_job
+
+    cfg = load_config(_judge_config(tmp_path, free_port(), "unit"))
+    n = cfg.system.grid_size
+    F, total = JUDGE_FRAMES, JUDGE_FRAMES + 132
+    t = run_closed_loop(cfg, "integrator", frames=total, keep_pol_slopes=True, progress=False).telemetry
+    first = total - F - 40  # frames numbered from here; the buffer keeps the last F
+    buf, store = PolBuffer(F, (n, n // 2 + 1)), SlopeStore(F + 128, n)
+    for f in range(first, total):
+        assert buf.push(f, t["pol"][f]) is None
+    for s0 in range(first, total, 32):  # the publisher's blocks, through the wire
+        fr = np.arange(s0, min(s0 + 32, total))
+        blk = wire.decode_telemetry(wire.encode_telemetry_block(
+            wire.POL_SLOPES_STREAM, fr, arrays={"slopes": t["pol_slopes"][fr].astype(np.float32),
+                                                "tilt": t["tilt_pol_wfs"][fr]}), wire.POL_SLOPES_STREAM)
+        store.push(blk.arrays["frames"], blk.arrays["slopes"], blk.arrays["tilt"])
+    frames = buf.last_frame - buf.count + 1 + np.arange(buf.count)
+    sl, tilt, present = store.lookup(frames)
+    assert present.all() and frames[0] == total - F
+    res = identify_job(cfg.model_dump_json(), buf.snapshot(), buf.last_frame, 3, None,
+                       pol_slopes=sl, tilt_pol=tilt, slopes_present=present)
+    assert res["slope_source"] == "measured", res.get("message")
+    c = res["candidates"]
+    assert c["lmmse"] < 0.8 * c["pfc"] < c["integrator"], c
+    lm = res["coefficients_lmmse"]
+    assert lm.slope_source == "measured" and lm.training["tilt"]
+    held = res["judged_frames"]
+    ref = lmmse_coefficients(cfg, t["pol"][total - F:total - held], t["tilt_pol_wfs"][total - F:total - held],
+                             lm.velocity_subap_per_frame, history_frames=lm.shifts.shape[0],
+                             pol_slopes=t["pol_slopes"][total - F:total - held])
+    np.testing.assert_allclose(lm.weights, ref.weights, rtol=1e-4, atol=1e-6 * float(np.abs(ref.weights).max()))
+    # a lost slope block: the judge keeps to the frames that have both, or falls back to the modes
+    present[-100:-90] = False
+    res = identify_job(cfg.model_dump_json(), buf.snapshot(), buf.last_frame, 3, None,
+                       pol_slopes=sl, tilt_pol=tilt, slopes_present=present)
+    assert res.get("slope_source") == "modal"  # 90 frames after the hole are too few to judge on
+    present[:] = True
+    present[:50] = False
+    res = identify_job(cfg.model_dump_json(), buf.snapshot(), buf.last_frame, 3, None,
+                       pol_slopes=sl, tilt_pol=tilt, slopes_present=present)
+    assert res["slope_source"] == "measured" and res["trained_frames"] + res["judged_frames"] == F - 50
+
+
+@pytest.mark.slow  # ~100-150 s on the 2-core host: 1536 frames of POL, then the judged identification
+def test_the_wind_id_judges_by_replay_and_swaps_in_the_predictor_by_itself(procs, tmp_path):
+    """windid.judge: the wind ID trains the predictor beside PFC on the loop's POL slopes
+    (telemetry/pol_slopes), replays integrator, PFC and it on held-out POL, reports each one's
+    predicted residual and publishes the best; the loop runs it."""
+    import numpy as np
+
+    from services.config import load_config
+
+    path = _judge_config(tmp_path, free_port(), f"jd{os.getpid()}")
     cfg = load_config(path)
     keys = wire.Keys(cfg.zenoh.loop)
     for name in ("bench", "fastloop", "windid"):
@@ -96,3 +161,5 @@ def test_the_wind_id_judges_by_replay_and_swaps_in_the_predictor_by_itself(procs
         assert st["frames_lost"] == 0
         status = transport.get_status(s, keys, "windid")["windid"]
         assert "lmmse" in str(status)
+        # what it judged on: the loop's POL slopes from telemetry/pol_slopes (the full predictor, with the tilt)
+        assert status["slopes_frames"] > 0 and status["last"]["slope_source"] == "measured", status["last"]

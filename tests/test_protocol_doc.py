@@ -98,7 +98,7 @@ def test_every_field_the_services_send_is_documented(tmp_path, procs):
     try:
         assert transport.wait_for_alive(session, keys, ["bench", "fastloop", "windid", "recorder"], 60)
         wanted = {"wfs/slopes", "dm/commands", "control/coefficients", "control/coefficients/ack",
-                  *(f"telemetry/{s}" for s in (*wire.TELEMETRY_STREAMS, "bench", "windid"))}
+                  *(f"telemetry/{s}" for s in (*wire.TELEMETRY_STREAMS, wire.POL_SLOPES_STREAM, "bench", "windid"))}
         wait_until(lambda: wanted <= set(captured), timeout_s=60,
                    what=lambda: f"messages on {sorted(wanted - set(captured))}")
         # a calibration's reply, its progress, then its data (the shortest plan: 2 modes' worth of code)
