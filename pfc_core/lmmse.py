@@ -384,14 +384,25 @@ class MirrorSlopeModel:
             out = (cmd @ self._w.T).reshape(k, 2, n, n)
             out += np.fft.irfft2(np.fft.rfft2(t)[:, None] * self._tw_h[None], s=(n, n))
         else:
-            # the periodic Fried slopes of slopes_into, every frame at once (np.roll wraps as c[n] = c[0])
-            t01 = np.roll(t, -1, axis=2)
-            t10 = np.roll(t, -1, axis=1)
-            t11 = np.roll(t01, -1, axis=1)
+            # the periodic Fried slopes of slopes_into, every frame at once: corners padded as c[n] = c[0]
+            c = np.empty((k, n + 1, n + 1))
+            c[:, :n, :n] = t
+            c[:, n, :n] = t[:, 0]
+            c[:, :, n] = c[:, :, 0]
+            c00, c01, c10, c11 = c[:, :n, :n], c[:, :n, 1:], c[:, 1:, :n], c[:, 1:, 1:]
             out = np.empty((k, 2, n, n))
-            out[:, 0] = 0.5 * ((t01 - t) + (t11 - t10))
-            out[:, 1] = 0.5 * ((t10 - t) + (t11 - t01))
-            out.reshape(k, -1)[:] += w @ self._w.T
+            np.subtract(c01, c00, out=out[:, 0])
+            out[:, 0] += c11
+            out[:, 0] -= c10
+            out[:, 0] *= 0.5
+            np.subtract(c10, c00, out=out[:, 1])
+            out[:, 1] += c11
+            out[:, 1] -= c01
+            out[:, 1] *= 0.5
+            if getattr(self, "_w_rows", None) is None:
+                # (n_act, 2N^2) contiguous: the batch's product reads it row by row (the transposed view is ~20x slower)
+                self._w_rows = np.ascontiguousarray(self._w.T)
+            out.reshape(k, -1)[:] += w @ self._w_rows
             if tt is not None:
                 out += tt[:, :, None, None]
         if self._ap is not None:

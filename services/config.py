@@ -241,9 +241,12 @@ class WindIdConfig(_Strict):
         bool, Field(description="model identified vibration lines (damped oscillators) in the designed set")
     ] = True
     judge: Annotated[
-        bool, Field(description="also train the flow-following slope predictor (kind lmmse) on the same POL, "
-                                "replay integrator, PFC and it on held-out recent POL and publish the best "
-                                "(pfc_core.replay.judge)")
+        bool, Field(description="also train the flow-following slope predictor (kind lmmse) on the loop's POL "
+                                "slopes and tilt POL (telemetry/pol_slopes, which the wind ID then subscribes "
+                                "to; the POL modes where those are missing), replay integrator, PFC and it on "
+                                "held-out recent frames and publish the best (pfc_core.replay.judge). Off by "
+                                "default: subscribed, the POL slopes cost the frame path ~2 us a frame and the "
+                                "telemetry publisher ~10 % of a core (docs/REPRODUCE.md, in service)")
     ] = False
     judge_margin: Annotated[
         float, Field(ge=0, lt=1, description="relative residual improvement a candidate needs over the kind in force")

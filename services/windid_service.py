@@ -56,6 +56,10 @@ SERVICE = "windid"
 RING_CAPACITY = 512
 #: POL-slope blocks buffered between drains (32 frames each)
 SLOPE_RING_CAPACITY = 64
+#: with the judge, an identification waits until the POL slopes cover this much of the buffer ...
+SLOPE_COVERAGE = 0.9
+#: ... or this many identification intervals
+SLOPE_WAIT_INTERVALS = 2.0
 #: gaps up to this many frames are bridged by holding the last frame; longer ones are marked missing
 MAX_BRIDGED_GAP = 4
 #: an identification needs at least this fraction of its Welch segments free of missing frames
@@ -437,6 +441,7 @@ class WindIdService(Service):
         # (a margin over the POL buffer: the two streams arrive a block apart)
         self.slopes = SlopeStore(cfg.windid.frames + 4 * 32, self.n) if cfg.windid.judge else None
         self._slope_ring = None
+        self._slopes_wait_since: float | None = None
         self.version_seen = -1  # newest coefficient version seen anywhere (telemetry, acks, status)
         self.next_version = 0
         self.controller_in_force = ""
@@ -588,12 +593,33 @@ class WindIdService(Service):
             now = time.monotonic()
             requested = self._identify_requests > 0
             if (self._pending is None and self.buffer.count >= self._min_frames()
-                    and (requested or now >= self._next_t) and self.buffer.usable(self.cfg.windid.segment_length)):
+                    and (requested or now >= self._next_t) and self.buffer.usable(self.cfg.windid.segment_length)
+                    and (requested or self._slopes_ready(now))):
                 self._identify_requests = 0
+                self._slopes_wait_since = None
                 self._submit("request" if requested else "interval")
                 self._next_t = now + self.interval_s
             if n == 0:
                 self.stop.wait(0.005)
+
+    def _slopes_ready(self, now: float) -> bool:
+        """With the judge: whether the POL slopes cover most of the buffer, or we waited long enough for them.
+
+        The slopes start a little after the POL (the publisher sees our subscription within a
+        quarter of a second, then builds the loop's interaction model); a judged identification on
+        the modes alone would settle for the modal predictor. So an identification waits for them
+        to cover ``SLOPE_COVERAGE`` of the buffer, at most ``SLOPE_WAIT_INTERVALS`` intervals (a
+        loop that does not publish them is judged on the modes).
+        """
+        if self.slopes is None or self.buffer.count == 0:
+            return True
+        frames = self.buffer.last_frame - self.buffer.count + 1 + np.arange(self.buffer.count)
+        idx = frames % self.slopes.capacity
+        if np.count_nonzero(self.slopes.frames[idx] == frames) >= SLOPE_COVERAGE * frames.size:
+            return True
+        if self._slopes_wait_since is None:
+            self._slopes_wait_since = now
+        return now - self._slopes_wait_since >= SLOPE_WAIT_INTERVALS * self.interval_s
 
     def _min_frames(self) -> int:
         # a first identification as soon as the buffer is full; on request with at least 4 segments
@@ -719,6 +745,10 @@ class WindIdService(Service):
         lm = res.pop("coefficients_lmmse", None)
         published, version, why = False, -1, res.get("reason", "")
         kind = self._judged_kind(res) if res.get("candidates") else "pfc"
+        if res.get("candidates"):
+            self.log.info("judged on %d + %d frames of %s: %s", res.get("trained_frames", 0), res.get("judged_frames", 0),
+                          "measured POL slopes" if res.get("slope_source") == "measured" else "POL modes",
+                          ", ".join(f"{k} {v:.2f} nm" for k, v in res["candidates"].items()))
         if kind == "lmmse" and lm is not None:
             published, version, why = self._maybe_publish(lm, res, p.version, kind="lmmse")
         elif kind != "pfc":

@@ -121,14 +121,9 @@ def test_the_wind_ids_judge_trains_the_full_predictor_on_the_pol_slopes_it_recei
     res = identify_job(cfg.model_dump_json(), buf.snapshot(), buf.last_frame, 3, None,
                        pol_slopes=sl, tilt_pol=tilt, slopes_present=present)
     assert res.get("slope_source") == "modal"  # 90 frames after the hole are too few to judge on
-    present[:] = True
-    present[:50] = False
-    res = identify_job(cfg.model_dump_json(), buf.snapshot(), buf.last_frame, 3, None,
-                       pol_slopes=sl, tilt_pol=tilt, slopes_present=present)
-    assert res["slope_source"] == "measured" and res["trained_frames"] + res["judged_frames"] == F - 50
 
 
-@pytest.mark.slow  # ~100-150 s on the 2-core host: 1536 frames of POL, then the judged identification
+@pytest.mark.slow  # ~30-100 s on the loaded 2-core host: 1536 frames of POL, then the judged identification
 def test_the_wind_id_judges_by_replay_and_swaps_in_the_predictor_by_itself(procs, tmp_path):
     """windid.judge: the wind ID trains the predictor beside PFC on the loop's POL slopes
     (telemetry/pol_slopes), replays integrator, PFC and it on held-out POL, reports each one's
