@@ -126,6 +126,7 @@ class TelemetryPublisher:
         self.slope_block = _SlopeBlock(POL_BLOCK_FRAMES, cfg.system.grid_size)
         self.delay_frames = cfg.system.delay_frames
         self._mirror = None  # the loop's interaction model, built at the first subscriber
+        self._mirror_builder: threading.Thread | None = None
         self._matching_t = 0.0
         self.next_index = ring.written  # records written before we came up are not replayed twice
         # thinning is for a free-running loop short of CPU; in lockstep nothing has a deadline to keep
@@ -162,10 +163,22 @@ class TelemetryPublisher:
         except Exception:  # noqa: BLE001 - a session going away: publish nothing more
             wanted = False
         if wanted and self._mirror is None:
-            from services.assembly import build_mirror_model  # noqa: PLC0415 - only with a subscriber
-
-            self._mirror = build_mirror_model(self.cfg)
+            # ~0.8 s of imports and model building: in a thread, so the POL keeps flowing meanwhile (at
+            # 2 kHz the ring holds ~1 s); the loop is asked for its slopes once the model is there
+            if self._mirror_builder is None:
+                self._mirror_builder = threading.Thread(target=self._build_mirror, name="mirror-model", daemon=True)
+                self._mirror_builder.start()
+            wanted = False
         self.ring.header[_H["slopes_wanted"]] = int(wanted)
+
+    def _build_mirror(self) -> None:
+        from services.assembly import build_mirror_model  # noqa: PLC0415 - only with a subscriber
+
+        try:
+            self._mirror = build_mirror_model(self.cfg)
+        except Exception as exc:  # noqa: BLE001 - no POL slopes then; the other streams go on
+            transport.get_logger("fastloop-telemetry").error("no POL slopes: interaction model failed: %s", exc)
+        self._matching_t = 0.0  # ask again at once
 
     def drain(self) -> int:
         """Publish every record written since the last call; returns how many were taken."""
