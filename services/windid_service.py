@@ -57,9 +57,11 @@ RING_CAPACITY = 512
 #: POL-slope blocks buffered between drains (32 frames each)
 SLOPE_RING_CAPACITY = 64
 #: with the judge, an identification waits until the POL slopes cover this much of the buffer ...
-SLOPE_COVERAGE = 0.9
-#: ... or this many identification intervals
+SLOPE_COVERAGE = 0.98
+#: ... or this many identification intervals, and at least SLOPE_WAIT_MIN_S (the publisher builds the
+#: loop's interaction model at the first subscriber: ~1 s, several on a loaded host)
 SLOPE_WAIT_INTERVALS = 2.0
+SLOPE_WAIT_MIN_S = 15.0
 #: gaps up to this many frames are bridged by holding the last frame; longer ones are marked missing
 MAX_BRIDGED_GAP = 4
 #: an identification needs at least this fraction of its Welch segments free of missing frames
@@ -608,8 +610,8 @@ class WindIdService(Service):
         The slopes start a little after the POL (the publisher sees our subscription within a
         quarter of a second, then builds the loop's interaction model); a judged identification on
         the modes alone would settle for the modal predictor. So an identification waits for them
-        to cover ``SLOPE_COVERAGE`` of the buffer, at most ``SLOPE_WAIT_INTERVALS`` intervals (a
-        loop that does not publish them is judged on the modes).
+        to cover ``SLOPE_COVERAGE`` of the buffer, at most ``SLOPE_WAIT_INTERVALS`` intervals or
+        ``SLOPE_WAIT_MIN_S`` (a loop that does not publish them is then judged on the modes).
         """
         if self.slopes is None or self.buffer.count == 0:
             return True
@@ -619,7 +621,7 @@ class WindIdService(Service):
             return True
         if self._slopes_wait_since is None:
             self._slopes_wait_since = now
-        return now - self._slopes_wait_since >= SLOPE_WAIT_INTERVALS * self.interval_s
+        return now - self._slopes_wait_since >= max(SLOPE_WAIT_INTERVALS * self.interval_s, SLOPE_WAIT_MIN_S)
 
     def _min_frames(self) -> int:
         # a first identification as soon as the buffer is full; on request with at least 4 segments
