@@ -72,7 +72,9 @@ class _PolBlock:
 
     def __init__(self, capacity: int, half_shape: tuple[int, int]):
         self.capacity = capacity
-        self.modes = np.empty((capacity, *half_shape), dtype=np.complex128)
+        # complex64 on the wire: what every reader keeps (the wind ID's buffer, recordings), and half
+        # the bytes to copy, encrypt and send to each of them (at 2 kHz, 11 MB/s instead of 22 per reader)
+        self.modes = np.empty((capacity, *half_shape), dtype=np.complex64)
         self.frames = np.empty(capacity, dtype=np.int64)
         self.count = 0
         self.header = ("", -1, 0)  # (controller, version, epoch) of the frames in the block
@@ -172,7 +174,10 @@ class TelemetryPublisher:
             if blk.count and blk.header != (kind, version, epoch):
                 self._flush_pol()  # a block never spans a swap or a new epoch
             c = blk.count
-            np.compress(want_pol, ring.pol[slot: slot + m], axis=0, out=blk.modes[c: c + q])
+            if q == m:  # every record of the run (pol_decimation 1): one casting copy
+                blk.modes[c: c + q] = ring.pol[slot: slot + m]
+            else:
+                blk.modes[c: c + q] = np.compress(want_pol, ring.pol[slot: slot + m], axis=0)
             blk.frames[c: c + q] = frames[:m][want_pol]
             if ring.overwritten(index):
                 # the loop lapped us while we copied: some of these records may be torn

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+from concurrent.futures.process import BrokenProcessPool
 import multiprocessing as mp
 import os
 import threading
@@ -124,6 +125,42 @@ class PolBuffer:
         self._put(modes)
         self.last_frame = frame
         return None
+
+    def push_block(self, frames: np.ndarray, modes: np.ndarray, epoch: int = 0) -> list[tuple[str, str]]:
+        """Add the POL modes ``(K, N, N//2+1)`` of increasing ``frames`` (K,); returns the refusals.
+
+        The same as :meth:`push` frame by frame, with one array copy for the
+        common case (consecutive frames after a taken first one): at 2 kHz the
+        wind ID, at idle priority, fell behind its input when it paid Python
+        per frame, and the holes it then left made its Welch segments unusable.
+        """
+        refused = []
+        k = int(frames.size)
+        first = self.push(int(frames[0]), modes[0], epoch)
+        if first is not None:
+            refused.append(first)
+        if k == 1:
+            return refused
+        if first is None and int(frames[-1]) - int(frames[0]) == k - 1:
+            # consecutive after a taken frame: each one is in the window of the one before, as the
+            # gate would find for every one of them (its state after the second is the state after all)
+            second = self.gate.check(int(frames[1]), int(frames[0]), epoch)
+            if second is not None:  # cannot happen for frame + 1 of the same epoch; stay exact anyway
+                refused.append(second)
+                return refused + [r for f, m in zip(frames[2:], modes[2:]) if (r := self.push(int(f), m, epoch))]
+            rest = modes[1:]
+            idx = (self.head + np.arange(k - 1)) % self.capacity
+            self.data[idx] = rest
+            self.present[idx] = True
+            self.head = (self.head + k - 1) % self.capacity
+            self.count = min(self.count + k - 1, self.capacity)
+            self.last_frame = int(frames[-1])
+            return refused
+        for f, m in zip(frames[1:], modes[1:]):
+            r = self.push(int(f), m, epoch)
+            if r is not None:
+                refused.append(r)
+        return refused
 
     def _put(self, modes: np.ndarray) -> None:
         self.data[self.head] = modes
@@ -399,6 +436,9 @@ class WindIdService(Service):
         self.add_subscription(self.keys.coefficients_ack, self._on_ack)
         self.add_subscription(self.keys.telemetry("watchdog"), self._on_watchdog)
         self.add_queryable(self.keys.control("identify"), self._on_identify)
+        self._start_pool()
+
+    def _start_pool(self) -> None:
         self._pool = cf.ProcessPoolExecutor(
             max_workers=1, mp_context=mp.get_context("spawn"), initializer=_worker_init
         )
@@ -533,31 +573,28 @@ class WindIdService(Service):
             n += 1
             try:
                 # the fast loop sends POL in blocks of frames; any client may send single frames
-                msgs = wire.split_telemetry_block(wire.decode_telemetry(sample.payload, "pol"))
-                for msg in msgs:
-                    modes = msg.arrays.get("modes")
-                    if modes is None and len(msg.arrays) == 1:
-                        modes = next(iter(msg.arrays.values()))
-                    if modes is None or modes.shape != self.buffer.shape:
-                        raise wire.WireError(
-                            "shape", f"pol modes {None if modes is None else modes.shape}, expected {self.buffer.shape}"
-                        )
-                    if modes.dtype.kind != "c" or not np.isfinite(modes).all():
-                        raise wire.WireError("nonfinite", "pol modes must be finite complex numbers")
+                msg = wire.decode_telemetry(sample.payload, "pol")
+                frames, arrays = wire.telemetry_block_arrays(msg)
+                body = {n: a for n, a in arrays.items() if n not in (msg.fields.get("per_frame") or ())}
+                modes = body.get("modes")
+                if modes is None and len(body) == 1:
+                    modes = next(iter(body.values()))
+                if modes is None or modes.shape[1:] != self.buffer.shape:
+                    raise wire.WireError(
+                        "shape", f"pol modes {None if modes is None else modes.shape[1:]}, expected {self.buffer.shape}"
+                    )
+                if modes.dtype.kind != "c" or not np.isfinite(modes).all():
+                    raise wire.WireError("nonfinite", "pol modes must be finite complex numbers")
             except wire.WireError as exc:
                 self.reject("pol", exc)
                 continue
-            taken = None
-            for msg in msgs:
-                refused = self.buffer.push(msg.frame, msg.arrays.get("modes", next(iter(msg.arrays.values()))),
-                                           msg.epoch)
-                if refused is not None:
-                    self.reject("pol", wire.WireError(*refused))
-                else:
-                    taken = msg
-            if taken is None:
+            refusals = self.buffer.push_block(frames, modes, msg.epoch)
+            for refused in refusals:
+                self.reject("pol", wire.WireError(*refused))
+            if len(refusals) == frames.size:
                 continue  # what a refused frame says about the loop is not believed either
-            self.log.frame = taken.frame
+            self.log.frame = self.buffer.last_frame
+            taken = msg
             self.controller_in_force = taken.controller
             self.version_in_force = taken.version
             if taken.version > self.version_seen:
@@ -579,8 +616,18 @@ class WindIdService(Service):
         version = max(self.next_version, self.version_seen + 1)
         modes, valid = self.buffer.snapshot(), self.buffer.valid
         missing = int(valid.size - np.count_nonzero(valid))
-        fut = self._pool.submit(identify_job, self.cfg.model_dump_json(), modes, self.buffer.last_frame, version,
-                                valid if missing else None)
+        try:
+            fut = self._pool.submit(identify_job, self.cfg.model_dump_json(), modes, self.buffer.last_frame, version,
+                                    valid if missing else None)
+        except BrokenProcessPool:
+            # the worker died (killed, out of memory; or the service's stop signal reached it first)
+            if self.stop.is_set():
+                return
+            self.last_error = "the identification worker died; a new one is started"
+            self.log.error("%s", self.last_error)
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._start_pool()
+            return
         self._pending = _Pending(fut, version, why, time.monotonic())
         self.log.info("identifying the wind on %d frames%s (%s), candidate version %d", modes.shape[0],
                       f", {missing} of them missing" if missing else "", why, version)

@@ -66,6 +66,7 @@ __all__ = [
     "encode_telemetry",
     "decode_telemetry",
     "encode_telemetry_block",
+    "telemetry_block_arrays",
     "split_telemetry_block",
     "WINDID_MAP_MAX_SIDE",
     "WINDID_MAP_ARRAYS",
@@ -839,14 +840,18 @@ def encode_telemetry_block(
     )
 
 
-def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
-    """Per-frame messages of a block made by :func:`encode_telemetry_block`; ``[msg]`` for a plain one.
+def telemetry_block_arrays(msg: TelemetryMsg) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``(frames, arrays)`` of a block made by :func:`encode_telemetry_block`, checked, without splitting it.
 
-    Raises :class:`WireError` (``shape``/``field``) for an inconsistent block.
+    ``frames`` is (K,) increasing; every array of ``arrays`` (the block's body and its
+    per-frame fields) has a leading axis of K. A plain message is a block of one frame.
+    For a reader of a full-rate stream: one message, one set of array operations, where
+    :func:`split_telemetry_block` makes K messages. Raises :class:`WireError`
+    (``shape``/``field``) for an inconsistent block.
     """
     frames = msg.arrays.get("frames")
     if frames is None or "per_frame" not in msg.fields:
-        return [msg]
+        return np.array([msg.frame], dtype=np.int64), {n: a[np.newaxis] for n, a in msg.arrays.items()}
     per = msg.fields["per_frame"]
     if not isinstance(per, list) or not all(isinstance(x, str) and x in msg.arrays for x in per):
         raise WireError("field", f"per_frame must list arrays of the block, got {per!r}")
@@ -858,6 +863,18 @@ def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
             raise WireError("shape", f"block array {name} has shape {a.shape}, expected a leading axis of {k}")
     if np.any(frames < 0) or np.any(np.diff(frames) <= 0):
         raise WireError("field", "block frames must be increasing and >= 0")
+    return frames, {n: a for n, a in msg.arrays.items() if n != "frames"}
+
+
+def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
+    """Per-frame messages of a block made by :func:`encode_telemetry_block`; ``[msg]`` for a plain one.
+
+    Raises :class:`WireError` (``shape``/``field``) for an inconsistent block.
+    """
+    if msg.arrays.get("frames") is None or "per_frame" not in msg.fields:
+        return [msg]
+    frames, _ = telemetry_block_arrays(msg)
+    per = msg.fields["per_frame"]
     fields = {key: v for key, v in msg.fields.items() if key != "per_frame"}
     body = [n for n in msg.arrays if n != "frames" and n not in per]
     out = []

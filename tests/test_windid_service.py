@@ -237,6 +237,41 @@ def test_pol_buffer_keeps_long_gaps_as_missing_frames_and_restarts_only_beyond_i
     assert (buf.count, buf.restarts, buf.missing) == (1, 1, 0)
 
 
+def test_a_pol_block_is_taken_exactly_as_its_frames_one_by_one():
+    """push_block (one copy per block) against push (frame by frame): same buffer, same refusals."""
+    from services.frame_trust import FrameGate
+    from services.windid_service import PolBuffer
+
+    rng = np.random.default_rng(7)
+    one, block = (PolBuffer(96, (3, 2), FrameGate(40, 3)) for _ in range(2))
+    frame, epoch, blocks = 0, 5, []
+    for _ in range(400):  # consecutive runs, short and long gaps, jumps beyond the window, stale frames, restarts
+        kind = rng.choice(["next", "next", "next", "gap", "jump", "stale", "epoch", "holes"])
+        k = int(rng.integers(1, 40))
+        if kind == "gap":
+            frame += int(rng.integers(1, 30))
+        elif kind == "jump":
+            frame += int(rng.integers(41, 300))
+        elif kind == "stale":
+            frame = max(0, frame - int(rng.integers(1, 20)))
+        elif kind == "epoch":
+            epoch, frame = epoch + 1, int(rng.integers(0, 50))
+        frames = frame + np.arange(k)
+        if kind == "holes" and k > 2:  # increasing, not consecutive
+            frames = frame + np.cumsum(rng.integers(1, 4, size=k))
+        frame = int(frames[-1]) + 1
+        modes = (rng.standard_normal((k, 3, 2)) + 1j * frames[:, None, None]).astype(np.complex64)
+        blocks.append((frames, modes, epoch))
+    for frames, modes, ep in blocks:
+        expected = [r for f, m in zip(frames, modes) if (r := one.push(int(f), m, ep)) is not None]
+        assert block.push_block(frames, modes, ep) == expected
+        assert (block.head, block.count, block.last_frame, block.restarts, block.bridged, block.missing_total) == (
+            one.head, one.count, one.last_frame, one.restarts, one.bridged, one.missing_total)
+        np.testing.assert_array_equal(block.snapshot(), one.snapshot())
+        np.testing.assert_array_equal(block.valid, one.valid)
+    assert block.gate.epochs == one.gate.epochs > 1
+
+
 def test_pol_buffer_asks_for_enough_whole_segments():
     from services.windid_service import PolBuffer
 
@@ -252,3 +287,49 @@ def test_pol_buffer_asks_for_enough_whole_segments():
             holes.push(f, zero)
     assert holes.count == 1014 and holes.missing == 250 and not holes.usable(64)
     assert holes.usable(8)  # segments short enough to fit between the holes
+
+
+def _spawned_workers(pid: int) -> list[int]:
+    """Children of ``pid`` that are multiprocessing 'spawn' workers (not the resource tracker)."""
+    import os
+
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
+            cmd = open(f"/proc/{d}/cmdline").read()
+        except OSError:
+            continue
+        if ppid == pid and "spawn_main" in cmd:
+            out.append(int(d))
+    return out
+
+
+def test_a_killed_identification_worker_is_replaced_and_the_wind_id_goes_on(windy_system, procs, wclient):
+    import os
+
+    from services import transport, wire
+
+    path, cfg = windy_system
+    keys = wire.Keys(cfg.zenoh.loop)
+    procs.start("serve", "bench", "--config", str(path), name="bench")
+    procs.start("serve", "fastloop", "--config", str(path), name="fastloop")
+    wid = procs.start("serve", "windid", "--config", str(path), name="windid")
+    assert transport.wait_for_alive(wclient, keys, ["bench", "fastloop", "windid"], timeout_s=30)
+
+    def status():
+        return transport.get_status(wclient, keys, "windid").get("windid", {})
+
+    wait_until(lambda: status().get("identifications", 0) >= 1, timeout_s=60, what="a first identification")
+    (worker,) = _spawned_workers(wid.pid)
+    os.kill(worker, signal.SIGKILL)
+    last = status()["last"]
+    # the fit that was running (if any) fails and is reported; a new worker does the next ones
+    wait_until(lambda: (st := status()).get("last") != last and (st["last"] or {}).get("layers"), timeout_s=90,
+               what="an identification by a new worker")
+    assert wid.poll() is None, "the wind ID died with its worker"
+    workers = _spawned_workers(wid.pid)
+    assert workers and worker not in workers
+    assert status()["state"] == "running"
