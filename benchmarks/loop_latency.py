@@ -243,7 +243,7 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         "services": {
             name: {k: st.get(k) for k in keys_ if k in st}
             for name, st in fl_status.items()
-            for keys_ in [("frames", "frames_lost", "frames_skipped", "telemetry_dropped", "telemetry_backlog", "wait", "step_us_p50", "step_us_p99",
+            for keys_ in [("frames", "frames_lost", "frames_unsent", "telemetry_dropped", "telemetry_backlog", "wait", "step_us_p50", "step_us_p99",
                            "recv_to_publish_us_p50", "recv_to_publish_us_p99", "decode_us_p50", "decode_us_p99",
                            "encode_us_p50", "put_us_p50", "put_us_p99", "slopes_transit_us_p50", "slopes_transit_us_p99",
                            "latency_us_p50", "commands_transit_us_p50", "commands_transit_us_p99", "identifications", "last_error",

@@ -204,7 +204,8 @@ class FastLoopService(Service):
         self.last_frame = -1
         self.frames_done = 0
         self.frames_lost = 0
-        self.frames_skipped = 0
+        # frames stepped without sending their commands: a newer frame was already waiting (see _run_frame)
+        self.frames_unsent = 0
         self.swaps: list[dict] = []
         self._step_us = np.full(_TIMING_RING, np.nan)
         self._loop_us = np.full(_TIMING_RING, np.nan)
@@ -348,7 +349,7 @@ class FastLoopService(Service):
             frame=self.last_frame,
             frames=self.frames_done,
             frames_lost=self.frames_lost,
-            frames_skipped=self.frames_skipped,
+            frames_unsent=self.frames_unsent,
             epoch=self._gate.epoch,
             epochs=self._gate.epochs,
             frame_rate_hz=round(self.rate_hz, 2),
@@ -445,37 +446,51 @@ class FastLoopService(Service):
             elif nap is not None:
                 nap(0)  # ~100 us with the default timer slack
 
-    def _decode(self, sample) -> "wire.SlopesMsg | None":
-        """The freshest valid, trusted slopes among the arrived samples.
+    def _decode(self, sample) -> list:
+        """The valid, trusted slopes among the arrived samples, oldest first (``wire.SlopesMsg`` each).
 
         Every sample is decoded and checked: a bad or untrusted one is counted and
-        never hides a good frame that came with it; good frames superseded by a
-        fresher one are counted as skipped.
+        never hides a good frame that came with it.
         """
         newer = self.sub_slopes.try_recv()
         samples = [sample] if newer is None else [sample, newer]
         if newer is not None:
             while (more := self.sub_slopes.try_recv()) is not None:
                 samples.append(more)
-        msg = None
+        msgs = []
+        last = self.last_frame
         for s in samples:
             try:
                 m = wire.decode_slopes(s.payload.to_bytes(), self.n, max_abs=self._max_abs_slope)
             except wire.WireError as exc:
                 self.reject("slopes", exc)
                 continue
-            if not self._trusted(m.frame, m.epoch):
+            # each frame is judged after the last one taken, the ones of this batch included
+            if not self._trusted(m.frame, m.epoch, last):
                 continue
-            if msg is not None:
-                self.frames_skipped += 1
-            msg = m
-        return msg
+            if self._gate.restarted:
+                msgs.clear()  # a new epoch: frames of the old stream that came with it are not stepped
+            msgs.append(m)
+            last = m.frame
+        return msgs
 
     def _run_frame(self, sample, t_recv: int) -> None:
-        """Decode, step, publish the commands and hand the frame to telemetry."""
-        msg = self._decode(sample)
-        if msg is None:
-            return
+        """Decode, step, publish the commands and hand the frame to telemetry.
+
+        When several frames are waiting (the loop was held up), each is stepped in
+        order, so that the controller's history (the predictor's state, the POL
+        modes the wind ID fits) has no hole, but only the newest one's commands
+        are sent: the older ones' would reach the bench after their deadline, and
+        sending them would delay the newest by an encode and a put. The bench counts
+        those frames' commands as missing; ``frames_unsent`` counts them here.
+        """
+        msgs = self._decode(sample)
+        for msg in msgs[:-1]:
+            self._step_frame(msg, t_recv, send=False)
+        if msgs:
+            self._step_frame(msgs[-1], t_recv, send=True)
+
+    def _step_frame(self, msg, t_recv: int, send: bool) -> None:
         frame = msg.frame
         if self.last_frame >= 0 and frame > self.last_frame + 1:
             self.frames_lost += frame - self.last_frame - 1
@@ -500,22 +515,26 @@ class FastLoopService(Service):
             self.reject("slopes", wire.WireError("invalid", f"frame {frame}: {exc}"))
             return
         t1 = perf()
-        payload = self._commands[msg.sx.dtype].encode(
-            frame, out.woofer_command, out.tweeter_command, out.tip_tilt_command,
-            t_slopes_ns=msg.t_ns, controller=self.controller_kind, version=self.version, epoch=msg.epoch,
-        )
-        t_enc = perf()
-        self.pub_commands.put(payload)
-        t2 = perf()
         self.last_frame = frame
         self.frames_done += 1
-        i = self.frames_done % _TIMING_RING
-        self._step_us[i] = (t1 - t0) / 1e3
-        self._loop_us[i] = (t2 - t_recv) / 1e3
-        self._stage_us[i, 0] = (t0 - t_recv) / 1e3
-        self._stage_us[i, 1] = (t_enc - t1) / 1e3
-        self._stage_us[i, 2] = (t2 - t_enc) / 1e3
-        self._stage_us[i, 3] = transit_us
+        if send:
+            payload = self._commands[msg.sx.dtype].encode(
+                frame, out.woofer_command, out.tweeter_command, out.tip_tilt_command,
+                t_slopes_ns=msg.t_ns, controller=self.controller_kind, version=self.version, epoch=msg.epoch,
+            )
+            t_enc = perf()
+            self.pub_commands.put(payload)
+            t2 = perf()
+            i = self.frames_done % _TIMING_RING
+            self._step_us[i] = (t1 - t0) / 1e3
+            self._loop_us[i] = (t2 - t_recv) / 1e3
+            self._stage_us[i, 0] = (t0 - t_recv) / 1e3
+            self._stage_us[i, 1] = (t_enc - t1) / 1e3
+            self._stage_us[i, 2] = (t2 - t_enc) / 1e3
+            self._stage_us[i, 3] = transit_us
+        else:
+            t2 = t1
+            self.frames_unsent += 1
         self._hand_off(frame, msg.epoch, out, msg.t_ns, (t1 - t0) / 1e3, (t2 - t_recv) / 1e3)
         r = out.residual_modes
         if self._watchdog.observe(float(np.vdot(r, r).real)):
@@ -526,9 +545,9 @@ class FastLoopService(Service):
                 self.rate_hz = (self.frames_done - self._rate_f0) / (now - self._rate_t0)
                 self._rate_t0, self._rate_f0 = now, self.frames_done
 
-    def _trusted(self, frame: int, epoch: int) -> bool:
-        """Frame-number and epoch rules (:mod:`services.frame_trust`); a rejected frame is counted."""
-        refused = self._gate.check(frame, self.last_frame, epoch)
+    def _trusted(self, frame: int, epoch: int, last: int) -> bool:
+        """Frame-number and epoch rules (:mod:`services.frame_trust`) after frame ``last``; a rejected frame is counted."""
+        refused = self._gate.check(frame, last, epoch)
         if refused is None:
             if self._gate.restarted:
                 if self._gate.epochs > 1:
@@ -536,8 +555,8 @@ class FastLoopService(Service):
                     self._watchdog.interrupt()
                 self.last_frame = -1  # a new stream: no gap to count
                 return True
-            if self.last_frame >= 0 and frame > self.last_frame + self._gate.window:
-                self.log.warning("frames jumped from %d to %d: taken as a gap", self.last_frame, frame)
+            if last >= 0 and frame > last + self._gate.window:
+                self.log.warning("frames jumped from %d to %d: taken as a gap", last, frame)
             return True
         self.reject("slopes", wire.WireError(*refused))
         return False

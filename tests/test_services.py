@@ -701,3 +701,50 @@ def test_a_service_is_a_context_manager_whose_exit_leaves_no_token(tmp_path):
     assert svc.session is None and svc.state == "stopping"
     with transport.open_session(cfg.zenoh, "pytest", hub=True) as client:
         assert "windid" not in transport.alive_services(client, keys, 1.0)
+
+
+def test_frames_that_waited_are_all_stepped_and_only_the_newest_one_is_sent(system_config, zclient):
+    """Two slopes messages waiting at once (the loop was held up): both go through the controller, in
+    order (no hole in its history or in the POL), only the newer one's commands are sent, none is lost."""
+    from services.fastloop_service import FastLoopService
+
+    path, cfg = system_config
+    keys = wire.Keys(cfg.zenoh.loop)
+    n = cfg.system.grid_size
+    commands = transport.ring_subscriber(zclient, keys.commands, capacity=16)
+    rng = np.random.default_rng(0)
+    slopes = [rng.standard_normal((2, n, n)) for _ in range(4)]
+    svc = FastLoopService(cfg)
+    with svc:  # its session, publishers and subscribers; its frame loop is driven from here
+        wait_until(lambda: transport.alive_services(zclient, keys, 0.5) >= {"fastloop"}, 30, what="the loop")
+        # the same frames through a loop of the same configuration, one at a time: the reference
+        from services import assembly
+
+        ref = assembly.build_fast_loop(cfg, cfg.controller.initial)
+        expected = [ref.step(s[0], s[1]).tweeter_command.copy() for s in slopes]
+
+        def deliver(*frames):
+            for f in frames:
+                zclient.put(keys.slopes, wire.encode_slopes(f, slopes[f][0], slopes[f][1], epoch=7))
+            first = wait_until(svc.sub_slopes.try_recv, 10, what="slopes at the loop")
+            time.sleep(0.3)  # the others arrive behind it
+            svc._run_frame(first, time.perf_counter_ns())
+
+        deliver(0)
+        deliver(1)
+        deliver(2, 3)  # both waiting: 2 is stepped without its commands, 3 is sent
+        n_act = int(svc.loop.dm_chain.woofer.n_actuators)
+        sent = []
+
+        def take():
+            while (s := commands.try_recv()) is not None:
+                sent.append(wire.decode_commands(s.payload.to_bytes(), n, n_act))
+            return len(sent) >= 3
+
+        wait_until(take, 10, what="the commands")
+        time.sleep(0.3)
+        take()
+        assert [c.frame for c in sent] == [0, 1, 3]
+        np.testing.assert_allclose(sent[-1].tweeter, expected[3], rtol=1e-12, atol=1e-9)  # 2 went through first
+        st = svc.status()
+        assert (st["frames"], st["frames_lost"], st["frames_unsent"]) == (4, 0, 1)
