@@ -67,12 +67,13 @@ RESTARTABLE = ("windid", "recorder")
 #: restarts per slow service before it is given up, and the first wait (doubled each time)
 MAX_RESTARTS = 5
 RESTART_BACKOFF_S = 1.0
-#: services started only once the loop runs: nothing on the frame path waits for them, and their
-#: start-up (imports, a worker process, ~0.8 s of CPU for the wind ID) would otherwise take the two
-#: cores from the bench and the fast loop while those get ready for frame 0
-DEFERRED_SERVICES = ("windid", "view")
-#: ... or this long after the launch, whichever comes first (a loop that does not start is still seen)
-DEFER_MAX_S = 10.0
+#: services started niced: nothing on the frame path waits for them, and at nice 0 their start-up
+#: (imports, a worker process: ~0.8 s of CPU for the wind ID) took the two cores from the bench and
+#: the fast loop while those got ready for frame 0. Niced, they still start at once on a busy machine
+#: (started only once the loop ran instead, a wind ID on a loaded machine was up too late to identify
+#: in a 20 s run). Each sets its own scheduling class when it runs (services/scheduling.py).
+NICED_SERVICES = ("windid", "view")
+NICE_AT_START = 10
 
 
 @dataclass
@@ -125,6 +126,12 @@ def _spawn(c: Child, mode: str = "wb") -> None:
         )
     finally:
         log.close()  # the child holds its own descriptor
+    if c.name in NICED_SERVICES:
+        try:
+            # from the parent, not a preexec_fn (unsafe once this process runs Zenoh's threads)
+            os.setpriority(os.PRIO_PROCESS, c.proc.pid, NICE_AT_START)
+        except OSError:
+            pass
 
 
 def launch_children(
@@ -587,9 +594,7 @@ def run_up(
         precompile(layer_counts(cfg), out=out, prefix="pfc up")
         if cfg.zenoh.mode == "peer" and cfg.zenoh.hub == "up":
             obs = _Observer(cfg)  # the hub first, so the services find it at once
-        deferred = [n for n in names if n in DEFERRED_SERVICES]
-        children = launch_children([n for n in names if n not in deferred], str(run_config), log_dir,
-                                   record_path, view_args)
+        children = launch_children(names, str(run_config), log_dir, record_path, view_args)
         if obs is None:
             obs = _Observer(cfg)
         obs.own_pids = {c.name: c.pid for c in children}
@@ -597,8 +602,7 @@ def run_up(
         print(
             f"pfc up: {', '.join(f'{c.name}[{c.pid}]' for c in children)}; loop '{loop_name}', "
             f"hub {cfg.zenoh.hub} on {endpoint}; "
-            + ("until interrupted" if duration_s <= 0 else f"{duration_s:g} s")
-            + (f"; {', '.join(deferred)} once the loop runs" if deferred else ""),
+            + ("until interrupted" if duration_s <= 0 else f"{duration_s:g} s"),
             file=out, flush=True,
         )
         # clients dial the hub and the telemetry publisher, as the services do
@@ -651,15 +655,6 @@ def run_up(
             first = t_run is None and obs.last_frame >= 0
             if first:
                 t_run = now
-            if deferred and (t_run is not None or now - t_launch >= DEFER_MAX_S):
-                later = launch_children(deferred, str(run_config), log_dir, record_path, view_args)
-                children += later
-                obs.own_pids.update({c.name: c.pid for c in later})
-                print(("\n" if tty and not quiet else "")
-                      + f"pfc up: {', '.join(f'{c.name}[{c.pid}]' for c in later)} started"
-                      + (" (the loop runs)" if t_run is not None else f" (no frame after {DEFER_MAX_S:g} s)"),
-                      file=out, flush=True)
-                deferred = []
             if now >= next_status or first:
                 next_status = now + status_interval_s
                 bench_st = obs.status("bench") or bench_st

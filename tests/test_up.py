@@ -40,9 +40,16 @@ def test_pfc_up_runs_the_story_prints_a_summary_exits_0_and_leaves_nothing(tmp_p
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     pids: set[int] = set()
+    windid_nice: set[int] = set()
     deadline = time.monotonic() + 150
     while p.poll() is None and time.monotonic() < deadline:
-        pids.update(_children_of(p.pid))
+        for q in _children_of(p.pid):
+            pids.add(q)
+            try:
+                if "serve\0windid" in open(f"/proc/{q}/cmdline").read():
+                    windid_nice.add(os.getpriority(os.PRIO_PROCESS, q))
+            except OSError:
+                pass
         time.sleep(0.5)
     if p.poll() is None:
         p.kill()
@@ -62,11 +69,8 @@ def test_pfc_up_runs_the_story_prints_a_summary_exits_0_and_leaves_nothing(tmp_p
     assert m and int(m.group(1)) >= 1, text
     assert "frames lost: 0" in text, text
     assert "CRASHED" not in text
-    # the wind ID is started once the loop runs (its start-up does not delay frame 0), and then it is up
-    lines = text.splitlines()
-    first_frame = next(i for i, ln in enumerate(lines) if re.search(r"\| frame \d+", ln))
-    started = next(i for i, ln in enumerate(lines) if re.search(r"windid\[\d+\] started \(the loop runs\)", ln))
-    assert "windid[" not in lines[0] and started <= first_frame + 1, text
+    # the wind ID runs niced from its start: its start-up does not take the CPU frame 0 waits for
+    assert windid_nice and min(windid_nice) >= 10, windid_nice
     # the recording closed cleanly at shutdown
     from services.recording import open_recording
 
