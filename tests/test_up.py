@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from conftest import REPO, free_port, small_config, write_config
+from conftest import REPO, free_port, small_config, wait_until, write_config
 
 
 def _children_of(pid: int) -> list[int]:
@@ -160,9 +160,10 @@ def test_status_of_a_process_this_run_did_not_launch_is_foreign(system_config, p
     obs = _Observer(cfg, own_pids={"fastloop": p.pid + 1_000_000})
     try:
         assert transport.wait_for_alive(obs.session, wire.Keys(cfg.zenoh.loop), ["fastloop"], 30)
-        assert obs.status("fastloop") == {}
+        # each status query waits 0.5 s (the status line's pace): on a loaded machine one can go unanswered
+        wait_until(lambda: obs.status("fastloop") == {} and obs.foreign(), 30, what="the foreign status reply")
         assert obs.foreign() == [f"fastloop status from pid {p.pid}"]
         obs.own_pids["fastloop"] = p.pid
-        assert obs.status("fastloop").get("pid") == p.pid
+        wait_until(lambda: obs.status("fastloop").get("pid") == p.pid, 30, what="our own status reply")
     finally:
         obs.close()
