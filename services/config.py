@@ -246,7 +246,7 @@ class WindIdConfig(_Strict):
                                 "to; the POL modes where those are missing), replay integrator, PFC and it on "
                                 "held-out recent frames and publish the best (pfc_core.replay.judge). Off by "
                                 "default: subscribed, the POL slopes cost the frame path ~2 us a frame and the "
-                                "telemetry publisher ~10 % of a core (docs/REPRODUCE.md, in service)")
+                                "telemetry publisher ~40 us of CPU a frame (docs/REPRODUCE.md, in service)")
     ] = False
     judge_margin: Annotated[
         float, Field(ge=0, lt=1, description="relative residual improvement a candidate needs over the kind in force")
