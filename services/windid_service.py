@@ -682,17 +682,19 @@ class WindIdService(Service):
             n += 1
             try:
                 msg = wire.decode_telemetry(sample.payload, wire.POL_SLOPES_STREAM)
-                frames, sl, tilt = (msg.arrays.get(k) for k in ("frames", "slopes", "tilt"))
-                if frames is None or sl is None or tilt is None:
+                if "frames" not in msg.arrays or "slopes" not in msg.arrays or "tilt" not in msg.arrays:
                     raise wire.WireError("field", "pol_slopes needs arrays frames, slopes and tilt")
-                k = frames.shape[0] if frames.ndim == 1 else -1
-                if k < 1 or sl.shape != (k, *shape) or tilt.shape != (k, 2):
+                # the block's frames (1-D, increasing, >= 0) and leading axes, checked where every block is
+                frames, arrays = wire.telemetry_block_arrays(msg)
+                sl, tilt = arrays["slopes"], arrays["tilt"]
+                k = frames.size
+                if sl.shape != (k, *shape) or tilt.shape != (k, 2):
                     raise wire.WireError("shape", f"pol_slopes {sl.shape} / {tilt.shape} for {frames.shape} frames, "
                                                   f"expected (K, {', '.join(map(str, shape))}) / (K, 2)")
-                if sl.dtype.kind != "f" or tilt.dtype.kind != "f" or frames.dtype.kind not in "iu":
-                    raise wire.WireError("dtype", "pol_slopes must be float slopes and tilt, integer frames")
-                if not (np.isfinite(sl).all() and np.isfinite(tilt).all()) or (frames < 0).any():
-                    raise wire.WireError("nonfinite", "pol_slopes must be finite, frames non-negative")
+                if sl.dtype.kind != "f" or tilt.dtype.kind != "f":
+                    raise wire.WireError("dtype", "pol_slopes must be float slopes and tilt")
+                if not (np.isfinite(sl).all() and np.isfinite(tilt).all()):
+                    raise wire.WireError("nonfinite", "pol_slopes must be finite")
             except wire.WireError as exc:
                 self.reject(wire.POL_SLOPES_STREAM, exc)
                 continue
