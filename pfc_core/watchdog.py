@@ -32,6 +32,7 @@ class DivergenceWatchdog:
         self.baseline = math.nan  # pre-swap residual power
         self._watching = 0  # frames left to watch after a swap
         self._over = 0  # consecutive frames above the threshold
+        self._hold = 0  # frames left unjudged after lost frames (interrupt)
 
     @property
     def watching(self) -> bool:
@@ -42,17 +43,30 @@ class DivergenceWatchdog:
         self._watching = self.watch_frames if math.isfinite(self.baseline) else 0
         self._over = 0
 
-    def interrupt(self) -> None:
-        """Frames were lost before this one: the run of high frames so far proves nothing, start again."""
+    def interrupt(self, frames_lost: int = 1) -> None:
+        """``frames_lost`` frames were lost before this one: start the count again, after a hold.
+
+        The residual after a hole is the loop catching up on the turbulence of the frames it
+        did not see (and a predictor on a history with a hole): high for a while whatever the
+        controller. The next ``max(frames, 2 * frames_lost)`` frames are not judged (seen: a
+        110 ms stall of the machine, 38 frames lost, and a revert 57 frames later).
+        """
         self._over = 0
+        self._hold = max(self._hold, self.frames, 2 * int(frames_lost))
 
     def disarm(self) -> None:
         """Stop watching (an operator's change of the loop itself, e.g. opening it, is not a divergence)."""
         self._watching = 0
         self._over = 0
+        self._hold = 0
 
     def observe(self, power: float) -> bool:
         """Feed one frame's residual power; True when the controller installed last has diverged."""
+        if self._hold:
+            self._hold -= 1
+            if self._watching:
+                self._watching -= 1
+            return False  # neither judged nor taken into the pre-swap level
         if self._watching:
             self._watching -= 1
             if not math.isfinite(power) or power > self.threshold * self.baseline:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 
 from pfc_core.watchdog import DivergenceWatchdog
@@ -58,11 +60,27 @@ def test_bad_parameters():
         DivergenceWatchdog(frames=10, watch_frames=5)
 
 
-def test_lost_frames_restart_the_count():
+def test_lost_frames_restart_the_count_after_a_hold():
     w = DivergenceWatchdog(factor=2.0, frames=5, baseline_frames=8, watch_frames=100)
     _feed(w, [1.0] * 50)
     w.arm()
     assert _feed(w, [10.0] * 4) == []
-    w.interrupt()  # frames were lost: the four high frames so far count for nothing
-    assert _feed(w, [10.0] * 4) == []
+    w.interrupt(1)  # a frame was lost: the four high frames so far count for nothing
+    assert _feed(w, [10.0] * 5) == []  # held for `frames` frames
+    assert _feed(w, [10.0] * 4) == []  # then counted again from zero
     assert _feed(w, [10.0]) == [0]
+
+
+def test_the_catch_up_after_a_long_hole_is_not_a_divergence_but_a_divergence_after_it_is():
+    # The soak's case: 38 frames lost in a stall of the machine, then ~40 frames of high residual
+    # while the loop catches up, with the controller that was running all along.
+    w = DivergenceWatchdog(factor=3.0, frames=20, baseline_frames=256, watch_frames=4096)
+    _feed(w, [1.0] * 500)
+    w.arm()
+    _feed(w, [1.0] * 100)
+    w.interrupt(38)
+    catch_up = list(np.geomspace(400.0, 1.0, 60))
+    assert _feed(w, catch_up + [1.0] * 16) == []  # the hold: 2 x 38 frames
+    assert w.watching
+    # a real runaway once the hold is over is still caught, `frames` frames in
+    assert _feed(w, [50.0] * 20) == [19]
