@@ -20,6 +20,7 @@ Rules this module encodes (docs/ARCHITECTURE.md, "Processes and cores"; docs/PRO
 
 from __future__ import annotations
 
+import _thread
 import faulthandler
 import json
 import logging
@@ -299,8 +300,14 @@ def install_stop_signals(stop: threading.Event) -> None:
         return
 
     def _handler(signum, _frame):  # noqa: ARG001 - signal handler signature
-        stop.set()
         arm_shutdown_watchdog()  # the budget runs from the request, through the loop's exit
+        # Not stop.set() here: the handler runs in the main thread between two bytecodes, possibly
+        # inside that thread's own stop.wait(), holding the event's lock, and set() would wait for it
+        # forever (seen: a wind ID that never exited). A thread of its own waits its turn for the lock.
+        try:
+            _thread.start_new_thread(stop.set, ())
+        except RuntimeError:  # no new threads once the interpreter is finalising: nothing waits on stop then
+            stop.set()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _handler)

@@ -12,6 +12,26 @@ from conftest import REPO, wait_until
 from services import transport
 
 
+def test_a_stop_signal_that_lands_while_the_main_thread_holds_the_stop_events_lock_still_stops():
+    # The signal handler runs in the main thread between two bytecodes, here inside a block that holds
+    # the stop event's own lock, as stop.wait() does. A handler that set the event itself would wait
+    # for that lock forever (a wind ID once hung so at SIGTERM); the process must exit 0 instead.
+    code = (
+        "import os, signal, threading, time; from services import transport\n"
+        "stop = threading.Event()\n"
+        "transport.install_stop_signals(stop)\n"
+        "with stop._cond:\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    for _ in range(1000):\n"
+        "        pass\n"  # the handler has run by now, in here
+        "print('handler returned', flush=True)\n"
+        "assert stop.wait(5.0), 'the stop event was never set'\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert "handler returned" in p.stdout, p.stderr
+    assert p.returncode == 0, p.stderr
+
+
 def test_the_shutdown_watchdog_ends_a_stuck_exit_and_names_where_it_was_stuck():
     # A process whose "close" never returns: the watchdog must end it with every thread's stack.
     code = (
