@@ -232,6 +232,13 @@ class ControllerConfig(_Strict):
 class WindIdConfig(_Strict):
     interval_s: Annotated[float, Field(gt=0)] = 5.0
     frames: Annotated[int, Field(ge=64)] = 2048
+    listening: Annotated[
+        Literal["bursts", "continuous"],
+        Field(description="bursts: subscribe to the POL (and the POL slopes) only to collect the next "
+                          "identification's frames, then unsubscribe until the next one is due (the "
+                          "publisher then sends them to nobody else but the recorder); continuous: "
+                          "always subscribed"),
+    ] = "bursts"
     segment_length: Annotated[int, Field(ge=16)] = 256
     max_layers: Annotated[int, Field(ge=1, le=5)] = 3
     metric_threshold: Annotated[float, Field(gt=0, le=1)] = 0.7
@@ -442,6 +449,13 @@ class FastLoopConfig(_Strict):
     Divergence watchdog: for ``divergence_watch_frames`` after a swap, a
     residual RMS above ``divergence_factor`` times its level before the swap
     for ``divergence_frames`` frames puts the previous controller back.
+    After lost frames the loop catches up whatever the controller: the next
+    ``max(divergence_frames, 2 x frames lost)`` frames are not judged.
+
+    Slopes queue: while the loop is held up (a stall of the machine), up to
+    ``slopes_queue_frames`` slopes messages wait; each is then stepped in
+    order, so the controller's history has no hole. Frames beyond it are
+    evicted, oldest first, and counted as lost.
 
     Frame trust: a slopes frame older than the last one is stale; one more than
     ``frame_window`` ahead is rejected (so a single bad frame number can neither
@@ -458,6 +472,11 @@ class FastLoopConfig(_Strict):
         float, Field(gt=0, allow_inf_nan=False,
                      description="slopes beyond this magnitude (nm/subap) are rejected before the loop sees them"),
     ] = 1.0e4
+    slopes_queue_frames: Annotated[
+        int, Field(ge=1, le=1024,
+                   description="slopes messages kept waiting for the loop; older ones are lost when it overflows "
+                               "(256: a 256 ms stall at 1 kHz; a 600 s soak met one of 110 ms)"),
+    ] = 256
     frame_window: Annotated[
         int, Field(ge=1, le=1_000_000, description="a frame more than this far ahead of the last one is not trusted"),
     ] = 256

@@ -67,6 +67,15 @@ from services.transport import Service, declare_publisher, ring_subscriber
 __all__ = ["FastLoopService", "serve"]
 
 _INSTALL_TIMEOUT_S = 2.0
+#: a backlog of more waiting frames than this, stepped with only the newest one's commands sent, is
+#: not judged by the divergence watchdog (pfc_core.watchdog: interrupt)
+_BACKLOG_UNJUDGED = 4
+#: an installed change's control thread is woken after its frame, or after this long without one
+_RELEASE_AFTER_NS = 20_000_000
+#: a change staged mid-wait goes in only this far ahead of the next frame (free clock) ...
+_INSTALL_ROOM_NS = 300_000
+#: ... or once no frame has come for this long (lockstep)
+_INSTALL_IDLE_NS = 5_000_000
 _TIMING_RING = 8192
 #: timings the status percentiles are taken over (cheap enough for the control thread)
 _STATUS_WINDOW = 2048
@@ -185,6 +194,13 @@ class FastLoopService(Service):
         # operator intent: a manual controller selection pins the controller until `pfc auto on`
         self.auto = True
         self._pending: collections.deque[_Change] = collections.deque()
+        # installed changes whose control thread is woken only once their first frame is out
+        # (_release_installed): woken at the install, it would log and reply while that frame runs
+        self._installed: list[_Change] = []
+        self._frame_out = threading.Event()
+        self._turn_wanted = False
+        self._installed_after = 0  # frames_done when they went in
+        self._installed_ns = 0
         # the default pfc / dc-lqg sets are designed, and every set that arrives is checked,
         # in a worker process (the loop's interpreter only unpickles checked arrays)
         ctx = mp.get_context("spawn")
@@ -239,7 +255,7 @@ class FastLoopService(Service):
     # ------------------------------------------------------------------ zenoh
     def setup(self) -> None:
         k = self.keys
-        self.sub_slopes = ring_subscriber(self.session, k.slopes, capacity=4)
+        self.sub_slopes = ring_subscriber(self.session, k.slopes, capacity=self.cfg.fastloop.slopes_queue_frames)
         self.pub_commands = declare_publisher(self.session, k.commands, "loop")
         self.pub_ack = declare_publisher(self.session, k.coefficients_ack, "control")
         self.pub_watchdog = declare_publisher(self.session, k.telemetry("watchdog"), "control")
@@ -428,6 +444,11 @@ class FastLoopService(Service):
         nap = None if self.spin or pacer is not None else time.sleep
         sleep = time.sleep
         perf = time.perf_counter_ns
+        installed = self._installed
+        t_entry = perf()
+        if pending:
+            # the last frame's commands have just gone out: the most room there will be before the next
+            self._install(self.last_frame + 1)
         while True:
             sample = try_recv()
             if sample is not None:
@@ -435,9 +456,12 @@ class FastLoopService(Service):
                 if pacer is not None:
                     pacer.arrived(t_recv)
                 return sample, t_recv
-            if pending:
+            if pending and self._room_to_install(perf(), t_entry):
                 self._install(self.last_frame + 1)
+            if installed:
+                self._release_installed(perf())
             if stop.is_set():
+                self._release_installed(None)
                 return None, 0
             if pacer is not None:
                 rest_ns = pacer.sleep_ns(perf())
@@ -485,19 +509,24 @@ class FastLoopService(Service):
         those frames' commands as missing; ``frames_unsent`` counts them here.
         """
         msgs = self._decode(sample)
+        if len(msgs) > _BACKLOG_UNJUDGED:
+            # the mirrors missed the commands of all but the newest: the residual of the catch-up is the
+            # stall's, not the controller's (seen in a soak: an 80 ms stall, then a false "divergence")
+            self._watchdog.interrupt(len(msgs) - 1)
         for msg in msgs[:-1]:
             self._step_frame(msg, t_recv, send=False)
         if msgs:
             self._step_frame(msgs[-1], t_recv, send=True)
+        if self._turn_wanted:
+            self._frame_out.set()  # the control thread's turn (_control_turn): the loop is about to idle
 
     def _step_frame(self, msg, t_recv: int, send: bool) -> None:
         frame = msg.frame
         if self.last_frame >= 0 and frame > self.last_frame + 1:
-            self.frames_lost += frame - self.last_frame - 1
+            lost = frame - self.last_frame - 1
+            self.frames_lost += lost
             # a predictor that missed frames mispredicts for a while: that is not the controller diverging
-            self._watchdog.interrupt()
-        if self._pending:
-            self._install(frame)
+            self._watchdog.interrupt(lost)
         self.log.frame = frame
         perf = time.perf_counter_ns
         t0 = perf()
@@ -630,7 +659,40 @@ class FastLoopService(Service):
                 self._watchdog.disarm()  # the operator changed the loop itself (open / close)
             ch.frame = frame
             self.swaps.append({"what": ch.what, "frame": frame, "controller": ch.controller, "version": ch.version})
+            self._installed.append(ch)
+            self._installed_after, self._installed_ns = self.frames_done, time.perf_counter_ns()
+
+    def _room_to_install(self, now_ns: int, t_entry_ns: int) -> bool:
+        """Whether a change staged while the loop waits may go in now, rather than after the next frame.
+
+        An install costs the frame after it ~50-100 us (the controller's arrays swapped in, its
+        first step on cold caches): done just before the frame arrives, it made the install's frame
+        late at 2 kHz. Free-running, it goes in now if the next frame is at least
+        ``_INSTALL_ROOM_NS`` away or no frames come; in lockstep, if none has come for
+        ``_INSTALL_IDLE_NS``. Otherwise it waits for the next frame's commands to go out.
+        """
+        pacer = self._pacer
+        if pacer is None:
+            return now_ns - t_entry_ns > _INSTALL_IDLE_NS
+        room = pacer.room_ns(now_ns)
+        return room is None or room > _INSTALL_ROOM_NS
+
+    def _release_installed(self, now_ns: int | None) -> None:
+        """Wake the control threads of installed changes once the frame they went in for is out.
+
+        Woken at the install, the control thread would take the interpreter for its log line and
+        reply in the middle of that frame; between frames the wait has the time. With no frame
+        coming (a paused bench) they are released after ``_RELEASE_AFTER_NS``; ``now_ns`` None
+        releases at once (stopping).
+        """
+        if not self._installed:
+            return
+        if now_ns is not None and self.frames_done <= self._installed_after \
+                and now_ns - self._installed_ns < _RELEASE_AFTER_NS:
+            return
+        for ch in self._installed:
             ch.done.set()  # the control thread logs it: a log line is a write the frame need not wait for
+        self._installed.clear()
 
     # ------------------------------------------------------------------ control thread
     def _control_turn(self) -> None:
@@ -645,10 +707,14 @@ class FastLoopService(Service):
         """
         if self._pacer is None:
             return  # lockstep: frames come when the bench has the commands, no period to keep
-        done = self.frames_done
-        deadline = time.perf_counter() + 2 * self._pacer.period_ns / 1e9
-        while self.frames_done == done and time.perf_counter() < deadline and not self.stop.is_set():
-            time.sleep(50e-6)
+        # woken by the loop at the end of its next frame (_run_frame): polling for it instead, every
+        # 50 us, took the interpreter from the frame each time
+        self._frame_out.clear()
+        self._turn_wanted = True
+        try:
+            self._frame_out.wait(2 * self._pacer.period_ns / 1e9)
+        finally:
+            self._turn_wanted = False
 
     def _stage(self, ch: _Change) -> _Change:
         self._pending.append(ch)

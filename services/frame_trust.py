@@ -42,6 +42,13 @@ class FrameGate:
         self.epochs = 0  # epochs taken so far
         self._jump: tuple[int, int] | None = None  # (first frame, frames seen) of a jump beyond the window
         self._candidate: tuple[int, int, int] | None = None  # (epoch, first frame, frames seen) of another epoch
+        self._resume = False  # the receiver stopped listening: the next frame may be any distance ahead
+
+    def resume(self) -> None:
+        """The receiver stopped listening for a while (it unsubscribed): its next frame of this epoch is
+        taken however far ahead of the last one it is, once; an older one is still stale, and frames of
+        another epoch follow the usual rule."""
+        self._resume = True
 
     def check(self, frame: int, last: int, epoch: int = 0) -> tuple[str, str] | None:
         """Whether to take ``frame`` of ``epoch`` after ``last`` (the last frame taken, -1 for none)."""
@@ -51,6 +58,10 @@ class FrameGate:
         self._candidate = None
         if frame <= last:
             return "stale", f"frame {frame} after {last}"
+        if self._resume:
+            self._resume = False
+            self._jump = None
+            return None
         if last < 0 or frame <= last + self.window:
             self._jump = None
             return None
@@ -75,7 +86,7 @@ class FrameGate:
             if c[2] < self.resync:
                 self._candidate = c
                 return "epoch", f"frame {frame} of epoch {epoch}, the stream is in epoch {self.epoch}"
-        self.epoch, self._candidate, self._jump = epoch, None, None
+        self.epoch, self._candidate, self._jump, self._resume = epoch, None, None, False
         self.restarted = True
         self.epochs += 1
         return None

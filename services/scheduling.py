@@ -426,14 +426,17 @@ class ArrivalPacer:
             anchor = due + (t_ns - due) // 16
         self.due_ns = anchor + self.period_ns
 
+    def room_ns(self, now_ns: int) -> int | None:
+        """Time left before the next frame is due (ns; negative once it is late), None with no stream:
+        no frame taken yet, or none for ``idle_periods`` (the stream stopped)."""
+        due = self.due_ns
+        if due is None or now_ns - due > self.idle_ns:
+            return None
+        return due - now_ns
+
     def sleep_ns(self, now_ns: int) -> int:
         """How long to sleep before polling again (0: poll now)."""
-        due = self.due_ns
-        if due is None:
+        room = self.room_ns(now_ns)
+        if room is None:
             return self.idle_nap_ns
-        early = due - self.margin_ns - now_ns
-        if early > 0:
-            return early
-        if now_ns - due > self.idle_ns:
-            return self.idle_nap_ns
-        return 0
+        return max(0, room - self.margin_ns)

@@ -81,3 +81,21 @@ def test_bad_parameters():
         FrameGate(0, 3)
     with pytest.raises(ValueError):
         FrameGate(10, 1)
+
+
+def test_after_a_resume_the_next_frame_is_taken_however_far_ahead_once():
+    """A receiver that unsubscribed for a while (the wind ID between bursts) takes the first frame
+    after the gap at once; the window applies again after it, stale frames stay stale, and another
+    epoch still needs its resync frames."""
+    gate = FrameGate(256, 3)
+    assert gate.check(10, -1, 1) is None and gate.check(11, 10, 1) is None
+    assert gate.check(5000, 11, 1)[0] == "window"  # without a resume: one frame far ahead is refused
+    gate.resume()
+    assert gate.check(9, 11, 1)[0] == "stale"  # a resume takes nothing older
+    assert gate.check(5000, 11, 1) is None  # the first frame after the gap
+    assert gate.check(9000, 5000, 1)[0] == "window"  # once: the window holds again
+    gate.resume()
+    assert gate.check(0, 5000, 2)[0] == "epoch"  # another epoch: the usual resync rule
+    assert gate.check(1, 5000, 2)[0] == "epoch"
+    assert gate.check(2, 5000, 2) is None and gate.restarted
+    assert gate.check(100_000, 2, 2)[0] == "window"  # the restart took the pending resume with it

@@ -657,7 +657,10 @@ def test_a_restarted_bench_is_a_new_epoch_that_the_loop_and_the_wind_id_follow(p
 
     from services.config import load_config
 
-    d = small_config(free_port(), loop=f"epoch{os.getpid()}", windid={"frames": 512, "segment_length": 128})
+    # listening all the time: the wind ID sees the restart as it happens (in bursts it would see it at its
+    # next burst, seconds later: tests/test_frame_trust.py and the bursts test cover a resume across epochs)
+    d = small_config(free_port(), loop=f"epoch{os.getpid()}",
+                     windid={"frames": 512, "segment_length": 128, "listening": "continuous"})
     path = write_config(tmp_path / "pfc.toml", d)
     cfg = load_config(path)
     keys = wire.Keys(cfg.zenoh.loop)
@@ -704,8 +707,9 @@ def test_a_service_is_a_context_manager_whose_exit_leaves_no_token(tmp_path):
 
 
 def test_frames_that_waited_are_all_stepped_and_only_the_newest_one_is_sent(system_config, zclient):
-    """Two slopes messages waiting at once (the loop was held up): both go through the controller, in
-    order (no hole in its history or in the POL), only the newer one's commands are sent, none is lost."""
+    """Slopes messages waiting at once (the loop was held up): all go through the controller, in
+    order (no hole in its history or in the POL), only the newest one's commands are sent, none is lost.
+    A burst of 12 (a 12 ms stall at 1 kHz) fits in the slopes queue: none is evicted."""
     from services.fastloop_service import FastLoopService
 
     path, cfg = system_config
@@ -713,7 +717,8 @@ def test_frames_that_waited_are_all_stepped_and_only_the_newest_one_is_sent(syst
     n = cfg.system.grid_size
     commands = transport.ring_subscriber(zclient, keys.commands, capacity=16)
     rng = np.random.default_rng(0)
-    slopes = [rng.standard_normal((2, n, n)) for _ in range(4)]
+    slopes = [rng.standard_normal((2, n, n)) for _ in range(16)]
+    assert cfg.fastloop.slopes_queue_frames >= 12
     svc = FastLoopService(cfg)
     with svc:  # its session, publishers and subscribers; its frame loop is driven from here
         wait_until(lambda: transport.alive_services(zclient, keys, 0.5) >= {"fastloop"}, 30, what="the loop")
@@ -733,18 +738,24 @@ def test_frames_that_waited_are_all_stepped_and_only_the_newest_one_is_sent(syst
         deliver(0)
         deliver(1)
         deliver(2, 3)  # both waiting: 2 is stepped without its commands, 3 is sent
+        assert svc._watchdog._hold == 0  # a backlog of two is judged as usual
+        deliver(*range(4, 16))  # 4-14 stepped unsent, 15 sent
+        # the mirrors missed 11 frames' commands: the catch-up is not judged for 2 x 11 frames
+        # (the 12 stepped frames took 12 of them)
+        assert svc._watchdog._hold == 2 * 11 - 12
         n_act = int(svc.loop.dm_chain.woofer.n_actuators)
         sent = []
 
         def take():
             while (s := commands.try_recv()) is not None:
                 sent.append(wire.decode_commands(s.payload.to_bytes(), n, n_act))
-            return len(sent) >= 3
+            return len(sent) >= 4
 
         wait_until(take, 10, what="the commands")
         time.sleep(0.3)
         take()
-        assert [c.frame for c in sent] == [0, 1, 3]
-        np.testing.assert_allclose(sent[-1].tweeter, expected[3], rtol=1e-12, atol=1e-9)  # 2 went through first
+        assert [c.frame for c in sent] == [0, 1, 3, 15]
+        np.testing.assert_allclose(sent[2].tweeter, expected[3], rtol=1e-12, atol=1e-9)  # 2 went through first
+        np.testing.assert_allclose(sent[3].tweeter, expected[15], rtol=1e-12, atol=1e-9)  # so did 4-14
         st = svc.status()
-        assert (st["frames"], st["frames_lost"], st["frames_unsent"]) == (4, 0, 1)
+        assert (st["frames"], st["frames_lost"], st["frames_unsent"]) == (16, 0, 12)
