@@ -162,6 +162,22 @@ class _StreamStats:
         self.last_frame = max(self.last_frame, frame)
         return missing
 
+    def see_following(self, frames: np.ndarray, epoch: int) -> bool:
+        """Account for ``frames`` that follow the last frame at the stream's step, in its epoch (a
+        block's frames after its first): what :meth:`see` finds for each of them, none missing.
+        False, with nothing counted, if they do not follow so."""
+        if (self.step <= 0 or self.last_frame < 0 or epoch != self.epoch
+                or not np.all(np.diff(frames, prepend=self.last_frame) == self.step)):
+            return False
+        self.received += int(frames.size)
+        self.last_frame = int(frames[-1])
+        return True
+
+
+def _is_block(msg: wire.TelemetryMsg) -> bool:
+    """A message of several frames (:func:`services.wire.encode_telemetry_block`)."""
+    return msg.arrays.get("frames") is not None and "per_frame" in msg.fields
+
 
 def _numeric_fields(fields: dict) -> list[str]:
     return sorted(
@@ -207,6 +223,27 @@ def _rows(msg: wire.TelemetryMsg, layout: dict) -> dict[str, np.ndarray]:
             if a is None or a.shape != shape:
                 continue  # a sample whose layout changed mid-run is skipped, not written wrong
             rows[name] = a
+    return rows
+
+
+def _block_rows(block: wire.TelemetryMsg, first: wire.TelemetryMsg, layout: dict) -> dict[str, np.ndarray]:
+    """:func:`_rows` of a block's frames after its ``first`` (split from it), ``(K-1, *shape)`` each:
+    slices of the block's arrays, and the scalar fields with a per-frame field as a column."""
+    per = set(block.fields["per_frame"])
+    k = int(block.arrays["frames"].size) - 1
+    rows: dict[str, np.ndarray] = {}
+    for name, (shape, dtype, attrs) in layout.items():
+        if name == block.stream and not first.arrays or name.endswith(".fields"):
+            cols = attrs["layout"].split(",")
+            r = np.empty((k, len(cols)))
+            for j, c in enumerate(cols):
+                r[:, j] = block.arrays[c][1:] if c in per else float(block.fields.get(c, np.nan))
+            rows[name] = r
+        else:
+            a = block.arrays.get(attrs["layout"])
+            if a is None or a.shape[1:] != shape:
+                continue  # a sample whose layout changed mid-run is skipped, as _rows does
+            rows[name] = a[1:]
     return rows
 
 
@@ -484,8 +521,11 @@ class RecorderService(Service):
             return [wire.TelemetryMsg("dm_commands", m.frame, m.t_ns, m.controller, m.version,
                                       {"woofer": m.woofer, "tweeter": m.tweeter, "tip_tilt": m.tip_tilt},
                                       {"t_slopes_ns": m.t_slopes_ns}, m.epoch)]
-        # blocks (the fast loop's POL) are recorded frame by frame like any stream
-        return wire.split_telemetry_block(wire.decode_telemetry(payload))
+        # blocks (the fast loop's POL): checked here, split (or taken whole) by _handle
+        msg = wire.decode_telemetry(payload)
+        if _is_block(msg):
+            return [(msg, wire.split_telemetry_block(msg, count=1)[0])]
+        return [msg]
 
     def _handle(self, raw: str, sample) -> None:
         try:
@@ -498,7 +538,53 @@ class RecorderService(Service):
                 job.rejected[stream] += 1  # refused at the wire (e.g. a version beyond int64): in the file too
             return
         for msg in msgs:
-            self._handle_one(msg)
+            if isinstance(msg, tuple):
+                self._handle_block(*msg)
+            else:
+                self._handle_one(msg)
+
+    def _handle_block(self, block: wire.TelemetryMsg, first: wire.TelemetryMsg) -> None:
+        """A block of frames (the POL, 32 a message): its ``first`` frame through :meth:`_handle_one`, the rest at once.
+
+        What :meth:`_handle_one` then :meth:`_write` would do frame by frame, for the
+        common cases only: the rest following the first at the stream's step, and either
+        no recording that wants them (statistics only) or a recording in progress that
+        wrote the first and ends after the last, each row a slice of the block's arrays.
+        Anything else (a waiting recording, a hole, the recording's end) goes frame by
+        frame. Less Python per frame for a recorder that runs at idle priority (at 2 kHz
+        on two cores it still falls seconds behind: docs/BENCHMARKS.md).
+        """
+        self._handle_one(first)
+        fnums = block.arrays["frames"][1:].astype(np.int64)
+        if not fnums.size:
+            return
+        job, st = self._job, self._stats.get(block.stream)
+        key = block.stream + "#"
+        idle = job is None or job.state not in ("waiting", "recording") or block.stream not in job.streams
+        written = (not idle and job.state == "recording" and job.last_written.get(key) == first.frame
+                   and (job.end_frame is None or fnums[-1] <= job.end_frame))
+        # the first frame was taken (it is the stream's last), and the others follow it at its step
+        if not ((idle or written) and st is not None and st.last_frame == first.frame
+                and st.see_following(fnums, block.epoch)):
+            for m in wire.split_telemetry_block(block)[1:]:
+                self._handle_one(m)
+            return
+        k = int(fnums.size)
+        if block.stream not in RAW_STREAMS:
+            self.log.frame = max(self.log.frame, st.last_frame)
+        if idle:
+            return
+        try:
+            for rname, rows in _block_rows(block, first, job.layout[block.stream]).items():
+                job.writer.append_block(rname, fnums, rows)
+                job.rows[rname] += k
+            if block.stream == job.lead:
+                job.writer.append_block("coefficient_version", fnums, np.full(k, block.version, np.int64))
+                job.rows["coefficient_version"] += k
+            job.last_written[key] = int(fnums[-1])
+            job.last_frame = max(job.last_frame, int(fnums[-1]))
+        except Exception as exc:  # noqa: BLE001
+            self._finish_job("failed", f"write error: {type(exc).__name__}: {exc}")
 
     def _reject_sample(self, msg: wire.TelemetryMsg, reason: str, text: str) -> None:
         self.reject(msg.stream, wire.WireError(reason, text))

@@ -418,8 +418,24 @@ class RecordingWriter:
         arrays = np.asarray(arrays)
         if arrays.shape[:1] != frames.shape:
             raise RecordingError(f"stream {stream!r}: {frames.size} frame numbers for {arrays.shape[0]} frames")
-        for fr, a in zip(frames, arrays):
-            self.append(stream, int(fr), a)
+        s = self._get(stream)
+        if arrays.shape[1:] != s.shape:
+            raise RecordingError(f"stream {stream!r}: frame shape {arrays.shape[1:]} != declared {s.shape}")
+        if frames.size and ((s.last_frame is not None and frames[0] <= s.last_frame)
+                            or (frames.size > 1 and np.any(np.diff(frames) <= 0))):
+            raise RecordingError(f"stream {stream!r}: frame numbers must increase after {s.last_frame}")
+        i = 0
+        while i < frames.size:
+            # slices of the block up to each chunk's end: one copy per chunk, not per frame
+            take = min(frames.size - i, self._chunk - s.used)
+            s.buf[s.used: s.used + take] = arrays[i: i + take]
+            s.fbuf[s.used: s.used + take] = frames[i: i + take]
+            s.used += take
+            i += take
+            s.last_frame = int(frames[i - 1])
+            if s.used == self._chunk:
+                self._submit("rows", s, *s.take())
+                self._maybe_flush()
 
     def add_gap(self, stream: str, first_missing_frame: int, n_missing: int) -> None:
         """Record that ``n_missing`` frames of ``stream`` from ``first_missing_frame`` on never arrived."""

@@ -49,11 +49,11 @@ from services.config import PfcConfig, load_config
 from services.frame_trust import FrameGate
 from services.transport import Service, declare_publisher, get_status
 
-__all__ = ["WindIdService", "PolBuffer", "SlopeStore", "identify_job", "serve", "wind_changed"]
+__all__ = ["WindIdService", "PolBuffer", "SlopeStore", "identify_job", "warm_worker", "serve", "wind_changed"]
 
 SERVICE = "windid"
-#: POL samples buffered between drains of the main thread: the fast loop's blocks of 8 frames make it
-#: 4 096 frames (~90 MB at N = 36 when the service falls that far behind; older samples are dropped)
+#: POL samples buffered between drains of the main thread: the publisher's blocks of 32 frames make it
+#: 16 384 frames (~90 MB at N = 36 when the service falls that far behind; older samples are dropped)
 RING_CAPACITY = 512
 #: POL-slope blocks buffered between drains (32 frames each)
 SLOPE_RING_CAPACITY = 64
@@ -63,6 +63,11 @@ SLOPE_COVERAGE = 0.98
 #: loop's interaction model at the first subscriber: ~1 s, several on a loaded host)
 SLOPE_WAIT_INTERVALS = 2.0
 SLOPE_WAIT_MIN_S = 15.0
+#: with windid.listening = "bursts": a burst starts this long more than the buffer's frames take
+#: before an identification is due (a subscription reaches the publisher within tens of ms) ...
+LISTEN_MARGIN_S = 0.5
+#: ... and, with the judge, this much more: the POL slopes start after the publisher sees the subscriber
+SLOPE_START_S = 0.5
 #: gaps up to this many frames are bridged by holding the last frame; longer ones are marked missing
 MAX_BRIDGED_GAP = 4
 #: an identification needs at least this fraction of its Welch segments free of missing frames
@@ -106,6 +111,14 @@ class PolBuffer:
         self.bridged = 0
         self.missing_total = 0  # frames marked missing since the start
         self.restarts = 0
+        self._resumed = False
+
+    def resume(self) -> None:
+        """The receiver did not listen for a while: the frames kept are dropped and the next one taken
+        starts a new series, however far ahead of the last one it is (:meth:`FrameGate.resume`)."""
+        self.gate.resume()
+        self.count = 0
+        self._resumed = True
 
     def push(self, frame: int, modes: np.ndarray, epoch: int = 0) -> tuple[str, str] | None:
         """Add the POL modes of ``frame`` of ``epoch``; returns None, or why the frame was refused."""
@@ -117,6 +130,9 @@ class PolBuffer:
             self.count = 0
             self.restarts += 1
             self.last_frame = -1
+        if self._resumed:
+            self._resumed = False
+            self.last_frame = -1  # a new series: no gap to bridge or count
         if self.last_frame >= 0:
             gap = frame - self.last_frame - 1
             if gap >= self.capacity:
@@ -288,6 +304,37 @@ def _worker_init() -> None:
 
 
 _WATCHDOG = None
+
+#: the warm-up's synthetic frozen flow: a layer the identification finds and designs PFC for
+_WARM_VELOCITY_SUBAP_PER_FRAME = (0.25, 0.1)
+
+
+def warm_worker(cfg_json: str) -> dict:
+    """One identification and design on synthetic frozen flow, so the worker's first real one is cheap.
+
+    A worker's first job pays for its imports, FFT plans and the design's compiled
+    kernels: ~0.8 s of CPU at N = 36 against ~0.15 s for the next ones. The wind ID
+    runs in the idle class, and at 2 kHz on two cores it gets a few per cent of a
+    core: paid inside the first real identification, that took ~25 s (docs/BENCHMARKS.md).
+    Paid here, at the start of an idle-class wind ID (a free-running bench), it
+    overlaps the fill of the POL buffer. Returns the job's
+    result (:func:`identify_job`) with ``warm_cpu_s``, the CPU seconds it took.
+    """
+    from pfc_core.fourier import FourierGrid, frozen_flow_alpha
+    from services.config import PfcConfig
+
+    t0 = time.process_time()
+    cfg = PfcConfig.model_validate_json(cfg_json)
+    n = cfg.system.grid_size
+    frames = min(cfg.windid.frames, 2 * cfg.windid.segment_length)
+    rng = np.random.default_rng(0)
+    shape = (n, n // 2 + 1)
+    alpha = frozen_flow_alpha(FourierGrid(n), 0.999, velocity_subap_per_frame=_WARM_VELOCITY_SUBAP_PER_FRAME)
+    start = rng.standard_normal(shape) + 1j * rng.standard_normal(shape)
+    modes = start * alpha ** np.arange(frames)[:, None, None]
+    modes += 0.05 * (rng.standard_normal(modes.shape) + 1j * rng.standard_normal(modes.shape))
+    result = identify_job(cfg_json, modes.astype(np.complex64), frames - 1, 0)
+    return {**result, "warm_cpu_s": time.process_time() - t0}
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -480,6 +527,7 @@ class WindIdService(Service):
         # (a margin over the POL buffer: the two streams arrive a block apart)
         self.slopes = SlopeStore(cfg.windid.frames + 4 * 32, self.n) if cfg.windid.judge else None
         self._slope_ring = None
+        self._ring = None  # the POL subscriber, while listening (setup, then _listen / _stop_listening)
         self._slopes_wait_since: float | None = None
         self.version_seen = -1  # newest coefficient version seen anywhere (telemetry, acks, status)
         self.next_version = 0
@@ -507,13 +555,7 @@ class WindIdService(Service):
                 f"telemetry.pol_decimation = {self.cfg.telemetry.pol_decimation}: wind ID needs every frame's POL"
             )
             self.log.error("%s", self.last_error)
-        self._ring = self.session.declare_subscriber(
-            self.keys.telemetry("pol"), zenoh.handlers.RingChannel(RING_CAPACITY)
-        )
-        if self.slopes is not None:
-            # ~330 kB a block at N = 36: a few seconds' worth, the main thread drains it every few ms
-            self._slope_ring = self.session.declare_subscriber(
-                self.keys.telemetry(wire.POL_SLOPES_STREAM), zenoh.handlers.RingChannel(SLOPE_RING_CAPACITY))
+        self._listen()
         self.pub_coefficients = declare_publisher(self.session, self.keys.coefficients, "control")
         self.pub_result = declare_publisher(self.session, self.keys.telemetry(SERVICE), "control")
         self.add_subscription(self.keys.coefficients_ack, self._on_ack)
@@ -521,12 +563,62 @@ class WindIdService(Service):
         self.add_queryable(self.keys.control("identify"), self._on_identify)
         self._start_pool()
 
+    # ---------------------------------------------------------------- listening
+    @property
+    def _bursts(self) -> bool:
+        return self.cfg.windid.listening == "bursts"
+
+    def _listen(self) -> None:
+        """Subscribe to the POL (and, with the judge, the POL slopes) for the next identification.
+
+        With ``windid.listening = "bursts"`` the subscriptions last only while the
+        buffer fills for an identification (~2.5 s of each 5 s at 1 kHz with 2048
+        frames, ~1.5 s at 2 kHz): the wind ID, the telemetry publisher and the links
+        then carry and decode the POL a fraction of the time. At 2 kHz on two cores, where the
+        idle class gets a few per cent of a core, that CPU is what the
+        identifications need (docs/BENCHMARKS.md).
+        """
+        if self._ring is not None:
+            return
+        if self.buffer.last_frame >= 0:
+            self.buffer.resume()  # the frames kept are older than the gap to come
+        self._ring = self.session.declare_subscriber(
+            self.keys.telemetry("pol"), zenoh.handlers.RingChannel(RING_CAPACITY)
+        )
+        if self.slopes is not None:
+            # ~330 kB a block at N = 36: a few seconds' worth, the main thread drains it every few ms
+            self._slope_ring = self.session.declare_subscriber(
+                self.keys.telemetry(wire.POL_SLOPES_STREAM), zenoh.handlers.RingChannel(SLOPE_RING_CAPACITY))
+
+    def _stop_listening(self) -> None:
+        """Between bursts: undeclare the POL subscriptions (the publisher stops sending them here)."""
+        for name in ("_ring", "_slope_ring"):
+            sub = getattr(self, name)
+            if sub is not None:
+                try:
+                    sub.undeclare()
+                except Exception as exc:  # noqa: BLE001 - a closing session: nothing left to undeclare
+                    self.log.debug("undeclaring the %s subscriber: %s", name, exc)
+                setattr(self, name, None)
+
+    def _listen_lead_s(self) -> float:
+        """How long before an identification is due the burst starts: the buffer's frames at the
+        configured rate, plus the subscription's set-up (and, with the judge, the POL slopes' start)."""
+        lead = self.buffer.capacity / self.cfg.system.frame_rate_hz + LISTEN_MARGIN_S
+        return lead + (SLOPE_START_S if self.slopes is not None else 0.0)
+
     def _start_pool(self) -> None:
         self._pool = cf.ProcessPoolExecutor(
             max_workers=1, mp_context=mp.get_context("spawn"), initializer=_worker_init
         )
-        # Warm the worker (imports, FFT plans) now rather than at the first identification.
-        self._pool.submit(_worker_init)
+        # In the idle class (a free-running bench) the worker may get a few per cent of a core once the
+        # loop runs: warm it (imports, FFT plans, kernels) now, rather than inside the first identification.
+        # Niced (lockstep) it gets its share whenever it asks, and a warm-up would only slow `pfc up`'s
+        # start (0.5 s measured): the initializer alone.
+        if self.cfg.scheduling.resolved(self.cfg.bench.clock) == "idle":
+            self._pool.submit(warm_worker, self.cfg.model_dump_json())
+        else:
+            self._pool.submit(_worker_init)
 
     def close(self) -> None:
         self.stop.set()
@@ -609,6 +701,7 @@ class WindIdService(Service):
             frames_missing=self.buffer.missing,
             frames_missing_total=self.buffer.missing_total,
             buffer_restarts=self.buffer.restarts,
+            listening=self._ring is not None,
             interval_s=self.interval_s,
             auto_swap=self.cfg.windid.auto_swap,
             identifications=self.identifications,
@@ -634,13 +727,18 @@ class WindIdService(Service):
             self._collect()
             now = time.monotonic()
             requested = self._identify_requests > 0
-            if (self._pending is None and self.buffer.count >= self._min_frames()
+            # between bursts the buffer holds the last burst's frames: an identification waits for fresh ones
+            if (self._pending is None and self._ring is not None and self.buffer.count >= self._min_frames()
                     and (requested or now >= self._next_t) and self.buffer.usable(self.cfg.windid.segment_length)
                     and (requested or self._slopes_ready(now))):
                 self._identify_requests = 0
                 self._slopes_wait_since = None
                 self._submit("request" if requested else "interval")
                 self._next_t = now + self.interval_s
+                if self._bursts and self._next_t - now > self._listen_lead_s():
+                    self._stop_listening()
+            elif self._ring is None and (requested or now >= self._next_t - self._listen_lead_s()):
+                self._listen()
             if n == 0:
                 self.stop.wait(0.005)
 
@@ -704,7 +802,7 @@ class WindIdService(Service):
     def _drain(self) -> int:
         restarts = self.buffer.restarts
         n = self._drain_slopes()
-        while n < RING_CAPACITY:
+        while self._ring is not None and n < RING_CAPACITY:
             sample = self._ring.try_recv()
             if sample is None:
                 break

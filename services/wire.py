@@ -871,9 +871,10 @@ def telemetry_block_arrays(msg: TelemetryMsg) -> tuple[np.ndarray, dict[str, np.
     return frames, {n: a for n, a in msg.arrays.items() if n != "frames"}
 
 
-def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
+def split_telemetry_block(msg: TelemetryMsg, count: int | None = None) -> list[TelemetryMsg]:
     """Per-frame messages of a block made by :func:`encode_telemetry_block`; ``[msg]`` for a plain one.
 
+    ``count``: only the first ``count`` frames' messages (the block is checked whole all the same).
     Raises :class:`WireError` (``shape``/``field``) for an inconsistent block.
     """
     if msg.arrays.get("frames") is None or "per_frame" not in msg.fields:
@@ -883,7 +884,7 @@ def split_telemetry_block(msg: TelemetryMsg) -> list[TelemetryMsg]:
     fields = {key: v for key, v in msg.fields.items() if key != "per_frame"}
     body = [n for n in msg.arrays if n != "frames" and n not in per]
     out = []
-    for i, f in enumerate(frames.tolist()):
+    for i, f in enumerate(frames.tolist()[:count]):
         fi = dict(fields)
         fi.update({name: msg.arrays[name][i].item() for name in per})
         out.append(

@@ -304,3 +304,79 @@ def test_a_recording_that_never_starts_is_reported_in_file_and_status(hub, procs
     rec = open_recording(out)
     assert rec.metadata["state"] == "failed" and "no telemetry" in rec.metadata["error"]
     assert rec.streams == []
+
+
+def test_pol_blocks_are_recorded_frame_for_frame_as_single_frames_are(hub, procs, tmp_path):
+    """POL in blocks of 8 frames (as the telemetry publisher sends it): every frame's modes and per-frame
+    field land in its own row, the scalar fields beside them, a block with a hole inside and a block
+    that never came are gaps, the version changes at a block's start, and the recording ends mid-block."""
+    import zenoh
+
+    from services import transport, wire
+    from services.recording import open_recording
+
+    path, cfg, session, keys = hub
+    out = tmp_path / "blocks.h5"
+    frames = 397  # not a multiple of 8: the last block crosses the recording's end
+    procs.start("serve", "recorder", "--config", str(path), "--output", str(out), "--frames", str(frames),
+                "--streams", "pol", "timing", "--precision", "double", name="recorder")
+    assert transport.wait_for_alive(session, keys, ["recorder"], timeout_s=20)
+    pubs = {s: session.declare_publisher(keys.telemetry(s), congestion_control=zenoh.CongestionControl.BLOCK,
+                                         reliability=zenoh.Reliability.RELIABLE) for s in ("pol", "timing")}
+    switch, hole, lost = 304, 203, range(240, 248)
+
+    def modes_of(f):
+        return np.full((N, N // 2 + 1), 2 * f, dtype=np.complex128) + 1j
+
+    st, b = {}, 0
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        block = [f for f in range(8 * b, 8 * b + 8) if f != hole and f not in lost]
+        version = 7 if block and block[0] >= switch else -1
+        if block:
+            pubs["pol"].put(wire.encode_telemetry_block(
+                "pol", np.array(block), controller="pfc" if version >= 0 else "integrator", version=version,
+                arrays={"modes": np.stack([modes_of(f) for f in block])},
+                per_frame_fields={"rms_nm": 0.5 * np.array(block, float)}, gain=0.25))
+        for f in range(8 * b, 8 * b + 8):
+            pubs["timing"].put(wire.encode_telemetry("timing", f, version=version, step_us=1.0 * f))
+        b += 1
+        time.sleep(0.008)
+        if b % 8 == 0:
+            st = transport.get_status(session, keys, "recorder").get("recorder", {})
+            if st.get("last_recording", {}).get("state") in ("done", "failed"):
+                break
+    assert st["last_recording"]["state"] == "done", st
+    rec = open_recording(out)
+    f_tim, _ = rec.stream("timing")
+    f_pol, pol = rec.stream("pol")
+    f_fields, fields = rec.stream("pol.fields")
+    first = int(f_tim[0])
+    assert f_tim.size == frames and f_tim[-1] == first + frames - 1
+    expected = np.array([f for f in range(first, first + frames) if f != hole and f not in lost])
+    np.testing.assert_array_equal(f_pol, expected)
+    np.testing.assert_array_equal(f_fields, expected)
+    np.testing.assert_allclose(pol[:, 0, 0], 2 * expected + 1j)
+    cols = rec.stream_attrs["pol.fields"]["layout"].split(",")
+    np.testing.assert_allclose(fields[:, cols.index("rms_nm")], 0.5 * expected)
+    np.testing.assert_allclose(fields[:, cols.index("gain")], 0.25)
+    gaps = [g for g in rec.gaps["pol"].tolist() if g[0] >= first]
+    assert gaps == [[hole, 1], [lost.start, len(lost)]], rec.gaps["pol"]
+    assert rec.metadata["dropped"]["pol"] == 1 + len(lost)
+    v = rec.data["coefficient_version"]
+    f_lead = rec.frames["coefficient_version"]
+    np.testing.assert_array_equal(v, np.where(f_lead >= switch, 7, -1))
+    # no recording any more: blocks still count in the stream's statistics, frame for frame
+    def pol_stats_at(last):
+        return wait_until(lambda: (x := transport.get_status(session, keys, "recorder")["recorder"]["streams"]["pol"])
+                          ["last_frame"] == last and x, 20, what=f"frame {last} in the recorder's statistics")
+
+    before = pol_stats_at(8 * b - 1)
+    for _ in range(5):
+        block = np.arange(8 * b, 8 * b + 8)
+        pubs["pol"].put(wire.encode_telemetry_block(
+            "pol", block, controller="pfc", version=7, arrays={"modes": np.stack([modes_of(f) for f in block])},
+            per_frame_fields={"rms_nm": 0.5 * block.astype(float)}, gain=0.25))
+        b += 1
+    after = pol_stats_at(8 * b - 1)
+    assert after["received"] - before["received"] == 40 and after["dropped"] == before["dropped"], (before, after)

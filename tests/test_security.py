@@ -544,6 +544,7 @@ def _every_refusal_is_counted_where_it_happens(system, tmp_path):
                    f"{_refused(op, system.loop)[hub]['refused']}")
 
 
+@pytest.mark.slow  # ~60-80 s inside the parallel run (a whole secured `pfc up`): run by .ci/run after the suite
 def test_secured_pfc_up_refuses_strangers_limits_observers_and_drops_fakes(system, tmp_path):
     """One real `pfc up` (a system costs half a minute on a loaded 2-core machine), three properties:
 

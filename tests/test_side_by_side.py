@@ -90,11 +90,13 @@ def test_two_pfc_up_side_by_side_count_only_their_own_frames_and_swaps(tmp_path)
         assert m, out
         ends.append(m.groups())
         assert "FOREIGN" not in out and "CRASHED" not in out, out
-        assert "frames lost: 0" in out, out
+        # two real-time systems on two cores can lose a frame in a stall of the machine (seen: 1 in
+        # 13 772, the bench's "missing 1"); the other system's frames counted in would be thousands
+        frames = _summary_int(out, r"pfc up: (\d+) frames")
+        assert _summary_int(out, r"frames lost: (\d+)") <= max(2, frames // 1000), out
         # the fast loop's frames and the bench's counts are the same system's (the two status
         # replies are a fraction of a second apart while the loop runs; a second system's
         # frames counted in would double one of them)
-        frames = _summary_int(out, r"pfc up: (\d+) frames")
         bench = sum(_summary_int(out, rf"{k} (\d+)") for k in ("in_time", "late", "missing"))
         assert abs(frames - bench) <= 0.2 * frames, out
         logs = re.search(r"service logs: (\S+)", out).group(1)

@@ -325,11 +325,87 @@ def test_a_killed_identification_worker_is_replaced_and_the_wind_id_goes_on(wind
     wait_until(lambda: status().get("identifications", 0) >= 1, timeout_s=60, what="a first identification")
     (worker,) = _spawned_workers(wid.pid)
     os.kill(worker, signal.SIGKILL)
-    last = status()["last"]
-    # the fit that was running (if any) fails and is reported; a new worker does the next ones
-    wait_until(lambda: (st := status()).get("last") != last and (st["last"] or {}).get("layers"), timeout_s=90,
-               what="an identification by a new worker")
+    # A result the old worker sent just before its death may still be collected after the kill: only an
+    # identification finished after a new worker exists shows that the wind ID went on with it.
+    new_workers = wait_until(lambda: [w for w in _spawned_workers(wid.pid) if w != worker], timeout_s=90,
+                             what="a new identification worker")
+    done = status()["identifications"]
+    wait_until(lambda: (st := status()).get("identifications", 0) > done and (st["last"] or {}).get("layers"),
+               timeout_s=90, what="an identification by the new worker")
     assert wid.poll() is None, "the wind ID died with its worker"
-    workers = _spawned_workers(wid.pid)
-    assert workers and worker not in workers
+    assert _spawned_workers(wid.pid) == new_workers, "the new worker was itself replaced"
     assert status()["state"] == "running"
+
+
+def test_the_worker_warm_up_identifies_and_designs_for_its_synthetic_layer(tmp_path):
+    """The warm-up job goes through the whole identification and PFC design (so it warms what the
+    first real identification would pay for), on a layer it must find where it was put."""
+    from services.config import load_config
+    from services.windid_service import _WARM_VELOCITY_SUBAP_PER_FRAME, warm_worker
+
+    cfg = load_config(write_config(tmp_path / "warm.toml", small_config(free_port())))
+    out = warm_worker(cfg.model_dump_json())
+    assert len(out["layers"]) == 1 and out["coefficients"] is not None, out["reason"]
+    found = (out["layers"][0]["vx"], out["layers"][0]["vy"])
+    np.testing.assert_allclose(found, _WARM_VELOCITY_SUBAP_PER_FRAME, atol=0.02)
+    assert out["coefficients"].kind == "pfc" and out["warm_cpu_s"] > 0
+
+
+def test_a_resumed_pol_buffer_starts_a_new_series_after_the_gap_without_refusals():
+    from services.windid_service import PolBuffer
+
+    buf = PolBuffer(64, (4, 3))
+    value = lambda f: np.full((4, 3), f, dtype=np.complex64)  # noqa: E731 - a frame is its number
+    frames = np.arange(0, 40)
+    assert buf.push_block(frames, np.stack([value(f) for f in frames])) == []
+    buf.resume()
+    assert buf.count == 0
+    later = np.arange(10_000, 10_032)  # far beyond the frame window: refused without the resume
+    assert buf.push_block(later, np.stack([value(f) for f in later])) == []
+    assert (buf.count, buf.missing, buf.restarts, buf.last_frame) == (32, 0, 0, 10_031)
+    np.testing.assert_array_equal(buf.snapshot()[:, 0, 0].real, later)
+    assert buf.push(5, value(5))[0] == "stale"
+
+
+def test_the_wind_id_listens_in_bursts_and_each_identification_has_fresh_frames(windy_system, procs, wclient):
+    """With ``windid.listening = "bursts"`` the wind ID unsubscribes from the POL after submitting an
+    identification, takes no frame until the next burst, and the next burst fills the buffer anew
+    with no refusal for the jump over the frames it did not listen to."""
+    from services import transport, wire
+    from services.config import load_config
+
+    path, _ = windy_system
+    text = path.read_text().replace("interval_s = 0.5", "interval_s = 3.0")
+    assert 'listening = "bursts"' not in text
+    path.write_text(text)
+    cfg = load_config(path)
+    assert cfg.windid.listening == "bursts" and cfg.windid.interval_s == 3.0
+    keys = wire.Keys(cfg.zenoh.loop)
+    procs.start("serve", "bench", "--config", str(path), name="bench")
+    procs.start("serve", "fastloop", "--config", str(path), name="fastloop")
+    procs.start("serve", "windid", "--config", str(path), name="windid")
+    assert transport.wait_for_alive(wclient, keys, ["bench", "fastloop", "windid"], timeout_s=30)
+    seen = []  # (listening, identifications, frame, rejected)
+
+    def first_pause() -> tuple[int, int | None]:
+        """Where the first run of samples that were not listening starts, and where it ends (None: not yet)."""
+        start = next(j for j, (listening, *_) in enumerate(seen) if not listening)
+        return start, next((j for j in range(start, len(seen)) if seen[j][0]), None)
+
+    def a_burst_after_a_pause():
+        st = transport.get_status(wclient, keys, "windid", 2.0).get("windid")
+        if st:
+            seen.append((st["listening"], st["identifications"], st["frame"], st["rejected"]))
+        if not any(i >= 2 for _, i, _, _ in seen) or all(listening for listening, *_ in seen):
+            return False
+        start, end = first_pause()
+        # a sample of the next burst, far enough into it to have taken frames
+        return end is not None and max(f for _, _, f, _ in seen[end:]) > seen[start][2] + cfg.fastloop.frame_window
+
+    wait_until(a_burst_after_a_pause, timeout_s=90, period_s=0.1,
+               what="two identifications and a burst after a pause")
+    start, end = first_pause()
+    # while it did not listen, no POL frame was taken: its last frame stayed put
+    assert len({f for _, _, f, _ in seen[start:end]}) == 1, seen[start:end]
+    # the burst after it took frames far beyond the frame window of the last one (the wait above), and refused nothing
+    assert not seen[-1][3], seen[-1][3]
