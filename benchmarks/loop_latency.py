@@ -74,10 +74,12 @@ def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | Non
     d.setdefault("windid", {})["interval_s"] = 5.0  # an identification every 5 s, as the conditions say
     # The fast loop is the hub (the default): it is up before the bench, so every
     # other process can connect and be waited for before frame 0.
-    # and, as `pfc up` does, the telemetry publisher listens on a port of its own that every reader dials
+    # and, as `pfc up` does, the telemetry publisher and each service listen on a port of their own
+    # that the others dial
     d["zenoh"] = {"loop": loop, "mode": "peer", "hub": "fastloop", "hub_listen": [f"tcp/127.0.0.1:{port}"],
                   "connect": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False,
-                  "telemetry_listen": [f"tcp/127.0.0.1:{_free_port()}"]}
+                  "service_listen": {name: [f"tcp/127.0.0.1:{_free_port()}"]
+                                     for name in ("fastloop-telemetry", "bench", "windid", "recorder")}}
     if telemetry:
         d.setdefault("telemetry", {}).update(telemetry)
     for item in overrides:  # "section.key=value", value as TOML (e.g. fastloop.wait="nap"), applied last

@@ -274,8 +274,11 @@ class ZenohConfig(_Strict):
     Peer mode: the service named ``hub`` listens on ``hub_listen``; every other
     process listens on ``peer_listen`` (ephemeral ports, so peers can also
     reach each other directly after gossip) and connects to ``connect``.
-    With ``telemetry_listen`` set, the fast loop's telemetry publisher listens
-    there instead and every other process dials it as well as ``connect``.
+    ``service_listen`` names processes that listen on endpoints of their own
+    instead (the fast loop's telemetry publisher, ``fastloop-telemetry``, and
+    the services): each listed process dials the ones listed before it, and
+    every other process but the hub (``pfc up``'s observer, the dashboard, the
+    commands) dials them all, so that no link waits on gossip.
     Client mode (router topology): nobody listens, everybody connects to
     ``connect`` (a router: ``pfc router`` or the eclipse/zenoh container).
 
@@ -291,11 +294,13 @@ class ZenohConfig(_Strict):
     hub_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     peer_listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
-    telemetry_listen: list[str] = Field(
-        default_factory=list,
-        description="peer mode: endpoints the fast loop's telemetry publisher listens on, which every other "
-                    "process also dials, so that telemetry never waits on a link learnt by gossip (pfc up "
-                    "takes a free port; empty: peer_listen, and the link is learnt by gossip)")
+    service_listen: dict[Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$")], list[str]] = Field(
+        default_factory=dict,
+        description="peer mode: endpoints each named process listens on instead of peer_listen "
+                    "(fastloop-telemetry: the fast loop's telemetry publisher). A listed process dials the "
+                    "ones listed before it, every other process but the hub dials them all, so no link "
+                    "between them is left to gossip, which tries a link once (pfc up takes a free port for "
+                    "the publisher and each service it starts; empty: peer_listen, links learnt by gossip)")
     multicast_scouting: bool = False
     command_timeout_s: Annotated[
         float, Field(gt=0, description="lockstep bench: wait for a frame's commands this long, then count and go on")
@@ -322,6 +327,13 @@ class ZenohConfig(_Strict):
                           "refused links (TLS, user/password), free per message; all: also every message its "
                           "access control drops, at a CPU cost on every admitted message (docs/SECURITY.md)"),
     ] = "links"
+
+    @model_validator(mode="after")
+    def _hub_listens_on_hub_listen(self):
+        if self.hub in self.service_listen:
+            raise ValueError(f"zenoh.service_listen: {self.hub!r} is the hub and listens on zenoh.hub_listen; "
+                             "remove it from service_listen")
+        return self
 
 
 def _power_of_two(v: int) -> int:

@@ -143,14 +143,19 @@ def zenoh_config(
         # must be able to reach each other directly (learnt through gossip).
         listen = list(zcfg.peer_listen)
         connect = list(zcfg.connect)
-    if zcfg.mode == "peer" and zcfg.telemetry_listen:
-        # Every telemetry reader dials the publisher itself. Left to gossip, a link between two
-        # non-hub peers is opened once, when the news of the other arrives; on a loaded machine
-        # that attempt can fail or come ~10 s late, and meanwhile nothing flows between them.
-        if service == TELEMETRY_SESSION:
-            listen = list(zcfg.telemetry_listen)
-        elif not is_hub:  # the publisher dials the hub
-            connect += [e for e in zcfg.telemetry_listen if e not in connect and e not in listen]
+    if zcfg.mode == "peer" and zcfg.service_listen:
+        # Links to processes with endpoints of their own are dialled, never left to gossip: a link
+        # learnt by gossip is tried once, when the news of the other peer arrives, and on a loaded
+        # machine that one try can fail for the whole run (seen: `pfc up` never reaching the bench,
+        # telemetry that did not flow for ~10 s). A dialled endpoint is re-dialled until it answers.
+        if service in zcfg.service_listen and not is_hub:
+            listen = list(zcfg.service_listen[service])
+        if not is_hub:
+            # each pair once: a listed process dials those before it, any other process all of them
+            for name, endpoints in zcfg.service_listen.items():
+                if name == service:
+                    break
+                connect += [e for e in endpoints if e not in connect and e not in listen]
     if zcfg.auth == "on":
         from services import security  # the credentials are read here, where a bad file is named
 

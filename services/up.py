@@ -216,7 +216,7 @@ def _port_taken(host: str, port: int) -> bool:
     return False
 
 
-def own_network(cfg, port: int | None = None, loop: str | None = None):
+def own_network(cfg, port: int | None = None, loop: str | None = None, services: tuple[str, ...] = CORE_SERVICES):
     """The configuration of one `pfc up` system: its own hub port and loop name.
 
     Two systems on one machine mix when they share a hub endpoint and a loop
@@ -229,8 +229,9 @@ def own_network(cfg, port: int | None = None, loop: str | None = None):
       the file sets it, else a free port; a fixed port that is taken raises
       :class:`PortInUse` before anything starts. Every process connects to the
       hub endpoint;
-    * the telemetry publisher listens on a free port of the same host (unless the
-      file sets ``zenoh.telemetry_listen``), which every other process dials too.
+    * the telemetry publisher and each of ``services`` but the hub listen on a
+      free port of the same host each (unless the file's ``zenoh.service_listen``
+      names the process), which the processes that need them dial.
 
     Client mode (a router topology) keeps its endpoints; only the loop name applies.
 
@@ -240,6 +241,7 @@ def own_network(cfg, port: int | None = None, loop: str | None = None):
         The configuration to give the services, and the hub endpoint clients connect to.
     """
     from services.config import PfcConfig
+    from services.transport import TELEMETRY_SESSION
 
     z = cfg.zenoh
     if loop is None:
@@ -266,12 +268,20 @@ def own_network(cfg, port: int | None = None, loop: str | None = None):
             chosen = _free_port(host)
         endpoint = f"tcp/{m['host']}:{chosen}"
         update.update(hub_listen=[endpoint], connect=[endpoint])
-        if "telemetry_listen" not in z.model_fields_set:
-            # the telemetry publisher's own port, dialled by every reader (services/transport.py)
-            telemetry = chosen
-            while telemetry == chosen:
-                telemetry = _free_port(host)
-            update["telemetry_listen"] = [f"tcp/{m['host']}:{telemetry}"]
+        # the telemetry publisher and each service but the hub on a port of its own, dialled by
+        # the processes that need it instead of left to gossip (services/transport.py)
+        service_listen = dict(z.service_listen)
+        taken = {chosen} | {int(e_m["port"]) for eps in service_listen.values() for e in eps
+                            if (e_m := _TCP.match(e)) is not None}
+        for name in (TELEMETRY_SESSION, *services):
+            if name == z.hub or name in service_listen:
+                continue
+            free = _free_port(host)
+            while free in taken:
+                free = _free_port(host)
+            taken.add(free)
+            service_listen[name] = [f"tcp/{m['host']}:{free}"]
+        update["service_listen"] = service_listen
     data = cfg.model_dump()
     data["zenoh"] = {**z.model_dump(), **update}
     return PfcConfig.model_validate(data), endpoint
@@ -543,9 +553,11 @@ def run_up(
 
     out = sys.stdout if out is None else out
     cfg = load_config(config_path)  # fails here, with the field named, before anything starts
-    cfg, endpoint = own_network(cfg, port=port, loop=loop)  # a taken port fails here too
-    loop_name = cfg.zenoh.loop
     names = list(CORE_SERVICES) + (["recorder"] if record_path else []) + (["view"] if view_args is not None else [])
+    # the dashboard is a client of the services, nobody dials it
+    cfg, endpoint = own_network(cfg, port=port, loop=loop,
+                                services=tuple(n for n in names if n != "view"))  # a taken port fails here too
+    loop_name = cfg.zenoh.loop
     if record_path:
         parent = Path(record_path).resolve().parent
         if not parent.is_dir():
@@ -605,8 +617,9 @@ def run_up(
             + ("until interrupted" if duration_s <= 0 else f"{duration_s:g} s"),
             file=out, flush=True,
         )
-        # clients dial the hub and the telemetry publisher, as the services do
-        dial = [endpoint] + [secure_endpoint(e) if creds_dir is not None else e for e in cfg.zenoh.telemetry_listen]
+        # clients dial the hub and every process with a port of its own, as the observer does
+        dial = [endpoint] + [secure_endpoint(e) if creds_dir is not None else e
+                             for eps in cfg.zenoh.service_listen.values() for e in eps]
         flags = " ".join(f"--connect {e}" for e in dial)
         if creds_dir is not None:
             print(

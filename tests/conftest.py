@@ -165,6 +165,23 @@ def zclient(system_config):
     session.close()
 
 
+def dial_only_session(zcfg, name: str = "pytest"):
+    """A Zenoh peer session that links only to the endpoints it dials: gossip off, no listener.
+
+    What such a session reaches is what the system's configured dials reach; a link that only
+    gossip would have opened is not made.
+    """
+    import json
+
+    import zenoh
+
+    from services import transport
+
+    conf = transport.zenoh_config(zcfg.model_copy(update={"peer_listen": []}), name, hub=False)
+    conf.insert_json5("scouting/gossip/enabled", json.dumps(False))
+    return zenoh.open(conf)
+
+
 def wait_until(pred, timeout_s: float = 20.0, period_s: float = 0.05, what="condition"):
     """Poll ``pred()`` until truthy; returns its value or fails the test."""
     deadline = time.monotonic() + timeout_s

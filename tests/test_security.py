@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, free_port, small_config, wait_until, write_config
+from conftest import REPO, dial_only_session, free_port, small_config, wait_until, write_config
 
 # one real system and a dozen CLI processes: minutes on a loaded 2-core machine, not the default 120 s
 pytestmark = pytest.mark.timeout(400)
@@ -266,8 +266,9 @@ def system(tmp_path):
     try:
         from services import transport, wire
 
-        # frames flowing, seen by an operator: the secured system works
-        with transport.open_session(s.zcfg(s.operator), "pytest") as session:
+        # frames flowing, seen by an operator: the secured system works, and every service is
+        # reached by dialling the endpoints the clients line names (no link left to gossip)
+        with dial_only_session(s.zcfg(s.operator)) as session:
             transport.require_link(session, s.zcfg(s.operator), 30)
             assert transport.wait_for_alive(session, wire.Keys(s.loop), SERVICES, 60), s.text()
         yield s
@@ -378,9 +379,10 @@ def _fake_commands_status_and_liveliness_from_a_non_role_identity_reach_nobody(s
             return dict(last) if None not in last.values() else None
 
         # A status reply needs a direct link from the checker to each service (a peer does not
-        # forward between two others), which the slow services, niced, open when they get the CPU:
-        # on a loaded 2-core machine that took over 30 s. Their liveliness tokens say the link is
-        # there; then each status query is answered by the service's control thread.
+        # forward between two others); the checker dials each service's endpoint, and a niced slow
+        # service completes the handshake when it gets the CPU (on a loaded 2-core machine: over
+        # 30 s). Their liveliness tokens say the link is there; then each status query is answered
+        # by the service's control thread.
         assert transport.wait_for_alive(checker, keys, SERVICES, 120), \
             f"the checker sees alive {sorted(transport.alive_services(checker, keys, 1.0))}, not all of {SERVICES}"
         base = wait_until(counters, timeout_s=90, what=lambda: f"every service's status (rejected_total), got {last}")

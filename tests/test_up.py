@@ -6,11 +6,12 @@ import os
 import re
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
 
-from conftest import REPO, free_port, small_config, wait_until, write_config
+from conftest import REPO, dial_only_session, free_port, small_config, wait_until, write_config
 
 
 def _children_of(pid: int) -> list[int]:
@@ -39,10 +40,17 @@ def test_pfc_up_runs_the_story_prints_a_summary_exits_0_and_leaves_nothing(tmp_p
         [sys.executable, "-m", "services.cli", "up", "--config", str(path), "--duration", "20", "--record", str(out)],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(p.stdout), daemon=True)
+    reader.start()
     pids: set[int] = set()
     windid_nice: set[int] = set()
+    reached: set[str] | None = None
     deadline = time.monotonic() + 150
     while p.poll() is None and time.monotonic() < deadline:
+        clients = next((ln for ln in list(lines) if "clients: --connect" in ln), None)
+        if reached is None and clients is not None:
+            reached = _reached_by_dialling(clients)
         for q in _children_of(p.pid):
             pids.add(q)
             try:
@@ -54,8 +62,12 @@ def test_pfc_up_runs_the_story_prints_a_summary_exits_0_and_leaves_nothing(tmp_p
     if p.poll() is None:
         p.kill()
         pytest.fail("pfc up did not finish")
-    text = p.stdout.read()
+    reader.join(10)
+    text = "".join(lines)
     assert p.returncode == 0, text
+    # a client dialling what the clients line names reaches every service, with no link left to
+    # gossip (which tries once and, on a loaded machine, has left the bench unreachable for a run)
+    assert reached == {"bench", "fastloop", "windid", "recorder"}, (reached, text)
     assert len(pids) >= 4, f"expected bench, fast loop, wind ID and recorder processes, saw {pids}"
     # every child (and the wind ID's worker) is gone
     left = [q for q in pids if os.path.exists(f"/proc/{q}") and open(f"/proc/{q}/stat").read().split()[2] != "Z"]
@@ -77,6 +89,20 @@ def test_pfc_up_runs_the_story_prints_a_summary_exits_0_and_leaves_nothing(tmp_p
     rec = open_recording(out)
     assert len(rec.frames["residual"]) > 500
     assert rec.coefficients, "the coefficient set that came into force is in the recording"
+
+
+def _reached_by_dialling(clients_line: str) -> set[str]:
+    """The services a gossip-free session sees alive when it dials only the clients line's endpoints."""
+    from services import transport, wire
+    from services.config import ZenohConfig
+
+    m = re.search(r"clients: ((?:--connect \S+ )+)--loop (\S+)", clients_line)
+    assert m, clients_line
+    zcfg = ZenohConfig(auth="off", loop=m[2], connect=re.findall(r"--connect (\S+)", m[1]))
+    wanted = {"bench", "fastloop", "windid", "recorder"}
+    with dial_only_session(zcfg) as session:
+        transport.wait_for_alive(session, wire.Keys(zcfg.loop), wanted, 15)
+        return transport.alive_services(session, wire.Keys(zcfg.loop), 1.0)
 
 
 def test_pfc_up_reports_a_bad_config_without_starting_anything(tmp_path):
@@ -122,33 +148,52 @@ def test_own_network_gives_each_run_its_own_port_and_loop_and_honours_fixed_ones
     client = load_config_text('[zenoh]\nmode = "client"\nhub_listen = []\nconnect = ["tcp/router:7447"]\n')
     cfg4, ep4 = own_network(client)
     assert ep4 == "tcp/router:7447" and cfg4.zenoh.connect == ["tcp/router:7447"]
-    assert cfg4.zenoh.telemetry_listen == []
+    assert cfg4.zenoh.service_listen == {}
 
 
-def test_every_telemetry_reader_dials_the_publisher_on_its_own_port():
-    """pfc up gives the telemetry publisher a port of its own that every reader dials (no gossip needed)."""
+def test_each_pair_of_processes_is_linked_by_one_dial_never_by_gossip_alone():
+    """pfc up gives the telemetry publisher and each service but the hub a port of its own; a listed
+    process dials the ones listed before it, every other process (observer, dashboard, commands)
+    dials them all, so each pair that needs a link has exactly one dialler."""
     import json
 
     from services import transport
     from services.config import PfcConfig
     from services.up import own_network
 
-    cfg, hub = own_network(PfcConfig(zenoh={"auth": "off"}))
-    (tel,) = cfg.zenoh.telemetry_listen
-    assert tel.startswith("tcp/127.0.0.1:") and tel != hub
+    cfg, hub = own_network(PfcConfig(zenoh={"auth": "off"}), services=("bench", "fastloop", "windid", "recorder"))
+    own = cfg.zenoh.service_listen
+    assert list(own) == [transport.TELEMETRY_SESSION, "bench", "windid", "recorder"]  # not the hub
+    ports = [hub] + [e for eps in own.values() for e in eps]
+    assert all(e.startswith("tcp/127.0.0.1:") for e in ports) and len(set(ports)) == len(ports)
 
     def endpoints(service):
         conf = transport.zenoh_config(cfg.zenoh, service)
         return json.loads(conf.get_json("listen/endpoints")), json.loads(conf.get_json("connect/endpoints"))
 
+    (tel,), (bench,), (windid,), (recorder,) = own.values()
+    assert endpoints("fastloop") == ([hub], [])  # the hub dials nobody: everyone dials it
     assert endpoints(transport.TELEMETRY_SESSION) == ([tel], [hub])
-    assert endpoints("fastloop") == ([hub], [])  # the hub: the publisher dials it
-    for reader in ("windid", "recorder", "up", "view", "cli"):
-        listen, connect = endpoints(reader)
-        assert connect == [hub, tel] and tel not in listen, reader
-    # without the field (a hand-written peer network) nothing changes: the link is learnt by gossip
+    assert endpoints("bench") == ([bench], [hub, tel])
+    assert endpoints("windid") == ([windid], [hub, tel, bench])
+    assert endpoints("recorder") == ([recorder], [hub, tel, bench, windid])
+    for observer in ("up", "view", "cli"):
+        listen, connect = endpoints(observer)
+        assert connect == [hub, tel, bench, windid, recorder] and not set(listen) & set(ports), observer
+    dialled = [(a, b) for a in own for b in own if a != b and own[b][0] in endpoints(a)[1]]
+    assert len(dialled) == len(set(map(frozenset, dialled)))  # no pair dialled from both ends
+    # a run without a recorder gives it no port (nobody dials an endpoint that never answers)
+    assert "recorder" not in own_network(PfcConfig(zenoh={"auth": "off"}))[0].zenoh.service_listen
+    # without the field (a hand-written peer network) nothing changes: the links are learnt by gossip
     plain = PfcConfig(zenoh={"auth": "off"}).zenoh
     assert json.loads(transport.zenoh_config(plain, "windid").get_json("connect/endpoints")) == plain.connect
+
+
+def test_the_hub_cannot_also_take_a_port_of_its_own():
+    from services.config import ConfigError, load_config_text
+
+    with pytest.raises(ConfigError, match="service_listen.*hub"):
+        load_config_text('[zenoh]\nhub = "fastloop"\nservice_listen = { fastloop = ["tcp/127.0.0.1:9000"] }\n')
 
 
 def test_status_of_a_process_this_run_did_not_launch_is_foreign(system_config, procs):
