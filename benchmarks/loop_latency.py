@@ -72,6 +72,9 @@ def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | Non
     d.setdefault("system", {})["frame_rate_hz"] = float(rate)
     d.setdefault("bench", {})["clock"] = "free"
     d.setdefault("windid", {})["interval_s"] = 5.0  # an identification every 5 s, as the conditions say
+    # the loop measured is PFC's (the conditions swap PFC in); the judging wind ID of configs/paper.toml
+    # would install the slope predictor, a heavier step: `--set windid.judge=true` measures that
+    d["windid"]["judge"] = False
     # The fast loop is the hub (the default): it is up before the bench, so every
     # other process can connect and be waited for before frame 0.
     # and, as `pfc up` does, the telemetry publisher and each service listen on a port of their own

@@ -251,9 +251,10 @@ class WindIdConfig(_Strict):
         bool, Field(description="also train the flow-following slope predictor (kind lmmse) on the loop's POL "
                                 "slopes and tilt POL (telemetry/pol_slopes, which the wind ID then subscribes "
                                 "to; the POL modes where those are missing), replay integrator, PFC and it on "
-                                "held-out recent frames and publish the best (pfc_core.replay.judge). Off by "
-                                "default: subscribed, the POL slopes cost the frame path ~2 us a frame and the "
-                                "telemetry publisher ~40 us of CPU a frame (docs/REPRODUCE.md, in service)")
+                                "held-out recent frames and publish the best (pfc_core.replay.judge). Off unless "
+                                "the file sets it (configs/paper.toml does): subscribed, the POL slopes cost the "
+                                "frame path ~2 us a frame and the telemetry publisher ~40 us of CPU a frame "
+                                "(docs/REPRODUCE.md, in service)")
     ] = False
     judge_margin: Annotated[
         float, Field(ge=0, lt=1, description="relative residual improvement a candidate needs over the kind in force")

@@ -33,8 +33,10 @@ with the tail of its log; losing the bench or the fast loop ends the run.
 
 The default run tells the paper's story: the integrator starts, the wind ID
 identifies the frozen flow from the POL telemetry and publishes a PFC
-coefficient set, the fast loop hot-swaps it in, and the summary compares the
-RMS residual before and after.
+coefficient set (with ``windid.judge``, as configs/paper.toml has it, the best
+of integrator, PFC and the slope predictor on a replay of recent telemetry),
+the fast loop hot-swaps it in, and the summary compares the RMS residual
+before and after.
 """
 
 from __future__ import annotations

@@ -108,3 +108,20 @@ def test_a_cost_before_the_install_shows_in_the_window_test_though_not_at_the_in
     assert bad["hits_at_offsets_0_to_2"] == 0
     assert bad["window_late_frames"] >= 120 > bad["window_late_frames_expected"]
     assert bad["window_p_value"] < 1e-3
+
+
+def test_the_benchmark_measures_pfcs_loop_on_the_main_jobs_bench_unless_told_otherwise(tmp_path):
+    """configs/paper.toml runs the judging wind ID (the main job picks the slope predictor); the
+    latency benchmark keeps the conditions of its criteria (PFC swapped in), and an override
+    measures the judge; every process of its system gets an endpoint of its own."""
+    from loop_latency import _config
+
+    from services.config import load_config, load_config_text
+
+    paper = Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
+    assert load_config(paper).windid.judge
+    plain = load_config_text(_config(paper, 1000.0, 7447, "lat"))
+    assert not plain.windid.judge and plain.bench.clock == "free" and plain.windid.interval_s == 5.0
+    assert set(plain.zenoh.service_listen) == {"fastloop-telemetry", "bench", "windid", "recorder"}
+    judged = load_config_text(_config(paper, 1000.0, 7447, "lat", overrides=["windid.judge=true"]))
+    assert judged.windid.judge
