@@ -8,7 +8,7 @@
 
 from __future__ import annotations
 
-__all__ = ["CONTROLLER_KINDS", "COEFFICIENT_KINDS", "DESIGNED_KINDS", "SELECTABLE_KINDS"]
+__all__ = ["CONTROLLER_KINDS", "COEFFICIENT_KINDS", "DESIGNED_KINDS", "SELECTABLE_KINDS", "SWAPPABLE_KINDS"]
 
 #: every kind the fast loop can run
 CONTROLLER_KINDS = ("integrator", "dc-lqg", "pfc", "lmmse")
@@ -18,3 +18,5 @@ COEFFICIENT_KINDS = ("pfc", "dc-lqg", "lmmse")
 DESIGNED_KINDS = ("pfc", "dc-lqg")
 #: kinds an operator can select (or start with) without supplying a set: the learned one needs training
 SELECTABLE_KINDS = ("integrator", "dc-lqg", "pfc")
+#: kinds an operator can swap to in a running loop: the learned one once the loop holds a trained set
+SWAPPABLE_KINDS = CONTROLLER_KINDS

@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pfc_core.kinds import SELECTABLE_KINDS
+from pfc_core.kinds import SWAPPABLE_KINDS
 
 __all__ = ["register", "SERVE_TARGETS", "ServeTarget"]
 
@@ -96,7 +96,7 @@ def register(subparsers) -> None:
         p.set_defaults(handler=_cmd_serve, serve_target=name)
 
     p = subparsers.add_parser("swap", help="switch the running controller (replies with the frame it took effect)")
-    p.add_argument("controller", choices=SELECTABLE_KINDS)
+    p.add_argument("controller", choices=SWAPPABLE_KINDS)
     _add_client_options(p)
     p.set_defaults(handler=_cmd_swap)
 

@@ -874,7 +874,13 @@ class FastLoopService(Service):
         if kind == "integrator":
             ch = self._stage(self._integrator_change("controller", self.integrator))
         else:
-            cs = self.latest.get(kind) or self._default_set(kind)
+            cs = self.latest.get(kind)
+            if cs is None and kind not in DESIGNED_KINDS:
+                # a learned kind has no set the configuration alone makes
+                return self._reply("controller", applied=False,
+                                   reason=f"no {kind} coefficient set received yet: the wind ID trains one "
+                                          "with windid.judge, or put one made by `pfc design lmmse`")
+            cs = cs or self._default_set(kind)
             ctrl = self._build_controller(kind, cs)
             ch = self._stage(_Change("controller", lambda: self.loop.set_controller(ctrl, bumpless=True), kind,
                                      self._version_of(ctrl)))

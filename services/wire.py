@@ -36,7 +36,7 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from pfc_core.kinds import COEFFICIENT_KINDS, CONTROLLER_KINDS, SELECTABLE_KINDS
+from pfc_core.kinds import COEFFICIENT_KINDS, CONTROLLER_KINDS, SWAPPABLE_KINDS
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -901,10 +901,10 @@ class _Msg(BaseModel):
 
 
 class ControllerRequest(_Msg):
-    """``control/controller``: select the running controller."""
+    """``control/controller``: select the running controller (``lmmse``: the set the loop holds)."""
 
     type: Literal["controller"] = "controller"
-    controller: Literal[SELECTABLE_KINDS]
+    controller: Literal[SWAPPABLE_KINDS]
 
 
 class ValueRequest(_Msg):

@@ -41,6 +41,10 @@ def test_the_fast_loop_service_installs_an_lmmse_set_and_refuses_an_unstable_one
             pub.put(wire.encode_coefficients(c))
             return wire.decode_reply(wait_until(acks.try_recv, 60, what="coefficient ack").payload)
 
+        # the operator cannot swap to the learned kind before the loop holds a set of it (the
+        # configuration alone makes none); the reply says where one comes from
+        r = transport.request(s, keys, wire.ControllerRequest(controller="lmmse"), 30.0)
+        assert not r.applied and "no lmmse coefficient set" in r.reason and r.controller == "integrator", r
         ack = put(cs)
         assert ack.applied and ack.version == 5, ack
         st = wait_until(lambda: (lambda f: f if f.get("controller") == "lmmse" else None)(
@@ -53,6 +57,13 @@ def test_the_fast_loop_service_installs_an_lmmse_set_and_refuses_an_unstable_one
         assert not ack.applied and "unstable" in ack.reason, ack
         st = transport.get_status(s, keys, "fastloop")["fastloop"]
         assert st["controller"] == "lmmse" and st["version"] == 5
+        # away to PFC and back: the set the loop holds goes in again, by the operator's hand
+        r = transport.request(s, keys, wire.ControllerRequest(controller="pfc"), 60.0)
+        assert r.applied and r.controller == "pfc", r
+        r = transport.request(s, keys, wire.ControllerRequest(controller="lmmse"), 30.0)
+        assert r.applied and r.controller == "lmmse" and r.version == 5 and r.frame > 0, r
+        st = transport.get_status(s, keys, "fastloop")["fastloop"]
+        assert st["controller"] == "lmmse" and st["version"] == 5 and st["auto"] is False
         assert st["frames_lost"] == 0
 
 

@@ -19,7 +19,7 @@ from bokeh.layouts import column, row
 from bokeh.models import Button, ColorBar, ColumnDataSource, Div, LinearColorMapper, Range1d, Select, Spinner
 from bokeh.plotting import figure
 
-from pfc_core.kinds import SELECTABLE_KINDS
+from pfc_core.kinds import SWAPPABLE_KINDS
 from services import wire
 from services.view.feed import TIMELINE_POINTS, Feed
 
@@ -31,7 +31,7 @@ FAST_PERIOD_MS = 200
 SLOW_PERIOD_MS = 1000
 _PALETTE = "Viridis256"
 _DIVERGING = "RdBu11"
-_CONTROLLERS = list(SELECTABLE_KINDS)
+_CONTROLLERS = list(SWAPPABLE_KINDS)
 _CONTROLLER_COLORS = {"integrator": "#1f77b4", "dc-lqg": "#ff7f0e", "pfc": "#2ca02c"}
 
 
