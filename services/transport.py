@@ -156,6 +156,11 @@ def zenoh_config(
                 if name == service:
                     break
                 connect += [e for e in endpoints if e not in connect and e not in listen]
+        # ... and only so: a peer that also dials what gossip names opens a second link to a peer
+        # that is dialling it, which (with authentication on) that peer refuses, and Zenoh then
+        # re-dials the configured endpoint every second for the whole run, a TLS handshake each
+        # time on the frame path's cores (measured: late frames in a cluster every ~1.01 s)
+        conf.insert_json5("scouting/gossip/autoconnect", json.dumps({"router": [], "peer": [], "client": []}))
     if zcfg.auth == "on":
         from services import security  # the credentials are read here, where a bad file is named
 

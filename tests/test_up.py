@@ -182,11 +182,18 @@ def test_each_pair_of_processes_is_linked_by_one_dial_never_by_gossip_alone():
         assert connect == [hub, tel, bench, windid, recorder] and not set(listen) & set(ports), observer
     dialled = [(a, b) for a in own for b in own if a != b and own[b][0] in endpoints(a)[1]]
     assert len(dialled) == len(set(map(frozenset, dialled)))  # no pair dialled from both ends
+    # nor opened a second time from what gossip names: the refused second link of a peer that also
+    # dials is re-dialled by Zenoh every second for the whole run (a TLS handshake on the frame path)
+    for process in ("fastloop", transport.TELEMETRY_SESSION, "bench", "windid", "recorder", "up", "view"):
+        conf = transport.zenoh_config(cfg.zenoh, process)
+        assert json.loads(conf.get_json("scouting/gossip/autoconnect")) == {"router": [], "peer": [], "client": []}
     # a run without a recorder gives it no port (nobody dials an endpoint that never answers)
     assert "recorder" not in own_network(PfcConfig(zenoh={"auth": "off"}))[0].zenoh.service_listen
     # without the field (a hand-written peer network) nothing changes: the links are learnt by gossip
     plain = PfcConfig(zenoh={"auth": "off"}).zenoh
     assert json.loads(transport.zenoh_config(plain, "windid").get_json("connect/endpoints")) == plain.connect
+    # (Zenoh's default autoconnect, which dials every peer gossip names)
+    assert json.loads(transport.zenoh_config(plain, "windid").get_json("scouting/gossip/autoconnect")) is None
 
 
 def test_the_hub_cannot_also_take_a_port_of_its_own():
