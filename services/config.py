@@ -300,7 +300,8 @@ class ZenohConfig(_Strict):
         description="peer mode: endpoints each named process listens on instead of peer_listen "
                     "(fastloop-telemetry: the fast loop's telemetry publisher). A listed process dials the "
                     "ones listed before it, every other process but the hub dials them all, so no link "
-                    "between them is left to gossip, which tries a link once (pfc up takes a free port for "
+                    "between them is left to gossip, which tries a link once, and none is opened from gossip "
+                    "either (a second link is refused and re-dialled every second) (pfc up takes a free port for "
                     "the publisher and each service it starts; empty: peer_listen, links learnt by gossip)")
     multicast_scouting: bool = False
     command_timeout_s: Annotated[
