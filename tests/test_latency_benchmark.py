@@ -110,7 +110,7 @@ def test_a_cost_before_the_install_shows_in_the_window_test_though_not_at_the_in
     assert bad["window_p_value"] < 1e-3
 
 
-def test_the_benchmark_measures_pfcs_loop_on_the_main_jobs_bench_unless_told_otherwise(tmp_path):
+def test_the_benchmark_measures_pfcs_loop_on_the_main_jobs_bench_unless_told_otherwise():
     """configs/paper.toml runs the judging wind ID (the main job picks the slope predictor); the
     latency benchmark keeps the conditions of its criteria (PFC swapped in), and an override
     measures the judge; every process of its system gets an endpoint of its own."""

@@ -222,7 +222,7 @@ class _System:
             )
         line = wait_until(self._clients_line, timeout_s=120, what=lambda: f"pfc up's client line:\n{self.text()}")
         m = re.search(r"clients: ((?:--connect \S+ )+)--loop (\S+) --credentials (\S+)", line)
-        # the hub, then the telemetry publisher (both are dialled, as pfc up's services do)
+        # the hub, then the telemetry publisher and each service (all dialled, as pfc up's observer does)
         self.endpoints = m[1].replace("--connect", "").split()
         self.endpoint, self.loop, self.operator = self.endpoints[0], m[2], m[3]
         self.creds = Path(self.operator).parent
