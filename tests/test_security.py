@@ -199,6 +199,27 @@ def test_refusal_counter_counts_dropped_messages_and_refused_links_not_cache_dec
     assert len(c.snapshot()) == c.max_keys + 1 and c.snapshot()["acl:(other keys)"] == 100 - (c.max_keys - 4)
 
 
+def test_refusal_counter_counts_a_refused_redial_not_a_peer_that_is_not_listening_yet():
+    """A configured endpoint that closes our handshake (a second link to a peer already linked to
+    us, which Zenoh re-dials every second) is counted as ``link:redial``; the connection refused
+    by a peer that does not listen yet (start-up) is not; both lines reach the log."""
+    from services.refusals import RefusalCounter, directives
+
+    assert "zenoh::net::runtime::orchestrator=debug" in directives("links")
+    orch = "zenoh::net::runtime::orchestrator"
+    refused = _zlog("net-2 ThreadId(11)", "DEBUG", orch,
+                    "Unable to connect to configured peer tls/127.0.0.1:53051! Received a close message (reason "
+                    "INVALID) in response to an OpenSyn on: TransportLinkUnicast { link: Link { src: "
+                    "tls/127.0.0.1:49292, dst: tls/127.0.0.1:53051 } }. Retry in 1s.")
+    not_yet = _zlog("net-0 ThreadId(04)", "DEBUG", orch,
+                    "Unable to connect to configured peer tls/127.0.0.1:46949! Can not create a new TLS link "
+                    "bound to IpAddress 127.0.0.1:46949: Connection refused (os error 111). Retry in 75ms.")
+    c = RefusalCounter()
+    out = c.feed(not_yet * 4 + refused * 3) + c.flush()
+    assert c.snapshot() == {"link:redial": 3}
+    assert out == not_yet * 4 + refused * 3
+
+
 # --------------------------------------------------------------------------- a real system
 class _System:
     """A `pfc up` subprocess (auth on) and what it printed for clients."""
@@ -207,7 +228,10 @@ class _System:
         self.tmp = tmp
         cfg = small_config(free_port(), loop=f"sec{os.getpid()}")
         del cfg["zenoh"]["auth"]  # the default: on
-        cfg["windid"] = {"interval_s": 2.0, "frames": 512}
+        # always subscribed to the POL: listening in bursts (the default), the wind ID is not a
+        # subscriber of telemetry/pol between bursts, and its Zenoh then never sees (nor counts) a
+        # message put there (seen: 1 run in 6 with the observer's puts between two bursts)
+        cfg["windid"] = {"interval_s": 2.0, "frames": 512, "listening": "continuous"}
         # every refusal counted, ACL drops included (the default counts refused links only: the ACL
         # part costs CPU on every admitted message, docs/SECURITY.md); a 500 Hz N = 16 loop affords it
         cfg["zenoh"]["refusals"] = "all"
@@ -278,6 +302,11 @@ def system(tmp_path):
     # the summary says what Zenoh refused each service (the observer's puts on dm/commands at the bench)
     summary = next((ln for ln in s.text().splitlines() if "refused by Zenoh" in ln), "")
     assert "bench " in summary and "acl:observer:Put:dm/commands" in summary and "[all]" in summary, s.text()
+    # no service re-dialled, once a second, a peer that refused a second link for the run (the
+    # handshakes of docs/ARCHITECTURE.md: dozens per pair in a run this long); a link that drops on
+    # a loaded machine may be refused a few times until the stale one times out
+    redials = sum(int(n) for n in re.findall(r"link:redial (\d+)", summary))
+    assert redials <= 5, s.text()
 
 
 def _status(session, loop, service):
@@ -471,8 +500,11 @@ def _every_refusal_is_counted_where_it_happens(system, tmp_path):
         transport.require_link(op, system.zcfg(system.operator), 30)
         first = _refused(op, system.loop)
         assert all(st["refusals"] == "all" for st in first.values()), {n: st["refusals"] for n, st in first.items()}
-        # the system ran, frames flowing, status asked, and nobody was refused anything
-        assert {n: st["refused"] for n, st in first.items()} == {n: {} for n in SERVICES}
+        # the system ran, frames flowing, status asked, and nobody was refused anything (a re-dial
+        # refused after a link dropped on a loaded machine is the link's business: the teardown
+        # bounds those)
+        assert {n: {k: v for k, v in st["refused"].items() if k != "link:redial"} for n, st in first.items()} \
+            == {n: {} for n in SERVICES}
         zids = {n: st["zid"] for n, st in first.items()}
 
         n_put, n_query = 20, 5
