@@ -19,8 +19,10 @@ So a process that counts refusals (:func:`install`, once, before its first sessi
       ``zenoh_link_tls::unicast`` at ``warn`` (a TLS handshake that failed: no
       certificate of the system's CA, or plain TCP on the TLS port) and
       ``zenoh_transport::unicast::establishment::accept`` at ``debug`` (a wrong
-      user or password). Neither target writes anything per message at these
-      levels, so an admitted message costs nothing (benchmarks/acl_log_cost.py).
+      user or password), and ``zenoh::net::runtime::orchestrator`` at ``debug``
+      (a configured endpoint that closed our handshake, which Zenoh re-dials every
+      second: ``link:redial``). None of these targets writes anything per message at
+      these levels, so an admitted message costs nothing (benchmarks/acl_log_cost.py).
   ``all``
       also ``zenoh::net::routing::interceptor::access_control`` at ``trace``:
       every message the ACL drops, by identity, message type and key. Zenoh logs
@@ -51,7 +53,11 @@ __all__ = ["MODES", "directives", "RefusalCounter", "install", "counts", "mode"]
 #: what a process counts: nothing, refused links, refused links and ACL-dropped messages
 MODES = ("off", "links", "all")
 
-_LINK_DIRECTIVES = ("zenoh_link_tls::unicast=warn", "zenoh_transport::unicast::establishment::accept=debug")
+_LINK_DIRECTIVES = ("zenoh_link_tls::unicast=warn", "zenoh_transport::unicast::establishment::accept=debug",
+                    "zenoh::net::runtime::orchestrator=debug")
+#: a configured endpoint that answered this process's handshake with a close: a second link to a
+#: peer already linked to it, which Zenoh re-dials every second (docs/ARCHITECTURE.md)
+_REDIAL = b"Unable to connect to configured peer"
 _ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 
 # the labels of the nine decisions Zenoh's ACL computes, in this order, when it caches the
@@ -96,7 +102,8 @@ class RefusalCounter:
     """Reads Zenoh's log text, counts refusals, returns what to pass on to the real log.
 
     Counter keys: ``link:tls`` (a TLS handshake refused), ``link:usrpwd`` (a user or
-    password refused), ``acl:<identity>:<message>:<key>`` (a message the ACL dropped;
+    password refused), ``link:redial`` (a configured endpoint that closed this process's
+    handshake: Zenoh dials it again every second), ``acl:<identity>:<message>:<key>`` (a message the ACL dropped;
     ``<identity>`` is the remote's certificate name, ``<key>`` without ``pfc/<loop>/``).
 
     Pure bytes in, bytes out, so it is tested without a session; thread-safe reads of
@@ -128,7 +135,7 @@ class RefusalCounter:
         data = self._partial + data
         acl = _ACL_B in data
         # most chunks hold no refusal and no ACL line: passed on whole, no per-line work
-        if not acl and b"zenoh_link_tls" not in data and b"UsrPwd" not in data:
+        if not acl and b"zenoh_link_tls" not in data and b"UsrPwd" not in data and _REDIAL not in data:
             self._partial = b""
             return data
         cut = data.rfind(b"\n") + 1
@@ -174,6 +181,9 @@ class RefusalCounter:
             return self._count("link:tls")
         if b"zenoh_transport::unicast::establishment::accept" in raw and b"UsrPwd" in raw:
             return self._count("link:usrpwd")
+        if _REDIAL in raw and b"close message" in raw:
+            # (a refused connection, the peer not listening yet, is not counted: start-up)
+            return self._count("link:redial")
         return True
 
     def _acl(self, line: bytes) -> bool:
