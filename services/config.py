@@ -326,7 +326,7 @@ class ZenohConfig(_Strict):
     refusals: Annotated[
         Literal["off", "links", "all"],
         Field(description="what a service counts of what Zenoh refuses it (auth on; status 'refused'): links: "
-                          "refused links (TLS, user/password), free per message; all: also every message its "
+                          "refused links (TLS, user/password) and refused re-dials, free per message; all: also every message its "
                           "access control drops, at a CPU cost on every admitted message (docs/SECURITY.md)"),
     ] = "links"
 
