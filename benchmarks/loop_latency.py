@@ -85,13 +85,29 @@ def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | Non
                                      for name in ("fastloop-telemetry", "bench", "windid", "recorder")}}
     if telemetry:
         d.setdefault("telemetry", {}).update(telemetry)
-    for item in overrides:  # "section.key=value", value as TOML (e.g. fastloop.wait="nap"), applied last
+    for section, key, value in parse_overrides(overrides):  # applied last
+        d.setdefault(section, {})[key] = value
+    return dump_config_toml(d)
+
+
+def parse_overrides(items: list[str]) -> list[tuple[str, str, object]]:
+    """``section.key=value`` items, each value a TOML value (``fastloop.wait="nap"``, ``windid.judge=true``).
+
+    Raises SystemExit naming the item and what was expected, so a typo stops the script before
+    any run rather than after the first one.
+    """
+    out = []
+    for item in items:
         dotted, _, value = item.partition("=")
         section, _, key = dotted.partition(".")
         if not (section and key and value):
             raise SystemExit(f"--set {item!r}: expected section.key=value")
-        d.setdefault(section, {})[key] = tomllib.loads(f"v = {value}")["v"]
-    return dump_config_toml(d)
+        try:
+            out.append((section, key, tomllib.loads(f"v = {value}")["v"]))
+        except tomllib.TOMLDecodeError:
+            raise SystemExit(f"--set {item!r}: {value!r} is not a TOML value; a string needs quotes, "
+                             f"e.g. --set '{dotted}=\"{value}\"'") from None
+    return out
 
 
 def _http_up(port: int, timeout_s: float) -> bool:
@@ -609,6 +625,7 @@ def main(argv=None) -> int:
                          "computes no refresh)")
     ap.add_argument("--repeats", type=int, default=1, help="run the whole plan this many times (pairs alternate order)")
     a = ap.parse_args(argv)
+    parse_overrides(a.set)  # a bad item stops here, before any run
     tel = {k: v for k, v in (("decimation", a.decimation), ("pol_decimation", a.pol_decimation)) if v} or None
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="pfc-latency-"))
     out.mkdir(parents=True, exist_ok=True)

@@ -125,3 +125,15 @@ def test_the_benchmark_measures_pfcs_loop_on_the_main_jobs_bench_unless_told_oth
     assert set(plain.zenoh.service_listen) == {"fastloop-telemetry", "bench", "windid", "recorder"}
     judged = load_config_text(_config(paper, 1000.0, 7447, "lat", overrides=["windid.judge=true"]))
     assert judged.windid.judge
+
+
+def test_a_set_item_that_is_no_toml_value_stops_with_the_quoted_form_to_type():
+    """A bare string (``zenoh.refusals=all``) used to end the first run with a TOML traceback."""
+    from loop_latency import parse_overrides
+
+    assert parse_overrides(['zenoh.refusals="all"', "windid.judge=true"]) == [
+        ("zenoh", "refusals", "all"), ("windid", "judge", True)]
+    with pytest.raises(SystemExit, match="not a TOML value.*--set 'zenoh.refusals=\"all\"'"):
+        parse_overrides(["zenoh.refusals=all"])
+    with pytest.raises(SystemExit, match="expected section.key=value"):
+        parse_overrides(["judge=true"])
