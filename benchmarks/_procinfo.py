@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["free_port", "cpu_s", "rss_mb", "start_cli"]
+__all__ = ["free_port", "cpu_s", "rss_mb", "rss_growth", "descendants", "start_cli"]
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -38,6 +38,44 @@ def rss_mb(pid: int) -> float | None:
     except OSError:
         return None
     return None
+
+
+def rss_growth(samples: dict[str, list[tuple[float, float]]], after_s: float) -> dict[str, float]:
+    """Per process, the last resident-memory sample minus the first one taken at or after ``after_s``.
+
+    ``samples``: name -> ``[(seconds since start, MB), ...]``; the first ``after_s`` are start-up
+    (imports, first buffers), not growth. Processes with fewer than two settled samples are left out.
+    """
+    out = {}
+    for name, v in samples.items():
+        settled = [mb for t, mb in v if t >= after_s]
+        if len(settled) >= 2:
+            out[name] = round(settled[-1] - settled[0], 1)
+    return out
+
+
+def descendants(root: int) -> dict[int, list[str]]:
+    """The live descendants of process ``root`` (not itself), pid -> command line, from /proc."""
+    parent = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                parent[int(d)] = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    tree, frontier = set(), [root]
+    while frontier:
+        p = frontier.pop()
+        kids = [c for c, pp in parent.items() if pp == p and c not in tree]
+        tree.update(kids)
+        frontier += kids
+    out = {}
+    for pid in sorted(tree):
+        try:
+            out[pid] = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")[:-1]
+        except OSError:
+            continue
+    return out
 
 
 def start_cli(procs: list, log_path: Path, *args: str, name: str) -> subprocess.Popen:

@@ -54,16 +54,7 @@ sys.path.insert(0, str(REPO))
 from services.config import dump_config_toml  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _procinfo import cpu_s as _cpu_s, free_port as _free_port, rss_mb as _rss_mb, start_cli  # noqa: E402
-
-
-def _growth(samples: dict[str, list[tuple[float, float]]], after_s: float) -> dict[str, float]:
-    out = {}
-    for name, v in samples.items():
-        settled = [mb for t, mb in v if t >= after_s]
-        if len(settled) >= 2:
-            out[name] = round(settled[-1] - settled[0], 1)
-    return out
+from _procinfo import cpu_s as _cpu_s, free_port as _free_port, rss_growth, rss_mb as _rss_mb, start_cli  # noqa: E402
 
 
 def _config(base: Path, rate: float, port: int, loop: str, telemetry: dict | None = None,
@@ -389,7 +380,7 @@ def measure(base: Path, rate: float, duration_s: float, workdir: Path, swap: boo
         # resident memory (MB) sampled every 5 s: [(seconds into the run, MB), ...] per process
         "rss_mb": rss,
         # growth after start-up: from the first sample at least a third into the run (or 60 s) to the last
-        "rss_growth_mb": _growth(rss, min(60.0, duration_s / 3)),
+        "rss_growth_mb": rss_growth(rss, min(60.0, duration_s / 3)),
         "services": {
             name: {k: st.get(k) for k in keys_ if k in st}
             for name, st in fl_status.items()

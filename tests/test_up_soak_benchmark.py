@@ -1,0 +1,76 @@
+"""The helpers of benchmarks/up_soak.py: which process is which, and what counts as growth."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+from _procinfo import descendants, rss_growth  # noqa: E402
+from up_soak import process_name, soak_config  # noqa: E402
+
+from services.config import load_config_text  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_each_process_of_the_launchers_tree_gets_its_service_name():
+    py = sys.executable
+    assert process_name([py, "-m", "services.cli", "serve", "fastloop", "--config", "x.toml"]) == "fastloop"
+    assert process_name([py, "-m", "services.cli", "serve", "windid"]) == "windid"
+    assert process_name([py, "-m", "services.telemetry_publisher", "--fd", "5"]) == "telemetry"
+    assert process_name([py, "-c", "from multiprocessing.spawn import spawn_main; spawn_main()"]) == "worker"
+    assert process_name(["up"]) == "up"
+
+
+def test_the_soak_config_free_runs_the_bench_at_the_rate_and_keeps_the_rest():
+    base = REPO / "configs" / "paper.toml"
+    cfg = load_config_text(soak_config(base, 1000.0))
+    assert cfg.bench.clock == "free" and cfg.system.frame_rate_hz == 1000.0
+    assert cfg.windid.judge  # the main job's judging wind ID, as pfc up runs it
+
+
+def test_growth_is_measured_after_start_up_only():
+    samples = {"a": [(0.0, 10.0), (30.0, 90.0), (60.0, 100.0), (600.0, 103.0)], "b": [(0.0, 5.0), (70.0, 6.0)]}
+    assert rss_growth(samples, 60.0) == {"a": 3.0}  # b has one settled sample: left out
+
+
+def test_descendants_finds_grandchildren_with_their_command_lines():
+    code = ("import subprocess, sys, time; "
+            "c = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)', 'grandchild']); "
+            "time.sleep(60)")
+    parent = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        deadline = time.monotonic() + 20
+        found = {}
+        while time.monotonic() < deadline:
+            found = descendants(parent.pid)
+            if any("grandchild" in c for c in found.values()):
+                break
+            time.sleep(0.1)
+        assert any("grandchild" in c for c in found.values()), found
+        assert parent.pid not in found
+        assert descendants(2**22 + 7) == {}  # no such process: empty
+    finally:
+        for pid in descendants(parent.pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        parent.kill()
+        parent.wait()
+
+
+@pytest.mark.parametrize("duration", ["0", "-5"])
+def test_a_soak_of_no_duration_is_refused_before_anything_starts(duration, capsys):
+    from up_soak import main
+
+    with pytest.raises(SystemExit, match="--duration"):
+        main(["--duration", duration, "--out", "/nonexistent/never-made"])
