@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["free_port", "cpu_s", "rss_mb", "rss_growth", "descendants", "start_cli"]
+__all__ = ["free_port", "cpu_s", "rss_mb", "rss_growth", "rss_trend", "descendants", "start_cli"]
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -51,6 +51,24 @@ def rss_growth(samples: dict[str, list[tuple[float, float]]], after_s: float) ->
         settled = [mb for t, mb in v if t >= after_s]
         if len(settled) >= 2:
             out[name] = round(settled[-1] - settled[0], 1)
+    return out
+
+
+def rss_trend(samples: dict[str, list[tuple[float, float]]], after_s: float, per_s: float = 600.0) -> dict[str, float]:
+    """Per process, the least-squares slope of its resident memory after ``after_s``, in MB per ``per_s``.
+
+    Processes with fewer than three settled samples are left out.
+    """
+    out = {}
+    for name, v in samples.items():
+        settled = [(t, mb) for t, mb in v if t >= after_s]
+        if len(settled) >= 3:
+            t = [x for x, _ in settled]
+            mb = [y for _, y in settled]
+            tm, mm = sum(t) / len(t), sum(mb) / len(mb)
+            var = sum((x - tm) ** 2 for x in t)
+            slope = sum((x - tm) * (y - mm) for x, y in settled) / var if var > 0 else 0.0
+            out[name] = round(slope * per_s, 1)
     return out
 
 

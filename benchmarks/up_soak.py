@@ -14,7 +14,9 @@ Usage::
     python benchmarks/up_soak.py --duration 60                          # a short look
 
 Criterion (docs/BENCHMARKS.md, "The launcher's soak"): < 5 MB growth per process over 10 minutes
-at 1 kHz. Nothing is asserted here; ``--out`` keeps the config, the launcher's output, the
+at 1 kHz, judged on the least-squares trend of the samples after start-up: a process whose memory
+swings with its work (the wind ID's worker, by ~300 MB per identification) makes "last minus
+first" a coin toss, while a leak shows in both. Nothing is asserted here; ``--out`` keeps the config, the launcher's output, the
 services' logs, the recording and ``soak.json`` (every sample).
 """
 
@@ -34,7 +36,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _procinfo import descendants, rss_growth, rss_mb  # noqa: E402
+from _procinfo import cpu_s, descendants, rss_growth, rss_mb, rss_trend  # noqa: E402
 
 from services.config import dump_config_toml  # noqa: E402
 
@@ -98,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
            "--duration", str(a.duration), "--quiet", "--logs", str(out / "logs")]
     print(f"pfc up --record for {a.duration:.0f} s at {a.rate:.0f} Hz (free-running bench); output in {out}",
           flush=True)
-    samples: dict[str, list[tuple[float, float]]] = {}
+    samples: dict[str, list[tuple[float, float]]] = {}  # name -> (s, RSS MB)
+    cpu_samples: dict[str, list[tuple[float, float]]] = {}  # name -> (s, CPU s so far)
     with open(out / "up.log", "wb") as log:
         up = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
                               env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -112,9 +115,11 @@ def main(argv: list[str] | None = None) -> int:
                     if pid not in names:
                         name = process_name(cmdline)
                         names[pid] = name if name not in names.values() else f"{name}[{pid}]"
-                    mb = rss_mb(pid)
+                    mb, cpu = rss_mb(pid), cpu_s(pid)
                     if mb is not None:
                         samples.setdefault(names[pid], []).append((t, mb))
+                    if cpu is not None:
+                        cpu_samples.setdefault(names[pid], []).append((t, cpu))
                 if time.monotonic() >= next_print:
                     next_print += 60.0
                     now = {k: v[-1][1] for k, v in samples.items() if v and v[-1][0] == t}
@@ -130,22 +135,32 @@ def main(argv: list[str] | None = None) -> int:
                 up.wait()
     settle_s = min(60.0, a.duration / 3)
     growth = rss_growth(samples, settle_s)
+    trend = rss_trend(samples, settle_s, per_s=600.0)
     ranges = {k: (min(mb for t, mb in v if t >= settle_s), max(mb for t, mb in v if t >= settle_s))
               for k, v in samples.items() if any(t >= settle_s for t, _ in v)}
+    cores = {}  # CPU share after start-up, in cores
+    for name, v in cpu_samples.items():
+        settled = [(t, c) for t, c in v if t >= settle_s]
+        if len(settled) >= 2 and settled[-1][0] > settled[0][0]:
+            cores[name] = round((settled[-1][1] - settled[0][1]) / (settled[-1][0] - settled[0][0]), 3)
     gaps = recording_gaps(rec)
     text = (out / "up.log").read_text(errors="replace")
     summary = text[text.rfind("summary"):] if "summary" in text else text[-2000:]
     (out / "soak.json").write_text(json.dumps({
         "duration_s": a.duration, "rate_hz": a.rate, "exit_status": up.returncode, "settle_s": settle_s,
-        "rss_mb": samples, "rss_growth_mb": growth, "rss_range_mb": ranges, "recording_gaps": gaps,
+        "rss_mb": samples, "cores_after_start_up": cores, "rss_growth_mb": growth, "rss_trend_mb_per_10_min": trend, "rss_range_mb": ranges,
+        "recording_gaps": gaps,
         "logs_dir_exists": (out / "logs").is_dir(),
     }, indent=1))
     print(f"pfc up exit status {up.returncode}; its summary:\n{summary.rstrip()}")
-    print(f"RSS growth from {settle_s:.0f} s to the end (MB; < {GROWTH_LIMIT_MB} per process):")
+    print(f"RSS after start-up ({settle_s:.0f} s), MB: the trend (least-squares slope, per 10 min; "
+          f"< {GROWTH_LIMIT_MB} per process), the last sample minus the first, the range")
     for name in sorted(growth):
         lo, hi = ranges[name]
-        verdict = "ok" if growth[name] < GROWTH_LIMIT_MB else "OVER"
-        print(f"  {name:10s} {growth[name]:+7.1f}   range after start-up {lo:.1f}-{hi:.1f}   {verdict}")
+        verdict = "ok" if trend[name] < GROWTH_LIMIT_MB else "OVER"
+        print(f"  {name:14s} trend {trend[name]:+7.1f}   last - first {growth[name]:+7.1f}   "
+              f"range {lo:.1f}-{hi:.1f}   {verdict}")
+    print(f"cores used after start-up: {cores}")
     print(f"recording gaps (frames missing per stream, from the file): {gaps}")
     print(f"logs folder {out / 'logs'} exists: {(out / 'logs').is_dir()}")
     return 0 if up.returncode == 0 else 1

@@ -50,11 +50,10 @@ import sys
 import tempfile
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
+from services.rms_history import RmsHistory
 
 __all__ = ["run_up", "Child", "UpSummary", "launch_children", "stop_children", "own_network", "PortInUse"]
 
@@ -398,7 +397,7 @@ class _Observer:
         self.sub_res = transport.ring_subscriber(self.session, self.keys.telemetry("residual"), capacity=4096)
         self.sub_wind = transport.ring_subscriber(self.session, self.keys.telemetry("windid"), capacity=16)
         self.sub_ack = transport.ring_subscriber(self.session, self.keys.coefficients_ack, capacity=64)
-        self.rms = deque(maxlen=1 << 20)  # (frame, rms_nm, version)
+        self.rms = RmsHistory()  # per-frame RMS (nm), subsampled to a fixed size for the summary's medians
         self.last_frame = -1
         self.controller = ""
         self.version = -1
@@ -433,7 +432,7 @@ class _Observer:
                 continue
             rms = m.fields.get("rms_nm")
             if isinstance(rms, (int, float)):
-                self.rms.append((m.frame, float(rms), m.version, m.controller))
+                self.rms.append(m.frame, float(rms))
             if self._last_kind is not None and (m.controller, m.version) != self._last_kind:
                 self.swap_frames.append(m.frame)
             self._last_kind = (m.controller, m.version)
@@ -493,18 +492,18 @@ class _Observer:
         return out
 
     def rms_window(self, lo: int, hi: int | None = None) -> float | None:
-        """Median of the per-frame RMS residual over frames ``[lo, hi)``.
+        """Median of the per-frame RMS residual over frames ``[lo, hi)`` (of the frames kept:
+        services.rms_history subsamples a long run evenly, in fixed memory).
 
         The median, not the mean square: a phase plate's reset sends a spike
         through the loop every plate length, and a handful of those frames
         would otherwise decide the comparison.
         """
-        vals = [r for f, r, _, _ in self.rms if f >= lo and (hi is None or f < hi)]
-        return float(np.median(vals)) if vals else None
+        return self.rms.median(lo, hi)
 
 
 def _status_line(obs: _Observer, bench: dict, fast: dict, alive: set[str], names, t: float) -> str:
-    rms = obs.rms[-1][1] if obs.rms else None
+    rms = obs.rms.last_rms_nm
     lat = bench.get("latency_us_p50")
     svc = " ".join(f"{n}{'+' if n in alive else '-'}" for n in names)
     if obs.last_frame < 0:
@@ -744,7 +743,7 @@ def _fill_summary(s: UpSummary, obs: _Observer, bench: dict, fast: dict, run_s: 
     s.frames_lost = int(fast.get("frames_lost") or 0) + int(counts.get("missing") or 0)
     s.latency_us_p50 = bench.get("latency_us_p50")
     s.latency_us_p99 = bench.get("latency_us_p99")
-    first = obs.rms[0][0] if obs.rms else 0
+    first = obs.rms.first_frame or 0
     swap = None
     if acks:
         swap = min(int(a["frame"]) for a in acks if a.get("frame", -1) >= 0) if any(

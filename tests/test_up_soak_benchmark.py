@@ -74,3 +74,14 @@ def test_a_soak_of_no_duration_is_refused_before_anything_starts(duration, capsy
 
     with pytest.raises(SystemExit, match="--duration"):
         main(["--duration", duration, "--out", "/nonexistent/never-made"])
+
+
+def test_the_trend_sees_a_leak_and_not_a_swing():
+    from _procinfo import rss_trend
+
+    t = [60.0 + 5 * i for i in range(109)]
+    leak = [(x, 90.0 + 0.2 * x) for x in t]  # 0.2 MB/s: 120 MB per 10 min
+    swing = [(x, 250.0 + (300.0 if (i // 7) % 2 else 0.0)) for i, x in enumerate(t)]  # up and down, no trend
+    out = rss_trend({"leak": leak, "swing": swing, "short": leak[:2]}, 60.0)
+    assert out["leak"] == pytest.approx(120.0, abs=0.1)
+    assert abs(out["swing"]) < 60.0 and "short" not in out
