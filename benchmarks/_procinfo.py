@@ -20,13 +20,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def cpu_s(pid: int) -> float | None:
-    """CPU seconds (user + system, all threads, waited-for children) of a live process, from /proc."""
+def cpu_s(pid: int, children: bool = True) -> float | None:
+    """CPU seconds (user + system, all threads) of a live process, from /proc.
+
+    ``children``: with the CPU of the children it has waited for (a launcher that reaps its
+    services at the end then shows their whole run as its own; ``False`` for its own share).
+    """
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except OSError:
         return None
-    return round(sum(int(x) for x in fields[11:15]) / os.sysconf("SC_CLK_TCK"), 2)
+    return round(sum(int(x) for x in fields[11 : 15 if children else 13]) / os.sysconf("SC_CLK_TCK"), 2)
 
 
 def rss_mb(pid: int) -> float | None:

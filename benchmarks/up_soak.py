@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
                     if pid not in names:
                         name = process_name(cmdline)
                         names[pid] = name if name not in names.values() else f"{name}[{pid}]"
-                    mb, cpu = rss_mb(pid), cpu_s(pid)
+                    mb, cpu = rss_mb(pid), cpu_s(pid, children=False)  # each process's own share
                     if mb is not None:
                         samples.setdefault(names[pid], []).append((t, mb))
                     if cpu is not None:

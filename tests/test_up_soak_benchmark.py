@@ -85,3 +85,19 @@ def test_the_trend_sees_a_leak_and_not_a_swing():
     out = rss_trend({"leak": leak, "swing": swing, "short": leak[:2]}, 60.0)
     assert out["leak"] == pytest.approx(120.0, abs=0.1)
     assert abs(out["swing"]) < 60.0 and "short" not in out
+
+
+def test_a_launchers_own_cpu_leaves_out_the_children_it_reaped():
+    from _procinfo import cpu_s
+
+    burn = "import time; t = time.process_time() + 0.4\nwhile time.process_time() < t: pass"
+    code = (f"import subprocess, sys, time; subprocess.run([sys.executable, '-c', {burn!r}]); "
+            "print('reaped', flush=True); time.sleep(30)")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert parent.stdout.readline().strip() == "reaped"
+        own, total = cpu_s(parent.pid, children=False), cpu_s(parent.pid)
+        assert total - own >= 0.3  # the child's 0.4 s, counted only with children=True
+    finally:
+        parent.kill()
+        parent.wait()
