@@ -319,6 +319,10 @@ class FastLoopService(Service):
         """Decode and validate a coefficient set in the worker process (here if the worker is gone)."""
         if self._worker.is_alive():
             try:
+                if self._default_sets is None:
+                    # the worker answers in turn: its default sets first (designed at start-up; on a cold
+                    # checkout, compiling as it goes, >10 s); the check's own budget starts once they are in
+                    self._worker_reply(_DEFAULT_DESIGN_WAIT_S, defaults=True)
                 self._worker_conn.send_bytes(payload)
                 reply = self._worker_reply(_CHECK_WAIT_S)
             except (EOFError, OSError, BrokenPipeError):

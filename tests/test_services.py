@@ -759,3 +759,43 @@ def test_frames_that_waited_are_all_stepped_and_only_the_newest_one_is_sent(syst
         np.testing.assert_allclose(sent[3].tweeter, expected[15], rtol=1e-12, atol=1e-9)  # so did 4-14
         st = svc.status()
         assert (st["frames"], st["frames_lost"], st["frames_unsent"]) == (16, 0, 12)
+
+
+def test_a_set_arriving_while_the_worker_still_designs_its_defaults_gets_the_whole_check_budget(monkeypatch):
+    """The coefficient worker answers in turn, its default sets first: a set sent before they are in
+    used to share the 10 s check budget with their design and time out on a cold checkout (CI)."""
+    import logging
+    import multiprocessing as mp
+    import threading
+
+    from services import assembly, fastloop_service
+    from services.config import load_config_text
+
+    from services.config import dump_config_toml
+
+    cfg = load_config_text(dump_config_toml(small_config(free_port())))
+    ours, theirs = mp.Pipe(duplex=True)
+
+    def slow_worker():  # the worker's protocol (services.fastloop_service._coefficient_worker), its defaults late
+        time.sleep(0.8)  # designing the default sets; the set sent meanwhile waits in the pipe
+        theirs.send(("defaults", {"pfc": None}))
+        payload = theirs.recv_bytes()
+        theirs.send(("ok", wire.decode_coefficients(payload, n=cfg.system.grid_size,
+                                                    delay_frames=cfg.system.delay_frames)))
+
+    class Alive:
+        exitcode = None
+
+        def is_alive(self):
+            return True
+
+    monkeypatch.setattr(fastloop_service, "_CHECK_WAIT_S", 0.5)  # shorter than the defaults' design
+    svc = object.__new__(fastloop_service.FastLoopService)
+    svc._worker, svc._worker_conn, svc._default_sets = Alive(), ours, None
+    svc.log, svc.n, svc.delay = logging.getLogger("test"), cfg.system.grid_size, cfg.system.delay_frames
+    payload = wire.encode_coefficients(assembly.known_wind_coefficients(cfg).with_version(3))
+    t = threading.Thread(target=slow_worker, daemon=True)
+    t.start()
+    checked = svc._checked_coefficients(payload)
+    t.join(5)
+    assert checked.version == 3 and svc._default_sets == {"pfc": None}
