@@ -74,6 +74,10 @@ MAX_BRIDGED_GAP = 4
 MIN_USABLE_SEGMENTS = 0.5
 #: a new identification replaces the set in force only if a velocity moved this much (subap/frame)
 VELOCITY_CHANGE = 0.02
+#: with the judge: while a judged set of ours is in force and the wind is unchanged, the candidates are
+#: trained and replayed again only every this many identifications (a set made from an unchanged wind
+#: is not installed, and the training and replays were most of the wind ID's CPU: docs/BENCHMARKS.md)
+REJUDGE_EVERY = 12
 
 
 class PolBuffer:
@@ -290,6 +294,19 @@ def wind_changed(old: list[tuple[float, float]], new: list[tuple[float, float]],
     return False
 
 
+def should_rejudge(our_version: int, version_in_force: int, identifications: int, last_judged: int,
+                   every: int = REJUDGE_EVERY) -> bool:
+    """Whether the next identification judges the candidates again (else only if its wind changed).
+
+    Always, unless a set of ours is in force (``our_version``, -1 for none, is ``version_in_force``)
+    and the last judged identification (``last_judged``, -1 for none) is fewer than ``every``
+    identifications ago: an operator's swap, the watchdog's revert or a new kind from elsewhere
+    takes ours out of force and the next identification judges.
+    """
+    ours_in_force = our_version >= 0 and version_in_force == our_version
+    return not ours_in_force or last_judged < 0 or identifications - last_judged >= every
+
+
 # --------------------------------------------------------------------------- worker (runs in the spawned process)
 def _worker_init() -> None:
     # the worker inherits the service's CPU priority (SCHED_IDLE or niced, cfg.scheduling)
@@ -374,7 +391,8 @@ def downsample_metric_map(metric_map: np.ndarray, vx: np.ndarray, vy: np.ndarray
 
 def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int,
                  valid: np.ndarray | None = None, pol_slopes: np.ndarray | None = None,
-                 tilt_pol: np.ndarray | None = None, slopes_present: np.ndarray | None = None) -> dict:
+                 tilt_pol: np.ndarray | None = None, slopes_present: np.ndarray | None = None,
+                 unchanged_wind: list[tuple[float, float]] | None = None) -> dict:
     """Identify the wind in ``modes`` and design the coefficient set (worker-process entry point).
 
     Parameters
@@ -391,6 +409,10 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         The loop's POL slopes and tilt POL of the same frames (``telemetry/pol_slopes``) and where
         they arrived: with them the judge trains and replays the full predictor (measured slopes,
         tilt predicted); without, the modal one that leaves the tilt to the loop's integrator.
+    unchanged_wind : list of (vx, vy), optional
+        The wind of the judged set in force: if the identified wind is the same (:func:`wind_changed`)
+        the judge is skipped (``judge_skipped`` True, no ``candidates``), since a set for an unchanged
+        wind would not be installed (:func:`should_rejudge` decides when to pass it).
 
     Returns
     -------
@@ -424,7 +446,10 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
         for L in result.layers
     ]
     judged = {}
-    if cfg.windid.judge and cs is not None and result.layers:
+    wind = [(L["vx"], L["vy"]) for L in layers]
+    if cfg.windid.judge and unchanged_wind is not None and result.layers and not wind_changed(unchanged_wind, wind):
+        judged = {"judge_skipped": True}
+    elif cfg.windid.judge and cs is not None and result.layers:
         # a replay runs the loop frame by frame: it needs the frames that really came, in a row
         ok = np.ones(modes.shape[0], bool) if valid is None else np.asarray(valid, bool)
         with_slopes = slopes_present is not None and pol_slopes is not None and tilt_pol is not None
@@ -542,6 +567,8 @@ class WindIdService(Service):
         self.last_error = ""
         self._our_wind: list[tuple[float, float]] = []
         self._our_version = -1
+        self._last_judged = -1  # self.identifications when the candidates were last judged
+        self._last_judge: dict = {}  # what that identification judged (status: last_judge)
         self._identify_requests = 0
         self._pending: _Pending | None = None
         self._pool: cf.ProcessPoolExecutor | None = None
@@ -711,6 +738,8 @@ class WindIdService(Service):
             version_published=self._our_version,
             published=self.published[-10:],
             last=self.last_result,
+            # the candidates of the last identification that judged them (later ones may skip the judge)
+            last_judge=self._last_judge,
             last_error=self.last_error,
             acks=self.acks[-5:],
             reverted=self.reverted[-5:],
@@ -860,6 +889,9 @@ class WindIdService(Service):
             frames = self.buffer.last_frame - self.buffer.count + 1 + np.arange(self.buffer.count)
             sl, tilt, present = self.slopes.lookup(frames)
             extra = {"pol_slopes": sl, "tilt_pol": tilt, "slopes_present": present}
+        if self.cfg.windid.judge and not should_rejudge(self._our_version, self.version_in_force,
+                                                        self.identifications, self._last_judged):
+            extra["unchanged_wind"] = list(self._our_wind)
         try:
             fut = self._pool.submit(identify_job, self.cfg.model_dump_json(), modes, self.buffer.last_frame, version,
                                     valid if missing else None, **extra)
@@ -895,10 +927,22 @@ class WindIdService(Service):
         published, version, why = False, -1, res.get("reason", "")
         kind = self._judged_kind(res) if res.get("candidates") else "pfc"
         if res.get("candidates"):
+            self._last_judged = self.identifications
+            self._last_judge = {"identification": self.identifications, "last_frame": res.get("last_frame"),
+                                **{k: res[k] for k in ("candidates", "judged_best", "slope_source", "judged_frames",
+                                                       "trained_frames") if k in res}}
             self.log.info("judged on %d + %d frames of %s: %s", res.get("trained_frames", 0), res.get("judged_frames", 0),
                           "measured POL slopes" if res.get("slope_source") == "measured" else "POL modes",
                           ", ".join(f"{k} {v:.2f} nm" for k, v in res["candidates"].items()))
-        if kind == "lmmse" and lm is not None:
+        if res.get("judge_skipped"):
+            # nothing to install: the judged set for this wind is in force (the worker saw the wind unchanged)
+            if self._our_version >= 0 and self.version_in_force == self._our_version:
+                version = self._our_version
+                why = (f"wind unchanged; version {version} stays in force (not judged again: the candidates are "
+                       f"judged at least every {REJUDGE_EVERY} identifications, and whenever the wind changes)")
+            else:  # our set left force while the job ran (an operator's swap, the watchdog): judge next time
+                why = "wind unchanged, not judged; the set in force changed meanwhile: the next identification judges"
+        elif kind == "lmmse" and lm is not None:
             published, version, why = self._maybe_publish(lm, res, p.version, kind="lmmse")
         elif kind != "pfc":
             why = (f"judged: {kind} stays in force ("

@@ -127,11 +127,19 @@ def test_the_wind_ids_judge_trains_the_full_predictor_on_the_pol_slopes_it_recei
                              lm.velocity_subap_per_frame, history_frames=lm.shifts.shape[0],
                              pol_slopes=t["pol_slopes"][total - F:total - held])
     np.testing.assert_allclose(lm.weights, ref.weights, rtol=1e-4, atol=1e-6 * float(np.abs(ref.weights).max()))
-    # a lost slope block: the judge keeps to the frames that have both, or falls back to the modes
+    # the judged set in force and the wind unchanged: nothing to train or replay (the set would not go in)
+    wind = [(L["vx"], L["vy"]) for L in res["layers"]]
+    skipped = identify_job(cfg.model_dump_json(), buf.snapshot(), buf.last_frame, 4, None,
+                           pol_slopes=sl, tilt_pol=tilt, slopes_present=present, unchanged_wind=wind)
+    assert skipped["judge_skipped"] and "candidates" not in skipped and "coefficients_lmmse" not in skipped
+    assert [(L["vx"], L["vy"]) for L in skipped["layers"]] == wind and skipped["coefficients"] is not None
+    # a lost slope block: the judge keeps to the frames that have both, or falls back to the modes; the
+    # set in force was for another wind, so this identification judges
     present[-100:-90] = False
     res = identify_job(cfg.model_dump_json(), buf.snapshot(), buf.last_frame, 3, None,
-                       pol_slopes=sl, tilt_pol=tilt, slopes_present=present)
-    assert res.get("slope_source") == "modal"  # 90 frames after the hole are too few to judge on
+                       pol_slopes=sl, tilt_pol=tilt, slopes_present=present, unchanged_wind=[(0.0, 0.25)])
+    assert res.get("slope_source") == "modal" and res["candidates"]  # 90 frames after the hole are too few for slopes
+    assert not res.get("judge_skipped")
 
 
 @pytest.mark.slow  # ~30-100 s on the loaded 2-core host: 1536 frames of POL, then the judged identification
@@ -168,4 +176,5 @@ def test_the_wind_id_judges_by_replay_and_swaps_in_the_predictor_by_itself(procs
         status = transport.get_status(s, keys, "windid")["windid"]
         assert "lmmse" in str(status)
         # what it judged on: the loop's POL slopes from telemetry/pol_slopes (the full predictor, with the tilt)
-        assert status["slopes_frames"] > 0 and status["last"]["slope_source"] == "measured", status["last"]
+        assert status["slopes_frames"] > 0 and status["last_judge"]["slope_source"] == "measured", status
+        assert set(status["last_judge"]["candidates"]) == {"integrator", "pfc", "lmmse"}

@@ -409,3 +409,18 @@ def test_the_wind_id_listens_in_bursts_and_each_identification_has_fresh_frames(
     assert len({f for _, _, f, _ in seen[start:end]}) == 1, seen[start:end]
     # the burst after it took frames far beyond the frame window of the last one (the wait above), and refused nothing
     assert not seen[-1][3], seen[-1][3]
+
+
+def test_the_judge_runs_again_unless_our_judged_set_is_in_force_and_was_judged_lately():
+    from services.windid_service import REJUDGE_EVERY, should_rejudge
+
+    # nothing of ours in force (none published, an operator's swap, the watchdog's revert): judge
+    assert should_rejudge(-1, -1, 5, 4)
+    assert should_rejudge(3, 7, 5, 4)
+    # never judged yet
+    assert should_rejudge(3, 3, 5, -1)
+    # ours in force, judged at identification 4: skip until REJUDGE_EVERY identifications later
+    assert not should_rejudge(3, 3, 5, 4)
+    assert not should_rejudge(3, 3, 4 + REJUDGE_EVERY - 1, 4)
+    assert should_rejudge(3, 3, 4 + REJUDGE_EVERY, 4)
+    assert should_rejudge(3, 3, 6, 4, every=2)
