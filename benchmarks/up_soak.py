@@ -2,11 +2,11 @@
 
 ``benchmarks/loop_latency.py`` starts the services one by one; this script runs what an operator
 runs, ``pfc up --record FILE``, so the launcher itself (its supervisor, its observer session and
-status line) is measured with the services it starts. Every 5 s it samples the resident memory of
-``pfc up`` and of each of its descendants (bench, fast loop and its telemetry publisher, wind ID,
-recorder), and at the end prints per process the growth from the end of start-up (60 s, or a
-third of a short run) to the last sample, the range after start-up, the launcher's summary, and
-the recording's gaps as the file reports them.
+status line) is measured with the services it starts. Every 5 s it samples the resident memory and
+CPU time of ``pfc up`` and of each of its descendants (bench, fast loop and its telemetry
+publisher, wind ID and its worker, recorder), and at the end prints per process, after start-up
+(60 s, or a third of a short run), the memory's trend, its last-minus-first growth and range, and
+the CPU share; then the launcher's summary and the recording's gaps as the file reports them.
 
 Usage::
 
