@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["free_port", "cpu_s", "rss_mb", "rss_growth", "rss_trend", "descendants", "start_cli"]
+__all__ = ["free_port", "cpu_s", "rss_mb", "rss_growth", "rss_trend", "rss_floor_rise", "descendants", "start_cli"]
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -73,6 +73,23 @@ def rss_trend(samples: dict[str, list[tuple[float, float]]], after_s: float, per
             var = sum((x - tm) ** 2 for x in t)
             slope = sum((x - tm) * (y - mm) for x, y in settled) / var if var > 0 else 0.0
             out[name] = round(slope * per_s, 1)
+    return out
+
+
+def rss_floor_rise(samples: dict[str, list[tuple[float, float]]], after_s: float) -> dict[str, float]:
+    """Per process, its lowest resident memory over the last third of the samples after ``after_s``
+    minus its lowest over the first third (MB).
+
+    A leak raises the lowest level; memory that swings with the work (buffers taken and given
+    back each identification) moves the trend but not, or much less, this. Processes with fewer
+    than six settled samples are left out.
+    """
+    out = {}
+    for name, v in samples.items():
+        settled = [mb for t, mb in v if t >= after_s]
+        if len(settled) >= 6:
+            third = len(settled) // 3
+            out[name] = round(min(settled[-third:]) - min(settled[:third]), 1)
     return out
 
 

@@ -14,9 +14,10 @@ Usage::
     python benchmarks/up_soak.py --duration 60                          # a short look
 
 Criterion (docs/BENCHMARKS.md, "The launcher's soak"): < 5 MB growth per process over 10 minutes
-at 1 kHz, judged on the least-squares trend of the samples after start-up: a process whose memory
-swings with its work (the wind ID's worker, by ~300 MB per identification) makes "last minus
-first" a coin toss, while a leak shows in both. Nothing is asserted here; ``--out`` keeps the config, the launcher's output, the
+at 1 kHz. A leak shows in every statistic printed; a process whose memory swings with its work
+(the wind ID's worker by ~300 MB per identification, the wind ID and the recorder between
+allocator levels) makes "last minus first" a coin toss and moves the least-squares trend, less so
+the rise of its lowest level (last third of the run against the first), so both are printed. Nothing is asserted here; ``--out`` keeps the config, the launcher's output, the
 services' logs, the recording and ``soak.json`` (every sample).
 """
 
@@ -36,7 +37,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _procinfo import cpu_s, descendants, rss_growth, rss_mb, rss_trend  # noqa: E402
+from _procinfo import cpu_s, descendants, rss_floor_rise, rss_growth, rss_mb, rss_trend  # noqa: E402
 
 from services.config import dump_config_toml  # noqa: E402
 
@@ -136,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     settle_s = min(60.0, a.duration / 3)
     growth = rss_growth(samples, settle_s)
     trend = rss_trend(samples, settle_s, per_s=600.0)
+    floor = rss_floor_rise(samples, settle_s)
     ranges = {k: (min(mb for t, mb in v if t >= settle_s), max(mb for t, mb in v if t >= settle_s))
               for k, v in samples.items() if any(t >= settle_s for t, _ in v)}
     cores = {}  # CPU share after start-up, in cores
@@ -148,18 +150,21 @@ def main(argv: list[str] | None = None) -> int:
     summary = text[text.rfind("summary"):] if "summary" in text else text[-2000:]
     (out / "soak.json").write_text(json.dumps({
         "duration_s": a.duration, "rate_hz": a.rate, "exit_status": up.returncode, "settle_s": settle_s,
-        "rss_mb": samples, "cores_after_start_up": cores, "rss_growth_mb": growth, "rss_trend_mb_per_10_min": trend, "rss_range_mb": ranges,
+        "rss_mb": samples, "cores_after_start_up": cores, "rss_growth_mb": growth, "rss_trend_mb_per_10_min": trend, "rss_floor_rise_mb": floor, "rss_range_mb": ranges,
         "recording_gaps": gaps,
         "logs_dir_exists": (out / "logs").is_dir(),
     }, indent=1))
     print(f"pfc up exit status {up.returncode}; its summary:\n{summary.rstrip()}")
-    print(f"RSS after start-up ({settle_s:.0f} s), MB: the trend (least-squares slope, per 10 min; "
-          f"< {GROWTH_LIMIT_MB} per process), the last sample minus the first, the range")
+    print(f"RSS after start-up ({settle_s:.0f} s), MB: the trend (least-squares slope, per 10 min), the rise of "
+          f"the lowest level (last third against first third), the last sample minus the first, the range; "
+          f"each of the first two against < {GROWTH_LIMIT_MB}")
     for name in sorted(growth):
         lo, hi = ranges[name]
-        verdict = "ok" if trend[name] < GROWTH_LIMIT_MB else "OVER"
-        print(f"  {name:14s} trend {trend[name]:+7.1f}   last - first {growth[name]:+7.1f}   "
-              f"range {lo:.1f}-{hi:.1f}   {verdict}")
+        rise = floor.get(name)
+        marks = ["trend " + ("ok" if trend[name] < GROWTH_LIMIT_MB else "OVER"),
+                 "lowest " + ("-" if rise is None else "ok" if rise < GROWTH_LIMIT_MB else "OVER")]
+        print(f"  {name:14s} trend {trend[name]:+7.1f}   lowest {'-' if rise is None else f'{rise:+.1f}':>6s}   "
+              f"last - first {growth[name]:+7.1f}   range {lo:.1f}-{hi:.1f}   {', '.join(marks)}")
     print(f"cores used after start-up: {cores}")
     print(f"recording gaps (frames missing per stream, from the file): {gaps}")
     print(f"logs folder {out / 'logs'} exists: {(out / 'logs').is_dir()}")

@@ -101,3 +101,15 @@ def test_a_launchers_own_cpu_leaves_out_the_children_it_reaped():
     finally:
         parent.kill()
         parent.wait()
+
+
+def test_the_lowest_level_rises_with_a_leak_and_not_with_a_swing():
+    from _procinfo import rss_floor_rise
+
+    t = [60.0 + 5 * i for i in range(109)]
+    leak = [(x, 90.0 + 0.2 * x) for x in t]
+    swing = [(x, 250.0 + (300.0 if i % 5 == 0 else 0.0)) for i, x in enumerate(t)]  # spikes on a flat floor
+    out = rss_floor_rise({"leak": leak, "swing": swing, "short": leak[:5]}, 60.0)
+    third = 109 // 3
+    assert out["leak"] == pytest.approx(0.2 * (t[-third] - t[0]), abs=0.01)
+    assert out["swing"] == 0.0 and "short" not in out
