@@ -33,29 +33,13 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-_TICK = os.sysconf("SC_CLK_TCK")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _procinfo import cpu_s, descendants  # noqa: E402
 
 
 def _tree_cpu_s(root: int) -> float:
     """CPU seconds (user + system, own and reaped children's) of ``root`` and its live descendants."""
-    parent, cpu = {}, {}
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        parent[int(d)] = int(fields[1])
-        cpu[int(d)] = sum(int(x) for x in fields[11:15]) / _TICK  # utime stime cutime cstime
-    tree, frontier = {root}, [root]
-    while frontier:
-        p = frontier.pop()
-        kids = [c for c, pp in parent.items() if pp == p and c not in tree]
-        tree.update(kids)
-        frontier += kids
-    return sum(cpu.get(p, 0.0) for p in tree)
+    return sum(cpu_s(pid) or 0.0 for pid in (root, *descendants(root)))
 
 
 def _children_cpu_s() -> float:

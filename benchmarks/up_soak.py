@@ -146,19 +146,19 @@ def main(argv: list[str] | None = None) -> int:
         if len(settled) >= 2 and settled[-1][0] > settled[0][0]:
             cores[name] = round((settled[-1][1] - settled[0][1]) / (settled[-1][0] - settled[0][0]), 3)
     gaps = recording_gaps(rec)
-    text = (out / "up.log").read_text(errors="replace")
-    summary = text[text.rfind("summary"):] if "summary" in text else text[-2000:]
+    summary = (out / "up.log").read_text(errors="replace")[-3000:]  # --quiet: the launcher prints its summary only
     (out / "soak.json").write_text(json.dumps({
         "duration_s": a.duration, "rate_hz": a.rate, "exit_status": up.returncode, "settle_s": settle_s,
-        "rss_mb": samples, "cores_after_start_up": cores, "rss_growth_mb": growth, "rss_trend_mb_per_10_min": trend, "rss_floor_rise_mb": floor, "rss_range_mb": ranges,
+        "rss_mb": samples, "cores_after_start_up": cores, "rss_growth_mb": growth,
+        "rss_trend_mb_per_10_min": trend, "rss_floor_rise_mb": floor, "rss_range_mb": ranges,
         "recording_gaps": gaps,
         "logs_dir_exists": (out / "logs").is_dir(),
     }, indent=1))
-    print(f"pfc up exit status {up.returncode}; its summary:\n{summary.rstrip()}")
+    print(f"pfc up exit status {up.returncode}; its output:\n{summary.rstrip()}")
     print(f"RSS after start-up ({settle_s:.0f} s), MB: the trend (least-squares slope, per 10 min), the rise of "
           f"the lowest level (last third against first third), the last sample minus the first, the range; "
           f"each of the first two against < {GROWTH_LIMIT_MB}")
-    for name in sorted(growth):
+    for name in sorted(trend):  # three or more samples after start-up (growth and range need fewer)
         lo, hi = ranges[name]
         rise = floor.get(name)
         marks = ["trend " + ("ok" if trend[name] < GROWTH_LIMIT_MB else "OVER"),
