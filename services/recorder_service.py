@@ -90,6 +90,8 @@ PENDING_MAX = 8192
 STREAM_WAIT_S = 3.0
 #: at a stop, samples already received are still recorded for at most this long
 DRAIN_ON_STOP_S = 2.0
+#: Seconds between returns of freed heap pages to the system (scheduling.trim_freed_memory), when caught up.
+TRIM_EVERY_S = 10.0
 #: consecutive, mutually consistent out-of-window frames taken as a restarted frame counter
 RESYNC_SAMPLES = 256
 #: raw frame streams (not telemetry) the recorder can subscribe to
@@ -479,9 +481,14 @@ class RecorderService(Service):
 
     def run(self) -> None:
         idle_s = 0.002  # sleeping between drains keeps the recorder off the fast loop's CPU
+        next_trim = time.monotonic() + TRIM_EVERY_S
         while not self.stop.is_set():
             self._maybe_start_job()
             n = self._drain()
+            if n == 0 and time.monotonic() >= next_trim:
+                # caught up: the samples a backlog held are free now (else its high-water mark stays)
+                scheduling.trim_freed_memory()
+                next_trim = time.monotonic() + TRIM_EVERY_S
             self._maybe_finish_job()
             job = self._job
             if job is not None and job.writer is not None:

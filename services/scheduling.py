@@ -90,6 +90,31 @@ def return_freed_memory() -> bool:
         return False
 
 
+_LIBC = None
+
+
+def trim_freed_memory() -> bool:
+    """Hand the free pages inside glibc's heaps back to the system (``malloc_trim(0)``); True if any were.
+
+    A fixed mmap threshold (:func:`return_freed_memory`) covers the large
+    blocks; what it leaves resident are pages of small blocks freed after a
+    burst (a recorder that caught up with a backlog of frames held as many
+    small buffers): the heap's top cannot shrink past a block still in use, so
+    without this the process keeps its high-water mark. For the slow services,
+    between pieces of work: a call walks the heaps (measured: 8 ms to give back
+    165 MB freed as 11 kB blocks, 25 µs with nothing to give back).
+    """
+    global _LIBC
+    try:
+        if _LIBC is None:
+            import ctypes
+
+            _LIBC = ctypes.CDLL("libc.so.6")
+        return bool(_LIBC.malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
+
+
 def single_threaded_math() -> None:
     """Cap BLAS and numba thread pools to one thread (:data:`BACKGROUND_THREAD_CAPS`, ``threadpoolctl``).
 

@@ -915,6 +915,20 @@ class WindIdService(Service):
         self._pending = None
         self.identifications += 1
         try:
+            self._handle_result(p)
+        finally:
+            # the job's snapshot and the worker's training arrays are free now: give their pages back
+            # (else each process keeps its high-water mark; scheduling.trim_freed_memory)
+            scheduling.trim_freed_memory()
+            if self._pool is not None:
+                try:
+                    self._pool.submit(scheduling.trim_freed_memory)
+                except Exception:  # noqa: BLE001 - a broken pool is restarted by the next _submit
+                    pass
+
+    def _handle_result(self, p: "_Pending") -> None:
+        """Book a finished identification: publish the result, install (or not) what it designed."""
+        try:
             res = p.future.result()
         except Exception as exc:  # noqa: BLE001 - a failed fit is reported, the service goes on
             self.last_error = f"identification failed: {type(exc).__name__}: {exc}"

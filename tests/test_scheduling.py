@@ -294,3 +294,38 @@ def test_pfc_status_says_whether_the_frame_path_is_real_time():
     assert "SCHED_FIFO on CPU 1" in pinned
     assert "NOT real-time (unavailable: not permitted" in row("unavailable: not permitted (needs CAP_SYS_NICE)")
     assert "SCHED_FIFO" not in row("off") and "real-time" not in row("off")
+
+
+_FRAGMENTED_HEAP = r"""
+import json
+from services import scheduling
+scheduling.return_freed_memory()  # as the slow services start: large blocks mapped apart
+
+
+def rss_mb():
+    return int(open("/proc/self/statm").read().split()[1]) * 4096 / 1e6
+
+
+# a backlog of 11 kB frames with small survivors between them, as a recorder's after a stall
+backlog = [bytes(11_000) for _ in range(15_000)]
+survivors = [bytes(100) for _ in range(15_000)]
+full = rss_mb()
+del backlog
+freed = rss_mb()
+took = scheduling.trim_freed_memory()
+print(json.dumps({"full": full, "freed": freed, "trimmed": rss_mb(), "took": took}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
+def test_trim_gives_back_the_pages_a_freed_backlog_of_small_blocks_keeps_resident():
+    import json
+
+    out = subprocess.run([sys.executable, "-c", _FRAGMENTED_HEAP], capture_output=True, text=True, cwd=REPO,
+                         timeout=60, check=True)
+    m = json.loads(out.stdout.strip().splitlines()[-1])
+    # 165 MB of blocks under the mmap threshold stay resident after they are freed ...
+    assert m["freed"] > m["full"] - 20, m
+    # ... until the trim, which returns nearly all of them
+    assert m["took"] is True
+    assert m["freed"] - m["trimmed"] > 140, m
