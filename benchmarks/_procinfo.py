@@ -76,6 +76,31 @@ def rss_trend(samples: dict[str, list[tuple[float, float]]], after_s: float, per
     return out
 
 
+def rss_robust_trend(samples: dict[str, list[tuple[float, float]]], after_s: float,
+                     per_s: float = 600.0) -> dict[str, float]:
+    """Per process, the Theil-Sen slope of its resident memory after ``after_s``, in MB per ``per_s``.
+
+    The median of the slopes between every pair of samples (``scipy.stats.theilslopes``): a steady
+    rise moves it as it moves the least-squares slope, while a few samples taken in a transient
+    peak (an identification's working set, a backlog being caught up) hardly do, and a
+    least-squares slope swings with where in the run such a peak falls. A single step the process
+    keeps does not move it either (most pairs lie on one level): :func:`rss_floor_rise` sees that.
+    Processes with fewer than three settled samples are left out.
+    """
+    from scipy.stats import theilslopes
+
+    out = {}
+    for name, v in samples.items():
+        settled = [(t, mb) for t, mb in v if t >= after_s]
+        if len(settled) >= 3:
+            t = [x for x, _ in settled]
+            if max(t) > min(t):
+                out[name] = round(float(theilslopes([y for _, y in settled], t).slope) * per_s, 1)
+            else:
+                out[name] = 0.0
+    return out
+
+
 def rss_floor_rise(samples: dict[str, list[tuple[float, float]]], after_s: float) -> dict[str, float]:
     """Per process, its lowest resident memory over the last third of the samples after ``after_s``
     minus its lowest over the first third (MB).

@@ -5,8 +5,9 @@ runs, ``pfc up --record FILE``, so the launcher itself (its supervisor, its obse
 status line) is measured with the services it starts. Every 5 s it samples the resident memory and
 CPU time of ``pfc up`` and of each of its descendants (bench, fast loop and its telemetry
 publisher, wind ID and its worker, recorder), and at the end prints per process, after start-up
-(60 s, or a third of a short run), the memory's trend, its last-minus-first growth and range, and
-the CPU share; then the launcher's summary and the recording's gaps as the file reports them.
+(60 s, or a third of a short run), the memory's trend (Theil-Sen and least squares), the rise of
+its lowest level, its last-minus-first growth and range, and the CPU share; then the launcher's
+summary and the recording's gaps as the file reports them.
 
 Usage::
 
@@ -14,11 +15,15 @@ Usage::
     python benchmarks/up_soak.py --duration 60                          # a short look
 
 Criterion (docs/BENCHMARKS.md, "The launcher's soak"): < 5 MB growth per process over 10 minutes
-at 1 kHz. A leak shows in every statistic printed; a process whose memory swings with its work
-(the wind ID's worker by ~300 MB per identification, the wind ID and the recorder between
-allocator levels) makes "last minus first" a coin toss and moves the least-squares trend, less so
-the rise of its lowest level (last third of the run against the first), so both are printed. Nothing is asserted here; ``--out`` keeps the config, the launcher's output, the
-services' logs, the recording and ``soak.json`` (every sample).
+at 1 kHz, judged on the Theil-Sen trend (the median of the slopes between every pair of samples)
+and on the rise of the lowest level (last third of the run against the first). A steady leak
+shows in every statistic printed, a step the process keeps in the lowest level's rise (the median
+slope is that of the pairs on one level); a process whose memory peaks with its work
+(the wind ID's worker by ~300 MB per identification, the wind ID by its snapshot, the recorder for
+the seconds it catches up with a backlog) makes "last minus first" a coin toss and swings the
+least-squares slope with where the peaks fall, while the two criteria hardly move. Nothing is
+asserted here; ``--out`` keeps the config, the launcher's output, the services' logs, the
+recording and ``soak.json`` (every sample).
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _procinfo import cpu_s, descendants, rss_floor_rise, rss_growth, rss_mb, rss_trend  # noqa: E402
+from _procinfo import cpu_s, descendants, rss_floor_rise, rss_growth, rss_mb, rss_robust_trend, rss_trend  # noqa: E402
 
 from services.config import dump_config_toml  # noqa: E402
 
@@ -137,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     settle_s = min(60.0, a.duration / 3)
     growth = rss_growth(samples, settle_s)
     trend = rss_trend(samples, settle_s, per_s=600.0)
+    robust = rss_robust_trend(samples, settle_s, per_s=600.0)
     floor = rss_floor_rise(samples, settle_s)
     ranges = {k: (min(mb for t, mb in v if t >= settle_s), max(mb for t, mb in v if t >= settle_s))
               for k, v in samples.items() if any(t >= settle_s for t, _ in v)}
@@ -150,21 +156,22 @@ def main(argv: list[str] | None = None) -> int:
     (out / "soak.json").write_text(json.dumps({
         "duration_s": a.duration, "rate_hz": a.rate, "exit_status": up.returncode, "settle_s": settle_s,
         "rss_mb": samples, "cores_after_start_up": cores, "rss_growth_mb": growth,
-        "rss_trend_mb_per_10_min": trend, "rss_floor_rise_mb": floor, "rss_range_mb": ranges,
+        "rss_trend_mb_per_10_min": trend, "rss_robust_trend_mb_per_10_min": robust, "rss_floor_rise_mb": floor, "rss_range_mb": ranges,
         "recording_gaps": gaps,
         "logs_dir_exists": (out / "logs").is_dir(),
     }, indent=1))
     print(f"pfc up exit status {up.returncode}; its output:\n{summary.rstrip()}")
-    print(f"RSS after start-up ({settle_s:.0f} s), MB: the trend (least-squares slope, per 10 min), the rise of "
-          f"the lowest level (last third against first third), the last sample minus the first, the range; "
-          f"each of the first two against < {GROWTH_LIMIT_MB}")
+    print(f"RSS after start-up ({settle_s:.0f} s), MB: the trend (Theil-Sen slope, per 10 min; the criterion), "
+          f"the least-squares slope, the rise of the lowest level (last third against first third), the last "
+          f"sample minus the first, the range; the trend and the lowest level against < {GROWTH_LIMIT_MB}")
     for name in sorted(trend):  # three or more samples after start-up (growth and range need fewer)
         lo, hi = ranges[name]
         rise = floor.get(name)
-        marks = ["trend " + ("ok" if trend[name] < GROWTH_LIMIT_MB else "OVER"),
+        marks = ["trend " + ("ok" if robust[name] < GROWTH_LIMIT_MB else "OVER"),
                  "lowest " + ("-" if rise is None else "ok" if rise < GROWTH_LIMIT_MB else "OVER")]
-        print(f"  {name:14s} trend {trend[name]:+7.1f}   lowest {'-' if rise is None else f'{rise:+.1f}':>6s}   "
-              f"last - first {growth[name]:+7.1f}   range {lo:.1f}-{hi:.1f}   {', '.join(marks)}")
+        print(f"  {name:14s} trend {robust[name]:+6.1f}   least squares {trend[name]:+7.1f}   "
+              f"lowest {'-' if rise is None else f'{rise:+.1f}':>6s}   last - first {growth[name]:+7.1f}   "
+              f"range {lo:.1f}-{hi:.1f}   {', '.join(marks)}")
     print(f"cores used after start-up: {cores}")
     print(f"recording gaps (frames missing per stream, from the file): {gaps}")
     print(f"logs folder {out / 'logs'} exists: {(out / 'logs').is_dir()}")

@@ -113,3 +113,23 @@ def test_the_lowest_level_rises_with_a_leak_and_not_with_a_swing():
     third = 109 // 3
     assert out["leak"] == pytest.approx(0.2 * (t[-third] - t[0]), abs=0.01)
     assert out["swing"] == 0.0 and "short" not in out
+
+
+def test_the_two_criteria_ignore_transient_peaks_and_see_a_leak_or_a_kept_step():
+    from _procinfo import rss_floor_rise, rss_robust_trend, rss_trend
+
+    t = [60.0 + 5.0 * i for i in range(109)]  # the soak's samples after start-up, 10 minutes
+    peaks = {95: 360.0, 96: 240.0, 104: 330.0}  # two late identifications' (or a backlog's) working sets
+    flat = [(x, peaks.get(i, 120.0)) for i, x in enumerate(t)]
+    leak = [(x, peaks.get(i, 120.0 + 10.0 * (x - 60.0) / 600.0)) for i, x in enumerate(t)]
+    step = [(x, 120.0 if i < 60 else 137.0) for i, x in enumerate(t)]  # a high-water mark kept
+    robust = rss_robust_trend({"flat": flat, "leak": leak, "step": step}, 60.0)
+    ls = rss_trend({"flat": flat}, 60.0)
+    assert abs(ls["flat"]) > 5.0  # least squares: the late peak alone reads as growth
+    assert abs(robust["flat"]) < 0.5
+    assert robust["leak"] == pytest.approx(10.0, abs=0.5)
+    # a step kept from mid-run: the median slope is that of the pairs on one level (0), so the lowest
+    # level's rise is the criterion that sees it; neither moves for the peaks
+    lowest = rss_floor_rise({"flat": flat, "leak": leak, "step": step}, 60.0)
+    assert lowest["step"] == pytest.approx(17.0) and abs(lowest["flat"]) < 0.5
+    assert lowest["leak"] > 5.0
