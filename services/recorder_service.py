@@ -90,7 +90,9 @@ PENDING_MAX = 8192
 STREAM_WAIT_S = 3.0
 #: at a stop, samples already received are still recorded for at most this long
 DRAIN_ON_STOP_S = 2.0
-#: Seconds between returns of freed heap pages to the system (scheduling.trim_freed_memory), when caught up.
+#: samples taken from one stream's queue per pass of the main loop
+DRAIN_LIMIT = 2048
+#: seconds between returns of freed heap pages to the system (scheduling.trim_freed_memory), when caught up
 TRIM_EVERY_S = 10.0
 #: consecutive, mutually consistent out-of-window frames taken as a restarted frame counter
 RESYNC_SAMPLES = 256
@@ -465,7 +467,8 @@ class RecorderService(Service):
         return s
 
     # ---------------------------------------------------------------- main loop
-    def _drain(self, limit: int = 2048) -> int:
+    def _drain(self, limit: int = DRAIN_LIMIT) -> int:
+        """Handle what arrived, at most ``limit`` samples per stream; returns how many were handled."""
         self._drain_coefficients()
         n = 0
         for raw, sub in list(self._subs):
@@ -484,9 +487,10 @@ class RecorderService(Service):
         next_trim = time.monotonic() + TRIM_EVERY_S
         while not self.stop.is_set():
             self._maybe_start_job()
-            n = self._drain()
-            if n == 0 and time.monotonic() >= next_trim:
-                # caught up: the samples a backlog held are free now (else its high-water mark stays)
+            n = self._drain(DRAIN_LIMIT)
+            if n < DRAIN_LIMIT and time.monotonic() >= next_trim:
+                # every queue emptied (none reached the limit): the samples a backlog held are free
+                # now, give their pages back (else the recorder keeps its high-water mark)
                 scheduling.trim_freed_memory()
                 next_trim = time.monotonic() + TRIM_EVERY_S
             self._maybe_finish_job()
