@@ -58,21 +58,25 @@ def rss_growth(samples: dict[str, list[tuple[float, float]]], after_s: float) ->
     return out
 
 
+def _settled(samples: dict[str, list[tuple[float, float]]], after_s: float, at_least: int):
+    """``(name, times, MB)`` of each process with at least ``at_least`` samples at or after ``after_s``."""
+    for name, v in samples.items():
+        settled = [(t, mb) for t, mb in v if t >= after_s]
+        if len(settled) >= at_least:
+            yield name, [t for t, _ in settled], [mb for _, mb in settled]
+
+
 def rss_trend(samples: dict[str, list[tuple[float, float]]], after_s: float, per_s: float = 600.0) -> dict[str, float]:
     """Per process, the least-squares slope of its resident memory after ``after_s``, in MB per ``per_s``.
 
     Processes with fewer than three settled samples are left out.
     """
     out = {}
-    for name, v in samples.items():
-        settled = [(t, mb) for t, mb in v if t >= after_s]
-        if len(settled) >= 3:
-            t = [x for x, _ in settled]
-            mb = [y for _, y in settled]
-            tm, mm = sum(t) / len(t), sum(mb) / len(mb)
-            var = sum((x - tm) ** 2 for x in t)
-            slope = sum((x - tm) * (y - mm) for x, y in settled) / var if var > 0 else 0.0
-            out[name] = round(slope * per_s, 1)
+    for name, t, mb in _settled(samples, after_s, 3):
+        tm, mm = sum(t) / len(t), sum(mb) / len(mb)
+        var = sum((x - tm) ** 2 for x in t)
+        slope = sum((x - tm) * (y - mm) for x, y in zip(t, mb)) / var if var > 0 else 0.0
+        out[name] = round(slope * per_s, 1)
     return out
 
 
@@ -89,16 +93,8 @@ def rss_robust_trend(samples: dict[str, list[tuple[float, float]]], after_s: flo
     """
     from scipy.stats import theilslopes
 
-    out = {}
-    for name, v in samples.items():
-        settled = [(t, mb) for t, mb in v if t >= after_s]
-        if len(settled) >= 3:
-            t = [x for x, _ in settled]
-            if max(t) > min(t):
-                out[name] = round(float(theilslopes([y for _, y in settled], t).slope) * per_s, 1)
-            else:
-                out[name] = 0.0
-    return out
+    return {name: round(float(theilslopes(mb, t).slope) * per_s, 1) if max(t) > min(t) else 0.0
+            for name, t, mb in _settled(samples, after_s, 3)}
 
 
 def rss_floor_rise(samples: dict[str, list[tuple[float, float]]], after_s: float) -> dict[str, float]:
@@ -110,11 +106,9 @@ def rss_floor_rise(samples: dict[str, list[tuple[float, float]]], after_s: float
     than six settled samples are left out.
     """
     out = {}
-    for name, v in samples.items():
-        settled = [mb for t, mb in v if t >= after_s]
-        if len(settled) >= 6:
-            third = len(settled) // 3
-            out[name] = round(min(settled[-third:]) - min(settled[:third]), 1)
+    for name, _, mb in _settled(samples, after_s, 6):
+        third = len(mb) // 3
+        out[name] = round(min(mb[-third:]) - min(mb[:third]), 1)
     return out
 
 
