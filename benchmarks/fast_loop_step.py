@@ -24,7 +24,8 @@ With ``--kind lmmse`` the step is FastLoop.step with the slope predictor (p = 16
 POL slopes from the modes ("modal") and once given the loop's measured POL slopes ("measured", as
 in the paper reproduction); the baseline is the same loop built on the numpy path
 (``PFC_NO_NUMBA=1``: numpy gather and einsum, float64 FFTs, the general loop path), timed in the
-same run, alternating with the compiled one; their commands are compared first.
+same run, alternating with the compiled one; their commands are compared first. The same compiled
+loop with the integrator is timed in each run too: the part of the step that is not the predictor's.
 
 Prints a table of p50 / p99 per step (microseconds) and the speed-up.
 Single-threaded by construction (pocketfft with one worker); set
@@ -332,10 +333,12 @@ def bench_lmmse(n: int, steps: int, warmup: int, repeats: int, measured: bool = 
     """FastLoop.step with the slope predictor: the compiled loop against the numpy path, same run, alternating."""
     cs = lmmse_set(n, measured)
     slopes = slope_sequence(n, 64)
-    res = {"n": n, "fast_p50": [], "fast_p99": [], "base_p50": [], "base_p99": [], "fast_ctrl": [], "base_ctrl": []}
+    res = {"n": n, "fast_p50": [], "fast_p99": [], "base_p50": [], "base_p99": [], "fast_ctrl": [], "base_ctrl": [],
+           "loop_p50": [], "loop_p99": [], "loop_ctrl": []}
     for _ in range(repeats):
-        for name, numpy_path in (("fast", False), ("base", True)):
-            loop = lmmse_loop(n, cs, numpy_path)
+        # "loop": the same compiled loop with the integrator, the part of the step every controller pays
+        for name, numpy_path in (("fast", False), ("base", True), ("loop", None)):
+            loop = build_fast_loop(config_for(n)) if numpy_path is None else lmmse_loop(n, cs, numpy_path)
             loop.warm_up()
             stages = np.empty((steps, 5))
             k = iter(range(steps))
@@ -344,7 +347,7 @@ def bench_lmmse(n: int, steps: int, warmup: int, repeats: int, measured: bool = 
                 stages[next(k)] = o.timings_ns
 
             c0 = time.thread_time_ns()
-            t = time_steps(loop.step, slopes, warmup, steps if name == "fast" else max(steps // 4, 500), after=keep)
+            t = time_steps(loop.step, slopes, warmup, steps if name != "base" else max(steps // 4, 500), after=keep)
             res.setdefault(f"{name}_cpu", []).append((time.thread_time_ns() - c0) / (t.size + warmup) / 1e3)
             res[f"{name}_p50"].append(np.percentile(t, 50) / 1e3)
             res[f"{name}_p99"].append(np.percentile(t, 99) / 1e3)
@@ -377,7 +380,8 @@ def main(argv=None) -> int:
         # wall clock per step, and the thread's CPU time per step (mean): on a shared machine the
         # first includes the time the loop's thread waited for a core, the second does not
         print("   N | POL slopes | compiled p50 | p99    | cpu    | numpy p50 | p99     | cpu     | p50 ratio | "
-              "controller stage p50 (compiled / numpy) us | compiled p50 per run")
+              "controller stage p50 (compiled / numpy) us | loop with the integrator p50 (its controller "
+              "stage) | compiled p50 per run")
         for n in args.sizes:
             for measured in (False, True):
                 worst = check_lmmse_paths(n, lmmse_set(n, measured))
@@ -386,11 +390,13 @@ def main(argv=None) -> int:
                           file=sys.stderr)
                     return 1
                 r = bench_lmmse(n, args.steps, args.warmup, args.repeats, measured)
-                f50, f99, b50, b99, fc, bc, fcpu, bcpu = (np.median(r[k]) for k in (
-                    "fast_p50", "fast_p99", "base_p50", "base_p99", "fast_ctrl", "base_ctrl", "fast_cpu", "base_cpu"))
+                f50, f99, b50, b99, fc, bc, fcpu, bcpu, l50, lc = (np.median(r[k]) for k in (
+                    "fast_p50", "fast_p99", "base_p50", "base_p99", "fast_ctrl", "base_ctrl", "fast_cpu", "base_cpu",
+                    "loop_p50", "loop_ctrl"))
                 runs = ", ".join(f"{x:.1f}" for x in r["fast_p50"])
                 print(f"{n:4d} | {'measured' if measured else 'modal':10s} | {f50:12.1f} | {f99:6.1f} | {fcpu:6.1f} | "
-                      f"{b50:9.1f} | {b99:7.1f} | {bcpu:7.1f} | {b50 / f50:8.2f}x | {fc:.1f} / {bc:.1f} | {runs}")
+                      f"{b50:9.1f} | {b99:7.1f} | {bcpu:7.1f} | {b50 / f50:8.2f}x | {fc:.1f} / {bc:.1f} | "
+                      f"{l50:.1f} ({lc:.1f}) | {runs}")
                 sys.stdout.flush()
         print("compiled and numpy commands agree (64 frames, relative to their RMS, float32 rounding) before timing")
         return 0
