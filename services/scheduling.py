@@ -81,9 +81,7 @@ def return_freed_memory() -> bool:
     (docs/BENCHMARKS.md, "Real-time loop").
     """
     try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
+        libc = _glibc()
         m_trim_threshold, m_mmap_threshold = -1, -3
         return bool(libc.mallopt(m_mmap_threshold, 128 * 1024)) and bool(libc.mallopt(m_trim_threshold, 256 * 1024))
     except (OSError, AttributeError):
@@ -91,6 +89,16 @@ def return_freed_memory() -> bool:
 
 
 _LIBC = None
+
+
+def _glibc():
+    """The C library, loaded once (raises OSError where there is no glibc)."""
+    global _LIBC
+    if _LIBC is None:
+        import ctypes
+
+        _LIBC = ctypes.CDLL("libc.so.6")
+    return _LIBC
 
 
 def trim_freed_memory() -> bool:
@@ -104,13 +112,8 @@ def trim_freed_memory() -> bool:
     between pieces of work: a call walks the heaps (measured: 8 ms to give back
     165 MB freed as 11 kB blocks, 25 µs with nothing to give back).
     """
-    global _LIBC
     try:
-        if _LIBC is None:
-            import ctypes
-
-            _LIBC = ctypes.CDLL("libc.so.6")
-        return bool(_LIBC.malloc_trim(0))
+        return bool(_glibc().malloc_trim(0))
     except (OSError, AttributeError):
         return False
 
