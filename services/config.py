@@ -234,10 +234,10 @@ class WindIdConfig(_Strict):
     frames: Annotated[int, Field(ge=64)] = 2048
     listening: Annotated[
         Literal["bursts", "continuous"],
-        Field(description="bursts: subscribe to the POL (and the POL slopes) only to collect the next "
-                          "identification's frames, then unsubscribe until the next one is due (the "
-                          "publisher then sends them to nobody else but the recorder); continuous: "
-                          "always subscribed"),
+        Field(description="bursts: subscribe to the POL (and, for an identification that judges, the "
+                          "POL slopes) only to collect the next identification's frames, then unsubscribe "
+                          "until the next one is due (the publisher then sends them to nobody else but the "
+                          "recorder); continuous: always subscribed to both"),
     ] = "bursts"
     segment_length: Annotated[int, Field(ge=16)] = 256
     max_layers: Annotated[int, Field(ge=1, le=5)] = 3

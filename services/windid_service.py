@@ -412,7 +412,9 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
     unchanged_wind : list of (vx, vy), optional
         The wind of the judged set in force: if the identified wind is the same (:func:`wind_changed`)
         the judge is skipped (``judge_skipped`` True, no ``candidates``), since a set for an unchanged
-        wind would not be installed (:func:`should_rejudge` decides when to pass it).
+        wind would not be installed (:func:`should_rejudge` decides when to pass it); if it changed
+        and no ``pol_slopes`` came, the judge is deferred (``judge_deferred`` True, no ``candidates``):
+        the service listens to the POL slopes for its next identification, which judges.
 
     Returns
     -------
@@ -449,6 +451,8 @@ def identify_job(cfg_json: str, modes: np.ndarray, last_frame: int, version: int
     wind = [(L["vx"], L["vy"]) for L in layers]
     if cfg.windid.judge and unchanged_wind is not None and result.layers and not wind_changed(unchanged_wind, wind):
         judged = {"judge_skipped": True}
+    elif cfg.windid.judge and unchanged_wind is not None and pol_slopes is None and result.layers:
+        judged = {"judge_deferred": True}  # a new wind: judged on the next burst's POL slopes
     elif cfg.windid.judge and cs is not None and result.layers:
         # a replay runs the loop frame by frame: it needs the frames that really came, in a row
         ok = np.ones(modes.shape[0], bool) if valid is None else np.asarray(valid, bool)
@@ -568,6 +572,8 @@ class WindIdService(Service):
         self._our_wind: list[tuple[float, float]] = []
         self._our_version = -1
         self._last_judged = -1  # self.identifications when the candidates were last judged
+        # an identification found a new wind in a burst without the POL slopes: the next one judges
+        self._judge_deferred = False
         self._last_judge: dict = {}  # what that identification judged (status: last_judge)
         self._identify_requests = 0
         self._pending: _Pending | None = None
@@ -612,10 +618,25 @@ class WindIdService(Service):
         self._ring = self.session.declare_subscriber(
             self.keys.telemetry("pol"), zenoh.handlers.RingChannel(RING_CAPACITY)
         )
-        if self.slopes is not None:
+        if self._wants_slopes():
             # ~330 kB a block at N = 36: a few seconds' worth, the main thread drains it every few ms
             self._slope_ring = self.session.declare_subscriber(
                 self.keys.telemetry(wire.POL_SLOPES_STREAM), zenoh.handlers.RingChannel(SLOPE_RING_CAPACITY))
+
+    def _wants_slopes(self) -> bool:
+        """Whether the next burst subscribes to the POL slopes: with the judge, only for an
+        identification that will judge (the first, every ``REJUDGE_EVERY``-th, after our set left
+        force or a new wind was found without them); ``listening = "continuous"`` always.
+
+        The POL slopes cost the telemetry publisher a mirror model per frame and the network
+        ~330 kB a block; an identification that only confirms the wind in force does not use them.
+        """
+        if self.slopes is None:
+            return False
+        if not self._bursts or self._judge_deferred:
+            return True
+        done = self.identifications + (1 if self._pending is not None else 0)  # before this burst's one
+        return should_rejudge(self._our_version, self.version_in_force, done, self._last_judged)
 
     def _stop_listening(self) -> None:
         """Between bursts: undeclare the POL subscriptions (the publisher stops sending them here)."""
@@ -632,7 +653,7 @@ class WindIdService(Service):
         """How long before an identification is due the burst starts: the buffer's frames at the
         configured rate, plus the subscription's set-up (and, with the judge, the POL slopes' start)."""
         lead = self.buffer.capacity / self.cfg.system.frame_rate_hz + LISTEN_MARGIN_S
-        return lead + (SLOPE_START_S if self.slopes is not None else 0.0)
+        return lead + (SLOPE_START_S if self._wants_slopes() else 0.0)
 
     def _start_pool(self) -> None:
         self._pool = cf.ProcessPoolExecutor(
@@ -780,7 +801,7 @@ class WindIdService(Service):
         to cover ``SLOPE_COVERAGE`` of the buffer, at most ``SLOPE_WAIT_INTERVALS`` intervals or
         ``SLOPE_WAIT_MIN_S`` (a loop that does not publish them is then judged on the modes).
         """
-        if self.slopes is None or self.buffer.count == 0:
+        if self._slope_ring is None or self.buffer.count == 0:  # not judging on them in this burst
             return True
         frames = self.buffer.last_frame - self.buffer.count + 1 + np.arange(self.buffer.count)
         idx = frames % self.slopes.capacity
@@ -884,13 +905,17 @@ class WindIdService(Service):
         modes, valid = self.buffer.snapshot(), self.buffer.valid
         missing = int(valid.size - np.count_nonzero(valid))
         extra = {}
-        if self.slopes is not None and self.slopes.received:
+        with_slopes = self._slope_ring is not None  # this burst listened to them (see _wants_slopes)
+        if with_slopes and self.slopes.received:
             # the buffer's slot i holds frame last_frame - count + 1 + i (gaps are bridged or kept as missing)
             frames = self.buffer.last_frame - self.buffer.count + 1 + np.arange(self.buffer.count)
             sl, tilt, present = self.slopes.lookup(frames)
             extra = {"pol_slopes": sl, "tilt_pol": tilt, "slopes_present": present}
-        if self.cfg.windid.judge and not should_rejudge(self._our_version, self.version_in_force,
-                                                        self.identifications, self._last_judged):
+        due = self._judge_deferred or should_rejudge(self._our_version, self.version_in_force,
+                                                     self.identifications, self._last_judged)
+        if self.cfg.windid.judge and not (due and with_slopes):
+            # the worker skips the judge if the wind is the one in force, and defers it (to a burst
+            # with the POL slopes) if the wind changed and it has none
             extra["unchanged_wind"] = list(self._our_wind)
         try:
             fut = self._pool.submit(identify_job, self.cfg.model_dump_json(), modes, self.buffer.last_frame, version,
@@ -941,6 +966,7 @@ class WindIdService(Service):
         published, version, why = False, -1, res.get("reason", "")
         kind = self._judged_kind(res) if res.get("candidates") else "pfc"
         if res.get("candidates"):
+            self._judge_deferred = False
             self._last_judged = self.identifications
             self._last_judge = {"identification": self.identifications, "last_frame": res.get("last_frame"),
                                 **{k: res[k] for k in ("candidates", "judged_best", "slope_source", "judged_frames",
@@ -948,7 +974,13 @@ class WindIdService(Service):
             self.log.info("judged on %d + %d frames of %s: %s", res.get("trained_frames", 0), res.get("judged_frames", 0),
                           "measured POL slopes" if res.get("slope_source") == "measured" else "POL modes",
                           ", ".join(f"{k} {v:.2f} nm" for k, v in res["candidates"].items()))
-        if res.get("judge_skipped"):
+        if res.get("judge_deferred"):
+            # a new wind, found without the POL slopes: nothing installed; the next burst takes them
+            self._judge_deferred = True
+            if self._our_version >= 0 and self.version_in_force == self._our_version:
+                version = self._our_version
+            why = "the wind changed; judged at the next identification, on the POL slopes"
+        elif res.get("judge_skipped"):
             # nothing to install: the judged set for this wind is in force (the worker saw the wind unchanged)
             if self._our_version >= 0 and self.version_in_force == self._our_version:
                 version = self._our_version

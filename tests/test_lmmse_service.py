@@ -133,6 +133,10 @@ def test_the_wind_ids_judge_trains_the_full_predictor_on_the_pol_slopes_it_recei
                            pol_slopes=sl, tilt_pol=tilt, slopes_present=present, unchanged_wind=wind)
     assert skipped["judge_skipped"] and "candidates" not in skipped and "coefficients_lmmse" not in skipped
     assert [(L["vx"], L["vy"]) for L in skipped["layers"]] == wind and skipped["coefficients"] is not None
+    # another wind in force and no POL slopes (a burst that did not listen to them): deferred, nothing trained
+    deferred = identify_job(cfg.model_dump_json(), buf.snapshot(), buf.last_frame, 5, None, unchanged_wind=[(0.0, 0.25)])
+    assert deferred["judge_deferred"] and "candidates" not in deferred and "coefficients_lmmse" not in deferred
+    assert not deferred.get("judge_skipped") and deferred["coefficients"] is not None
     # a lost slope block: the judge keeps to the frames that have both, or falls back to the modes; the
     # set in force was for another wind, so this identification judges
     present[-100:-90] = False

@@ -411,6 +411,39 @@ def test_the_wind_id_listens_in_bursts_and_each_identification_has_fresh_frames(
     assert not seen[-1][3], seen[-1][3]
 
 
+def test_a_burst_listens_to_the_pol_slopes_only_for_an_identification_that_judges():
+    """The POL slopes cost the publisher a mirror model per frame: a burst takes them only when its
+    identification will judge, or after one found a new wind without them."""
+    from services.config import PfcConfig
+    from services.windid_service import REJUDGE_EVERY, WindIdService
+
+    svc = WindIdService(PfcConfig.model_validate({"windid": {"judge": True, "listening": "bursts"}}))
+    assert svc._wants_slopes()  # nothing of ours in force: the first identification judges
+    svc._our_version = svc.version_in_force = 3
+    svc._last_judged = svc.identifications = 4
+    assert not svc._wants_slopes()  # ours in force, judged lately: this burst only confirms the wind
+    svc.identifications = 4 + REJUDGE_EVERY - 1
+    assert not svc._wants_slopes()
+    svc._pending = object()  # the one before this burst's still runs: this burst's is the REJUDGE_EVERY-th
+    assert svc._wants_slopes()
+    svc._pending = None
+    svc._judge_deferred = True  # the last one found a new wind without them
+    assert svc._wants_slopes()
+    svc._judge_deferred = False
+    svc.version_in_force = 7  # an operator's swap took ours out of force
+    assert svc._wants_slopes()
+    svc.version_in_force = 3
+    assert not svc._wants_slopes()
+    assert svc._listen_lead_s() < WindIdService(PfcConfig.model_validate(
+        {"windid": {"judge": True, "listening": "bursts"}}))._listen_lead_s()  # no wait for their start
+    # continuous listening keeps them; without the judge there are none
+    cont = WindIdService(PfcConfig.model_validate({"windid": {"judge": True, "listening": "continuous"}}))
+    cont._our_version = cont.version_in_force = 3
+    cont._last_judged = cont.identifications = 4
+    assert cont._wants_slopes()
+    assert not WindIdService(PfcConfig.model_validate({"windid": {"judge": False}}))._wants_slopes()
+
+
 def test_the_judge_runs_again_unless_our_judged_set_is_in_force_and_was_judged_lately():
     from services.windid_service import REJUDGE_EVERY, should_rejudge
 
