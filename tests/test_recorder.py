@@ -183,6 +183,17 @@ def _put_frame(pubs, wire, f, *, version=-1, skip=()):
         pubs["timing"].put(wire.encode_telemetry("timing", f, controller="integrator", version=version, step_us=1.0 * f))
 
 
+def _recorder_status(session, keys) -> dict:
+    from services import transport
+
+    return transport.get_status(session, keys, "recorder").get("recorder", {})
+
+
+def _finished(st: dict) -> bool:
+    """Whether the recorder's status says its last recording ended (done or failed)."""
+    return st.get("last_recording", {}).get("state") in ("done", "failed")
+
+
 def _publishers(session, keys):
     """Publishers that block instead of dropping: every frame put reaches the recorder, so each
     gap the recorder reports is one the test made (a loaded machine cannot add any)."""
@@ -219,8 +230,8 @@ def test_bad_frame_numbers_and_versions_are_rejected_and_gaps_reported(hub, proc
         f += 1
         time.sleep(0.001)
         if f % 50 == 0:
-            st = transport.get_status(session, keys, "recorder").get("recorder", {})
-            if st.get("last_recording", {}).get("state") in ("done", "failed"):
+            st = _recorder_status(session, keys)
+            if _finished(st):
                 break
     assert st["last_recording"]["state"] == "done", st
     rec = open_recording(out)
@@ -343,8 +354,8 @@ def test_pol_blocks_are_recorded_frame_for_frame_as_single_frames_are(hub, procs
         b += 1
         time.sleep(0.008)
         if b % 8 == 0:
-            st = transport.get_status(session, keys, "recorder").get("recorder", {})
-            if st.get("last_recording", {}).get("state") in ("done", "failed"):
+            st = _recorder_status(session, keys)
+            if _finished(st):
                 break
     assert st["last_recording"]["state"] == "done", st
     rec = open_recording(out)
