@@ -73,18 +73,12 @@ def process_name(cmdline: list[str]) -> str:
 
 def recording_gaps(path: Path) -> dict[str, int] | str:
     """Frames missing per recorded stream, from the file's own gap tables (docs/RECORDING.md)."""
+    from services.recording import RecordingError, recording_completeness
+
     try:
-        import h5py
-    except ImportError:
-        return "h5py not installed"
-    if not path.exists():
-        return "no file"
-    out = {}
-    with h5py.File(path, "r") as f:
-        for name, group in f.get("telemetry", {}).items():
-            gaps = group.get("gaps")
-            out[name] = int(gaps[:, 1].sum()) if gaps is not None and gaps.shape[0] else 0
-    return out
+        return dict(recording_completeness(path).frames_missing)
+    except RecordingError as exc:
+        return str(exc)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -70,6 +70,8 @@ __all__ = [
     "iter_stream",
     "stream_info",
     "StreamInfo",
+    "RecordingCompleteness",
+    "recording_completeness",
     "write_failed_recording",
     "single_precision",
     "COMPRESSIONS",
@@ -722,6 +724,56 @@ class StreamInfo:
     shape: tuple[int, ...]
     dtype: np.dtype
     attrs: dict
+
+
+@dataclass(frozen=True)
+class RecordingCompleteness:
+    """What a recording holds and lacks, read from its metadata and gap tables (no data loaded).
+
+    Attributes
+    ----------
+    path : Path
+    state : str
+        The recorder's final word (``"done"``, ``"failed"``), ``"unclosed"`` when the writer
+        never closed the file (killed: the data end at its last flush), ``""`` if none was written.
+    error : str
+        Why it failed (``""`` otherwise).
+    rows : dict[str, int]
+        Complete rows per stream.
+    frames_missing : dict[str, int]
+        Frames of each stream the recorder never received (in the stream's own frame step).
+    gaps : dict[str, int]
+        How many runs of missing frames those are, per stream.
+    """
+
+    path: Path
+    state: str
+    error: str
+    rows: dict[str, int]
+    frames_missing: dict[str, int]
+    gaps: dict[str, int]
+
+    @property
+    def complete(self) -> bool:
+        """Closed as done, with no frame missing from any stream."""
+        return self.state == "done" and not any(self.frames_missing.values())
+
+
+def recording_completeness(path: str | Path) -> RecordingCompleteness:
+    """:class:`RecordingCompleteness` of a recording (raises :class:`RecordingError` if unreadable)."""
+    p = _existing(path)
+    with _open_h5(p) as f:
+        _check_format(f, p)
+        meta = json.loads(f.attrs.get("metadata_json", "{}"))
+        closed = f.attrs.get("writer_state", "closed") == "closed"
+        rows, missing, runs = {}, {}, {}
+        for name, g in f["telemetry"].items():
+            rows[name] = _valid_rows(g)
+            gaps = g["gaps"][()] if "gaps" in g else np.zeros((0, 2), np.int64)
+            missing[name] = int(gaps[:, 1].sum()) if gaps.shape[0] else 0
+            runs[name] = int(gaps.shape[0])
+    state = str(meta.get("state", "")) if closed else "unclosed"
+    return RecordingCompleteness(p, state, str(meta.get("error", "") or ""), rows, missing, runs)
 
 
 def _existing(path: str | Path) -> Path:

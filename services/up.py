@@ -326,6 +326,13 @@ class UpSummary:
     #: service -> what it counts ("links", "all", "off"), from its status
     refusals_mode: dict = field(default_factory=dict)
     log_dir: str | None = None
+    #: what each file of the recording holds and lacks (read after the recorder stopped), or why
+    #: it cannot be read
+    recordings: list = field(default_factory=list)
+    #: the recorder's last failure, from its status at the end of the run ("" if none)
+    recorder_error: str = ""
+    #: telemetry records the fast loop's publisher dropped (sent to no one, recorded nowhere)
+    telemetry_dropped: int = 0
 
     def lines(self) -> list[str]:
         def nm(v):
@@ -357,8 +364,11 @@ class UpSummary:
         out.append(lost)
         if self.latency_us_p50 is not None:
             out.append(f"  slopes -> commands at the bench: p50 {self.latency_us_p50:.0f} us, p99 {self.latency_us_p99:.0f} us")
+        if self.telemetry_dropped:
+            out.append(f"  TELEMETRY DROPPED: {self.telemetry_dropped} records the fast loop's publisher could not "
+                       "send (no subscriber got them; the recording has them as gaps)")
         if self.record_path:
-            out.append(f"  recording: {self.record_path}")
+            out.extend(self.recording_lines())
         if any(m != "off" for m in self.refusals_mode.values()):  # auth off: nothing is refused
             out.append("  refused by Zenoh (links, access control): " + self.refused_line())
         if self.foreign:
@@ -371,6 +381,32 @@ class UpSummary:
             out.append(f"  service logs: {self.log_dir}")
         return out
 
+
+    def recording_lines(self) -> list[str]:
+        """The recording's state, rows and gaps per file; failures and gaps in capitals."""
+        if not self.recordings:
+            return [f"  recording: {self.record_path}"]
+        out = []
+        for r in self.recordings:
+            if isinstance(r, str):
+                out.append(f"  RECORDING FAILED: {r}" + (f"; the recorder said: {self.recorder_error}"
+                                                         if self.recorder_error else ""))
+                continue
+            main = sorted(k for k in r.rows if "." not in k and k != "coefficient_version")  # not the companions
+            rows = ", ".join(f"{k} {r.rows[k]}" for k in main) or "none"
+            missing = [k for k in main if r.frames_missing.get(k)]
+            if r.state == "failed":
+                out.append(f"  RECORDING FAILED: {r.path}: {r.error or 'no reason given'} (rows: {rows})")
+            elif r.state != "done":
+                out.append(f"  RECORDING NOT CLOSED: {r.path} (state {r.state or 'none'!r}; readable up to its "
+                           f"last flush; rows: {rows})")
+            else:
+                out.append(f"  recording: {r.path} (rows: {rows}" + ("" if missing else "; no frame missing") + ")")
+            if missing:
+                out.append("  RECORDING GAPS: frames missing from the file: "
+                           + ", ".join(f"{k} {r.frames_missing[k]} in {r.gaps.get(k, 0)} gaps" for k in missing)
+                           + (" (the frames the loop lost among them)" if self.frames_lost else ""))
+        return out
 
     def refused_line(self) -> str:
         """``bench 0, fastloop 3 (acl:observer:Query:control/gain 3) ...``, what each service counts."""
@@ -563,6 +599,8 @@ def run_up(
         parent = Path(record_path).resolve().parent
         if not parent.is_dir():
             raise FileNotFoundError(f"--record: directory {parent} does not exist")
+        if Path(record_path).is_dir():
+            raise FileNotFoundError(f"--record: {Path(record_path).resolve()} is a directory, not a file name")
     if log_dir is None:
         log_dir = tempfile.mkdtemp(prefix=f"pfc-up-{loop_name}-")
     log_dir = Path(log_dir).resolve()
@@ -697,6 +735,8 @@ def run_up(
         for c in children:
             st = {"bench": bench_st, "fastloop": fast_st}.get(c.name) or (
                 obs.status(c.name) if c.name in ("windid", "recorder") else {})
+            if c.name == "recorder" and st.get("recording_last_error"):
+                summary.recorder_error = str(st["recording_last_error"])
             if "refusals" in st:  # a service that reports what Zenoh refused it
                 summary.refusals_mode[c.name] = str(st["refusals"])
                 summary.refused[c.name] = {str(k): int(v) for k, v in (st.get("refused") or {}).items()}
@@ -706,6 +746,8 @@ def run_up(
             obs.close()
         for sig, h in previous.items():
             signal.signal(sig, h)
+    if record_path:
+        summary.recordings = [_completeness(p) for p in _recording_files(children, record_path)]
     for c in children:
         # a child that had to be killed, or failed on the way out, is worth saying
         if not c.crashed and c.exit_code not in (0, -signal.SIGTERM, None):
@@ -716,6 +758,25 @@ def run_up(
     if got_signal and not summary.crashed:
         return 0
     return 1 if summary.crashed or summary.frames == 0 else 0
+
+
+def _recording_files(children: list[Child], record_path: str) -> list[Path]:
+    """The recording's files: the first and one per restart of the recorder (:func:`restart_child`)."""
+    first = Path(record_path).resolve()
+    restarts = max((c.restarts for c in children if c.name == "recorder"), default=0)
+    return [first] + [first.with_name(f"{first.stem}.restart{k}{first.suffix}") for k in range(1, restarts + 1)]
+
+
+def _completeness(path: Path):
+    """:class:`~services.recording.RecordingCompleteness` of a file, or why it has none."""
+    from services.recording import RecordingError, recording_completeness
+
+    try:
+        return recording_completeness(path)
+    except RecordingError as exc:
+        return f"no readable recording: {exc}"
+    except Exception as exc:  # noqa: BLE001 - h5py's own errors: the run's summary still prints
+        return f"{path}: unreadable: {type(exc).__name__}: {exc}"
 
 
 def _fill_summary(s: UpSummary, obs: _Observer, bench: dict, fast: dict, run_s: float) -> None:
@@ -741,6 +802,7 @@ def _fill_summary(s: UpSummary, obs: _Observer, bench: dict, fast: dict, run_s: 
     counts = bench.get("counts") or {}
     s.bench_counts = {k: v for k, v in counts.items() if k in ("in_time", "late", "missing")}
     s.frames_lost = int(fast.get("frames_lost") or 0) + int(counts.get("missing") or 0)
+    s.telemetry_dropped = int(fast.get("telemetry_dropped") or 0)
     s.latency_us_p50 = bench.get("latency_us_p50")
     s.latency_us_p99 = bench.get("latency_us_p99")
     first = obs.rms.first_frame or 0

@@ -188,3 +188,54 @@ def test_windid_streamed_input_gives_the_same_layers_as_the_whole_file(tmp_path)
     assert [L.diagnostics.n_matched for L in r_stream.layers] == [L.diagnostics.n_matched for L in r_whole.layers]
     # the last-T selection streams only the tail
     np.testing.assert_array_equal(load_pol(path, frames=300, block_frames=64), whole[-300:])
+
+
+def test_completeness_counts_each_streams_missing_frames_and_their_runs(tmp_path):
+    from services.recording import recording_completeness
+
+    path = tmp_path / "g.h5"
+    with _writer(path) as w:
+        for f in (0, 1, 2, 5, 6, 8, 9):  # 3-4 and 7 never came
+            w.append("residual", f, np.zeros((16, 9), np.complex64))
+        w.add_gap("residual", 3, 2)
+        w.add_gap("residual", 7, 1)
+        w.append("rms", 0, np.zeros(2))
+        w.update_metadata(state="done")
+    c = recording_completeness(path)
+    assert (c.state, c.error) == ("done", "")
+    assert c.rows == {"residual": 7, "rms": 1}
+    assert c.frames_missing == {"residual": 3, "rms": 0} and c.gaps == {"residual": 2, "rms": 0}
+    assert not c.complete
+    whole = tmp_path / "w.h5"
+    with _writer(whole) as w:
+        w.append("rms", 0, np.zeros(2))
+        w.update_metadata(state="done")
+    assert recording_completeness(whole).complete
+
+
+def test_completeness_of_a_failed_recording_and_of_one_whose_writer_died(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import REPO
+    from services.recording import recording_completeness, write_failed_recording
+
+    failed = write_failed_recording(tmp_path / "f.h5", TOML, "9.9.9", "no space left on device")
+    c = recording_completeness(failed)
+    assert (c.state, c.error, c.rows) == ("failed", "no space left on device", {})
+    assert not c.complete
+    # a writer process that dies without closing (os._exit: no cleanup runs) after one flush
+    died = tmp_path / "d.h5"
+    code = (
+        "import os, numpy as np\n"
+        "from services.recording import RecordingWriter\n"
+        f"w = RecordingWriter({str(died)!r}, '', '1', {{'rms': ((2,), np.float32, {{}})}}, chunk_frames=4, swmr=True)\n"
+        "[w.append('rms', f, np.ones(2)) for f in range(8)]\n"
+        "w.flush()\n"
+        "os._exit(0)\n"
+    )
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=60)
+    c = recording_completeness(died)
+    assert c.state == "unclosed" and c.rows == {"rms": 8}
+    with pytest.raises(RecordingError, match="not found"):
+        recording_completeness(tmp_path / "none.h5")

@@ -89,6 +89,12 @@ def test_pfc_up_runs_the_story_prints_a_summary_exits_0_and_leaves_nothing(tmp_p
     rec = open_recording(out)
     assert len(rec.frames["residual"]) > 500
     assert rec.coefficients, "the coefficient set that came into force is in the recording"
+    # and the summary says what the file holds, read back from it after the recorder stopped
+    m = re.search(rf"recording: {re.escape(str(out.resolve()))} \(rows: (.*?)(; no frame missing)?\)\n", text)
+    assert m, text
+    assert f"residual {len(rec.frames['residual'])}" in m[1] and f"pol {len(rec.frames['pol'])}" in m[1], text
+    holes = any(g[:, 1].sum() for name, g in rec.gaps.items() if "." not in name and name != "coefficient_version")
+    assert (m[2] is None) == holes == ("RECORDING GAPS" in text), text
 
 
 def _reached_by_dialling(clients_line: str) -> set[str]:
@@ -112,6 +118,50 @@ def test_pfc_up_reports_a_bad_config_without_starting_anything(tmp_path):
                        cwd=REPO, capture_output=True, text=True, timeout=30)
     assert r.returncode == 2
     assert "grid_size" in r.stderr
+
+
+@pytest.mark.parametrize("where", ["missing/run.h5", "."])
+def test_pfc_up_refuses_a_recording_path_it_cannot_write_before_starting_anything(tmp_path, where):
+    path = write_config(tmp_path / "up.toml", small_config(free_port()))
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--config", str(path), "--duration", "1",
+                        "--record", str(tmp_path / where)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert ("does not exist" if "missing" in where else "is a directory") in r.stderr
+    assert "bench[" not in r.stdout  # nothing was launched
+
+
+def _completeness(path, state="done", error="", rows=None, missing=None, gaps=None):
+    from services.recording import RecordingCompleteness
+
+    rows = rows if rows is not None else {"pol": 100, "pol.fields": 100, "residual": 10, "coefficient_version": 10}
+    return RecordingCompleteness(path, state, error, rows, missing or {k: 0 for k in rows}, gaps or {k: 0 for k in rows})
+
+
+def test_the_summary_says_what_the_recording_holds_and_calls_out_gaps_and_failures(tmp_path):
+    from services.up import UpSummary
+
+    def lines(**kw):
+        return "\n".join(UpSummary(record_path=str(tmp_path / "r.h5"), **kw).lines())
+
+    whole = lines(recordings=[_completeness(tmp_path / "r.h5")])
+    assert f"recording: {tmp_path / 'r.h5'} (rows: pol 100, residual 10; no frame missing)" in whole
+    assert "RECORDING" not in whole and "TELEMETRY DROPPED" not in whole
+
+    holes = lines(frames_lost=3, telemetry_dropped=7, recordings=[_completeness(
+        tmp_path / "r.h5", missing={"pol": 12, "pol.fields": 12, "residual": 0}, gaps={"pol": 4, "pol.fields": 4})])
+    assert "RECORDING GAPS: frames missing from the file: pol 12 in 4 gaps (the frames the loop lost among them)" in holes
+    assert "no frame missing" not in holes and "residual 0 in" not in holes
+    assert "TELEMETRY DROPPED: 7 records" in holes
+
+    failed = lines(recordings=[_completeness(tmp_path / "r.h5", state="failed", error="disk full", rows={})])
+    assert f"RECORDING FAILED: {tmp_path / 'r.h5'}: disk full (rows: none)" in failed
+    cut = lines(recordings=[_completeness(tmp_path / "r.h5", state="unclosed")])
+    assert "RECORDING NOT CLOSED" in cut and "readable up to its last flush" in cut
+    absent = lines(recorder_error="x.h5: open failed", recordings=["no readable recording: recording not found: x.h5"])
+    assert "RECORDING FAILED: no readable recording: recording not found: x.h5; the recorder said: x.h5: open failed" in absent
+    # a restarted recorder's second file gets a line of its own
+    two = lines(recordings=[_completeness(tmp_path / "r.h5"), _completeness(tmp_path / "r.restart1.h5")])
+    assert two.count("no frame missing") == 2 and "r.restart1.h5" in two
 
 
 def test_bench_wait_for_names_an_unknown_service_and_starts_nothing(tmp_path):
