@@ -147,6 +147,16 @@ def launch_children(
     return children
 
 
+def restart_recording_path(first: Path, restart: int) -> Path:
+    """The file the recorder writes after its ``restart``-th restart: ``run.h5`` -> ``run.restart1.h5``."""
+    return first.with_name(f"{first.stem}.restart{restart}{first.suffix}")
+
+
+def first_recording_path(path: Path) -> Path:
+    """The first file of a recording from any of its files: ``run.restart2.h5`` -> ``run.h5``."""
+    return path.with_name(path.name.split(".restart")[0] + path.suffix) if ".restart" in path.name else path
+
+
 def restart_child(c: Child) -> None:
     """Start a dead slow service again (its log continues; a recorder writes a new file beside the first)."""
     c.restarts += 1
@@ -154,8 +164,7 @@ def restart_child(c: Child) -> None:
     c.exit_code = None
     if c.name == "recorder" and "--output" in c.argv:
         i = c.argv.index("--output") + 1
-        first = Path(c.argv[i].split(".restart")[0]) if ".restart" in c.argv[i] else Path(c.argv[i])
-        c.argv[i] = str(first.with_name(f"{first.stem}.restart{c.restarts}{first.suffix}"))
+        c.argv[i] = str(restart_recording_path(first_recording_path(Path(c.argv[i])), c.restarts))
     with open(c.log_path, "ab") as log:
         log.write(f"\n--- pfc up: restart {c.restarts} of {c.name} ---\n".encode())
     _spawn(c, "ab")
@@ -380,7 +389,6 @@ class UpSummary:
         if self.log_dir:
             out.append(f"  service logs: {self.log_dir}")
         return out
-
 
     def recording_lines(self) -> list[str]:
         """The recording's state, rows and gaps per file; failures and gaps in capitals."""
@@ -764,7 +772,7 @@ def _recording_files(children: list[Child], record_path: str) -> list[Path]:
     """The recording's files: the first and one per restart of the recorder (:func:`restart_child`)."""
     first = Path(record_path).resolve()
     restarts = max((c.restarts for c in children if c.name == "recorder"), default=0)
-    return [first] + [first.with_name(f"{first.stem}.restart{k}{first.suffix}") for k in range(1, restarts + 1)]
+    return [first] + [restart_recording_path(first, k) for k in range(1, restarts + 1)]
 
 
 def _completeness(path: Path):

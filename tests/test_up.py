@@ -164,6 +164,20 @@ def test_the_summary_says_what_the_recording_holds_and_calls_out_gaps_and_failur
     assert two.count("no frame missing") == 2 and "r.restart1.h5" in two
 
 
+def test_each_restart_of_the_recorder_writes_a_file_named_after_the_first(tmp_path):
+    from pathlib import Path
+
+    from services.up import Child, _recording_files, first_recording_path, restart_recording_path
+
+    first = Path("/data/run.h5")
+    names = [restart_recording_path(first, k) for k in (1, 2, 3)]
+    assert [p.name for p in names] == ["run.restart1.h5", "run.restart2.h5", "run.restart3.h5"]
+    assert all(first_recording_path(p) == first for p in [first, *names])
+    rec = Child("recorder", ["--output", str(first)], tmp_path / "r.log")
+    rec.restarts = 2
+    assert _recording_files([rec], str(first)) == [first, *names[:2]]
+
+
 def test_bench_wait_for_names_an_unknown_service_and_starts_nothing(tmp_path):
     # unsecured, so that the only error is the one under test (with auth on, missing credentials come first)
     path = write_config(tmp_path / "open.toml", {"zenoh": {"auth": "off"}})
