@@ -130,6 +130,21 @@ def test_pfc_up_refuses_a_recording_path_it_cannot_write_before_starting_anythin
     assert "bench[" not in r.stdout  # nothing was launched
 
 
+@pytest.mark.timeout(120)
+def test_a_recording_that_cannot_start_is_called_out_in_the_summary(tmp_path):
+    # /proc takes no new files, even from root: the recorder's file cannot be created
+    target = f"/proc/pfc-test-{os.getpid()}.h5"
+    cfg = small_config(free_port(), loop=f"upf{time.monotonic_ns() % 10**8}")
+    path = write_config(tmp_path / "up.toml", cfg)
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--config", str(path), "--duration", "6",
+                        "--record", target, "--quiet"], cwd=REPO, capture_output=True, text=True, timeout=110)
+    text = r.stdout + r.stderr
+    assert r.returncode == 0, text  # the loop itself ran: a failed recording is reported, not fatal
+    line = next((ln for ln in text.splitlines() if "RECORDING FAILED" in ln), "")
+    assert target in line and "cannot create" in line, text
+    assert "  recording: " not in text
+
+
 def _completeness(path, state="done", error="", rows=None, missing=None, gaps=None):
     from services.recording import RecordingCompleteness
 
