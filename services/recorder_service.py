@@ -805,7 +805,8 @@ class RecorderService(Service):
                 write_failed_recording(job.path, self.config_text, self.software_version, error,
                                        metadata={"service": SERVICE, "requested_streams": job.streams})
             except Exception as exc:  # noqa: BLE001
-                job.error += f" (and no file: {type(exc).__name__}: {exc})"
+                # the same error as the one that failed the recording (a path that takes no file) is not repeated
+                job.error += " (no file either)" if str(exc) in error else f" (and no file: {type(exc).__name__}: {exc})"
         for k in ("dropped", "gaps", "rejected"):
             self._totals[k] += sum(getattr(job, k).values())
         if job.state == "failed":

@@ -142,6 +142,7 @@ def test_a_recording_that_cannot_start_is_called_out_in_the_summary(tmp_path):
     assert r.returncode == 0, text  # the loop itself ran: a failed recording is reported, not fatal
     line = next((ln for ln in text.splitlines() if "RECORDING FAILED" in ln), "")
     assert target in line and "cannot create" in line, text
+    assert "(no file either)" in line, line  # the reason once, not again for the failed-recording file
     assert "  recording: " not in text
 
 
