@@ -368,6 +368,9 @@ class UpSummary:
             sw += f", rejected: {self.swaps_rejected}"
         out.append(sw + f"; now {self.controller or '?'} v{self.version}")
         lost = f"  frames lost: {self.frames_lost}"
+        published = sum(int(self.bench_counts.get(k) or 0) for k in ("in_time", "late", "missing"))
+        if self.frames_lost and published:
+            lost += f" ({100.0 * self.frames_lost / published:.2f} % of the {published} the bench published)"
         if self.bench_counts:
             lost += " (bench: " + ", ".join(f"{k} {v}" for k, v in self.bench_counts.items()) + ")"
         out.append(lost)

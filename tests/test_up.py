@@ -168,6 +168,9 @@ def test_the_summary_says_what_the_recording_holds_and_calls_out_gaps_and_failur
     assert "RECORDING GAPS: frames missing from the file: pol 12 in 4 gaps (the frames the loop lost among them)" in holes
     assert "no frame missing" not in holes and "residual 0 in" not in holes
     assert "TELEMETRY DROPPED: 7 records" in holes
+    assert "frames lost: 3\n" in holes  # no share without the bench's counts
+    counted = lines(frames=970, frames_lost=30, bench_counts={"in_time": 950, "late": 20, "missing": 30})
+    assert "frames lost: 30 (3.00 % of the 1000 the bench published) (bench: in_time 950" in counted
 
     failed = lines(recordings=[_completeness(tmp_path / "r.h5", state="failed", error="disk full", rows={})])
     assert f"RECORDING FAILED: {tmp_path / 'r.h5'}: disk full (rows: none)" in failed
